@@ -6,6 +6,10 @@ timings) go through a bounded queue and are dropped and counted when it is full;
 events and metadata are never dropped. The worker flushes the file every ``flush_every_s``
 so a crash loses at most that much.
 
+Each recorder frees its Rerun streams (the recording's and its blueprint's) when it closes:
+rerun-sdk keeps every stream made from Python, with a batcher and a sender thread each,
+until a sweep finds it orphaned.
+
 Entity paths (DESIGN §5)::
 
     camera/preview         8-bit binned preview (scaled back to camera pixels)
@@ -35,6 +39,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 import structlog
+from rerun import bindings
 
 from pipeline.scene import Scene
 
@@ -63,6 +68,39 @@ def default_blueprint() -> rrb.Blueprint:
         ),
         collapse_panels=True,
     )
+
+
+def save_with_blueprint(rec: rr.RecordingStream, path: Path, blueprint: rrb.BlueprintLike,
+                        app_id: str) -> None:
+    """``rec.save(path, default_blueprint=blueprint)``, leaving no stream behind.
+
+    ``save`` logs the blueprint into a stream of its own whose memory sink refers back to
+    that stream, so no sweep can ever free it: with one recording per run, that leaked four
+    native threads and 5-20 MiB a run. Here the blueprint stream is made the same way but
+    disconnected once the file sink holds the blueprint, so the next
+    :func:`sweep_orphaned_streams` frees it. (The in-memory blueprint is drained by the sink
+    that reads it, so it cannot be made once and shared.)"""
+    stream = rr.RecordingStream._from_native(bindings.new_blueprint(
+        application_id=app_id, make_default=False, make_thread_default=False,
+        default_enabled=True))
+    try:
+        stream.set_time("blueprint", sequence=0)
+        blueprint.to_blueprint()._log_to_stream(stream)
+        bindings.save(path=str(path), default_blueprint=stream.memory_recording().storage,
+                      recording=rec.to_native())
+    finally:
+        stream.disconnect()  # drops the memory sink, and with it the reference back
+        del stream  # the only reference from Python: freed here, in this thread
+
+
+def sweep_orphaned_streams() -> None:
+    """Free every Rerun stream that Python no longer refers to. Flushes the live ones (blocks
+    while it does). Also unsets ``rr.init``'s global recording, which oetdm does not use."""
+    sweep = getattr(bindings, "flush_and_cleanup_orphaned_recordings", None)
+    if sweep is None:
+        log.warning("rerun-sdk has no stream sweep: each closed recording keeps two threads")
+        return
+    sweep()
 
 
 def bin_to_u8(frame: np.ndarray, factor: int) -> np.ndarray:
@@ -127,7 +165,7 @@ class Recorder:
         # least every ``flush_every_s`` (also when the worker is busy with a large frame).
         batcher = rr.ChunkBatcherConfig(flush_tick=float(flush_every_s))
         self._rec = rr.RecordingStream(app_id, recording_id=run_id, batcher_config=batcher)
-        self._rec.save(self.path, default_blueprint=blueprint or default_blueprint())
+        save_with_blueprint(self._rec, self.path, blueprint or default_blueprint(), app_id)
         self._rec.send_recording_name(run_id)
         self._worker = threading.Thread(target=self._work, name=f"recorder-{run_id}", daemon=True)
         self._worker.start()
@@ -252,6 +290,12 @@ class Recorder:
         finally:
             self._flush()
             self._rec.disconnect()
+            # Drop the last reference here, in the worker, then sweep: rerun-sdk keeps every
+            # stream made from Python (a batcher and a sender thread each) in a registry
+            # until a sweep finds it orphaned, and RecordingStream.__del__ does not sweep
+            # that far.
+            self._rec = None  # type: ignore[assignment]
+            sweep_orphaned_streams()
 
     def _flush(self) -> None:
         try:

@@ -73,8 +73,11 @@ class Governor:
     """Closed-loop pacing: the run clock slows when a robot lags its trap.
 
     Rate 1 while every robot is within ``follow_um`` of its trap, falling linearly to 0
-    at ``wait_um``; beyond ``lost_um`` the robot is lost. ``positions`` is refreshed by
-    the tracking task (sample µm, robot id -> (x, y)); stale ones are ignored.
+    at ``wait_um``; beyond ``lost_um`` the robot is lost. A robot that keeps the run clock
+    (nearly) stopped for ``max_wait_s``, lagging between ``wait_um`` and ``lost_um`` or
+    never settling at the end of a stage, is lost too: it is stuck (on debris, a
+    neighbour, a fouled electrode) and waiting longer will not free it. ``positions`` is
+    refreshed by the tracking task (sample µm, robot id -> (x, y)); stale ones are ignored.
     """
 
     follow_um: float = 6.0
@@ -84,6 +87,8 @@ class Governor:
     positions: dict[int, tuple[float, float, float]] = field(default_factory=dict)  # id -> (x, y, t)
     missing: dict[int, int] = field(default_factory=dict)  # id -> frames in a row not found
     missing_frames: int = 3
+    max_wait_s: float = 10.0
+    stalled_rate: float = 0.05  # below this rate the run clock counts as stopped
 
     def update(self, robot: int, x_um: float, y_um: float, t_s: float) -> None:
         self.positions[robot] = (x_um, y_um, t_s)
@@ -115,11 +120,14 @@ class Governor:
 class RobotLost(Exception):
     """A robot fell too far behind its trap (closed loop): the rig must hold."""
 
-    def __init__(self, robot: int, lag_um: float):
+    def __init__(self, robot: int, lag_um: float, waited_s: float | None = None):
         where = "not found near its trap" if math.isinf(lag_um) else f"{lag_um:.0f} µm behind its trap"
+        if waited_s is not None:
+            where += f" and not catching up for {waited_s:.0f} s"
         super().__init__(f"robot {robot} lost: {where}")
         self.robot = robot
         self.lag_um = lag_um
+        self.waited_s = waited_s
 
 
 class PatternScheduler:
@@ -159,14 +167,18 @@ class PatternScheduler:
         self.last_annuli: list[tuple[float, float]] = []
         self.run_time_s = 0.0
         self.max_lag_um: dict[int, float] = {}
+        self._lags: dict[int, float] = {}  # the last tick's, robot id -> µm
+        self._stalled_since: float | None = None  # run clock stopped by a lagging robot, s
 
     # -------------------------------------------------------------- controls
     def pause(self) -> None:
         """Freeze every trap where it is."""
         self.paused = True
+        self._stalled_since = None
 
     def resume(self) -> None:
         self.paused = False
+        self._stalled_since = None  # robots get the full wait again
 
     def abort(self) -> None:
         """Stop the stage at the next tick, traps held where they are."""
@@ -190,6 +202,7 @@ class PatternScheduler:
         Raises :class:`RobotLost` in closed loop when a robot falls too far behind.
         """
         self.check_speeds(stage)
+        self._stalled_since = None
         if self.submit is not None:
             return await self._run_stage_on_thread(stage)
         tau = 0.0
@@ -218,7 +231,10 @@ class PatternScheduler:
         """Advance the run clock and paint the traps: (run time s, image, render time s)."""
         t0 = time.perf_counter()
         rate = 0.0 if self.paused else self._rate(stage, tau, now)
-        tau = min(tau + self.period_s * rate, stage.duration_s + stage.settle_s)
+        end = stage.duration_s + stage.settle_s
+        if not self.paused:
+            self._watch_stall(rate if tau < end else 0.0, now)
+        tau = min(tau + self.period_s * rate, end)
         poses, annuli = self._frame(stage, tau)
         image = self.painter.paint(poses, annuli)
         self.last_poses, self.last_annuli, self.run_time_s = poses, annuli, tau
@@ -334,12 +350,26 @@ class PatternScheduler:
     def _rate(self, stage: StagePlan, tau: float, now: float) -> float:
         if self.governor is None:
             return 1.0
-        lags = self.governor.lags(self._traps(stage, tau), now)
+        lags = self._lags = self.governor.lags(self._traps(stage, tau), now)
         for k, lag in lags.items():
             self.max_lag_um[k] = max(self.max_lag_um.get(k, 0.0), lag)
             if lag > self.governor.lost_um:
                 raise RobotLost(k, lag)
         return self.governor.rate(lags)
+
+    def _watch_stall(self, rate: float, now: float) -> None:
+        """Raise :class:`RobotLost` for the worst-lagging robot once the run clock has been
+        stopped (``rate`` below the governor's ``stalled_rate``, or the stage over but not
+        settled) for ``max_wait_s``; progress resets the wait."""
+        g = self.governor
+        if g is None or rate >= g.stalled_rate or not self._lags:
+            self._stalled_since = None
+            return
+        if self._stalled_since is None:
+            self._stalled_since = now
+        elif now - self._stalled_since > g.max_wait_s:
+            robot, lag = max(self._lags.items(), key=lambda kv: kv[1])
+            raise RobotLost(robot, lag, waited_s=now - self._stalled_since)
 
     def _settled(self, stage: StagePlan, tau: float, now: float) -> bool:
         if self.governor is None:

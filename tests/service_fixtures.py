@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import socket
 import subprocess
 import sys
@@ -13,6 +14,7 @@ import time
 from pathlib import Path
 
 import anyio
+import numpy as np
 
 from daemon.bus import BusConfig
 from daemon.run import RunSettings
@@ -117,3 +119,12 @@ def wait_for_run_clock_to_pass(scheduler, frozen_s: float, timeout_s: float = 60
     while scheduler.run_time_s == frozen_s and time.monotonic() < t_end:
         time.sleep(0.2)
     assert scheduler.run_time_s > frozen_s, f"the run clock stayed at {frozen_s} s"
+
+
+def free_point(world: World, margin_um: float = 250.0) -> tuple[float, float]:
+    """The point of the working area farthest from every sphere and robot."""
+    x0, y0, x1, y1 = world.working_area_um(40)
+    grid = [(float(x), float(y)) for x in np.linspace(x0 + margin_um, x1 - margin_um, 15)
+            for y in np.linspace(y0 + margin_um, y1 - margin_um, 15)]
+    return max(grid, key=lambda p: min([math.dist(p, q) for q in world.sph_xy]
+                                       + [math.dist(p, q) - 200.0 for q in world.rob_xy]))

@@ -26,16 +26,7 @@ from pipeline.scene import OccupancyGrid
 from sim.clock import RealTimeWorld
 from sim.layout import random_layout
 from sim.world import World
-from service_fixtures import ServiceThread
-
-
-def free_point(world: World, margin_um: float = 250.0) -> tuple[float, float]:
-    """The point of the working area farthest from every sphere and robot."""
-    x0, y0, x1, y1 = world.working_area_um(40)
-    grid = [(float(x), float(y)) for x in np.linspace(x0 + margin_um, x1 - margin_um, 15)
-            for y in np.linspace(y0 + margin_um, y1 - margin_um, 15)]
-    return max(grid, key=lambda p: min([math.dist(p, q) for q in world.sph_xy]
-                                       + [math.dist(p, q) - 200.0 for q in world.rob_xy]))
+from service_fixtures import ServiceThread, free_point
 
 
 async def harvest(seed: int, n_robots: int, n_spheres: int, speed: float, depots=None, target_ids=None):

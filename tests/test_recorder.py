@@ -102,6 +102,33 @@ def test_full_queue_drops_bulk_but_never_state_or_events_and_the_caller_never_wa
     assert [v for v in column_values(path, "events", "TextLog:level")] == ["WARN"]
 
 
+def native_threads() -> int:
+    """Threads of this process, the libraries' own included (Linux)."""
+    return len(os.listdir("/proc/self/task"))
+
+
+def test_closed_recorders_leave_no_threads_behind_and_a_live_one_keeps_recording(tmp_path):
+    """Rerun keeps each stream made from Python (two threads each, and the memory their
+    allocator holds) until swept; the blueprint stream of ``save`` was never freed. With one
+    recorder per run, the daemon leaked four threads and 5-20 MiB a run."""
+    frame = np.zeros((256, 256), np.uint16)
+    with Recorder(tmp_path / "warm.rrd", run_id="warm") as rec:  # rerun's own pools start once
+        rec.log_frame(frame, full=True)
+    before = native_threads()
+    live = Recorder(tmp_path / "live.rrd", run_id="live", pattern_hz=1e6)
+    live.log_pattern(np.zeros((80, 128), np.uint8), 0.0)
+    for i in range(5):
+        with Recorder(tmp_path / f"r{i}.rrd", run_id=f"r{i}") as rec:
+            rec.log_frame(frame, full=True)
+            rec.log_state({"seq": i, "state": "running"})
+        assert read_recording(tmp_path / f"r{i}.rrd").blueprints == 1
+    live.log_pattern(np.zeros((80, 128), np.uint8), 1.0)  # still recording after the sweeps
+    live.close()
+    assert native_threads() <= before
+    s = read_recording(tmp_path / "live.rrd")
+    assert s.complete and s.blueprints == 1 and s.rows["projector/pattern"] == 2
+
+
 WRITER = textwrap.dedent("""
     import sys, time
     import numpy as np

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import sys
 import threading
+import time
 
 import anyio
 import numpy as np
@@ -193,6 +194,40 @@ def test_governor_slows_for_a_lagging_robot_and_reports_a_lost_one(ticker):
     stage = StagePlan("transport", {0: Line((1000.0, 1200.0), (1065.0, 1200.0), 65.0)})
     with pytest.raises(RobotLost):
         run(s, [stage])
+
+
+@pytest.mark.parametrize("lag_um, where", [(30.0, "start"), (10.0, "end")])
+def test_a_robot_that_stops_the_run_clock_too_long_is_lost(ticker, lag_um, where):
+    """30 µm behind its trap the rate is 0 but the robot is not beyond ``lost_um``; 10 µm
+    behind the goal the stage never settles. Either way the run would wait forever."""
+    g = Governor(follow_um=5.0, wait_um=20.0, lost_um=50.0, max_wait_s=0.5)
+    s = ticker(Recorder(), governor=g)
+    line = Line((1000.0, 1200.0), (1013.0, 1200.0), 65.0)  # 0.2 s
+    stage = StagePlan("transport", {0: line}, settle_s=0.1)
+    x = (1000.0 if where == "start" else 1013.0) - lag_um
+
+    async def park():  # the tracker keeps seeing the robot where it is stuck
+        while True:
+            g.update(0, x, 1200.0, s.clock())
+            await anyio.sleep(0.02)
+
+    async def main():
+        async with anyio.create_task_group() as tg:
+            tg.start_soon(park)
+            try:
+                await s.run_stage(stage)
+            except RobotLost as exc:
+                return exc
+            finally:
+                tg.cancel_scope.cancel()
+
+    t0 = time.monotonic()
+    lost = anyio.run(main)
+    assert isinstance(lost, RobotLost), "the stage ended although the robot never caught up"
+    assert lost.robot == 0 and lost.lag_um == pytest.approx(lag_um, abs=0.5)
+    assert 0.5 <= lost.waited_s < 2.0
+    assert time.monotonic() - t0 >= 0.5
+    assert "not catching up for" in str(lost)
 
 
 def test_ticker_thread_hands_images_over_off_the_loop_and_hold_uses_show():

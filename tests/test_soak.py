@@ -1,9 +1,17 @@
-"""Soak: the service on the simulated rig runs swaps back to back for ``OETDM_SOAK_MINUTES``
-(default 10) with random pauses and resumes, and one camera unplug per run (held, cleared,
-resumed). Memory (RSS), open file descriptors, missed scheduler ticks and faults survived
-are measured and printed; growth and missed ticks must stay within generous bounds.
+"""Soak: the service on the simulated rig runs tasks back to back for ``OETDM_SOAK_MINUTES``
+(default 10): two swaps, then a harvest of every sphere in view to a depot, over and over,
+with random pauses and resumes and one camera unplug per run (held, cleared, resumed). The
+ticks run on their own thread (``oetdm run --tick-thread``; ``OETDM_SOAK_TICKS=loop`` keeps
+them on the event loop). Memory (RSS), open file descriptors, threads, missed scheduler ticks and faults
+survived are measured and printed; growth and missed ticks must stay within generous bounds.
+Growth is counted from the end of the first run that reached the moves: a run held in
+calibration has not yet warmed up detection, planning (numba) and the pattern painter. The
+figures are printed also when the soak fails part-way (a run that hangs, a refused command).
 
     OETDM_SOAK_MINUTES=10 .venv/bin/python -m pytest -m slow -s tests/test_soak.py
+
+The simulated rig runs in real time (the world's physics steps with the wall clock the
+daemon schedules by), so an hour of harvesting takes an hour.
 """
 
 from __future__ import annotations
@@ -16,11 +24,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service_fixtures import ServiceThread
+from daemon.run import RunSettings
+from service_fixtures import ServiceThread, free_point
 
 MINUTES = float(os.environ.get("OETDM_SOAK_MINUTES", "10"))
-RSS_GROWTH_MIB = 300.0  # after the first run (caches, GL, Rerun warmed up)
+TICKS_ON_THREAD = os.environ.get("OETDM_SOAK_TICKS", "thread") != "loop"
+RSS_GROWTH_MIB = 300.0  # after the first run that moved (caches, numba, GL, Rerun warmed up)
 FD_GROWTH = 16
+THREAD_GROWTH = 8  # idle AnyIO workers come and go; a leak per run (Rerun's were 4) does not
 MISSED_TICKS_PER_RUN = 3
 
 
@@ -35,12 +46,22 @@ def open_fds() -> int:
     return len(os.listdir("/proc/self/fd"))
 
 
-def _one_swap(svc: ServiceThread, rng: np.random.Generator, figures: dict) -> dict:
-    """One swap with a random pause/resume and a camera unplug during the moves."""
-    rc, reply = svc.client("swap", "{}")
+def threads() -> int:
+    """Native threads of this process (Python's and the libraries' own)."""
+    return len(os.listdir("/proc/self/task"))
+
+
+def _one_run(svc: ServiceThread, rng: np.random.Generator, figures: dict, command: str,
+             payload: dict) -> tuple[dict, bool]:
+    """One task with a random pause/resume and a camera unplug during the moves; the final
+    status and whether the run reached the moves."""
+    rc, reply = svc.client(command, json.dumps(payload))
     assert reply["ok"], reply
+    # The run starts in the background: until it leaves idle, "idle" would mean "done".
+    svc.wait_for(lambda s: s["state"] != "idle", 60, "the run to start")
     st = svc.wait_for(lambda s: s["state"] in ("running", "holding", "idle"), 300, "the moves")
-    if st["state"] == "running":
+    moved = st["state"] == "running"
+    if moved:
         time.sleep(float(rng.uniform(0.5, 6.0)))
         if svc.state()["state"] == "running":
             rc, reply = svc.client("pause")
@@ -79,44 +100,60 @@ def _one_swap(svc: ServiceThread, rng: np.random.Generator, figures: dict) -> di
         svc.wait_for(lambda s: s["state"] == "idle", 60, "idle after abort")
     rc, reply = svc.client("status")
     assert rc == 0 and reply["ok"], reply
-    return reply
+    return reply, moved
+
+
+def sample() -> dict:
+    """RSS (MiB), open file descriptors and threads of this process now."""
+    return {"rss_mib": round(rss_mib(), 1), "fds": open_fds(), "threads": threads()}
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(int(MINUTES * 60) + 900)
-def test_soak_back_to_back_swaps_with_pauses_and_camera_unplugs(tmp_path):
+def test_soak_swaps_and_harvests_with_pauses_and_camera_unplugs(tmp_path):
     rng = np.random.default_rng(2026)
-    figures: dict = {"runs": 0, "ok": 0, "pauses": 0, "faults_survived": 0, "ticks": 0,
-                     "missed_ticks": [], "held": []}
-    with ServiceThread(tmp_path) as svc:
-        rss0, fds0 = rss_mib(), open_fds()
-        t0 = time.monotonic()
-        deadline = t0 + MINUTES * 60
-        rss1 = fds1 = None
-        while figures["runs"] == 0 or time.monotonic() < deadline:
-            status = _one_swap(svc, rng, figures)
-            figures["runs"] += 1
-            figures["ok"] += bool(status["last_run"] and status["last_run"]["ok"]
-                                  and status["last_run"]["run_id"] == status["runs"][-1]["run_id"])
-            if rss1 is None:
-                rss1, fds1 = rss_mib(), open_fds()
-        rss2, fds2 = rss_mib(), open_fds()
-        minutes = (time.monotonic() - t0) / 60
-        bus = svc.service.bus.counters
+    figures: dict = {"runs": 0, "ok": 0, "harvests": 0, "delivered": 0, "pauses": 0,
+                     "faults_survived": 0, "ticks": 0, "ticks_on": "thread" if TICKS_ON_THREAD
+                     else "loop", "missed_ticks": [], "held": [], "warm_after_run": None,
+                     "per_run": []}
+    t0 = time.monotonic()
+    with ServiceThread(tmp_path, run=RunSettings(tick_thread=TICKS_ON_THREAD)) as svc:
+        depot = free_point(svc.service.rig.world)
+        start, warm = sample(), None
+        try:
+            deadline = t0 + MINUTES * 60
+            while warm is None or figures["runs"] <= figures["warm_after_run"] \
+                    or time.monotonic() < deadline:
+                if figures["runs"] % 3 == 2:
+                    status, moved = _one_run(svc, rng, figures, "harvest",
+                                             {"depots": [list(depot)]})
+                    figures["harvests"] += 1
+                    last = status["last_run"] or {}
+                    figures["delivered"] += int(last.get("delivered") or 0)
+                else:
+                    status, moved = _one_run(svc, rng, figures, "swap", {})
+                figures["runs"] += 1
+                figures["ok"] += bool(status["last_run"] and status["last_run"]["ok"]
+                                      and status["last_run"]["run_id"] == status["runs"][-1]["run_id"])
+                figures["per_run"].append(sample()["rss_mib"])
+                if warm is None and (moved or figures["runs"] >= 3):
+                    warm, figures["warm_after_run"] = sample(), figures["runs"]
+        finally:  # the figures so far, also when a run hangs or fails
+            end = sample()
+            bus = svc.service.bus.counters
+            report = {
+                "minutes": round((time.monotonic() - t0) / 60, 1),
+                **{k: v for k, v in figures.items() if k not in ("missed_ticks", "ticks")},
+                "start": start, "warm": warm, "end": end,
+                "ticks": figures["ticks"], "missed_ticks_per_run": figures["missed_ticks"],
+                "bus": {"queries": bus.queries, "replied_ok": bus.replied_ok,
+                        "replied_error": bus.replied_error, "busy": bus.busy},
+            }
+            print("\nsoak figures: " + json.dumps(report))
     assert svc.error is None
-    report = {
-        "minutes": round(minutes, 1), "runs": figures["runs"], "runs_ok": figures["ok"],
-        "pauses": figures["pauses"], "camera_unplugs_survived": figures["faults_survived"],
-        "held_and_aborted": figures["held"],
-        "rss_mib": {"start": round(rss0, 1), "after_first_run": round(rss1, 1), "end": round(rss2, 1)},
-        "open_fds": {"start": fds0, "after_first_run": fds1, "end": fds2},
-        "ticks": figures["ticks"], "missed_ticks_per_run": figures["missed_ticks"],
-        "bus": {"queries": bus.queries, "replied_ok": bus.replied_ok,
-                "replied_error": bus.replied_error, "busy": bus.busy},
-    }
-    print("\nsoak figures: " + json.dumps(report))
-    assert rss2 - rss1 <= RSS_GROWTH_MIB, report
-    assert fds2 - fds1 <= FD_GROWTH, report
+    assert end["rss_mib"] - warm["rss_mib"] <= RSS_GROWTH_MIB, report
+    assert end["fds"] - warm["fds"] <= FD_GROWTH, report
+    assert end["threads"] - warm["threads"] <= THREAD_GROWTH, report
     assert all(m <= MISSED_TICKS_PER_RUN for m in figures["missed_ticks"]), report
     assert figures["faults_survived"] >= 1, report
     assert figures["ok"] >= max(1, figures["runs"] // 2), report
