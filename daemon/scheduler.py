@@ -10,7 +10,6 @@ trajectory has ended and every robot has settled: stages are barriers.
 from __future__ import annotations
 
 import math
-import os
 import sys
 import threading
 import time
@@ -22,6 +21,7 @@ import anyio.from_thread
 import anyio.lowlevel
 import numpy as np
 
+from devices.realtime import request_fifo_priority
 from pipeline.mission import StagePlan
 from pipeline.patterns import PatternPainter
 
@@ -269,7 +269,7 @@ class PatternScheduler:
 
         def main() -> None:
             try:
-                self._set_thread_priority()
+                self.priority = request_fifo_priority(self.realtime_priority)
                 out["tau"] = self._tick_on_thread(stage, stop)
             except BaseException as exc:  # handed to the awaiting task
                 out["error"] = exc
@@ -313,16 +313,6 @@ class PatternScheduler:
             time.sleep(rest)
         while self.clock() < deadline:
             pass
-
-    def _set_thread_priority(self) -> None:
-        """``SCHED_FIFO`` at ``realtime_priority`` for the calling thread, if asked and allowed."""
-        if not self.realtime_priority or not hasattr(os, "sched_setscheduler"):
-            return
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(self.realtime_priority)))
-            self.priority = f"SCHED_FIFO {int(self.realtime_priority)}"
-        except (OSError, ValueError) as exc:  # no CAP_SYS_NICE or RLIMIT_RTPRIO: stay normal
-            self.priority = f"normal (SCHED_FIFO refused: {exc})"
 
     async def hold(self, duration_s: float) -> None:
         """Keep showing the last traps (a safe hold) for a while."""

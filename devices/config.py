@@ -65,6 +65,7 @@ RANGES: dict[str, Range | tuple[Any, ...]] = {
     "projector.rate_hz": Range(0, 1000),
     "projector.reopen_interval_s": Range(0, 60, lo_open=True),
     "projector.open_timeout_s": Range(0, 120, lo_open=True),
+    "projector.realtime_priority": Range(0, 99),
     "stage.baud": (9600, 19200, 38400, 57600, 115200),
     "stage.steps_per_um": Range(0, 1000, lo_open=True),
     "stage.full_speed_um_s": Range(0, 1e6, lo_open=True),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import threading
 import time
 
 import anyio
@@ -67,6 +69,41 @@ async def test_frame_timing_counts_presented_frames_at_the_set_rate(world, gl_he
         assert 20 <= t.presented - before <= 35
         assert t.mean_interval_s == pytest.approx(1 / 60, rel=0.15)
         assert p.health().counters["presented"] == t.presented
+
+
+def fifo_allowed() -> bool:
+    """Whether this process may use SCHED_FIFO (root or CAP_SYS_NICE, an RLIMIT_RTPRIO)."""
+    out: list[bool] = []
+
+    def probe() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+            out.append(True)
+        except OSError:
+            out.append(False)
+
+    t = threading.Thread(target=probe)
+    t.start()
+    t.join()
+    return out[0]
+
+
+@pytest.mark.gl
+async def test_the_window_thread_runs_at_the_real_time_priority_asked_for(world, gl_headless):
+    settings = ProjectorSettings(realtime_priority=7)
+    async with ProjectorTwin(world, settings, headless=gl_headless) as p:
+        await p.wait_presented(await p.show(disk(100, 100, 10)))
+        gl = next(t for t in threading.enumerate() if t.name.endswith("-gl"))
+        policy = os.sched_getscheduler(gl.native_id)
+        if fifo_allowed():
+            assert p.priority == "SCHED_FIFO 7"
+            assert policy == os.SCHED_FIFO and os.sched_getparam(gl.native_id).sched_priority == 7
+        else:  # refused: the window still runs, at normal priority, and says why
+            assert p.priority.startswith("normal (SCHED_FIFO refused")
+            assert policy == os.SCHED_OTHER
+    async with ProjectorTwin(world, headless=gl_headless) as p:  # nothing asked, nothing changed
+        await p.wait_presented(await p.show(disk(100, 100, 10)))
+        assert p.priority == "normal"
 
 
 @pytest.mark.gl

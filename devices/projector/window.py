@@ -27,12 +27,16 @@ from devices.projector.gl_backend import configure_pyglet
 from devices.projector.pattern import checked_pattern
 from devices.projector.timing import PresentClock
 from devices.protocols import ProjectorTiming
+from devices.realtime import request_fifo_priority
 
 
 @dataclass(frozen=True)
 class ProjectorSettings:
     """Window and pacing. ``window_size`` is (width, height) px when not fullscreen (default:
-    the pattern size); ``rate_hz`` paces drawing when there is no vsync (headless), 0 = unpaced."""
+    the pattern size); ``rate_hz`` paces drawing when there is no vsync (headless), 0 = unpaced;
+    ``realtime_priority`` (1-99, Linux) asks ``SCHED_FIFO`` for the window's thread, so busy
+    work beside it cannot hold a pattern back (best effort: :attr:`WindowProjector.priority`
+    says what it got)."""
 
     pattern_shape: tuple[int, int] = (800, 1280)  # rows, cols (ViewSonic LS800HD: 1280 x 800)
     screen: int = 0
@@ -42,6 +46,7 @@ class ProjectorSettings:
     rate_hz: float = 60.0
     reopen_interval_s: float = 0.5
     open_timeout_s: float = 10.0
+    realtime_priority: int | None = None
 
 
 class WindowProjector(AsyncDriver):
@@ -66,6 +71,7 @@ class WindowProjector(AsyncDriver):
         self._lost = False
         self._current: tuple[int, np.ndarray] = (0, np.zeros(self.shape, np.uint8))
         self.window_size: tuple[int, int] | None = None
+        self.priority = "normal"  # the GL thread's scheduling, once it runs
 
     # ------------------------------------------------------------ lifecycle
     async def open(self) -> None:
@@ -124,6 +130,7 @@ class WindowProjector(AsyncDriver):
 
     # ------------------------------------------------------- the GL thread
     def _run(self) -> None:
+        self.priority = request_fifo_priority(self.settings.realtime_priority)
         try:
             while not self._stop.is_set():
                 if self._window is None and not self._try_open():
