@@ -97,6 +97,7 @@ class SwapRun:
         self.camera_model: CameraModel | None = None
         self.aborted = False
         self.moving = False  # True once robots follow traps (pause, resume and holds apply)
+        self.finished = anyio.Event()  # set by whoever runs this task, once it has returned
 
     def abort(self) -> None:
         """Stop as soon as the current step allows: calibration between two frames,
@@ -500,7 +501,7 @@ class SwapRun:
     async def _hold(self, reason: str) -> None:
         self.report.error = reason
         if self.aborted or self.machine.state in (State.ABORTING, State.IDLE):  # an operator's abort
-            self.report.error = f"aborted ({reason})"
+            self.report.error = reason if reason.startswith("aborted") else f"aborted ({reason})"
             log.info("run ended by abort", reason=reason)
             if self.machine.state not in (State.ABORTING, State.IDLE):
                 try:  # the abort finished while this step still ran: end where it left the rig

@@ -48,6 +48,7 @@ class ServiceOptions:
     health_period_s: float = 0.5
     stage_poll_s: float = 2.0  # during the moves: is the stage still there, and still?
     stage_tolerance_um: float = 2.0
+    abort_wait_s: float = 120.0  # an abort waits this long for a step that cannot stop at once
     handle_signals: bool = True
 
 
@@ -235,6 +236,7 @@ class RigService:
             scene, sample, _ = await run.detect()
         finally:
             self.machine.transition(State.IDLE, "detected")
+            run.finished.set()
         return {"detections": scene.to_json(), "seconds": scene.extras["seconds"]}
 
     async def cmd_calibrate(self, _req) -> dict:
@@ -250,6 +252,8 @@ class RigService:
             self.machine.transition(State.IDLE, "calibrated")
         except Exception as exc:
             self.machine.fault(f"calibration failed: {exc}", "calibrate")
+        finally:
+            run.finished.set()
 
     async def cmd_swap(self, req) -> dict:
         settings = self.run_settings
@@ -301,6 +305,7 @@ class RigService:
         finally:
             remove()
             recorder.close()
+            run.finished.set()
 
     async def cmd_pause(self, _req) -> dict:
         sched = self._scheduler()
@@ -330,12 +335,27 @@ class RigService:
         return {}
 
     async def _finish_abort(self) -> None:
-        if self.run is not None and self.run.scheduler is not None:
-            await self.run.scheduler.hold(0.5)
-            await self.run.scheduler.blank()
+        """Hold the traps briefly, switch the light off, and wait for the run's task to end
+        (detection and planning stop only when they return) before the rig is idle: until
+        then the state stays ``aborting`` and no new task can start beside the old one."""
+        run = self.run
+        if run is not None and run.scheduler is not None:
+            await run.scheduler.hold(0.5)
+            await run.scheduler.blank()
         elif self.rig is not None:  # calibrating or looking: take the dots off the sample
             await self.rig.projector.show(np.zeros(self.rig.projector.shape, np.uint8))
-        self.machine.transition(State.IDLE, "aborted")
+        if run is not None:
+            with anyio.move_on_after(self.options.abort_wait_s) as waited:
+                await run.finished.wait()
+            if waited.cancelled_caught:
+                log.error("aborted run still busy", run_id=run.run_id, waited_s=self.options.abort_wait_s)
+                self.machine.transition(State.IDLE, f"aborted; the run's last step had not returned "
+                                                    f"after {self.options.abort_wait_s:g} s")
+                return
+            if self.rig is not None and run.scheduler is not None:  # the run's last tick may have shown
+                await self.rig.projector.show(np.zeros(self.rig.projector.shape, np.uint8))
+        if self.machine.state is State.ABORTING:
+            self.machine.transition(State.IDLE, "aborted")
 
     async def cmd_config(self, req) -> dict:
         changes = dict(req.set)

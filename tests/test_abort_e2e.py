@@ -1,10 +1,12 @@
 """Abort while the rig calibrates: the dot patterns stop at the next frame, the projector
-goes dark, the rig is idle again within seconds, and the run is recorded as aborted."""
+goes dark, the rig is idle again within seconds, and the run is recorded as aborted. Abort
+while it plans: the rig stays ``aborting`` until the planner returns."""
 
 from __future__ import annotations
 
 import time
 
+from daemon.run import SwapRun
 from daemon.run_index import RunIndex
 from devices.projector.twin import ProjectorTwin
 from service_fixtures import ServiceThread
@@ -37,5 +39,38 @@ def test_abort_during_calibration_stops_it_at_once(tmp_path):
         assert isinstance(projector, ProjectorTwin), type(projector)  # the GL window, read back
         seq, image = projector.last_readback
         assert image.max() == 0  # no dots left on the sample
+        runs = RunIndex(tmp_path / "runs.sqlite").runs()
+        assert [r.outcome for r in runs] == ["aborted"], runs
+
+
+def test_abort_during_planning_waits_for_the_planner_before_the_rig_is_idle(tmp_path, monkeypatch):
+    """Planning cannot be interrupted: the rig stays ``aborting`` (a new task refused) until
+    the planner returns, then goes idle with nothing moved and the run recorded as aborted."""
+    planner_returned: list[float] = []
+    plan = SwapRun.plan
+
+    def slow_plan(self, *args, **kwargs):
+        time.sleep(4.0)  # a large instance near the planner's time limit
+        try:
+            return plan(self, *args, **kwargs)
+        finally:
+            planner_returned.append(time.monotonic())
+
+    monkeypatch.setattr(SwapRun, "plan", slow_plan)
+    with ServiceThread(tmp_path) as svc:
+        rc, reply = svc.client("swap", "{}")
+        assert reply["ok"], reply
+        svc.wait_for(lambda s: s["state"] == "planning", 120, "planning")
+        rc, reply = svc.client("abort", '{"reason": "wrong sample"}')
+        assert reply["ok"], reply
+        time.sleep(1.0)
+        assert svc.state()["state"] == "aborting"
+        rc, reply = svc.client("swap", "{}")  # refused while the old task still runs
+        assert rc != 0 and not reply["ok"], reply
+        idle = svc.wait_for(lambda s: s["state"] == "idle", 60, "idle after the planner returned")
+        t_idle = time.monotonic()
+        assert planner_returned and planner_returned[0] <= t_idle
+        assert svc.service.run.report.error.startswith("aborted during planning")
+        assert not svc.service.run.moving and idle["stage"] is None
         runs = RunIndex(tmp_path / "runs.sqlite").runs()
         assert [r.outcome for r in runs] == ["aborted"], runs
