@@ -16,6 +16,7 @@ daemon schedules by), so an hour of harvesting takes an hour.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -117,7 +118,12 @@ def test_soak_swaps_and_harvests_with_pauses_and_camera_unplugs(tmp_path):
                      else "loop", "missed_ticks": [], "held": [], "warm_after_run": None,
                      "per_run": []}
     t0 = time.monotonic()
-    with ServiceThread(tmp_path, run=RunSettings(tick_thread=TICKS_ON_THREAD)) as svc:
+    svc = ServiceThread(tmp_path, run=RunSettings(tick_thread=TICKS_ON_THREAD))
+    config = svc.service.config
+    svc.service.config = dataclasses.replace(
+        config, projector=dataclasses.replace(config.projector, realtime_priority=10))
+    load_at_start = [round(x, 1) for x in os.getloadavg()]
+    with svc:
         depot = free_point(svc.service.rig.world)
         start, warm = sample(), None
         try:
@@ -133,14 +139,19 @@ def test_soak_swaps_and_harvests_with_pauses_and_camera_unplugs(tmp_path):
                 else:
                     status, moved = _one_run(svc, rng, figures, "swap", {})
                 figures["runs"] += 1
-                figures["ok"] += bool(status["last_run"] and status["last_run"]["ok"]
-                                      and status["last_run"]["run_id"] == status["runs"][-1]["run_id"])
-                figures["per_run"].append(sample()["rss_mib"])
+                ok = bool(status["last_run"] and status["last_run"]["ok"]
+                          and status["last_run"]["run_id"] == status["runs"][-1]["run_id"])
+                figures["ok"] += ok
+                figures["per_run"].append([(status["last_run"] or {}).get("kind"), ok,
+                                           sample()["rss_mib"]])
                 if warm is None and (moved or figures["runs"] >= 3):
                     warm, figures["warm_after_run"] = sample(), figures["runs"]
         finally:  # the figures so far, also when a run hangs or fails
             end = sample()
             bus = svc.service.bus.counters
+            projector = svc.service.rig.projector
+            shown = projector.timing()
+            run = svc.service.run
             report = {
                 "minutes": round((time.monotonic() - t0) / 60, 1),
                 **{k: v for k, v in figures.items() if k not in ("missed_ticks", "ticks")},
@@ -148,6 +159,11 @@ def test_soak_swaps_and_harvests_with_pauses_and_camera_unplugs(tmp_path):
                 "ticks": figures["ticks"], "missed_ticks_per_run": figures["missed_ticks"],
                 "bus": {"queries": bus.queries, "replied_ok": bus.replied_ok,
                         "replied_error": bus.replied_error, "busy": bus.busy},
+                "ticker_priority": run.scheduler.priority if run and run.scheduler else None,
+                "projector": {"priority": projector.priority, "submitted": shown.submitted,
+                              "presented": shown.presented, "replaced": shown.replaced},
+                "load_average": {"start": load_at_start,
+                                 "end": [round(x, 1) for x in os.getloadavg()]},
             }
             print("\nsoak figures: " + json.dumps(report))
     assert svc.error is None
