@@ -21,7 +21,7 @@ from daemon.state import State, StateMachine
 from devices.rig import Rig
 from pipeline.calibration import Calibration
 from pipeline.harvest_rounds import (HarvestItem, assign_round, depot_slots, find_on_the_way, follow_targets,
-                                     harvest_order, next_round)
+                                     harvest_order, next_round, targets_near)
 from pipeline.mission import MissionError, SwapTask, reachable_targets, working_area_from_calibration
 from pipeline.patterns import PatternPainter
 from pipeline.scene import OccupancyGrid, Scene
@@ -31,20 +31,26 @@ log = structlog.get_logger(__name__)
 
 class HarvestRun(SwapRun):
     """Targets to depots. ``depots_um``: sample-frame points (µm); ``target_ids``: the
-    ids of the targets to bring (as the run's own detection numbers them; None: every
-    target a robot can reach)."""
+    ids of the targets to bring (as the run's own detection numbers them), or ``near_um``:
+    points (µm) whose nearest targets, within ``pick_within_um``, to bring; neither: every
+    target a robot can reach."""
 
     hold_others = True  # targets waiting and targets delivered stay caged while robots pass
     retries = 2  # times a target that did not arrive is collected again
+    pick_within_um = 25.0  # how far from a ``near`` point its target may have drifted
 
     def __init__(self, rig: Rig, machine: StateMachine, depots_um: list[tuple[float, float]],
                  target_ids: list[int] | None = None, settings: RunSettings = RunSettings(),
-                 recorder=None, calibration: Calibration | None = None):
+                 recorder=None, calibration: Calibration | None = None,
+                 near_um: list[tuple[float, float]] | None = None):
         super().__init__(rig, machine, settings, recorder, calibration)
         if not depots_um:
             raise ValueError("harvest: at least one depot is needed")
         self.depots = [(float(x), float(y)) for x, y in depots_um]
+        if target_ids is not None and near_um is not None:
+            raise ValueError("harvest: give target ids or points near the targets, not both")
         self.target_ids = None if target_ids is None else list(target_ids)
+        self.near_um = None if near_um is None else [(float(x), float(y)) for x, y in near_um]
 
     async def work(self, scene: Scene, sample: Scene, occ: OccupancyGrid, painter: PatternPainter) -> None:
         s = self.settings
@@ -62,7 +68,10 @@ class HarvestRun(SwapRun):
         if not poses:
             raise MissionError("harvest: no whole robot in view")
         targets = {t.id: (t.x, t.y) for t in sample.targets}
-        wanted = sorted(targets) if self.target_ids is None else self.target_ids
+        if self.near_um is not None:
+            wanted = targets_near(targets, self.near_um, self.pick_within_um)
+        else:
+            wanted = sorted(targets) if self.target_ids is None else self.target_ids
         unknown = [i for i in wanted if i not in targets]
         if unknown:
             raise MissionError(f"harvest: no target with id {unknown} in this detection "

@@ -167,12 +167,16 @@ class SwapRequest(Request):
 
 @dataclass(frozen=True)
 class HarvestRequest(Request):
-    """Harvest targets to depots: ``depots`` [[x, y], ...] µm; ``targets`` ids (None: all)."""
+    """Harvest targets to depots: ``depots`` [[x, y], ...] µm; which targets, either
+    ``targets`` (ids as the run's own detection numbers them) or ``near`` [[x, y], ...] µm
+    (the target nearest each point, sample frame, as ``detect`` gives them under
+    ``sample``); neither: every target in view."""
 
     verb: ClassVar[str] = "harvest"
-    fields: ClassVar[tuple[str, ...]] = ("depots", "targets", "speed_um_s")
+    fields: ClassVar[tuple[str, ...]] = ("depots", "targets", "near", "speed_um_s")
     depots: tuple[tuple[float, float], ...] = ()
     targets: tuple[int, ...] | None = None
+    near: tuple[tuple[float, float], ...] | None = None
     speed_um_s: float | None = None
 
     @classmethod
@@ -185,20 +189,35 @@ class HarvestRequest(Request):
         if len(depots) > limits.max_depots:
             raise RequestError(f"depots: expected at most {limits.max_depots}, got {len(depots)}")
         points = tuple(_point(p, f"depots[{i}]", limits) for i, p in enumerate(depots))
-        targets = data.get("targets")
-        ids: tuple[int, ...] | None = None
-        if targets is not None:
-            if not isinstance(targets, list):
-                raise RequestError(f"targets: expected an array of target ids, got "
-                                   f"{_typename(targets)}")
-            if len(targets) > limits.max_targets:
-                raise RequestError(f"targets: expected at most {limits.max_targets} ids, "
-                                   f"got {len(targets)}")
-            ids = tuple(_int_value(t, f"targets[{i}]", 0, 2**31 - 1)
-                        for i, t in enumerate(targets))
-            if len(set(ids)) != len(ids):
-                raise RequestError("targets: expected distinct ids, got duplicates")
-        return cls(depots=points, targets=ids, speed_um_s=_speed(data, limits))
+        if data.get("targets") is not None and data.get("near") is not None:
+            raise RequestError("targets and near: give one of them (ids, or points to pick the "
+                               "nearest target at), not both")
+        return cls(depots=points, targets=_target_ids(data.get("targets"), limits),
+                   near=_near_points(data.get("near"), limits), speed_um_s=_speed(data, limits))
+
+
+def _target_ids(targets: Any, limits: Limits) -> tuple[int, ...] | None:
+    if targets is None:
+        return None
+    if not isinstance(targets, list):
+        raise RequestError(f"targets: expected an array of target ids, got {_typename(targets)}")
+    if len(targets) > limits.max_targets:
+        raise RequestError(f"targets: expected at most {limits.max_targets} ids, got {len(targets)}")
+    ids = tuple(_int_value(t, f"targets[{i}]", 0, 2**31 - 1) for i, t in enumerate(targets))
+    if len(set(ids)) != len(ids):
+        raise RequestError("targets: expected distinct ids, got duplicates")
+    return ids
+
+
+def _near_points(near: Any, limits: Limits) -> tuple[tuple[float, float], ...] | None:
+    if near is None:
+        return None
+    if not isinstance(near, list) or not near:
+        raise RequestError(f"near: expected a non-empty array of [x, y] µm, got {_typename(near)}"
+                           + (" (empty)" if near == [] else ""))
+    if len(near) > limits.max_targets:
+        raise RequestError(f"near: expected at most {limits.max_targets} points, got {len(near)}")
+    return tuple(_point(p, f"near[{i}]", limits) for i, p in enumerate(near))
 
 
 @dataclass(frozen=True)

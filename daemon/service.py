@@ -237,7 +237,8 @@ class RigService:
         finally:
             self.machine.transition(State.IDLE, "detected")
             run.finished.set()
-        return {"detections": scene.to_json(), "seconds": scene.extras["seconds"]}
+        return {"detections": scene.to_json(), "sample": sample.to_json(),
+                "seconds": scene.extras["seconds"]}
 
     async def cmd_calibrate(self, _req) -> dict:
         run = self._new_run()
@@ -270,7 +271,8 @@ class RigService:
         assert self.rig is not None
         self.run = HarvestRun(self.rig, self.machine, list(req.depots),
                               None if req.targets is None else list(req.targets), settings,
-                              calibration=self.calibration)
+                              calibration=self.calibration,
+                              near_um=None if req.near is None else list(req.near))
         self._start(self._execute, self.run, "harvest")
         return {"started": "harvest", "run_id": self.run.run_id}
 

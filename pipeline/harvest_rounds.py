@@ -141,3 +141,23 @@ def find_on_the_way(pick: tuple[float, float], drop: tuple[float, float], seen: 
         if dist <= best_dist:
             best, best_dist = (float(x[0]), float(x[1])), dist
     return best
+
+
+def targets_near(targets: dict[int, tuple[float, float]], points: list[tuple[float, float]],
+                 within_um: float = 25.0) -> list[int]:
+    """The id of the target nearest each point (µm), for targets chosen by where they are
+    rather than by a detection's ids. Raises :class:`MissionError` naming the point when no
+    target lies within ``within_um`` of it, or when two points pick the same target."""
+    chosen: list[int] = []
+    for x, y in points:
+        if not targets:
+            raise MissionError(f"harvest: no target in view to pick at ({x:.0f}, {y:.0f}) µm")
+        best = min(targets, key=lambda i: math.dist(targets[i], (x, y)))
+        gap = math.dist(targets[best], (x, y))
+        if gap > within_um:
+            raise MissionError(f"harvest: no target within {within_um:g} µm of ({x:.0f}, {y:.0f}) µm "
+                               f"(the nearest is {gap:.0f} µm away)")
+        if best in chosen:
+            raise MissionError(f"harvest: ({x:.0f}, {y:.0f}) µm picks target {best} a second time")
+        chosen.append(best)
+    return chosen

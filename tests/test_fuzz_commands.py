@@ -18,7 +18,7 @@ json_values = st.recursive(
     | st.text(max_size=40),
     lambda inner: st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=12), inner, max_size=5),
     max_leaves=20)
-field_names = st.sampled_from(["robots", "seed", "speed_um_s", "depots", "targets", "reason", "set",
+field_names = st.sampled_from(["robots", "seed", "speed_um_s", "depots", "targets", "near", "reason", "set",
                                "x", "", "robots ", "SPEED"]) | st.text(max_size=12)
 payload_objects = st.dictionaries(field_names, json_values, max_size=6)
 raw_payloads = (payload_objects.map(lambda d: json.dumps(d).encode())

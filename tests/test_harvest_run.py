@@ -20,7 +20,8 @@ from daemon.run_index import RunIndex
 from daemon.state import StateMachine
 from devices.config import parse_rig_config
 from devices.rig import open_rig
-from pipeline.harvest_rounds import HarvestItem, depot_slots, find_on_the_way, follow_targets, next_round
+from pipeline.harvest_rounds import (HarvestItem, depot_slots, find_on_the_way, follow_targets, next_round,
+                                     targets_near)
 from pipeline.mission import MissionError
 from pipeline.scene import OccupancyGrid
 from sim.clock import RealTimeWorld
@@ -115,6 +116,40 @@ def test_a_depot_outside_the_working_area_is_refused_before_anything_moves():
     assert not report.ok and "not inside the working area" in report.error
     assert ("running", "collect") not in states
     assert not any(e.kind == "captured" for e in world.events)
+
+
+def test_harvest_near_points_picks_the_targets_detect_gave_in_the_sample_frame(tmp_path):
+    """``detect`` gives the targets in the sample frame (µm, where the depots are given);
+    ``harvest`` with ``near`` picks the target nearest each point, and a point with no
+    target near it is refused with the point named, before anything moves."""
+    world = World(random_layout(4, n_robots=2, n_spheres=4, debris="low"), seed=4)
+    with ServiceThread(tmp_path, world=world) as svc:
+        rc, reply = svc.client("detect")
+        assert rc == 0 and reply["ok"], reply
+        seen = [(t["x"], t["y"]) for t in reply["sample"]["targets"]]
+        assert len(seen) == 4
+        assert all(min(math.dist(p, q) for q in world.sph_xy) < 5.0 for p in seen), (seen, world.sph_xy)
+        far = free_point(world)
+        rc, reply = svc.client("harvest", json.dumps({"depots": [list(far)], "near": [list(far)]}))
+        assert rc == 0 and reply["ok"], reply
+        held = svc.wait_for(lambda s: s["state"] == "holding", 240, "the harvest refused")
+        assert "no target within 25 µm of" in held["last_fault"]["reason"], held
+        assert not svc.service.run.moving
+        rc, reply = svc.client("abort")
+        assert reply["ok"], reply
+        svc.wait_for(lambda s: s["state"] == "idle", 30, "idle after abort")
+    assert not any(e.kind == "captured" for e in world.events)
+
+
+def test_targets_near_points_are_the_nearest_within_reach_and_never_twice():
+    targets = {0: (100.0, 100.0), 1: (400.0, 120.0), 2: (410.0, 150.0)}
+    assert targets_near(targets, [(405.0, 145.0), (90.0, 95.0)]) == [2, 0]
+    with pytest.raises(MissionError, match=r"no target within 25 µm of \(700, 700\) µm \(the nearest is"):
+        targets_near(targets, [(700.0, 700.0)])
+    with pytest.raises(MissionError, match="picks target 1 a second time"):
+        targets_near(targets, [(400.0, 120.0), (401.0, 118.0)])
+    with pytest.raises(MissionError, match="no target in view"):
+        targets_near({}, [(1.0, 2.0)])
 
 
 def test_depot_slots_keep_clear_of_what_is_there_and_of_each_other():

@@ -19,6 +19,8 @@ def test_good_payloads_parse_to_dataclasses():
         SwapRequest(robots=4, seed=7, speed_um_s=65.0)
     h = parse_command("harvest", json.dumps({"depots": [[100, 200.5]], "targets": [3, 1]}))
     assert h == HarvestRequest(depots=((100.0, 200.5),), targets=(3, 1))
+    h = parse_command("harvest", json.dumps({"depots": [[100, 200.5]], "near": [[10, 20], [30.5, 40]]}))
+    assert h == HarvestRequest(depots=((100.0, 200.5),), near=((10.0, 20.0), (30.5, 40.0)))
     c = parse_command("config", b'{"set": {"speed_um_s": 40, "closed_loop": true}}')
     assert c == ConfigRequest(set={"speed_um_s": 40.0, "closed_loop": True}) and c.mutating
     assert not parse_command("config", b"{}").mutating
@@ -57,6 +59,9 @@ def test_good_payloads_parse_to_dataclasses():
     ("harvest", b'{"depots": [[1, 2]], "targets": 3}', "targets: expected an array of target ids, got int"),
     ("harvest", b'{"depots": [[1, 2]], "targets": [1, -2]}', r"targets\[1\]: expected an integer"),
     ("harvest", b'{"depots": [[1, 2]], "targets": [1, 1]}', "targets: expected distinct ids"),
+    ("harvest", b'{"depots": [[1, 2]], "near": []}', r"near: expected a non-empty array .* \(empty\)"),
+    ("harvest", b'{"depots": [[1, 2]], "near": [[1]]}', r"near\[0\]: expected \[x, y\] in µm"),
+    ("harvest", b'{"depots": [[1, 2]], "near": [[1, 2]], "targets": [0]}', "targets and near: give one"),
     ("config", b'{"set": 5}', "set: expected an object of key: value, got int"),
     ("config", b'{"set": {"max_speed": 5}}', r"set: unknown key 'max_speed' \(expected: "),
     ("config", b'{"set": {"speed_um_s": 500}}', r"set.speed_um_s: expected a number in \[1.0, 100.0\], got 500"),
