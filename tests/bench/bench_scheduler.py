@@ -13,7 +13,7 @@ nothing. Prints render time, tick lateness (jitter: a tick's start after its dea
 missed ticks and the machine.
 
     .venv/bin/python tests/bench/bench_scheduler.py [--minutes 10] [--beside physics]
-        [--ticker loop|thread|loop-yield] [--rt-priority 0] [--no-tune] [--gl none]
+        [--ticker loop|thread|loop-yield] [--rt-priority 0] [--gl-priority 10] [--no-tune] [--gl none]
 
 By default the ticks run as the daemon should run them: on the scheduler's ticker thread
 (``submit=``) at ``SCHED_FIFO`` priority 10 (``--rt-priority 0``: normal scheduling; the
@@ -104,10 +104,12 @@ async def _sleep_until_yielding(self: PatternScheduler, deadline: float) -> None
 
 
 async def run(minutes: float, beside: str, gl: str, seed: int, ticker: str, rt_priority: int | None,
-              spin_ms: float | None) -> dict:
+              spin_ms: float | None, gl_priority: int | None = None) -> dict:
     world = World(random_layout(seed, n_robots=5, n_spheres=20, debris="low"), seed=seed)
     config = load_rig_config(SIM_CONFIG, sim=True)
-    config = dataclasses.replace(config, rig=dataclasses.replace(config.rig, gl=gl))
+    config = dataclasses.replace(config, rig=dataclasses.replace(config.rig, gl=gl),
+                                 projector=dataclasses.replace(config.projector,
+                                                               realtime_priority=gl_priority or None))
     rig = open_rig(config, world)
     painter = PatternPainter(tuple(rig.projector.shape), world.optics.camera_to_dmd, world.camera,
                              world.params.robot.shape)
@@ -173,7 +175,7 @@ async def run(minutes: float, beside: str, gl: str, seed: int, ticker: str, rt_p
                camera_errors=counts["camera_errors"],
                jitter_ms_p999=float(np.percentile(late, 99.9)), jitter_ms_max=float(late.max()),
                late_over_2ms=int(np.sum(late > 2.0)), cpu_cores=cpu / wall, priority=sched.priority,
-               spin_ms=sched.spin_s * 1e3,
+               spin_ms=sched.spin_s * 1e3, gl_priority=getattr(rig.projector, "priority", "—"),
                physics_lost_s=physics.time_lost_s if physics is not None else 0.0)
     return out
 
@@ -190,6 +192,8 @@ def main() -> None:
                          "with the spin giving the GIL away (the scheduler before these remedies)")
     ap.add_argument("--rt-priority", type=int, default=10,
                     help="SCHED_FIFO priority of the ticker thread (0: normal scheduling)")
+    ap.add_argument("--gl-priority", type=int, default=0,
+                    help="SCHED_FIFO priority of the projector window's thread (0: normal scheduling)")
     ap.add_argument("--spin-ms", type=float, default=None, help="the scheduler's spin window (default 2 ms)")
     ap.add_argument("--switch-ms", type=float, default=None, help="switch interval to tune to (ms)")
     ap.add_argument("--seed", type=int, default=1)
@@ -203,12 +207,12 @@ def main() -> None:
             tune_interpreter_for_ticks(args.switch_ms / 1e3)
     switch_ms = sys.getswitchinterval() * 1e3
     r = anyio.run(run, args.minutes, args.beside, args.gl, args.seed, args.ticker, args.rt_priority,
-                  args.spin_ms)
+                  args.spin_ms, args.gl_priority)
     r.update(switch_interval_ms=switch_ms, minutes=args.minutes, beside=args.beside, ticker=args.ticker)
     print(f"# pattern scheduler, 60 Hz, 5 robots + 40 annuli, {args.minutes:g} min, "
           f"beside: {args.beside}, projector {r['projector']}")
     print(f"# ticks on the {args.ticker}, priority {r['priority']}, switch interval {switch_ms:g} ms, "
-          f"spin {r['spin_ms']:g} ms")
+          f"spin {r['spin_ms']:g} ms; projector window thread: {r['gl_priority']}")
     print(f"# {describe()}")
     print("| figure | value | goal |\n|---|---|---|")
     print(f"| render, median / p99 | {r['render_ms_median']:.2f} / {r['render_ms_p99']:.2f} ms | ≤ 3 ms |")
