@@ -5,7 +5,9 @@ is the exact closest approach of the two piecewise-linear motions over every pie
 between their merged breakpoints (and after both have stopped); robot-obstacle
 clearance is the exact distance between each swept centre segment and the closed squares
 of the blocked cells (not the planner's inflated map); plus the speed limit, the start
-and goal positions, the time format and the working area (the whole disk inside).
+and goal positions, the time format and the working area (the whole disk inside). Two
+robots that start closer than touching (pressed together, or measured so) may only move
+apart until they are clear, and must not touch again.
 
 :func:`check_plan` returns a list of :class:`Violation`; an empty list means the plan may
 run.
@@ -247,13 +249,14 @@ def _positions_at(pts: np.ndarray, times: np.ndarray) -> np.ndarray:
 
 
 def _pair_violation(ia: str, ib: str, pa: np.ndarray, pb: np.ndarray, rr: float, tol: float) -> Violation | None:
-    """Earliest overlap of two disks (centre distance < rr - tol), or None."""
+    """Earliest overlap of two disks (centre distance < rr - tol), or None. A pair that
+    starts overlapping must move apart (its distance never shrinking) until clear."""
     times = np.unique(np.concatenate([pa[:, 0], pb[:, 0]]))
     da = _positions_at(pa, times)
     db = _positions_at(pb, times)
     rel = da - db
+    d0 = float(np.hypot(*rel[0]))
     if len(times) == 1:
-        d0 = float(np.hypot(*rel[0]))
         return None if d0 >= rr - tol else Violation("robot", (ia, ib), float(times[0]), f"centres {d0:.6g} µm apart < {rr:g} µm")
     p, q = rel[:-1], rel[1:]
     e = q - p
@@ -262,7 +265,20 @@ def _pair_violation(ia: str, ib: str, pa: np.ndarray, pb: np.ndarray, rr: float,
     closest = p + e * u[:, None]
     dmin = np.hypot(closest[:, 0], closest[:, 1])
     dmin = np.minimum(dmin, np.hypot(q[:, 0], q[:, 1]))  # covers the final hold too
-    bad = np.flatnonzero(dmin < rr - tol)
+    first = 0
+    if d0 < rr - tol:
+        clear = np.flatnonzero(np.hypot(q[:, 0], q[:, 1]) >= rr - tol)
+        first = int(clear[0]) + 1 if clear.size else len(u)
+        shrinks = np.hypot(closest[:, 0], closest[:, 1]) < np.hypot(p[:, 0], p[:, 1]) - tol
+        closer = np.flatnonzero(shrinks[:first])  # the distance shrinks within that piece
+        if closer.size:
+            k = int(closer[0])
+            return Violation("robot", (ia, ib), float(times[k]),
+                             f"start in contact ({d0:.6g} µm < {rr:g} µm) and move closer")
+        if not clear.size:
+            return Violation("robot", (ia, ib), float(times[0]),
+                             f"start in contact ({d0:.6g} µm < {rr:g} µm) and never apart")
+    bad = first + np.flatnonzero(dmin[first:] < rr - tol)
     if bad.size == 0:
         return None
     k = int(bad[0])

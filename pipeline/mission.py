@@ -275,8 +275,14 @@ def _plan_with_run_in(name: str, starts, ends, blocked: np.ndarray, occupancy: O
     # A robot may start at the edge of the working area (its trap holds it there, or it
     # was caught again where it had been knocked to): the plan's area takes in every start.
     area = _including_disks(area, starts.values(), radius_um + s.robot_margin_um)
-    paths = _plan_stage(name, starts, {k: approach[k][0] for k in starts}, blocked, occupancy,
+    # Robots that stand pressed together (or are measured so) first step straight apart:
+    # the planner cannot start a robot inside another's disk.
+    apart = moved_apart(starts, radius_um, 2 * s.robot_margin_um, blocked, occupancy, area)
+    paths = _plan_stage(name, apart, {k: approach[k][0] for k in starts}, blocked, occupancy,
                         radius_um, area, s)
+    if apart != starts:
+        step_s = max(math.dist(starts[k], apart[k]) for k in starts) / s.speed_um_s
+        paths = {k: np.vstack([[[0.0, *starts[k]]], paths[k] + [step_s, 0.0, 0.0]]) for k in starts}
     arrive = max(p[-1, 0] for p in paths.values())
     run_in_s = run_in / s.speed_um_s
     full = {k: np.vstack([paths[k], [[arrive, *approach[k][0]], [arrive + run_in_s, *ends[k]]]])
@@ -284,6 +290,54 @@ def _plan_with_run_in(name: str, starts, ends, blocked: np.ndarray, occupancy: O
     _check(name, full, [RobotTask(str(k), starts[k], ends[k], radius_um) for k in starts],
            final_blocked, occupancy, s.speed_um_s, area)
     return full, {k: approach[k][1] for k in starts}
+
+
+def moved_apart(starts: dict[int, tuple[float, float]], radius_um: float, gap_um: float,
+                blocked: np.ndarray, occupancy: OccupancyGrid,
+                area: tuple[float, float, float, float]) -> dict[int, tuple[float, float]]:
+    """Where robots standing closer than touching plus half ``gap_um`` (µm) should step to
+    first: each such pair pushed apart along the line of their centres until ``gap_um``
+    separates their disks, a robot that cannot move (debris within half ``gap_um`` of its
+    disk, the working area's edge) leaving the whole step to the other. The others keep their starts. Raises
+    :class:`MissionError` when a pair cannot be parted."""
+    from scipy.ndimage import distance_transform_edt
+
+    pos = {k: np.asarray(p, float) for k, p in starts.items()}
+    need, near = 2 * radius_um + gap_um, 2 * radius_um + gap_um / 2
+    pressed = [(a, b) for a in sorted(pos) for b in sorted(pos) if a < b
+               and np.hypot(*(pos[a] - pos[b])) < near]
+    if not pressed:
+        return dict(starts)
+    free = distance_transform_edt(~blocked.astype(bool)) * occupancy.resolution_um
+
+    def fits(k: int, p: np.ndarray) -> bool:
+        inside = (area[0] + radius_um <= p[0] <= area[2] - radius_um
+                  and area[1] + radius_um <= p[1] <= area[3] - radius_um)
+        line = [pos[k] + f * (p - pos[k]) for f in np.linspace(0.25, 1.0, 4)]
+        return inside and all(_clearance_at(free, occupancy, q) >= radius_um + gap_um / 2 for q in line)
+
+    for _ in range(50):  # a few rounds settle a cluster of three or four
+        moved = False
+        for a, b in [(a, b) for a in sorted(pos) for b in sorted(pos) if a < b]:
+            d = pos[b] - pos[a]
+            dist = float(np.hypot(*d))
+            if dist >= need - 1e-6 or (dist >= near and (a, b) not in pressed):
+                continue
+            unit = d / dist if dist > 1e-9 else np.array([1.0, 0.0])
+            short = need - dist
+            for share_a in (0.5, 0.0, 1.0):
+                pa, pb = pos[a] - unit * short * share_a, pos[b] + unit * short * (1 - share_a)
+                ok_a = share_a == 0.0 or fits(a, pa)
+                ok_b = share_a == 1.0 or fits(b, pb)
+                if ok_a and ok_b:
+                    pos[a], pos[b], moved = pa, pb, True
+                    break
+            else:
+                raise MissionError(f"robots {a} and {b} stand {dist - 2 * radius_um:.0f} µm apart "
+                                   f"and cannot step apart (debris or the edge of the working area)")
+        if not moved:
+            break
+    return {k: (float(p[0]), float(p[1])) for k, p in pos.items()}
 
 
 def _including_disks(area, centres, radius: float) -> tuple[float, float, float, float]:

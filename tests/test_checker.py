@@ -119,3 +119,30 @@ def test_segment_square_distance_matches_sampling():
         dy = np.maximum(np.maximum(y0 - py, py - y1), 0)
         brute = np.hypot(dx, dy).min()
         assert d <= brute + 1e-9 and d >= brute - 0.01
+
+
+def test_robots_starting_in_contact_may_only_move_apart():
+    a = RobotTask("a", (30.0, 80.0), (24.0, 80.0), 5.0)
+    b = RobotTask("b", (39.0, 80.0), (45.0, 80.0), 5.0)  # centres 9 µm apart, radii 5 + 5
+    apart = {"a": np.array([[0.0, 30.0, 80.0], [0.8, 24.0, 80.0]]),
+             "b": np.array([[0.0, 39.0, 80.0], [0.8, 45.0, 80.0]])}
+    assert check_plan(apart, [a, b], _map(), SPEED) == []
+    # moving apart, then back into contact later, is a collision like any other
+    back = {"a": np.vstack([apart["a"], [[3.0, 40.0, 80.0]]]), "b": apart["b"]}
+    a_back = RobotTask("a", (30.0, 80.0), (40.0, 80.0), 5.0)
+    v = check_plan(back, [a_back, b], _map(), SPEED)
+    assert _kinds(v) == {"robot"} and v[0].time_s > 0.8 and "start in contact" not in v[0].detail
+    # pressing on, or staying in contact, is refused from the start
+    b_rest = RobotTask("b", (39.0, 80.0), (39.0, 80.0), 5.0)
+    a_in = RobotTask("a", (30.0, 80.0), (33.0, 80.0), 5.0)
+    closer = {"a": np.array([[0.0, 30.0, 80.0], [0.5, 33.0, 80.0]])}
+    v = check_plan(closer, [a_in], _map(), SPEED, robots_at_rest=[b_rest])
+    assert _kinds(v) == {"robot"} and "move closer" in v[0].detail
+    a_stay = RobotTask("a", (30.0, 80.0), (30.0, 80.0), 5.0)
+    v = check_plan({"a": np.array([[0.0, 30.0, 80.0], [1.0, 30.0, 80.0]])}, [a_stay], _map(), SPEED,
+                   robots_at_rest=[b_rest])
+    assert _kinds(v) == {"robot"} and "never apart" in v[0].detail
+    a_off = RobotTask("a", (30.0, 80.0), (30.0, 60.0), 5.0)
+    sideways = {"a": np.array([[0.0, 30.0, 80.0], [0.4, 30.0, 79.0], [3.0, 30.0, 60.0]])}
+    assert check_plan(sideways, [a_off], _map(), SPEED, robots_at_rest=[b_rest]) == []
+    assert _kinds(check_plan({}, [], _map(), SPEED, robots_at_rest=[a, b_rest])) == {"robot"}

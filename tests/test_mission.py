@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.mission import (MissionError, choose_swap, plan_swap, reachable_targets,
-                              turn_then_follow, with_headings)
+from pipeline.mission import (MissionError, SwapTask, choose_swap, moved_apart, plan_swap,
+                              reachable_targets, turn_then_follow, with_headings)
 from pipeline.patterns import PatternPainter
 from pipeline.scene import OccupancyGrid
 from sim.layout import random_layout
@@ -155,3 +155,50 @@ def test_robots_carrying_their_spheres_are_all_detected_mid_swap():
     assert len(found) == len(truth) == 3
     for r in truth:
         assert min(math.hypot(f.x - r.x, f.y - r.y) for f in found) < 1.5
+
+
+def pressed_pair(gap_um: float, blocked: np.ndarray | None = None):
+    """Two robots ``gap_um`` apart (negative: overlapping, as detection may measure robots
+    pressed together), each with a target well away from the other."""
+    r = 100.0
+    occ = OccupancyGrid(np.zeros((600, 600), bool) if blocked is None else blocked, RES)
+    robots = {0: (1000.0, 1000.0, 0.0), 1: (1000.0 + 2 * r + gap_um, 1000.0, 0.0)}
+    tasks = [SwapTask(0, 0, (600.0, 1500.0), (600.0, 2200.0)),
+             SwapTask(1, 1, (1900.0, 1500.0), (1900.0, 2200.0))]
+    return robots, tasks, occ, (0.0, 0.0, 3000.0, 3000.0), r
+
+
+def centre_gap(stage, t: float, r: float) -> float:
+    a, b = stage.tracks[0].pose_at(t), stage.tracks[1].pose_at(t)
+    return math.dist(a[:2], b[:2]) - 2 * r
+
+
+def test_robots_pressed_together_first_step_straight_apart():
+    robots, tasks, occ, area, r = pressed_pair(-1.0)
+    collect = plan_swap(robots, tasks, [], occ, area, r, 5.0)[0]  # the checker passed it
+    gaps = [centre_gap(collect, t, r) for t in np.linspace(0.0, collect.duration_s, 400)]
+    assert gaps[0] == pytest.approx(-1.0)
+    first_clear = next(i for i, g in enumerate(gaps) if g >= 0.0)
+    assert all(b >= a - 1e-9 for a, b in zip(gaps[:first_clear], gaps[1:first_clear + 1]))
+    assert min(gaps[first_clear:]) >= 0.0
+    apart = moved_apart({k: p[:2] for k, p in robots.items()}, r, 20.0, occ.blocked, occ, area)
+    assert math.dist(apart[0], apart[1]) == pytest.approx(2 * r + 20.0)
+    assert apart[0][0] < robots[0][0] and apart[1][0] > robots[1][0]  # half the step each
+
+
+def test_a_pressed_robot_against_debris_leaves_the_step_to_the_other():
+    blocked = np.zeros((600, 600), bool)
+    blocked[180:220, 177] = True  # a wall just left of robot 0 (x 885-890 µm)
+    robots, tasks, occ, area, r = pressed_pair(-1.0, blocked)
+    apart = moved_apart({k: p[:2] for k, p in robots.items()}, r, 20.0, blocked, occ, area)
+    assert apart[0] == robots[0][:2] and apart[1][0] == pytest.approx(robots[0][0] + 2 * r + 20.0)
+    plan_swap(robots, tasks, [], occ, area, r, 5.0)  # and the swap plans from there
+    blocked[180:220, 262] = True  # a wall right of robot 1 too (x 1310-1315 µm)
+    with pytest.raises(MissionError, match="robots 0 and 1 stand -1 µm apart and cannot step apart"):
+        moved_apart({k: p[:2] for k, p in robots.items()}, r, 20.0, blocked, occ, area)
+
+
+def test_robots_apart_keep_their_starts():
+    robots, tasks, occ, area, r = pressed_pair(15.0)
+    starts = {k: p[:2] for k, p in robots.items()}
+    assert moved_apart(starts, r, 20.0, occ.blocked, occ, area) == starts
