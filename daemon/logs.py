@@ -12,6 +12,7 @@ import sys
 from typing import Mapping, TextIO
 
 import structlog
+import structlog.tracebacks
 
 LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNING,
           "error": logging.ERROR, "critical": logging.CRITICAL}
@@ -36,11 +37,15 @@ def configure_logging(json: bool | None = None, level: str = "info",
         structlog.processors.TimeStamper(fmt="iso", utc=True),
         structlog.processors.StackInfoRenderer(),
     ]
+    # Tracebacks without the frames' local variables: a run's locals hold camera frames and
+    # occupancy maps, hundreds of lines per error in the journal.
     if use_json:
-        processors += [structlog.processors.dict_tracebacks,
+        no_locals = structlog.tracebacks.ExceptionDictTransformer(show_locals=False)
+        processors += [structlog.processors.ExceptionRenderer(no_locals),
                        structlog.processors.JSONRenderer(sort_keys=False)]
     else:
-        processors += [structlog.dev.ConsoleRenderer(colors=(stream or sys.stderr).isatty())]
+        processors += [structlog.dev.ConsoleRenderer(colors=(stream or sys.stderr).isatty(),
+                                                     exception_formatter=structlog.dev.plain_traceback)]
     structlog.configure(
         processors=processors,
         wrapper_class=structlog.make_filtering_bound_logger(LEVELS[level]),

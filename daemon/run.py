@@ -439,7 +439,8 @@ class SwapRun:
         except (MissionError, RobotLost) as exc:
             await self._hold(str(exc))
         except Exception as exc:  # a device fault: hold, report, keep the daemon alive
-            log.exception("run failed")
+            if not self.aborted:  # after an abort, a step refused by the machine is expected
+                log.exception("run failed")
             await self._hold(f"{type(exc).__name__}: {exc}")
         finally:
             if self.scheduler is not None:

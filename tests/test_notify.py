@@ -133,6 +133,17 @@ def test_logs_are_json_lines_under_systemd_and_carry_bound_context():
         configure_logging(json=False, stream=console)
         structlog.get_logger("t").warning("hello", x=1)
         assert "hello" in console.getvalue() and not console.getvalue().startswith("{")
+        # an error's traceback is there, the frames' local variables (camera frames, maps) not
+        for use_json, out in ((True, io.StringIO()), (False, io.StringIO())):
+            configure_logging(json=use_json, stream=out)
+            secret_frame = "PIXELS" * 50  # noqa: F841 - a local the traceback must not show
+            try:
+                raise RuntimeError("snap failed")
+            except RuntimeError:
+                structlog.get_logger("t").exception("run failed")
+            text = out.getvalue()
+            assert "snap failed" in text and "RuntimeError" in text
+            assert "PIXELS" not in text and len(text.splitlines()) < 30, text
         with pytest.raises(ValueError, match="log level"):
             configure_logging(level="loud")
     finally:
