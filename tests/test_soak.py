@@ -16,9 +16,13 @@ daemon schedules by), so an hour of harvesting takes an hour.
 
 from __future__ import annotations
 
+import collections
+import ctypes
 import dataclasses
+import gc
 import json
 import os
+import threading
 import time
 from pathlib import Path
 
@@ -104,9 +108,43 @@ def _one_run(svc: ServiceThread, rng: np.random.Generator, figures: dict, comman
     return reply, moved
 
 
-def sample() -> dict:
-    """RSS (MiB), open file descriptors and threads of this process now."""
-    return {"rss_mib": round(rss_mib(), 1), "fds": open_fds(), "threads": threads()}
+def live_objects() -> dict[str, int]:
+    """How many runs, recorders, schedulers and painters are still alive (one each at most
+    once a run is over: the service keeps the last run), and Python's threads by name."""
+    from daemon.recorder import Recorder
+    from daemon.run import SwapRun
+    from daemon.scheduler import PatternScheduler
+    from pipeline.patterns import PatternPainter
+
+    gc.collect()
+    kinds = (SwapRun, Recorder, PatternScheduler, PatternPainter)
+    counts = {k.__name__: 0 for k in kinds}
+    for obj in gc.get_objects():
+        for k in kinds:
+            if isinstance(obj, k):
+                counts[k.__name__] += 1
+    names = collections.Counter(t.name.split("-")[0].rstrip("_0123456789 ") or t.name
+                                for t in threading.enumerate())
+    return {**counts, "python_threads": dict(names)}
+
+
+def sample(objects: bool = False) -> dict:
+    """RSS (MiB), open file descriptors and threads of this process now (and, if asked,
+    what is still alive)."""
+    out = {"rss_mib": round(rss_mib(), 1), "fds": open_fds(), "threads": threads()}
+    if not objects:
+        return out
+    return {**out, "alive": live_objects(), "rss_after_trim_mib": round(rss_after_trim_mib(), 1)}
+
+
+def rss_after_trim_mib() -> float:
+    """RSS once glibc has handed its free heap pages back (``malloc_trim``): what is left
+    is memory in use, the rest of :func:`rss_mib` was the allocator's cache."""
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc
+        pass
+    return rss_mib()
 
 
 @pytest.mark.slow
@@ -142,8 +180,10 @@ def test_soak_swaps_and_harvests_with_pauses_and_camera_unplugs(tmp_path):
                 ok = bool(status["last_run"] and status["last_run"]["ok"]
                           and status["last_run"]["run_id"] == status["runs"][-1]["run_id"])
                 figures["ok"] += ok
+                now = sample(objects=True)
                 figures["per_run"].append([(status["last_run"] or {}).get("kind"), ok,
-                                           sample()["rss_mib"]])
+                                           now["rss_mib"], now["rss_after_trim_mib"],
+                                           now["threads"], now["alive"]])
                 if warm is None and (moved or figures["runs"] >= 3):
                     warm, figures["warm_after_run"] = sample(), figures["runs"]
         finally:  # the figures so far, also when a run hangs or fails
