@@ -24,6 +24,7 @@ import structlog
 from daemon.bus import Bus, BusConfig
 from daemon.recorder import Recorder, machine_to_recording
 from daemon.harvest_run import HarvestRun
+from daemon.heap import trim_heap
 from daemon.run import RunSettings, SwapRun
 from daemon.state import State, StateMachine
 from daemon.supervisor import RestartPolicy, Supervisor, TaskHandle
@@ -307,6 +308,7 @@ class RigService:
         finally:
             remove()
             recorder.close()
+            trim_heap()  # the run's freed camera frames back to the system (daemon/heap.py)
             run.finished.set()
 
     async def cmd_pause(self, _req) -> dict:

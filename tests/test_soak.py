@@ -1,9 +1,10 @@
 """Soak: the service on the simulated rig runs tasks back to back for ``OETDM_SOAK_MINUTES``
-(default 10): two swaps, then a harvest of every sphere in view to a depot, over and over,
-with random pauses and resumes and one camera unplug per run (held, cleared, resumed). The
-ticks run on their own thread (``oetdm run --tick-thread``; ``OETDM_SOAK_TICKS=loop`` keeps
-them on the event loop). Memory (RSS), open file descriptors, threads, missed scheduler ticks and faults
-survived are measured and printed; growth and missed ticks must stay within generous bounds.
+(default 10): two swaps, then a harvest of every sphere in view to a depot (and a fresh
+sample: the spheres scattered as at the start), over and over, with random pauses and
+resumes and one camera unplug per run (held, cleared, resumed). The ticks run on their own
+thread (``oetdm run --tick-thread``; ``OETDM_SOAK_TICKS=loop`` keeps them on the event loop).
+Memory (RSS), open file descriptors, threads, missed scheduler ticks and faults survived are
+measured and printed; growth and missed ticks must stay within generous bounds.
 Growth is counted from the end of the first run that reached the moves: a run held in
 calibration has not yet warmed up detection, planning (numba) and the pattern painter. The
 figures are printed also when the soak fails part-way (a run that hangs, a refused command).
@@ -17,7 +18,6 @@ daemon schedules by), so an hour of harvesting takes an hour.
 from __future__ import annotations
 
 import collections
-import ctypes
 import dataclasses
 import gc
 import json
@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from daemon.heap import trim_heap
 from daemon.run import RunSettings
 from service_fixtures import ServiceThread, free_point
 
@@ -108,6 +109,18 @@ def _one_run(svc: ServiceThread, rng: np.random.Generator, figures: dict, comman
     return reply, moved
 
 
+def scatter_again(svc: ServiceThread, layout_xy: np.ndarray) -> None:
+    """A fresh sample after a harvest: the spheres back where the layout had them (those a
+    robot stands on or carries stay put), so the swaps that follow have targets to swap."""
+    world = svc.service.rig.world
+    reach = world.params.robot.shape.outer_radius + 30.0
+    with svc.service.rig.world_lock:
+        for i, xy in enumerate(layout_xy):
+            free = all(np.hypot(*(xy - r)) > reach for r in world.rob_xy)
+            if world.sph_carrier[i] < 0 and free:
+                world.sph_xy[i] = xy
+
+
 def live_objects() -> dict[str, int]:
     """How many runs, recorders, schedulers and painters are still alive (one each at most
     once a run is over: the service keeps the last run), and Python's threads by name."""
@@ -138,12 +151,9 @@ def sample(objects: bool = False) -> dict:
 
 
 def rss_after_trim_mib() -> float:
-    """RSS once glibc has handed its free heap pages back (``malloc_trim``): what is left
-    is memory in use, the rest of :func:`rss_mib` was the allocator's cache."""
-    try:
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):  # not glibc
-        pass
+    """RSS once glibc has handed its free heap pages back (``malloc_trim``; the daemon does
+    the same when a run ends): what is left is memory in use."""
+    trim_heap()
     return rss_mib()
 
 
@@ -163,6 +173,7 @@ def test_soak_swaps_and_harvests_with_pauses_and_camera_unplugs(tmp_path):
     load_at_start = [round(x, 1) for x in os.getloadavg()]
     with svc:
         depot = free_point(svc.service.rig.world)
+        layout_xy = svc.service.rig.world.sph_xy.copy()
         start, warm = sample(), None
         try:
             deadline = t0 + MINUTES * 60
@@ -174,6 +185,7 @@ def test_soak_swaps_and_harvests_with_pauses_and_camera_unplugs(tmp_path):
                     figures["harvests"] += 1
                     last = status["last_run"] or {}
                     figures["delivered"] += int(last.get("delivered") or 0)
+                    scatter_again(svc, layout_xy)
                 else:
                     status, moved = _one_run(svc, rng, figures, "swap", {})
                 figures["runs"] += 1

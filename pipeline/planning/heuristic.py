@@ -19,7 +19,7 @@ SQRT2 = math.sqrt(2.0)
 _SLOTS = 4  # bucket index jumps by at most 2 (edge cost <= sqrt 2 < 2)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)  # other threads (the pattern ticks) run meanwhile
 def goal_distance_field(free, seed_cells, seed_dist):
     """Distances (cells) from the seeds (flat indices, initial distances) through ``free``.
 

@@ -126,7 +126,7 @@ def _earliest_departure(px, py, qx, qy, tau, dep_lo, dep_hi, seg, b_start, b_ite
     return t
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)  # other threads (the pattern ticks) run meanwhile
 def sipp_search(lattice, free, radius, sx, sy, gx, gy, start_lo, start_hi, hfield,
                 seg, b_start, b_items, bsize, nbx, nby, max_ancestors, deadline):
     """Plan one robot. Returns ``(status, path (K, 3) of t, x, y, expansions)``."""

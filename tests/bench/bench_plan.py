@@ -14,6 +14,7 @@ import argparse
 import math
 import statistics
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -54,6 +55,33 @@ def run_set(size: int, radius: float, seeds: range, options: PlannerOptions) -> 
             "valid": valid, "n": len(seeds)}
 
 
+class PauseWatch:
+    """A Python thread ticking every millisecond beside the planner, as the pattern ticks
+    do in the daemon: the longest gap between its ticks is how long planning kept it from
+    the interpreter (the numba kernels release the GIL)."""
+
+    def __init__(self) -> None:
+        self.gaps: list[float] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._tick, daemon=True)
+
+    def _tick(self) -> None:
+        last = time.perf_counter()
+        while not self._stop.is_set():
+            time.sleep(0.001)
+            now = time.perf_counter()
+            self.gaps.append(now - last)
+            last = now
+
+    def __enter__(self) -> "PauseWatch":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="fewer seeds")
@@ -70,15 +98,17 @@ def main() -> int:
         ("paper scale 2000² (5 µm/cell), r = 20 cells", 2000, 20.0, range(3000, 3000 + 12 // k), opts),
     ]
     print(f"Machine: {machine()}\n")
-    print("| map | seeds | median s | worst s | robots solved | instances solved | SoC / Euclidean LB | checker |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| map | seeds | median s | worst s | robots solved | instances solved | SoC / Euclidean LB | checker "
+          "| another thread's longest pause, p99 / max ms |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for name, size, r, seeds, o in rows:
-        t = time.perf_counter()
-        s = run_set(size, r, seeds, o)
+        with PauseWatch() as watch:
+            s = run_set(size, r, seeds, o)
+        gaps = np.asarray(watch.gaps) * 1e3
         print(f"| {name} | {seeds.start}-{seeds.stop - 1} | {s['median']:.3f} | {s['worst']:.3f} | "
               f"{100 * s['robots']:.0f} % | {100 * s['instances']:.0f} % | {s['soc']:.3f} | "
-              f"{'all valid' if s['valid'] else 'VIOLATIONS'} |", flush=True)
-        _ = time.perf_counter() - t
+              f"{'all valid' if s['valid'] else 'VIOLATIONS'} | {np.percentile(gaps, 99):.1f} / "
+              f"{gaps.max():.0f} |", flush=True)
     print("\n| allocation + CVRP, 500 targets, 5 robots (Q_s = 40), 10 mm device, 3.3 mm working area | seconds | clusters | trips |")
     print("|---|---|---|---|")
     for seed in range(4000, 4000 + (1 if args.quick else 3)):

@@ -1,0 +1,37 @@
+"""Handing freed heap memory back to the operating system between runs (glibc).
+
+A run allocates and frees many 8 MiB camera frames from several threads. glibc raises its
+mmap threshold to the largest block freed, so later frames come from the threads' heaps,
+and the freed pages stay with the process: resident memory climbs run after run although
+nothing leaks. ``malloc_trim`` returns them; the daemon calls it when a run ends.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import functools
+
+import structlog
+
+log = structlog.get_logger(__name__)
+
+
+@functools.cache
+def _libc() -> ctypes.CDLL | None:
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name) if name else None
+    except OSError:
+        return None
+    return libc if libc is not None and hasattr(libc, "malloc_trim") else None
+
+
+def trim_heap() -> bool:
+    """Return the heaps' free pages to the system; False where there is no glibc (the call
+    is then a no-op). Releases the GIL while it walks the heaps (milliseconds)."""
+    libc = _libc()
+    if libc is None:
+        return False
+    libc.malloc_trim(0)
+    return True
