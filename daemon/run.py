@@ -175,7 +175,8 @@ class SwapRun:
         self.area = working_area_from_calibration(self.calibration.dmd_to_camera, painter.dmd_shape,
                                                   self.camera_model, s.working_margin_um)
         radius = s.robot_shape.outer_radius
-        candidates = reachable_targets(targets, occ, radius, self.area)
+        candidates = reachable_targets(targets, occ, radius, self.area,
+                                       run_in_um=MissionSettings().run_in_factor * radius)
         tasks = choose_swap(robots, targets, candidates, 2 * radius + 30.0)
         moved = {t.target for t in tasks}
         self.others = [(x, y, s.target_radius_um) for i, (x, y) in enumerate(targets) if i not in moved]

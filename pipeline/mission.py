@@ -437,10 +437,14 @@ def working_area_from_calibration(dmd_to_camera, dmd_shape: tuple[int, int], cam
 
 def reachable_targets(targets: list[tuple[float, float]], occupancy: OccupancyGrid, robot_radius_um: float,
                       working_area_um: tuple[float, float, float, float], margin_um: float = 5.0,
-                      target_keepout_um: float = 12.0) -> list[int]:
+                      target_keepout_um: float = 12.0, run_in_um: float = 0.0,
+                      directions: int = 24) -> list[int]:
     """Indices of targets a robot can sit centred on: its disk (plus a margin) inside the
     working area, clear of every blocked cell, and clear of the other targets by their
-    keep-out radius (the target's radius plus the clearance planning keeps from it)."""
+    keep-out radius (the target's radius plus the clearance planning keeps from it). With
+    ``run_in_um`` (µm), also a straight run-in of that length, in one of ``directions``,
+    as clear: the way a chamber closes over a target, or brings one to this place; a
+    target deep in a pile (a depot's) has none."""
     from scipy.ndimage import distance_transform_edt
 
     res = occupancy.resolution_um
@@ -449,16 +453,26 @@ def reachable_targets(targets: list[tuple[float, float]], occupancy: OccupancyGr
     need = robot_radius_um + margin_um
     keep = []
     pts = np.asarray(targets, float).reshape(-1, 2)
-    for i, (x, y) in enumerate(pts):
+
+    def clear_at(x: float, y: float, others: np.ndarray) -> bool:
         if not (x0 + need <= x <= x1 - need and y0 + need <= y <= y1 - need):
-            continue
+            return False
         r, c = occupancy.cell_of(x, y)
         if not (0 <= r < clearance.shape[0] and 0 <= c < clearance.shape[1]):
-            continue
+            return False
         if clearance[r, c] < need + res:  # cell-centre distance is within a cell of exact
-            continue
+            return False
+        return not len(others) or np.min(np.hypot(*(others - (x, y)).T)) >= need + target_keepout_um
+
+    angles = np.arange(directions) * (2 * math.pi / directions)
+    for i, (x, y) in enumerate(pts):
         others = np.delete(pts, i, axis=0)
-        if len(others) and np.min(np.hypot(*(others - (x, y)).T)) < need + target_keepout_um:
+        if not clear_at(x, y, others):
+            continue
+        if run_in_um > 0 and not any(
+                all(clear_at(x + f * run_in_um * math.cos(th), y + f * run_in_um * math.sin(th), others)
+                    for f in (0.25, 0.5, 0.75, 1.0))
+                for th in angles):
             continue
         keep.append(i)
     return keep

@@ -114,6 +114,19 @@ def test_targets_next_to_debris_or_the_edge_are_not_reachable():
     assert keep == [3]  # next to debris; two too close together; beyond the working area
 
 
+def test_a_target_deep_in_a_pile_has_no_run_in_and_is_not_reachable():
+    occ = OccupancyGrid(np.zeros((400, 400), bool), 5.0)
+    centre = (1000.0, 1000.0)
+    ring = [(centre[0] + 150 * math.cos(a), centre[1] + 150 * math.sin(a))
+            for a in np.arange(6) * math.pi / 3]  # a depot's hexagonal pile, 150 µm apart
+    targets = [centre] + ring
+    area = (0.0, 0.0, 2000.0, 2000.0)
+    assert 0 in reachable_targets(targets, occ, 100.0, area)  # a robot fits on it...
+    keep = reachable_targets(targets, occ, 100.0, area, run_in_um=130.0)
+    assert 0 not in keep  # ...but no straight way in passes its neighbours
+    assert set(keep) == set(range(1, 7))  # the pile's rim can be reached from outside
+
+
 def test_heading_helpers_turn_the_short_way_and_keep_the_path():
     path = np.array([[0.0, 0.0, 0.0], [10.0, 650.0, 0.0]])
     track = turn_then_follow(path, 3.0, -3.0, 2.0)
