@@ -24,7 +24,7 @@ import structlog
 from daemon.bus import Bus, BusConfig
 from daemon.recorder import Recorder, machine_to_recording
 from daemon.harvest_run import HarvestRun
-from daemon.heap import trim_heap
+from daemon.heap import freeze_startup_objects, trim_heap
 from daemon.run import RunSettings, SwapRun
 from daemon.state import State, StateMachine
 from daemon.supervisor import RestartPolicy, Supervisor, TaskHandle
@@ -104,6 +104,7 @@ class RigService:
                 sup.add("work", self._work_task, critical=True, heartbeat_timeout_s=3600.0)
                 sup.add_cleanup(self._hold_traps, "hold traps")
                 self.supervisor = sup
+                freeze_startup_objects()  # full collections no longer stall the ticks
                 if ready is not None:
                     ready(self)
                 await sup.run()

@@ -4,6 +4,7 @@ free loopback port, and clients as ``python -m daemon client`` subprocesses."""
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
 import math
 import socket
@@ -91,6 +92,7 @@ class ServiceThread:
     def __exit__(self, *exc) -> None:
         self.service.request_stop("test over")
         self.thread.join(15)
+        gc.unfreeze()  # the service froze what was alive at its start: hand it back
         assert not self.thread.is_alive(), "service did not stop"
 
     def client_argv(self, *args: str, timeout: float = 5.0) -> list[str]:

@@ -4,6 +4,7 @@ while it plans: the rig stays ``aborting`` until the planner returns."""
 
 from __future__ import annotations
 
+import threading
 import time
 
 from daemon.run import SwapRun
@@ -48,9 +49,10 @@ def test_abort_during_planning_waits_for_the_planner_before_the_rig_is_idle(tmp_
     the planner returns, then goes idle with nothing moved and the run recorded as aborted."""
     planner_returned: list[float] = []
     plan = SwapRun.plan
+    release = threading.Event()  # the planner returns only once the test has seen the wait
 
     def slow_plan(self, *args, **kwargs):
-        time.sleep(4.0)  # a large instance near the planner's time limit
+        assert release.wait(120), "the test never let the planner return"
         try:
             return plan(self, *args, **kwargs)
         finally:
@@ -58,19 +60,24 @@ def test_abort_during_planning_waits_for_the_planner_before_the_rig_is_idle(tmp_
 
     monkeypatch.setattr(SwapRun, "plan", slow_plan)
     with ServiceThread(tmp_path) as svc:
-        rc, reply = svc.client("swap", "{}")
-        assert reply["ok"], reply
-        svc.wait_for(lambda s: s["state"] == "planning", 120, "planning")
-        rc, reply = svc.client("abort", '{"reason": "wrong sample"}')
-        assert reply["ok"], reply
-        time.sleep(1.0)
-        assert svc.state()["state"] == "aborting"
-        rc, reply = svc.client("swap", "{}")  # refused while the old task still runs
-        assert rc != 0 and not reply["ok"], reply
-        idle = svc.wait_for(lambda s: s["state"] == "idle", 60, "idle after the planner returned")
-        t_idle = time.monotonic()
-        assert planner_returned and planner_returned[0] <= t_idle
-        assert svc.service.run.report.error.startswith("aborted during planning")
-        assert not svc.service.run.moving and idle["stage"] is None
-        runs = RunIndex(tmp_path / "runs.sqlite").runs()
-        assert [r.outcome for r in runs] == ["aborted"], runs
+        try:
+            rc, reply = svc.client("swap", "{}")
+            assert reply["ok"], reply
+            svc.wait_for(lambda s: s["state"] == "planning", 120, "planning")
+            rc, reply = svc.client("abort", '{"reason": "wrong sample"}')
+            assert reply["ok"], reply
+            time.sleep(1.0)
+            assert svc.state()["state"] == "aborting"
+            rc, reply = svc.client("swap", "{}")  # refused while the old task still runs
+            assert rc != 0 and not reply["ok"], reply
+            assert svc.state()["state"] == "aborting" and not planner_returned
+            release.set()  # the planner returns (as a large instance would, near its time limit)
+            idle = svc.wait_for(lambda s: s["state"] == "idle", 60, "idle after the planner returned")
+            t_idle = time.monotonic()
+            assert planner_returned and planner_returned[0] <= t_idle
+            assert svc.service.run.report.error.startswith("aborted during planning")
+            assert not svc.service.run.moving and idle["stage"] is None
+            runs = RunIndex(tmp_path / "runs.sqlite").runs()
+            assert [r.outcome for r in runs] == ["aborted"], runs
+        finally:
+            release.set()  # never leave the planner (and the service) waiting

@@ -1,15 +1,18 @@
-"""Freed camera-sized blocks go back to the system when a run ends (glibc's malloc_trim)."""
+"""Freed camera-sized blocks go back to the system when a run ends (glibc's malloc_trim);
+the objects alive at start-up are frozen out of the garbage collector's walks."""
 
 from __future__ import annotations
 
 import ctypes.util
+import gc
 import sys
+import weakref
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from daemon.heap import trim_heap
+from daemon.heap import freeze_startup_objects, trim_heap
 
 
 def rss_mib() -> float:
@@ -33,3 +36,21 @@ def test_freed_frames_kept_by_the_heap_are_handed_back():
     after = rss_mib()
     assert before - after > 64.0, (before, after)  # most of the 184 MiB freed came back
     assert keep.sum() == keep.size  # the live frame is untouched
+
+
+def test_startup_objects_are_frozen_and_later_garbage_is_still_collected():
+    class Node:
+        pass
+
+    try:
+        alive = len(gc.get_objects())
+        assert freeze_startup_objects() >= alive * 0.9
+        assert len(gc.get_objects()) < alive * 0.1  # the collector no longer walks them
+        a, b = Node(), Node()
+        a.other, b.other = b, a  # a cycle made after start-up
+        probe = weakref.ref(a)
+        del a, b
+        gc.collect()
+        assert probe() is None
+    finally:
+        gc.unfreeze()

@@ -41,6 +41,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from daemon.heap import freeze_startup_objects  # noqa: E402
 from daemon.logs import configure_logging  # noqa: E402
 from daemon.scheduler import PatternScheduler, tune_interpreter_for_ticks  # noqa: E402
 from devices.config import load_rig_config  # noqa: E402
@@ -104,7 +105,7 @@ async def _sleep_until_yielding(self: PatternScheduler, deadline: float) -> None
 
 
 async def run(minutes: float, beside: str, gl: str, seed: int, ticker: str, rt_priority: int | None,
-              spin_ms: float | None, gl_priority: int | None = None) -> dict:
+              spin_ms: float | None, gl_priority: int | None = None, freeze: bool = True) -> dict:
     world = World(random_layout(seed, n_robots=5, n_spheres=20, debris="low"), seed=seed)
     config = load_rig_config(SIM_CONFIG, sim=True)
     config = dataclasses.replace(config, rig=dataclasses.replace(config.rig, gl=gl),
@@ -151,6 +152,8 @@ async def run(minutes: float, beside: str, gl: str, seed: int, ticker: str, rt_p
             sched.spin_s = spin_ms / 1e3
         if ticker == "loop-yield":
             sched._sleep_until = _sleep_until_yielding.__get__(sched)  # type: ignore[method-assign]
+        if freeze:
+            freeze_startup_objects()  # as RigService.serve does once it is up
         cpu0 = time.process_time()
         try:
             async with anyio.create_task_group() as tg:
@@ -194,6 +197,8 @@ def main() -> None:
                     help="SCHED_FIFO priority of the ticker thread (0: normal scheduling)")
     ap.add_argument("--gl-priority", type=int, default=0,
                     help="SCHED_FIFO priority of the projector window's thread (0: normal scheduling)")
+    ap.add_argument("--no-freeze", action="store_true",
+                    help="leave the start-up objects to the garbage collector (as before daemon/heap.py)")
     ap.add_argument("--spin-ms", type=float, default=None, help="the scheduler's spin window (default 2 ms)")
     ap.add_argument("--switch-ms", type=float, default=None, help="switch interval to tune to (ms)")
     ap.add_argument("--seed", type=int, default=1)
@@ -207,12 +212,13 @@ def main() -> None:
             tune_interpreter_for_ticks(args.switch_ms / 1e3)
     switch_ms = sys.getswitchinterval() * 1e3
     r = anyio.run(run, args.minutes, args.beside, args.gl, args.seed, args.ticker, args.rt_priority,
-                  args.spin_ms, args.gl_priority)
+                  args.spin_ms, args.gl_priority, not args.no_freeze)
     r.update(switch_interval_ms=switch_ms, minutes=args.minutes, beside=args.beside, ticker=args.ticker)
     print(f"# pattern scheduler, 60 Hz, 5 robots + 40 annuli, {args.minutes:g} min, "
           f"beside: {args.beside}, projector {r['projector']}")
     print(f"# ticks on the {args.ticker}, priority {r['priority']}, switch interval {switch_ms:g} ms, "
-          f"spin {r['spin_ms']:g} ms; projector window thread: {r['gl_priority']}")
+          f"spin {r['spin_ms']:g} ms; projector window thread: {r['gl_priority']}; "
+          f"start-up objects {'left to the collector' if args.no_freeze else 'frozen'}")
     print(f"# {describe()}")
     print("| figure | value | goal |\n|---|---|---|")
     print(f"| render, median / p99 | {r['render_ms_median']:.2f} / {r['render_ms_p99']:.2f} ms | ≤ 3 ms |")
