@@ -29,6 +29,7 @@ from daemon.run import RunSettings, SwapRun
 from daemon.state import State, StateMachine
 from daemon.supervisor import RestartPolicy, Supervisor, TaskHandle
 from devices.config import RigConfig
+from devices.errors import DeviceError
 from devices.rig import Rig, open_rig
 from pipeline.calibration import Calibration
 
@@ -189,13 +190,25 @@ class RigService:
                 f"longer sees where the plan thinks, so the rig holds")
 
     async def _preview_task(self, handle: TaskHandle) -> None:
-        """Binned 8-bit previews at a low rate while the camera is not needed by a run."""
+        """Binned 8-bit previews at a low rate while the camera is not needed by a run.
+        While the camera is away there are none (its health says why): a failed snap is
+        not this task failing, which would count towards the supervisor giving up."""
         assert self.rig is not None and self.bus is not None
+        away = False
         while True:
             handle.beat()
             if self.machine.state in (State.IDLE, State.HOLDING):
-                frame = (await self.rig.camera.snap()).image
-                self.bus.publish_frame(preview_u8(frame), time.monotonic())
+                try:
+                    frame = (await self.rig.camera.snap()).image
+                except DeviceError as exc:
+                    if not away:
+                        log.warning("previews paused: the camera is not answering", error=str(exc))
+                    away = True
+                else:
+                    if away:
+                        log.info("previews resumed")
+                    away = False
+                    self.bus.publish_frame(preview_u8(frame), time.monotonic())
             await anyio.sleep(self.options.preview_period_s)
 
     async def _work_task(self, handle: TaskHandle) -> None:

@@ -362,3 +362,33 @@ def test_the_projector_window_lost_mid_run_holds_and_the_run_goes_on_after_resum
         assert reply["ok"], reply
         svc.wait_for(lambda s: s["state"] == "idle", 30, "idle after abort")
     assert svc.error is None
+
+
+def test_a_camera_unplugged_for_long_while_idle_leaves_the_daemon_serving(tmp_path):
+    """While idle the service snaps a preview every ``preview_period_s``. An unplugged camera
+    made each snap fail; five task failures in a minute made the supervisor give up, and
+    the whole daemon exit, some 15 s into the outage. Now previews pause while the camera
+    is away and resume when it is back."""
+    with ServiceThread(tmp_path, preview_period_s=0.2) as svc:
+        bus = svc.service.bus
+        t_end = time.monotonic() + 10
+        while bus.counters.frames < 2 and time.monotonic() < t_end:
+            time.sleep(0.1)
+        assert bus.counters.frames >= 2, "no previews while idle"
+        camera = svc.service.rig.twins["camera"]
+        camera.faults.inject("unplug")
+        try:
+            time.sleep(25.0)  # long enough for the supervisor's five failures in a minute
+            assert svc.thread.is_alive() and svc.error is None
+            rc, reply = svc.client("status")
+            assert rc == 0 and reply["ok"], reply
+            assert not reply["health"]["camera"]["connected"]
+            assert reply["state"]["state"] == "idle"
+        finally:
+            camera.faults.clear()
+        seen = bus.counters.frames
+        t_end = time.monotonic() + 20
+        while bus.counters.frames <= seen and time.monotonic() < t_end:
+            time.sleep(0.2)
+        assert bus.counters.frames > seen, "previews did not come back with the camera"
+    assert svc.error is None
