@@ -292,15 +292,31 @@ class RigService:
         return {"started": "harvest", "run_id": self.run.run_id}
 
     async def _execute(self, run: SwapRun, kind: str) -> None:
-        """Run a task (swap or harvest) with its recording and its run-index entry."""
-        path = self.options.record_dir / f"run_{run.run_id}.rrd"
-        recorder = Recorder(path, run_id=run.run_id)
+        """Run a task (swap or harvest) with its recording and its run-index entry. Whatever
+        goes wrong outside the run itself (the recording cannot be opened: a full disk, a
+        missing directory) holds the rig with the reason; it is never the work task's
+        failure, which would count towards the supervisor giving up."""
+        try:
+            await self._execute_recorded(run, kind)
+        except Exception as exc:
+            log.exception("task could not be carried out", kind=kind, run_id=run.run_id)
+            self.machine.fault(f"{kind}: {type(exc).__name__}: {exc}", "run")
+        finally:
+            run.finished.set()
+
+    async def _execute_recorded(self, run: SwapRun, kind: str) -> None:
         from daemon.run_index import config_digest
 
+        path = self.options.record_dir / f"run_{run.run_id}.rrd"
         source = Path(self.config.source)
         self.index.begin(run.run_id, {
             "kind": kind, "recording": str(path), "rig": self.config.rig.name, "seed": self.config.rig.seed,
             "config_digest": config_digest(source) if source.is_file() else self.config.source})
+        try:
+            recorder = Recorder(path, run_id=run.run_id)
+        except Exception as exc:  # nothing has moved: the run is over before it began
+            self.index.finish(run.run_id, "failed", error=f"the recording could not be opened: {exc}")
+            raise
         run.recorder = recorder
         remove = machine_to_recording(self.machine, recorder)
         try:
@@ -323,7 +339,6 @@ class RigService:
             remove()
             recorder.close()
             trim_heap()  # the run's freed camera frames back to the system (daemon/heap.py)
-            run.finished.set()
 
     async def cmd_pause(self, _req) -> dict:
         sched = self._scheduler()

@@ -392,3 +392,31 @@ def test_a_camera_unplugged_for_long_while_idle_leaves_the_daemon_serving(tmp_pa
             time.sleep(0.2)
         assert bus.counters.frames > seen, "previews did not come back with the camera"
     assert svc.error is None
+
+
+def test_a_recording_that_cannot_be_opened_holds_the_rig_and_the_daemon_serves_on(tmp_path):
+    """The record directory gone (a full or unmounted disk behaves alike): ``swap`` starts,
+    the recording cannot be opened, and the rig holds with the reason before anything
+    moves. Before, the error escaped into the service's work task: a few such commands
+    and the supervisor gave up on the daemon."""
+    record_dir = tmp_path / "runs"
+    with ServiceThread(record_dir) as svc:
+        index = svc.service.index  # open on its file, which survives the directory's removal
+        for child in record_dir.iterdir():
+            child.unlink()
+        record_dir.rmdir()
+        record_dir.write_text("not a directory")
+        for _ in range(6):  # more than the supervisor's five failures in a minute
+            rc, reply = svc.client("swap", "{}")
+            assert reply["ok"], reply
+            held = svc.wait_for(lambda s: s["state"] == "holding", 30, "holding")
+            assert "recording" in held["last_fault"]["reason"] or "directory" in held["last_fault"]["reason"], held
+            rc, reply = svc.client("abort")
+            assert reply["ok"], reply
+            svc.wait_for(lambda s: s["state"] == "idle", 30, "idle after abort")
+        assert svc.thread.is_alive() and svc.error is None
+        runs = index.runs()
+        assert [r.outcome for r in runs] == ["failed"] * 6, runs
+        assert "could not be opened" in runs[-1].extra["error"]
+        assert not any(e.kind == "captured" for e in svc.service.rig.world.events)
+    assert svc.error is None
