@@ -477,11 +477,7 @@ class SwapRun:
         try:
             await self.rig.projector.show(image)
         except DeviceError as exc:
-            if self.scheduler is not None:
-                self.scheduler.pause()
-            if self.machine.state is not State.HOLDING:
-                log.error("projector fault, holding", error=str(exc))
-                self.machine.fault(f"projector: {exc}", "projector")
+            self._projector_fault(exc)
             return
         if self.recorder is not None:
             self.recorder.log_pattern(image)
@@ -492,13 +488,20 @@ class SwapRun:
         try:
             self.rig.projector.submit(image)
         except DeviceError as exc:
-            if self.scheduler is not None:
-                self.scheduler.pause()
-            if self.machine.state is not State.HOLDING:
-                self.machine.fault(f"projector: {exc}", "projector")
+            self._projector_fault(exc)
             return
         if self.recorder is not None:
             self.recorder.log_pattern(image)
+
+    def _projector_fault(self, exc: DeviceError) -> None:
+        """Freeze every trap and hold the rig, once; after an abort only freeze (the abort
+        ends the run, with the light off or the window gone)."""
+        if self.scheduler is not None:
+            self.scheduler.pause()
+        if self.aborted or self.machine.state in (State.HOLDING, State.ABORTING, State.IDLE):
+            return
+        log.error("projector fault, holding", error=str(exc))
+        self.machine.fault(f"projector: {exc}", "projector")
 
     async def _hold(self, reason: str) -> None:
         self.report.error = reason

@@ -9,6 +9,7 @@ device is its simulated twin on a seeded world stepped in real time.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import time
@@ -372,11 +373,14 @@ class RigService:
         (detection and planning stop only when they return) before the rig is idle: until
         then the state stays ``aborting`` and no new task can start beside the old one."""
         run = self.run
-        if run is not None and run.scheduler is not None:
-            await run.scheduler.hold(0.5)
-            await run.scheduler.blank()
-        elif self.rig is not None:  # calibrating or looking: take the dots off the sample
-            await self.rig.projector.show(np.zeros(self.rig.projector.shape, np.uint8))
+        try:
+            if run is not None and run.scheduler is not None:
+                await run.scheduler.hold(0.5)
+                await run.scheduler.blank()
+            elif self.rig is not None:  # calibrating or looking: take the dots off the sample
+                await self.rig.projector.show(np.zeros(self.rig.projector.shape, np.uint8))
+        except DeviceError as exc:  # a projector that is gone shows no light either
+            log.warning("abort: the projector did not take the dark frame", error=str(exc))
         if run is not None:
             with anyio.move_on_after(self.options.abort_wait_s) as waited:
                 await run.finished.wait()
@@ -386,7 +390,8 @@ class RigService:
                                                     f"after {self.options.abort_wait_s:g} s")
                 return
             if self.rig is not None and run.scheduler is not None:  # the run's last tick may have shown
-                await self.rig.projector.show(np.zeros(self.rig.projector.shape, np.uint8))
+                with contextlib.suppress(DeviceError):
+                    await self.rig.projector.show(np.zeros(self.rig.projector.shape, np.uint8))
         if self.machine.state is State.ABORTING:
             self.machine.transition(State.IDLE, "aborted")
 

@@ -335,8 +335,9 @@ def test_a_stage_moved_by_hand_during_a_run_holds_the_rig_until_it_is_back(tmp_p
 def test_the_projector_window_lost_mid_run_holds_and_the_run_goes_on_after_resume(tmp_path, tick_thread):
     """The display goes away mid-transport: every trap is frozen, the rig holds with the
     projector named, resume is refused while it is gone; once the window is back the
-    frozen traps show again and, after resume, the run clock moves on. The same with the
-    ticks on their own thread."""
+    frozen traps show again and, after resume, the run clock moves on. Lost a second time,
+    the run can still be aborted (no dark frame to show: the rig goes idle all the same).
+    The same with the ticks on their own thread."""
     with ServiceThread(tmp_path, run=RunSettings(tick_thread=tick_thread)) as svc:
         rc, reply = svc.client("swap", "{}")
         assert reply["ok"], reply
@@ -358,9 +359,15 @@ def test_the_projector_window_lost_mid_run_holds_and_the_run_goes_on_after_resum
         rc, reply = svc.client("resume")
         assert reply["ok"], reply
         wait_for_run_clock_to_pass(sched, frozen)
-        rc, reply = svc.client("abort")
-        assert reply["ok"], reply
-        svc.wait_for(lambda s: s["state"] == "idle", 30, "idle after abort")
+        projector.faults.inject("window_lost")  # lost again, and this time the run is aborted
+        svc.wait_for(lambda s: s["state"] == "holding", 15, "a second hold")
+        try:
+            rc, reply = svc.client("abort")
+            assert reply["ok"], reply
+            svc.wait_for(lambda s: s["state"] == "idle", 30, "idle after an abort with no projector")
+        finally:
+            projector.faults.clear()
+        assert svc.thread.is_alive()
     assert svc.error is None
 
 
