@@ -220,10 +220,11 @@ def test_the_daemon_sigkilled_mid_run_leaves_a_readable_recording_and_an_interru
 
 
 # ------------------------------------------------------------ planner failure
-def _fence(cx: float, cy: float, half_um: float = 200.0, thick_um: float = 12.0,
+def _fence(cx: float, cy: float, half_um: float = 260.0, thick_um: float = 12.0,
            gap_um: float = 40.0) -> list[DebrisShape]:
     """Bars of debris around (cx, cy), a square with a ``gap_um`` slit in one side (so the
-    detector sees bars, not one filled blob): a robot fits inside, none can get in."""
+    detector sees bars, not one filled blob): a robot fits inside, and a straight run-in to
+    the sphere is clear, but no robot can get in."""
     h, t, g = half_um, thick_um, gap_um / 2
     bars = [(-h - t, -h - t, h + t, -h), (-h - t, h, h + t, h + t),
             (-h - t, -h, -h, h), (h, -h, h + t, -g), (h, g, h + t, h)]
