@@ -386,7 +386,9 @@ def test_a_camera_unplugged_for_long_while_idle_leaves_the_daemon_serving(tmp_pa
         camera = svc.service.rig.twins["camera"]
         camera.faults.inject("unplug")
         try:
-            time.sleep(25.0)  # long enough for the supervisor's five failures in a minute
+            time.sleep(6.0)  # thirty preview periods: before, five of them failed the task
+            preview = svc.service.supervisor.tasks()["preview"]
+            assert preview.failures == 0 and preview.starts == 1, preview
             assert svc.thread.is_alive() and svc.error is None
             rc, reply = svc.client("status")
             assert rc == 0 and reply["ok"], reply
@@ -414,7 +416,7 @@ def test_a_recording_that_cannot_be_opened_holds_the_rig_and_the_daemon_serves_o
             child.unlink()
         record_dir.rmdir()
         record_dir.write_text("not a directory")
-        for _ in range(6):  # more than the supervisor's five failures in a minute
+        for _ in range(2):
             rc, reply = svc.client("swap", "{}")
             assert reply["ok"], reply
             held = svc.wait_for(lambda s: s["state"] == "holding", 30, "holding")
@@ -422,9 +424,11 @@ def test_a_recording_that_cannot_be_opened_holds_the_rig_and_the_daemon_serves_o
             rc, reply = svc.client("abort")
             assert reply["ok"], reply
             svc.wait_for(lambda s: s["state"] == "idle", 30, "idle after abort")
+        work = svc.service.supervisor.tasks()["work"]  # before, each such task failed it
+        assert work.failures == 0 and work.starts == 1, work
         assert svc.thread.is_alive() and svc.error is None
         runs = index.runs()
-        assert [r.outcome for r in runs] == ["failed"] * 6, runs
+        assert [r.outcome for r in runs] == ["failed"] * 2, runs
         assert "could not be opened" in runs[-1].extra["error"]
         assert not any(e.kind == "captured" for e in svc.service.rig.world.events)
     assert svc.error is None
