@@ -332,7 +332,8 @@ def test_a_stage_moved_by_hand_during_a_run_holds_the_rig_until_it_is_back(tmp_p
     assert svc.error is None
 
 
-@pytest.mark.parametrize("tick_thread", [False, True], ids=["ticks-on-loop", "ticks-on-thread"])
+@pytest.mark.parametrize("tick_thread", [  # one fault path serves both; the second is slow
+    pytest.param(False, id="ticks-on-loop"), pytest.param(True, id="ticks-on-thread", marks=pytest.mark.slow)])
 def test_the_projector_window_lost_mid_run_holds_and_the_run_goes_on_after_resume(tmp_path, tick_thread):
     """The display goes away mid-transport: every trap is frozen, the rig holds with the
     projector named, resume is refused while it is gone; once the window is back the
