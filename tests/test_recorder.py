@@ -102,9 +102,20 @@ def test_full_queue_drops_bulk_but_never_state_or_events_and_the_caller_never_wa
     assert [v for v in column_values(path, "events", "TextLog:level")] == ["WARN"]
 
 
-def native_threads() -> int:
-    """Threads of this process, the libraries' own included (Linux)."""
-    return len(os.listdir("/proc/self/task"))
+RERUN_THREADS = ("ChunkBatcher", "RecordingStream", "file_writer")  # a stream's own threads
+
+
+def rerun_threads() -> int:
+    """Native threads of this process that belong to Rerun streams, by name (Linux). Other
+    threads (the AnyIO workers earlier tests left, which come and go) are not counted."""
+    n = 0
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            name = Path(f"/proc/self/task/{tid}/comm").read_text().strip()
+        except OSError:  # the thread ended meanwhile
+            continue
+        n += name.startswith(RERUN_THREADS)
+    return n
 
 
 def test_closed_recorders_leave_no_threads_behind_and_a_live_one_keeps_recording(tmp_path):
@@ -114,7 +125,7 @@ def test_closed_recorders_leave_no_threads_behind_and_a_live_one_keeps_recording
     frame = np.zeros((256, 256), np.uint16)
     with Recorder(tmp_path / "warm.rrd", run_id="warm") as rec:  # rerun's own pools start once
         rec.log_frame(frame, full=True)
-    before = native_threads()
+    before = rerun_threads()
     live = Recorder(tmp_path / "live.rrd", run_id="live", pattern_hz=1e6)
     live.log_pattern(np.zeros((80, 128), np.uint8), 0.0)
     for i in range(5):
@@ -124,7 +135,7 @@ def test_closed_recorders_leave_no_threads_behind_and_a_live_one_keeps_recording
         assert read_recording(tmp_path / f"r{i}.rrd").blueprints == 1
     live.log_pattern(np.zeros((80, 128), np.uint8), 1.0)  # still recording after the sweeps
     live.close()
-    assert native_threads() <= before
+    assert rerun_threads() <= before
     s = read_recording(tmp_path / "live.rrd")
     assert s.complete and s.blueprints == 1 and s.rows["projector/pattern"] == 2
 
