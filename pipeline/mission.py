@@ -471,7 +471,7 @@ def reachable_targets(targets: list[tuple[float, float]], occupancy: OccupancyGr
             continue
         if run_in_um > 0 and not any(
                 all(clear_at(x + f * run_in_um * math.cos(th), y + f * run_in_um * math.sin(th), others)
-                    for f in (0.25, 0.5, 0.75, 1.0))
+                    for f in np.linspace(0.125, 1.0, 8))  # as densely as the planner checks it
                 for th in angles):
             continue
         keep.append(i)
