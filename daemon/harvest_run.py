@@ -22,7 +22,7 @@ from devices.rig import Rig
 from pipeline.calibration import Calibration
 from pipeline.harvest_rounds import (HarvestItem, assign_round, depot_slots, find_on_the_way, follow_targets,
                                      harvest_order, next_round, targets_near)
-from pipeline.mission import MissionError, MissionSettings, SwapTask, reachable_targets, working_area_from_calibration
+from pipeline.mission import MissionError, SwapTask, working_area_from_calibration
 from pipeline.patterns import PatternPainter
 from pipeline.scene import OccupancyGrid, Scene
 
@@ -77,8 +77,7 @@ class HarvestRun(SwapRun):
             raise MissionError(f"harvest: no target with id {unknown} in this detection "
                                f"(ids 0–{len(targets) - 1})")
         order = list(targets)
-        reachable = {order[i] for i in reachable_targets([targets[k] for k in order], occ, radius, self.area,
-                                                         run_in_um=MissionSettings().run_in_factor * radius)}
+        reachable = {order[i] for i in self._reachable([targets[k] for k in order], occ)}
         at_depot = {i for i in wanted if min(math.dist(targets[i], d) for d in self.depots) < 2 * radius}
         self.report.skipped = ([{"target": i, "why": "already at a depot"} for i in sorted(at_depot)]
                                + [{"target": i, "why": "no robot can sit on it (debris, another target "

@@ -175,13 +175,18 @@ class SwapRun:
         self.area = working_area_from_calibration(self.calibration.dmd_to_camera, painter.dmd_shape,
                                                   self.camera_model, s.working_margin_um)
         radius = s.robot_shape.outer_radius
-        candidates = reachable_targets(targets, occ, radius, self.area,
-                                       run_in_um=MissionSettings().run_in_factor * radius)
+        candidates = self._reachable(targets, occ)
         tasks = choose_swap(robots, targets, candidates, 2 * radius + 30.0)
         moved = {t.target for t in tasks}
         self.others = [(x, y, s.target_radius_um) for i, (x, y) in enumerate(targets) if i not in moved]
         self.report.tasks = tasks
         return self._plan_from(robots, occ, "collect")
+
+    def _reachable(self, targets: list[tuple[float, float]], occ: OccupancyGrid) -> list[int]:
+        """Indices of the targets a robot can sit on and reach by a straight run-in."""
+        radius = self.settings.robot_shape.outer_radius
+        return reachable_targets(targets, occ, radius, self.area,
+                                 run_in_um=MissionSettings().run_in_factor * radius)
 
     def _plan_from(self, robots: dict[int, tuple[float, float, float]], occ: OccupancyGrid,
                    stage: str) -> list[StagePlan]:

@@ -9,7 +9,6 @@ device is its simulated twin on a seeded world stepped in real time.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import math
 import time
@@ -373,14 +372,14 @@ class RigService:
         (detection and planning stop only when they return) before the rig is idle: until
         then the state stays ``aborting`` and no new task can start beside the old one."""
         run = self.run
-        try:
-            if run is not None and run.scheduler is not None:
+        if run is not None and run.scheduler is not None:
+            try:
                 await run.scheduler.hold(0.5)
-                await run.scheduler.blank()
-            elif self.rig is not None:  # calibrating or looking: take the dots off the sample
-                await self.rig.projector.show(np.zeros(self.rig.projector.shape, np.uint8))
-        except DeviceError as exc:  # a projector that is gone shows no light either
-            log.warning("abort: the projector did not take the dark frame", error=str(exc))
+                await run.scheduler.blank()  # through the run: the dark frame is recorded too
+            except DeviceError as exc:  # a projector that is gone shows no light either
+                log.warning("abort: the projector did not take the dark frame", error=str(exc))
+        else:  # calibrating or looking: take the dots off the sample
+            await self._dark()
         if run is not None:
             with anyio.move_on_after(self.options.abort_wait_s) as waited:
                 await run.finished.wait()
@@ -389,11 +388,19 @@ class RigService:
                 self.machine.transition(State.IDLE, f"aborted; the run's last step had not returned "
                                                     f"after {self.options.abort_wait_s:g} s")
                 return
-            if self.rig is not None and run.scheduler is not None:  # the run's last tick may have shown
-                with contextlib.suppress(DeviceError):
-                    await self.rig.projector.show(np.zeros(self.rig.projector.shape, np.uint8))
+            if run.scheduler is not None:  # the run's last tick may have shown
+                await self._dark()
         if self.machine.state is State.ABORTING:
             self.machine.transition(State.IDLE, "aborted")
+
+    async def _dark(self) -> None:
+        """Switch every trap off; a projector that is gone shows no light either."""
+        if self.rig is None:
+            return
+        try:
+            await self.rig.projector.show(np.zeros(self.rig.projector.shape, np.uint8))
+        except DeviceError as exc:
+            log.warning("abort: the projector did not take the dark frame", error=str(exc))
 
     async def cmd_config(self, req) -> dict:
         changes = dict(req.set)
