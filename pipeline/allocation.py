@@ -98,14 +98,16 @@ def _split_until_ok(pts, idx, capacity, area_size, seed) -> list[Cluster]:
 
 
 def solve_cvrp(clusters: list[Cluster], depots: np.ndarray, capacity: int,
-               time_limit_s: float = 1.0) -> tuple[list[Trip], float]:
+               time_limit_s: float = 1.0, solution_limit: int | None = None) -> tuple[list[Trip], float]:
     """Order the clusters into trips of load <= ``capacity`` from and to the depots.
 
     OR-Tools routing with one vehicle per possible trip at each depot (unused ones cost
     nothing), Euclidean arc costs in µm. First solution: ``SAVINGS`` (Clarke-Wright) —
     the classic construction for capacitated routing from depots, it merges trips while
     the load allows and so starts from few, well-filled tours, which cheapest-arc
-    greedy does not; then guided local search until the time limit.
+    greedy does not; then guided local search until the time limit, or, with
+    ``solution_limit``, until that many solutions were found: a budget in work, so the
+    trips do not depend on the machine's load (``time_limit_s`` then only guards).
     """
     from ortools.constraint_solver import pywrapcp, routing_enums_pb2
 
@@ -133,7 +135,13 @@ def solve_cvrp(clusters: list[Cluster], depots: np.ndarray, capacity: int,
     params = pywrapcp.DefaultRoutingSearchParameters()
     params.first_solution_strategy = routing_enums_pb2.FirstSolutionStrategy.SAVINGS
     params.local_search_metaheuristic = routing_enums_pb2.LocalSearchMetaheuristic.GUIDED_LOCAL_SEARCH
-    params.time_limit.FromMilliseconds(max(1, int(time_limit_s * 1000)))
+    if solution_limit is not None:
+        if solution_limit < 1:
+            raise ValueError(f"solution_limit must be at least 1, got {solution_limit}")
+        params.solution_limit = int(solution_limit)
+        params.time_limit.FromSeconds(max(60, int(math.ceil(time_limit_s))))
+    else:
+        params.time_limit.FromMilliseconds(max(1, int(time_limit_s * 1000)))
     sol = routing.SolveWithParameters(params)
     if sol is None:
         raise RuntimeError("CVRP solver found no solution")
@@ -159,28 +167,37 @@ def solve_cvrp(clusters: list[Cluster], depots: np.ndarray, capacity: int,
 
 
 def allocate(targets: np.ndarray, depots: np.ndarray, n_robots: int, area_size: tuple[float, float],
-             capacity_per_robot: int = DEFAULT_CAPACITY, time_limit_s: float = 1.0, seed: int = 0) -> Allocation:
-    """Clusters and CVRP trips for ``n_robots`` acting as one vehicle (µm)."""
+             capacity_per_robot: int = DEFAULT_CAPACITY, time_limit_s: float = 1.0, seed: int = 0,
+             solution_limit: int | None = None) -> Allocation:
+    """Clusters and CVRP trips for ``n_robots`` acting as one vehicle (µm); k-means seeded
+    by ``seed``, the CVRP bounded by ``time_limit_s`` or by ``solution_limit`` solutions."""
     import time
 
+    if capacity_per_robot < 1:
+        raise ValueError(f"capacity per robot must be at least 1, got {capacity_per_robot}")
     t = time.perf_counter()
     q_s = capacity_per_robot * n_robots
     clusters = cluster_targets(targets, q_s, area_size, seed)
-    trips, dist = solve_cvrp(clusters, depots, q_s, time_limit_s)
+    trips, dist = solve_cvrp(clusters, depots, q_s, time_limit_s, solution_limit)
     return Allocation(clusters, trips, dist, time.perf_counter() - t)
 
 
 def assign_in_cluster(robots: np.ndarray, targets: np.ndarray,
-                      capacity_per_robot: int = DEFAULT_CAPACITY) -> list[list[int]]:
+                      capacity_per_robot: int | list[int] = DEFAULT_CAPACITY) -> list[list[int]]:
     """Per robot, the ordered targets it collects: in rounds each robot takes its nearest
     remaining target (no two the same; linear assignment on Euclidean distance), moving
-    on from there, until targets run out or robots are full."""
+    on from there, until targets run out or robots are full. ``capacity_per_robot``: one
+    number for all, or each robot's room left (targets already in its chamber count)."""
     pos = np.asarray(robots, float).reshape(-1, 2).copy()
     tg = np.asarray(targets, float).reshape(-1, 2)
+    room = ([int(capacity_per_robot)] * len(pos) if np.isscalar(capacity_per_robot)
+            else [int(c) for c in capacity_per_robot])
+    if len(room) != len(pos):
+        raise ValueError(f"{len(room)} capacities for {len(pos)} robots")
     left = list(range(len(tg)))
     plan: list[list[int]] = [[] for _ in range(len(pos))]
     while left:
-        active = [r for r in range(len(pos)) if len(plan[r]) < capacity_per_robot]
+        active = [r for r in range(len(pos)) if len(plan[r]) < room[r]]
         if not active:
             break
         cost = np.hypot(*(pos[active][:, None, :] - tg[left][None, :, :]).transpose(2, 0, 1))

@@ -1,10 +1,14 @@
-"""Harvesting in the field of view: targets to depots in rounds of one target per robot.
+"""Harvesting in the field of view: targets to depots in rounds, one or several per trip.
 
 The order comes from the seed paper's allocation (k-means clusters, CVRP trips from the
-depots; :mod:`pipeline.allocation`). On the rig each robot carries one target per round:
-a round is a swap-like mission (collect, transport, release; :mod:`pipeline.mission`)
+depots; :mod:`pipeline.allocation`), the robots acting as one vehicle of capacity
+``n_robots × capacity``. With one target per robot (``capacity=1``, the daemon's harvest
+today) a round is a swap-like mission (collect, transport, release; :mod:`pipeline.mission`)
 whose drops are free *slots* near the round's depot, so the targets already delivered
-there are never pushed. Sample frame, µm.
+there are never pushed. With several (:func:`next_trip`), each robot collects up to
+``capacity`` targets of one CVRP trip in the order the route gives (its chamber holds
+them), one collect stage per target, then all robots carry their cargo to one release
+slot each and release it together (:func:`trip_stages`). Sample frame, µm.
 """
 
 from __future__ import annotations
@@ -21,24 +25,111 @@ from pipeline.mission import MissionError, SwapTask
 from pipeline.scene import OccupancyGrid
 
 
+Point = tuple[float, float]
+
+
 @dataclass(frozen=True)
 class HarvestItem:
-    """One target to bring to depot ``depot`` (an index into the run's depots)."""
+    """One target to bring to depot ``depot`` (an index into the run's depots); ``trip``:
+    the CVRP trip that carries it (the items of one trip travel together)."""
 
     target: int
     depot: int
+    trip: int = 0
+
+
+@dataclass(frozen=True)
+class CargoTrip:
+    """One robot's trip: collect ``targets`` in order (at ``picks``, µm), carry them all to
+    ``drop`` near depot ``depot`` and release them there."""
+
+    robot: int
+    targets: tuple[int, ...]
+    picks: tuple[Point, ...]
+    depot: int
+    drop: Point | None = None
 
 
 def harvest_order(targets: list[tuple[float, float]], depots: list[tuple[float, float]],
-                  n_robots: int, area_size_um: tuple[float, float], seed: int = 0) -> list[HarvestItem]:
-    """Every target with its depot, in the order the CVRP trips visit them (the robots
-    act as one vehicle of capacity ``n_robots``: one target each per trip)."""
+                  n_robots: int, area_size_um: tuple[float, float], seed: int = 0, capacity: int = 1,
+                  solution_limit: int | None = None) -> list[HarvestItem]:
+    """Every target with its depot and trip, in the order the CVRP trips visit them (the
+    robots act as one vehicle of capacity ``n_robots × capacity``; ``capacity=1``: one
+    target each per trip). ``solution_limit`` bounds the CVRP's search in solutions
+    instead of time, so the order does not depend on the machine's load."""
+    if isinstance(capacity, bool) or not isinstance(capacity, (int, np.integer)) or capacity < 1:
+        raise ValueError(f"harvest: capacity must be a whole number of targets per robot, at least 1; got {capacity!r}")
+    if n_robots < 1:
+        raise ValueError(f"harvest: at least one robot is needed, got {n_robots}")
     if not targets:
         return []
     alloc = allocate(np.asarray(targets, float), np.asarray(depots, float), n_robots, area_size_um,
-                     capacity_per_robot=1, seed=seed)
-    return [HarvestItem(int(m), trip.depot) for trip in alloc.trips
+                     capacity_per_robot=int(capacity), seed=seed, solution_limit=solution_limit)
+    return [HarvestItem(int(m), trip.depot, k) for k, trip in enumerate(alloc.trips)
             for c in trip.clusters for m in alloc.clusters[c].members]
+
+
+def next_trip(queue: list[HarvestItem], robots: dict[int, Point], targets: dict[int, Point], capacity: int,
+              min_separation_um: float) -> list[CargoTrip]:
+    """The robots' next trip: targets of the queue's first trip (same depot), in queue
+    order, each robot up to ``capacity``. They are handed out in collect stages: in each,
+    :func:`next_round` takes the first waiting targets robots can sit on all at once
+    (pairwise ``min_separation_um`` apart), one per robot with room, and robots take them
+    by least total distance from where they stand (after their last pick). Targets that
+    do not fit wait for a later trip. Robots with nothing to collect get no trip."""
+    if isinstance(capacity, bool) or not isinstance(capacity, (int, np.integer)) or capacity < 1:
+        raise ValueError(f"harvest: capacity must be a whole number of targets per robot, at least 1; got {capacity!r}")
+    if not queue or not robots:
+        return []
+    head = queue[0]
+    waiting = [it for it in queue if it.trip == head.trip and it.depot == head.depot]
+    at = {k: (float(p[0]), float(p[1])) for k, p in robots.items()}
+    taken: dict[int, list[int]] = {k: [] for k in robots}
+    while waiting:
+        free = sorted(k for k in robots if len(taken[k]) < capacity)
+        if not free:
+            break
+        items = next_round(waiting, targets, len(free), min_separation_um)
+        cost = np.array([[math.dist(at[k], targets[it.target]) for it in items] for k in free])
+        rows, cols = linear_sum_assignment(cost)
+        for r, c in zip(rows, cols):
+            k, tid = free[r], items[c].target
+            taken[k].append(tid)
+            at[k] = targets[tid]
+        chosen = {items[c].target for c in cols}
+        waiting = [it for it in waiting if it.target not in chosen]
+    return [CargoTrip(k, tuple(ts), tuple(targets[t] for t in ts), head.depot)
+            for k, ts in sorted(taken.items()) if ts]
+
+
+def place_drops(trips: list[CargoTrip], slots: list[Point]) -> list[CargoTrip]:
+    """Each trip's release point: a slot of its own (see :func:`depot_slots`), the robot
+    whose last pick is farthest from the slots choosing first, the nearest to its last
+    pick. Raises :class:`MissionError` when there are fewer slots than trips."""
+    if len(slots) < len(trips):
+        raise MissionError(f"harvest: {len(slots)} release points for {len(trips)} robots with cargo")
+    left = list(slots)
+    out: dict[int, CargoTrip] = {}
+    for t in sorted(trips, key=lambda t: -min(math.dist(t.picks[-1], p) for p in slots)):
+        best = min(left, key=lambda p: math.dist(p, t.picks[-1]))
+        left.remove(best)
+        out[t.robot] = CargoTrip(t.robot, t.targets, t.picks, t.depot, best)
+    return [out[t.robot] for t in trips]
+
+
+def trip_stages(trips: list[CargoTrip]) -> list[dict[int, tuple[int | None, Point]]]:
+    """The stages of a trip, in order: per stage, robot -> ``(target, goal)``. Stage k
+    collects every robot's k-th target (robots with fewer hold still, keeping their
+    cargo); the last stage takes every robot to its drop (``target`` None), where it
+    releases all it carries. Every trip needs its drop (:func:`place_drops`)."""
+    missing = [t.robot for t in trips if t.drop is None]
+    if missing:
+        raise MissionError(f"harvest: robot(s) {missing} have no release point yet")
+    stages = [{t.robot: (t.targets[k], t.picks[k]) for t in trips if k < len(t.targets)}
+              for k in range(max((len(t.targets) for t in trips), default=0))]
+    if trips:
+        stages.append({t.robot: (None, t.drop) for t in trips})
+    return stages
 
 
 def next_round(queue: list[HarvestItem], targets: dict[int, tuple[float, float]], n_robots: int,

@@ -46,12 +46,28 @@ def test_cvrp_trips_cover_all_clusters_within_capacity():
     assert 0 < dist <= alone + 1e-6
 
 
-def test_allocation_of_500_targets_is_fast():
+def test_allocation_with_a_solution_budget_repeats_exactly():
+    """A budget in solutions, not seconds: the same trips whatever the machine's load."""
     rng = np.random.default_rng(2)
-    a = allocate(rng.uniform(0, 10_000, (500, 2)), np.array([[5000.0, 5000.0]]), 5, (3300, 3300),
-                 time_limit_s=1.0)
-    assert a.seconds < 5.0
-    assert sum(t.load for t in a.trips) == 500
+    pts, depot = rng.uniform(0, 10_000, (150, 2)), np.array([[5000.0, 5000.0]])
+    a, b = (allocate(pts, depot, 5, (3300, 3300), solution_limit=30, seed=4) for _ in range(2))
+    assert sum(t.load for t in a.trips) == 150
+    assert [t.clusters for t in a.trips] == [t.clusters for t in b.trips]
+    assert [c.members for c in a.clusters] == [c.members for c in b.clusters]
+    assert a.distance_um == b.distance_um
+    with pytest.raises(ValueError, match="solution_limit"):
+        allocate(pts[:5], depot, 1, (3300, 3300), solution_limit=0)
+    with pytest.raises(ValueError, match="capacity per robot"):
+        allocate(pts[:5], depot, 1, (3300, 3300), capacity_per_robot=0)
+
+
+def test_each_robot_takes_no_more_than_its_room():
+    robots = np.array([[0.0, 0.0], [1000.0, 0.0]])
+    targets = np.array([[10.0, 0.0], [20.0, 0.0], [30.0, 0.0], [990.0, 0.0]])
+    plan = assign_in_cluster(robots, targets, [1, 3])        # robot 0 already carries Q - 1
+    assert plan[0] == [0] and sorted(plan[1]) == [1, 2, 3]
+    with pytest.raises(ValueError, match="2 capacities for 3 robots"):
+        assign_in_cluster(np.zeros((3, 2)), targets, [1, 1])
 
 
 def test_robots_take_nearest_distinct_targets():

@@ -2,7 +2,7 @@
 
 import csv
 from collections import Counter, defaultdict
-from dataclasses import replace
+from dataclasses import asdict, replace
 
 import numpy as np
 import pytest
@@ -77,7 +77,11 @@ def test_process_pool_gives_the_same_journeys(study):
     journeys, _ = study
     small = replace(TINY, dilutions=(0.02,))
     pooled = run_sweep(load_default_model(), small, workers=2, progress=False)
-    assert [(j.robot, j.outcome) for j in pooled] == [(j.robot, j.outcome) for j in journeys if j.dilution == 0.02]
+
+    def numbers(js):                                     # everything but the wall time
+        return [{k: v for k, v in asdict(j).items() if k != "plan_s"} for j in js]
+
+    assert numbers(pooled) == numbers([j for j in journeys if j.dilution == 0.02])
 
 
 def test_dask_local_cluster_runs_the_sweep():
@@ -95,3 +99,8 @@ def test_cli_bad_inputs_exit_2(tmp_path, capsys):
     assert main(["sim", "harvest", "--out", str(tmp_path), "--model", str(tmp_path / "nope.json")]) == 2
     assert "not found" in capsys.readouterr().err
     assert main(["sim", "harvest", "--out", str(tmp_path), "--robots", "0"]) == 2
+    assert main(["sim", "harvest", "--out", str(tmp_path), "--capacity", "0"]) == 2
+    assert "--capacity must be at least 1" in capsys.readouterr().err
+    assert main(["sim", "harvest", "--out", str(tmp_path), "--cvrp-solutions", "0"]) == 2
+    assert "--cvrp-solutions" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())                   # bad input writes nothing
