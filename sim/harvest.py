@@ -155,6 +155,16 @@ def failure_shares(summary: list[SummaryRow], n_robots: int) -> dict[str, float]
     return {g: (tot[g] / n if n else 0.0) for g in FAILURE_GROUPS}
 
 
+def by_kind(rows: list[dict]) -> dict[tuple[int, str], Counter]:
+    """Outcome counts per (robots, journey kind), from journey rows (CSV dicts or
+    :class:`Journey`): which legs fail, and why, as robots are added."""
+    out: dict[tuple[int, str], Counter] = defaultdict(Counter)
+    for r in rows:
+        r = asdict(r) if isinstance(r, Journey) else r
+        out[(int(r["n_robots"]), r["kind"])][r["outcome"]] += 1
+    return dict(out)
+
+
 def plot_study(summary: list[SummaryRow], path: Path | None = None):
     """Fig. 5 analogue: success rate vs free space per robot count (left) and the share
     of failure causes per robot count (right). Returns the matplotlib figure."""
@@ -279,4 +289,9 @@ def run(args: argparse.Namespace) -> int:
     for m in s.robots:
         sh = failure_shares(summary, m)
         print(f"  failures with {m} robot(s): " + ", ".join(f"{g} {100 * v:.0f} %" for g, v in sh.items()))
+    kinds = by_kind(journeys)
+    for (m, kind), c in sorted(kinds.items()):
+        n = sum(c.values())
+        print(f"  {m} robot(s), {kind:<7} legs: {c['success']:4d}/{n:<4d} success; "
+              + ", ".join(f"{o} {c[o]}" for o in OUTCOMES[1:] if c[o]))
     return 0
