@@ -7,8 +7,10 @@ in the view when it has none (idle), to its place in the shifted formation (tran
 to its start slot (return) — and is planned with AA-SIPP(m) in the view and checked. When
 the group and the round's goals do not fit one view, the group first travels towards them
 in transit hops (each robot to the free spot nearest its place in the formation shifted
-by the hop). A robot that still cannot fit — left behind by a failed leg — is out of view
-for the round (``out_of_view``): it cannot be driven and is an obstacle for the others.
+by the hop); a hop takes the robots nearest the goals that fit one view. A robot that
+cannot fit — left behind by a failed leg — is out of view for the round (``out_of_view``):
+it cannot be driven and is an obstacle for the others; at the end of a trip the view
+fetches the robots left behind, nearest group first.
 Robots start every round where the last one left them, so a start can be invalid.
 Every robot's leg of every round is a journey. Device frame, µm.
 """
@@ -71,7 +73,7 @@ class GroupRun:
             self.trip = t_no
             for c in trip.clusters:
                 self._harvest_cluster(list(alloc.clusters[c].members))
-            self._go({r: self.slots[r] for r in range(self.m)}, "return")
+            self._return()
             for r in range(self.m):
                 if math.dist(self.pos[r], self.slots[r]) < 1e-6:
                     self.delivered += self.load[r]
@@ -89,7 +91,8 @@ class GroupRun:
 
     def _go(self, goals: dict[int, Point], kind: str, picks: dict[int, int] | None = None) -> None:
         """Transit hops while the group and ``goals`` do not fit one view, then the round.
-        The group is every robot, or on the way back only the robots not yet home."""
+        The group is every robot, or on the way back only the robots not yet home; a hop
+        takes the robots nearest the goals that fit one view (the rest stay behind)."""
         if kind == "return":
             goals = {r: g for r, g in goals.items() if math.dist(g, self.pos[r]) > 1e-6}
             members = sorted(goals)
@@ -98,12 +101,36 @@ class GroupRun:
         if not goals:
             return
         inner = self.s.fov_inner_um
+        aim = np.mean(list(goals.values()), axis=0)
         for _ in range(self.s.max_hops):
-            if fits(np.array([self.pos[r] for r in members] + list(goals.values())), (inner, inner)):
+            group = self._subgroup(members, aim)
+            if fits(np.array([self.pos[r] for r in group] + list(goals.values())), (inner, inner)):
                 break
-            if not self._hop(np.mean(list(goals.values()), axis=0), members):
+            if not self._hop(aim, group):
                 break
         self._round(goals, kind, picks or {}, members=members)
+
+    def _return(self) -> None:
+        """Every robot back to its start slot: the view fetches the robots left behind,
+        nearest group first, while that brings anyone home."""
+        for _ in range(self.m):
+            away = {r: self.slots[r] for r in range(self.m) if math.dist(self.pos[r], self.slots[r]) > 1e-6}
+            if not away:
+                return
+            before = dict(self.pos)
+            self._go(away, "return")
+            if all(math.dist(before[r], self.pos[r]) < 1e-6 for r in away):
+                return
+
+    def _subgroup(self, members: list[int], aim: np.ndarray) -> list[int]:
+        """The robots that travel together: nearest ``aim`` first, while they fit one view
+        with room (two robot diameters) to move in."""
+        room = self.s.fov_inner_um - 4 * self.s.robot_radius_um
+        chosen: list[int] = []
+        for r in sorted(members, key=lambda k: (math.dist(self.pos[k], aim), k)):
+            if fits(np.array([self.pos[k] for k in chosen + [r]]), (room, room)):
+                chosen.append(r)
+        return chosen or sorted(members)[:1]
 
     def _hop(self, aim_at: np.ndarray, members: list[int]) -> bool:
         """One transit round of ``members`` towards ``aim_at`` (µm) as far as one view
