@@ -165,7 +165,8 @@ class GroupRun:
         s = self.s
         x0, y0 = j0 * s.resolution_um, i0 * s.resolution_um
         pad = s.robot_radius_um + s.fov_edge_um
-        return (x0 + pad <= p[0] <= x0 + s.field_of_view_um - pad) and (y0 + pad <= p[1] <= y0 + s.field_of_view_um - pad)
+        side = s.field_of_view_um - pad
+        return (x0 + pad <= p[0] <= x0 + side) and (y0 + pad <= p[1] <= y0 + side)
 
     def _free_spots(self, wanted: dict[int, Point], i0: int, j0: int, crop: np.ndarray):
         """Per robot, the free spot nearest its wanted point (within the transit search

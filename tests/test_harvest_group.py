@@ -3,12 +3,12 @@ one 3.3 mm view, every robot's leg counted (idle ones too), starts where the las
 left them, trips of several targets, robots that cannot follow counted out of view,
 messages in device µm, and the same numbers on every run."""
 
-import math
 from collections import defaultdict
 from dataclasses import asdict, replace
 
 import numpy as np
 import pytest
+from scipy import ndimage as ndi
 
 from sim.harvest_env import KINDS, OUTCOMES, Environment, StudySettings, Task
 from sim.harvest_group import GroupRun, run_task
@@ -25,9 +25,9 @@ def _environment(s, targets, walls=()):
         i, j = int(y / s.resolution_um), int(x / s.resolution_um)
         labels[i - 1:i + 1, j - 1:j + 1] = k
     blocked = labels > 0
+    res = s.resolution_um
     for x0, y0, x1, y1 in walls:
-        blocked[int(y0 / s.resolution_um):int(y1 / s.resolution_um), int(x0 / s.resolution_um):int(x1 / s.resolution_um)] = True
-    from scipy import ndimage as ndi
+        blocked[int(y0 / res):int(y1 / res), int(x0 / res):int(x1 / res)] = True
     return Environment(labels, blocked, np.array(targets, float), np.arange(1, len(targets) + 1), 1.0,
                        ndi.find_objects(labels))
 
