@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from daemon.cli import main
+from daemon.commands.plan import EXIT_PARTIAL
 from pipeline.scenario import check_answer, load_scenario
 
 DATA = Path(__file__).parent / "data"
@@ -116,7 +117,33 @@ def test_unsolvable_scenario_ends_in_time_with_failed(scenario_dir, capsys):
     occ[50:70, 98:102] = 1                            # close the door
     np.save(scenario_dir / "plan_example_occupancy.npy", occ)
     out = scenario_dir / "plan.json"
-    assert main(["plan", str(scenario_dir / "s.json"), "--out", str(out), "--time-limit", "2"]) == 0
+    assert main(["plan", str(scenario_dir / "s.json"), "--out", str(out), "--time-limit", "2"]) == EXIT_PARTIAL
     answer = json.loads(out.read_text())
     assert set(answer["failed"]) == {"r0", "r1", "r2"}
-    assert answer["paths"] == {} and answer["seconds"] < 3.0
+    assert answer["paths"] == {} and answer["seconds"] <= 2.0
+    assert "unplanned" in capsys.readouterr().err
+    out.unlink()
+    assert main(["plan", str(scenario_dir / "s.json"), "--out", str(out), "--allow-partial"]) == 0
+    assert set(json.loads(out.read_text())["failed"]) == {"r0", "r1", "r2"}
+
+
+def test_one_unplanned_robot_gives_the_partial_exit_code(scenario_dir, capsys):
+    """Two robots can be planned, the third's goal is walled off: exit 3, the answer
+    still holds the two paths and the reason for the third."""
+    occ = np.load(scenario_dir / "plan_example_occupancy.npy")
+    data = json.loads((scenario_dir / "s.json").read_text())
+    res = data["map"]["resolution_um"]
+    gx, gy = data["robots"][2]["goal"]
+    rad = data["robots"][2]["radius"]
+    i0, i1 = int((gy - 3 * rad) / res), int((gy + 3 * rad) / res)
+    j0, j1 = int((gx - 3 * rad) / res), int((gx + 3 * rad) / res)
+    ring = np.zeros_like(occ)
+    ring[max(i0, 0):i1, max(j0, 0):j1] = 1
+    ring[max(i0, 0) + 2:i1 - 2, max(j0, 0) + 2:j1 - 2] = 0     # a closed box round r2's goal
+    np.save(scenario_dir / "plan_example_occupancy.npy", np.maximum(occ, ring))
+    out = scenario_dir / "plan.json"
+    code = main(["plan", str(scenario_dir / "s.json"), "--out", str(out)])
+    answer = json.loads(out.read_text())
+    assert "r2" in answer["failed"] and code == EXIT_PARTIAL
+    assert "r2" in capsys.readouterr().err
+    assert check_answer(load_scenario(scenario_dir / "s.json"), answer) == []

@@ -11,7 +11,7 @@ import pytest
 
 from pipeline.checker import ObstacleMap, RobotTask, check_plan
 from pipeline.planning import AgentSpec, GridProblem, plan_paths
-from pipeline.planning.cspace import clearance_field, clearance_lattice, segment_is_clear
+from pipeline.planning.cspace import Boundary, clearance_field, clearance_lattice, segment_is_clear
 from pipeline.planning.instances import random_instance
 from pipeline.planning.intervals import INF, departure_blocked_interval, point_blocked_interval
 from pipeline.planning.prioritized import PlannerOptions
@@ -47,16 +47,18 @@ def test_clearance_field_is_exact_distance_to_squares(seed):
     assert np.abs(clearance_field(blocked) - _brute_clearance(blocked)).max() < 1e-4
 
 
-def test_segment_test_is_conservative():
+@pytest.mark.parametrize("exact", [False, True])
+def test_segment_test_is_conservative(exact):
     rng = np.random.default_rng(7)
     blocked = rng.random((60, 60)) < 0.01
     clear = clearance_lattice(blocked)
+    bnd = Boundary(blocked)
     bi = np.argwhere(blocked)
     accepted = 0
     for _ in range(400):
         ax, ay, bx, by = rng.uniform(5, 55, 4)
         r = rng.uniform(1, 6)
-        if not segment_is_clear(clear, ax, ay, bx, by, r):
+        if not segment_is_clear(clear, bnd.row_start, bnd.cols, ax, ay, bx, by, r, exact):
             continue
         accepted += 1
         u = np.linspace(0, 1, 300)
@@ -209,7 +211,7 @@ def test_failed_robot_moves_first_on_replanning():
     agents = (AgentSpec("a", (48.0, 7.5), (70.5, 20.5), 5.0),
               AgentSpec("b", (10.5, 20.5), (108.5, 20.5), 5.0))
     problem = GridProblem(blocked, agents)
-    result = plan_paths(problem, order=["a", "b"])
+    result = plan_paths(problem, PlannerOptions(method="prioritized"), order=["a", "b"])
     assert result.failed == {}
     assert result.attempts >= 2 and result.order[0] == "b"
     assert violations(problem, result) == []

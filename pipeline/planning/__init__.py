@@ -14,10 +14,17 @@ Modules:
 - :mod:`.reservations` — the segment table of higher-priority paths and its bucket index.
 - :mod:`.heuristic` — backward Dijkstra cost-to-go field (numba).
 - :mod:`.sipp` — the single-agent any-angle SIPP search kernel (numba).
-- :mod:`.prioritized` — the AA-SIPP(m) driver: priorities, re-planning, time limit.
+- :mod:`.prioritized` — the AA-SIPP(m) driver: priorities, re-planning, parking rule.
+- :mod:`.conflicts` — exact first contact of two planned motions.
+- :mod:`.pbs` — Priority-Based Search over the SIPP kernel.
+- :mod:`.budget` — work budgets and the wall-clock outer guard.
+- :mod:`.warmup` — compiling the kernels before any plan is timed.
+- :mod:`.planner` — :func:`plan_paths`, the entry point.
 """
 
 from pipeline.planning.records import AgentPath, AgentSpec, GridProblem, PlanResult
-from pipeline.planning.prioritized import plan_paths
+from pipeline.planning.planner import plan_paths
+from pipeline.planning.prioritized import PlannerOptions
+from pipeline.planning.warmup import warm_up
 
-__all__ = ["AgentPath", "AgentSpec", "GridProblem", "PlanResult", "plan_paths"]
+__all__ = ["AgentPath", "AgentSpec", "GridProblem", "PlanResult", "PlannerOptions", "plan_paths", "warm_up"]

@@ -14,7 +14,7 @@ import math
 import numpy as np
 from scipy import ndimage
 
-from pipeline.planning.cspace import CELL_MARGIN, clearance_field, free_cells
+from pipeline.planning.cspace import CELL_MARGIN, TRACE_MIN_STEP, clearance_field, free_cells
 from pipeline.planning.records import AgentSpec, GridProblem
 
 
@@ -45,7 +45,9 @@ def random_instance(size: int, n_robots: int, radius: float, coverage: float, se
     blocked = disk_obstacles(size, coverage, rng, disk_radius)
     clearance = clearance_field(blocked)
     area = (0.0, 0.0, float(size), float(size))
-    free = free_cells(clearance, radius + 1.0, area).astype(bool)
+    # robots are placed 1.02 cells clear of the obstacles (as in every earlier version, so
+    # a seed keeps its instance)
+    free = free_cells(clearance, radius + 1.0 + TRACE_MIN_STEP - 1e-3, area).astype(bool)
     labels, _ = ndimage.label(free, structure=np.ones((3, 3)))
     cand = np.argwhere(free)
     if len(cand) == 0:

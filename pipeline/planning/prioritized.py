@@ -6,22 +6,23 @@ at their starts. When a robot fails, the rule of AA-SIPP(m) applies: it is moved
 front of the priority order and everything is planned again. A robot that fails while
 first in the order (or whose order was already tried) cannot be planned; it stays at its
 start, becomes a static obstacle for the others, and is reported in ``failed``. The
-whole call honours ``time_limit_s``: an unfinished search stops at the deadline and its
-robot is reported as timed out; robots already planned whose paths would cross a robot
-left at its start are withdrawn as well, so the returned paths are always mutually
-consistent.
+work is limited by a :class:`.budget.Budget` (expansions; re-planning rounds by
+``max_attempts``), the wall clock only as an outer guard; when either runs out the
+unplanned robots are reported with the reason; robots already planned whose paths would
+cross a robot left at its start are withdrawn as well, so the returned paths are always
+mutually consistent.
 """
 
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from pipeline.planning.cspace import cell_clearance, clearance_lattice, free_cells, segment_is_clear
+from pipeline.planning.budget import Budget
+from pipeline.planning.cspace import Boundary, cell_clearance, clearance_lattice, exact_free_cells, segment_is_clear
 from pipeline.planning.heuristic import goal_distance_field
 from pipeline.planning.intervals import point_blocked_interval
 from pipeline.planning.records import AgentPath, AgentSpec, GridProblem, PlanResult
@@ -32,18 +33,28 @@ from pipeline.planning.reservations import (
     path_segments,
     static_segment,
 )
-from pipeline.planning.sipp import BAD_START, FOUND, NO_PATH, TIMEOUT, sipp_search
+from pipeline.planning.sipp import BAD_START, BUDGET, FOUND, NO_PATH, TIMEOUT, sipp_search
 
 _REASONS = {
     NO_PATH: "no collision-free path exists given the higher-priority robots",
-    TIMEOUT: "time limit reached",
+    TIMEOUT: "wall-clock guard fired (time limit reached)",
     BAD_START: "start is not safe at its start time",
+    BUDGET: "search budget exhausted (expansions)",
 }
 
 
 @dataclass
 class PlannerOptions:
-    """Tuning of the planner (cells / unit-speed time)."""
+    """Tuning of the planner (cells / unit-speed time).
+
+    ``method``: ``"best"`` (Priority-Based Search and prioritised planning, the better
+    answer), ``"pbs"`` (PBS, prioritised planning only when PBS does not plan everyone) or
+    ``"prioritized"`` (AA-SIPP(m) alone). Work budgets: ``max_expansions`` for the whole
+    call, ``search_expansions`` for one single-robot search, ``max_attempts`` re-planning
+    rounds, ``pbs_nodes`` high-level PBS nodes, ``pbs_search_expansions`` one search inside
+    PBS; ``time_limit_s`` is the outer wall-clock
+    guard. ``seed`` breaks ties in PBS (answers depend only on instance and options).
+    """
 
     time_limit_s: float = 10.0
     max_ancestors: int = 4          # 1 = the paper's parent-only any-angle shortcut
@@ -51,9 +62,18 @@ class PlannerOptions:
     bucket_size: float = 64.0
     max_attempts: int | None = None  # re-planning rounds; default: number of robots squared
     corridor_halfwidth: int = 2     # cells around the static path searched first; < 0: off
+    method: str = "best"
+    max_expansions: int = 1_200_000
+    search_expansions: int = 400_000
+    pbs_nodes: int = 48
+    pbs_share: float = 0.5          # fraction of max_expansions PBS may use
+    pbs_search_expansions: int = 150_000
+    pbs_improve_expansions: int = 200_000  # branch and bound after PBS's first solution
+    pbs_improve_search: int = 30_000
+    seed: int = 0
 
 
-class _MapCache:
+class MapCache:
     """Clearance, free masks and cost-to-go fields reused across re-planning rounds."""
 
     def __init__(self, problem: GridProblem, options: PlannerOptions):
@@ -61,6 +81,7 @@ class _MapCache:
         self.options = options
         self.lattice = clearance_lattice(problem.blocked)
         self.clearance = cell_clearance(self.lattice)
+        self.boundary = Boundary(problem.blocked)
         self._free: dict[float, np.ndarray] = {}
         self._hfield: dict[str, np.ndarray] = {}
         self._corridor: dict[str, np.ndarray | None] = {}
@@ -68,7 +89,7 @@ class _MapCache:
 
     def free(self, radius: float) -> np.ndarray:
         if radius not in self._free:
-            self._free[radius] = free_cells(self.clearance, radius, self.problem.area)
+            self._free[radius] = exact_free_cells(self.clearance, self.boundary, radius, self.problem.area)
         return self._free[radius]
 
     def hfield(self, agent: AgentSpec) -> np.ndarray:
@@ -76,25 +97,32 @@ class _MapCache:
             self._hfield[agent.id] = self._goal_field(agent) * self.options.heuristic_weight
         return self._hfield[agent.id]
 
-    def for_leg(self, agent: AgentSpec) -> "_MapCache":
+    def for_leg(self, agent: AgentSpec) -> "MapCache":
         """A view sharing the map fields but with fresh per-robot fields for ``agent``."""
-        leg = object.__new__(_MapCache)
+        leg = object.__new__(MapCache)
         leg.__dict__.update(self.__dict__)
         leg._hfield, leg._corridor, leg._static_path = {}, {}, {}
         return leg
 
-    def static_path(self, agent: AgentSpec, deadline: float) -> np.ndarray | None:
+    def clear(self, ax: float, ay: float, bx: float, by: float, radius: float) -> bool:
+        """Exact line of sight of a disk of ``radius`` from a to b (cells; for short moves)."""
+        return bool(segment_is_clear(self.lattice, self.boundary.row_start, self.boundary.cols,
+                                     float(ax), float(ay), float(bx), float(by), float(radius), True))
+
+    def static_path(self, agent: AgentSpec, budget: Budget) -> np.ndarray | None:
         """The agent's any-angle path ignoring the other robots (None if there is none)."""
         if agent.id not in self._static_path:
             empty = build_table([], self.problem.blocked.shape, self.options.bucket_size)
-            status, pts, _ = _search(self, agent, self.free(agent.radius), empty, deadline)
+            status, pts, _ = _search(self, agent, self.free(agent.radius), empty, budget)
+            if status in (TIMEOUT, BUDGET):
+                return None                      # not cached: a later call may finish it
             self._static_path[agent.id] = pts if status == FOUND else None
         return self._static_path[agent.id]
 
-    def corridor(self, agent: AgentSpec, deadline: float) -> np.ndarray | None:
+    def corridor(self, agent: AgentSpec, budget: Budget) -> np.ndarray | None:
         """Free cells within ``corridor_halfwidth`` of the agent's static path."""
         if agent.id not in self._corridor:
-            pts = self.static_path(agent, deadline)
+            pts = self.static_path(agent, budget)
             self._corridor[agent.id] = None if pts is None else self.free(agent.radius) & _path_band(
                 pts, self.problem.blocked.shape, self.options.corridor_halfwidth)
         return self._corridor[agent.id]
@@ -109,37 +137,37 @@ class _MapCache:
             for j in range(gj - 1, gj + 2):
                 if 0 <= i < h and 0 <= j < w and free[i, j]:
                     cx, cy = j + 0.5, i + 0.5
-                    if segment_is_clear(self.lattice, gx, gy, cx, cy, agent.radius):
+                    if self.clear(gx, gy, cx, cy, agent.radius):
                         cells.append(i * w + j)
                         dists.append(math.hypot(cx - gx, cy - gy))
         return goal_distance_field(free, np.asarray(cells, np.int64), np.asarray(dists, np.float64))
 
 
-def _endpoint_problem(cache: _MapCache, agent: AgentSpec) -> str | None:
+def _endpoint_problem(cache: MapCache, agent: AgentSpec) -> str | None:
     """Why the start or goal cannot be used by the planner, or None."""
     x0, y0, x1, y1 = cache.problem.area
     r = agent.radius
     for name, (x, y) in (("start", agent.start), ("goal", agent.goal)):
         if not (x0 + r <= x <= x1 - r and y0 + r <= y <= y1 - r):
             return f"{name} disk leaves the working area"
-        if not segment_is_clear(cache.lattice, x, y, x, y, r):
-            return f"{name} disk is within the planner's margin of a blocked cell"
+        if not cache.clear(x, y, x, y, r):
+            return f"{name} disk overlaps a blocked cell"
     h = cache.hfield(agent)
     return None if _start_connected(cache, agent, h) else "goal not reachable from start in the static map"
 
 
-def _start_connected(cache: _MapCache, agent: AgentSpec, h: np.ndarray) -> bool:
+def _start_connected(cache: MapCache, agent: AgentSpec, h: np.ndarray) -> bool:
     sx, sy = agent.start
     free = cache.free(agent.radius)
     hh, ww = free.shape
     si, sj = int(math.floor(sy)), int(math.floor(sx))
-    if math.hypot(agent.goal[0] - sx, agent.goal[1] - sy) <= 1.5 and segment_is_clear(
-            cache.lattice, sx, sy, agent.goal[0], agent.goal[1], agent.radius):
+    if math.hypot(agent.goal[0] - sx, agent.goal[1] - sy) <= 1.5 and cache.clear(
+            sx, sy, agent.goal[0], agent.goal[1], agent.radius):
         return True
     for i in range(si - 1, si + 2):
         for j in range(sj - 1, sj + 2):
             if 0 <= i < hh and 0 <= j < ww and free[i, j] and np.isfinite(h[i * ww + j]):
-                if segment_is_clear(cache.lattice, sx, sy, j + 0.5, i + 0.5, agent.radius):
+                if cache.clear(sx, sy, j + 0.5, i + 0.5, agent.radius):
                     return True
     return False
 
@@ -167,7 +195,7 @@ def _path_band(pts: np.ndarray, shape: tuple[int, int], halfwidth: int) -> np.nd
     return cv2.dilate(band, np.ones((k, k), np.uint8))
 
 
-def _plan_one(cache: _MapCache, agent: AgentSpec, planned, static, deadline: float,
+def _plan_one(cache: MapCache, agent: AgentSpec, planned, static, budget: Budget,
               cache_key: bool = True) -> tuple[int, np.ndarray, int]:
     """Corridor around the static path first, then the whole free space.
 
@@ -179,26 +207,35 @@ def _plan_one(cache: _MapCache, agent: AgentSpec, planned, static, deadline: flo
     table = _reservations(agent, planned, static, cache.problem.blocked.shape, cache.options.bucket_size)
     total = 0
     if cache.options.corridor_halfwidth >= 0 and table.count > 0:
-        band = cache.corridor(agent, deadline)
+        band = cache.corridor(agent, budget)
         if band is not None:
-            status, pts, exp = _search(cache, agent, band, table, deadline)
+            status, pts, exp = _search(cache, agent, band, table, budget)
             total += exp
-            if status in (FOUND, TIMEOUT, BAD_START):
+            if status in (FOUND, TIMEOUT, BAD_START) or budget.exhausted:
                 return status, pts, total
-    status, pts, exp = _search(cache, agent, cache.free(agent.radius), table, deadline)
+    status, pts, exp = _search(cache, agent, cache.free(agent.radius), table, budget)
     return status, pts, total + exp
 
 
-def _search(cache: _MapCache, agent: AgentSpec, free: np.ndarray, table: ReservationTable,
-            deadline: float) -> tuple[int, np.ndarray, int]:
+def _search(cache: MapCache, agent: AgentSpec, free: np.ndarray, table: ReservationTable,
+            budget: Budget) -> tuple[int, np.ndarray, int]:
+    """One SIPP search within the budget (charged with its expansions)."""
     opts = cache.options
+    limit = budget.search_limit()
+    if limit <= 0:
+        return BUDGET, np.zeros((0, 3)), 0
+    if budget.guard():
+        return TIMEOUT, np.zeros((0, 3)), 0
     s_lo, s_hi = agent.start_interval if agent.start_interval is not None else (0.0, math.inf)
     status, pts, expansions = sipp_search(
-        cache.lattice, free, float(agent.radius),
+        cache.lattice, cache.boundary.row_start, cache.boundary.cols, free, float(agent.radius),
         float(agent.start[0]), float(agent.start[1]), float(agent.goal[0]), float(agent.goal[1]),
         float(s_lo), float(min(s_hi, 1e18)), cache.hfield(agent),
-        table.segments, table.bucket_start, table.bucket_items, table.bucket_size,
-        table.n_bx, table.n_by, int(opts.max_ancestors), float(deadline))
+        table.segments, table.bucket_start, table.bucket_items, float(table.bucket_size),
+        int(table.n_bx), int(table.n_by), int(opts.max_ancestors), int(limit), float(budget.deadline))
+    budget.charge(int(expansions))
+    if status == TIMEOUT:
+        budget.guard_fired = True
     return int(status), pts, int(expansions)
 
 
@@ -206,38 +243,41 @@ def _crosses_static(agent: AgentSpec, pts: np.ndarray, other: AgentSpec) -> bool
     """Does the path of ``agent`` ever overlap ``other`` resting at its start?"""
     rr = agent.radius + other.radius + PAIR_MARGIN
     for t0, t1, ax, ay, wx, wy, _ in path_segments(pts, rr):
-        found, _, _ = point_blocked_interval(other.start[0], other.start[1], t0, t1, ax, ay, wx, wy, rr)
+        found, _, _ = point_blocked_interval(float(other.start[0]), float(other.start[1]), t0, t1,
+                                             ax, ay, wx, wy, rr)
         if found:
             return True
     return False
 
 
-def plan_paths(problem: GridProblem, options: PlannerOptions | None = None,
-               order: list[str] | None = None) -> PlanResult:
-    """Plan all robots of ``problem`` with AA-SIPP(m).
-
-    ``order``: initial priorities (ids, highest first); default: longest straight-line
-    journey first.
-    """
-    opts = options or PlannerOptions()
-    t_begin = time.perf_counter()
-    deadline = t_begin + opts.time_limit_s
-    cache = _MapCache(problem, opts)
-    agents = {a.id: a for a in problem.agents}
+def endpoint_failures(cache: MapCache) -> dict[str, str]:
+    """Robots whose start or goal the planner cannot use, with the reason."""
     failed: dict[str, str] = {}
-    for a in problem.agents:
+    for a in cache.problem.agents:
         why = _endpoint_problem(cache, a)
         if why:
             failed[a.id] = why
+    return failed
+
+
+def plan_prioritized(cache: MapCache, budget: Budget, failed: dict[str, str],
+                     order: list[str] | None = None) -> tuple[dict[str, np.ndarray], dict[str, str], list[str], int]:
+    """AA-SIPP(m) over the robots not in ``failed`` (endpoint failures).
+
+    ``order``: initial priorities (ids, highest first); default :func:`conflict_order`.
+    Returns ``(paths, failed, order, attempts)``; ``failed`` is a new dict.
+    """
+    opts = cache.options
+    failed = dict(failed)
+    agents = {a.id: a for a in cache.problem.agents}
     if order is None:
-        order = conflict_order(cache, [agents[i] for i in agents if i not in failed], deadline)
+        order = conflict_order(cache, [agents[i] for i in agents if i not in failed], budget)
     order = [i for i in order if i not in failed]
     tried: set[tuple[str, ...]] = set()
     max_attempts = opts.max_attempts or max(1, len(order) ** 2)
     attempts = 0
-    total_exp = 0
     paths: dict[str, np.ndarray] = {}
-    while True:
+    while order:
         attempts += 1
         tried.add(tuple(order))
         static = [agents[i] for i in failed]
@@ -245,8 +285,7 @@ def plan_paths(problem: GridProblem, options: PlannerOptions | None = None,
         first_fail: tuple[str, int] | None = None
         for aid in order:
             planned = [(agents[k], paths[k]) for k in paths]
-            status, pts, exp = _plan_one(cache, agents[aid], planned, static, deadline)
-            total_exp += exp
+            status, pts, _ = _plan_one(cache, agents[aid], planned, static, budget)
             if status == FOUND:
                 paths[aid] = pts
                 continue
@@ -255,15 +294,16 @@ def plan_paths(problem: GridProblem, options: PlannerOptions | None = None,
         if first_fail is None:
             break
         aid, status = first_fail
-        if status == TIMEOUT or time.perf_counter() > deadline:
-            failed[aid] = _REASONS[TIMEOUT]
+        if status == TIMEOUT or budget.stop():
+            why = _REASONS[TIMEOUT] if budget.guard_fired else "work budget exhausted (expansions)"
+            failed[aid] = why
             for k in order:
                 if k not in paths and k not in failed:
-                    failed[k] = "not planned: time limit reached"
+                    failed[k] = f"not planned: {why}"
             break
         new_order = [aid] + [k for k in order if k != aid]
         if order[0] == aid or tuple(new_order) in tried or attempts >= max_attempts:
-            parked = _plan_with_parking(cache, agents, aid, [k for k in order if k != aid], failed, deadline)
+            parked = _plan_with_parking(cache, agents, aid, [k for k in order if k != aid], failed, budget)
             if parked is not None:
                 paths = parked
                 break
@@ -272,32 +312,29 @@ def plan_paths(problem: GridProblem, options: PlannerOptions | None = None,
             order = [k for k in order if k != aid]
         else:
             order = new_order
-        if not order:
-            break
     paths = _withdraw_crossing(paths, agents, failed)
-    result = {k: AgentPath(k, v) for k, v in paths.items()}
-    return PlanResult(result, failed, time.perf_counter() - t_begin, order, attempts, total_exp)
+    return paths, failed, order, attempts
 
 
-def _plan_with_parking(cache: _MapCache, agents: dict[str, AgentSpec], aid: str, others: list[str],
-                       failed: dict[str, str], deadline: float, n_spots: int = 6) -> dict[str, np.ndarray] | None:
+def _plan_with_parking(cache: MapCache, agents: dict[str, AgentSpec], aid: str, others: list[str],
+                       failed: dict[str, str], budget: Budget, n_spots: int = 6) -> dict[str, np.ndarray] | None:
     """Rule for robots that fail in every order: first move ``aid`` to a nearby parking
     spot off the others' static paths (highest priority), plan the others around it, then
     plan ``aid`` from the spot to its goal (lowest priority). Returns all paths or None."""
     me = agents[aid]
     static = [agents[i] for i in failed]
-    for spot in _parking_spots(cache, me, [agents[i] for i in others], deadline, n_spots):
-        if time.perf_counter() > deadline:
+    for spot in _parking_spots(cache, me, [agents[i] for i in others], budget, n_spots):
+        if budget.stop():
             return None
         leg1 = AgentSpec(aid, me.start, spot, me.radius, me.start_interval)
-        status, p1, _ = _plan_one(cache, leg1, [], static, deadline, cache_key=False)
+        status, p1, _ = _plan_one(cache, leg1, [], static, budget, cache_key=False)
         if status != FOUND:
             continue
         paths: dict[str, np.ndarray] = {}
         ok = True
         for k in others:
             planned = [(leg1, p1)] + [(agents[i], paths[i]) for i in paths]
-            status, pts, _ = _plan_one(cache, agents[k], planned, static, deadline)
+            status, pts, _ = _plan_one(cache, agents[k], planned, static, budget)
             if status != FOUND:
                 ok = False
                 break
@@ -306,14 +343,14 @@ def _plan_with_parking(cache: _MapCache, agents: dict[str, AgentSpec], aid: str,
             continue
         leg2 = AgentSpec(aid, spot, me.goal, me.radius, (float(p1[-1, 0]), math.inf))
         status, p2, _ = _plan_one(cache, leg2, [(agents[i], paths[i]) for i in paths], static,
-                                  deadline, cache_key=False)
+                                  budget, cache_key=False)
         if status == FOUND:
             paths[aid] = np.vstack([p1, p2[1:]])
             return paths
     return None
 
 
-def _parking_spots(cache: _MapCache, me: AgentSpec, others: list[AgentSpec], deadline: float,
+def _parking_spots(cache: MapCache, me: AgentSpec, others: list[AgentSpec], budget: Budget,
                    n_spots: int) -> list[tuple[float, float]]:
     """Free cell centres near ``me``'s start, clear of the others' starts and goals,
     preferring those farthest from the others' static paths."""
@@ -334,7 +371,7 @@ def _parking_spots(cache: _MapCache, me: AgentSpec, others: list[AgentSpec], dea
         rr = r + o.radius + 1.0
         for px, py in (o.start, o.goal):
             keep &= np.hypot(xs - px, ys - py) >= rr
-        pts = cache.static_path(o, deadline)
+        pts = cache.static_path(o, budget)
         if pts is not None:
             off_path = np.minimum(off_path, _distance_to_polyline(xs, ys, pts))
     xs, ys, off_path = xs[keep], ys[keep], off_path[keep]
@@ -360,7 +397,7 @@ def _distance_to_polyline(xs: np.ndarray, ys: np.ndarray, pts: np.ndarray) -> np
     return best
 
 
-def conflict_order(cache: _MapCache, agents: list[AgentSpec], deadline: float) -> list[str]:
+def conflict_order(cache: MapCache, agents: list[AgentSpec], budget: Budget) -> list[str]:
     """Initial priorities from the robots' static paths (highest first).
 
     A robot whose start lies on another's static path should move first (it clears the
@@ -368,7 +405,7 @@ def conflict_order(cache: _MapCache, agents: list[AgentSpec], deadline: float) -
     it forever). The precedence graph is ordered topologically, cycles broken by the
     fewest unmet precedences, ties by the longest journey first.
     """
-    paths = {a.id: cache.static_path(a, deadline) for a in agents}
+    paths = {a.id: cache.static_path(a, budget) for a in agents}
     before: dict[str, set[str]] = {a.id: set() for a in agents}   # ids that must precede
     for a in agents:
         for b in agents:

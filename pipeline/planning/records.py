@@ -66,7 +66,10 @@ class AgentPath:
 
 @dataclass
 class PlanResult:
-    """Paths of the robots that were planned, reasons for those that were not."""
+    """Paths of the robots that were planned, reasons for those that were not.
+
+    ``seconds``: planning wall time (compilation excluded); ``expansions``: SIPP work.
+    """
 
     paths: dict[str, AgentPath]
     failed: dict[str, str]
@@ -74,6 +77,9 @@ class PlanResult:
     order: list[str] = field(default_factory=list)
     attempts: int = 1
     expansions: int = 0
+    method: str = "prioritized"     # which method gave the answer ("pbs" or "prioritized")
+    guard_fired: bool = False       # the wall-clock outer guard stopped the work
+    pbs_nodes: int = 0              # high-level PBS nodes generated
 
     @property
     def sum_of_costs(self) -> float:

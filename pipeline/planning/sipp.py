@@ -10,7 +10,9 @@ itself; the earliest collision-free arrival wins. The arrival is exact: the depa
 from the chosen ancestor is the earliest time in its safe interval outside every blocked
 departure interval of :func:`.intervals.departure_blocked_interval` (the paper waits in
 fixed steps). Goals are held forever: the search ends at the goal's last, unbounded safe
-interval. A wall-clock deadline is polled every 1024 expansions.
+interval. The search is budgeted in work: it stops with ``BUDGET`` after
+``max_expansions`` expansions, so its answer does not depend on the machine's load; a
+wall-clock deadline, polled every 256 expansions, is only an outer guard (``TIMEOUT``).
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ FOUND = 0
 NO_PATH = 1
 TIMEOUT = 2
 BAD_START = 3
+BUDGET = 4
 
 
 @nb.njit(cache=True)
@@ -127,8 +130,8 @@ def _earliest_departure(px, py, qx, qy, tau, dep_lo, dep_hi, seg, b_start, b_ite
 
 
 @nb.njit(cache=True, nogil=True)  # other threads (the pattern ticks) run meanwhile
-def sipp_search(lattice, free, radius, sx, sy, gx, gy, start_lo, start_hi, hfield,
-                seg, b_start, b_items, bsize, nbx, nby, max_ancestors, deadline):
+def sipp_search(lattice, brow, bcol, free, radius, sx, sy, gx, gy, start_lo, start_hi, hfield,
+                seg, b_start, b_items, bsize, nbx, nby, max_ancestors, max_expansions, deadline):
     """Plan one robot. Returns ``(status, path (K, 3) of t, x, y, expansions)``."""
     h, w = free.shape
     n_cells = h * w
@@ -169,7 +172,7 @@ def sipp_search(lattice, free, radius, sx, sy, gx, gy, start_lo, start_hi, hfiel
     for k in range(n_iv):
         if lo[k] <= start_lo <= hi[k]:
             k_start = k
-    if k_start < 0 or not segment_is_clear(lattice, sx, sy, sx, sy, radius):
+    if k_start < 0 or not segment_is_clear(lattice, brow, bcol, sx, sy, sx, sy, radius, True):
         return BAD_START, empty, 0
     pool_lo[0] = start_lo
     pool_hi[0] = min(hi[k_start], start_hi)
@@ -200,7 +203,9 @@ def sipp_search(lattice, free, radius, sx, sy, gx, gy, start_lo, start_hi, hfiel
             continue
         node_closed[nd] = 1
         expansions += 1
-        if (expansions & 1023) == 0 and _now() > deadline:
+        if expansions > max_expansions:
+            return BUDGET, empty, expansions
+        if (expansions & 255) == 0 and _now() > deadline:
             return TIMEOUT, empty, expansions
         v = node_v[nd]
         g = node_g[nd]
@@ -275,7 +280,7 @@ def sipp_search(lattice, free, radius, sx, sy, gx, gy, start_lo, start_hi, hfiel
                         ai = av // w
                         ax = av - ai * w + 0.5
                         ay = ai + 0.5
-                    if not segment_is_clear(lattice, ax, ay, qx, qy, radius):
+                    if not segment_is_clear(lattice, brow, bcol, ax, ay, qx, qy, radius, depth == 0):
                         break
                     dist = math.hypot(qx - ax, qy - ay)
                     dep_lo = max(node_g[a], ivlo - dist)

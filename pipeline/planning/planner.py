@@ -1,0 +1,69 @@
+"""The planning entry point: work-budgeted PBS and AA-SIPP(m), the better answer.
+
+:func:`plan_paths` compiles the kernels first (:func:`.warmup.warm_up`, outside the
+clock: ``PlanResult.seconds`` and the time limit count planning only), checks the
+robots' endpoints, then runs the methods of ``PlannerOptions.method`` within one
+:class:`.budget.Budget` and returns the answer that plans the most robots, then the one
+with the lower sum of costs (ties: PBS). The wall-clock guard fires at
+``GUARD_FRACTION`` of the time limit so that the consistent partial answer is returned
+within the limit.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from pipeline.planning.budget import Budget
+from pipeline.planning.pbs import PBSStats, plan_pbs
+from pipeline.planning.prioritized import MapCache, PlannerOptions, endpoint_failures, plan_prioritized
+from pipeline.planning.records import AgentPath, GridProblem, PlanResult
+from pipeline.planning.warmup import warm_up
+
+METHODS = ("best", "pbs", "prioritized")
+#: Fraction of ``time_limit_s`` after which the wall-clock guard stops the searches.
+GUARD_FRACTION = 0.95
+
+
+def plan_paths(problem: GridProblem, options: PlannerOptions | None = None,
+               order: list[str] | None = None) -> PlanResult:
+    """Plan all robots of ``problem`` (grid units).
+
+    ``order``: initial priorities for prioritised planning (ids, highest first).
+    """
+    opts = options or PlannerOptions()
+    if opts.method not in METHODS:
+        raise ValueError(f"PlannerOptions.method must be one of {METHODS}, got {opts.method!r}")
+    if not opts.time_limit_s > 0:
+        raise ValueError(f"PlannerOptions.time_limit_s must be > 0, got {opts.time_limit_s!r}")
+    warm_up()
+    return _plan(problem, opts, order)
+
+
+def _plan(problem: GridProblem, opts: PlannerOptions, order: list[str] | None) -> PlanResult:
+    t_begin = time.perf_counter()
+    budget = Budget.start(opts.max_expansions, opts.search_expansions, GUARD_FRACTION * opts.time_limit_s)
+    cache = MapCache(problem, opts)
+    failed0 = endpoint_failures(cache)
+    answers: list[tuple[str, dict[str, np.ndarray], dict[str, str], list[str], int]] = []
+    stats = PBSStats()
+    if opts.method in ("best", "pbs"):
+        sub = budget.sub(int(opts.max_expansions * opts.pbs_share), opts.pbs_search_expansions)
+        pbs_paths = plan_pbs(cache, sub, failed0, stats)
+        budget.settle(sub)
+        if pbs_paths is not None:
+            answers.append(("pbs", pbs_paths, dict(failed0), [], stats.nodes))
+    if opts.method == "prioritized" or opts.method == "best" or not answers:
+        paths, failed, final_order, attempts = plan_prioritized(cache, budget, failed0, order)
+        answers.append(("prioritized", paths, failed, final_order, attempts))
+    method, paths, failed, final_order, attempts = min(
+        answers, key=lambda a: (-len(a[1]), _soc(a[1]), a[0] != "pbs"))
+    result = {k: AgentPath(k, v) for k, v in paths.items()}
+    return PlanResult(result, failed, time.perf_counter() - t_begin, final_order, attempts,
+                      budget.spent, method=method, guard_fired=budget.guard_fired,
+                      pbs_nodes=stats.nodes)
+
+
+def _soc(paths: dict[str, np.ndarray]) -> float:
+    return float(sum(p[-1, 0] for p in paths.values()))
