@@ -79,7 +79,9 @@ class RigService:
         import asyncio
 
         from daemon.run_index import RunIndex
+        from pipeline.planning import warm_up
 
+        warm_up()  # the planning kernels compile here, before ready, never in a plan's time limit
         self._loop = asyncio.get_running_loop()
         self.options.record_dir.mkdir(parents=True, exist_ok=True)
         self.index = RunIndex(self.options.run_index or self.options.record_dir / "runs.sqlite")

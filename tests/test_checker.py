@@ -146,3 +146,18 @@ def test_robots_starting_in_contact_may_only_move_apart():
     sideways = {"a": np.array([[0.0, 30.0, 80.0], [0.4, 30.0, 79.0], [3.0, 30.0, 60.0]])}
     assert check_plan(sideways, [a_off], _map(), SPEED, robots_at_rest=[b_rest]) == []
     assert _kinds(check_plan({}, [], _map(), SPEED, robots_at_rest=[a, b_rest])) == {"robot"}
+
+
+@pytest.mark.parametrize("eps, ok", [(0.0, True), (-1e-3, True), (1e-3, False)],
+                         ids=["width 2r", "width 2r+eps", "width 2r-eps"])
+def test_touching_is_allowed_so_a_corridor_of_exactly_2r_passes(eps, ok):
+    """The contract the planner's exact clearance follows: distance = radius passes."""
+    blocked = np.ones((31, 100), bool)
+    blocked[10:21, 2:98] = False                      # 11 cells = 22 µm wide, centre y = 31 µm
+    r = 11.0 + eps
+    task = RobotTask("a", (20.0, 31.0), (180.0, 31.0), r)
+    path = np.array([[0.0, 20.0, 31.0], [16.0, 180.0, 31.0]])
+    v = check_plan({"a": path}, [task], ObstacleMap(blocked, RES), SPEED)
+    assert (v == []) == ok
+    if not ok:
+        assert _kinds(v) == {"obstacle"}

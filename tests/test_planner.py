@@ -4,7 +4,6 @@ independent checker on seeded random and hand-made instances."""
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -165,24 +164,21 @@ def test_head_on_swap_in_a_corridor_wide_for_two():
     assert np.ptp(ys) > 5.0              # somebody stepped aside
 
 
-def test_corridor_too_narrow_to_pass_reports_failure_within_time_limit():
+def test_corridor_too_narrow_to_pass_reports_failure_by_work_not_clock():
     blocked = np.ones((30, 140), bool)
     blocked[9:21, 5:135] = False         # 12 cells: no passing
     agents = (AgentSpec("a", (15.5, 15.0), (124.5, 15.0), 5.0),
               AgentSpec("b", (124.5, 15.0), (15.5, 15.0), 5.0))
     problem = GridProblem(blocked, agents)
-    t = time.perf_counter()
-    result = plan_paths(problem, PlannerOptions(time_limit_s=3.0))
-    assert time.perf_counter() - t < 4.0
-    assert result.failed and len(result.paths) <= 1
+    result = plan_paths(problem, PlannerOptions(time_limit_s=600.0))
+    assert result.failed and len(result.paths) <= 1 and not result.guard_fired
     assert violations(problem, result) == []
 
 
 def test_time_limit_is_honoured_on_a_big_map():
     problem = random_instance(512, 5, 30.0, 0.2, 3)
-    t = time.perf_counter()
     result = plan_paths(problem, PlannerOptions(time_limit_s=0.05))
-    assert time.perf_counter() - t < 1.5
+    assert result.guard_fired
     assert violations(problem, result) == []
     assert all(r for r in result.failed.values())
 

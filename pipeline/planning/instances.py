@@ -76,4 +76,44 @@ def random_instance(size: int, n_robots: int, radius: float, coverage: float, se
     return GridProblem(blocked, agents)
 
 
-__all__ = ["disk_obstacles", "random_instance", "CELL_MARGIN"]
+
+
+
+def door_instance(size: int, n_robots: int, radius: float, seed: int, slack: float = 0.0,
+                  doors: int = 2) -> GridProblem:
+    """Tight passages: two walls (4 cells thick, at a third and two thirds of the side),
+    each with ``doors`` doors exactly ``2 * radius + slack`` high centred on cell centres
+    (cells; ``slack`` may be negative: then nothing passes). Robots start in the left or
+    the right third and must reach the other one; starts and goals 2r + 1 apart."""
+    rng = np.random.default_rng(seed)
+    blocked = np.zeros((size, size), bool)
+    width = 2.0 * radius + slack
+    for wx in (size // 3, 2 * size // 3):
+        blocked[:, wx - 2:wx + 2] = True
+        centres = np.sort(rng.choice(np.arange(int(width) + 2, size - int(width) - 2), doors, replace=False))
+        for c in centres:
+            yc = c + 0.5
+            lo, hi = yc - width / 2, yc + width / 2
+            i0, i1 = int(math.ceil(lo - 1e-9)), int(math.floor(hi + 1e-9))
+            blocked[i0:i1, wx - 2:wx + 2] = False
+    starts: list[tuple[float, float]] = []
+    goals: list[tuple[float, float]] = []
+    lo_x, hi_x = radius + 1.0, size // 3 - 2 - radius - 1.0
+    gap = 2 * radius + 1.0
+    tries = 0
+    while len(starts) < n_robots:
+        tries += 1
+        if tries > 20000:
+            raise RuntimeError(f"could not place {n_robots} robots (seed {seed})")
+        left = rng.random() < 0.5
+        sx, gx = rng.uniform(lo_x, hi_x, 2)
+        sy, gy = rng.uniform(radius + 1.0, size - radius - 1.0, 2)
+        s = (sx if left else size - sx, sy)
+        g = (size - gx if left else gx, gy)
+        if any(math.dist(s, o) < gap for o in starts) or any(math.dist(g, o) < gap for o in goals):
+            continue
+        starts.append(s)
+        goals.append(g)
+    agents = tuple(AgentSpec(f"r{k}", starts[k], goals[k], radius) for k in range(n_robots))
+    return GridProblem(blocked, agents)
+__all__ = ["disk_obstacles", "door_instance", "random_instance", "CELL_MARGIN"]

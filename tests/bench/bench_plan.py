@@ -1,58 +1,117 @@
-"""Benchmark of AA-SIPP(m) and of allocation (not collected by pytest).
+"""Benchmark of the planner (PBS and AA-SIPP(m)) and of allocation (not collected by pytest).
 
     .venv/bin/python tests/bench/bench_plan.py [--quick]
 
-Seeded random maps of disk obstacles (10-30 % blocked), 3-5 robots, start-goal distance
->= 0.3 of the side, full resolution. Tuning used seeds 0-9 of ``random_instance``; the
-reported figures use the held-out seeds listed in each row (1000+). Every answer is
-verified by the independent checker. Prints a Markdown table.
+Rows, every answer verified by the independent checker:
+
+* cold start: a fresh interpreter with an empty numba cache plans a 1024² instance
+  (``random_instance(1024, 4, 60, 0.2, 2)``); compilation (warm-up) and planning timed apart.
+* the issue's worlds: 20 % disk obstacles, 5 robots, r = 60 cells at 1024² scaled with the
+  grid, at 128², 256², 512², 1024² (held-out seeds 5000+).
+* tight corridors: ``door_instance`` (two walls, doors exactly 2r high; held-out seeds
+  6000+), and the same with doors 2r + 0.01 and 2r - 0.01 (nothing may pass).
+* the earlier mixed set: 1024², 3-5 robots, 10-30 % coverage (seeds 1000-1023).
+
+Per method (``prioritized`` = AA-SIPP(m) alone, ``pbs`` = Priority-Based Search falling
+back to it, ``best`` = both, the better answer; the default): robots solved, instances
+fully solved, median / worst planning seconds, sum of costs over the Euclidean lower bound
+(sum of straight-line distances of the solved robots), and over the prioritised planner's
+on the instances both solve in full (median, worst), and how many instances are within 5 %
+of the best method. Tuning used seeds 0-9 of ``random_instance`` (1024², 4 robots) and
+seeds 0-1 of ``door_instance``; the reported seeds are held out. The reference C++ planner
+is not available here: the comparison is between our own methods and the lower bound.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import os
 import statistics
+import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from pipeline.allocation import allocate  # noqa: E402
 from pipeline.checker import ObstacleMap, RobotTask, check_plan  # noqa: E402
-from pipeline.planning import plan_paths  # noqa: E402
-from pipeline.planning.instances import random_instance  # noqa: E402
-from pipeline.planning.prioritized import PlannerOptions  # noqa: E402
-from machine import describe as machine
+from pipeline.planning import PlannerOptions, plan_paths, warm_up  # noqa: E402
+from pipeline.planning.instances import door_instance, random_instance  # noqa: E402
+from machine import describe as machine  # noqa: E402
+
+METHODS = ("prioritized", "pbs", "best")
+
+COLD = r"""
+import json, time
+t = time.perf_counter()
+from pipeline.planning import PlannerOptions, plan_paths, warm_up
+from pipeline.planning.instances import random_instance
+w = warm_up()
+r = plan_paths(random_instance(1024, 4, 60.0, 0.2, 2), PlannerOptions(time_limit_s=10.0))
+print(json.dumps({"warm_s": w, "seconds": r.seconds, "planned": len(r.paths), "robots": 4,
+                  "guard": r.guard_fired, "total_s": time.perf_counter() - t}))
+"""
 
 
-def run_set(size: int, radius: float, seeds: range, options: PlannerOptions) -> dict:
-    times, ratios, solved, robots, full, valid = [], [], 0, 0, 0, True
-    for seed in seeds:
-        rng = np.random.default_rng(seed)
-        n = int(rng.integers(3, 6))
-        cov = float(rng.uniform(0.10, 0.30))
-        problem = random_instance(size, n, radius, cov, seed)
-        res = plan_paths(problem, options)
-        tasks = [RobotTask(a.id, a.start, a.goal, a.radius) for a in problem.agents]
-        v = check_plan({k: p.points for k, p in res.paths.items()}, [t for t in tasks if t.id in res.paths],
-                       ObstacleMap(problem.blocked, 1.0), 1.0,
-                       robots_at_rest=[t for t in tasks if t.id in res.failed])
-        valid &= not v
-        times.append(res.seconds)
-        robots += n
-        solved += len(res.paths)
-        full += not res.failed
-        lb = sum(math.dist(a.start, a.goal) for a in problem.agents if a.id in res.paths)
-        if lb > 0:
-            ratios.append(res.sum_of_costs / lb)
-    return {"median": statistics.median(times), "worst": max(times), "robots": solved / robots,
-            "instances": full / len(seeds), "soc": statistics.mean(ratios) if ratios else float("nan"),
-            "valid": valid, "n": len(seeds)}
+def cold_start() -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        env = dict(os.environ, PYTHONPATH=str(ROOT), NUMBA_CACHE_DIR=tmp)
+        out = subprocess.run([sys.executable, "-c", COLD], env=env, capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def valid(problem, res) -> bool:
+    tasks = [RobotTask(a.id, a.start, a.goal, a.radius) for a in problem.agents]
+    v = check_plan({k: p.points for k, p in res.paths.items()}, [t for t in tasks if t.id in res.paths],
+                   ObstacleMap(problem.blocked, 1.0), 1.0, working_area=problem.area,
+                   robots_at_rest=[t for t in tasks if t.id in res.failed])
+    return not v
+
+
+def run_set(problems: list, time_limit: float = 10.0) -> dict[str, dict]:
+    """Every method on every problem; per-method summary."""
+    runs = {m: [] for m in METHODS}
+    for problem in problems:
+        for m in METHODS:
+            res = plan_paths(problem, PlannerOptions(method=m, time_limit_s=time_limit))
+            runs[m].append((problem, res, valid(problem, res)))
+    out = {}
+    n = len(problems)
+    for m in METHODS:
+        rows = runs[m]
+        robots = sum(len(p.agents) for p in problems)
+        lb_ratio, vs_pri, near_best = [], [], 0
+        for k, (p, res, _) in enumerate(rows):
+            lb = sum(math.dist(a.start, a.goal) for a in p.agents if a.id in res.paths)
+            if lb > 0:
+                lb_ratio.append(res.sum_of_costs / lb)
+            full = {mm: not runs[mm][k][1].failed for mm in METHODS}
+            if not res.failed and full["prioritized"]:
+                vs_pri.append(res.sum_of_costs / runs["prioritized"][k][1].sum_of_costs)
+            done = [mm for mm in METHODS if full[mm]]
+            if not res.failed and done:
+                best = min(runs[mm][k][1].sum_of_costs for mm in done)
+                near_best += res.sum_of_costs <= 1.05 * best + 1e-9
+        secs = [r.seconds for _, r, _ in rows]
+        out[m] = {
+            "robots": sum(len(r.paths) for _, r, _ in rows) / max(robots, 1),
+            "instances": sum(not r.failed for _, r, _ in rows), "n": n,
+            "median": statistics.median(secs), "worst": max(secs),
+            "lb": statistics.mean(lb_ratio) if lb_ratio else float("nan"),
+            "vs_pri": (statistics.median(vs_pri), max(vs_pri)) if vs_pri else (float("nan"),) * 2,
+            "near_best": near_best, "guard": sum(r.guard_fired for _, r, _ in rows),
+            "valid": all(v for _, _, v in rows),
+        }
+    return out
 
 
 class PauseWatch:
@@ -82,33 +141,69 @@ class PauseWatch:
         self._thread.join()
 
 
+def issue_worlds(size: int, seeds: range) -> tuple[list, list[int]]:
+    problems, used = [], []
+    for seed in seeds:
+        try:
+            problems.append(random_instance(size, 5, 60.0 * size / 1024, 0.2, seed))
+            used.append(seed)
+        except RuntimeError:
+            continue
+    return problems, used
+
+
+def mixed_worlds(seeds: range) -> tuple[list, list[int]]:
+    problems = []
+    for seed in seeds:
+        rng = np.random.default_rng(seed)
+        n = int(rng.integers(3, 6))
+        problems.append(random_instance(1024, n, 60.0, float(rng.uniform(0.10, 0.30)), seed))
+    return problems, list(seeds)
+
+
+def print_rows(name: str, seeds: list[int], problems: list) -> None:
+    with PauseWatch() as watch:
+        summary = run_set(problems)
+    gaps = np.asarray(watch.gaps) * 1e3
+    pause = f"{np.percentile(gaps, 99):.1f} / {gaps.max():.0f}"
+    label = f"{seeds[0]}-{seeds[-1]} ({len(seeds)})" if seeds else "-"
+    for m in METHODS:
+        s = summary[m]
+        vp = s["vs_pri"]
+        print(f"| {name} | {label} | {m} | {100 * s['robots']:.0f} % | {s['instances']}/{s['n']} | "
+              f"{s['median']:.3f} | {s['worst']:.3f} | {s['lb']:.3f} | {vp[0]:.3f} / {vp[1]:.3f} | "
+              f"{s['near_best']}/{s['n']} | {s['guard']} | {'all valid' if s['valid'] else 'VIOLATIONS'} | {pause} |",
+              flush=True)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="fewer seeds")
+    ap.add_argument("--no-cold", action="store_true", help="skip the cold-start row")
     args = ap.parse_args()
-    k = 4 if args.quick else 1
-    # warm the numba cache so compilation is not timed
-    plan_paths(random_instance(128, 2, 5.0, 0.1, 0), PlannerOptions(time_limit_s=30))
-    opts = PlannerOptions(time_limit_s=10.0)
-    rows = [
-        ("1024², r = 60 cells", 1024, 60.0, range(1000, 1000 + 24 // k), opts),
-        ("1024², r = 60, parent-only any-angle (paper)", 1024, 60.0, range(1000, 1000 + 24 // k),
-         PlannerOptions(time_limit_s=10.0, max_ancestors=1)),
-        ("2048², r = 60 cells", 2048, 60.0, range(2000, 2000 + 12 // k), opts),
-        ("paper scale 2000² (5 µm/cell), r = 20 cells", 2000, 20.0, range(3000, 3000 + 12 // k), opts),
-    ]
+    q = 3 if args.quick else 1
     print(f"Machine: {machine()}\n")
-    print("| map | seeds | median s | worst s | robots solved | instances solved | SoC / Euclidean LB | checker "
-          "| another thread's longest pause, p99 / max ms |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for name, size, r, seeds, o in rows:
-        with PauseWatch() as watch:
-            s = run_set(size, r, seeds, o)
-        gaps = np.asarray(watch.gaps) * 1e3
-        print(f"| {name} | {seeds.start}-{seeds.stop - 1} | {s['median']:.3f} | {s['worst']:.3f} | "
-              f"{100 * s['robots']:.0f} % | {100 * s['instances']:.0f} % | {s['soc']:.3f} | "
-              f"{'all valid' if s['valid'] else 'VIOLATIONS'} | {np.percentile(gaps, 99):.1f} / "
-              f"{gaps.max():.0f} |", flush=True)
+    if not args.no_cold:
+        c = cold_start()
+        print("| cold start (empty numba cache), 1024², 4 robots, seed 2 | warm-up (compile) s | plan s "
+              "| limit s | robots planned | guard fired |")
+        print("|---|---|---|---|---|---|")
+        print(f"| fresh interpreter | {c['warm_s']:.1f} | {c['seconds']:.3f} | 10 | {c['planned']}/{c['robots']} "
+              f"| {c['guard']} |\n", flush=True)
+    warm_up()
+    print("| set | seeds | method | robots solved | instances solved | median s | worst s | SoC / LB "
+          "| SoC / prioritised, median / worst | within 5 % of best | guard fired | checker "
+          "| another thread's longest pause (whole set), p99 / max ms |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for size in (128, 256, 512, 1024):
+        problems, used = issue_worlds(size, range(5000 + size, 5000 + size + 12 // q))
+        print_rows(f"{size}², 20 %, 5 robots, r = {60 * size / 1024:g}", used, problems)
+    for slack, label in ((0.0, "2r"), (0.01, "2r + 0.01"), (-0.01, "2r - 0.01")):
+        seeds = list(range(6000, 6000 + 12 // q))
+        problems = [door_instance(256, 4, 15.0, s, slack) for s in seeds]
+        print_rows(f"doors {label}, 256², 4 robots, r = 15", seeds, problems)
+    problems, used = mixed_worlds(range(1000, 1000 + 24 // q))
+    print_rows("1024², 10-30 %, 3-5 robots, r = 60", used, problems)
     print("\n| allocation + CVRP, 500 targets, 5 robots (Q_s = 40), 10 mm device, 3.3 mm working area | seconds | clusters | trips |")
     print("|---|---|---|---|")
     for seed in range(4000, 4000 + (1 if args.quick else 3)):
