@@ -163,5 +163,4 @@ def plan_pbs(cache: MapCache, budget: Budget, failed: dict[str, str],
                 stack.append((entry, hi, lo))
     if work is not budget:
         budget.settle(work)
-        budget.guard_fired = work.guard_fired and not stats.solved
     return None if best is None else best.paths

@@ -67,9 +67,9 @@ class PlannerOptions:
     search_expansions: int = 400_000
     pbs_nodes: int = 48
     pbs_share: float = 0.5          # fraction of max_expansions PBS may use
-    pbs_search_expansions: int = 150_000
-    pbs_improve_expansions: int = 200_000  # branch and bound after PBS's first solution
-    pbs_improve_search: int = 30_000
+    pbs_search_expansions: int = 100_000
+    pbs_improve_expansions: int = 150_000  # branch and bound after PBS's first solution
+    pbs_improve_search: int = 25_000
     seed: int = 0
 
 

@@ -180,8 +180,12 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="fewer seeds")
     ap.add_argument("--no-cold", action="store_true", help="skip the cold-start row")
+    ap.add_argument("--seeds", type=int, default=12, help="seeds per set (the mixed set: twice)")
+    ap.add_argument("--only", choices=("issue", "doors", "mixed", "alloc"), action="append",
+                    help="run only these sets (repeatable)")
     args = ap.parse_args()
-    q = 3 if args.quick else 1
+    n_seeds = max(1, args.seeds // 3) if args.quick else args.seeds
+    only = set(args.only or ("issue", "doors", "mixed", "alloc"))
     print(f"Machine: {machine()}\n")
     if not args.no_cold:
         c = cold_start()
@@ -195,18 +199,21 @@ def main() -> int:
           "| SoC / prioritised, median / worst | within 5 % of best | guard fired | checker "
           "| another thread's longest pause (whole set), p99 / max ms |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for size in (128, 256, 512, 1024):
-        problems, used = issue_worlds(size, range(5000 + size, 5000 + size + 12 // q))
+    for size in (128, 256, 512, 1024) if "issue" in only else ():
+        problems, used = issue_worlds(size, range(5000 + size, 5000 + size + n_seeds))
         print_rows(f"{size}², 20 %, 5 robots, r = {60 * size / 1024:g}", used, problems)
-    for slack, label in ((0.0, "2r"), (0.01, "2r + 0.01"), (-0.01, "2r - 0.01")):
-        seeds = list(range(6000, 6000 + 12 // q))
+    for slack, label in ((0.0, "2r"), (0.01, "2r + 0.01"), (-0.01, "2r - 0.01")) if "doors" in only else ():
+        seeds = list(range(6000, 6000 + n_seeds))
         problems = [door_instance(256, 4, 15.0, s, slack) for s in seeds]
         print_rows(f"doors {label}, 256², 4 robots, r = 15", seeds, problems)
-    problems, used = mixed_worlds(range(1000, 1000 + 24 // q))
-    print_rows("1024², 10-30 %, 3-5 robots, r = 60", used, problems)
+    if "mixed" in only:
+        problems, used = mixed_worlds(range(1000, 1000 + 2 * n_seeds))
+        print_rows("1024², 10-30 %, 3-5 robots, r = 60", used, problems)
+    if "alloc" not in only:
+        return 0
     print("\n| allocation + CVRP, 500 targets, 5 robots (Q_s = 40), 10 mm device, 3.3 mm working area | seconds | clusters | trips |")
     print("|---|---|---|---|")
-    for seed in range(4000, 4000 + (1 if args.quick else 3)):
+    for seed in range(4000, 4000 + (1 if args.quick else 3)):  # noqa: B007
         rng = np.random.default_rng(seed)
         a = allocate(rng.uniform(0, 10_000, (500, 2)), np.array([[5000.0, 5000.0]]), 5, (3300.0, 3300.0),
                      time_limit_s=1.0, seed=seed)
