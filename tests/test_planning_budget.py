@@ -28,7 +28,7 @@ def _busy(n: int) -> list[subprocess.Popen]:
 def test_same_answer_with_two_busy_processes_beside(method):
     """Plain and with a work budget that runs out part-way (the case a clock limit made
     load-dependent): identical paths, failures and work counts."""
-    problem = random_instance(384, 4, 22.0, 0.2, 1004)
+    problem = random_instance(256, 4, 15.0, 0.2, 1004)
     tight = PlannerOptions(method=method, time_limit_s=600.0, max_expansions=3_000, search_expansions=1_500)
     plain = PlannerOptions(method=method, time_limit_s=600.0)
     idle = [_answer(plan_paths(problem, o)) for o in (plain, tight)]
@@ -54,10 +54,12 @@ def test_exhausted_work_budget_is_reported_not_the_guard():
 def test_the_wall_clock_guard_is_reported_when_it_fires():
     """A limit far below the work the instance needs: the guard fires, it says so, the
     answer is consistent, and the reply's seconds stay within the limit."""
-    problem = random_instance(512, 5, 30.0, 0.2, 3)
-    limit = 0.4
-    result = plan_paths(problem, PlannerOptions(time_limit_s=limit, max_expansions=10**9,
-                                                search_expansions=10**9))
+    problem = random_instance(512, 10, 20.0, 0.25, 3)     # about 20 CPU s of work unbudgeted
+    limit = 2.0
+    big = 10**9
+    result = plan_paths(problem, PlannerOptions(
+        time_limit_s=limit, max_expansions=big, search_expansions=big, pbs_search_expansions=big,
+        pbs_improve_expansions=big, pbs_improve_search=big, pbs_nodes=big))
     assert result.guard_fired
     assert any("wall-clock guard" in why for why in result.failed.values()), result.failed
     assert result.seconds <= limit

@@ -79,23 +79,24 @@ def random_instance(size: int, n_robots: int, radius: float, coverage: float, se
 
 
 
-def door_instance(size: int, n_robots: int, radius: float, seed: int, slack: float = 0.0,
+def door_instance(size: int, n_robots: int, radius: float, seed: int, door_cells: int | None = None,
                   doors: int = 2) -> GridProblem:
     """Tight passages: two walls (4 cells thick, at a third and two thirds of the side),
-    each with ``doors`` doors exactly ``2 * radius + slack`` high centred on cell centres
-    (cells; ``slack`` may be negative: then nothing passes). Robots start in the left or
-    the right third and must reach the other one; starts and goals 2r + 1 apart."""
+    each with ``doors`` doors ``door_cells`` cells high (odd, so the centre line runs on cell
+    centres; default: the odd integer nearest 2r). Robots of ``radius`` start in the left
+    or the right third and must reach the other one; starts and goals 2r + 1 apart. With
+    ``radius = door_cells / 2`` a door is exactly 2r."""
+    if door_cells is None:
+        door_cells = 2 * int(round(radius - 0.5)) + 1
+    if door_cells % 2 != 1:
+        raise ValueError(f"door_cells must be odd, got {door_cells}")
     rng = np.random.default_rng(seed)
     blocked = np.zeros((size, size), bool)
-    width = 2.0 * radius + slack
+    half = door_cells // 2
     for wx in (size // 3, 2 * size // 3):
         blocked[:, wx - 2:wx + 2] = True
-        centres = np.sort(rng.choice(np.arange(int(width) + 2, size - int(width) - 2), doors, replace=False))
-        for c in centres:
-            yc = c + 0.5
-            lo, hi = yc - width / 2, yc + width / 2
-            i0, i1 = int(math.ceil(lo - 1e-9)), int(math.floor(hi + 1e-9))
-            blocked[i0:i1, wx - 2:wx + 2] = False
+        for c in rng.choice(np.arange(half + 2, size - half - 2), doors, replace=False):
+            blocked[c - half:c + half + 1, wx - 2:wx + 2] = False
     starts: list[tuple[float, float]] = []
     goals: list[tuple[float, float]] = []
     lo_x, hi_x = radius + 1.0, size // 3 - 2 - radius - 1.0

@@ -8,8 +8,9 @@ Rows, every answer verified by the independent checker:
   (``random_instance(1024, 4, 60, 0.2, 2)``); compilation (warm-up) and planning timed apart.
 * the issue's worlds: 20 % disk obstacles, 5 robots, r = 60 cells at 1024² scaled with the
   grid, at 128², 256², 512², 1024² (held-out seeds 5000+).
-* tight corridors: ``door_instance`` (two walls, doors exactly 2r high; held-out seeds
-  6000+), and the same with doors 2r + 0.01 and 2r - 0.01 (nothing may pass).
+* tight passages: ``door_instance`` (two walls, doors 31 cells high) for robots of radius
+  15.5 (doors exactly 2r), 15.495 (2r + 0.01) and 15.505 (2r - 0.01: nothing may pass);
+  held-out seeds 6000+.
 * the earlier mixed set: 1024², 3-5 robots, 10-30 % coverage (seeds 1000-1023).
 
 Per method (``prioritized`` = AA-SIPP(m) alone, ``pbs`` = Priority-Based Search falling
@@ -82,7 +83,9 @@ def run_set(problems: list, time_limit: float = 10.0) -> dict[str, dict]:
     runs = {m: [] for m in METHODS}
     for problem in problems:
         for m in METHODS:
+            c0 = time.thread_time()
             res = plan_paths(problem, PlannerOptions(method=m, time_limit_s=time_limit))
+            res.cpu = time.thread_time() - c0          # this thread's CPU: less load-dependent
             runs[m].append((problem, res, valid(problem, res)))
     out = {}
     n = len(problems)
@@ -102,10 +105,12 @@ def run_set(problems: list, time_limit: float = 10.0) -> dict[str, dict]:
                 best = min(runs[mm][k][1].sum_of_costs for mm in done)
                 near_best += res.sum_of_costs <= 1.05 * best + 1e-9
         secs = [r.seconds for _, r, _ in rows]
+        cpu = [r.cpu for _, r, _ in rows]
         out[m] = {
             "robots": sum(len(r.paths) for _, r, _ in rows) / max(robots, 1),
             "instances": sum(not r.failed for _, r, _ in rows), "n": n,
             "median": statistics.median(secs), "worst": max(secs),
+            "cpu": (statistics.median(cpu), max(cpu)),
             "lb": statistics.mean(lb_ratio) if lb_ratio else float("nan"),
             "vs_pri": (statistics.median(vs_pri), max(vs_pri)) if vs_pri else (float("nan"),) * 2,
             "near_best": near_best, "guard": sum(r.guard_fired for _, r, _ in rows),
@@ -171,7 +176,7 @@ def print_rows(name: str, seeds: list[int], problems: list) -> None:
         s = summary[m]
         vp = s["vs_pri"]
         print(f"| {name} | {label} | {m} | {100 * s['robots']:.0f} % | {s['instances']}/{s['n']} | "
-              f"{s['median']:.3f} | {s['worst']:.3f} | {s['lb']:.3f} | {vp[0]:.3f} / {vp[1]:.3f} | "
+              f"{s['median']:.3f} | {s['worst']:.3f} | {s['cpu'][0]:.3f} / {s['cpu'][1]:.3f} | {s['lb']:.3f} | {vp[0]:.3f} / {vp[1]:.3f} | "
               f"{s['near_best']}/{s['n']} | {s['guard']} | {'all valid' if s['valid'] else 'VIOLATIONS'} | {pause} |",
               flush=True)
 
@@ -195,17 +200,18 @@ def main() -> int:
         print(f"| fresh interpreter | {c['warm_s']:.1f} | {c['seconds']:.3f} | 10 | {c['planned']}/{c['robots']} "
               f"| {c['guard']} |\n", flush=True)
     warm_up()
-    print("| set | seeds | method | robots solved | instances solved | median s | worst s | SoC / LB "
+    print("| set | seeds | method | robots solved | instances solved | median s | worst s "
+          "| CPU s, median / worst | SoC / LB "
           "| SoC / prioritised, median / worst | within 5 % of best | guard fired | checker "
           "| another thread's longest pause (whole set), p99 / max ms |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for size in (128, 256, 512, 1024) if "issue" in only else ():
         problems, used = issue_worlds(size, range(5000 + size, 5000 + size + n_seeds))
         print_rows(f"{size}², 20 %, 5 robots, r = {60 * size / 1024:g}", used, problems)
-    for slack, label in ((0.0, "2r"), (0.01, "2r + 0.01"), (-0.01, "2r - 0.01")) if "doors" in only else ():
+    for r, label in ((15.5, "2r"), (15.495, "2r + 0.01"), (15.505, "2r - 0.01")) if "doors" in only else ():
         seeds = list(range(6000, 6000 + n_seeds))
-        problems = [door_instance(256, 4, 15.0, s, slack) for s in seeds]
-        print_rows(f"doors {label}, 256², 4 robots, r = 15", seeds, problems)
+        problems = [door_instance(256, 4, r, s, door_cells=31) for s in seeds]
+        print_rows(f"doors of 31 cells = {label}, 256², 4 robots, r = {r:g}", seeds, problems)
     if "mixed" in only:
         problems, used = mixed_worlds(range(1000, 1000 + 2 * n_seeds))
         print_rows("1024², 10-30 %, 3-5 robots, r = 60", used, problems)
