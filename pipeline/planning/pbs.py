@@ -110,9 +110,11 @@ def _cost(paths: dict[str, np.ndarray]) -> float:
 
 
 def plan_pbs(cache: MapCache, budget: Budget, failed: dict[str, str],
-             stats: PBSStats | None = None) -> dict[str, np.ndarray] | None:
+             stats: PBSStats | None = None, bound: float = float("inf")) -> dict[str, np.ndarray] | None:
     """Collision-free paths for every robot not in ``failed`` (they rest at their starts),
-    or None when PBS runs out of nodes or budget, or cannot plan a robot at the root."""
+    or None when PBS runs out of nodes or budget, cannot plan a robot at the root, or finds
+    nothing cheaper than ``bound`` (sum of costs of an answer already known: nodes at
+    least that costly are cut from the start)."""
     stats = stats if stats is not None else PBSStats()
     opts = cache.options
     agents = {a.id: a for a in cache.problem.agents if a.id not in failed}
@@ -134,12 +136,15 @@ def plan_pbs(cache: MapCache, budget: Budget, failed: dict[str, str],
     stack: list = [_Node(frozenset(), root, _cost(root))]
     stats.nodes = 1
     best: _Node | None = None
+    best_cost = bound
     work = budget
+    if bound < float("inf"):                 # an answer is known: only improve it, on a small budget
+        work = budget.sub(opts.pbs_improve_expansions, opts.pbs_improve_search)
     while stack and not work.stop():
         entry = stack.pop()
         if isinstance(entry, tuple):
             parent, hi, lo = entry
-            if stats.nodes >= opts.pbs_nodes or (best is not None and parent.cost >= best.cost - 1e-9):
+            if stats.nodes >= opts.pbs_nodes or parent.cost >= best_cost - 1e-9:
                 continue                     # children cost at least their parent
             stats.nodes += 1
             above = parent.above | {(hi, lo)}
@@ -147,13 +152,13 @@ def plan_pbs(cache: MapCache, budget: Budget, failed: dict[str, str],
             if paths is not None:
                 stack.append(_Node(above, paths, _cost(paths)))
             continue
-        if best is not None and entry.cost >= best.cost - 1e-9:
+        if entry.cost >= best_cost - 1e-9:
             continue
         pair = _earliest_collision(agents, entry.paths, rank)
         if pair is None:
             stats.solved = True
-            best = entry
-            if work is budget:               # the first solution: improve it, on a small budget
+            best, best_cost = entry, entry.cost
+            if work is budget:               # the first solution: improve it, as above
                 work = budget.sub(opts.pbs_improve_expansions, opts.pbs_improve_search)
             continue
         a, b = pair if preferred[pair[0]] <= preferred[pair[1]] else pair[::-1]

@@ -4,7 +4,9 @@
 clock: ``PlanResult.seconds`` and the time limit count planning only), checks the
 robots' endpoints, then runs the methods of ``PlannerOptions.method`` within one
 :class:`.budget.Budget` and returns the answer that plans the most robots, then the one
-with the lower sum of costs (ties: PBS). The wall-clock guard fires at
+with the lower sum of costs (ties: PBS). With ``"best"`` prioritised planning runs first
+and, when it plans everyone, its sum of costs bounds PBS (PBS then only looks for
+something cheaper). The wall-clock guard fires at
 ``GUARD_FRACTION`` of the time limit so that the consistent partial answer is returned
 within the limit.
 """
@@ -48,13 +50,21 @@ def _plan(problem: GridProblem, opts: PlannerOptions, order: list[str] | None) -
     failed0 = endpoint_failures(cache)
     answers: list[tuple[str, dict[str, np.ndarray], dict[str, str], list[str], int]] = []
     stats = PBSStats()
+    pbs_expansions = int(opts.max_expansions * opts.pbs_share)
+    if opts.method == "best":
+        # prioritised first: when it plans everyone, its cost bounds PBS from the start
+        sub = budget.sub(opts.max_expansions - pbs_expansions)
+        paths, failed, final_order, attempts = plan_prioritized(cache, sub, failed0, order)
+        budget.settle(sub)
+        answers.append(("prioritized", paths, failed, final_order, attempts))
     if opts.method in ("best", "pbs"):
-        sub = budget.sub(int(opts.max_expansions * opts.pbs_share), opts.pbs_search_expansions)
-        pbs_paths = plan_pbs(cache, sub, failed0, stats)
+        bound = _soc(answers[0][1]) if answers and len(answers[0][2]) == len(failed0) else float("inf")
+        sub = budget.sub(pbs_expansions, opts.pbs_search_expansions)
+        pbs_paths = plan_pbs(cache, sub, failed0, stats, bound)
         budget.settle(sub)
         if pbs_paths is not None:
             answers.append(("pbs", pbs_paths, dict(failed0), [], stats.nodes))
-    if opts.method == "prioritized" or opts.method == "best" or not answers:
+    if opts.method == "prioritized" or not answers:
         paths, failed, final_order, attempts = plan_prioritized(cache, budget, failed0, order)
         answers.append(("prioritized", paths, failed, final_order, attempts))
     method, paths, failed, final_order, attempts = min(
