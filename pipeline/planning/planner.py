@@ -8,7 +8,8 @@ with the lower sum of costs (ties: PBS). With ``"best"`` prioritised planning ru
 and, when it plans everyone, its sum of costs bounds PBS (PBS then only looks for
 something cheaper). The wall-clock guard fires at
 ``GUARD_FRACTION`` of the time limit so that the consistent partial answer is returned
-within the limit.
+within the limit (unless the operating system starves the process for longer than that
+reserve: ``seconds`` is always the honest wall time).
 """
 
 from __future__ import annotations
@@ -24,8 +25,11 @@ from pipeline.planning.records import AgentPath, GridProblem, PlanResult
 from pipeline.planning.warmup import warm_up
 
 METHODS = ("best", "pbs", "prioritized")
-#: Fraction of ``time_limit_s`` after which the wall-clock guard stops the searches.
+#: Fraction of ``time_limit_s`` after which the wall-clock guard stops the searches ...
 GUARD_FRACTION = 0.95
+#: ... or earlier, this many times the map preparation before the limit (a slow,
+#: loaded machine finishes the last steps slowly too).
+PREP_RESERVE = 3.0
 
 
 def plan_paths(problem: GridProblem, options: PlannerOptions | None = None,
@@ -48,6 +52,11 @@ def _plan(problem: GridProblem, opts: PlannerOptions, order: list[str] | None) -
     budget = Budget.start(opts.max_expansions, opts.search_expansions, GUARD_FRACTION * opts.time_limit_s)
     cache = MapCache(problem, opts)
     failed0 = endpoint_failures(cache)
+    # what follows the guard (the last search's poll, withdrawing paths) runs as slowly as
+    # this preparation did: keep PREP_RESERVE times it in hand so the reply stays in time
+    prep = time.perf_counter() - t_begin
+    budget.deadline = t_begin + max(0.0, min(GUARD_FRACTION * opts.time_limit_s,
+                                             opts.time_limit_s - PREP_RESERVE * prep))
     answers: list[tuple[str, dict[str, np.ndarray], dict[str, str], list[str], int]] = []
     stats = PBSStats()
     pbs_expansions = int(opts.max_expansions * opts.pbs_share)

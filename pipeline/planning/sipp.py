@@ -12,7 +12,7 @@ departure interval of :func:`.intervals.departure_blocked_interval` (the paper w
 fixed steps). Goals are held forever: the search ends at the goal's last, unbounded safe
 interval. The search is budgeted in work: it stops with ``BUDGET`` after
 ``max_expansions`` expansions, so its answer does not depend on the machine's load; a
-wall-clock deadline, polled every 256 expansions, is only an outer guard (``TIMEOUT``).
+wall-clock deadline, polled every 64 expansions, is only an outer guard (``TIMEOUT``).
 """
 
 from __future__ import annotations
@@ -205,7 +205,7 @@ def sipp_search(lattice, brow, bcol, free, radius, sx, sy, gx, gy, start_lo, sta
         expansions += 1
         if expansions > max_expansions:
             return BUDGET, empty, expansions
-        if (expansions & 255) == 0 and _now() > deadline:
+        if (expansions & 63) == 0 and _now() > deadline:
             return TIMEOUT, empty, expansions
         v = node_v[nd]
         g = node_g[nd]
