@@ -17,11 +17,12 @@ import anyio
 import numpy as np
 import structlog
 
-from daemon.scheduler import Governor, PatternScheduler, RobotLost
+from daemon.scheduler import CargoLost, Governor, PatternScheduler, RobotLost
 from daemon.state import Stage, State, StateMachine, TransitionError
 from devices.errors import DeviceError
 from devices.rig import Rig
 from pipeline.calibration import Calibration, CalibrationParams, run_calibration
+from pipeline.cargo import CargoParams, CargoWatch, chamber_spheres
 from pipeline.detect import DetectionParams, detect
 from pipeline.frames import CameraModel
 from pipeline.mission import (MissionError, MissionSettings, PoseTrack, StagePlan, SwapTask,
@@ -41,6 +42,7 @@ class RunSettings:
     """What a run needs to know beyond its devices (µm, µm/s, s)."""
 
     speed_um_s: float = 65.0
+    carry_light: int = 160  # the robots' light in transport, 1-255 (MissionSettings.carry_sprite_value)
     max_speed_um_s: float = 1100.0
     closed_loop: bool = True
     rate_hz: float = 60.0
@@ -53,7 +55,9 @@ class RunSettings:
     max_calibration_rms_px: float = 1.0
     working_margin_um: float = 10.0
     delivered_within_um: float = 20.0  # a target seen this near its goal at the end is delivered
-    tick_thread: bool = False  # ticks on a dedicated thread (tests/bench/bench_scheduler.py)
+    watch_cargo: bool = True  # closed loop: every tracking frame checks the carried targets
+    max_recollects: int = 4  # targets collected again in one run before it gives up
+    tick_thread: bool = True  # ticks on a dedicated thread (tests/bench/bench_scheduler.py)
     tick_priority: int | None = 10  # SCHED_FIFO for that thread, best effort (Linux)
 
 
@@ -76,6 +80,9 @@ class RunReport:
     skipped: list[dict] = field(default_factory=list)  # targets left where they are, and why
     undelivered: list[int] = field(default_factory=list)  # targets lost on the way, given up
     rounds: int = 0
+    recollects: list[dict] = field(default_factory=list)  # a carried target lost and collected again
+    #: each target not delivered: {"target", "robot", "goal", "seen_at" (µm or None), "error_um", "why"}
+    undelivered_detail: list[dict] = field(default_factory=list)
 
 
 class SwapRun:
@@ -97,6 +104,10 @@ class SwapRun:
         self.camera_model: CameraModel | None = None
         self.aborted = False
         self.moving = False  # True once robots follow traps (pause, resume and holds apply)
+        self._stage: StagePlan | None = None  # the stage being run
+        self._cargo = CargoWatch()
+        self._lost_from: dict[int, str] = {}  # target -> why it left its robot (for the report)
+        self._traps_at_frame: dict[int, tuple[float, float]] = {}  # traps the last tracked frame saw
         self.finished = anyio.Event()  # set by whoever runs this task, once it has returned
 
     def abort(self) -> None:
@@ -200,7 +211,8 @@ class SwapRun:
                 occ.resolution_um, occ.origin_um)
         stages = plan_swap({k: p for k, p in robots.items() if k in busy}, self.report.tasks, self.others,
                            occ, self.area, s.robot_shape.outer_radius, s.target_radius_um,
-                           MissionSettings(speed_um_s=s.speed_um_s), from_stage=stage)
+                           MissionSettings(speed_um_s=s.speed_um_s, carry_sprite_value=s.carry_light),
+                           from_stage=stage)
         for st in stages:
             for k, (x, y, th) in idle.items():
                 st.tracks[k] = PoseTrack(np.array([[0.0, x, y, th]]))
@@ -223,6 +235,7 @@ class SwapRun:
         self.scheduler.governor = governor
         self.scheduler.last_poses = first_poses
         self._robots_px = tuple(robots_px)
+        self._traps_at_frame = {}
         await self.scheduler.hold(s.settle_s)
         if s.closed_loop and look_first:
             stages = await self._replan_if_drifted(stages)
@@ -245,12 +258,16 @@ class SwapRun:
                 elif st.name not in entered:
                     self.machine.set_stage(Stage(st.name), "previous stage done")
                 entered.add(st.name)
+                self._stage = st
+                self._cargo.reset()
                 t0 = time.monotonic()
                 try:
                     await self.scheduler.run_stage(st)
-                except RobotLost as lost:
+                except (RobotLost, CargoLost) as lost:
                     stages = await self._recover(lost, st)
                     continue
+                finally:
+                    self._stage = None
                 self.report.durations_s[st.name] = round(
                     self.report.durations_s.get(st.name, 0.0) + time.monotonic() - t0, 3)
                 stages = stages[1:]
@@ -282,13 +299,24 @@ class SwapRun:
         self.report.replans.append({"why": "target drift", "targets": moved})
         return stages
 
-    async def _recover(self, lost: RobotLost, stage: StagePlan) -> list[StagePlan]:
-        """A robot fell behind its trap: hold, look, catch every robot where it is, re-plan
-        the stage from there, and go on."""
+    async def _recover(self, lost: RobotLost | CargoLost, stage: StagePlan) -> list[StagePlan]:
+        """A robot fell behind its trap, or a carried target left its chamber: hold,
+        look, catch every robot where it is, cage a lost target where it lies, re-plan the
+        stage from there (collecting again what was lost), and go on."""
         assert self.scheduler is not None
         self.scheduler.pause()
-        self.machine.fault(str(lost), "tracking")
-        if stage.name == "release" or len(self.report.replans) >= 3:
+        cargo = isinstance(lost, CargoLost)
+        self.machine.fault(str(lost), "cargo" if cargo else "tracking")
+        if cargo:
+            self._lost_from[lost.target] = "slipped out of its robot in transport"
+            event = {"kind": "cargo_lost", "robot": lost.robot, "target": lost.target, "state": lost.state,
+                     "stage": stage.name}
+            log.warning("a carried target left its chamber, holding", **event)
+            if self.recorder is not None:
+                self.recorder.log_event(event)
+            if len(self.report.recollects) >= self.settings.max_recollects:
+                raise MissionError(f"{lost}; given up after {len(self.report.recollects)} re-collects") from lost
+        elif stage.name == "release" or len(self.report.replans) - len(self.report.recollects) >= 3:
             raise MissionError(f"{lost}; not re-planned in the {stage.name} stage") from lost
         scene, sample, occ = await self.detect_again()
         found = _match_robots(sample, self.scheduler.last_poses, sorted(stage.tracks))
@@ -301,32 +329,47 @@ class SwapRun:
         self.scheduler.last_poses = poses
         await self.scheduler.hold(self.settings.settle_s)
         from_stage = stage.name
+        dropped: list[int] = []
         if stage.name == "transport":
-            dropped = self._collect_again(sample, found)
+            force = {lost.robot} if cargo and lost.state == "mouth" else set()
+            dropped = self._collect_again(sample, found, force)
             if dropped:
                 from_stage = "collect"
                 log.warning("a robot lost its sphere, collecting it again", robots=dropped)
+                picks = [t.pick for t in self.report.tasks if t.robot in dropped]
+                # cage every lost target where it lies at once, so it stops drifting while
+                # the collection is planned
+                self.scheduler.last_annuli = list(self.scheduler.last_annuli) + picks
+                await self._show(self.scheduler.painter.paint(self.scheduler.last_poses,
+                                                              self.scheduler.last_annuli))
         stages = await anyio.to_thread.run_sync(self._plan_from, found, occ, from_stage)
         self._robots_px = tuple(_match_robots_px(scene, self.camera_model, found))
         if self.scheduler.governor is not None:
-            self.scheduler.governor.positions.clear()
-            self.scheduler.governor.missing.clear()
+            self.scheduler.governor.clear()
+        self._traps_at_frame = {}
         self.report.replans.append({"why": str(lost), "stage": stage.name, "from_stage": from_stage})
+        if cargo:
+            self.report.recollects.append({"robot": lost.robot, "target": lost.target, "state": lost.state,
+                                           "collected_again": bool(dropped)})
         self.machine.transition(State.RUNNING, "robot caught again, stage re-planned")
         self.scheduler.resume()
         return stages
 
-    def _collect_again(self, sample: Scene, found: dict[int, tuple[float, float, float]]) -> list[int]:
+    def _collect_again(self, sample: Scene, found: dict[int, tuple[float, float, float]],
+                       force: set[int] = frozenset()) -> list[int]:
         """After a robot was caught again in transport: does every robot still carry its
         target? Each robot that does gets its pick moved to where it stands; each that lost
         it gets its pick moved to where the target now lies (the nearest free target not
-        held as another's, within reach). Returns the robots that lost theirs; with any,
-        the run collects again. Raises :class:`MissionError` when a lost target is not seen."""
+        held as another's, within reach). The robots in ``force`` collect theirs again
+        even when it is still near (at the chamber's mouth). Returns the robots that lost
+        theirs; with any, the run collects again. Raises :class:`MissionError` when a
+        lost target is not seen."""
         chamber = self.settings.robot_shape.chamber_radius
         seen = [(t.x, t.y) for t in sample.targets]
         busy = [t.robot for t in self.report.tasks]
         carried = {k: min(seen, key=lambda p: math.dist(p, found[k][:2]), default=None) for k in busy}
-        carried = {k: p for k, p in carried.items() if p is not None and math.dist(p, found[k][:2]) < chamber}
+        carried = {k: p for k, p in carried.items()
+                   if p is not None and math.dist(p, found[k][:2]) < chamber and k not in force}
         dropped = sorted(k for k in busy if k not in carried)
         if not dropped:
             return []
@@ -339,7 +382,13 @@ class SwapRun:
                 continue
             near = min(free, key=lambda p: math.dist(p, found[t.robot][:2]), default=None)
             if near is None or math.dist(near, found[t.robot][:2]) > 6 * self.settings.robot_shape.outer_radius:
-                raise MissionError(f"robot {t.robot} lost its target in transport and it was not seen again")
+                self.report.undelivered_detail.append({
+                    "target": t.target, "robot": t.robot, "goal": [round(v, 1) for v in t.drop],
+                    "seen_at": None, "error_um": None,
+                    "why": "lost from view: it left its robot in transport and was not seen again"})
+                raise MissionError(f"robot {t.robot} lost its target {t.target} in transport and it was "
+                                   f"not seen again (robot at ({found[t.robot][0]:.0f}, "
+                                   f"{found[t.robot][1]:.0f}) µm)")
             free.remove(near)
             tasks.append(replace(t, pick=near))
         self.report.tasks = tasks
@@ -370,21 +419,74 @@ class SwapRun:
         cam = self.camera_model
         period = 1.0 / self.settings.tracking_hz
         while True:
+            # the traps the frame is taken under: a lag is measured against these, not the
+            # traps of when the tracker is done (they moved on meanwhile)
+            traps = dict(self.scheduler.last_traps) if self.scheduler is not None else {}
+            stage = self._stage
+            t = time.monotonic()
             try:
                 frame = await self._snap()
             except Exception as exc:  # camera fault: hold every trap, wait for the camera
                 await self._hold_for_camera(exc)
                 continue
-            t = time.monotonic()
-            result = await anyio.to_thread.run_sync(track_robots, frame, self._robots_px, TrackingParams())
+            carrying = self._carrying(stage)
+            robots_px = self._predicted(self._robots_px, traps)
+            result, cargo = await anyio.to_thread.run_sync(self._track_frame, frame, robots_px, carrying)
             self._robots_px = result.robots
             for r in result.robots:
                 if r.id in result.lost:
                     governor.mark_missing(r.id)
                     continue
                 x, y = cam.camera_to_sample(np.array([r.x, r.y]))
-                governor.update(r.id, float(x), float(y), t)
+                governor.update(r.id, float(x), float(y), t, trap=traps.get(r.id))
+            if stage is self._stage:  # the frame's verdicts belong to the stage still running
+                self._watch(cargo, carrying)
             await anyio.sleep(period)
+
+    def _predicted(self, robots_px, traps: dict[int, tuple[float, float]]):
+        """Where to look for each robot in the next frame: where it was last seen, moved
+        on as far as its trap moved since. On a busy machine frames come late, and a robot
+        that follows its trap could otherwise have left the tracker's search window."""
+        before, self._traps_at_frame = self._traps_at_frame, dict(traps)
+        cam = self.camera_model
+        out = []
+        for r in robots_px:
+            a, b = before.get(r.id), traps.get(r.id)
+            if a is None or b is None or cam is None:
+                out.append(r)
+                continue
+            (x0, y0), (x1, y1) = cam.sample_to_camera(np.array([a, b]))
+            out.append(replace(r, x=r.x + float(x1 - x0), y=r.y + float(y1 - y0)))
+        return tuple(out)
+
+    def _carrying(self, stage: StagePlan | None) -> dict[int, int]:
+        """Robot id -> the target it carries in ``stage`` (transport only; the chamber is
+        meant to empty in release and to fill in collect)."""
+        if stage is None or stage.name != "transport" or not self.settings.watch_cargo:
+            return {}
+        return {t.robot: t.target for t in self.report.tasks if t.robot in stage.tracks}
+
+    def _track_frame(self, frame: np.ndarray, robots_px, carrying: dict[int, int]):
+        """Track the robots, then check the chamber of each carrying robot (off the loop)."""
+        result = track_robots(frame, robots_px, TrackingParams())
+        params = CargoParams(shape=self.settings.robot_shape, pixel_size_um=self.settings.pixel_size_um)
+        cargo = [chamber_spheres(frame, r, params) for r in result.robots
+                 if r.id in carrying and r.id not in result.lost]
+        return result, cargo
+
+    def _watch(self, cargo, carrying: dict[int, int]) -> None:
+        """Book the cargo verdicts; a target not held for a few frames in a row stops the
+        stage at its next tick (:class:`CargoLost`), so the run can collect it again."""
+        if self.scheduler is None or self.scheduler.paused or self.scheduler.interrupt is not None:
+            return
+        for seen in cargo:
+            if self._cargo.see(seen):
+                where = None
+                if seen.spheres and self.camera_model is not None:
+                    where = tuple(float(v) for v in self.camera_model.camera_to_sample(np.array(seen.spheres[0])))
+                self.scheduler.interrupt = CargoLost(seen.robot, carrying[seen.robot], seen.state, where)
+                self._cargo.reset()
+                return
 
     async def _hold_for_camera(self, exc: Exception) -> None:
         """Freeze the traps and report; once the camera answers again, stay held until an
@@ -435,13 +537,12 @@ class SwapRun:
                       if math.dist(self.report.detected_final.get(t.target, (math.inf, math.inf)), t.drop)
                       > s.delivered_within_um]
             self.report.ok = not missed and not self.report.undelivered
-            if missed:
-                self.report.error = (f"target(s) {missed} not seen within {s.delivered_within_um:g} µm "
-                                     f"of their goals after release")
-                log.error("run ended without every delivery", missed=missed)
-            elif self.report.undelivered:
-                self.report.error = (f"target(s) {self.report.undelivered} lost on the way and not "
-                                     f"collected again")
+            if missed or self.report.undelivered:
+                self._explain_undelivered(final_sample, missed)
+                self.report.error = "; ".join(_describe(d) for d in self.report.undelivered_detail)
+                log.error("run ended without every delivery", undelivered=self.report.undelivered_detail)
+                if self.recorder is not None:
+                    self.recorder.log_event({"kind": "undelivered", "targets": self.report.undelivered_detail})
         except (MissionError, RobotLost) as exc:
             await self._hold(str(exc))
         except Exception as exc:  # a device fault: hold, report, keep the daemon alive
@@ -453,6 +554,36 @@ class SwapRun:
                 self.report.scheduler = self.scheduler.stats.summary()
                 self.report.max_lag_um = dict(self.scheduler.max_lag_um)
         return self.report
+
+    def _explain_undelivered(self, final: Scene, missed: list[int]) -> None:
+        """For each target not delivered: which, where it was last seen, and why."""
+        by_target = {t.target: t for t in self.report.tasks}
+        seen = [(t.x, t.y) for t in final.targets]
+        listed = {d["target"] for d in self.report.undelivered_detail}
+        for target in list(missed) + [i for i in self.report.undelivered if i not in missed]:
+            if target in listed:
+                continue
+            task = by_target.get(target)
+            goal = task.drop if task is not None else None
+            where = None
+            if task is not None and seen:
+                # the nearest seen target to the robot's route, not already delivered
+                done = [self.report.detected_final[k] for k in self.report.detected_final if k not in missed]
+                free = [p for p in seen if all(math.dist(p, d) > 1.0 for d in done)]
+                if free:
+                    where = min(free, key=lambda p: _to_segment(p, task.pick, task.drop))
+                    if _to_segment(where, task.pick, task.drop) > 3 * self.settings.robot_shape.outer_radius:
+                        where = None
+            why = self._lost_from.get(target)
+            if why is None:
+                why = ("left behind on the way (slipped out of its robot unnoticed)" if where is not None
+                       else "lost from view: not seen near its route after release")
+            self.report.undelivered_detail.append({
+                "target": target, "robot": task.robot if task is not None else None,
+                "goal": [round(v, 1) for v in goal] if goal is not None else None,
+                "seen_at": [round(v, 1) for v in where] if where is not None else None,
+                "error_um": round(math.dist(where, goal), 1) if where is not None and goal is not None else None,
+                "why": why})
 
     async def work(self, scene: Scene, sample: Scene, occ: OccupancyGrid, painter: PatternPainter) -> None:
         """The task itself, once the rig is calibrated and the scene seen: plan the swap
@@ -550,6 +681,20 @@ def _match_robots_px(scene: Scene, camera: CameraModel, found: dict[int, tuple[f
         r = min(scene.robots, key=lambda r: math.hypot(r.x - px, r.y - py))
         out.append(replace(r, id=k))
     return out
+
+
+def _to_segment(p, a, b) -> float:
+    """Distance (µm) from point ``p`` to the segment ``a``-``b``."""
+    pa, ba = np.subtract(p, a), np.subtract(b, a)
+    f = float(np.clip(np.dot(pa, ba) / max(float(np.dot(ba, ba)), 1e-12), 0.0, 1.0))
+    return float(np.hypot(*(pa - f * ba)))
+
+
+def _describe(d: dict) -> str:
+    """One undelivered target in words."""
+    where = (f"seen at ({d['seen_at'][0]:.0f}, {d['seen_at'][1]:.0f}) µm, {d['error_um']:.0f} µm from its goal"
+             if d.get("seen_at") else "not seen")
+    return f"target {d['target']} (robot {d['robot']}) not delivered: {where}; {d['why']}"
 
 
 def _nearest_targets(scene: Scene, tasks: list[SwapTask], within_um: float = 60.0) -> dict[int, tuple[float, float]]:

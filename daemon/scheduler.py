@@ -78,6 +78,13 @@ class Governor:
     never settling at the end of a stage, is lost too: it is stuck (on debris, a
     neighbour, a fouled electrode) and waiting longer will not free it. ``positions`` is
     refreshed by the tracking task (sample µm, robot id -> (x, y)); stale ones are ignored.
+
+    A position is measured on a frame taken a little earlier (exposure, read-out and the
+    tracker's own time: 0.1-0.3 s, more on a busy machine), while the trap has moved on;
+    compared with the trap of *now*, a robot that follows within 2 µm would seem to lag
+    by the distance the trap moved since (18-20 µm at 65 µm/s), and the clock would stop
+    and start on that phantom. So the tracker hands over the trap the frame was taken
+    under (``trap``), and the lag is measured against that one.
     """
 
     follow_um: float = 6.0
@@ -86,13 +93,27 @@ class Governor:
     stale_s: float = 1.0
     positions: dict[int, tuple[float, float, float]] = field(default_factory=dict)  # id -> (x, y, t)
     missing: dict[int, int] = field(default_factory=dict)  # id -> frames in a row not found
+    measured: dict[int, float] = field(default_factory=dict)  # id -> lag behind the frame's trap, µm
     missing_frames: int = 3
     max_wait_s: float = 10.0
     stalled_rate: float = 0.05  # below this rate the run clock counts as stopped
 
-    def update(self, robot: int, x_um: float, y_um: float, t_s: float) -> None:
+    def update(self, robot: int, x_um: float, y_um: float, t_s: float,
+               trap: tuple[float, float] | None = None) -> None:
+        """A tracked position (µm) from a frame taken at ``t_s``; ``trap``: where the
+        robot's trap stood then (µm), the reference of its lag."""
         self.positions[robot] = (x_um, y_um, t_s)
+        if trap is None:
+            self.measured.pop(robot, None)
+        else:
+            self.measured[robot] = math.dist((x_um, y_um), trap)
         self.missing.pop(robot, None)
+
+    def clear(self) -> None:
+        """Forget every position (robots caught again, traps placed anew)."""
+        self.positions.clear()
+        self.missing.clear()
+        self.measured.clear()
 
     def mark_missing(self, robot: int) -> None:
         """The tracker could not find this robot near where it was; after ``missing_frames``
@@ -107,7 +128,7 @@ class Governor:
                 continue
             p = self.positions.get(k)
             if p is not None and now_s - p[2] <= self.stale_s:
-                out[k] = math.dist((x, y), p[:2])
+                out[k] = self.measured[k] if k in self.measured else math.dist((x, y), p[:2])
         return out
 
     def rate(self, lags: dict[int, float]) -> float:
@@ -128,6 +149,19 @@ class RobotLost(Exception):
         self.robot = robot
         self.lag_um = lag_um
         self.waited_s = waited_s
+
+
+class CargoLost(Exception):
+    """A carrying robot's chamber no longer holds its target (closed loop): hold, find
+    the target, collect it again."""
+
+    def __init__(self, robot: int, target: int, state: str, where_um: tuple[float, float] | None = None):
+        what = "at the chamber's mouth" if state == "mouth" else "no longer in the chamber"
+        super().__init__(f"robot {robot}'s target {target} is {what}")
+        self.robot = robot
+        self.target = target
+        self.state = state
+        self.where_um = where_um
 
 
 class PatternScheduler:
@@ -165,6 +199,8 @@ class PatternScheduler:
         self.aborted = False
         self.last_poses: list[tuple[float, float, float]] = []
         self.last_annuli: list[tuple[float, float]] = []
+        self.last_traps: dict[int, tuple[float, float]] = {}  # robot id -> trap centre shown, µm
+        self.interrupt: BaseException | None = None  # raised by the next tick (set from outside)
         self.run_time_s = 0.0
         self.max_lag_um: dict[int, float] = {}
         self._lags: dict[int, float] = {}  # the last tick's, robot id -> µm
@@ -230,14 +266,18 @@ class PatternScheduler:
     def _render(self, stage: StagePlan, tau: float, now: float) -> tuple[float, np.ndarray, float]:
         """Advance the run clock and paint the traps: (run time s, image, render time s)."""
         t0 = time.perf_counter()
+        if self.interrupt is not None:
+            exc, self.interrupt = self.interrupt, None
+            raise exc
         rate = 0.0 if self.paused else self._rate(stage, tau, now)
         end = stage.duration_s + stage.settle_s
         if not self.paused:
             self._watch_stall(rate if tau < end else 0.0, now)
         tau = min(tau + self.period_s * rate, end)
         poses, annuli = self._frame(stage, tau)
-        image = self.painter.paint(poses, annuli)
+        image = self.painter.paint(poses, annuli, stage.sprite_value)
         self.last_poses, self.last_annuli, self.run_time_s = poses, annuli, tau
+        self.last_traps = {k: (p[0], p[1]) for k, p in zip(sorted(stage.tracks), poses)}
         return tau, image, time.perf_counter() - t0
 
     def _ticked(self, stage: StagePlan, tau: float, now: float, render: float, lateness: float) -> bool:

@@ -94,6 +94,8 @@ class StagePlan:
 
     ``hold_until_arrival``: robot id -> point its annulus holds until the robot arrives
     (collect). ``hold_always``: points held for the whole stage (release).
+    ``sprite_value``: the robots' light (1-255); dimmer light pulls a robot towards its
+    trap with less force, so a trap that jumps (a late frame) cannot jerk it.
     """
 
     name: str
@@ -101,6 +103,7 @@ class StagePlan:
     hold_until_arrival: dict[int, tuple[float, float]] = field(default_factory=dict)
     hold_always: list[tuple[float, float]] = field(default_factory=list)
     settle_s: float = 0.5
+    sprite_value: int = 255
 
     @property
     def duration_s(self) -> float:
@@ -127,6 +130,10 @@ class MissionSettings:
     robot_margin_um: float = 10.0  # planned robots keep this much more apart than touching
     run_in_factor: float = 1.3  # straight run-in before a drop, robot radii (> 1 + target/robot)
     plan_time_limit_s: float = 20.0
+    #: the robots' light while they carry (1-255): a carried sphere slips out when its robot
+    #: jerks, and a robot under full light dashes after a trap that moved while a frame was
+    #: late; dimmer light bounds that dash (tests/bench/bench_missions.py)
+    carry_sprite_value: int = 160
 
 
 def blocked_with_targets(occupancy: OccupancyGrid, targets: list[tuple[float, float, float]]) -> np.ndarray:
@@ -247,7 +254,8 @@ def _plan_transport_release(starts, headings, by_robot, clear, occupancy, workin
     full, drop_heading = _plan_with_run_in(
         "transport", picks, drops, blocked_transport, occupancy, robot_radius_um, working_area_um, s)
     transport = StagePlan("transport", {
-        k: with_headings(full[k], collect_heading[k], drop_heading[k], s.turn_rad_s) for k in robots})
+        k: with_headings(full[k], collect_heading[k], drop_heading[k], s.turn_rad_s) for k in robots},
+        sprite_value=s.carry_sprite_value)
     # Release backs out along the run-in line, so the target leaves through the slot and
     # the move checks as its mirror did.
     run_in_s = s.run_in_factor * robot_radius_um / s.speed_um_s

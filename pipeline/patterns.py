@@ -151,9 +151,10 @@ class PatternPainter:
         return self._cam_to_dmd(self.camera.sample_to_camera(xy_um))
 
     def paint(self, poses: list[tuple[float, float, float]],
-              annuli: list[tuple[float, float]] = ()) -> np.ndarray:
+              annuli: list[tuple[float, float]] = (), sprite_value: int = 255) -> np.ndarray:
         """A fresh frame with a sprite at each pose ``(x µm, y µm, θ rad)`` and an annulus
-        round each point ``(x µm, y µm)``. The returned array is reused by the next call."""
+        round each point ``(x µm, y µm)``; sprites lit at ``sprite_value`` (1-255, annuli
+        always full). The returned array is reused by the next call."""
         img = self.image
         img[:] = 0
         if len(annuli):
@@ -168,5 +169,5 @@ class PatternPainter:
         for x, y, th in poses:
             outline = self.to_dmd(place(self._outline, x, y, th))
             chamber = self.to_dmd(place(self._chamber, x, y, th))
-            _fill_window(img, outline, [chamber], 255)
+            _fill_window(img, outline, [chamber], sprite_value)
         return img

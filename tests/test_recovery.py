@@ -82,3 +82,57 @@ def test_a_robot_that_lost_its_sphere_collects_it_again():
     for task in report.tasks:
         final = min(world.sph_xy, key=lambda p: math.dist(p, task.drop))
         assert math.dist(final, task.drop) < 15.0, (task, report.replans, _sphere_events(world))
+
+
+async def swap_with_a_pull(seed: int, behind_um: float = 70.0):
+    """A swap where, a few seconds into transport, one robot's sphere is pulled out of its
+    chamber and left ``behind_um`` behind the robot (the robot itself untouched)."""
+    world = World(random_layout(seed, n_robots=3, n_spheres=14, debris="low"), seed=seed)
+    config = parse_rig_config({"rig": {"name": "pull", "sim": True, "seed": seed}}, source="<test>")
+    rig = open_rig(config, world)
+    machine = StateMachine()
+    pulled = {}
+    async with rig:
+        physics = RealTimeWorld(world, lock=rig.world_lock).start()
+        try:
+            run = SwapRun(rig, machine, RunSettings(closed_loop=True))
+
+            async def pull():
+                while not (machine.state is State.RUNNING and machine.snapshot.stage is Stage.TRANSPORT):
+                    await anyio.sleep(0.1)
+                t0 = world.t_s
+                while world.t_s < t0 + 3.0:  # simulated time: the robots are well on their way
+                    await anyio.sleep(0.1)
+                with rig.world_lock:
+                    carried = np.flatnonzero(world.sph_carrier >= 0)
+                    if not len(carried):
+                        return
+                    i = int(carried[0])
+                    k = int(world.sph_carrier[i])
+                    c, s = math.cos(world.rob_theta[k]), math.sin(world.rob_theta[k])
+                    heading = np.array([c, s])
+                    world.sph_carrier[i] = -1  # out of the chamber, under the robot's back
+                    world.sph_under[i] = k
+                    world.sph_xy[i] = world.rob_xy[k] - behind_um * heading
+                    pulled.update(robot=k, sphere=i, at=world.sph_xy[i].tolist())
+
+            async with anyio.create_task_group() as tg:
+                tg.start_soon(pull)
+                report = await run.run()
+                tg.cancel_scope.cancel()
+        finally:
+            physics.stop()
+    return report, world, pulled
+
+
+def test_a_sphere_pulled_out_of_a_carrying_robot_is_collected_again_and_delivered():
+    report, world, pulled = anyio.run(swap_with_a_pull, 1)
+    assert pulled, "nothing was carried to pull out"
+    assert report.recollects, (report.replans, _sphere_events(world))  # noticed by the cargo watch
+    assert report.recollects[0]["collected_again"]
+    assert report.ok, (report.error, report.replans, _sphere_events(world))
+    # the pulled sphere ends at the goal of its task, as every other
+    for task in report.tasks:
+        final = min(world.sph_xy, key=lambda p: math.dist(p, task.drop))
+        assert math.dist(final, task.drop) < 15.0, (task, report.replans, _sphere_events(world))
+    assert not world.sph_carrier[pulled["sphere"]] >= 0

@@ -20,9 +20,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--record-dir", type=Path, default=Path("runs"), help="where recordings go")
     p.add_argument("--calibration", type=Path, default=None, help="calibration file to load and save")
     p.add_argument("--json-logs", action="store_true", help="JSON log lines (default under systemd)")
-    p.add_argument("--tick-thread", action="store_true",
-                   help="pattern ticks on their own thread at real-time priority (SCHED_FIFO 10, best "
-                        "effort; under systemd needs RestrictRealtime=no and LimitRTPRIO=10)")
+    ticks = p.add_mutually_exclusive_group()
+    ticks.add_argument("--tick-thread", dest="tick_thread", action="store_true", default=True,
+                       help="pattern ticks on their own thread at real-time priority (SCHED_FIFO 10, "
+                            "best effort; under systemd the shipped drop-in allows it): the default")
+    ticks.add_argument("--no-tick-thread", dest="tick_thread", action="store_false",
+                       help="pattern ticks on the event loop instead")
     p.add_argument("--allow-insecure-network", action="store_true",
                    help="allow a non-loopback Zenoh endpoint without authentication")
     p.set_defaults(func=run)
@@ -57,8 +60,8 @@ def run(args: argparse.Namespace) -> int:
         world = World(random_layout(config.rig.seed, n_robots=3, n_spheres=14, debris="low"),
                       seed=config.rig.seed)
     options = ServiceOptions(record_dir=args.record_dir, bus=bus, calibration_file=args.calibration)
-    if args.tick_thread:
-        options = dataclasses.replace(options, run=dataclasses.replace(options.run, tick_thread=True))
+    if args.tick_thread != options.run.tick_thread:
+        options = dataclasses.replace(options, run=dataclasses.replace(options.run, tick_thread=args.tick_thread))
     service = RigService(config, options, world=world)
     try:
         from daemon.scheduler import tune_interpreter_for_ticks
