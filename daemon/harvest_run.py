@@ -137,6 +137,12 @@ class HarvestRun(SwapRun):
                 tries[t.target] = tries.get(t.target, 0) + 1
                 if where is None or tries[t.target] > self.retries:
                     self.report.undelivered.append(t.target)
+                    self.report.undelivered_detail.append({
+                        "target": t.target, "robot": t.robot, "goal": [round(v, 1) for v in t.drop],
+                        "seen_at": [round(v, 1) for v in where] if where is not None else None,
+                        "error_um": round(math.dist(where, t.drop), 1) if where is not None else None,
+                        "why": (f"did not arrive in {tries[t.target]} tries" if where is not None
+                                else "lost from view: not seen on its way to the depot")})
                     log.error("harvest: a target was lost on its way", target=t.target, seen_at=where)
                     continue
                 targets[t.target] = where

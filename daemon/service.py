@@ -328,7 +328,8 @@ class RigService:
                 self.calibration = run.calibration
             self.reports.append({"run_id": report.run_id, "kind": kind, "ok": report.ok, "error": report.error,
                                  "durations_s": report.durations_s, "rounds": report.rounds,
-                                 "delivered": len(report.detected_final), "skipped": report.skipped})
+                                 "delivered": len(report.detected_final), "skipped": report.skipped,
+                                 "undelivered": report.undelivered_detail, "recollects": report.recollects})
             outcome = "ok" if report.ok else "aborted" if (report.error or "").startswith("aborted") else "failed"
             self.index.finish(run.run_id, outcome, error=report.error,
                               durations_s=report.durations_s)

@@ -32,7 +32,10 @@ class CargoParams:
 
     shape: CogwheelShape = field(default_factory=CogwheelShape)
     pixel_size_um: float = DEFAULT_PIXEL_SIZE_UM
-    mouth_um: float = 8.0  # a sphere centre this near the chamber wall, on the slot side, is at the mouth
+    #: a sphere centre this near the chamber wall (µm), on the slot side, is at the mouth. A
+    #: sphere is taken in when its centre passes a radius inside the wall (the simulated
+    #: world's capture rule), so a freshly caught one sits about that deep: not at the mouth.
+    mouth_um: float = 3.0
     mouth_half_angle_rad: float = 0.9  # the slot side: within this of the heading
     min_core_rise: float = 0.12  # a candidate core is this much brighter than the ring round it
     spheres: SphereDetectionParams = field(default_factory=SphereDetectionParams)

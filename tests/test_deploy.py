@@ -214,3 +214,19 @@ def test_certificates_chain_to_the_ca(tmp_path: Path) -> None:
     assert tls["connect_certificate"] == str(out / "ana.pem") and tls["enable_mtls"] is True
     bad = make_credentials("certs", "--out", str(out), "--server-name", "x/CN=evil")
     assert bad.returncode == 2
+
+
+# ------------------------------------------------------------------ real-time drop-in
+def test_the_realtime_drop_in_lifts_only_what_the_tick_thread_needs_and_is_installed() -> None:
+    """The ticks run on their own SCHED_FIFO thread by default; the unit forbids real-time
+    scheduling and the shipped drop-in allows exactly priority 10."""
+    from daemon.run import RunSettings
+
+    assert RunSettings().tick_thread and RunSettings().tick_priority == 10
+    assert unit_entries(UNIT)[("Service", "RestrictRealtime")] == ["yes"]
+    drop_in = DEPLOY / "oetdm.service.d" / "10-realtime.conf"
+    entries = unit_entries(drop_in)
+    assert entries == {("Service", "RestrictRealtime"): ["no"], ("Service", "LimitRTPRIO"): ["10"]}
+    install = (DEPLOY / "install.sh").read_text()
+    assert "deploy/oetdm.service.d/10-realtime.conf" in install
+    assert "/etc/systemd/system/oetdm.service.d/10-realtime.conf" in install
