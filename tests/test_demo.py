@@ -77,3 +77,17 @@ def test_demo_refuses_bad_arguments():
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert "--robots must be 1 to 6" in proc.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+@pytest.mark.parametrize("seed", ["33", "32"])
+def test_demo_delivers_on_seeds_that_lost_spheres_in_transport(tmp_path, seed):
+    """Seeds on which the closed loop once left spheres behind in transport (two on 33,
+    one on 32, at a load average of 2-8): every sphere delivered, whatever slipped out on
+    the way collected again."""
+    summary = run_demo(tmp_path, "--seed", seed, "--mode", "closed")
+    check_swap(summary)
+    assert summary["undelivered"] == []
+    for r in summary["recollects"]:  # each lost target was noticed and brought back
+        assert r["collected_again"] or r["state"] == "held", r

@@ -136,3 +136,29 @@ def test_a_sphere_pulled_out_of_a_carrying_robot_is_collected_again_and_delivere
         final = min(world.sph_xy, key=lambda p: math.dist(p, task.drop))
         assert math.dist(final, task.drop) < 15.0, (task, report.replans, _sphere_events(world))
     assert not world.sph_carrier[pulled["sphere"]] >= 0
+
+
+def test_an_undelivered_target_is_named_with_where_it_lies_and_why():
+    """The report of a run that ends with a target short of its goal: which target, its
+    robot and goal, where it was seen (near its route) and why; one never seen is said so."""
+    from daemon.run import _describe
+    from pipeline.mission import SwapTask
+    from pipeline.scene import Scene, Target
+
+    run = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
+    run.report.tasks = [SwapTask(0, 4, (1000.0, 1000.0), (1600.0, 1000.0)),
+                        SwapTask(1, 7, (1600.0, 1000.0), (1000.0, 1000.0)),
+                        SwapTask(2, 9, (2000.0, 2000.0), (2600.0, 2000.0))]
+    run.report.detected_final = {7: (1001.0, 1000.5)}  # delivered
+    final = Scene(targets=(Target(1001.0, 1000.5, 5.0), Target(1290.0, 1020.0, 5.0)), frame="sample")
+    run._lost_from[9] = "slipped out of its robot in transport"
+    run._explain_undelivered(final, missed=[4, 9])
+    by_target = {d["target"]: d for d in run.report.undelivered_detail}
+    assert set(by_target) == {4, 9}
+    assert by_target[4]["robot"] == 0 and by_target[4]["goal"] == [1600.0, 1000.0]
+    assert by_target[4]["seen_at"] == [1290.0, 1020.0]  # left on its route, not the delivered one
+    assert by_target[4]["error_um"] == pytest.approx(math.dist((1290, 1020), (1600, 1000)), abs=0.1)
+    assert "slipped" in by_target[4]["why"]
+    assert by_target[9]["seen_at"] is None and by_target[9]["why"].startswith("slipped out")
+    text = _describe(by_target[4])
+    assert "target 4" in text and "robot 0" in text and "(1290, 1020)" in text
