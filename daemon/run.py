@@ -342,7 +342,10 @@ class SwapRun:
                 self.scheduler.last_annuli = list(self.scheduler.last_annuli) + picks
                 await self._show(self.scheduler.painter.paint(self.scheduler.last_poses,
                                                               self.scheduler.last_annuli))
-        stages = await anyio.to_thread.run_sync(self._plan_from, found, occ, from_stage)
+        # debris does not move: the first detection's map stands (a detection mid-run can
+        # take a robot's halo or a cluster of targets for debris, and close a drop's run-in)
+        plan_occ = occ if getattr(self, "occupancy", None) is None else self.occupancy
+        stages = await anyio.to_thread.run_sync(self._plan_from, found, plan_occ, from_stage)
         self._robots_px = tuple(_match_robots_px(scene, self.camera_model, found))
         if self.scheduler.governor is not None:
             self.scheduler.governor.clear()

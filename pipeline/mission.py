@@ -251,6 +251,11 @@ def _plan_transport_release(starts, headings, by_robot, clear, occupancy, workin
     for x, y in picks.values():  # as in collect: a robot may always leave where it stands
         _clear_disk(blocked_transport, occupancy, (x, y), robot_radius_um + 2 * occupancy.resolution_um,
                     to=False)
+    # Targets at a drop do not close its run-in, debris does. (In a first swap plan every
+    # drop is also a pick and was cleared just above; re-planned from robots caught
+    # mid-route, the picks moved, and a target beside a drop refused every run-in.)
+    for x, y in drops.values():
+        _clear_disk(blocked_transport, occupancy, (x, y), robot_radius_um + 2 * occupancy.resolution_um)
     full, drop_heading = _plan_with_run_in(
         "transport", picks, drops, blocked_transport, occupancy, robot_radius_um, working_area_um, s)
     transport = StagePlan("transport", {
