@@ -350,7 +350,8 @@ class SwapRun:
         if self.scheduler.governor is not None:
             self.scheduler.governor.clear()
         self._traps_at_frame = {}
-        self.report.replans.append({"why": str(lost), "stage": stage.name, "from_stage": from_stage})
+        why = f"{lost}; collecting it again" if cargo and dropped else str(lost)
+        self.report.replans.append({"why": why, "stage": stage.name, "from_stage": from_stage})
         if cargo:
             self.report.recollects.append({"robot": lost.robot, "target": lost.target, "state": lost.state,
                                            "collected_again": bool(dropped)})

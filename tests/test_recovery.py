@@ -88,7 +88,11 @@ async def swap_with_a_pull(seed: int, behind_um: float = 70.0):
     """A swap where, a few seconds into transport, one robot's sphere is pulled out of its
     chamber and left ``behind_um`` behind the robot (the robot itself untouched)."""
     world = World(random_layout(seed, n_robots=3, n_spheres=14, debris="low"), seed=seed)
-    config = parse_rig_config({"rig": {"name": "pull", "sim": True, "seed": seed}}, source="<test>")
+    # the projector twin hands images straight to the world (no GL window): what is tested is
+    # the cargo watch, and the window's rendering is what overruns its frame deadlines on a
+    # busy machine (the demo tests run the window)
+    config = parse_rig_config({"rig": {"name": "pull", "sim": True, "seed": seed, "gl": "none"}},
+                              source="<test>")
     rig = open_rig(config, world)
     machine = StateMachine()
     pulled = {}
@@ -125,6 +129,7 @@ async def swap_with_a_pull(seed: int, behind_um: float = 70.0):
     return report, world, pulled
 
 
+@pytest.mark.timeout(900)
 def test_a_sphere_pulled_out_of_a_carrying_robot_is_collected_again_and_delivered():
     report, world, pulled = anyio.run(swap_with_a_pull, 1)
     assert pulled, "nothing was carried to pull out"
