@@ -260,6 +260,7 @@ class SwapRun:
                 entered.add(st.name)
                 self._stage = st
                 self._cargo.reset()
+                self.scheduler.interrupt = None  # a verdict on the stage before is stale
                 t0 = time.monotonic()
                 try:
                     await self.scheduler.run_stage(st)

@@ -128,9 +128,14 @@ install_system_files() {
     udevadm trigger --subsystem-match=tty --subsystem-match=usb || true
   fi
   install -m 0644 "$dir/deploy/oetdm.service" /etc/systemd/system/oetdm.service
-  install -d -m 0755 /etc/systemd/system/oetdm.service.d
-  install -m 0644 "$dir/deploy/oetdm.service.d/10-realtime.conf" \
-    /etc/systemd/system/oetdm.service.d/10-realtime.conf
+  # the real-time drop-in (a release from before it had none: rolled back to, none is left)
+  if [ -f "$dir/deploy/oetdm.service.d/10-realtime.conf" ]; then
+    install -d -m 0755 /etc/systemd/system/oetdm.service.d
+    install -m 0644 "$dir/deploy/oetdm.service.d/10-realtime.conf" \
+      /etc/systemd/system/oetdm.service.d/10-realtime.conf
+  else
+    rm -f /etc/systemd/system/oetdm.service.d/10-realtime.conf
+  fi
   if command -v systemd-analyze >/dev/null; then
     systemd-analyze verify /etc/systemd/system/oetdm.service || return 1
   fi
