@@ -82,3 +82,88 @@ def test_a_robot_that_lost_its_sphere_collects_it_again():
     for task in report.tasks:
         final = min(world.sph_xy, key=lambda p: math.dist(p, task.drop))
         assert math.dist(final, task.drop) < 15.0, (task, report.replans, _sphere_events(world))
+
+
+async def swap_with_a_pull(seed: int, behind_um: float = 70.0):
+    """A swap where, a few seconds into transport, one robot's sphere is pulled out of its
+    chamber and left ``behind_um`` behind the robot (the robot itself untouched)."""
+    world = World(random_layout(seed, n_robots=3, n_spheres=14, debris="low"), seed=seed)
+    # the projector twin hands images straight to the world (no GL window): what is tested is
+    # the cargo watch, and the window's rendering is what overruns its frame deadlines on a
+    # busy machine (the demo tests run the window)
+    config = parse_rig_config({"rig": {"name": "pull", "sim": True, "seed": seed, "gl": "none"}},
+                              source="<test>")
+    rig = open_rig(config, world)
+    machine = StateMachine()
+    pulled = {}
+    async with rig:
+        physics = RealTimeWorld(world, lock=rig.world_lock).start()
+        try:
+            run = SwapRun(rig, machine, RunSettings(closed_loop=True))
+
+            async def pull():
+                while not (machine.state is State.RUNNING and machine.snapshot.stage is Stage.TRANSPORT):
+                    await anyio.sleep(0.1)
+                t0 = world.t_s
+                while world.t_s < t0 + 3.0:  # simulated time: the robots are well on their way
+                    await anyio.sleep(0.1)
+                with rig.world_lock:
+                    carried = np.flatnonzero(world.sph_carrier >= 0)
+                    if not len(carried):
+                        return
+                    i = int(carried[0])
+                    k = int(world.sph_carrier[i])
+                    c, s = math.cos(world.rob_theta[k]), math.sin(world.rob_theta[k])
+                    heading = np.array([c, s])
+                    world.sph_carrier[i] = -1  # out of the chamber, under the robot's back
+                    world.sph_under[i] = k
+                    world.sph_xy[i] = world.rob_xy[k] - behind_um * heading
+                    pulled.update(robot=k, sphere=i, at=world.sph_xy[i].tolist())
+
+            async with anyio.create_task_group() as tg:
+                tg.start_soon(pull)
+                report = await run.run()
+                tg.cancel_scope.cancel()
+        finally:
+            physics.stop()
+    return report, world, pulled
+
+
+@pytest.mark.timeout(900)
+def test_a_sphere_pulled_out_of_a_carrying_robot_is_collected_again_and_delivered():
+    report, world, pulled = anyio.run(swap_with_a_pull, 1)
+    assert pulled, "nothing was carried to pull out"
+    assert report.recollects, (report.replans, _sphere_events(world))  # noticed by the cargo watch
+    assert report.recollects[0]["collected_again"]
+    assert report.ok, (report.error, report.replans, _sphere_events(world))
+    # the pulled sphere ends at the goal of its task, as every other
+    for task in report.tasks:
+        final = min(world.sph_xy, key=lambda p: math.dist(p, task.drop))
+        assert math.dist(final, task.drop) < 15.0, (task, report.replans, _sphere_events(world))
+    assert not world.sph_carrier[pulled["sphere"]] >= 0
+
+
+def test_an_undelivered_target_is_named_with_where_it_lies_and_why():
+    """The report of a run that ends with a target short of its goal: which target, its
+    robot and goal, where it was seen (near its route) and why; one never seen is said so."""
+    from daemon.run import _describe
+    from pipeline.mission import SwapTask
+    from pipeline.scene import Scene, Target
+
+    run = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
+    run.report.tasks = [SwapTask(0, 4, (1000.0, 1000.0), (1600.0, 1000.0)),
+                        SwapTask(1, 7, (1600.0, 1000.0), (1000.0, 1000.0)),
+                        SwapTask(2, 9, (2000.0, 2000.0), (2600.0, 2000.0))]
+    run.report.detected_final = {7: (1001.0, 1000.5)}  # delivered
+    final = Scene(targets=(Target(1001.0, 1000.5, 5.0), Target(1290.0, 1020.0, 5.0)), frame="sample")
+    run._lost_from[9] = "slipped out of its robot in transport"
+    run._explain_undelivered(final, missed=[4, 9])
+    by_target = {d["target"]: d for d in run.report.undelivered_detail}
+    assert set(by_target) == {4, 9}
+    assert by_target[4]["robot"] == 0 and by_target[4]["goal"] == [1600.0, 1000.0]
+    assert by_target[4]["seen_at"] == [1290.0, 1020.0]  # left on its route, not the delivered one
+    assert by_target[4]["error_um"] == pytest.approx(math.dist((1290, 1020), (1600, 1000)), abs=0.1)
+    assert "slipped" in by_target[4]["why"]
+    assert by_target[9]["seen_at"] is None and by_target[9]["why"].startswith("slipped out")
+    text = _describe(by_target[4])
+    assert "target 4" in text and "robot 0" in text and "(1290, 1020)" in text
