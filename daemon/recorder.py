@@ -6,6 +6,11 @@ timings) go through a bounded queue and are dropped and counted when it is full;
 events and metadata are never dropped. The worker flushes the file every ``flush_every_s``
 so a crash loses at most that much.
 
+A recording that cannot be written any more (the disk is full, the file system went away)
+stops: one log line, ``failed`` holds the reason, ``on_fault(reason)`` is called once (from
+the worker thread) and later records are dropped and counted. It is never retried every
+second: a full disk does not empty itself.
+
 Each recorder frees its Rerun streams (the recording's and its blueprint's) when it closes:
 rerun-sdk keeps every stream made from Python, with a batcher and a sender thread each,
 until a sweep finds it orphaned.
@@ -29,6 +34,7 @@ from __future__ import annotations
 
 import collections
 import json
+import shutil
 import threading
 import time
 from dataclasses import dataclass
@@ -126,6 +132,8 @@ class RecorderStats:
     skipped_rate: int = 0
     errors: int = 0
     flushes: int = 0
+    #: Records dropped because the recording had stopped (see ``Recorder.failed``).
+    lost: int = 0
 
 
 @dataclass(frozen=True)
@@ -142,10 +150,14 @@ class Recorder:
                  queue_size: int = 64, preview_hz: float = 2.0, preview_bin: int = 4,
                  pattern_hz: float = 2.0, flush_every_s: float = 1.0,
                  blueprint: rrb.Blueprint | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic,
+                 on_fault: Callable[[str], None] | None = None) -> None:
         self.path = Path(path)
         self.run_id = run_id
         self.stats = RecorderStats()
+        #: Why the recording stopped before its end (None while it is written).
+        self.failed: str | None = None
+        self._on_fault = on_fault
         self._clock = clock
         self._t0 = clock()
         self._preview_period = 1.0 / preview_hz if preview_hz > 0 else float("inf")
@@ -248,6 +260,9 @@ class Recorder:
 
     def _put(self, record: _Record, critical: bool = False) -> bool:
         with self._cond:
+            if self.failed is not None:
+                self.stats.lost += 1
+                return False
             if self._closing:
                 self.stats.dropped += 1
                 return False
@@ -288,7 +303,8 @@ class Recorder:
                 if record is None and self._closing and not self.queued:
                     break
         finally:
-            self._flush()
+            if self.failed is None:
+                self._flush()
             self._rec.disconnect()
             # Drop the last reference here, in the worker, then sweep: rerun-sdk keeps every
             # stream made from Python (a batcher and a sender thread each) in a registry
@@ -298,14 +314,33 @@ class Recorder:
             sweep_orphaned_streams()
 
     def _flush(self) -> None:
+        if self.failed is not None:
+            return
         try:
             self._rec.flush(timeout_sec=5.0)
             self.stats.flushes += 1
-        except Exception:
+        except Exception as exc:
             self.stats.errors += 1
-            log.exception("recorder flush failed", path=str(self.path))
+            self._stop(exc)
+
+    def _stop(self, exc: BaseException) -> None:
+        """The file cannot be written any more: say so once, drop what is queued."""
+        reason = f"recording stopped: {self.path}: {type(exc).__name__}: {exc}{free_space_note(self.path)}"
+        with self._cond:
+            self.failed = reason
+            self.stats.lost += len(self._bulk) + len(self._critical)
+            self._bulk.clear()
+            self._critical.clear()
+        log.error("recording stopped", run_id=self.run_id, reason=reason)
+        if self._on_fault is not None:
+            try:
+                self._on_fault(reason)
+            except Exception as cb_exc:  # the recording is over either way
+                log.error("recorder fault callback failed", error=repr(cb_exc))
 
     def _write_safely(self, record: _Record) -> None:
+        if self.failed is not None:
+            return
         try:
             self._rec.set_time(TIMELINE, duration=max(0.0, record.t - self._t0))
             getattr(self, f"_write_{record.kind}")(record.payload)
@@ -375,6 +410,15 @@ class Recorder:
                 for k, v in metadata.items()}
         self._rec.send_property("run", rr.AnyValues(**flat))
 
+
+
+def free_space_note(path: Path) -> str:
+    """`` (12.0 MiB free on its disk)`` for the folder of ``path``, or ``""`` if unknown."""
+    try:
+        free = shutil.disk_usage(path.parent).free
+    except OSError:
+        return ""
+    return f" ({free / 2**20:.1f} MiB free on its disk)"
 
 
 def machine_to_recording(machine, recorder: Recorder):

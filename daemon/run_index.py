@@ -6,6 +6,12 @@ transaction with ``synchronous=FULL``, so a crash loses nothing already written;
 start :meth:`RunIndex.recover` marks every ``running`` row whose process no longer exists as
 ``interrupted``.
 
+A full disk does not take the index down with it: beside the database a reserve file
+(``runs.sqlite.reserve``, 4 MiB by default) is kept; a write refused for lack of space
+frees the reserve and is tried once more, so the end of the run that filled the disk is
+still recorded (:attr:`RunIndex.reserve_used` says it happened; the reserve is made again
+at the next start). Only a write that fails after that raises :class:`RunIndexFull`.
+
     index = RunIndex(state_directory() / "runs.sqlite")
     index.recover()                                   # at service start
     index.begin("r17", {"config_digest": digest, "seed": 3, "recording": "/var/lib/oetdm/r17.rrd",
@@ -24,7 +30,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 RUNNING = "running"
 #: Outcomes a finished run may have.
@@ -51,6 +57,13 @@ CREATE INDEX IF NOT EXISTS runs_outcome ON runs(outcome);
 
 class RunIndexError(ValueError):
     """A run index operation that makes no sense (unknown run, duplicate id, bad outcome)."""
+
+
+class RunIndexFull(OSError):
+    """The index could not be written: no space even after its reserve was freed."""
+
+
+DEFAULT_RESERVE_BYTES = 4 * 2**20
 
 
 @dataclass(frozen=True)
@@ -131,9 +144,12 @@ class RunIndex:
     """The run index at ``path`` (created with its folder). Safe to use from several threads
     and processes; every method commits before it returns."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, reserve_bytes: int = DEFAULT_RESERVE_BYTES) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.reserve_path = self.path.with_name(self.path.name + ".reserve")
+        #: True once a write needed the reserve (the disk filled up).
+        self.reserve_used = False
         self._lock = threading.Lock()
         self._db = sqlite3.connect(self.path, timeout=10.0, isolation_level=None,
                                    check_same_thread=False)
@@ -141,6 +157,7 @@ class RunIndex:
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.executescript(_SCHEMA)
+        self.reserve_ok = make_reserve(self.reserve_path, reserve_bytes)
 
     def close(self) -> None:
         with self._lock:
@@ -167,14 +184,12 @@ class RunIndex:
         if columns["recording"] is not None:
             columns["recording"] = str(columns["recording"])
         pid = os.getpid()
+        row = (run_id, started, columns["config_digest"], columns["seed"], columns["recording"],
+               RUNNING, pid, process_start_ticks(pid), boot_id(), _dumps(meta))
         try:
-            with self._transaction() as db:
-                db.execute(
-                    "INSERT INTO runs (run_id, started_at, config_digest, seed, recording, outcome,"
-                    " pid, proc_start, boot_id, extra) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                    (run_id, started, columns["config_digest"], columns["seed"],
-                     columns["recording"], RUNNING, pid, process_start_ticks(pid), boot_id(),
-                     _dumps(meta)))
+            self._write(lambda db: db.execute(
+                "INSERT INTO runs (run_id, started_at, config_digest, seed, recording, outcome,"
+                " pid, proc_start, boot_id, extra) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", row))
         except sqlite3.IntegrityError:
             raise RunIndexError(f"run {run_id!r} is already in the index") from None
         return self._require(run_id)
@@ -185,7 +200,8 @@ class RunIndex:
         if outcome not in OUTCOMES:
             raise RunIndexError(f"outcome: expected one of {', '.join(OUTCOMES)}, got {outcome!r}")
         ended = float(extra.pop("ended_at", time.time()))
-        with self._transaction() as db:
+
+        def update(db: sqlite3.Connection) -> None:
             row = db.execute("SELECT outcome, extra FROM runs WHERE run_id = ?", (run_id,)).fetchone()
             if row is None:
                 raise RunIndexError(f"run {run_id!r} is not in the index")
@@ -194,6 +210,8 @@ class RunIndex:
             merged = {**json.loads(row["extra"]), **extra}
             db.execute("UPDATE runs SET outcome = ?, ended_at = ?, extra = ? WHERE run_id = ?",
                        (outcome, ended, _dumps(merged), run_id))
+
+        self._write(update)
         return self._require(run_id)
 
     def recover(self) -> list[RunRecord]:
@@ -201,7 +219,9 @@ class RunIndex:
         (``extra.recovered_at``: when this was noticed); returns those runs."""
         now = time.time()
         marked: list[str] = []
-        with self._transaction() as db:
+
+        def mark(db: sqlite3.Connection) -> None:
+            marked.clear()
             rows = db.execute("SELECT run_id, pid, proc_start, boot_id, extra FROM runs "
                               "WHERE outcome = ?", (RUNNING,)).fetchall()
             for row in rows:
@@ -212,6 +232,8 @@ class RunIndex:
                 db.execute("UPDATE runs SET outcome = 'interrupted', extra = ? WHERE run_id = ?",
                            (_dumps(extra), row["run_id"]))
                 marked.append(row["run_id"])
+
+        self._write(mark)
         return [self._require(r) for r in marked]
 
     # ---- reading
@@ -239,6 +261,32 @@ class RunIndex:
     def _transaction(self) -> "_Transaction":
         return _Transaction(self._db, self._lock)
 
+    def _write(self, fn: Callable[[sqlite3.Connection], Any]) -> Any:
+        """Run ``fn(db)`` in a transaction; out of space: free the reserve, try once more."""
+        try:
+            with self._transaction() as db:
+                return fn(db)
+        except sqlite3.OperationalError as exc:
+            if not _is_full(exc):
+                raise
+            if not self._release_reserve():
+                raise RunIndexFull(f"run index {self.path}: {exc} (no reserve left)") from None
+        try:
+            with self._transaction() as db:
+                return fn(db)
+        except sqlite3.OperationalError as exc:
+            if not _is_full(exc):
+                raise
+            raise RunIndexFull(f"run index {self.path}: {exc}, even with its reserve freed") from None
+
+    def _release_reserve(self) -> bool:
+        try:
+            self.reserve_path.unlink()
+        except FileNotFoundError:
+            return False
+        self.reserve_used = True
+        return True
+
 
 class _Transaction:
     """``BEGIN IMMEDIATE`` … ``COMMIT`` (``ROLLBACK`` on error) under the index's lock."""
@@ -260,6 +308,29 @@ class _Transaction:
             self._db.execute("ROLLBACK" if exc_type else "COMMIT")
         finally:
             self._lock.release()
+
+
+def make_reserve(path: Path, size: int) -> bool:
+    """Write ``size`` bytes of zeros at ``path`` (real blocks, not a sparse file) unless it
+    is already there at that size; False (and no file) when the disk has no room."""
+    try:
+        if path.exists() and path.stat().st_size >= size:
+            return True
+        with open(path, "wb") as f:
+            chunk = bytes(min(size, 2**20))
+            left = size
+            while left > 0:
+                left -= f.write(chunk[: min(left, len(chunk))])
+            f.flush()
+            os.fsync(f.fileno())
+        return True
+    except OSError:
+        path.unlink(missing_ok=True)
+        return False
+
+
+def _is_full(exc: sqlite3.OperationalError) -> bool:
+    return "full" in str(exc).lower() or getattr(exc, "sqlite_errorcode", None) == 13
 
 
 def _dumps(data: Mapping[str, Any]) -> str:

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import shutil
+import sqlite3
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +28,7 @@ from daemon.recorder import Recorder, machine_to_recording
 from daemon.harvest_run import HarvestRun
 from daemon.heap import freeze_startup_objects, trim_heap
 from daemon.run import RunSettings, SwapRun
-from daemon.state import State, StateMachine
+from daemon.state import CommandRefused, State, StateMachine
 from daemon.supervisor import RestartPolicy, Supervisor, TaskHandle
 from devices.config import RigConfig
 from devices.errors import DeviceError
@@ -44,7 +46,11 @@ class ServiceOptions:
     bus: BusConfig = dataclasses.field(default_factory=BusConfig)
     run: RunSettings = dataclasses.field(default_factory=RunSettings)
     calibration_file: Path | None = None
-    run_index: Path | None = None  # default: record_dir / "runs.sqlite"
+    run_index: Path | None = None  # default: record_dir / "runs.sqlite" (keeps a reserve)
+    #: A run needs this much free space in ``record_dir`` to start, and holds when less is
+    #: left while it runs, MiB.
+    min_free_mb: float = 256.0
+    storage_period_s: float = 2.0  # how often the free space is looked at during a run
     state_period_s: float = 1.0
     preview_period_s: float = 2.0
     health_period_s: float = 0.5
@@ -70,6 +76,8 @@ class RigService:
         self.reports: list[dict] = []
         self._work: anyio.abc.TaskGroup | None = None
         self.index = None
+        self._storage_pending: str | None = None  # a storage fault waiting for a run to hold
+        self._space_low = False  # latched until the free space is back above the floor
         if options.calibration_file is not None and options.calibration_file.exists():
             self.calibration = Calibration.load(options.calibration_file)
 
@@ -102,6 +110,7 @@ class RigService:
                 sup.add("state", self._state_task, critical=True, heartbeat_timeout_s=10.0)
                 sup.add("health", self._health_task, critical=True, heartbeat_timeout_s=10.0)
                 sup.add("preview", self._preview_task)
+                sup.add("storage", self._storage_task, critical=True, heartbeat_timeout_s=30.0)
                 sup.add("work", self._work_task, critical=True, heartbeat_timeout_s=3600.0)
                 sup.add_cleanup(self._hold_traps, "hold traps")
                 self.supervisor = sup
@@ -256,6 +265,7 @@ class RigService:
                 "seconds": scene.extras["seconds"]}
 
     async def cmd_calibrate(self, _req) -> dict:
+        self._check_space("calibrate")
         run = self._new_run()
         self._start(self._calibrate, run)
         return {"started": "calibration", "run_id": run.run_id}
@@ -272,6 +282,7 @@ class RigService:
             run.finished.set()
 
     async def cmd_swap(self, req) -> dict:
+        self._check_space("swap")
         settings = self.run_settings
         if req.speed_um_s is not None:
             settings = dataclasses.replace(settings, speed_um_s=float(req.speed_um_s))
@@ -280,6 +291,7 @@ class RigService:
         return {"started": "swap", "run_id": run.run_id}
 
     async def cmd_harvest(self, req) -> dict:
+        self._check_space("harvest")
         settings = self.run_settings
         if req.speed_um_s is not None:
             settings = dataclasses.replace(settings, speed_um_s=float(req.speed_um_s))
@@ -313,9 +325,9 @@ class RigService:
             "kind": kind, "recording": str(path), "rig": self.config.rig.name, "seed": self.config.rig.seed,
             "config_digest": config_digest(source) if source.is_file() else self.config.source})
         try:
-            recorder = Recorder(path, run_id=run.run_id)
+            recorder = Recorder(path, run_id=run.run_id, on_fault=self._recording_failed)
         except Exception as exc:  # nothing has moved: the run is over before it began
-            self.index.finish(run.run_id, "failed", error=f"the recording could not be opened: {exc}")
+            self._index_finish(run.run_id, "failed", error=f"the recording could not be opened: {exc}")
             raise
         run.recorder = recorder
         remove = machine_to_recording(self.machine, recorder)
@@ -330,15 +342,87 @@ class RigService:
                                  "durations_s": report.durations_s, "rounds": report.rounds,
                                  "delivered": len(report.detected_final), "skipped": report.skipped})
             outcome = "ok" if report.ok else "aborted" if (report.error or "").startswith("aborted") else "failed"
-            self.index.finish(run.run_id, outcome, error=report.error,
-                              durations_s=report.durations_s)
+            self._index_finish(run.run_id, outcome, error=report.error, durations_s=report.durations_s,
+                               delivered=len(report.detected_final), **recording_extra(recorder))
         except BaseException:
-            self.index.finish(run.run_id, "error")
+            self._index_finish(run.run_id, "error", **recording_extra(recorder))
             raise
         finally:
             remove()
             recorder.close()
             trim_heap()  # the run's freed camera frames back to the system (daemon/heap.py)
+
+    # -------------------------------------------------------------- storage
+    def free_mb(self) -> float | None:
+        """Free space where the recordings go, MiB (None: the folder is not there)."""
+        try:
+            return shutil.disk_usage(self.options.record_dir).free / 2**20
+        except OSError:
+            return None
+
+    def _check_space(self, verb: str) -> None:
+        """Refuse to start a run that would fill the disk (nothing is changed)."""
+        free, floor = self.free_mb(), self.options.min_free_mb
+        if free is not None and free < floor:
+            raise CommandRefused(f"{verb}: only {free:.0f} MiB free in {self.options.record_dir} "
+                                 f"(a run needs {floor:g} MiB): free some space or record elsewhere")
+
+    def _recording_failed(self, reason: str) -> None:
+        """The recorder's worker thread: the recording stopped (a full disk)."""
+        self._loop.call_soon_threadsafe(self._storage_fault, reason)
+
+    def _storage_fault(self, reason: str) -> None:
+        """A write that failed, or free space below the floor: the rig holds with the reason
+        (traps where they are) now if the robots move or nothing runs, else as soon as they
+        do (the storage task looks again). ``resume`` lets the run go on unrecorded."""
+        self._storage_pending = reason
+        self._apply_storage_fault()
+
+    def _apply_storage_fault(self) -> None:
+        reason = self._storage_pending
+        if reason is None:
+            return
+        state, run = self.machine.state, self.run
+        moving = run is not None and run.moving and state in (State.RUNNING, State.PAUSED)
+        if moving and run.scheduler is not None:
+            run.scheduler.pause()
+        elif state not in (State.IDLE, State.HOLDING):
+            return  # detecting, planning, calibrating, aborting: hold once that step is over
+        self._storage_pending = None
+        self.machine.fault(reason, "storage")
+
+    def _index_finish(self, run_id: str, outcome: str, **extra: Any) -> None:
+        """The end of a run into the index; a write that fails is a storage fault, never
+        the run's or the service's failure."""
+        assert self.index is not None
+        try:
+            self.index.finish(run_id, outcome, **extra)
+        except (sqlite3.Error, OSError) as exc:
+            reason = f"run index: the end of run {run_id} ({outcome}) was not recorded: {exc}"
+            log.error("run index write failed", run_id=run_id, outcome=outcome, error=str(exc))
+            self._storage_fault(reason)
+            return
+        if self.index.reserve_used and not getattr(self, "_reserve_said", False):
+            self._reserve_said = True
+            log.warning("run index: the disk is full; its reserve was used", path=str(self.index.path))
+            self.machine_event("storage", detail="the disk is full: the run index used its reserve")
+
+    async def _storage_task(self, handle: TaskHandle) -> None:
+        """During a run, watch the free space where the recordings go (floor
+        ``min_free_mb``); apply a storage fault that waited for the run to hold."""
+        while True:
+            handle.beat()
+            self._apply_storage_fault()
+            active = self.machine.state not in (State.IDLE, State.HOLDING)
+            free, floor = self.free_mb(), self.options.min_free_mb
+            if free is not None and free >= floor:
+                self._space_low = False
+            elif free is not None and active and not self._space_low:
+                self._space_low = True
+                log.error("free space below the floor", free_mb=round(free, 1), floor_mb=floor)
+                self._storage_fault(f"storage: {free:.0f} MiB free in {self.options.record_dir}, below "
+                                    f"the floor of {floor:g} MiB; the recording would fill the disk")
+            await anyio.sleep(self.options.storage_period_s)
 
     async def cmd_pause(self, _req) -> dict:
         sched = self._scheduler()
@@ -352,10 +436,10 @@ class RigService:
             assert self.rig is not None
             bad = [n for n, h in self.rig.health().items() if not h.connected]
             if bad:
-                raise ValueError(f"resume: still faulty: {', '.join(bad)}")
+                raise CommandRefused(f"resume: still faulty: {', '.join(bad)}")
             moved = await self._stage_moved()
             if moved is not None:
-                raise ValueError(f"resume: {moved}; move it back or abort")
+                raise CommandRefused(f"resume: {moved}; move it back or abort")
         self.machine.transition(State.RUNNING, "resume command")
         sched.resume()
         return {}
@@ -428,8 +512,16 @@ class RigService:
 
     def _scheduler(self):
         if self.run is None or self.run.scheduler is None or not self.run.moving:
-            raise ValueError("no run is moving robots")
+            raise CommandRefused(f"{self.machine.state.value}: no run is moving robots")
         return self.run.scheduler
+
+
+def recording_extra(recorder: Recorder) -> dict[str, Any]:
+    """What the run index says of a run's recording: whole, or where it stopped."""
+    if recorder.failed is None:
+        return {"recording_complete": True}
+    return {"recording_complete": False, "recording_error": recorder.failed,
+            "records_lost": recorder.stats.lost}
 
 
 def health_json(h) -> dict:

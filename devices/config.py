@@ -6,12 +6,20 @@ each key is a field of the driver's settings dataclass (:class:`MMCameraSettings
 keys, wrong types and out-of-range values are all reported at once, each naming its
 ``section.key``. ``[rig] sim = true`` (or ``load_rig_config(path, sim=True)``, the
 ``--sim`` flag) swaps every device for its simulated twin.
+
+Checked as well: the rig name (one Zenoh key chunk: letters, digits, ``_ . -``), the seed
+range, orderings (``stage.travel_um`` as x0 < x1, y0 < y1). :func:`reference_problems`
+checks what the config names on this machine (the camera's ``.cfg``, the Micro-Manager
+folder, the stage's serial port) without opening anything; ``oetdm run`` calls it before
+any device is opened.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import re
 import tomllib
 import types
 import typing
@@ -25,6 +33,8 @@ from devices.projector.window import ProjectorSettings
 from devices.stage.proscan import ProScanSettings
 
 SIM_STAGE_URL = "sim://proscan"
+#: A rig name is one plain key chunk of ``oetdm/{rig}`` (and a file-name-safe word).
+RIG_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")
 
 
 class RigConfigError(ValueError):
@@ -54,6 +64,7 @@ POSITIVE = Range(0, math.inf, lo_open=True)
 RANGES: dict[str, Range | tuple[Any, ...]] = {
     "rig.gl": ("auto", "egl", "display", "none"),
     "rig.stage_transport": ("pty", "tcp"),
+    "rig.seed": Range(0, 2**32 - 1),
     "camera.exposure_ms": Range(0, 10_000, lo_open=True),
     "camera.binning": Range(1, 16),
     "camera.call_timeout_s": Range(0, 60, lo_open=True),
@@ -135,11 +146,12 @@ def parse_rig_config(data: dict[str, Any], source: str = "<config>", sim: bool |
     for name in data:
         if name not in SECTIONS:
             problems.append(f"unknown section [{name}] (known: {', '.join(SECTIONS)})")
-    rig_table = dict(data.get("rig", {}))
-    if sim is not None:
+    rig_table = dict(data.get("rig", {})) if isinstance(data.get("rig", {}), dict) else data["rig"]
+    if sim is not None and isinstance(rig_table, dict):
         rig_table["sim"] = sim
     rig = _build(RigSettings, "rig", rig_table, problems)
-    is_sim = bool(getattr(rig, "sim", False))
+    # sim as written, even when another [rig] key is wrong (no false "required" errors)
+    is_sim = isinstance(rig_table, dict) and rig_table.get("sim") is True
     stage_table = dict(data.get("stage", {}))
     if "url" not in stage_table:
         if is_sim:
@@ -160,9 +172,56 @@ def parse_rig_config(data: dict[str, Any], source: str = "<config>", sim: bool |
         "stage": _build(ProScanSettings, "stage", stage_table, problems),
         "field": _build(U2761ASettings, "field", field_table, problems) if field_enabled is True else None,
     }
+    problems += _order_problems(rig, built["stage"])
     if problems:
         raise RigConfigError(source, problems)
     return RigConfig(rig=rig, source=source, **built)
+
+
+def _order_problems(rig: RigSettings | None, stage: ProScanSettings | None) -> list[str]:
+    """Checks that involve more than one value, or a pattern: the name, orderings."""
+    problems = []
+    if rig is not None and not RIG_NAME.fullmatch(rig.name):
+        problems.append(f"rig.name = {rig.name[:80]!r} must be 1-64 letters, digits, '_', '.' or '-' "
+                        f"(it is a chunk of the Zenoh key oetdm/{{rig}}), not starting with '.' or '-'")
+    if stage is not None:
+        x0, y0, x1, y1 = stage.travel_um
+        if not (x0 < x1 and y0 < y1):
+            problems.append(f"stage.travel_um = {list(stage.travel_um)} must be [x0, y0, x1, y1] "
+                            f"with x0 < x1 and y0 < y1")
+    return problems
+
+
+def reference_problems(cfg: RigConfig) -> list[str]:
+    """What the config names on this machine that is not there (nothing is opened): the
+    camera's Micro-Manager ``.cfg`` and folder, the stage's serial port. The simulated rig
+    names nothing."""
+    if cfg.sim:
+        return []
+    problems = []
+    cf, mm = cfg.camera.config_file, cfg.camera.mm_path
+    if cf is not None and not Path(cf).is_file():
+        problems.append(f"camera.config_file = {cf!r}: no such file")
+    elif cf is not None and not os.access(cf, os.R_OK):
+        problems.append(f"camera.config_file = {cf!r}: not readable by this user")
+    if mm is not None and not Path(mm).is_dir():
+        problems.append(f"camera.mm_path = {mm!r}: no such folder")
+    url = cfg.stage.url
+    if url.startswith("sim://"):
+        problems.append(f"stage.url = {url!r} is the simulated stage: use --sim, or name the "
+                        f"ProScan's serial port")
+    elif "://" not in url and not Path(url).exists():
+        problems.append(f"stage.url = {url!r}: no such serial port (is the ProScan plugged in? "
+                        f"see deploy/99-oetdm-stage.rules)")
+    return problems
+
+
+def check_references(cfg: RigConfig) -> RigConfig:
+    """Raise :class:`RigConfigError` listing :func:`reference_problems`; else ``cfg``."""
+    problems = reference_problems(cfg)
+    if problems:
+        raise RigConfigError(cfg.source, problems)
+    return cfg
 
 
 # ------------------------------------------------------------------ checking
@@ -255,5 +314,5 @@ def _resolve_paths(cfg: RigConfig, base: Path) -> RigConfig:
     return cfg
 
 
-__all__ = ["RigConfig", "RigConfigError", "RigSettings", "load_rig_config", "parse_rig_config",
-           "SIM_STAGE_URL"]
+__all__ = ["RigConfig", "RigConfigError", "RigSettings", "check_references", "load_rig_config",
+           "parse_rig_config", "reference_problems", "RIG_NAME", "SIM_STAGE_URL"]

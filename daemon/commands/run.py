@@ -1,10 +1,19 @@
-"""``oetdm run``: the rig service (what systemd starts); see :mod:`daemon.service`."""
+"""``oetdm run``: the rig service (what systemd starts); see :mod:`daemon.service`.
+
+Everything is checked before anything is opened or created: the whole rig config (names,
+ranges, orderings, the files and ports it names), ``--rig``, ``--port``, the Zenoh config,
+the folders, the calibration file. A problem is printed naming its field, exit code 2, no
+device opened, nothing written on disk (under systemd's restart policy a bad config must
+not reopen the hardware again and again).
+"""
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 from pathlib import Path
+from typing import Any
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -18,6 +27,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, default=7447, help="loopback port when no --zenoh-config (7447)")
     p.add_argument("--rig", default=None, help="rig name in the key space (default: the config's)")
     p.add_argument("--record-dir", type=Path, default=Path("runs"), help="where recordings go")
+    p.add_argument("--run-index", type=Path, default=None,
+                   help="the run index (SQLite; default RECORD_DIR/runs.sqlite): put it on another "
+                        "file system than the recordings so a full disk cannot take it down")
+    p.add_argument("--min-free-mb", type=float, default=256.0,
+                   help="free space a run needs in RECORD_DIR to start; less while it runs holds the rig (MiB)")
     p.add_argument("--calibration", type=Path, default=None, help="calibration file to load and save")
     p.add_argument("--json-logs", action="store_true", help="JSON log lines (default under systemd)")
     p.add_argument("--tick-thread", action="store_true",
@@ -39,16 +53,7 @@ def run(args: argparse.Namespace) -> int:
     from devices.config import RigConfigError, load_rig_config
 
     configure_logging(json=True if args.json_logs else None)
-    try:
-        config = load_rig_config(args.config, sim=True if args.sim else None)
-    except (OSError, RigConfigError) as exc:
-        raise CommandError(str(exc)) from None
-    rig = args.rig or config.rig.name
-    if args.zenoh_config is not None:
-        bus = BusConfig(rig=rig, zenoh_config_file=args.zenoh_config)
-    else:
-        bus = BusConfig.on_port(args.port, rig=rig)
-    _check_security(bus, args.allow_insecure_network)
+    config, bus = validate(args)
     world = None
     if config.sim:
         from sim.layout import random_layout
@@ -56,7 +61,8 @@ def run(args: argparse.Namespace) -> int:
 
         world = World(random_layout(config.rig.seed, n_robots=3, n_spheres=14, debris="low"),
                       seed=config.rig.seed)
-    options = ServiceOptions(record_dir=args.record_dir, bus=bus, calibration_file=args.calibration)
+    options = ServiceOptions(record_dir=args.record_dir, bus=bus, calibration_file=args.calibration,
+                             run_index=args.run_index, min_free_mb=args.min_free_mb)
     if args.tick_thread:
         options = dataclasses.replace(options, run=dataclasses.replace(options.run, tick_thread=True))
     service = RigService(config, options, world=world)
@@ -69,6 +75,100 @@ def run(args: argparse.Namespace) -> int:
         print(f"oetdm run: giving up: {exc}")
         return 1
     return 0
+
+
+def validate(args: argparse.Namespace) -> tuple[Any, Any]:
+    """The rig config and the bus config, or :class:`~daemon.cli.CommandError` (exit 2)
+    naming the first field that is wrong. Opens nothing, creates nothing."""
+    from daemon.bus import BusConfig, BusError, key_prefix
+    from daemon.cli import CommandError
+    from devices.config import RIG_NAME, RigConfigError, check_references, load_rig_config
+
+    try:
+        config = check_references(load_rig_config(args.config, sim=True if args.sim else None))
+    except (OSError, RigConfigError) as exc:
+        raise CommandError(str(exc)) from None
+    rig = args.rig if args.rig is not None else config.rig.name
+    try:
+        key_prefix(rig)
+    except BusError as exc:
+        raise CommandError(f"--rig: {exc}") from None
+    if not RIG_NAME.fullmatch(rig):
+        raise CommandError(f"--rig: {rig[:80]!r} must be 1-64 letters, digits, '_', '.' or '-', "
+                           f"not starting with '.' or '-'")
+    if not 1 <= args.port <= 65535:
+        raise CommandError(f"--port: expected a TCP port in [1, 65535], got {args.port}")
+    if not args.min_free_mb >= 0:
+        raise CommandError(f"--min-free-mb: expected a number >= 0, got {args.min_free_mb}")
+    _check_folder("--record-dir", args.record_dir)
+    if args.run_index is not None:
+        _check_file_target("--run-index", args.run_index)
+    if args.calibration is not None:
+        _check_calibration(args.calibration)
+    if args.zenoh_config is not None:
+        _check_readable("--zenoh-config", args.zenoh_config)
+        bus = BusConfig(rig=rig, zenoh_config_file=args.zenoh_config)
+        try:
+            bus.zenoh_config()
+        except Exception as exc:  # zenoh.ZError: the file's own message
+            raise CommandError(f"--zenoh-config {args.zenoh_config}: not a usable Zenoh config: {exc}") from None
+    else:
+        bus = BusConfig.on_port(args.port, rig=rig)
+    _check_security(bus, args.allow_insecure_network)
+    return config, bus
+
+
+def _check_readable(option: str, path: Path) -> None:
+    from daemon.cli import CommandError
+
+    if not path.is_file():
+        raise CommandError(f"{option} {path}: no such file")
+    if not os.access(path, os.R_OK):
+        raise CommandError(f"{option} {path}: not readable by this user")
+
+
+def _existing_parent(path: Path) -> Path:
+    p = path.absolute()
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def _check_folder(option: str, path: Path) -> None:
+    """A folder that exists and can be written, or can be made (it is not made here)."""
+    from daemon.cli import CommandError
+
+    if path.exists():
+        if not path.is_dir():
+            raise CommandError(f"{option} {path}: exists and is not a folder")
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise CommandError(f"{option} {path}: not writable by this user")
+        return
+    parent = _existing_parent(path)
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise CommandError(f"{option} {path}: cannot be created ({parent} is not a writable folder)")
+
+
+def _check_file_target(option: str, path: Path) -> None:
+    from daemon.cli import CommandError
+
+    if path.exists() and not path.is_file():
+        raise CommandError(f"{option} {path}: exists and is not a file")
+    _check_folder(option, path.parent)
+
+
+def _check_calibration(path: Path) -> None:
+    """An existing calibration file must load; else its folder must take the one made."""
+    from daemon.cli import CommandError
+    from pipeline.calibration import Calibration
+
+    if not path.exists():
+        _check_file_target("--calibration", path)
+        return
+    try:
+        Calibration.load(path)
+    except Exception as exc:
+        raise CommandError(f"--calibration {path}: cannot be loaded: {type(exc).__name__}: {exc}") from None
 
 
 def _check_security(bus, allow_insecure: bool) -> None:

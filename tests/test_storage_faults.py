@@ -1,0 +1,161 @@
+"""Storage faults are faults (issue 14): a disk that fills during a run, the run index on a
+full disk, the free-space floor.
+
+The full disks are real: a small tmpfs mounted for the test (this needs root, which the
+project's machines and CI have); where mounting is impossible the tests are skipped and say
+why. Nothing here is mocked.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+import structlog
+
+from daemon.recorder import Recorder
+from daemon.run_index import RunIndex, RunIndexFull
+
+
+def _mount_tmpfs(where: Path, size_mb: int) -> None:
+    where.mkdir(parents=True, exist_ok=True)
+    proc = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_mb}m", "tmpfs", str(where)],
+                          capture_output=True, text=True)
+    if proc.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs to fill (needs root): {proc.stderr.strip()}")
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 24 MiB file system of its own, unmounted afterwards."""
+    where = tmp_path / "disk"
+    _mount_tmpfs(where, 24)
+    yield where
+    subprocess.run(["umount", "-l", str(where)], check=False)
+
+
+def fill(disk: Path, leave_bytes: int = 0) -> Path:
+    """Write a filler file until only ``leave_bytes`` are free (0: until ENOSPC)."""
+    filler = disk / f"filler{len(list(disk.glob('filler*')))}"
+    chunk = bytes(2**16)
+    with open(filler, "wb", buffering=0) as f:
+        try:
+            while os.statvfs(disk).f_bavail * os.statvfs(disk).f_frsize > leave_bytes:
+                f.write(chunk)
+        except OSError:
+            pass  # ENOSPC: full
+    return filler
+
+
+def test_a_recording_on_a_disk_that_fills_stops_once_and_says_why(small_disk):
+    """Full 16-bit frames into a 24 MiB file system: the recording stops at the first
+    refused write, with one log line and one call of ``on_fault`` naming the file and the
+    free space; everything logged afterwards is refused and counted. Before, every flush
+    failed again and logged a traceback (once a second)."""
+    calls: list[str] = []
+    stopped = threading.Event()
+
+    def on_fault(reason: str) -> None:
+        calls.append(reason)
+        stopped.set()
+
+    rng = np.random.default_rng(0)
+    frame = rng.integers(0, 65535, (1024, 1024), dtype=np.uint16)  # 2 MiB, barely compressible
+    with structlog.testing.capture_logs() as logs:
+        rec = Recorder(small_disk / "run.rrd", run_id="full", preview_hz=1e6, flush_every_s=0.05,
+                       on_fault=on_fault)
+        for _ in range(200):
+            if stopped.wait(0.02):
+                break
+            rec.log_frame(frame, full=True)
+        assert stopped.wait(30), "the recording never noticed the full disk"
+        for _ in range(20):
+            assert not rec.log_frame(frame, full=True)
+        rec.log_event({"kind": "after"})
+        rec.close()
+    assert len(calls) == 1, calls
+    assert str(small_disk / "run.rrd") in calls[0] and "MiB free" in calls[0], calls[0]
+    assert rec.failed == calls[0]
+    assert rec.stats.lost >= 21
+    ours = [e for e in logs if "record" in e["event"]]
+    assert [e["event"] for e in ours] == ["recording stopped"], ours
+
+
+def test_the_run_index_records_the_end_of_a_run_on_a_full_disk(small_disk):
+    """The disk fills between a run's start and its end: the end is still written (the
+    index frees its reserve for it), and a second index opened on the same file reads it.
+    Before, the write failed with 'database or disk is full' and, after a restart, the
+    run that delivered was listed ``interrupted``."""
+    index = RunIndex(small_disk / "runs.sqlite")
+    assert index.reserve_path.stat().st_size == 4 * 2**20
+    index.begin("r1", {"seed": 1})
+    filler = fill(small_disk)
+    assert os.statvfs(small_disk).f_bavail == 0
+    rec = index.finish("r1", "ok", recording_complete=False, note="x" * 20000)
+    assert rec.outcome == "ok" and index.reserve_used
+    assert not index.reserve_path.exists()
+    index.close()
+    again = RunIndex(small_disk / "runs.sqlite")
+    assert again.get("r1").outcome == "ok" and again.get("r1").extra["recording_complete"] is False
+    # once the reserve is spent too, a write that finds no room fails clearly
+    fill(small_disk)
+    with pytest.raises(RunIndexFull, match="runs.sqlite"):
+        for i in range(200):  # until the pages SQLite already holds are used up
+            again.begin(f"big{i}", {"note": "y" * 200_000})
+    again.close()
+    filler.unlink()
+    for f in small_disk.glob("filler*"):
+        f.unlink()
+    third = RunIndex(small_disk / "runs.sqlite")
+    assert third.reserve_ok and third.reserve_path.stat().st_size == 4 * 2**20
+    third.close()
+
+
+@pytest.mark.slow
+def test_a_disk_that_fills_during_a_run_holds_the_rig_and_the_run_is_indexed_as_it_ended(tmp_path):
+    """The record directory is a 64 MiB file system that fills while the robots move: the
+    rig holds at once with the reason (state and events on the bus, one log line), the
+    operator resumes, the run delivers unrecorded, and the run index says ``ok`` with the
+    recording cut short -- also after a restart. Before: the recording stopped silently,
+    a traceback a second, the index write failed after the run delivered, and after a
+    restart the run was listed ``interrupted``."""
+    from service_fixtures import ServiceThread
+
+    disk = tmp_path / "disk"
+    _mount_tmpfs(disk, 64)
+    try:
+        with structlog.testing.capture_logs() as logs:
+            with ServiceThread(tmp_path, record_dir=disk, min_free_mb=0.0) as svc:
+                rc, reply = svc.client("swap", "{}")
+                assert reply["ok"], reply
+                run_id = reply["run_id"]
+                svc.wait_for(lambda s: s["state"] == "running", 240, "the moves")
+                fill(disk)
+                held = svc.wait_for(lambda s: s["state"] == "holding", 30, "a hold")
+                assert held["last_fault"]["source"] == "storage", held
+                assert "recording stopped" in held["last_fault"]["reason"], held
+                rc, status = svc.client("status")
+                assert status["state"]["last_fault"]["reason"] == held["last_fault"]["reason"]
+                frozen = svc.service.run.scheduler.run_time_s
+                assert svc.service.run.scheduler.paused
+                rc, reply = svc.client("resume")
+                assert reply["ok"], reply
+                done = svc.wait_for(lambda s: s["state"] in ("idle", "holding"), 400, "the end")
+                assert done["state"] == "idle", done
+                assert svc.service.run.scheduler.run_time_s > frozen
+                record = svc.service.index.get(run_id)
+                assert record.outcome == "ok", record
+                assert record.extra["recording_complete"] is False
+                assert "recording stopped" in record.extra["recording_error"]
+        ours = [e for e in logs if e["event"] in ("recording stopped", "recorder flush failed",
+                                                  "recorder failed to write", "run index write failed")]
+        assert [e["event"] for e in ours] == ["recording stopped"], ours
+        with ServiceThread(tmp_path, record_dir=disk, min_free_mb=0.0) as again:  # a restart
+            record = again.service.index.get(run_id)
+            assert record.outcome == "ok", record
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], check=False)
