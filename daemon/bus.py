@@ -37,6 +37,11 @@ from daemon.state import CommandRefused, StateEvent, StateMachine, StateSnapshot
 log = structlog.get_logger(__name__)
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+#: Zenoh's largest message a session takes in (``transport/link/rx/max_message_size``).
+#: Zenoh's own default is 1 GiB, so a 256 MiB query was held whole before the 64 KiB check
+#: of a command; 1 MiB is above every message the bus carries (a preview frame: 256 KiB).
+MAX_MESSAGE_BYTES = 2**20
+ZENOH_DEFAULT_MAX_MESSAGE = 2**30
 Handler = Callable[[Request], Awaitable[Mapping[str, Any] | None]]
 _FORBIDDEN_IN_RIG = set("/*$?#")
 
@@ -69,6 +74,11 @@ class BusConfig:
     #: A handler taking longer gets an error reply (the handler is cancelled), s.
     handler_timeout_s: float = 5.0
     limits: Limits = field(default_factory=Limits)
+    #: Largest Zenoh message taken in; a config file that leaves Zenoh's default gets this.
+    max_message_bytes: int = MAX_MESSAGE_BYTES
+    #: Zenoh users dictionary (``user:password`` lines): every session that connects must
+    #: log in (``oetdm run`` sets it; see :mod:`daemon.credentials`). None: no login.
+    users_file: Path | None = None
 
     @property
     def prefix(self) -> str:
@@ -81,18 +91,50 @@ class BusConfig:
 
     def zenoh_config(self) -> zenoh.Config:
         if self.zenoh_config_file is not None:
-            return zenoh.Config.from_file(str(self.zenoh_config_file))
+            cfg = zenoh.Config.from_file(str(self.zenoh_config_file))
+            return bound_messages(cfg, self.max_message_bytes)
         cfg = zenoh.Config()
         cfg.insert_json5("mode", json.dumps(self.mode))
         cfg.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         cfg.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
         cfg.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
+        cfg.insert_json5("transport/link/rx/max_message_size", str(int(self.max_message_bytes)))
+        if self.users_file is not None:
+            cfg.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(self.users_file)))
         return cfg
 
+    def endpoints(self) -> list[str]:
+        """The endpoints the session listens on (from the config file when there is one)."""
+        if self.zenoh_config_file is None:
+            return list(self.listen)
+        try:
+            cfg = self.zenoh_config()
+            value = json.loads(cfg.get_json("listen/endpoints"))
+            mode = json.loads(cfg.get_json("mode")) or "peer"
+        except Exception:
+            return [f"(from {self.zenoh_config_file})"]
+        if isinstance(value, dict):  # Zenoh's defaults: one list per mode
+            value = value.get(mode) or []
+        return [str(v) for v in value or []]
 
-def client_config(connect: str | list[str], timeout_s: float = 2.0) -> zenoh.Config:
+
+def bound_messages(cfg: zenoh.Config, max_bytes: int = MAX_MESSAGE_BYTES) -> zenoh.Config:
+    """``cfg`` with ``transport/link/rx/max_message_size`` set to ``max_bytes`` unless the
+    config already chose a bound of its own (anything but Zenoh's 1 GiB default)."""
+    try:
+        current = int(json.loads(cfg.get_json("transport/link/rx/max_message_size")))
+    except Exception:
+        current = ZENOH_DEFAULT_MAX_MESSAGE
+    if current >= ZENOH_DEFAULT_MAX_MESSAGE:
+        cfg.insert_json5("transport/link/rx/max_message_size", str(int(max_bytes)))
+    return cfg
+
+
+def client_config(connect: str | list[str], timeout_s: float = 2.0,
+                  credential: Any = None) -> zenoh.Config:
     """Client mode connecting to ``connect``; ``zenoh.open`` fails after ``timeout_s`` when
-    nobody answers (used by ``oetdm client`` and tests)."""
+    nobody answers (used by ``oetdm client`` and tests). ``credential`` (``.user``,
+    ``.password``): log in to a daemon that asks for a password."""
     endpoints = [connect] if isinstance(connect, str) else list(connect)
     cfg = zenoh.Config()
     cfg.insert_json5("mode", '"client"')
@@ -100,6 +142,10 @@ def client_config(connect: str | list[str], timeout_s: float = 2.0) -> zenoh.Con
     cfg.insert_json5("connect/timeout_ms", str(max(1, int(timeout_s * 1000))))
     cfg.insert_json5("connect/exit_on_failure", "true")
     cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES))
+    if credential is not None:
+        cfg.insert_json5("transport/auth/usrpwd/user", json.dumps(credential.user))
+        cfg.insert_json5("transport/auth/usrpwd/password", json.dumps(credential.password))
     return cfg
 
 
@@ -177,7 +223,7 @@ class Bus:
         try:
             session = await anyio.to_thread.run_sync(zenoh.open, self.config.zenoh_config())
         except zenoh.ZError as exc:
-            raise BusError(f"cannot open the Zenoh session ({self.config.listen}): {exc}") from exc
+            raise BusError(f"cannot open the Zenoh session ({self.config.endpoints()}): {exc}") from exc
         self._session = session
         try:
             json_enc = zenoh.Encoding.APPLICATION_JSON
@@ -194,7 +240,8 @@ class Bus:
             raise
         if self.state is not None:
             self._remove_listener = self.attach(self.state)
-        log.info("bus open", prefix=p, listen=list(self.config.listen), mode=self.config.mode)
+        log.info("bus open", prefix=p, listen=self.config.endpoints(),
+                 config=str(self.config.zenoh_config_file or "built in"))
         return self
 
     def close(self) -> None:
@@ -319,11 +366,11 @@ class Bus:
         payload = query.payload
         if payload is None:
             return None
-        raw = payload.to_bytes()
         limit = self.config.limits.max_payload_bytes
-        if len(raw) > limit:
-            return f"payload: expected at most {limit} bytes, got {len(raw)}"
-        return raw
+        size = len(payload)  # before any copy into Python
+        if size > limit:
+            return f"payload: expected at most {limit} bytes, got {size}"
+        return payload.to_bytes()
 
     def _reply(self, query: zenoh.Query, key: str, reply: Mapping[str, Any]) -> None:
         query.reply(key, dumps(reply), encoding=zenoh.Encoding.APPLICATION_JSON)

@@ -15,7 +15,11 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Mapping
 
+from pipeline.jsonlimits import JSONDepthError, loads_limited
+
 MAX_PAYLOAD_BYTES = 64 * 1024
+#: No command nests deeper than 4 levels.
+MAX_JSON_DEPTH = 16
 
 
 class RequestError(ValueError):
@@ -120,6 +124,17 @@ def _point(value: Any, where: str, limits: Limits) -> tuple[float, float]:
             raise RequestError(f"{where}: expected a point inside {list(limits.area_um)} µm, "
                                f"got [{x:g}, {y:g}]")
     return (x, y)
+
+
+def _text(value: str, where: str) -> str:
+    """``value`` if it is valid Unicode text: JSON's ``\\ud800`` escapes decode to lone
+    surrogates, which no file, log or recording can hold (the reason went missing)."""
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError:
+        raise RequestError(f"{where}: expected valid Unicode text, got a lone surrogate "
+                           f"(an unpaired \\ud800-\\udfff escape)") from None
+    return value
 
 
 def _only_fields(verb: str, data: Mapping, allowed: tuple[str, ...]) -> None:
@@ -253,7 +268,7 @@ class AbortRequest(Request):
         if not isinstance(reason, str) or len(reason) > 200:
             raise RequestError(f"reason: expected a string of at most 200 characters, got "
                                f"{_typename(reason)}")
-        return cls(reason=reason)
+        return cls(reason=_text(reason, "reason"))
 
 
 @dataclass(frozen=True)
@@ -317,7 +332,9 @@ def decode_payload(payload: bytes | str | None, limits: Limits = Limits()) -> di
     if not raw.strip():
         return {}
     try:
-        data = json.loads(raw, parse_constant=_reject_constant)
+        data = loads_limited(raw, MAX_JSON_DEPTH, parse_constant=_reject_constant)
+    except JSONDepthError as exc:
+        raise RequestError(f"payload: expected a JSON object, got too deeply nested JSON ({exc})") from None
     except RequestError:
         raise
     except (UnicodeDecodeError, ValueError) as exc:  # JSONDecodeError, huge integers

@@ -102,10 +102,23 @@ def _endpoints(cfg: zenoh.Config, key: str, mode: str) -> list[str]:
     return [str(v) for v in value or []]
 
 
+def dictionary_users(path: Any) -> int:
+    """How many ``user:password`` lines the Zenoh users dictionary at ``path`` has (0 when
+    it is missing, unreadable or empty: Zenoh then lets every session in)."""
+    if not path:
+        return 0
+    try:
+        lines = Path(str(path)).read_text().splitlines()
+    except (OSError, UnicodeDecodeError):
+        return 0
+    return sum(1 for ln in lines if ln.strip() and not ln.lstrip().startswith("#")
+               and ln.partition(":")[0].strip() and ln.partition(":")[2].strip())
+
+
 def session_protection(cfg: zenoh.Config) -> SessionProtection:
     tls = _get(cfg, "transport/link/tls") or {}
     return SessionProtection(
-        password_auth=bool(_get(cfg, "transport/auth/usrpwd/dictionary_file")),
+        password_auth=dictionary_users(_get(cfg, "transport/auth/usrpwd/dictionary_file")) > 0,
         pubkey_auth=bool(_get(cfg, "transport/auth/pubkey/known_keys_file")),
         mtls=bool(tls.get("enable_mtls")) and bool(tls.get("root_ca_certificate")),
         acl_default_deny=bool(_get(cfg, "access_control/enabled"))
@@ -186,7 +199,10 @@ def security_problems(source: Any) -> list[str]:
     for exp in network_exposures(cfg):
         where = f"{exp.setting} {exp.value} ({exp.reason})"
         if exp.setting == "listen/endpoints" and not guard.authenticates(split_endpoint(exp.value)[0]):
-            problems.append(f"{where} accepts connections without authentication")
+            dictionary = _get(cfg, "transport/auth/usrpwd/dictionary_file")
+            why = (f" (the users dictionary {dictionary} has no user:password line, or cannot be "
+                   f"read: Zenoh then lets anyone in)" if dictionary else "")
+            problems.append(f"{where} accepts connections without authentication{why}")
         elif not guard.acl_default_deny:
             problems.append(f"{where} is reachable but access_control is not enabled with "
                             f'default_permission "deny"')

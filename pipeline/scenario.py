@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from pipeline.checker import ObstacleMap, RobotTask, check_plan, segment_square_distance
+from pipeline.jsonlimits import JSONDepthError, loads_limited
 from pipeline.planning import AgentSpec, GridProblem, PlanResult, plan_paths
 from pipeline.planning.prioritized import PlannerOptions
 from pipeline.scene import cells_touching_disk
@@ -60,7 +61,9 @@ def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario file; raises :class:`ScenarioError`."""
     path = Path(path)
     try:
-        data = json.loads(path.read_text())
+        data = loads_limited(path.read_text())
+    except JSONDepthError as exc:
+        raise ScenarioError(f"scenario {path} is not a usable JSON document: {exc}") from None
     except FileNotFoundError:
         raise ScenarioError(f"scenario file not found: {path}") from None
     except (OSError, UnicodeDecodeError) as exc:

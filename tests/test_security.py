@@ -62,18 +62,43 @@ def test_multicast_scouting_and_remote_connect_need_the_acl() -> None:
     assert problems and "connect/endpoints tcp/10.1.2.3:7447" in problems[0]
 
 
+def _with_users(template: str, tmp_path: Path, users: str = "ana:secret\n") -> Path:
+    """The template with its users dictionary at a real file holding ``users``."""
+    dictionary = tmp_path / "users.txt"
+    dictionary.write_text(users)
+    text = (TEMPLATES / template).read_text().replace("/etc/oetdm/zenoh/users.txt", str(dictionary))
+    path = tmp_path / template
+    path.write_text(text)
+    return path
+
+
 @pytest.mark.parametrize("template", ["rig-auth.json5", "rig-mtls.json5"])
-def test_accepts_the_shipped_authenticated_templates(template: str) -> None:
-    path = TEMPLATES / template
+def test_accepts_the_shipped_authenticated_templates(template: str, tmp_path: Path) -> None:
+    path = _with_users(template, tmp_path)
     assert network_exposures(path)                            # they do listen on 0.0.0.0
     check_endpoint_security(path)
     check_endpoint_security(BusConfig(zenoh_config_file=path))
 
 
-def test_password_auth_without_acl_is_refused() -> None:
+@pytest.mark.parametrize("users", ["", "# nobody yet\n\n", None])
+def test_an_empty_or_missing_users_dictionary_is_no_authentication(users, tmp_path: Path) -> None:
+    """Zenoh lets every session in when the dictionary has no user (the probe found the
+    start-up check passing on an empty file)."""
+    path = _with_users("rig-auth.json5", tmp_path, users or "")
+    if users is None:
+        (tmp_path / "users.txt").unlink()
+    problems = security_problems(path)
+    assert len(problems) == 1 and "accepts connections without authentication" in problems[0], problems
+    assert "has no user:password line" in problems[0]
+    with pytest.raises(InsecureNetworkError):
+        check_endpoint_security(path)
+
+
+def test_password_auth_without_acl_is_refused(tmp_path: Path) -> None:
+    (tmp_path / "users.txt").write_text("ben:pw\n")
     cfg = config(mode="peer", listen__endpoints=["tcp/0.0.0.0:7447"],
                  scouting__multicast__enabled=False,
-                 transport__auth__usrpwd__dictionary_file="/etc/oetdm/zenoh/users.txt")
+                 transport__auth__usrpwd__dictionary_file=str(tmp_path / "users.txt"))
     assert security_problems(cfg) == [
         'listen/endpoints tcp/0.0.0.0:7447 (all interfaces) is reachable but access_control '
         'is not enabled with default_permission "deny"']

@@ -8,6 +8,7 @@ why. Nothing here is mocked.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import threading
@@ -116,6 +117,7 @@ def test_the_run_index_records_the_end_of_a_run_on_a_full_disk(small_disk):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1500)
 def test_a_disk_that_fills_during_a_run_holds_the_rig_and_the_run_is_indexed_as_it_ended(tmp_path):
     """The record directory is a 64 MiB file system that fills while the robots move: the
     rig holds at once with the reason (state and events on the bus, one log line), the
@@ -129,7 +131,11 @@ def test_a_disk_that_fills_during_a_run_holds_the_rig_and_the_run_is_indexed_as_
     _mount_tmpfs(disk, 64)
     try:
         with structlog.testing.capture_logs() as logs:
-            with ServiceThread(tmp_path, record_dir=disk, min_free_mb=0.0) as svc:
+            svc = ServiceThread(tmp_path, record_dir=disk, min_free_mb=0.0)
+            cfg = svc.service.config  # the twin renders on the CPU: slow snaps on a loaded machine
+            svc.service.config = dataclasses.replace(
+                cfg, camera=dataclasses.replace(cfg.camera, call_timeout_s=10.0))
+            with svc:
                 rc, reply = svc.client("swap", "{}")
                 assert reply["ok"], reply
                 run_id = reply["run_id"]
@@ -144,8 +150,8 @@ def test_a_disk_that_fills_during_a_run_holds_the_rig_and_the_run_is_indexed_as_
                 assert svc.service.run.scheduler.paused
                 rc, reply = svc.client("resume")
                 assert reply["ok"], reply
-                done = svc.wait_for(lambda s: s["state"] in ("idle", "holding"), 400, "the end")
-                assert done["state"] == "idle", done
+                # (a robot lost and caught again holds for a moment too: wait for the end)
+                svc.wait_for(lambda s: s["state"] == "idle", 400, "the end of the run")
                 assert svc.service.run.scheduler.run_time_s > frozen
                 record = svc.service.index.get(run_id)
                 assert record.outcome == "ok", record

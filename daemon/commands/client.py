@@ -6,7 +6,14 @@
     oetdm client VERB ['{"json": "payload"}']          # a command; prints the JSON reply
 
 Exit codes: 0 ok, 1 the daemon refused (``"ok": false``), 3 no reply (daemon absent or
-access denied: an ACL-denied client gets zero replies, not an error).
+access denied: an ACL-denied client gets zero replies, not an error), 4 more than one
+answer (something besides the daemon answers on the rig's keys: none is shown as the
+daemon's, each goes to stderr with the id of the session that sent it).
+
+The client logs in with the local operator credential when there is one
+(:mod:`daemon.credentials`; ``--credentials FILE``). Replies are not consolidated: Zenoh
+would keep only one of several answers, and an impersonator's could be the one kept.
+Samples it cannot parse are reported on stderr and skipped.
 """
 
 from __future__ import annotations
@@ -16,11 +23,17 @@ import json
 import queue
 import sys
 import time
+from pathlib import Path
 from typing import Any, Callable
 
 NO_REPLY = "no reply: daemon absent or access denied"
 EXIT_REFUSED = 1
 EXIT_NO_REPLY = 3
+EXIT_MANY_REPLIES = 4
+
+
+class ManyReplies(list):
+    """More than one answer to one query: ``[(replier id, reply dict), ...]``."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -29,6 +42,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rig", default="rig0", help="rig name (key prefix oetdm/RIG)")
     p.add_argument("--zenoh-config", default=None,
                    help="client session config (json5, e.g. with credentials); replaces --connect")
+    p.add_argument("--credentials", type=Path, default=None,
+                   help="users dictionary to log in from (default $OETDM_CREDENTIALS, "
+                        "/var/lib/oetdm/local-users.txt, or ~/.local/state/oetdm/local-users.txt)")
     p.add_argument("--timeout", type=float, default=3.0,
                    help="seconds to wait for the connection and for a reply")
     p.add_argument("--count", type=int, default=0, help="watch/events: stop after N messages")
@@ -51,12 +67,22 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(str(exc)) from None
     if args.timeout <= 0:
         raise CommandError(f"--timeout must be > 0 s, got {args.timeout}")
+    from daemon.bus import bound_messages
+    from daemon.credentials import CredentialsError, client_credential
+
+    where = args.connect
     try:
-        config = (zenoh.Config.from_file(args.zenoh_config) if args.zenoh_config
-                  else client_config(args.connect, args.timeout))
+        if args.zenoh_config:
+            config = bound_messages(zenoh.Config.from_file(args.zenoh_config))
+            where = _connect_endpoints(config, args.zenoh_config)
+        else:
+            config = client_config(args.connect, args.timeout, client_credential(args.credentials))
+    except (OSError, CredentialsError, zenoh.ZError) as exc:
+        raise CommandError(f"{args.zenoh_config or '--credentials'}: {exc}") from None
+    try:
         session = zenoh.open(config)
     except zenoh.ZError:
-        print(f"{NO_REPLY} (cannot connect to {args.connect})", file=sys.stderr)
+        print(f"{NO_REPLY} (cannot connect to {where})", file=sys.stderr)
         return EXIT_NO_REPLY
     try:
         if args.action == "state":
@@ -69,27 +95,83 @@ def run(args: argparse.Namespace) -> int:
         session.close()
 
 
-def query(session: Any, key: str, payload: str | bytes | None, timeout_s: float) -> dict | None:
-    """The first reply to a ``get`` as a dict (error replies too), or None within
-    ``timeout_s`` when nobody answers."""
-    kwargs: dict[str, Any] = {"timeout": timeout_s}
+def _connect_endpoints(config: Any, source: str) -> str:
+    try:
+        value = json.loads(config.get_json("connect/endpoints"))
+    except Exception:
+        return f"the endpoints of {source}"
+    if isinstance(value, dict):
+        value = value.get("client") or []
+    return ", ".join(map(str, value)) or f"the endpoints of {source}"
+
+
+def _reply_dict(reply: Any) -> dict:
+    sample = reply.ok if reply.ok is not None else reply.err
+    raw = sample.payload.to_bytes()
+    try:
+        data = json.loads(raw)
+    except (ValueError, RecursionError):
+        return {"ok": False, "error": f"reply is not JSON: {raw[:80]!r}"}
+    return data if isinstance(data, dict) else {"ok": False, "error": f"reply is not an object: {raw[:80]!r}"}
+
+
+def _replier(reply: Any) -> str:
+    try:
+        return str(reply.replier_id)
+    except Exception:
+        return "?"
+
+
+def query(session: Any, key: str, payload: str | bytes | None, timeout_s: float
+          ) -> dict | ManyReplies | None:
+    """The one reply to a ``get`` as a dict (error replies too), None within ``timeout_s``
+    when nobody answers, or :class:`ManyReplies` when more than one session answered (no
+    consolidation: each answer is kept, none is taken for the daemon's)."""
+    import zenoh
+
+    kwargs: dict[str, Any] = {"timeout": timeout_s, "consolidation": zenoh.ConsolidationMode.NONE}
     if payload:
         kwargs["payload"] = payload.encode() if isinstance(payload, str) else payload
-    for reply in session.get(key, **kwargs):
-        sample = reply.ok if reply.ok is not None else reply.err
-        try:
-            return json.loads(sample.payload.to_bytes())
-        except ValueError:
-            return {"ok": False, "error": f"reply is not JSON: {sample.payload.to_bytes()[:80]!r}"}
-    return None
+    replies = [(_replier(r), _reply_dict(r)) for r in session.get(key, **kwargs)]
+    if not replies:
+        return None
+    if len(replies) > 1:
+        return ManyReplies(replies)
+    return replies[0][1]
 
 
-def _print_reply(reply: dict | None) -> int:
+def _print_reply(reply: dict | ManyReplies | None) -> int:
     if reply is None:
         print(NO_REPLY, file=sys.stderr)
         return EXIT_NO_REPLY
+    if isinstance(reply, ManyReplies):
+        print(f"{len(reply)} answers, from {len({r for r, _ in reply})} sessions: something besides the "
+              f"daemon answers on this key; none is shown as the daemon's", file=sys.stderr)
+        for replier, body in reply:
+            print(f"  from {replier}: {json.dumps(body)[:400]}", file=sys.stderr)
+        return EXIT_MANY_REPLIES
     print(json.dumps(reply))
     return 0 if reply.get("ok", True) else EXIT_REFUSED
+
+
+def _sample_dict(raw: bytes) -> dict | None:
+    """A published sample as a dict, or None (said on stderr) when it is not a JSON object."""
+    try:
+        data = json.loads(raw)
+    except (ValueError, RecursionError):
+        data = None
+    if not isinstance(data, dict):
+        print(f"skipped a sample that is not a JSON object: {raw[:80]!r}", file=sys.stderr, flush=True)
+        return None
+    return data
+
+
+def _shown(show: Callable[[dict], str], data: dict) -> str:
+    """``show(data)``, or the raw JSON when the message does not have the expected shape."""
+    try:
+        return show(data)
+    except Exception:
+        return "unexpected message: " + json.dumps(data, default=str)[:400]
 
 
 def format_state(state: dict) -> str:
@@ -117,13 +199,12 @@ def _follow(session: Any, prefix: str, args: argparse.Namespace) -> int:
     sub = session.declare_subscriber(key, on_sample)
     try:
         current = query(session, f"{prefix}/state", None, args.timeout)
-        if current is None:
-            print(NO_REPLY, file=sys.stderr)
-            return EXIT_NO_REPLY
+        if current is None or isinstance(current, ManyReplies):
+            return _print_reply(current)
         last_seq = -1
         if watch:
-            print(show(current), flush=True)
-            last_seq = int(current.get("seq", -1))
+            print(_shown(show, current), flush=True)
+            last_seq = current.get("seq", -1) if isinstance(current.get("seq"), int) else -1
         n = 1 if watch else 0
         end = time.monotonic() + args.duration if args.duration > 0 else float("inf")
         while not args.count or n < args.count:
@@ -131,13 +212,17 @@ def _follow(session: Any, prefix: str, args: argparse.Namespace) -> int:
             if remaining <= 0:
                 break
             try:
-                data = json.loads(inbox.get(timeout=min(remaining, 0.5)))
+                raw = inbox.get(timeout=min(remaining, 0.5))
             except queue.Empty:
                 continue
-            if watch and int(data.get("seq", -1)) <= last_seq:
+            data = _sample_dict(raw)
+            if data is None:
+                continue
+            seq = data.get("seq", -1) if isinstance(data.get("seq", -1), int) else -1
+            if watch and seq <= last_seq:
                 continue  # already shown (the initial state raced a publication)
-            last_seq = int(data.get("seq", last_seq))
-            print(show(data), flush=True)
+            last_seq = max(seq, last_seq)
+            print(_shown(show, data), flush=True)
             n += 1
         return 0
     except KeyboardInterrupt:

@@ -28,8 +28,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 def read_frame(path: Path) -> np.ndarray:
     """A frame from a TIFF, PNG/JPEG (any bit depth) or ``.npy`` file; ``ValueError``
     when it cannot be read."""
+    from devices.frame_files import check_frame_file
+
     if not path.is_file():
         raise ValueError("no such file")
+    check_frame_file(path)  # from the header: a huge frame is refused before it is decoded
     suffix = path.suffix.lower()
     try:
         if suffix in (".tif", ".tiff"):

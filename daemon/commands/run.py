@@ -37,6 +37,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tick-thread", action="store_true",
                    help="pattern ticks on their own thread at real-time priority (SCHED_FIFO 10, best "
                         "effort; under systemd needs RestrictRealtime=no and LimitRTPRIO=10)")
+    p.add_argument("--credentials", type=Path, default=None,
+                   help="users dictionary every client must log in from (default $OETDM_CREDENTIALS or "
+                        "STATE_DIRECTORY/local-users.txt, made at the first start; see daemon/credentials.py)")
     p.add_argument("--allow-insecure-network", action="store_true",
                    help="allow a non-loopback Zenoh endpoint without authentication")
     p.set_defaults(func=run)
@@ -54,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
 
     configure_logging(json=True if args.json_logs else None)
     config, bus = validate(args)
+    bus = _with_credentials(bus, args.credentials)
     world = None
     if config.sim:
         from sim.layout import random_layout
@@ -116,6 +120,22 @@ def validate(args: argparse.Namespace) -> tuple[Any, Any]:
         bus = BusConfig.on_port(args.port, rig=rig)
     _check_security(bus, args.allow_insecure_network)
     return config, bus
+
+
+def _with_credentials(bus: Any, path: Path | None) -> Any:
+    """The built-in loopback session asks every client for the operator's password (the
+    dictionary is made at the first start); a ``--zenoh-config`` session brings its own."""
+    from daemon.cli import CommandError
+    from daemon.credentials import CredentialsError, ensure_credentials, service_credentials_path
+
+    if bus.zenoh_config_file is not None:
+        return bus
+    users = path if path is not None else service_credentials_path()
+    try:
+        ensure_credentials(users)
+    except (OSError, CredentialsError) as exc:
+        raise CommandError(f"--credentials: {exc}") from None
+    return dataclasses.replace(bus, users_file=users)
 
 
 def _check_readable(option: str, path: Path) -> None:
