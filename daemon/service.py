@@ -383,11 +383,13 @@ class RigService:
         if reason is None:
             return
         state, run = self.machine.state, self.run
-        moving = run is not None and run.moving and state in (State.RUNNING, State.PAUSED)
-        if moving and run.scheduler is not None:
+        in_run = run is not None and run.moving and not run.finished.is_set()
+        if in_run and state in (State.RUNNING, State.PAUSED) and run.scheduler is not None:
             run.scheduler.pause()
-        elif state not in (State.IDLE, State.HOLDING):
-            return  # detecting, planning, calibrating, aborting: hold once that step is over
+        elif state is not State.IDLE and not (state is State.HOLDING and not in_run):
+            # detecting, planning, calibrating, aborting, or a run's own hold (a robot being
+            # caught again goes on by itself): hold once the robots move again
+            return
         self._storage_pending = None
         self.machine.fault(reason, "storage")
 

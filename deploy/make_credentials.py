@@ -4,6 +4,10 @@
     make_credentials.py users --out DIR --viewer NAME... --operator NAME... [--endpoint EP]
         DIR/users.txt (``user:password`` lines, mode 0600; existing users keep their password)
         and DIR/clients/NAME.json5, a ready client session for each new user.
+    make_credentials.py local [--out FILE] [--group GROUP]
+        the loopback session's users dictionary (default /var/lib/oetdm/local-users.txt): one
+        ``operator:<random>`` line, mode 0640, group GROUP (the operators' group), so that
+        ``oetdm client`` on the PC logs in; ``oetdm run`` makes it itself at its first start.
     make_credentials.py certs --out DIR --server-name HOST [--server-ip IP...] --client NAME...
         DIR/ca.pem + ca-key.pem, server.pem + server-key.pem (SAN: HOST, IPs, localhost),
         NAME.pem + NAME-key.pem (CN = NAME, client auth) and DIR/clients/NAME.json5 (mTLS).
@@ -188,6 +192,25 @@ def cmd_users(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_local(args: argparse.Namespace) -> int:
+    path = Path(args.out)
+    if read_dictionary(path):
+        print(f"kept {path} (it already has a user)")
+    else:
+        write_private(path, f"operator:{secrets.token_urlsafe(24)}\n")
+        print(f"made {path}")
+    if args.group:
+        import grp
+
+        try:
+            gid = grp.getgrnam(args.group).gr_gid
+        except KeyError:
+            raise CredentialError(f"--group {args.group}: no such group") from None
+        os.chown(path, -1, gid)
+    os.chmod(path, 0o640)  # the service user (owner) and the operators' group read it
+    return 0
+
+
 def cmd_certs(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -211,6 +234,10 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--operator", action="append", default=[], metavar="NAME")
     u.add_argument("--endpoint", default=TEMPLATE_ENDPOINT, help="the rig's endpoint for clients")
     u.set_defaults(func=cmd_users)
+    loc = sub.add_parser("local", help="the loopback session's operator credential")
+    loc.add_argument("--out", default="/var/lib/oetdm/local-users.txt", help="the users dictionary")
+    loc.add_argument("--group", default=None, help="group that may read it (the operators')")
+    loc.set_defaults(func=cmd_local)
     c = sub.add_parser("certs", help="CA, server and client certificates for mTLS")
     c.add_argument("--out", required=True, help="folder for the PEM files and clients/")
     c.add_argument("--server-name", required=True, help="the rig PC's host name (certificate SAN)")

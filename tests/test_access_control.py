@@ -37,7 +37,7 @@ TIMEOUT_S = 1.5
 WITH_CONFIG = """
 import sys, zenoh, daemon.bus
 path = sys.argv[1]
-daemon.bus.client_config = lambda connect, timeout_s=2.0: zenoh.Config.from_file(path)
+daemon.bus.client_config = lambda connect, timeout_s=2.0, credential=None: zenoh.Config.from_file(path)
 from daemon.cli import main
 sys.exit(main(sys.argv[2:]))
 """

@@ -192,6 +192,23 @@ def test_users_dictionary_and_client_configs(tmp_path: Path) -> None:
     assert bad.returncode == 2 and "name 'a b'" in bad.stderr
 
 
+def test_the_local_operator_credential(tmp_path: Path) -> None:
+    """``make_credentials.py local``: the dictionary ``oetdm run`` asks for on loopback, 0640
+    for the service user and the operators' group; kept when it exists."""
+    from daemon.credentials import ensure_credentials
+
+    path = tmp_path / "local-users.txt"
+    made = make_credentials("local", "--out", str(path), "--group", "root")
+    assert made.returncode == 0 and "made" in made.stdout, made.stderr
+    assert path.stat().st_mode & 0o777 == 0o640
+    cred = ensure_credentials(path)  # what the daemon reads
+    assert cred.user == "operator" and len(cred.password) >= 24
+    assert make_credentials("local", "--out", str(path)).stdout.startswith("kept")
+    assert ensure_credentials(path) == cred
+    bad = make_credentials("local", "--out", str(path), "--group", "no-such-group-x")
+    assert bad.returncode == 2 and "no such group" in bad.stderr
+
+
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl not installed")
 def test_certificates_chain_to_the_ca(tmp_path: Path) -> None:
     out = tmp_path / "tls"

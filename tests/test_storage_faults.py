@@ -141,8 +141,8 @@ def test_a_disk_that_fills_during_a_run_holds_the_rig_and_the_run_is_indexed_as_
                 run_id = reply["run_id"]
                 svc.wait_for(lambda s: s["state"] == "running", 240, "the moves")
                 fill(disk)
-                held = svc.wait_for(lambda s: s["state"] == "holding", 30, "a hold")
-                assert held["last_fault"]["source"] == "storage", held
+                held = svc.wait_for(lambda s: s["state"] == "holding" and s["last_fault"]["source"] == "storage",
+                                    90, "a storage hold")  # (a robot lost under load holds first, at times)
                 assert "recording stopped" in held["last_fault"]["reason"], held
                 rc, status = svc.client("status")
                 assert status["state"]["last_fault"]["reason"] == held["last_fault"]["reason"]
