@@ -55,7 +55,7 @@ class Range:
         return (self.lo < v if self.lo_open else self.lo <= v) and v <= self.hi
 
     def __str__(self) -> str:
-        return f"{'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}]"
+        return f"{'(' if self.lo_open else '['}{self.lo:.10g}, {self.hi:.10g}]"
 
 
 POSITIVE = Range(0, math.inf, lo_open=True)

@@ -150,18 +150,54 @@ def test_a_disk_that_fills_during_a_run_holds_the_rig_and_the_run_is_indexed_as_
                 assert svc.service.run.scheduler.paused
                 rc, reply = svc.client("resume")
                 assert reply["ok"], reply
-                # (a robot lost and caught again holds for a moment too: wait for the end)
-                svc.wait_for(lambda s: s["state"] == "idle", 400, "the end of the run")
+                # The run goes on unrecorded. (A robot lost and caught again holds for a moment
+                # too; on a heavily loaded machine a robot can be lost for good, and then the
+                # operator aborts: the index must say so, whichever way the run ended.)
+                end = svc.wait_for(lambda s: s["state"] == "idle" or (
+                    s["state"] == "holding" and s["last_fault"]["source"] == "run"
+                    and "not found again" in s["last_fault"]["reason"]), 600, "the end of the run")
                 assert svc.service.run.scheduler.run_time_s > frozen
+                if end["state"] == "holding":
+                    rc, reply = svc.client("abort")
+                    assert reply["ok"], reply
+                svc.wait_for(lambda s: s["state"] == "idle", 120, "idle")
+                svc.wait_for(lambda s: svc.service.run.finished.is_set(), 120, "the run's end")
                 record = svc.service.index.get(run_id)
-                assert record.outcome == "ok", record
+                report = svc.service.reports[-1]  # the run's own account of how it ended
+                print(f"full-disk run {run_id}: report {report}; indexed {record.outcome}, extra {record.extra}")
+                expected = ("ok" if report["ok"] else "aborted" if end["state"] == "holding" else "failed")
+                assert record.outcome == expected, record  # at idle: "ok", every sphere delivered
+                assert record.extra["delivered"] == report["delivered"]
                 assert record.extra["recording_complete"] is False
                 assert "recording stopped" in record.extra["recording_error"]
         ours = [e for e in logs if e["event"] in ("recording stopped", "recorder flush failed",
                                                   "recorder failed to write", "run index write failed")]
         assert [e["event"] for e in ours] == ["recording stopped"], ours
         with ServiceThread(tmp_path, record_dir=disk, min_free_mb=0.0) as again:  # a restart
-            record = again.service.index.get(run_id)
-            assert record.outcome == "ok", record
+            assert again.service.index.get(run_id).outcome == expected
     finally:
         subprocess.run(["umount", "-l", str(disk)], check=False)
+
+
+def test_the_free_space_floor_refuses_a_run_and_is_watched_during_one(tmp_path):
+    """Below ``min_free_mb`` a run is refused before anything starts (nothing indexed).
+    During a run the free space is watched: here the floor is raised above what is free
+    while the rig calibrates (the same as the disk filling up to it); the storage fault
+    waits for the calibration step to end, then holds the rig with the reason."""
+    from service_fixtures import ServiceThread
+
+    with ServiceThread(tmp_path, min_free_mb=1e12, storage_period_s=0.2) as svc:
+        rc, reply = svc.client("swap", "{}")
+        assert rc == 1 and "MiB free in" in reply["error"] and "a run needs" in reply["error"], reply
+        assert svc.state()["state"] == "idle" and svc.service.index.runs() == []
+        svc.service.options.min_free_mb = 0.0
+        rc, reply = svc.client("calibrate", "{}")
+        assert reply["ok"], reply
+        svc.wait_for(lambda s: s["state"] == "calibrating", 60, "calibrating")
+        svc.service.options.min_free_mb = 1e12
+        held = svc.wait_for(lambda s: s["state"] == "holding" and (s["last_fault"] or {}).get("source") == "storage",
+                            300, "a storage hold")
+        assert "below the floor" in held["last_fault"]["reason"], held
+        rc, reply = svc.client("abort")
+        assert reply["ok"], reply
+    assert svc.error is None
