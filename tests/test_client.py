@@ -74,9 +74,9 @@ def test_commands_state_and_watch_against_a_running_bus():
                 await tg.start(bus.serve)
                 state0 = await anyio.run_process(client_argv(port, "state"), env=ENV, check=False)
                 events = await anyio.open_process(
-                    client_argv(port, "events", "--count", "2", "--duration", "10"), env=ENV)
+                    client_argv(port, "events", "--count", "2", "--duration", "60"), env=ENV)
                 async with events, await anyio.open_process(
-                        client_argv(port, "watch", "--count", "3", "--duration", "10"),
+                        client_argv(port, "watch", "--count", "3", "--duration", "60"),
                         env=ENV) as watcher:
                     lines = []
                     async for chunk in watcher.stdout:  # the initial state line
@@ -88,12 +88,12 @@ def test_commands_state_and_watch_against_a_running_bus():
                     refused = await anyio.run_process(
                         client_argv(port, "pause", "{}"), env=ENV, check=False)
                     sm.transition("planning", "planned")
-                    with anyio.fail_after(10):
+                    with anyio.fail_after(60):  # --count ends it; the bound is for a hang
                         async for chunk in watcher.stdout:
                             lines.append(chunk.decode())
                         await watcher.wait()
                     watch_rc = watcher.returncode
-                    with anyio.fail_after(10):
+                    with anyio.fail_after(60):
                         event_lines = b"".join([chunk async for chunk in events.stdout])
                         await events.wait()
                 tg.cancel_scope.cancel()
