@@ -260,3 +260,16 @@ def test_resume_while_holding_with_no_run_is_a_refusal_not_an_internal_error():
     reply = anyio.run(bus.dispatch, "resume", b"")
     assert machine.state is State.HOLDING
     assert reply == {"ok": False, "error": "holding: no run is moving robots"}, reply
+
+
+def test_a_login_found_by_default_is_dropped_for_a_daemon_that_asks_for_none(tmp_path):
+    """``oetdm demo`` and in-process test daemons ask for no password; Zenoh refuses a
+    session that offers one, so the client tries once without the login it found by itself
+    (never without one it was given with ``--credentials``)."""
+    users = tmp_path / "local-users.txt"
+    ensure_credentials(users)
+    with probe_daemon() as (proc, port):
+        found = client(port, "status", env={"OETDM_CREDENTIALS": str(users)})
+        assert found.returncode == 0 and json.loads(found.stdout)["daemon"] == "probe", found.stderr
+        given = client(port, "status", "--credentials", str(users))
+        assert given.returncode == 3, given.stdout

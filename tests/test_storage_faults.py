@@ -136,7 +136,7 @@ def test_a_disk_that_fills_during_a_run_holds_the_rig_and_the_run_is_indexed_as_
             svc.service.config = dataclasses.replace(
                 cfg, camera=dataclasses.replace(cfg.camera, call_timeout_s=10.0))
             with svc:
-                rc, reply = svc.client("swap", "{}")
+                rc, reply = svc.client("swap", "{}", timeout=30)
                 assert reply["ok"], reply
                 run_id = reply["run_id"]
                 svc.wait_for(lambda s: s["state"] == "running", 240, "the moves")
@@ -144,11 +144,11 @@ def test_a_disk_that_fills_during_a_run_holds_the_rig_and_the_run_is_indexed_as_
                 held = svc.wait_for(lambda s: s["state"] == "holding" and s["last_fault"]["source"] == "storage",
                                     90, "a storage hold")  # (a robot lost under load holds first, at times)
                 assert "recording stopped" in held["last_fault"]["reason"], held
-                rc, status = svc.client("status")
+                rc, status = svc.client("status", timeout=30)
                 assert status["state"]["last_fault"]["reason"] == held["last_fault"]["reason"]
                 frozen = svc.service.run.scheduler.run_time_s
                 assert svc.service.run.scheduler.paused
-                rc, reply = svc.client("resume")
+                rc, reply = svc.client("resume", timeout=30)
                 assert reply["ok"], reply
                 # The run goes on unrecorded. (A robot lost and caught again holds for a moment
                 # too; on a heavily loaded machine a robot can be lost for good, and then the
@@ -158,7 +158,7 @@ def test_a_disk_that_fills_during_a_run_holds_the_rig_and_the_run_is_indexed_as_
                     and "not found again" in s["last_fault"]["reason"]), 600, "the end of the run")
                 assert svc.service.run.scheduler.run_time_s > frozen
                 if end["state"] == "holding":
-                    rc, reply = svc.client("abort")
+                    rc, reply = svc.client("abort", timeout=30)
                     assert reply["ok"], reply
                 svc.wait_for(lambda s: s["state"] == "idle", 120, "idle")
                 svc.wait_for(lambda s: svc.service.run.finished.is_set(), 120, "the run's end")

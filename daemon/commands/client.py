@@ -70,18 +70,28 @@ def run(args: argparse.Namespace) -> int:
     from daemon.bus import bound_messages
     from daemon.credentials import CredentialsError, client_credential
 
-    where = args.connect
+    where, credential = args.connect, None
     try:
         if args.zenoh_config:
             config = bound_messages(zenoh.Config.from_file(args.zenoh_config))
             where = _connect_endpoints(config, args.zenoh_config)
         else:
-            config = client_config(args.connect, args.timeout, client_credential(args.credentials))
+            credential = client_credential(args.credentials)
+            config = client_config(args.connect, args.timeout, credential)
     except (OSError, CredentialsError, zenoh.ZError) as exc:
         raise CommandError(f"{args.zenoh_config or '--credentials'}: {exc}") from None
     try:
         session = zenoh.open(config)
     except zenoh.ZError:
+        session = None
+    if session is None and credential is not None and args.credentials is None:
+        # A login found by default is refused by a daemon that asks for none (oetdm demo,
+        # a Bus opened in a test): try once without it. Given explicitly, it is not dropped.
+        try:
+            session = zenoh.open(client_config(args.connect, args.timeout))
+        except zenoh.ZError:
+            session = None
+    if session is None:
         print(f"{NO_REPLY} (cannot connect to {where})", file=sys.stderr)
         return EXIT_NO_REPLY
     try:
