@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     if args.timeout <= 0:
         raise CommandError(f"--timeout must be > 0 s, got {args.timeout}")
     from daemon.bus import bound_messages
-    from daemon.credentials import CredentialsError, client_credential
+    from daemon.credentials import CredentialsError
 
     where, credential = args.connect, None
     try:
@@ -76,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
             config = bound_messages(zenoh.Config.from_file(args.zenoh_config))
             where = _connect_endpoints(config, args.zenoh_config)
         else:
-            credential = client_credential(args.credentials)
+            credential = _login(args)
             config = client_config(args.connect, args.timeout, credential)
     except (OSError, CredentialsError, zenoh.ZError) as exc:
         raise CommandError(f"{args.zenoh_config or '--credentials'}: {exc}") from None
@@ -103,6 +103,20 @@ def run(args: argparse.Namespace) -> int:
         return _print_reply(reply)
     finally:
         session.close()
+
+
+def _login(args: argparse.Namespace) -> Any:
+    """The credential to log in with: ``--credentials``; else ``$OETDM_CREDENTIALS``; else
+    the default file, but only for the service's own endpoint (a daemon on another port,
+    e.g. one a test opened, asks for none, and a refused login costs a connect timeout)."""
+    import os
+
+    from daemon.bus import DEFAULT_LISTEN
+    from daemon.credentials import ENV, client_credential
+
+    if args.credentials is not None or os.environ.get(ENV) or args.connect == DEFAULT_LISTEN:
+        return client_credential(args.credentials)
+    return None
 
 
 def _connect_endpoints(config: Any, source: str) -> str:
