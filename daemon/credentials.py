@@ -12,8 +12,8 @@ and password from a Zenoh users dictionary, ``local-users.txt``:
   systemd, ``~/.local/state/oetdm`` otherwise).
 
 ``oetdm client`` reads the same file (``--credentials``, ``$OETDM_CREDENTIALS``, the
-service's ``/var/lib/oetdm/local-users.txt``, or the user's own state directory; the last
-two only for the service's endpoint ``tcp/127.0.0.1:7447``) and logs in as its first user.
+service's ``/var/lib/oetdm/local-users.txt``, or the user's own state directory) and logs
+in as its first user.
 A session without the password gets no session at all. A login the client found by itself
 and the daemon refuses (``oetdm demo`` asks for none) is dropped once; one given with
 ``--credentials`` never is.

@@ -77,7 +77,10 @@ def run(args: argparse.Namespace) -> int:
             where = _connect_endpoints(config, args.zenoh_config)
         else:
             credential = _login(args)
-            config = client_config(args.connect, args.timeout, credential)
+            # a login found by itself is refused by a daemon that asks for none only after
+            # the connect timeout: keep that attempt short, the fallback below has the full one
+            first = args.timeout if args.credentials is not None else min(args.timeout, 2.0)
+            config = client_config(args.connect, first, credential)
     except (OSError, CredentialsError, zenoh.ZError) as exc:
         raise CommandError(f"{args.zenoh_config or '--credentials'}: {exc}") from None
     try:
@@ -106,17 +109,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _login(args: argparse.Namespace) -> Any:
-    """The credential to log in with: ``--credentials``; else ``$OETDM_CREDENTIALS``; else
-    the default file, but only for the service's own endpoint (a daemon on another port,
-    e.g. one a test opened, asks for none, and a refused login costs a connect timeout)."""
-    import os
+    """The credential to log in with: ``--credentials``, else ``$OETDM_CREDENTIALS``, else
+    the default file (:func:`daemon.credentials.client_credential`)."""
+    from daemon.credentials import client_credential
 
-    from daemon.bus import DEFAULT_LISTEN
-    from daemon.credentials import ENV, client_credential
-
-    if args.credentials is not None or os.environ.get(ENV) or args.connect == DEFAULT_LISTEN:
-        return client_credential(args.credentials)
-    return None
+    return client_credential(args.credentials)
 
 
 def _connect_endpoints(config: Any, source: str) -> str:
