@@ -151,11 +151,11 @@ def test_a_disk_that_fills_during_a_run_holds_the_rig_and_the_run_is_indexed_as_
                 rc, reply = svc.client("resume", timeout=30)
                 assert reply["ok"], reply
                 # The run goes on unrecorded. (A robot lost and caught again holds for a moment
-                # too; on a heavily loaded machine a robot can be lost for good, and then the
-                # operator aborts: the index must say so, whichever way the run ended.)
+                # too; on a heavily loaded machine the run can hold for good -- a robot not found
+                # again, no clear run-in to a drop -- and then the operator aborts: the index
+                # must say so, whichever way the run ended.)
                 end = svc.wait_for(lambda s: s["state"] == "idle" or (
-                    s["state"] == "holding" and s["last_fault"]["source"] == "run"
-                    and "not found again" in s["last_fault"]["reason"]), 600, "the end of the run")
+                    s["state"] == "holding" and s["last_fault"]["source"] == "run"), 600, "the end of the run")
                 assert svc.service.run.scheduler.run_time_s > frozen
                 if end["state"] == "holding":
                     rc, reply = svc.client("abort", timeout=30)
