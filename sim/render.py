@@ -45,6 +45,7 @@ class CameraNoise:
     read_noise_e: float = 1.6  # read noise rms, e-
     flicker: float = 0.002  # lamp intensity jitter per frame, relative rms
     enabled: bool = True
+    bit_depth: int = 16  # ADC depth: 16 -> uint16 0..65535; 12 -> uint16 0..4095; 8 -> uint8
 
 
 @dataclass(frozen=True)
@@ -57,6 +58,8 @@ class Illumination:
     dust_spots: int = 6  # out-of-focus dust rings on the optics (fixed to the camera)
     dust_contrast: float = 0.025  # depth of those rings, relative
     light_contrast: float = 0.04  # brightening by full projected light, relative to background
+    glow: float = 0.0  # projected light scattered round the lit patterns, relative to background
+    glow_sigma_px: float = 0.0  # spread of that glow, camera px
 
 
 @dataclass(frozen=True)
@@ -331,8 +334,9 @@ class Renderer:
         key = (id(light), id(world.optics))
         if self._light_key == key and self._illum is not None:
             return self._illum
-        c = self.params.illumination.light_contrast
-        if light.is_dark or c == 0:
+        ill = self.params.illumination
+        c = ill.light_contrast
+        if light.is_dark or (c == 0 and ill.glow == 0):
             lum = None
         else:
             mx, my = world.optics.camera_remap
@@ -341,7 +345,11 @@ class Renderer:
         if lum is None:
             illum = self._background
         else:
-            illum = self._background * (1 + c * lum)
+            gain = 1 + c * lum
+            if ill.glow > 0 and ill.glow_sigma_px > 0:
+                spread = cv2.GaussianBlur(lum, (0, 0), ill.glow_sigma_px, borderType=cv2.BORDER_REPLICATE)
+                gain += ill.glow * spread
+            illum = self._background * gain
         self._illum = illum
         self._light_key = key
         self._light_ref = (light, world.optics)  # keep ids from being reused
@@ -453,7 +461,8 @@ class Renderer:
         return n
 
     def render(self, world: World) -> np.ndarray:
-        """One camera frame of the world: uint16, sensor shape, ADU."""
+        """One camera frame of the world, sensor shape, ADU: uint16 (uint8 for an 8-bit
+        camera, see ``CameraNoise.bit_depth``)."""
         cam = self.params.camera
         signal = self.transmission(world)
         illum = self.illumination(world)
@@ -473,7 +482,11 @@ class Renderer:
         signal += np.float32(cam.offset_adu + 0.5)
         np.clip(signal, 0, 65535, out=signal)
         self.frame_index += 1
-        return signal.astype(np.uint16)
+        if cam.bit_depth >= 16:
+            return signal.astype(np.uint16)
+        # a shallower ADC: the same full scale in coarser steps
+        signal *= np.float32((2**cam.bit_depth - 1) / 65535.0)
+        return signal.astype(np.uint8 if cam.bit_depth <= 8 else np.uint16)
 
     def render_with_truth(self, world: World) -> tuple[np.ndarray, dict]:
         """A frame and its ground truth (:func:`truth_dict`)."""

@@ -32,6 +32,7 @@ from scipy.optimize import linear_sum_assignment
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from pipeline.detect import DetectionParams, detect  # noqa: E402
+from sim.appearance import Appearance  # noqa: E402
 from sim.layout import random_layout  # noqa: E402
 from sim.render import Renderer  # noqa: E402
 from sim.snapshot import trap_pattern  # noqa: E402
@@ -66,8 +67,9 @@ class Counts:
         return 2 * self.tp / max(2 * self.tp + self.fp + self.fn, 1)
 
 
-def make_frame(seed: int) -> tuple[np.ndarray, dict, dict]:
-    """A rendered frame, its truth and the scenario description for one seed."""
+def make_frame(seed: int, look: Appearance | None = None) -> tuple[np.ndarray, dict, dict]:
+    """A rendered frame, its truth and the scenario description for one seed, in the
+    renderer's default look or in appearance ``look`` (its pixel size included)."""
     rng = np.random.default_rng(seed)
     n_rob = int(rng.integers(1, 7))
     n_sph = int(rng.integers(5, 61))
@@ -78,12 +80,14 @@ def make_frame(seed: int) -> tuple[np.ndarray, dict, dict]:
                 robot_cut_by_border=bool(rng.random() < 0.3),
                 debris_touching_robots=int(rng.integers(0, 3)))
     opts["chamber_spheres"] = min(opts["chamber_spheres"], max(n_sph - 2 * opts["sphere_pairs"], 0))
-    layout = random_layout(seed, n_rob, n_sph, level, **opts)
-    world = World(layout, seed=seed)
+    wp = look.world_params() if look is not None else None
+    layout = random_layout(seed, n_rob, n_sph, level, params=wp, **opts)
+    world = World(layout, wp, seed=seed)
     light = bool(rng.random() < 0.5)
     if light:
         world.show(trap_pattern(world))
-    frame, truth = Renderer(world, seed).render_with_truth(world)
+    rp = look.render_params() if look is not None else None
+    frame, truth = Renderer(world, seed, rp).render_with_truth(world)
     desc = dict(robots=n_rob, spheres=n_sph, debris=level, light=light, **opts)
     return frame, truth, desc
 
