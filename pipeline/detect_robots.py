@@ -574,7 +574,7 @@ def _border_robot(norm: np.ndarray, c: RobotCandidate, p: RobotDetectionParams) 
     need = p.border_score if visible_fraction(x, y, r, norm.shape) >= 1 / 3 else p.border_small_score
     if score < need:
         return None
-    return Robot(float(x), float(y), float(r), float(th), cut_by_border=True)
+    return Robot(float(x), float(y), float(r), float(th), cut_by_border=True, score=float(score))
 
 
 def _refine_candidate(norm: np.ndarray, c: RobotCandidate, p: RobotDetectionParams):
@@ -610,7 +610,7 @@ def detect_robots(prep: PreparedFrame, params: RobotDetectionParams = RobotDetec
             if robot is not None and not any(math.hypot(robot.x - f.x, robot.y - f.y)
                                              < p.merge_distance_ratio * r for f in found):
                 found.append(Robot(robot.x, robot.y, robot.radius, robot.theta, id=len(found),
-                                   cut_by_border=True))
+                                   cut_by_border=True, score=robot.score))
             continue
         x, y, th, score = _refine_candidate(prep.norm, c, p)
         # The match may move a seed by up to a chamber radius (the seed can sit anywhere in
@@ -627,5 +627,6 @@ def detect_robots(prep: PreparedFrame, params: RobotDetectionParams = RobotDetec
             continue
         if any(math.hypot(x - f.x, y - f.y) < p.merge_distance_ratio * r for f in found):
             continue
-        found.append(Robot(float(x), float(y), float(r), float(th), id=len(found), cut_by_border=cut))
+        found.append(Robot(float(x), float(y), float(r), float(th), id=len(found), cut_by_border=cut,
+                           score=float(score)))
     return found

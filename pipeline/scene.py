@@ -26,7 +26,8 @@ class Robot:
 
     x, y: centre; radius: outer (tooth-tip) radius; theta: heading in radians.
     ``cut_by_border`` marks a robot only partly inside the image (its pose is then
-    an estimate from the visible part).
+    an estimate from the visible part). ``score``: the detector's confidence in [0, 1]
+    (its template match), None where there is no detector (ground truth, tracking input).
     """
 
     x: float
@@ -35,6 +36,7 @@ class Robot:
     theta: float = 0.0
     id: int = -1
     cut_by_border: bool = False
+    score: float | None = None
 
     @property
     def xy(self) -> tuple[float, float]:
@@ -43,12 +45,14 @@ class Robot:
 
 @dataclass(frozen=True)
 class Target:
-    """A target object (microsphere or cell): centre and radius."""
+    """A target object (microsphere or cell): centre and radius; ``score`` as for
+    :class:`Robot` (the ring contrast over the frame's noise, mapped to [0, 1])."""
 
     x: float
     y: float
     radius: float
     id: int = -1
+    score: float | None = None
 
     @property
     def xy(self) -> tuple[float, float]:
@@ -146,10 +150,12 @@ class Scene:
             "frame": self.frame,
             "robots": [
                 {"x": r.x, "y": r.y, "radius": r.radius, "theta": r.theta,
-                 **({"cut_by_border": True} if r.cut_by_border else {})}
+                 **({"cut_by_border": True} if r.cut_by_border else {}),
+                 **({"score": r.score} if r.score is not None else {})}
                 for r in self.robots
             ],
-            "targets": [{"x": t.x, "y": t.y, "radius": t.radius} for t in self.targets],
+            "targets": [{"x": t.x, "y": t.y, "radius": t.radius,
+                         **({"score": t.score} if t.score is not None else {})} for t in self.targets],
             "debris": [
                 {"x": d.x, "y": d.y, "area": d.area, "bbox": list(d.bbox)} for d in self.debris
             ],
@@ -161,11 +167,13 @@ class Scene:
         return cls(
             robots=tuple(
                 Robot(float(r["x"]), float(r["y"]), float(r["radius"]), float(r.get("theta", 0.0)),
-                      id=i, cut_by_border=bool(r.get("cut_by_border", False)))
+                      id=i, cut_by_border=bool(r.get("cut_by_border", False)),
+                      score=None if r.get("score") is None else float(r["score"]))
                 for i, r in enumerate(data.get("robots", []))
             ),
             targets=tuple(
-                Target(float(t["x"]), float(t["y"]), float(t["radius"]), id=i)
+                Target(float(t["x"]), float(t["y"]), float(t["radius"]), id=i,
+                       score=None if t.get("score") is None else float(t["score"]))
                 for i, t in enumerate(data.get("targets", []))
             ),
             debris=tuple(

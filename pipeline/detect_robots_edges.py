@@ -1,0 +1,369 @@
+"""Sign-agnostic robot detection: the cogwheel found by where its edges are, not by
+whether it is brighter or darker than the substrate.
+
+What is physically fixed is the geometry (tooth count, diameters, chamber, opening: the
+rig's :class:`~pipeline.shapes.CogwheelShape` and nominal pixel size); what a rig varies
+is the look (body darker or lighter, outline dark or bright, blur, glow, noise). So the
+frame is reduced to its *edge energy* — the smoothed gradient magnitude of the
+flat-fielded frame, which is the same for a dark or a bright edge — and matched against
+the cogwheel's contours (outer outline with teeth and slot, chamber and slot walls) drawn
+as bands of the same width:
+
+1. candidates: normalised cross-correlation of the downsampled edge energy with the
+   rotation-averaged contour (rings at the chamber, root and tip radii), at a few
+   apparent sizes (the pixel size may be off the nominal one by ±15 %); local maxima above
+   a threshold taken from the response map's own median and spread;
+2. per candidate, at full resolution: apparent size from the radial profile of the edge
+   energy, heading from the circular correlation of its polar profile with the
+   template's, centre from the NCC of the rotated contour template over the visible part
+   of the frame (robots cut by the border). The NCC is the detection's score.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+from pipeline.detect_prep import window
+from pipeline.shapes import CogwheelShape
+
+
+@dataclass(frozen=True)
+class EdgeRobotParams:
+    """Parameters of the edge-based robot search (camera px unless marked)."""
+
+    edge_sigma: float = 1.6  # smoothing of the gradient magnitude into a band, px
+    band_sigma: float = 1.6  # width of the template's contour bands, px
+    sizes: tuple[float, ...] = (0.88, 1.0, 1.14)  # apparent size / nominal, trial sizes
+    size_range: tuple[float, float] = (0.82, 1.22)  # allowed apparent size of a robot
+    candidate_min: float = 0.12  # small-scale ring NCC needed for a candidate
+    candidate_mads: float = 3.0  # ... and this many robust spreads above the map's median
+    border_candidate_ratio: float = 0.6  # of that threshold within a robot radius of the border
+    max_candidates: int = 40
+    min_score: float = 0.42  # full-resolution contour NCC of a robot
+    border_score: float = 0.5  # ... for a robot cut by the border
+    search_px: int = 6
+    iterations: int = 4
+    give_up_score: float = 0.32  # a candidate this poor after two steps is dropped early
+    angle_step_deg: float = 1.0
+
+
+@dataclass(frozen=True)
+class EdgeTemplate:
+    """Contour bands of the cogwheel at heading 0 and one apparent size."""
+
+    image: np.ndarray  # (2K+1)^2 float32, centre (K, K)
+    half: int
+    radii: np.ndarray
+    polar_fft_conj: np.ndarray  # of the polar profile (rows mean-removed)
+    radial: np.ndarray  # rotation-averaged profile over ``radii``
+    size: float
+
+
+def _fill(shape: tuple[int, int], pts: np.ndarray) -> np.ndarray:
+    m = np.zeros(shape, np.uint8)
+    cv2.fillPoly(m, [np.round(pts * 16).astype(np.int32).reshape(-1, 1, 2)], 1, cv2.LINE_8, shift=4)
+    return m
+
+
+@lru_cache(maxsize=64)
+def _offsets(radii: tuple, n_ang: int) -> tuple[np.ndarray, np.ndarray]:
+    r = np.asarray(radii)
+    a = np.arange(n_ang) * (2 * math.pi / n_ang)
+    return ((r[:, None] * np.cos(a)[None]).astype(np.float32),
+            (r[:, None] * np.sin(a)[None]).astype(np.float32))
+
+
+def polar(image: np.ndarray, cx: float, cy: float, radii: np.ndarray, n_ang: int) -> np.ndarray:
+    """Bilinear samples of ``image`` on circles about ``(cx, cy)`` (0 outside)."""
+    ox, oy = _offsets(tuple(float(r) for r in radii), n_ang)
+    return cv2.remap(image, ox + np.float32(cx), oy + np.float32(cy), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+
+
+@lru_cache(maxsize=64)
+def edge_template(shape: CogwheelShape, pixel_size_um: float, size: float, band_sigma: float,
+                  angle_step_deg: float) -> EdgeTemplate:
+    """The contour-band template for apparent ``size`` (1 = nominal pixel size)."""
+    os_ = 4
+    px = pixel_size_um / size
+    r_px = shape.outer_radius / px
+    half = int(math.ceil(r_px + 3 * band_sigma + 2))
+    n = (2 * half + 1) * os_
+    c = (n - 1) / 2
+    sc = os_ / px
+    full = _fill((n, n), shape.outline(1440) * sc + c)
+    chamber = _fill((n, n), shape.chamber_outline(360) * sc + c)
+    k = np.ones((3, 3), np.uint8)
+    lines = np.maximum(cv2.morphologyEx(full, cv2.MORPH_GRADIENT, k),
+                       cv2.morphologyEx(chamber * full, cv2.MORPH_GRADIENT, k)).astype(np.float32)
+    t = cv2.resize(lines, (2 * half + 1, 2 * half + 1), interpolation=cv2.INTER_AREA)
+    t = cv2.GaussianBlur(t, (0, 0), band_sigma)
+    t /= max(float(t.max()), 1e-6)
+    radii = np.arange(max(0.5 * shape.chamber_radius / px, 3.0), r_px + 2 * band_sigma + 2, 1.0)
+    n_ang = int(round(360 / angle_step_deg))
+    pol = polar(t, half, half, radii, n_ang)
+    radial = pol.mean(axis=1)
+    pol = pol - radial[:, None]
+    return EdgeTemplate(t.astype(np.float32), half, radii, np.conj(np.fft.rfft(pol, axis=1)), radial, size)
+
+
+def edge_energy(norm: np.ndarray, sigma: float) -> np.ndarray:
+    """Smoothed gradient magnitude of a flat-fielded image (float32): the same for dark
+    and bright edges."""
+    g = cv2.GaussianBlur(norm, (0, 0), 0.8)
+    gx = cv2.Scharr(g, cv2.CV_32F, 1, 0, scale=1 / 32)
+    gy = cv2.Scharr(g, cv2.CV_32F, 0, 1, scale=1 / 32)
+    mag = cv2.magnitude(gx, gy)
+    return cv2.GaussianBlur(mag, (0, 0), sigma) if sigma > 0 else mag
+
+
+@lru_cache(maxsize=16)
+def _ring_template(shape: CogwheelShape, pixel_size_um: float, size: float, scale: int,
+                   band_sigma: float) -> np.ndarray:
+    """Rotation average of the contour template, downsampled ``scale``x."""
+    t = edge_template(shape, pixel_size_um, size, band_sigma, 1.0).image
+    h = t.shape[0]
+    c = (h - 1) / 2
+    acc = np.zeros_like(t)
+    for a in np.arange(24) * 15.0:
+        m = cv2.getRotationMatrix2D((c, c), a, 1.0)
+        acc += cv2.warpAffine(t, m, (h, h), flags=cv2.INTER_LINEAR)
+    s = max(int(round(h / scale)) | 1, 3)
+    return cv2.resize(acc / 24, (s, s), interpolation=cv2.INTER_AREA)
+
+
+def ring_response(energy_small: np.ndarray, scale: int, shape: CogwheelShape, pixel_size_um: float,
+                  size: float, band_sigma: float) -> np.ndarray:
+    """NCC map of the rotation-averaged contour at apparent ``size`` over the downsampled
+    edge energy, one value per pixel of ``energy_small`` (robots centred outside the
+    frame reach in through a zero border)."""
+    t = _ring_template(shape, pixel_size_um, round(size, 2), scale, band_sigma)
+    k = t.shape[0] // 2
+    img = cv2.copyMakeBorder(energy_small, k, k, k, k, cv2.BORDER_CONSTANT, value=0.0)
+    res = cv2.matchTemplate(img, t, cv2.TM_CCOEFF_NORMED)
+    return np.nan_to_num(res[:energy_small.shape[0], :energy_small.shape[1]], nan=0.0)
+
+
+def response_peaks(res: np.ndarray, scale: int, r_small: float, p: EdgeRobotParams,
+                   limit: int) -> list[tuple[float, float, float]]:
+    """Local maxima ``(x, y, response)`` (camera px) above the map's robust threshold:
+    ``max(candidate_min, median + candidate_mads x MAD)``, strongest first."""
+    med = float(np.median(res))
+    mad = float(np.median(np.abs(res - med))) * 1.4826
+    thr = max(p.candidate_min, med + p.candidate_mads * mad)
+    ksz = int(2 * round(0.7 * r_small) + 1)
+    # a robot cut by the border shows only part of its contour: a lower bar near the border
+    bar = np.full(res.shape, thr, np.float32)
+    b = int(math.ceil(r_small))
+    bar[:b, :] = bar[-b:, :] = bar[:, :b] = bar[:, -b:] = p.border_candidate_ratio * thr
+    peaks = (res >= cv2.dilate(res, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (ksz, ksz)))) & (res > bar)
+    ys, xs = np.nonzero(peaks)
+    order = np.argsort(-res[ys, xs])[:limit]
+    return [((xs[i] + 0.5) * scale - 0.5, (ys[i] + 0.5) * scale - 0.5, float(res[ys[i], xs[i]])) for i in order]
+
+
+def _masked_ncc(win: np.ndarray, valid: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """NCC of template ``t`` over ``win`` counting only ``valid`` pixels of the window."""
+    ones = np.ones_like(t)
+
+    def corr(a, b):
+        return cv2.matchTemplate(a, b, cv2.TM_CCORR)
+
+    w = win * valid
+    n = np.maximum(corr(valid, ones), 1.0)
+    st, stt = corr(valid, t), corr(valid, t * t)
+    si, sii, sit = corr(w, ones), corr(w * w, ones), corr(w, t)
+    cov = sit - si * st / n
+    var = np.maximum(stt - st * st / n, 1e-12) * np.maximum(sii - si * si / n, 1e-12)
+    res = (cov / np.sqrt(var)).astype(np.float32)
+    res[n < 0.25 * t.size] = -1.0
+    return res
+
+
+def _peak(res: np.ndarray) -> tuple[float, float, float]:
+    _, score, _, (jx, jy) = cv2.minMaxLoc(res)
+    dx = dy = 0.0
+
+    def par(a, b, c):
+        d = a - 2 * b + c
+        return 0.0 if abs(d) < 1e-12 else float(np.clip(0.5 * (a - c) / d, -0.5, 0.5))
+
+    if 0 < jx < res.shape[1] - 1:
+        dx = par(res[jy, jx - 1], res[jy, jx], res[jy, jx + 1])
+    if 0 < jy < res.shape[0] - 1:
+        dy = par(res[jy - 1, jx], res[jy, jx], res[jy + 1, jx])
+    return jx + dx, jy + dy, float(score)
+
+
+@dataclass(frozen=True)
+class EdgeFit:
+    """A refined robot pose from the edge energy (camera px, rad) with its NCC score."""
+
+    x: float
+    y: float
+    theta: float
+    size: float
+    score: float
+    visible: float  # fraction of the template inside the frame
+
+
+class EdgeRefiner:
+    """Refines candidate poses on one frame's edge energy, computed lazily in windows:
+    first at half resolution (cheap rejection of non-robots), then at full resolution."""
+
+    def __init__(self, norm: np.ndarray, shape: CogwheelShape, pixel_size_um: float, p: EdgeRobotParams):
+        self.norm = norm
+        self.shape = shape
+        self.pixel_size_um = pixel_size_um
+        self.p = p
+        self._half: np.ndarray | None = None
+
+    @property
+    def half_res(self) -> np.ndarray:
+        if self._half is None:
+            h, w = self.norm.shape
+            self._half = cv2.resize(self.norm, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+        return self._half
+
+    def _energy(self, img: np.ndarray, x: float, y: float, half: int,
+                sigma: float) -> tuple[np.ndarray, np.ndarray, int, int]:
+        """Edge energy and validity mask of a window (0 outside the frame)."""
+        m = int(4 * sigma) + 3
+        win, x0, y0 = window(img, x, y, half + m, fill=np.nan)
+        valid = np.isfinite(win)
+        if not valid.all():  # outside the frame: a flat fill, so the border makes no edge
+            fillv = float(np.nanmedian(win)) if valid.any() else 1.0
+            win = np.where(valid, win, np.float32(fillv)).astype(np.float32)
+        e = edge_energy(win.astype(np.float32), sigma)
+        e = e[m:-m, m:-m]
+        v = valid[m:-m, m:-m].astype(np.float32)
+        return e * v, v, x0 + m, y0 + m
+
+    def _size(self, e: np.ndarray, cx: float, cy: float, size0: float, px: float, band: float,
+              size_window: float) -> float:
+        """Apparent size from the radial edge profile (1-D search within ``size_window``)."""
+        lo, hi = self.p.size_range
+        lo, hi = max(lo, size0 - size_window), min(hi, size0 + size_window)
+        t0 = edge_template(self.shape, px, 1.0, band, self.p.angle_step_deg)
+        radii = np.arange(2.0, t0.radii[-1] * self.p.size_range[1] + 2, 0.5)
+        prof = polar(e, cx, cy, radii, 90).mean(axis=1)
+        best, best_s = -2.0, size0
+        for s in np.arange(lo, hi + 1e-9, 0.02):
+            tr = np.interp(radii / s, t0.radii, t0.radial, left=0.0, right=0.0)
+            a, b = prof - prof.mean(), tr - tr.mean()
+            den = math.sqrt(float((a * a).sum() * (b * b).sum())) or 1.0
+            c = float((a * b).sum()) / den
+            if c > best:
+                best, best_s = c, float(s)
+        return best_s
+
+    def _level(self, img: np.ndarray, px: float, x: float, y: float, size: float, iterations: int,
+               search: int, estimate_size_at: int, sigma: float, band: float, size_window: float = 0.1) -> tuple[float, float, float, float, float]:
+        """Pose iterations on one resolution level: ``(x, y, theta, size, score)``."""
+        p = self.p
+        tpl = edge_template(self.shape, px, round(size, 2), band, p.angle_step_deg)
+        theta, score = 0.0, -1.0
+        for it in range(iterations):
+            half = int(math.ceil(tpl.radii[-1] * p.size_range[1] / tpl.size)) + search + 2
+            e, v, x0, y0 = self._energy(img, x, y, half, sigma)
+            cx, cy = x - x0, y - y0
+            if it == estimate_size_at:
+                size = self._size(e, cx, cy, size, px, band, size_window)
+                tpl = edge_template(self.shape, px, round(size, 2), band, p.angle_step_deg)
+            prof = polar(e, cx, cy, tpl.radii, tpl.polar_fft_conj.shape[1] * 2 - 2)
+            prof -= prof.mean(axis=1, keepdims=True)
+            corr = np.fft.irfft(np.fft.rfft(prof, axis=1) * tpl.polar_fft_conj, n=prof.shape[1], axis=1).sum(0)
+            k = int(np.argmax(corr))
+            nang = len(corr)
+            a, b, c = corr[(k - 1) % nang], corr[k], corr[(k + 1) % nang]
+            d = a - 2 * b + c
+            dk = 0.0 if abs(d) < 1e-12 else float(np.clip(0.5 * (a - c) / d, -0.5, 0.5))
+            theta = float(np.angle(np.exp(1j * (k + dk) * 2 * math.pi / nang)))
+            rot = cv2.warpAffine(tpl.image, cv2.getRotationMatrix2D((tpl.half, tpl.half), -math.degrees(theta), 1.0),
+                                 tpl.image.shape[::-1], flags=cv2.INTER_LINEAR)
+            ix, iy = int(round(cx)), int(round(cy))
+            r0, c0 = max(iy - tpl.half - search, 0), max(ix - tpl.half - search, 0)
+            sub = e[r0:iy + tpl.half + search + 1, c0:ix + tpl.half + search + 1]
+            vs = v[r0:iy + tpl.half + search + 1, c0:ix + tpl.half + search + 1]
+            if sub.shape[0] < rot.shape[0] or sub.shape[1] < rot.shape[1]:
+                break
+            res = _masked_ncc(sub, vs, rot) if vs.min() < 1 else cv2.matchTemplate(sub, rot, cv2.TM_CCOEFF_NORMED)
+            jx, jy, score = _peak(res)
+            nx, ny = x0 + c0 + jx + tpl.half, y0 + r0 + jy + tpl.half
+            moved = math.hypot(nx - x, ny - y)
+            x, y = nx, ny
+            if it >= estimate_size_at and (moved < 0.3 or score < p.give_up_score):
+                break
+        return x, y, theta, size, score
+
+    def refine(self, x: float, y: float, size: float, size_window: float = 0.1) -> EdgeFit:
+        """Pose and score of a candidate at ``(x, y)`` px with apparent ``size``."""
+        p = self.p
+        h, w = self.norm.shape
+        # half resolution: centre, size, heading; a poor match ends here
+        hx, hy, theta, size, score = self._level(self.half_res, 2 * self.pixel_size_um, (x - 0.5) / 2,
+                                                 (y - 0.5) / 2, size, p.iterations, max(p.search_px // 2, 2),
+                                                 1, 0.5 * p.edge_sigma, 0.5 * p.band_sigma, size_window)
+        x, y = 2 * hx + 0.5, 2 * hy + 0.5
+        if score >= p.give_up_score:
+            x, y, theta, size, score = self._level(self.norm, self.pixel_size_um, x, y, size, 2, 3, -1,
+                                                   p.edge_sigma, p.band_sigma)
+        tpl = edge_template(self.shape, self.pixel_size_um, round(size, 2), p.band_sigma, p.angle_step_deg)
+        vis = _visible(x, y, tpl.radii[-1] - 2 * p.band_sigma, (h, w))
+        return EdgeFit(float(x), float(y), theta, float(size), float(score), vis)
+
+
+def _visible(x: float, y: float, r: float, shape: tuple[int, int]) -> float:
+    h, w = shape
+    k = np.linspace(-1, 1, 21)
+    u, v = np.meshgrid(k, k)
+    disc = u**2 + v**2 <= 1
+    px, py = x + r * u[disc], y + r * v[disc]
+    return float(((px >= -0.5) & (px <= w - 0.5) & (py >= -0.5) & (py <= h - 0.5)).mean())
+
+
+def find_robots_by_edges(norm: np.ndarray, small: np.ndarray, scale: int, shape: CogwheelShape,
+                         pixel_size_um: float, p: EdgeRobotParams = EdgeRobotParams()) -> list[EdgeFit]:
+    """Robots in a flat-fielded frame (``norm``, and ``small`` = ``norm`` downsampled
+    ``scale``x) from their edges, best score first; every fit is returned with its score
+    (the caller applies the thresholds).
+
+    The apparent size is one per frame (the optics): it is measured on the strongest
+    candidates of each trial size first, then every candidate is refined at that size.
+    """
+    coarse = 2 * scale
+    es = edge_energy(small, 0.7)
+    es = cv2.resize(es, (es.shape[1] // 2, es.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    r_small = shape.outer_radius / pixel_size_um / coarse
+    ref = EdgeRefiner(norm, shape, pixel_size_um, p)
+    lo, hi = p.size_range
+    fits: list[EdgeFit] = []
+    if hi - lo > 0.1:  # measure the frame's apparent size on a few strong candidates
+        sizes = []
+        for size in p.sizes:
+            res = ring_response(es, coarse, shape, pixel_size_um, size, p.band_sigma)
+            for x, y, _ in response_peaks(res, coarse, r_small * size, p, 3):
+                f = ref.refine(x, y, size, size_window=0.1)
+                if f.score >= p.min_score:
+                    sizes.append((f.score, f.size))
+                    fits.append(f)
+        frame_size = float(np.median([s for _, s in sizes])) if sizes else 1.0
+    else:
+        frame_size = 0.5 * (lo + hi)
+    res = ring_response(es, coarse, shape, pixel_size_um, frame_size, p.band_sigma)
+    for x, y, _ in response_peaks(res, coarse, r_small * frame_size, p, p.max_candidates):
+        if any(math.hypot(x - f.x, y - f.y) < 0.5 * f.size * shape.outer_radius / pixel_size_um
+               and f.score >= p.min_score for f in fits):
+            continue
+        fits.append(ref.refine(x, y, frame_size, size_window=0.05))
+    fits.sort(key=lambda f: -f.score)
+    return fits
+
+
+__all__ = ["EdgeFit", "EdgeRefiner", "EdgeRobotParams", "edge_energy", "edge_template",
+           "find_robots_by_edges", "response_peaks", "ring_response"]
