@@ -17,7 +17,7 @@ side cannot pass for a surround).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -54,6 +54,21 @@ class SphereDetectionParams:
     min_filled_area: int = 10
     max_filled_area: int = 90
     min_roundness: float = 0.55  # 4πA/P² of the filled disc
+    # Multiplies every contrast threshold above (gradient hysteresis, ring contrast, the
+    # core's brightness above 1 - 0.03): weak rings (defocus, index matching, faint
+    # illumination) need less than the paper's strong in-focus lensing. Fitted per rig
+    # by ``oetdm detect tune``.
+    contrast_scale: float = 0.6
+
+    def scaled(self) -> "SphereDetectionParams":
+        """The thresholds with ``contrast_scale`` applied (and the scale reset to 1)."""
+        k = self.contrast_scale
+        if k == 1.0:
+            return self
+        return replace(self, high_low=self.high_low * k, high_high=self.high_high * k,
+                       min_ring_contrast=self.min_ring_contrast * k,
+                       core_level=1 - (1 - self.core_level) * k - (0.03 if k < 1 else 0.0),
+                       contrast_scale=1.0)
 
     @property
     def radius_px(self) -> float:
@@ -238,7 +253,7 @@ def detect_spheres(prep: PreparedFrame, params: SphereDetectionParams = SphereDe
                    ) -> tuple[list[Target], SphereMasks]:
     """Microspheres (camera px) and the low-threshold structure mask for debris.
     ``robots`` (already detected) are searched for spheres in their chambers."""
-    p = params
+    p = params.scaled()
     g, mag = gradient_magnitude(prep.norm, p.gauss_sigma)
     if p.clahe_clip > 0:
         mag = _apply_clahe(mag, p.clahe_clip)

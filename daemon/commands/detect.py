@@ -1,9 +1,16 @@
 """``oetdm detect FRAME... --out DIR``: robots, targets and debris per frame (DESIGN §5).
 
-Writes ``DIR/det_<stem>.json`` (camera pixels, with the per-frame ``seconds``) and, with
-``--overlay``, ``DIR/det_<stem>.png`` with the detections drawn. A frame that cannot be
-read or analysed gets an error line; the others are still processed; the exit code is
-2 if any failed.
+Writes ``DIR/det_<stem>.json`` (camera pixels, with the per-frame ``seconds``, each
+robot's ``score`` and the frame's ``warnings``) and, with ``--overlay``,
+``DIR/det_<stem>.png`` with the detections drawn. ``--config FILE`` reads the
+``[detection]`` section of a rig config (or of a tuning output); ``--robots N`` (or that
+section's ``expected_robots``) makes a frame with fewer robots a warning. A frame that
+cannot be read or analysed gets an error line; the others are still processed; the
+exit code is 2 if any failed.
+
+``oetdm detect tune FRAME... --labels LABELS.csv --out detection.toml``: fits the
+detector to a few labelled frames (:mod:`pipeline.detect_tune`), prints F1 before and
+after per class, and writes a ``[detection]`` section.
 """
 
 from __future__ import annotations
@@ -22,6 +29,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("frames", nargs="+", type=Path, metavar="FRAME", help="TIFF, PNG or .npy frames")
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.add_argument("--overlay", action="store_true", help="also write a PNG with detections drawn")
+    p.add_argument("--config", type=Path, default=None,
+                   help="TOML with a [detection] section (a rig config or `detect tune` output)")
+    p.add_argument("--robots", type=int, default=None, help="how many robots the rig has (warn when fewer)")
+    p.add_argument("--labels", type=Path, nargs="+", default=None,
+                   help="tune only: CSV of class,x,y[,theta][,frame]; one per frame, or one with a frame column")
     p.set_defaults(func=run)
 
 
@@ -69,14 +81,16 @@ def draw_overlay(frame: np.ndarray, scene) -> np.ndarray:
     return img
 
 
-def detect_file(path: Path, out: Path, overlay: bool) -> Path:
+def detect_file(path: Path, out: Path, overlay: bool, params=None, expected_robots: int | None = None) -> Path:
     """Detect in one file and write its JSON (and overlay); returns the JSON path."""
-    from pipeline.detect import detect
+    from pipeline.detect import DetectionParams, detect
+    from pipeline.detect_checks import frame_warnings
 
     frame = read_frame(path)
-    scene = detect(frame)
+    scene = detect(frame, params or DetectionParams())
     data = scene.to_json()
     data["seconds"] = float(scene.extras["seconds"])
+    data["warnings"] = frame_warnings(frame, scene, expected_robots)
     target = out / f"det_{path.stem}.json"
     target.write_text(json.dumps(data, indent=1))
     if overlay:
@@ -86,10 +100,86 @@ def detect_file(path: Path, out: Path, overlay: bool) -> Path:
     return target
 
 
+def _section(args: argparse.Namespace):
+    from daemon.cli import CommandError
+    from pipeline.detect_config import DetectionConfigError, DetectionSection, load_detection
+
+    if args.config is None:
+        from pipeline.detect import DetectionParams
+
+        return DetectionSection(DetectionParams(), 0)
+    try:
+        return load_detection(args.config)
+    except DetectionConfigError as exc:
+        raise CommandError(f"{args.config}: {exc}") from None
+
+
+def run_tune(args: argparse.Namespace) -> int:
+    """``detect tune``: fit on labelled frames, write the [detection] section."""
+    from daemon.cli import CommandError
+    from pipeline.detect_config import to_toml
+    from pipeline.detect_prep import FrameError
+    from pipeline.detect_tune import CLASSES, read_labels, tune
+
+    paths = args.frames[1:]
+    if not paths:
+        raise CommandError("detect tune needs at least one FRAME")
+    if not args.labels:
+        raise CommandError("detect tune needs --labels LABELS.csv")
+    if args.out.suffix != ".toml":
+        raise CommandError(f"detect tune writes a TOML file: --out must end in .toml, got {args.out}")
+    try:
+        tables = [read_labels(p) for p in args.labels]
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
+    labels = []
+    if len(tables) == len(paths) and all(set(t) == {""} for t in tables):
+        labels = [t[""] for t in tables]
+    else:
+        merged: dict = {}
+        for t in tables:
+            for k, v in t.items():
+                merged.setdefault(k, []).extend(v)
+        for p in paths:
+            if p.stem not in merged:
+                raise CommandError(f"no labels for frame {p} (label files: {len(tables)}, frames: {len(paths)};"
+                                   f" a single label file needs a 'frame' column with the frame's stem)")
+            labels.append(merged[p.stem])
+    try:
+        frames = [read_frame(p) for p in paths]
+        section = _section(args)
+        result = tune(frames, labels, section.params, args.robots or section.expected_robots)
+    except (ValueError, FrameError) as exc:
+        raise CommandError(str(exc)) from None
+    for n in result.notes:
+        print(n)
+    print("| class | F1 before | F1 after | tp/fp/fn after |")
+    print("|---|---|---|---|")
+    for c in CLASSES:
+        b, a = result.before[c], result.after[c]
+        print(f"| {c} | {b.f1:.3f} | {a.f1:.3f} | {a.tp}/{a.fp}/{a.fn} |")
+    comment = (f"fitted by `oetdm detect tune` on {len(paths)} frame(s): "
+               + ", ".join(p.name for p in paths) + "\n"
+               + "; ".join(f"{c} F1 {result.before[c].f1:.3f} -> {result.after[c].f1:.3f}" for c in CLASSES))
+    try:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(to_toml(result.section, comment))
+    except OSError as exc:
+        raise CommandError(f"cannot write {args.out}: {exc}") from None
+    print(f"wrote {args.out}")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     from daemon.cli import CommandError
     from pipeline.detect_prep import FrameError
 
+    if args.frames and str(args.frames[0]) == "tune" and not args.frames[0].is_file():
+        return run_tune(args)
+    if args.labels:
+        raise CommandError("--labels is for `oetdm detect tune`")
+    section = _section(args)
+    expected = args.robots if args.robots is not None else (section.expected_robots or None)
     try:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -97,7 +187,7 @@ def run(args: argparse.Namespace) -> int:
     failed = 0
     for path in args.frames:
         try:
-            target = detect_file(path, args.out, args.overlay)
+            target = detect_file(path, args.out, args.overlay, section.params, expected)
         except (ValueError, FrameError) as exc:
             failed += 1
             print(f"oetdm detect: error: {path}: {exc}", file=sys.stderr)
@@ -105,6 +195,8 @@ def run(args: argparse.Namespace) -> int:
         data = json.loads(target.read_text())
         print(f"{path}: {len(data['robots'])} robots, {len(data['targets'])} targets, "
               f"{len(data['debris'])} debris in {data['seconds']:.3f} s -> {target}")
+        for w in data["warnings"]:
+            print(f"oetdm detect: warning: {path}: {w}", file=sys.stderr)
     if failed:
         raise CommandError(f"{failed} of {len(args.frames)} frames failed")
     return 0
