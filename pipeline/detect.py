@@ -60,7 +60,7 @@ def detect(frame: np.ndarray, params: DetectionParams = DetectionParams(),
     chamber_px = params.robots.shape.chamber_radius / params.robots.pixel_size_um
     targets, masks = detect_spheres(prep, params.spheres, robots, chamber_px)
     targets = [t for t in targets if not _under_robot_body(t, robots)]
-    debris, debris_mask = detect_debris(masks.low, masks.smoothed, robots, targets, params.debris)
+    debris, debris_mask = detect_debris(masks.low, masks.smoothed, robots, targets, params.debris, masks.spread)
     extras: dict = {"seconds": time.perf_counter() - t0}
     if keep_masks:
         extras["debris_mask"] = debris_mask

@@ -23,7 +23,7 @@ class CheckParams:
     saturated_fraction: float = 0.01  # pixels at the top code above this: saturated
     dark_fraction_of_range: float = 0.05  # median below this share of the full scale: dark
     min_grey_levels: int = 24  # distinct levels in the middle 98 % of the frame
-    low_robot_score: float = 0.45  # a robot below this is low-confidence
+    low_robot_score: float = 0.4  # a robot below this is low-confidence
     low_target_score: float = 0.3
 
 
@@ -71,7 +71,7 @@ def frame_warnings(frame: np.ndarray, scene: Scene, expected_robots: int | None 
     return out
 
 
-def scene_problems(scene: Scene, expected_robots: int, min_score: float = 0.45) -> list[str]:
+def scene_problems(scene: Scene, expected_robots: int, min_score: float = 0.4) -> list[str]:
     """Reasons not to plan on ``scene`` (empty list: plan). ``expected_robots``: how many
     robots the rig has; robots cut by the border count as found (their pose is an
     estimate, which the planner already avoids)."""

@@ -5,7 +5,7 @@ pixels, is closed, filled and size-filtered; robots and spheres are subtracted."
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -25,6 +25,7 @@ class DebrisDetectionParams:
     max_area: int = 400_000
     robot_margin_px: float = 4.0  # robots are cut out to radius + margin
     sphere_margin_px: float = 3.0
+    noise_spreads: float = 4.0  # dark level at most 1 - this x the frame's robust spread
 
 
 def _disk(radius: int) -> np.ndarray:
@@ -67,7 +68,11 @@ def debris_from_mask(mask: np.ndarray, p: DebrisDetectionParams) -> list[Debris]
 
 
 def detect_debris(low: np.ndarray, smoothed: np.ndarray, robots: list[Robot], targets: list[Target],
-                  params: DebrisDetectionParams = DebrisDetectionParams()) -> tuple[list[Debris], np.ndarray]:
-    """Debris records and the debris mask (uint8, camera px)."""
+                  params: DebrisDetectionParams = DebrisDetectionParams(),
+                  spread: float = 0.0) -> tuple[list[Debris], np.ndarray]:
+    """Debris records and the debris mask (uint8, camera px). ``spread``: the frame's
+    robust brightness spread; a noisy or textured frame lowers the dark level below it."""
+    if spread > 0:
+        params = replace(params, dark_level=min(params.dark_level, 1 - params.noise_spreads * spread))
     mask = subtract_objects(structure_mask(low, smoothed, params), robots, targets, params)
     return debris_from_mask(mask, params), mask

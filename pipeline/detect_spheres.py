@@ -59,6 +59,8 @@ class SphereDetectionParams:
     # illumination) need less than the paper's strong in-focus lensing. Fitted per rig
     # by ``oetdm detect tune``.
     contrast_scale: float = 0.6
+    noise_factor_low: float = 2.5  # structure threshold >= this x the frame's median gradient
+    noise_factor_high: float = 4.0  # sphere threshold >= this x the frame's median gradient
 
     def scaled(self) -> "SphereDetectionParams":
         """The thresholds with ``contrast_scale`` applied (and the scale reset to 1)."""
@@ -81,6 +83,7 @@ class SphereMasks:
 
     low: np.ndarray
     smoothed: np.ndarray
+    spread: float = 0.0  # robust spread (1.48 MAD) of ``smoothed``: the frame's own noise and texture
 
 
 def gradient_magnitude(norm: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
@@ -257,8 +260,14 @@ def detect_spheres(prep: PreparedFrame, params: SphereDetectionParams = SphereDe
     g, mag = gradient_magnitude(prep.norm, p.gauss_sigma)
     if p.clahe_clip > 0:
         mag = _apply_clahe(mag, p.clahe_clip)
-    high = hysteresis(mag > p.high_low, mag > p.high_high)
-    low = hysteresis(mag > p.low_low, mag > p.low_high)
+    # thresholds from the frame's own statistics: never below a few times the typical
+    # gradient of the frame (noise and substrate texture of a rig we have not seen)
+    sub_mag = mag[::4, ::4]
+    floor = float(np.median(sub_mag))
+    high = hysteresis(mag > max(p.high_low, p.noise_factor_high * floor), mag > max(p.high_high, p.noise_factor_high * 1.6 * floor))
+    low = hysteresis(mag > max(p.low_low, p.noise_factor_low * floor), mag > max(p.low_high, p.noise_factor_low * 1.6 * floor))
+    sub_g = g[::4, ::4]
+    spread = 1.4826 * float(np.median(np.abs(sub_g - np.median(sub_g))))
     targets: list[Target] = []
     points = sphere_candidate_points(g, high, p) + chamber_candidate_points(g, list(robots), p, chamber_radius_px)
     pts = np.array(points, np.float64).reshape(-1, 2)
@@ -277,4 +286,4 @@ def detect_spheres(prep: PreparedFrame, params: SphereDetectionParams = SphereDe
         if any(math.hypot(sx - t.x, sy - t.y) < 1.2 * p.radius_px for t in targets):
             continue
         targets.append(Target(sx, sy, p.radius_px, id=len(targets)))
-    return targets, SphereMasks(low=low, smoothed=g)
+    return targets, SphereMasks(low=low, smoothed=g, spread=spread)

@@ -162,11 +162,17 @@ def tune(frames: list[np.ndarray], labels: list[list[Label]], base: DetectionPar
     for prep, lab in zip(preps, labels):
         fits = find_robots_by_edges(prep.norm, prep.small, prep.scale, rp.shape, rp.pixel_size_um, wide)
         rl = [l for l in lab if l.cls == "robot"]
+        best: dict[int, float] = {}
         for f in fits:
-            near = any(math.hypot(f.x - l.x, f.y - l.y) < 0.25 * rp.radius_px for l in rl)
-            (true_s if near else false_s).append(f.score)
-            if near and f.score > 0.3:
-                sizes.append(f.size)
+            d = [math.hypot(f.x - l.x, f.y - l.y) for l in rl]
+            j = int(np.argmin(d)) if d else -1
+            if j >= 0 and d[j] < 0.25 * rp.radius_px:
+                best[j] = max(best.get(j, -1.0), f.score)
+                if f.score > 0.3:
+                    sizes.append(f.size)
+            elif j < 0 or d[j] > 0.6 * rp.radius_px:  # a match on no robot at all
+                false_s.append(f.score)
+        true_s += list(best.values())  # each labelled robot's best match
     section: dict = {"robot_sources": "both"}
     if sizes:
         s = float(np.median(sizes))
@@ -206,25 +212,35 @@ def tune(frames: list[np.ndarray], labels: list[list[Label]], base: DetectionPar
             best = (tot.f1, k)
     section["sphere_contrast_scale"] = best[1]
     p = parse_detection(section, p).params
-    # 4: debris darkness level
-    masks = []
-    for prep, rb in zip(preps, robots):
-        t, m = detect_spheres(prep, p.spheres, rb, chamber)
-        masks.append((t, m, rb))
+    # 4: debris darkness level, on the whole detection (robots and spheres as fitted)
     best = None
-    for lvl in (0.9, 0.94, 0.97):
-        dp = replace(p.debris, dark_level=lvl)
-        tot = Score()
-        for (t, m, rb), lab in zip(masks, labels):
-            d, _ = detect_debris(m.low, m.smoothed, rb, t, dp)
-            tot.add(score_scene(Scene(debris=tuple(d)), lab, p.robots.radius_px, p.spheres.radius_px)["debris"])
-        if best is None or tot.f1 > best[0] + 1e-9:
-            best = (tot.f1, lvl)
+    for lvl in sorted({0.9, 0.94, 0.97, base.debris.dark_level}):
+        trial = parse_detection({**section, "debris_dark_level": lvl}, p).params
+        f1 = _total(frames, labels, trial)["debris"].f1
+        if best is None or f1 > best[0] + 1e-9:
+            best = (f1, lvl)
     section["debris_dark_level"] = best[1]
     if expected_robots:
         section["expected_robots"] = int(expected_robots)
     p = parse_detection(section, p).params
     after = _total(frames, labels, p)
+    # when the fit made a class worse, try each class's keys at their defaults and keep
+    # whichever variant scores the best mean F1 (classes interact: robot radii and the
+    # sphere size feed the debris mask)
+    keys = {"robot": ("pixel_size_um", "apparent_size_range", "robot_min_score", "robot_border_score"),
+            "sphere": ("sphere_contrast_scale",), "debris": ("debris_dark_level",)}
+
+    def mean_f1(sc):
+        return sum(sc[c].f1 for c in CLASSES) / len(CLASSES)
+
+    worse = any(after[c].f1 < before[c].f1 - 1e-9 for c in CLASSES)
+    for c in CLASSES if worse else ():
+        trial_sec = {k: v for k, v in section.items() if k not in keys[c]}
+        trial = parse_detection(trial_sec, replace(base, robot_sources="both")).params
+        t_after = _total(frames, labels, trial)
+        if mean_f1(t_after) > mean_f1(after) + 1e-9:
+            section, p, after = trial_sec, trial, t_after
+            notes.append(f"{c}: its fitted values lowered the mean F1 on these frames; its defaults are kept")
     return TuneResult(p, section, before, after, notes)
 
 

@@ -101,7 +101,7 @@ class Appearance:
         ill = replace(b.illumination, light_contrast=self.light_contrast, vignetting=self.vignetting,
                       tilt=self.tilt, unevenness=self.unevenness, glow=self.glow,
                       glow_sigma_px=self.glow_sigma_px)
-        cam = replace(b.camera, background_adu=self.exposure * 65535.0 * 0.9, read_noise_e=self.read_noise_e,
+        cam = replace(b.camera, background_adu=self.exposure * 65535.0, read_noise_e=self.read_noise_e,
                       gain_e_per_adu=self.gain_e_per_adu, bit_depth=self.bit_depth)
         return replace(b, psf_sigma_px=self.psf_sigma_px, robot=robot, sphere=sphere, debris=debris,
                        illumination=ill, camera=cam)

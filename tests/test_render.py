@@ -218,3 +218,64 @@ def test_moving_the_stage_shifts_the_picture_by_the_same_amount(world):
     a, b = before[300:1700, 300:1700], after[300:1700, 300:1700]
     (dx, dy), _ = cv2.phaseCorrelate(np.float64(b - 1), np.float64(a - 1))
     assert dx == pytest.approx(shift_px[0], abs=0.15) and dy == pytest.approx(shift_px[1], abs=0.15)
+
+
+# ------------------------------------------------------------------ appearance families
+def test_paper_family_is_the_default_look(world):
+    from sim.appearance import FAMILIES
+
+    a = Renderer(world, 4).render(world)
+    b = Renderer(world, 4, FAMILIES["paper"].render_params()).render(world)
+    assert np.array_equal(a, b)
+
+
+def test_families_change_the_look_not_the_geometry(clean_world):
+    """A dark body is darker than the substrate, a bright outline brighter at the rim; the
+    8- and 12-bit cameras give their codes; the glow spreads light round the patterns."""
+    from sim.appearance import FAMILIES, random_appearance
+
+    from sim.snapshot import trap_pattern
+
+    w = clean_world
+    x, y = w.camera.sample_to_camera(w.rob_xy[:1])[0]
+    th = float(w.rob_theta[0])
+
+    def body_level(look):
+        f = Renderer(w, 1, replace(look.render_params(), camera=replace(look.render_params().camera,
+                                                                       enabled=False))).render(w).astype(float)
+        # on the body, opposite the opening, between chamber and root radius
+        r = 0.5 * (SHAPE.chamber_radius + SHAPE.root_radius) / PX
+        px, py = int(round(x - r * math.cos(th))), int(round(y - r * math.sin(th)))
+        return f[py - 2:py + 3, px - 2:px + 3].mean() / np.median(f)
+
+    assert body_level(FAMILIES["paper"]) > 1.0 > body_level(FAMILIES["dark_body"])
+    f8 = Renderer(w, 1, FAMILIES["usb_8bit"].render_params()).render(w)
+    assert f8.dtype == np.uint8 and 60 < np.median(f8) < 200
+    f12 = Renderer(w, 1, FAMILIES["defocus_12bit"].render_params()).render(w)
+    assert f12.dtype == np.uint16 and f12.max() <= 4095 and np.median(f12) > 1000
+    # glow: brighter just outside the lit patterns than the plain light contrast gives
+    w.show(trap_pattern(w))
+    try:
+        lit = Renderer(w, 1, FAMILIES["glow"].render_params()).light_in_camera(w) > 0.5
+        near = (cv2.dilate(lit.astype(np.uint8), np.ones((31, 31), np.uint8)) > 0) & ~lit
+        glow_rp = FAMILIES["glow"].render_params()
+        plain = replace(glow_rp, illumination=replace(glow_rp.illumination, glow=0.0))
+        g = Renderer(w, 1, glow_rp).illumination(w)
+        p = Renderer(w, 1, plain).illumination(w)
+        assert float((g[near] / p[near]).mean()) > 1.02
+    finally:
+        w.show(np.zeros(w.params.optics.dmd_shape, np.uint8))
+    # random draws are seeded and stay in range
+    a, b = random_appearance(np.random.default_rng(5)), random_appearance(np.random.default_rng(5))
+    assert a == b and 0.85 <= a.pixel_scale <= 1.15 and a.bit_depth in (8, 12, 16)
+
+
+def test_bad_appearance_is_refused():
+    from sim.appearance import Appearance, family
+
+    with pytest.raises(ValueError, match="bit_depth"):
+        Appearance(bit_depth=9)
+    with pytest.raises(ValueError, match="pixel_scale"):
+        Appearance(pixel_scale=3.0)
+    with pytest.raises(ValueError, match="unknown appearance family 'nope'"):
+        family("nope")

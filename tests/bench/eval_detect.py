@@ -1,6 +1,12 @@
 """Detection accuracy against the simulator's ground truth (not collected by pytest).
 
     .venv/bin/python tests/bench/eval_detect.py [--set heldout|tuning] [--n N]
+    .venv/bin/python tests/bench/eval_detect.py --families [--n N]   # per appearance family
+
+Appearance families (``sim.appearance``): the detector's parameters were tuned on the
+families of ``TUNING_FAMILIES`` (and the default look) only; the table reports the
+held-out families (``HELDOUT_FAMILIES``) and ``random`` — a fresh random draw of every
+appearance axis per frame (``random_appearance`` seeded by the frame seed) — separately.
 
 Frames come from ``sim.render`` with layouts from ``sim.layout.random_layout``: 1–6
 robots, 5–60 spheres, debris from low to high, hard cases mixed in (touching sphere
@@ -30,9 +36,11 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from machine import describe as machine_line  # noqa: E402
 from pipeline.detect import DetectionParams, detect  # noqa: E402
-from sim.appearance import Appearance  # noqa: E402
+from sim.appearance import FAMILIES, HELDOUT_FAMILIES, TUNING_FAMILIES, Appearance, random_appearance  # noqa: E402
 from sim.layout import random_layout  # noqa: E402
 from sim.render import Renderer  # noqa: E402
 from sim.snapshot import trap_pattern  # noqa: E402
@@ -169,14 +177,78 @@ def eval_debris(scene, truth, min_area: float) -> Counts:
     return Counts(len(matched_t), fp, fn)
 
 
+def look_for(fam: str, seed: int) -> Appearance:
+    """The appearance of one frame: a named family, or a random draw seeded by the frame."""
+    if fam == "random":
+        return random_appearance(np.random.default_rng([seed, 77]), name="random")
+    return FAMILIES[fam]
+
+
+def family_row(fam: str, seeds: list[int], params: DetectionParams, min_area: float) -> dict:
+    """Metrics of one family over ``seeds``."""
+    rob, sph, deb = Counts(), Counts(), Counts()
+    cerr, herr, secs = [], [], []
+    for seed in seeds:
+        frame, truth, _ = make_frame(seed, look_for(fam, seed))
+        scene = detect(frame, params)
+        secs.append(scene.extras["seconds"])
+        rc, e, he = eval_robots(scene, truth)
+        rob.add(rc)
+        cerr += e
+        herr += he
+        sph.add(eval_spheres(scene, truth)[0])
+        deb.add(eval_debris(scene, truth, min_area))
+    return dict(fam=fam, rob=rob, sph=sph, deb=deb, cerr=cerr, herr=herr, secs=secs)
+
+
+def print_family_table(rows: list[dict]) -> None:
+    print("| family | set | frames | robots F1 (tp/fp/fn) | centre err median px | heading err median ° "
+          "| spheres F1 | debris F1 | s/frame median |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        tag = "tuned on" if r["fam"] in TUNING_FAMILIES else "held out"
+        med = (lambda v: f"{np.median(v):.2f}" if v else "–")
+        rb = r["rob"]
+        print(f"| {r['fam']} | {tag} | {len(r['secs'])} | {rb.f1:.3f} ({rb.tp}/{rb.fp}/{rb.fn}) | {med(r['cerr'])} | "
+              f"{med(r['herr'])} | {r['sph'].f1:.3f} | {r['deb'].f1:.3f} | {np.median(r['secs']):.2f} |")
+    held = [r for r in rows if r["fam"] not in TUNING_FAMILIES]
+    if held:
+        rob, sph, deb = Counts(), Counts(), Counts()
+        cerr, herr, secs = [], [], []
+        for r in held:
+            rob.add(r["rob"]), sph.add(r["sph"]), deb.add(r["deb"])
+            cerr += r["cerr"]
+            herr += r["herr"]
+            secs += r["secs"]
+        print(f"| **all held out** | | {len(secs)} | **{rob.f1:.3f}** ({rob.tp}/{rob.fp}/{rob.fn}) | "
+              f"{np.median(cerr):.2f} | {np.median(herr):.2f} | **{sph.f1:.3f}** | **{deb.f1:.3f}** | "
+              f"{np.median(secs):.2f} |")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--families", nargs="*", default=None,
+                    help="per appearance family (no names: every family and 'random')")
+    ap.add_argument("--first-seed", type=int, default=6000, help="first frame seed of the family runs")
     ap.add_argument("--set", choices=["heldout", "tuning"], default="heldout")
     ap.add_argument("--n", type=int, default=None, help="number of seeds (default: all)")
     ap.add_argument("--min-debris-area", type=float, default=6.0, help="px²")
     ap.add_argument("--real", action="store_true", help="also run the sphere detector on skimage's cell image")
     ap.add_argument("--verbose", action="store_true")
     args = ap.parse_args(argv)
+    if args.families is not None:
+        fams = args.families or [*TUNING_FAMILIES, *HELDOUT_FAMILIES, "random"]
+        n = args.n or 6
+        seeds = list(range(args.first_seed, args.first_seed + n))
+        rows = []
+        for fam in fams:
+            rows.append(family_row(fam, seeds if fam != "random" else
+                                   list(range(args.first_seed, args.first_seed + 2 * n)), DetectionParams(),
+                                   args.min_debris_area))
+            print(f"{fam}: done", file=sys.stderr, flush=True)
+        print(f"frame seeds {seeds[0]}–{seeds[-1]} per family (random: {2 * n} frames); {machine_line()}")
+        print_family_table(rows)
+        return 0
     seeds = HELDOUT_SEEDS if args.set == "heldout" else TUNING_SEEDS
     if args.n:
         seeds = seeds[:args.n]
