@@ -234,6 +234,23 @@ def ring_test(norm: np.ndarray, x: float, y: float, p: SphereDetectionParams,
     return True, x0 + cx, y0 + cy
 
 
+def ring_score(g: np.ndarray, x: float, y: float, p: SphereDetectionParams) -> float:
+    """Confidence in [0, 1] of a sphere that passed the ring test: the depth of its
+    darkest ring pixel below the brighter of core and surround (smoothed frame), over
+    0.3 (a strong in-focus ring)."""
+    c = p.window_half
+    win, x0, y0 = window(g, x, y, c)
+    yy, xx = np.mgrid[0:win.shape[0], 0:win.shape[1]]
+    rr = np.hypot(xx - (x - x0), yy - (y - y0))
+    ring = (rr >= 0.5 * p.radius_px) & (rr <= p.radius_px + 1)
+    outside = rr > p.radius_px + 1.5
+    core = rr < 1.0
+    if not ring.any() or not outside.any():
+        return 0.0
+    top = max(float(np.median(win[outside])), float(win[core].max()) if core.any() else 0.0)
+    return float(np.clip((top - float(win[ring].min())) / 0.3, 0.0, 1.0))
+
+
 def chamber_candidate_points(g: np.ndarray, robots: list[Robot], p: SphereDetectionParams,
                              chamber_radius_px: float) -> list[tuple[float, float]]:
     """Bright local maxima inside robots' chambers (spheres being carried), ``(x, y)``."""
@@ -285,5 +302,5 @@ def detect_spheres(prep: PreparedFrame, params: SphereDetectionParams = SphereDe
             continue
         if any(math.hypot(sx - t.x, sy - t.y) < 1.2 * p.radius_px for t in targets):
             continue
-        targets.append(Target(sx, sy, p.radius_px, id=len(targets)))
+        targets.append(Target(sx, sy, p.radius_px, id=len(targets), score=ring_score(g, sx, sy, p)))
     return targets, SphereMasks(low=low, smoothed=g, spread=spread)

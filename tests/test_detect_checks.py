@@ -148,3 +148,23 @@ def test_detect_warns_when_robots_are_missing(tmp_path, capsys):
     assert main(["detect", str(f), "--out", str(tmp_path / "o"), "--robots", str(len(truth["robots"]) + 1)]) == 0
     err = capsys.readouterr().err
     assert f"where the rig has {len(truth['robots']) + 1}" in err
+
+
+def test_detections_carry_scores_in_json(tmp_path):
+    """Robots and spheres get a score in [0, 1]; a faint-ring look scores its spheres
+    lower than the paper's strong rings."""
+    from pipeline.detect import detect
+
+    scores = {}
+    for name in ("paper", "large_pixels_faint"):
+        look = replace(FAMILIES[name], pixel_scale=1.0)
+        wp = replace(look.world_params(), sensor_shape=(768, 768))
+        world = World(random_layout(41, 1, 20, "low", params=wp), wp, seed=41)
+        scene = detect(Renderer(world, 41, look.render_params()).render(world))
+        assert scene.robots and all(0 < r.score <= 1 for r in scene.robots)
+        assert scene.targets and all(0 < t.score <= 1 for t in scene.targets)
+        js = scene.to_json()
+        assert all("score" in r for r in js["robots"]) and all("score" in t for t in js["targets"])
+        assert Scene.from_json(js).targets[0].score == scene.targets[0].score
+        scores[name] = float(np.median([t.score for t in scene.targets]))
+    assert scores["large_pixels_faint"] < scores["paper"]

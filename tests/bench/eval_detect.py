@@ -230,6 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--families", nargs="*", default=None,
                     help="per appearance family (no names: every family and 'random')")
     ap.add_argument("--first-seed", type=int, default=6000, help="first frame seed of the family runs")
+    ap.add_argument("--config", type=Path, default=None, help="a TOML with a [detection] section (detect tune)")
     ap.add_argument("--set", choices=["heldout", "tuning"], default="heldout")
     ap.add_argument("--n", type=int, default=None, help="number of seeds (default: all)")
     ap.add_argument("--min-debris-area", type=float, default=6.0, help="px²")
@@ -240,10 +241,16 @@ def main(argv: list[str] | None = None) -> int:
         fams = args.families or [*TUNING_FAMILIES, *HELDOUT_FAMILIES, "random"]
         n = args.n or 6
         seeds = list(range(args.first_seed, args.first_seed + n))
+        params = DetectionParams()
+        if args.config is not None:
+            from pipeline.detect_config import load_detection
+
+            params = load_detection(args.config).params
+            print(f"parameters: [detection] of {args.config.name}")
         rows = []
         for fam in fams:
             rows.append(family_row(fam, seeds if fam != "random" else
-                                   list(range(args.first_seed, args.first_seed + 2 * n)), DetectionParams(),
+                                   list(range(args.first_seed, args.first_seed + 2 * n)), params,
                                    args.min_debris_area))
             print(f"{fam}: done", file=sys.stderr, flush=True)
         print(f"frame seeds {seeds[0]}–{seeds[-1]} per family (random: {2 * n} frames); {machine_line()}")
