@@ -72,7 +72,8 @@ def merge_edge_fits(robots: list[Robot], fits: list[EdgeFit], rp: RobotDetection
                     shape: tuple[int, int]) -> list[Robot]:
     """The paper's robots plus the contour matches that pass their score and lie on no
     robot already found; a paper robot that a contour match confirms takes the larger
-    score and, when the match measured another apparent size, its radius. Ids are
+    score and, when the match measured an apparent size more than 8 % off the nominal one
+    (beyond the size estimate's own scatter), its radius. Ids are
     renumbered."""
     out = list(robots)
     r_nom = rp.radius_px
@@ -86,7 +87,7 @@ def merge_edge_fits(robots: list[Robot], fits: list[EdgeFit], rp: RobotDetection
         if near:
             k = near[0]
             o = out[k]
-            radius = r if abs(f.size - 1) > 0.05 else o.radius
+            radius = r if abs(f.size - 1) > 0.08 else o.radius
             out[k] = replace(o, score=max(o.score or 0.0, f.score), radius=float(radius))
             continue
         out.append(Robot(f.x, f.y, float(r), f.theta, cut_by_border=cut, score=f.score))

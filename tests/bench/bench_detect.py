@@ -20,7 +20,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from pipeline.calibration import fit_calibration  # noqa: E402
-from pipeline.detect import detect  # noqa: E402
+from pipeline.detect import DetectionParams, detect  # noqa: E402
 from pipeline.scene import Robot  # noqa: E402
 from pipeline.tracking import track_robots  # noqa: E402
 from sim.layout import random_layout  # noqa: E402
@@ -58,6 +58,11 @@ def main() -> int:
     detect(frame)  # warm-up (caches the robot template)
     t = timed(lambda: detect(frame), args.repeats)
     rows.append(("detect(), 2048×2048 uint16, 5 robots, 40 spheres, medium debris", t, 0.2))
+    for src in ("paper", "edges"):  # each robot source alone (interleaved runs: same load)
+        params = DetectionParams(robot_sources=src)
+        detect(frame, params)
+        t = timed(lambda: detect(frame, params), args.repeats)
+        rows.append((f"  the same, robot_sources={src!r}", t, None))
     prev = [Robot(r["x"], r["y"], r["radius"], r["theta"], id=r["id"]) for r in truth["robots"]]
     world.rob_xy += np.array([5.0, -3.0])
     world.rob_theta += 0.03
@@ -72,7 +77,7 @@ def main() -> int:
     rows.append((f"fit_calibration(), {len(d)} dots, degree 5 both ways", t, None))
 
     print(f"machine: {cpu_name()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
-          f"numpy {np.__version__}")
+          f"numpy {np.__version__}, load {os.getloadavg()[0]:.1f}")
     print("| what | median | p90 | min | target |")
     print("|---|---|---|---|---|")
     for name, ts, target in rows:
