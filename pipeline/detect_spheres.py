@@ -17,7 +17,7 @@ side cannot pass for a surround).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -26,6 +26,7 @@ from skimage.morphology import skeletonize
 
 from pipeline.detect_prep import PreparedFrame, component_stats, window
 from pipeline.detect_robots import fill_holes, hysteresis
+from pipeline.detect_spheres_profile import ProfileSphereParams, find_profile_spheres
 from pipeline.frames import DEFAULT_PIXEL_SIZE_UM
 from pipeline.scene import Robot, Target
 
@@ -61,6 +62,8 @@ class SphereDetectionParams:
     contrast_scale: float = 0.6
     noise_factor_low: float = 2.5  # structure threshold >= this x the frame's median gradient
     noise_factor_high: float = 4.0  # sphere threshold >= this x the frame's median gradient
+    # second search for spheres without a visible ring (defocus, coarse ADC), either sign
+    profile: ProfileSphereParams = field(default_factory=ProfileSphereParams)
 
     def scaled(self) -> "SphereDetectionParams":
         """The thresholds with ``contrast_scale`` applied (and the scale reset to 1)."""
@@ -303,4 +306,8 @@ def detect_spheres(prep: PreparedFrame, params: SphereDetectionParams = SphereDe
         if any(math.hypot(sx - t.x, sy - t.y) < 1.2 * p.radius_px for t in targets):
             continue
         targets.append(Target(sx, sy, p.radius_px, id=len(targets), score=ring_score(g, sx, sy, p)))
+    if p.profile.enabled:
+        known = [(t.x, t.y) for t in targets]
+        for t in find_profile_spheres(prep.norm, p.radius_px, p.profile, known):
+            targets.append(replace(t, id=len(targets)))
     return targets, SphereMasks(low=low, smoothed=g, spread=spread)

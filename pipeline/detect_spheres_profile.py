@@ -1,0 +1,233 @@
+"""Microspheres the ring test cannot see: a matched radial-profile filter of either sign.
+
+A 10 µm silica sphere is a strong lens: in focus its image is a bright core in a dark ring,
+defocused (or through a coarse 8-bit ADC) the ring blurs into a halo, and on the other
+side of focus the signs swap. What stays is a compact, radially symmetric profile at the
+sphere's apparent size whose core and surrounding annulus differ in opposite directions
+from the substrate. Debris specks are irregular and mostly only dark.
+
+Whole frame: the flat-fielded frame is correlated with a zero-mean template — a disc of
+radius ``core_frac * R`` against an annulus ``[core_frac R, ring_frac R]`` (R the sphere
+radius in px) — and the response is compared with the frame's robust noise (median +
+``k`` × 1.48 MAD of the response). Local maxima of ``|response|`` above that are
+candidates. Per candidate, in 8 angular sectors: core, ring and surround means; a sphere
+has the core on one side of the surround and the ring on the other (``sign * (core -
+surround) > 0`` and ``sign * (surround - ring) > 0``) in at least ``min_sectors`` sectors,
+the sector ring values agree (profile symmetry: their spread below ``max_asym`` of the
+core-to-ring contrast), and core-to-ring contrast exceeds ``min_contrast``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from pipeline.detect_prep import window
+from pipeline.scene import Target
+
+
+PAD = 16  # px of reflected border for the annulus means (>= halo radius)
+
+
+@dataclass(frozen=True)
+class ProfileSphereParams:
+    """Thresholds of the matched-profile sphere search (radii in sphere radii R,
+    contrasts in relative transmission)."""
+
+    enabled: bool = True
+    core_frac: float = 0.55  # core disc radius / R
+    ring_frac: float = 1.45  # outer radius of the ring annulus / R
+    surround_frac: float = 2.3  # outer radius of the surround annulus / R
+    k_mad: float = 8.0  # response above median + k x 1.48 MAD of the frame's response
+    min_contrast: float = 0.03  # |core - ring| at least this
+    min_sectors: int = 7  # of 8 with core and ring on opposite sides of the surround
+    max_asym: float = 0.9  # spread of the 8 sector ring means / |core - ring|
+    disc_ring_min: float = 0.2  # disc: ring depth / core depth in this range (a blurred disc)
+    disc_ring_max: float = 0.9
+    max_surround_spread: float = 0.9  # spread of the 8 sector surrounds / contrast
+    disc_shoulder: float = 0.6  # disc: depth at ~1 R / depth at the centre at least this
+    disc_tail: float = 0.3  # disc: |depth| at ~2.3 R / centre depth at most this
+    disc_halo: float = 0.15  # disc: the halo at halo_frac R brighter than the surround by this x centre depth
+    max_core_spread: float = 0.4  # disc: spread of the 8 sector core means / contrast
+    halo_frac: tuple[float, float] = (2.75, 3.1)
+    depth_band: float = 1.35  # one population of spheres: contrasts within this factor
+    min_population: int = 3
+    min_response: float = 0.04  # |template response| at least this (relative transmission)
+    signs: tuple[int, ...] = (1, -1)  # +1: bright core, dark ring; -1: the reverse
+
+
+def _template(radius_px: float, p: ProfileSphereParams) -> np.ndarray:
+    """Zero-mean disc-minus-annulus kernel (float32), unit L2 norm."""
+    half = int(math.ceil(p.ring_frac * radius_px))
+    yy, xx = np.mgrid[-half:half + 1, -half:half + 1]
+    rr = np.hypot(xx, yy)
+    core = rr <= p.core_frac * radius_px
+    ring = (rr > p.core_frac * radius_px) & (rr <= p.ring_frac * radius_px)
+    t = np.zeros(rr.shape, np.float32)
+    t[core] = 1.0 / core.sum()
+    t[ring] = -1.0 / ring.sum()
+    return t / float(np.linalg.norm(t))
+
+
+def _sector_profile(win: np.ndarray, cx: float, cy: float, radius_px: float,
+                    p: ProfileSphereParams) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Per-sector (8) means of core, ring and surround about ``(cx, cy)`` in ``win``."""
+    yy, xx = np.mgrid[0:win.shape[0], 0:win.shape[1]]
+    dx, dy = xx - cx, yy - cy
+    rr = np.hypot(dx, dy)
+    sector = ((np.arctan2(dy, dx) + math.pi) / (2 * math.pi) * 8).astype(int) % 8
+    r_core, r_ring, r_sur = (p.core_frac * radius_px, p.ring_frac * radius_px, p.surround_frac * radius_px)
+    cores, rings, surs = np.zeros(8), np.zeros(8), np.zeros(8)
+    core_all = win[rr <= max(r_core, 1.0)]
+    for s in range(8):
+        in_s = sector == s
+        ring = win[in_s & (rr > r_core) & (rr <= r_ring)]
+        sur = win[in_s & (rr > r_ring + 0.5) & (rr <= r_sur)]
+        if ring.size == 0 or sur.size == 0:
+            return None
+        core = win[in_s & (rr <= r_core)]
+        cores[s] = float(core.mean()) if core.size else float(core_all.mean())
+        rings[s] = float(ring.mean())
+        surs[s] = float(np.median(sur))
+    return cores, rings, surs
+
+
+def profile_test(norm: np.ndarray, x: float, y: float, radius_px: float, sign: int,
+                 p: ProfileSphereParams) -> tuple[bool, float]:
+    """Whether ``(x, y)`` holds a radially symmetric sphere profile of ``sign`` (+1: the
+    core brighter than the ring); returns ``(ok, contrast)``, the core-to-ring contrast
+    for a ring, the core-to-surround contrast for a disc."""
+    half = int(math.ceil(p.halo_frac[1] * radius_px)) + 1
+    win, x0, y0 = window(norm, x, y, half)
+    prof = _sector_profile(win, x - x0, y - y0, radius_px, p)
+    if prof is None:
+        return False, 0.0
+    cores, rings, surs = prof
+    sur = float(np.median(surs))
+    ring_mode = sign * (float(cores.mean()) - sur) > 0 and sign * (sur - float(rings.mean())) > 0
+    if ring_mode:
+        contrast = sign * float(cores.mean() - rings.mean())
+        good = (sign * (cores - surs) > 0) & (sign * (surs - rings) > 0)
+    else:
+        # a disc (defocus blurs the ring into the core): core and ring on the same side
+        # of the surround, the core farther, every sector alike
+        depth_core, depth_ring = sign * (cores - surs), sign * (rings - surs)
+        good = (depth_core > depth_ring) & (depth_ring > p.disc_ring_min * depth_core)
+        good &= depth_ring < p.disc_ring_max * depth_core
+        contrast = float(np.mean(depth_core))
+        # the radial profile: still deep at one radius, back near the surround beyond,
+        # and a brighter halo round it (the lens sends the light it takes from the
+        # centre outwards; an absorbing speck has none)
+        yy, xx = np.mgrid[0:win.shape[0], 0:win.shape[1]]
+        rr = np.hypot(xx - (x - x0), yy - (y - y0)) / radius_px
+        sur = float(np.median(surs))
+
+        def depth(lo: float, hi: float) -> float:
+            return sign * (float(win[(rr >= lo) & (rr < hi)].mean()) - sur)
+
+        d0 = depth(0.0, 0.33)
+        if d0 <= 0 or depth(0.8, 1.15) < p.disc_shoulder * d0 or abs(depth(2.1, 2.45)) > p.disc_tail * d0 \
+                or depth(1.3, 1.6) > 0.5 * d0 or float(np.ptp(cores)) > p.max_core_spread * contrast:
+            return False, contrast
+        if depth(*p.halo_frac) > -p.disc_halo * d0:
+            return False, contrast
+    if contrast < p.min_contrast or int(np.count_nonzero(good)) < p.min_sectors:
+        return False, contrast
+    if float(rings.max() - rings.min()) > p.max_asym * contrast:
+        return False, contrast
+    if float(surs.max() - surs.min()) > p.max_surround_spread * contrast:
+        return False, contrast
+    return True, contrast
+
+
+def _annulus_mean(pad: np.ndarray, radius_px: float, lo: float, hi: float,
+                  py: np.ndarray, px: np.ndarray) -> np.ndarray:
+    """Mean over the annulus ``lo R < r <= hi R`` about each ``(px, py)`` of the image
+    padded by ``PAD`` px in ``pad``."""
+    half = int(math.ceil(hi * radius_px))
+    yy, xx = np.mgrid[-half:half + 1, -half:half + 1]
+    rr = np.hypot(xx, yy)
+    m = ((rr > lo * radius_px) | (lo == 0)) & (rr <= max(hi * radius_px, 1.0))
+    out = np.empty(len(py), np.float64)
+    ky, kx = np.nonzero(m)
+    ky, kx = ky + PAD - half, kx + PAD - half
+    for j in range(0, len(py), 4096):
+        yj, xj = py[j:j + 4096, None] + ky[None, :], px[j:j + 4096, None] + kx[None, :]
+        out[j:j + 4096] = pad[yj, xj].mean(axis=1)
+    return out
+
+
+def find_profile_spheres(norm: np.ndarray, radius_px: float, p: ProfileSphereParams,
+                         known: list[tuple[float, float]] = ()) -> list[Target]:
+    """Spheres found by the matched profile filter, away from ``known`` centres (camera px)."""
+    t = _template(radius_px, p)
+    resp = cv2.filter2D(norm, cv2.CV_32F, t, borderType=cv2.BORDER_REFLECT)
+    sub = resp[::4, ::4]
+    med = float(np.median(sub))
+    mad = 1.4826 * float(np.median(np.abs(sub - med)))
+    level = max(p.k_mad * mad, p.min_response)
+    a = np.abs(resp - med)
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * int(radius_px) + 1,) * 2)
+    peaks = (a >= cv2.dilate(a, k)) & (a > level)
+    py, px = np.nonzero(peaks)
+    pad = np.pad(norm, PAD, mode="reflect")
+    # cheap screen at every peak: mean core, ring and surround from annulus filters
+    core_m, ring_m, sur_m = (_annulus_mean(pad, radius_px, lo, hi, py, px) for lo, hi in
+                             ((0.0, p.core_frac), (p.core_frac, p.ring_frac), (p.ring_frac + 0.5 / radius_px, p.surround_frac)))
+    dc, dr = core_m - sur_m, ring_m - sur_m
+    ringlike = (dc * dr < 0) & (np.abs(dc - dr) >= p.min_contrast)
+    disclike = (dc * dr > 0) & (np.abs(dc) > np.abs(dr)) & (np.abs(dc) >= p.min_contrast)
+    halo_m = _annulus_mean(pad, radius_px, p.halo_frac[0], p.halo_frac[1], py, px)
+    disclike &= (halo_m - sur_m) * dc < 0
+    d0 = _annulus_mean(pad, radius_px, 0.0, 0.33, py, px) - sur_m
+    shoulder = _annulus_mean(pad, radius_px, 0.8, 1.15, py, px) - sur_m
+    tail = _annulus_mean(pad, radius_px, 2.1, 2.45, py, px) - sur_m
+    disclike &= (shoulder * d0 > 0) & (np.abs(shoulder) >= 0.9 * p.disc_shoulder * np.abs(d0))
+    disclike &= np.abs(tail) <= 1.1 * p.disc_tail * np.abs(d0)
+    keep = ringlike | disclike
+    py, px = py[keep], px[keep]
+    order = np.argsort(-a[py, px])
+    kn = np.array(list(known), np.float64).reshape(-1, 2)
+    out: list[Target] = []
+    depths: list[float] = []
+    h, w = norm.shape
+    for i in order:
+        x, y = float(px[i]), float(py[i])
+        if x < radius_px or y < radius_px or x > w - 1 - radius_px or y > h - 1 - radius_px:
+            continue
+        sign = 1 if resp[py[i], px[i]] > med else -1
+        if sign not in p.signs:
+            continue
+        if len(kn) and float(np.min(np.hypot(kn[:, 0] - x, kn[:, 1] - y))) < 2.0 * radius_px:
+            continue
+        if any(math.hypot(x - o.x, y - o.y) < 2.0 * radius_px for o in out):
+            continue
+        ok, contrast = profile_test(norm, x, y, radius_px, sign, p)
+        if not ok:
+            continue
+        score = float(np.clip(a[py[i], px[i]] / (2 * level), 0.0, 1.0))
+        out.append(Target(x, y, radius_px, score=score))
+        depths.append(contrast)
+    return _one_population(out, np.array(depths), p)
+
+
+def _one_population(found: list[Target], depths: np.ndarray, p: ProfileSphereParams) -> list[Target]:
+    """The candidates whose contrast lies in the densest band of width ``depth_band``
+    (a factor): the spheres of one batch are alike, so in one frame they share one
+    contrast, while debris specks that the optics blur into the same disc vary.
+    Fewer than ``min_population`` alike: nothing is kept."""
+    if len(found) == 0:
+        return []
+    ld = np.log(np.maximum(depths, 1e-6))
+    half = 0.5 * math.log(p.depth_band)
+    counts = np.array([np.count_nonzero(np.abs(ld - c) <= half) for c in ld])
+    best = int(np.argmax(counts))
+    if counts[best] < p.min_population:
+        return []
+    centre = float(np.median(ld[np.abs(ld - ld[best]) <= half]))
+    return [t for t, v in zip(found, ld) if abs(v - centre) <= half]
+
+__all__ = ["ProfileSphereParams", "find_profile_spheres", "profile_test"]
