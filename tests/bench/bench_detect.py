@@ -13,6 +13,7 @@ import os
 import platform
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -63,6 +64,11 @@ def main() -> int:
         detect(frame, params)
         t = timed(lambda: detect(frame, params), args.repeats)
         rows.append((f"  the same, robot_sources={src!r}", t, None))
+    base = DetectionParams()
+    no_profile = replace(base, spheres=replace(base.spheres, profile=replace(base.spheres.profile, enabled=False)))
+    detect(frame, no_profile)
+    t = timed(lambda: detect(frame, no_profile), args.repeats)
+    rows.append(("  the same, without the sphere profile search", t, None))
     prev = [Robot(r["x"], r["y"], r["radius"], r["theta"], id=r["id"]) for r in truth["robots"]]
     world.rob_xy += np.array([5.0, -3.0])
     world.rob_theta += 0.03
