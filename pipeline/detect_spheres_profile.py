@@ -55,17 +55,23 @@ class ProfileSphereParams:
     halo_frac: tuple[float, float] = (2.75, 3.1)
     depth_band: float = 1.35  # one population of spheres: contrasts within this factor
     min_population: int = 3
+    donut: bool = True  # also look for core and ring of one sign, the ring deeper
+    donut_core_min: float = 0.3  # donut: core depth / ring depth at least this
     min_response: float = 0.04  # |template response| at least this (relative transmission)
     signs: tuple[int, ...] = (1, -1)  # +1: bright core, dark ring; -1: the reverse
 
 
-def _template(radius_px: float, p: ProfileSphereParams) -> np.ndarray:
-    """Zero-mean disc-minus-annulus kernel (float32), unit L2 norm."""
-    half = int(math.ceil(p.ring_frac * radius_px))
+def _template(radius_px: float, p: ProfileSphereParams, inner: float | None = None,
+              outer: float | None = None) -> np.ndarray:
+    """Zero-mean disc-minus-annulus kernel (float32), unit L2 norm: disc to ``inner`` R
+    (default ``core_frac``), annulus to ``outer`` R (default ``ring_frac``)."""
+    inner = p.core_frac if inner is None else inner
+    outer = p.ring_frac if outer is None else outer
+    half = int(math.ceil(outer * radius_px))
     yy, xx = np.mgrid[-half:half + 1, -half:half + 1]
     rr = np.hypot(xx, yy)
-    core = rr <= p.core_frac * radius_px
-    ring = (rr > p.core_frac * radius_px) & (rr <= p.ring_frac * radius_px)
+    core = rr <= inner * radius_px
+    ring = (rr > inner * radius_px) & (rr <= outer * radius_px)
     t = np.zeros(rr.shape, np.float32)
     t[core] = 1.0 / core.sum()
     t[ring] = -1.0 / ring.sum()
@@ -107,6 +113,17 @@ def profile_test(norm: np.ndarray, x: float, y: float, radius_px: float, sign: i
         return False, 0.0
     cores, rings, surs = prof
     sur = float(np.median(surs))
+    if sign == 0:
+        # a donut: core and ring on the same side of the surround, the ring the deeper
+        s = 1 if float(rings.mean()) > sur else -1
+        depth_core, depth_ring = s * (cores - surs), s * (rings - surs)
+        contrast = float(np.mean(depth_ring))
+        good = (depth_core > 0) & (depth_ring >= 0.9 * depth_core) & (depth_core >= p.donut_core_min * depth_ring)
+        if contrast < p.min_contrast or int(np.count_nonzero(good)) < p.min_sectors:
+            return False, contrast
+        if float(np.ptp(rings)) > p.max_asym * contrast or float(np.ptp(surs)) > p.max_surround_spread * contrast:
+            return False, contrast
+        return True, contrast
     ring_mode = sign * (float(cores.mean()) - sur) > 0 and sign * (sur - float(rings.mean())) > 0
     if ring_mode:
         contrast = sign * float(cores.mean() - rings.mean())
@@ -172,6 +189,18 @@ def find_profile_spheres(norm: np.ndarray, radius_px: float, p: ProfileSpherePar
     a = np.abs(resp - med)
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * int(radius_px) + 1,) * 2)
     peaks = (a >= cv2.dilate(a, k)) & (a > level)
+    ringed = len(known) >= p.min_population  # the ring test found this frame's spheres
+    if p.donut and not ringed:
+        # a sphere whose core and ring are both darker (or both brighter) than the
+        # substrate, the ring the deeper: the disc-minus-annulus kernel sees little of it
+        t2 = _template(radius_px, p, inner=p.ring_frac, outer=p.surround_frac)
+        resp2 = cv2.filter2D(norm, cv2.CV_32F, t2, borderType=cv2.BORDER_REFLECT)
+        sub2 = resp2[::4, ::4]
+        med2 = float(np.median(sub2))
+        mad2 = 1.4826 * float(np.median(np.abs(sub2 - med2)))
+        a2 = np.abs(resp2 - med2)
+        peaks |= (a2 >= cv2.dilate(a2, k)) & (a2 > max(p.k_mad * mad2, p.min_response))
+        a = np.maximum(a / level, a2 / max(p.k_mad * mad2, p.min_response)) * level
     py, px = np.nonzero(peaks)
     pad = np.pad(norm, PAD, mode="reflect")
     # cheap screen at every peak: mean core, ring and surround from annulus filters
@@ -187,8 +216,15 @@ def find_profile_spheres(norm: np.ndarray, radius_px: float, p: ProfileSpherePar
     tail = _annulus_mean(pad, radius_px, 2.1, 2.45, py, px) - sur_m
     disclike &= (shoulder * d0 > 0) & (np.abs(shoulder) >= 0.9 * p.disc_shoulder * np.abs(d0))
     disclike &= np.abs(tail) <= 1.1 * p.disc_tail * np.abs(d0)
-    keep = ringlike | disclike
+    donutlike = (dc * dr > 0) & (np.abs(dr) >= np.abs(dc)) & (np.abs(dc) >= p.donut_core_min * np.abs(dr))
+    donutlike &= (np.abs(dr) >= p.min_contrast) & (np.abs(tail) <= 1.1 * p.disc_tail * np.abs(dr)) & (p.donut and not ringed)
+    if ringed:
+        # the ring test already found this frame's spheres ringed: one batch, one look
+        disclike[:] = False
+        donutlike[:] = False
+    keep = ringlike | disclike | donutlike
     py, px = py[keep], px[keep]
+    donutlike = donutlike[keep]
     order = np.argsort(-a[py, px])
     kn = np.array(list(known), np.float64).reshape(-1, 2)
     out: list[Target] = []
@@ -199,7 +235,9 @@ def find_profile_spheres(norm: np.ndarray, radius_px: float, p: ProfileSpherePar
         if x < radius_px or y < radius_px or x > w - 1 - radius_px or y > h - 1 - radius_px:
             continue
         sign = 1 if resp[py[i], px[i]] > med else -1
-        if sign not in p.signs:
+        if donutlike[i]:
+            sign = 0
+        if sign != 0 and sign not in p.signs:
             continue
         if len(kn) and float(np.min(np.hypot(kn[:, 0] - x, kn[:, 1] - y))) < 2.0 * radius_px:
             continue
