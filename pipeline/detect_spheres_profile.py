@@ -1,20 +1,21 @@
 """Microspheres the ring test cannot see: a matched radial-profile filter of either sign.
 
 A 10 µm silica sphere is a strong lens: in focus its image is a bright core in a dark ring,
-defocused (or through a coarse 8-bit ADC) the ring blurs into a halo, and on the other
+defocused (or through a coarse 8-bit ADC) the ring blurs into a disc, and on the other
 side of focus the signs swap. What stays is a compact, radially symmetric profile at the
-sphere's apparent size whose core and surrounding annulus differ in opposite directions
-from the substrate. Debris specks are irregular and mostly only dark.
+sphere's apparent size. Debris specks are irregular, mostly only dark, and of varied
+contrast, while the spheres of one batch look alike in one frame.
 
-Whole frame: the flat-fielded frame is correlated with a zero-mean template — a disc of
-radius ``core_frac * R`` against an annulus ``[core_frac R, ring_frac R]`` (R the sphere
-radius in px) — and the response is compared with the frame's robust noise (median +
-``k`` × 1.48 MAD of the response). Local maxima of ``|response|`` above that are
-candidates. Per candidate, in 8 angular sectors: core, ring and surround means; a sphere
-has the core on one side of the surround and the ring on the other (``sign * (core -
-surround) > 0`` and ``sign * (surround - ring) > 0``) in at least ``min_sectors`` sectors,
-the sector ring values agree (profile symmetry: their spread below ``max_asym`` of the
-core-to-ring contrast), and core-to-ring contrast exceeds ``min_contrast``.
+Candidates: local maxima of |response - median| above the frame's robust noise (``k`` ×
+1.48 MAD) of two zero-mean kernels at the sphere radius R — a core disc against a ring
+annulus, and (only when the ring test found fewer than ``min_population`` spheres) a disc
+of the ring's radius against the surround. Three modes, screened with annulus means:
+*ring* (core and ring on opposite sides of the surround), *disc* (one side, core deeper,
+with a brighter halo beyond: the lens sends outwards the light it takes from the centre),
+*donut* (one side, ring deeper); then per candidate the same signs in 8 angular sectors,
+sector ring means and surrounds alike (profile symmetry), the radial profile back near
+the surround by ~2.3 R. Last, one population: only the candidates in the densest band of
+contrast (a factor ``depth_band``) are kept.
 """
 
 from __future__ import annotations
