@@ -17,7 +17,7 @@ side cannot pass for a surround).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -26,6 +26,7 @@ from skimage.morphology import skeletonize
 
 from pipeline.detect_prep import PreparedFrame, component_stats, window
 from pipeline.detect_robots import fill_holes, hysteresis
+from pipeline.detect_spheres_profile import ProfileSphereParams, find_profile_spheres
 from pipeline.frames import DEFAULT_PIXEL_SIZE_UM
 from pipeline.scene import Robot, Target
 
@@ -54,6 +55,25 @@ class SphereDetectionParams:
     min_filled_area: int = 10
     max_filled_area: int = 90
     min_roundness: float = 0.55  # 4πA/P² of the filled disc
+    # Multiplies every contrast threshold above (gradient hysteresis, ring contrast, the
+    # core's brightness above 1 - 0.03): weak rings (defocus, index matching, faint
+    # illumination) need less than the paper's strong in-focus lensing. Fitted per rig
+    # by ``oetdm detect tune``.
+    contrast_scale: float = 0.6
+    noise_factor_low: float = 2.5  # structure threshold >= this x the frame's median gradient
+    noise_factor_high: float = 4.0  # sphere threshold >= this x the frame's median gradient
+    # second search for spheres without a visible ring (defocus, coarse ADC), either sign
+    profile: ProfileSphereParams = field(default_factory=ProfileSphereParams)
+
+    def scaled(self) -> "SphereDetectionParams":
+        """The thresholds with ``contrast_scale`` applied (and the scale reset to 1)."""
+        k = self.contrast_scale
+        if k == 1.0:
+            return self
+        return replace(self, high_low=self.high_low * k, high_high=self.high_high * k,
+                       min_ring_contrast=self.min_ring_contrast * k,
+                       core_level=1 - (1 - self.core_level) * k - (0.03 if k < 1 else 0.0),
+                       contrast_scale=1.0)
 
     @property
     def radius_px(self) -> float:
@@ -66,6 +86,7 @@ class SphereMasks:
 
     low: np.ndarray
     smoothed: np.ndarray
+    spread: float = 0.0  # robust spread (1.48 MAD) of ``smoothed``: the frame's own noise and texture
 
 
 def gradient_magnitude(norm: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
@@ -216,6 +237,23 @@ def ring_test(norm: np.ndarray, x: float, y: float, p: SphereDetectionParams,
     return True, x0 + cx, y0 + cy
 
 
+def ring_score(g: np.ndarray, x: float, y: float, p: SphereDetectionParams) -> float:
+    """Confidence in [0, 1] of a sphere that passed the ring test: the depth of its
+    darkest ring pixel below the brighter of core and surround (smoothed frame), over
+    0.3 (a strong in-focus ring)."""
+    c = p.window_half
+    win, x0, y0 = window(g, x, y, c)
+    yy, xx = np.mgrid[0:win.shape[0], 0:win.shape[1]]
+    rr = np.hypot(xx - (x - x0), yy - (y - y0))
+    ring = (rr >= 0.5 * p.radius_px) & (rr <= p.radius_px + 1)
+    outside = rr > p.radius_px + 1.5
+    core = rr < 1.0
+    if not ring.any() or not outside.any():
+        return 0.0
+    top = max(float(np.median(win[outside])), float(win[core].max()) if core.any() else 0.0)
+    return float(np.clip((top - float(win[ring].min())) / 0.3, 0.0, 1.0))
+
+
 def chamber_candidate_points(g: np.ndarray, robots: list[Robot], p: SphereDetectionParams,
                              chamber_radius_px: float) -> list[tuple[float, float]]:
     """Bright local maxima inside robots' chambers (spheres being carried), ``(x, y)``."""
@@ -238,12 +276,18 @@ def detect_spheres(prep: PreparedFrame, params: SphereDetectionParams = SphereDe
                    ) -> tuple[list[Target], SphereMasks]:
     """Microspheres (camera px) and the low-threshold structure mask for debris.
     ``robots`` (already detected) are searched for spheres in their chambers."""
-    p = params
+    p = params.scaled()
     g, mag = gradient_magnitude(prep.norm, p.gauss_sigma)
     if p.clahe_clip > 0:
         mag = _apply_clahe(mag, p.clahe_clip)
-    high = hysteresis(mag > p.high_low, mag > p.high_high)
-    low = hysteresis(mag > p.low_low, mag > p.low_high)
+    # thresholds from the frame's own statistics: never below a few times the typical
+    # gradient of the frame (noise and substrate texture of a rig we have not seen)
+    sub_mag = mag[::4, ::4]
+    floor = float(np.median(sub_mag))
+    high = hysteresis(mag > max(p.high_low, p.noise_factor_high * floor), mag > max(p.high_high, p.noise_factor_high * 1.6 * floor))
+    low = hysteresis(mag > max(p.low_low, p.noise_factor_low * floor), mag > max(p.low_high, p.noise_factor_low * 1.6 * floor))
+    sub_g = g[::4, ::4]
+    spread = 1.4826 * float(np.median(np.abs(sub_g - np.median(sub_g))))
     targets: list[Target] = []
     points = sphere_candidate_points(g, high, p) + chamber_candidate_points(g, list(robots), p, chamber_radius_px)
     pts = np.array(points, np.float64).reshape(-1, 2)
@@ -261,5 +305,9 @@ def detect_spheres(prep: PreparedFrame, params: SphereDetectionParams = SphereDe
             continue
         if any(math.hypot(sx - t.x, sy - t.y) < 1.2 * p.radius_px for t in targets):
             continue
-        targets.append(Target(sx, sy, p.radius_px, id=len(targets)))
-    return targets, SphereMasks(low=low, smoothed=g)
+        targets.append(Target(sx, sy, p.radius_px, id=len(targets), score=ring_score(g, sx, sy, p)))
+    if p.profile.enabled:
+        known = [(t.x, t.y) for t in targets]
+        for t in find_profile_spheres(prep.norm, p.radius_px, p.profile, known):
+            targets.append(replace(t, id=len(targets)))
+    return targets, SphereMasks(low=low, smoothed=g, spread=spread)
