@@ -1,7 +1,7 @@
-"""``python -m daemon`` is the ``oetdm`` command."""
+"""``python -m oetdm.daemon`` is the ``oetdm`` command (as is ``python -m oetdm``)."""
 
 import sys
 
-from daemon.cli import main
+from oetdm.daemon.cli import main
 
 sys.exit(main())

@@ -31,8 +31,8 @@ import numpy as np
 import structlog
 import zenoh
 
-from daemon.requests import Limits, Request, RequestError, parse_command
-from daemon.state import CommandRefused, StateEvent, StateMachine, StateSnapshot, TransitionError
+from oetdm.daemon.requests import Limits, Request, RequestError, parse_command
+from oetdm.daemon.state import CommandRefused, StateEvent, StateMachine, StateSnapshot, TransitionError
 
 log = structlog.get_logger(__name__)
 

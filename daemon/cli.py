@@ -12,7 +12,7 @@ import importlib
 import pkgutil
 import sys
 
-import daemon.commands
+from oetdm.daemon import commands
 
 
 class CommandError(Exception):
@@ -25,9 +25,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Autonomous control of optoelectronic-tweezer microrobots.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for info in sorted(pkgutil.iter_modules(daemon.commands.__path__), key=lambda m: m.name):
+    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
         try:
-            module = importlib.import_module(f"daemon.commands.{info.name}")
+            module = importlib.import_module(f"oetdm.daemon.commands.{info.name}")
             module.register(sub)
         except ImportError as exc:  # one broken group must not take the others down
             _register_broken(sub, info.name, exc)

@@ -26,7 +26,7 @@ import secrets
 from dataclasses import dataclass
 from pathlib import Path
 
-from daemon.run_index import state_directory
+from oetdm.daemon.run_index import state_directory
 
 ENV = "OETDM_CREDENTIALS"
 FILE_NAME = "local-users.txt"

@@ -21,15 +21,15 @@ from pathlib import Path
 import anyio
 import numpy as np
 
-from daemon.bus import Bus, BusConfig
-from daemon.recorder import Recorder, machine_to_recording
-from daemon.run import RunReport, RunSettings, SwapRun
-from daemon.state import State, StateMachine
-from devices.config import parse_rig_config
-from devices.rig import open_rig
-from sim.clock import RealTimeWorld
-from sim.layout import random_layout
-from sim.world import World
+from oetdm.daemon.bus import Bus, BusConfig
+from oetdm.daemon.recorder import Recorder, machine_to_recording
+from oetdm.daemon.run import RunReport, RunSettings, SwapRun
+from oetdm.daemon.state import State, StateMachine
+from oetdm.devices.config import parse_rig_config
+from oetdm.devices.rig import open_rig
+from oetdm.sim.clock import RealTimeWorld
+from oetdm.sim.layout import random_layout
+from oetdm.sim.world import World
 
 
 @dataclass(frozen=True)

@@ -47,7 +47,7 @@ import rerun.blueprint as rrb
 import structlog
 from rerun import bindings
 
-from pipeline.scene import Scene
+from oetdm.pipeline.scene import Scene
 
 log = structlog.get_logger(__name__)
 

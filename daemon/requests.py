@@ -15,7 +15,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Mapping
 
-from pipeline.jsonlimits import JSONDepthError, loads_limited
+from oetdm.pipeline.jsonlimits import JSONDepthError, loads_limited
 
 MAX_PAYLOAD_BYTES = 64 * 1024
 #: No command nests deeper than 4 levels.

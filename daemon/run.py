@@ -17,22 +17,22 @@ import anyio
 import numpy as np
 import structlog
 
-from daemon.scheduler import CargoLost, Governor, PatternScheduler, RobotLost
-from daemon.state import Stage, State, StateMachine, TransitionError
-from devices.errors import DeviceError
-from devices.rig import Rig
-from pipeline.calibration import Calibration, CalibrationParams, run_calibration
-from pipeline.cargo import CargoParams, CargoWatch, chamber_spheres
-from pipeline.detect import DetectionParams, detect
-from pipeline.frames import CameraModel
-from pipeline.mission import (MissionError, MissionSettings, PoseTrack, StagePlan, SwapTask,
+from oetdm.daemon.scheduler import CargoLost, Governor, PatternScheduler, RobotLost
+from oetdm.daemon.state import Stage, State, StateMachine, TransitionError
+from oetdm.devices.errors import DeviceError
+from oetdm.devices.rig import Rig
+from oetdm.pipeline.calibration import Calibration, CalibrationParams, run_calibration
+from oetdm.pipeline.cargo import CargoParams, CargoWatch, chamber_spheres
+from oetdm.pipeline.detect import DetectionParams, detect
+from oetdm.pipeline.frames import CameraModel
+from oetdm.pipeline.mission import (MissionError, MissionSettings, PoseTrack, StagePlan, SwapTask,
                               blocked_with_targets, choose_swap, plan_swap, reachable_targets,
                               working_area_from_calibration)
-from pipeline.occupancy import occupancy_from_mask
-from pipeline.patterns import PatternPainter
-from pipeline.scene import OccupancyGrid, Scene
-from pipeline.shapes import CogwheelShape
-from pipeline.tracking import TrackingParams, track_robots
+from oetdm.pipeline.occupancy import occupancy_from_mask
+from oetdm.pipeline.patterns import PatternPainter
+from oetdm.pipeline.scene import OccupancyGrid, Scene
+from oetdm.pipeline.shapes import CogwheelShape
+from oetdm.pipeline.tracking import TrackingParams, track_robots
 
 log = structlog.get_logger(__name__)
 

@@ -21,9 +21,9 @@ import anyio.from_thread
 import anyio.lowlevel
 import numpy as np
 
-from devices.realtime import request_fifo_priority
-from pipeline.mission import StagePlan
-from pipeline.patterns import PatternPainter
+from oetdm.devices.realtime import request_fifo_priority
+from oetdm.pipeline.mission import StagePlan
+from oetdm.pipeline.patterns import PatternPainter
 
 
 #: The interpreter switch interval the daemon runs with (s); Python's default is 5 ms.

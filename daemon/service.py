@@ -23,17 +23,17 @@ import cv2
 import numpy as np
 import structlog
 
-from daemon.bus import Bus, BusConfig
-from daemon.recorder import Recorder, machine_to_recording
-from daemon.harvest_run import HarvestRun
-from daemon.heap import freeze_startup_objects, trim_heap
-from daemon.run import RunSettings, SwapRun
-from daemon.state import CommandRefused, State, StateMachine
-from daemon.supervisor import RestartPolicy, Supervisor, TaskHandle
-from devices.config import RigConfig
-from devices.errors import DeviceError
-from devices.rig import Rig, open_rig
-from pipeline.calibration import Calibration
+from oetdm.daemon.bus import Bus, BusConfig
+from oetdm.daemon.recorder import Recorder, machine_to_recording
+from oetdm.daemon.harvest_run import HarvestRun
+from oetdm.daemon.heap import freeze_startup_objects, trim_heap
+from oetdm.daemon.run import RunSettings, SwapRun
+from oetdm.daemon.state import CommandRefused, State, StateMachine
+from oetdm.daemon.supervisor import RestartPolicy, Supervisor, TaskHandle
+from oetdm.devices.config import RigConfig
+from oetdm.devices.errors import DeviceError
+from oetdm.devices.rig import Rig, open_rig
+from oetdm.pipeline.calibration import Calibration
 
 log = structlog.get_logger(__name__)
 
@@ -86,8 +86,8 @@ class RigService:
         """Open the rig and the bus, run the supervised tasks until told to stop."""
         import asyncio
 
-        from daemon.run_index import RunIndex
-        from pipeline.planning import warm_up
+        from oetdm.daemon.run_index import RunIndex
+        from oetdm.pipeline.planning import warm_up
 
         warm_up()  # the planning kernels compile here, before ready, never in a plan's time limit
         self._loop = asyncio.get_running_loop()
@@ -99,7 +99,7 @@ class RigService:
         self.rig = rig
         physics = None
         if rig.world is not None:
-            from sim.clock import RealTimeWorld
+            from oetdm.sim.clock import RealTimeWorld
 
             physics = RealTimeWorld(rig.world, lock=rig.world_lock).start()
         try:
@@ -319,7 +319,7 @@ class RigService:
             run.finished.set()
 
     async def _execute_recorded(self, run: SwapRun, kind: str) -> None:
-        from daemon.run_index import config_digest
+        from oetdm.daemon.run_index import config_digest
 
         path = self.options.record_dir / f"run_{run.run_id}.rrd"
         source = Path(self.config.source)

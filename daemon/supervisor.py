@@ -26,7 +26,7 @@ from typing import Any, Awaitable, Callable
 import anyio
 import structlog
 
-from daemon.notify import Notifier, watchdog_loop
+from oetdm.daemon.notify import Notifier, watchdog_loop
 
 log = structlog.get_logger(__name__)
 

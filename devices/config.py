@@ -27,10 +27,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from devices.camera.mm_camera import MMCameraSettings
-from devices.field.u2761a import U2761ASettings
-from devices.projector.window import ProjectorSettings
-from devices.stage.proscan import ProScanSettings
+from oetdm.devices.camera.mm_camera import MMCameraSettings
+from oetdm.devices.field.u2761a import U2761ASettings
+from oetdm.devices.projector.window import ProjectorSettings
+from oetdm.devices.stage.proscan import ProScanSettings
 
 SIM_STAGE_URL = "sim://proscan"
 #: A rig name is one plain key chunk of ``oetdm/{rig}`` (and a file-name-safe word).

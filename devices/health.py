@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Mapping
 
-from devices.errors import DeviceDisconnected, DeviceError, DeviceTimeout
+from oetdm.devices.errors import DeviceDisconnected, DeviceError, DeviceTimeout
 
 
 @dataclass(frozen=True)

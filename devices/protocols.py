@@ -13,7 +13,7 @@ from typing import Any, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
-from devices.health import DeviceHealth
+from oetdm.devices.health import DeviceHealth
 
 
 @dataclass(frozen=True)

@@ -16,16 +16,16 @@ from dataclasses import dataclass
 from dataclasses import field as dc_field
 from typing import TYPE_CHECKING, Any
 
-from devices.camera import MMCamera, twin_camera
-from devices.config import RigConfig
-from devices.field import U2761A, U2761ATwin
-from devices.health import DeviceHealth
-from devices.projector import DirectProjector, ProjectorTwin, WindowProjector, choose_headless
-from devices.protocols import Camera, FieldGenerator, Projector, Stage
-from devices.stage import ProScanStage, ProScanTwin, ProScanTwinSettings
+from oetdm.devices.camera import MMCamera, twin_camera
+from oetdm.devices.config import RigConfig
+from oetdm.devices.field import U2761A, U2761ATwin
+from oetdm.devices.health import DeviceHealth
+from oetdm.devices.projector import DirectProjector, ProjectorTwin, WindowProjector, choose_headless
+from oetdm.devices.protocols import Camera, FieldGenerator, Projector, Stage
+from oetdm.devices.stage import ProScanStage, ProScanTwin, ProScanTwinSettings
 
 if TYPE_CHECKING:
-    from sim.world import World
+    from oetdm.sim.world import World
 
 
 @dataclass
@@ -92,8 +92,8 @@ def open_rig(config: RigConfig, world: "World | None" = None) -> Rig:
 
 
 def _sim_rig(config: RigConfig, world: "World | None") -> Rig:
-    from sim.render import Renderer
-    from sim.world import Layout, World
+    from oetdm.sim.render import Renderer
+    from oetdm.sim.world import Layout, World
 
     world = world if world is not None else World(Layout(), seed=config.rig.seed)
     # The camera's view of the projected light is a per-pixel map that takes a second or

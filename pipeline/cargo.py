@@ -19,11 +19,11 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from pipeline.detect_prep import window
-from pipeline.detect_spheres import SphereDetectionParams, ring_test
-from pipeline.frames import DEFAULT_PIXEL_SIZE_UM
-from pipeline.scene import Robot
-from pipeline.shapes import CogwheelShape
+from oetdm.pipeline.detect_prep import window
+from oetdm.pipeline.detect_spheres import SphereDetectionParams, ring_test
+from oetdm.pipeline.frames import DEFAULT_PIXEL_SIZE_UM
+from oetdm.pipeline.scene import Robot
+from oetdm.pipeline.shapes import CogwheelShape
 
 
 @dataclass(frozen=True)

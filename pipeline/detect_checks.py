@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.scene import Scene
+from oetdm.pipeline.scene import Scene
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from pipeline.detect import ROBOT_SOURCES, DetectionParams
+from oetdm.pipeline.detect import ROBOT_SOURCES, DetectionParams
 
 
 @dataclass(frozen=True)

@@ -10,9 +10,9 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from pipeline.detect_prep import component_stats
-from pipeline.detect_robots import fill_holes
-from pipeline.scene import Debris, Robot, Target
+from oetdm.pipeline.detect_prep import component_stats
+from oetdm.pipeline.detect_robots import fill_holes
+from oetdm.pipeline.scene import Debris, Robot, Target
 
 
 @dataclass(frozen=True)

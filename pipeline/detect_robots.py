@@ -33,10 +33,10 @@ import cv2
 import numpy as np
 from skimage.morphology import skeletonize
 
-from pipeline.detect_prep import PreparedFrame, component_stats, nonzero_indices, to_uint8, window
-from pipeline.frames import DEFAULT_PIXEL_SIZE_UM
-from pipeline.scene import Robot
-from pipeline.shapes import CogwheelShape
+from oetdm.pipeline.detect_prep import PreparedFrame, component_stats, nonzero_indices, to_uint8, window
+from oetdm.pipeline.frames import DEFAULT_PIXEL_SIZE_UM
+from oetdm.pipeline.scene import Robot
+from oetdm.pipeline.shapes import CogwheelShape
 
 
 @dataclass(frozen=True)

@@ -28,8 +28,8 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from pipeline.detect_prep import window
-from pipeline.shapes import CogwheelShape
+from oetdm.pipeline.detect_prep import window
+from oetdm.pipeline.shapes import CogwheelShape
 
 
 @dataclass(frozen=True)

@@ -24,11 +24,11 @@ import numpy as np
 from skimage.filters import threshold_otsu
 from skimage.morphology import skeletonize
 
-from pipeline.detect_prep import PreparedFrame, component_stats, window
-from pipeline.detect_robots import fill_holes, hysteresis
-from pipeline.detect_spheres_profile import ProfileSphereParams, find_profile_spheres
-from pipeline.frames import DEFAULT_PIXEL_SIZE_UM
-from pipeline.scene import Robot, Target
+from oetdm.pipeline.detect_prep import PreparedFrame, component_stats, window
+from oetdm.pipeline.detect_robots import fill_holes, hysteresis
+from oetdm.pipeline.detect_spheres_profile import ProfileSphereParams, find_profile_spheres
+from oetdm.pipeline.frames import DEFAULT_PIXEL_SIZE_UM
+from oetdm.pipeline.scene import Robot, Target
 
 
 @dataclass(frozen=True)

@@ -26,8 +26,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipeline.detect_prep import window
-from pipeline.scene import Target
+from oetdm.pipeline.detect_prep import window
+from oetdm.pipeline.scene import Target
 
 
 PAD = 16  # px of reflected border for the annulus means (>= halo radius)

@@ -20,12 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.detect import DetectionParams, detect, merge_edge_fits
-from pipeline.detect_debris import detect_debris
-from pipeline.detect_prep import prepare_frame, validate_frame
-from pipeline.detect_robots_edges import find_robots_by_edges
-from pipeline.detect_spheres import detect_spheres
-from pipeline.scene import Scene
+from oetdm.pipeline.detect import DetectionParams, detect, merge_edge_fits
+from oetdm.pipeline.detect_debris import detect_debris
+from oetdm.pipeline.detect_prep import prepare_frame, validate_frame
+from oetdm.pipeline.detect_robots_edges import find_robots_by_edges
+from oetdm.pipeline.detect_spheres import detect_spheres
+from oetdm.pipeline.scene import Scene
 
 CLASSES = ("robot", "sphere", "debris")
 
@@ -190,7 +190,7 @@ def tune(frames: list[np.ndarray], labels: list[list[Label]], base: DetectionPar
         section["robot_min_score"] = round(thr, 3)
         section["robot_border_score"] = round(min(thr + 0.05, 0.75), 3)
         notes.append(f"robot scores: labelled >= {lo_true:.2f}, others <= {hi_false:.2f}: threshold {thr:.2f}")
-    from pipeline.detect_config import parse_detection
+    from oetdm.pipeline.detect_config import parse_detection
 
     p = parse_detection(section, p).params
     # 3: sphere contrast scale on the robots this fit finds

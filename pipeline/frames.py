@@ -11,7 +11,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from pipeline.scene import Debris, Robot, Scene, Target
+from oetdm.pipeline.scene import Debris, Robot, Scene, Target
 
 #: 4x objective on a 2048 x 2048 sensor: 3.3 mm field of view (seed paper, DESIGN §2).
 DEFAULT_PIXEL_SIZE_UM = 1.61

@@ -20,9 +20,9 @@ import numpy as np
 from scipy.ndimage import distance_transform_edt
 from scipy.optimize import linear_sum_assignment
 
-from pipeline.allocation import allocate
-from pipeline.mission import MissionError, SwapTask
-from pipeline.scene import OccupancyGrid
+from oetdm.pipeline.allocation import allocate
+from oetdm.pipeline.mission import MissionError, SwapTask
+from oetdm.pipeline.scene import OccupancyGrid
 
 
 Point = tuple[float, float]

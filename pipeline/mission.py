@@ -16,9 +16,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.checker import ObstacleMap, RobotTask, check_plan
-from pipeline.scenario import Scenario, plan_scenario
-from pipeline.scene import OccupancyGrid, cells_touching_disk
+from oetdm.pipeline.checker import ObstacleMap, RobotTask, check_plan
+from oetdm.pipeline.scenario import Scenario, plan_scenario
+from oetdm.pipeline.scene import OccupancyGrid, cells_touching_disk
 
 
 class MissionError(RuntimeError):

@@ -8,8 +8,8 @@ from collections.abc import Iterable
 import cv2
 import numpy as np
 
-from pipeline.frames import CameraModel
-from pipeline.scene import OccupancyGrid, Target
+from oetdm.pipeline.frames import CameraModel
+from oetdm.pipeline.scene import OccupancyGrid, Target
 
 
 def occupancy_from_mask(mask_px: np.ndarray, camera: CameraModel, resolution_um: float,

@@ -14,7 +14,7 @@ from collections.abc import Callable
 import cv2
 import numpy as np
 
-from pipeline.shapes import CogwheelShape, place
+from oetdm.pipeline.shapes import CogwheelShape, place
 
 ToDmd = Callable[[np.ndarray], np.ndarray]
 _SHIFT = 4  # fixed-point bits for sub-pixel polygon vertices

@@ -22,11 +22,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.checker import ObstacleMap, RobotTask, check_plan, segment_square_distance
-from pipeline.jsonlimits import JSONDepthError, loads_limited
-from pipeline.planning import AgentSpec, GridProblem, PlanResult, plan_paths
-from pipeline.planning.prioritized import PlannerOptions
-from pipeline.scene import cells_touching_disk
+from oetdm.pipeline.checker import ObstacleMap, RobotTask, check_plan, segment_square_distance
+from oetdm.pipeline.jsonlimits import JSONDepthError, loads_limited
+from oetdm.pipeline.planning import AgentSpec, GridProblem, PlanResult, plan_paths
+from oetdm.pipeline.planning.prioritized import PlannerOptions
+from oetdm.pipeline.scene import cells_touching_disk
 
 
 class ScenarioError(ValueError):

@@ -14,9 +14,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from pipeline.detect_prep import window
-from pipeline.detect_robots import RobotDetectionParams, refine_centre, refine_heading, robot_template
-from pipeline.scene import Robot
+from oetdm.pipeline.detect_prep import window
+from oetdm.pipeline.detect_robots import RobotDetectionParams, refine_centre, refine_heading, robot_template
+from oetdm.pipeline.scene import Robot
 
 
 @dataclass(frozen=True)

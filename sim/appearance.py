@@ -39,8 +39,8 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from sim.params import WorldParams
-from sim.render import RenderParams
+from oetdm.sim.params import WorldParams
+from oetdm.sim.render import RenderParams
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import threading
 import time
 
-from sim.world import World
+from oetdm.sim.world import World
 
 
 class RealTimeWorld:

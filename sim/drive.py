@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.patterns import annulus_radii_um, draw_annulus, draw_robot_sprite
-from sim.world import DebrisShape, Layout, World
+from oetdm.pipeline.patterns import annulus_radii_um, draw_annulus, draw_robot_sprite
+from oetdm.sim.world import DebrisShape, Layout, World
 
 TICK_S = 1 / 60  # projector refresh
 
@@ -237,7 +237,7 @@ class _FrameSaver:
             return
         import tifffile
 
-        from sim.render import Renderer
+        from oetdm.sim.render import Renderer
 
         if self.renderer is None:
             self.folder.mkdir(parents=True, exist_ok=True)

@@ -31,10 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.harvest_env import (FULL_DILUTIONS, KINDS, OUTCOMES, QUICK, QUICK_DILUTIONS, Environment, Journey,
+from oetdm.sim.harvest_env import (FULL_DILUTIONS, KINDS, OUTCOMES, QUICK, QUICK_DILUTIONS, Environment, Journey,
                              StudySettings, Task, build_environment, start_slots)
-from sim.harvest_group import GroupRun, run_task
-from sim.tissue.model import TissueModel, TissueModelError, default_model_path
+from oetdm.sim.harvest_group import GroupRun, run_task
+from oetdm.sim.tissue.model import TissueModel, TissueModelError, default_model_path
 
 __all__ = ["FAILURE_GROUPS", "FULL_DILUTIONS", "KINDS", "OUTCOMES", "QUICK", "QUICK_DILUTIONS", "Environment",
            "GroupRun", "Journey", "StudySettings", "Task", "build_environment", "run_task", "start_slots"]

@@ -10,9 +10,9 @@ from functools import lru_cache
 import numpy as np
 from scipy import ndimage as ndi
 
-from sim.tissue.grow import grow_region
-from sim.tissue.model import TissueModel
-from sim.tissue.synth import SynthImage, free_space_fraction, place_region, synthesize
+from oetdm.sim.tissue.grow import grow_region
+from oetdm.sim.tissue.model import TissueModel
+from oetdm.sim.tissue.synth import SynthImage, free_space_fraction, place_region, synthesize
 
 OUTCOMES = ("success", "invalid_start", "invalid_goal", "out_of_view", "planning_failure", "time_limit",
             "check_failed")

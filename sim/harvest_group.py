@@ -24,11 +24,11 @@ import cv2
 import numpy as np
 from scipy import ndimage as ndi
 
-from pipeline.allocation import allocate, assign_in_cluster, fits, poisson_disk_goals
-from pipeline.checker import RobotTask
-from pipeline.planning.prioritized import PlannerOptions
-from pipeline.scenario import Scenario, check_answer, plan_scenario, robot_problems
-from sim.harvest_env import Environment, Journey, StudySettings, Task, cached_environment, start_slots
+from oetdm.pipeline.allocation import allocate, assign_in_cluster, fits, poisson_disk_goals
+from oetdm.pipeline.checker import RobotTask
+from oetdm.pipeline.planning.prioritized import PlannerOptions
+from oetdm.pipeline.scenario import Scenario, check_answer, plan_scenario, robot_problems
+from oetdm.sim.harvest_env import Environment, Journey, StudySettings, Task, cached_environment, start_slots
 
 Point = tuple[float, float]
 

@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from sim.params import WorldParams
-from sim.world import DebrisShape, Layout, World
+from oetdm.sim.params import WorldParams
+from oetdm.sim.world import DebrisShape, Layout, World
 
 #: Debris objects per mm² for the named levels.
 DEBRIS_LEVELS: dict[str, float] = {"none": 0.0, "low": 3.0, "medium": 10.0, "high": 25.0}

@@ -14,7 +14,7 @@ from functools import cached_property
 import cv2
 import numpy as np
 
-from sim.params import ProjectorOptics
+from oetdm.sim.params import ProjectorOptics
 
 
 _LUT_STEP = 8

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from pipeline.shapes import CogwheelShape
+from oetdm.pipeline.shapes import CogwheelShape
 
 BOLTZMANN_J_K = 1.380649e-23
 

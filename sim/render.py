@@ -30,9 +30,9 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from pipeline.shapes import CogwheelShape
-from sim.params import WorldParams
-from sim.world import DebrisShape, World
+from oetdm.pipeline.shapes import CogwheelShape
+from oetdm.sim.params import WorldParams
+from oetdm.sim.world import DebrisShape, World
 
 
 @dataclass(frozen=True)

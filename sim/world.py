@@ -32,11 +32,11 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from pipeline.frames import CameraModel
-from pipeline.scene import Debris, Robot, Scene, Target
-from pipeline.shapes import CogwheelShape
-from sim.optics import LightField, OpticalMapping, projector_gain
-from sim.params import WorldParams
+from oetdm.pipeline.frames import CameraModel
+from oetdm.pipeline.scene import Debris, Robot, Scene, Target
+from oetdm.pipeline.shapes import CogwheelShape
+from oetdm.sim.optics import LightField, OpticalMapping, projector_gain
+from oetdm.sim.params import WorldParams
 
 
 @dataclass(frozen=True)

@@ -6,9 +6,9 @@ import math
 
 import numpy as np
 
-from sim.layout import blob_polygon, fibre_polygon
-from sim.render import Renderer
-from sim.world import DebrisShape, Layout, World
+from oetdm.sim.layout import blob_polygon, fibre_polygon
+from oetdm.sim.render import Renderer
+from oetdm.sim.world import DebrisShape, Layout, World
 
 OFFSET_UM = (2000.0, 2000.0)
 PX_UM = 1.61

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from sim.world import Layout, World
+from oetdm.sim.world import Layout, World
 
 
 @pytest.fixture
@@ -27,7 +27,7 @@ def gl_headless():
     import subprocess
     import time
 
-    from devices.projector import choose_headless
+    from oetdm.devices.projector import choose_headless
 
     choice = choose_headless()
     if choice is not None:

@@ -12,9 +12,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import anyio  # noqa: E402
 
-from daemon.bus import Bus, BusConfig  # noqa: E402
-from daemon.logs import configure_logging  # noqa: E402
-from daemon.state import StateMachine  # noqa: E402
+from oetdm.daemon.bus import Bus, BusConfig  # noqa: E402
+from oetdm.daemon.logs import configure_logging  # noqa: E402
+from oetdm.daemon.state import StateMachine  # noqa: E402
 
 
 async def main(port: int, max_message: int | None, users: str | None) -> None:

@@ -1,5 +1,5 @@
 """Shared by the end-to-end tests: the rig service in-process on its own event loop, a
-free loopback port, and clients as ``python -m daemon client`` subprocesses."""
+free loopback port, and clients as ``python -m oetdm client`` subprocesses."""
 
 from __future__ import annotations
 
@@ -17,12 +17,12 @@ from pathlib import Path
 import anyio
 import numpy as np
 
-from daemon.bus import BusConfig
-from daemon.run import RunSettings
-from daemon.service import RigService, ServiceOptions
-from devices.config import load_rig_config
-from sim.layout import random_layout
-from sim.world import World
+from oetdm.daemon.bus import BusConfig
+from oetdm.daemon.run import RunSettings
+from oetdm.daemon.service import RigService, ServiceOptions
+from oetdm.devices.config import load_rig_config
+from oetdm.sim.layout import random_layout
+from oetdm.sim.world import World
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM_CONFIG = ROOT / "deploy" / "rig.sim.toml"
@@ -35,8 +35,8 @@ def free_port() -> int:
 
 
 def client_argv(port: int, rig: str, *args: str, timeout: float = 5.0) -> list[str]:
-    """The command line of a ``python -m daemon client`` talking to ``rig`` on ``port``."""
-    return [sys.executable, "-m", "daemon", "client", "--connect", f"tcp/127.0.0.1:{port}",
+    """The command line of a ``python -m oetdm client`` talking to ``rig`` on ``port``."""
+    return [sys.executable, "-m", "oetdm", "client", "--connect", f"tcp/127.0.0.1:{port}",
             "--rig", rig, "--timeout", str(timeout), *args]
 
 

@@ -7,9 +7,9 @@ from __future__ import annotations
 import threading
 import time
 
-from daemon.run import SwapRun
-from daemon.run_index import RunIndex
-from devices.projector.twin import ProjectorTwin
+from oetdm.daemon.run import SwapRun
+from oetdm.daemon.run_index import RunIndex
+from oetdm.devices.projector.twin import ProjectorTwin
 from service_fixtures import ServiceThread
 
 

@@ -25,8 +25,8 @@ import anyio
 import pytest
 import zenoh
 
-from daemon.bus import Bus, BusConfig
-from daemon.state import StateMachine
+from oetdm.daemon.bus import Bus, BusConfig
+from oetdm.daemon.state import StateMachine
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
@@ -38,7 +38,7 @@ WITH_CONFIG = """
 import sys, zenoh, daemon.bus
 path = sys.argv[1]
 daemon.bus.client_config = lambda connect, timeout_s=2.0, credential=None: zenoh.Config.from_file(path)
-from daemon.cli import main
+from oetdm.daemon.cli import main
 sys.exit(main(sys.argv[2:]))
 """
 
@@ -64,7 +64,7 @@ def free_port() -> int:
 
 def stranger(endpoint: str, *args: str) -> list[str]:
     """Plain ``oetdm client`` with no credentials at all."""
-    return [sys.executable, "-m", "daemon", "client", "--connect", endpoint,
+    return [sys.executable, "-m", "oetdm", "client", "--connect", endpoint,
             "--timeout", str(TIMEOUT_S), *args]
 
 

@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.allocation import (allocate, assign_in_cluster, cluster_targets, fits,
+from oetdm.pipeline.allocation import (allocate, assign_in_cluster, cluster_targets, fits,
                                  poisson_disk_goals, solve_cvrp)
-from pipeline.trajectory import trajectory_from_path
+from oetdm.pipeline.trajectory import trajectory_from_path
 
 
 @pytest.mark.parametrize("seed", range(12))

@@ -16,15 +16,15 @@ from pathlib import Path
 import anyio
 import pytest
 
-from daemon.bus import Bus, BusConfig, BusError, key_prefix
-from daemon.requests import Limits, StatusRequest, SwapRequest
-from daemon.state import StateMachine
+from oetdm.daemon.bus import Bus, BusConfig, BusError, key_prefix
+from oetdm.daemon.requests import Limits, StatusRequest, SwapRequest
+from oetdm.daemon.state import StateMachine
 
 ROOT = Path(__file__).resolve().parents[1]
 
 QUERIER = textwrap.dedent("""
     import json, sys, time, zenoh
-    from daemon.bus import client_config
+    from oetdm.daemon.bus import client_config
     session = zenoh.open(client_config(sys.argv[1], 3.0))
     try:
         for line in sys.stdin:
@@ -180,7 +180,7 @@ def test_state_changes_are_published_and_the_latest_state_is_served():
             # a second real session (client mode) subscribes in this process
             import zenoh
 
-            from daemon.bus import client_config
+            from oetdm.daemon.bus import client_config
             session = await anyio.to_thread.run_sync(zenoh.open, client_config(f"tcp/127.0.0.1:{port}"))
             try:
                 subs = [session.declare_subscriber(
@@ -223,7 +223,7 @@ def test_busy_when_the_buffer_is_full_and_handlers_run_in_order():
     async def main():
         import zenoh
 
-        from daemon.bus import client_config
+        from oetdm.daemon.bus import client_config
         async with Bus(BusConfig.on_port(port, query_buffer=1)) as bus:
             bus.on("swap", slow_swap)
             async with anyio.create_task_group() as tg:

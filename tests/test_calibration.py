@@ -6,11 +6,11 @@ import json
 import numpy as np
 import pytest
 
-from pipeline.calibration import (Calibration, calibration_patterns, detect_dots, dot_grid,
+from oetdm.pipeline.calibration import (Calibration, calibration_patterns, detect_dots, dot_grid,
                                   fit_calibration, ground_truth_error, run_calibration)
-from sim.layout import random_layout
-from sim.render import Renderer
-from sim.world import World
+from oetdm.sim.layout import random_layout
+from oetdm.sim.render import Renderer
+from oetdm.sim.world import World
 
 
 @pytest.fixture(scope="module")

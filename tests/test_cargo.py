@@ -9,12 +9,12 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.cargo import CargoSeen, CargoWatch, chamber_spheres
-from pipeline.patterns import draw_robot_sprite
-from pipeline.scene import Robot
-from sim.layout import random_layout
-from sim.render import Renderer
-from sim.world import World
+from oetdm.pipeline.cargo import CargoSeen, CargoWatch, chamber_spheres
+from oetdm.pipeline.patterns import draw_robot_sprite
+from oetdm.pipeline.scene import Robot
+from oetdm.sim.layout import random_layout
+from oetdm.sim.render import Renderer
+from oetdm.sim.world import World
 
 
 def _frame_with_cargo(seed: int, placements: dict[int, tuple[float, float]], lit: bool = True):

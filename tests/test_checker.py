@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.checker import ObstacleMap, RobotTask, check_plan, segment_square_distance
+from oetdm.pipeline.checker import ObstacleMap, RobotTask, check_plan, segment_square_distance
 
 RES = 2.0  # µm per cell
 SPEED = 10.0

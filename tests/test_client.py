@@ -13,8 +13,8 @@ from pathlib import Path
 import anyio
 import zenoh
 
-from daemon.bus import Bus, BusConfig
-from daemon.state import StateMachine
+from oetdm.daemon.bus import Bus, BusConfig
+from oetdm.daemon.state import StateMachine
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -27,7 +27,7 @@ def free_port() -> int:
 
 
 def client_argv(port: int, *args: str, timeout: float = 2.0) -> list[str]:
-    return [sys.executable, "-m", "daemon", "client", "--connect", f"tcp/127.0.0.1:{port}",
+    return [sys.executable, "-m", "oetdm", "client", "--connect", f"tcp/127.0.0.1:{port}",
             "--timeout", str(timeout), *args]
 
 

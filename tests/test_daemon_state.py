@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from daemon.state import (
+from oetdm.daemon.state import (
     COMMAND_STATES, TRANSITIONS, CommandRefused, Stage, State, StateMachine, TransitionError,
     command_allowed,
 )

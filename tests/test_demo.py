@@ -10,13 +10,13 @@ import sys
 
 import pytest
 
-from daemon.recording_reader import read_recording
+from oetdm.daemon.recording_reader import read_recording
 
 
 def run_demo(tmp_path, *args: str) -> dict:
     record = tmp_path / "demo.rrd"
     proc = subprocess.run(
-        [sys.executable, "-m", "daemon", "demo", "--json", "--record", str(record), *args],
+        [sys.executable, "-m", "oetdm", "demo", "--json", "--record", str(record), *args],
         capture_output=True, text=True, timeout=600)
     assert proc.stdout.strip(), proc.stderr[-2000:]
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -73,7 +73,7 @@ def test_demo_on_more_seeds_and_open_loop(tmp_path, args):
 
 
 def test_demo_refuses_bad_arguments():
-    proc = subprocess.run([sys.executable, "-m", "daemon", "demo", "--robots", "0"],
+    proc = subprocess.run([sys.executable, "-m", "oetdm", "demo", "--robots", "0"],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert "--robots must be 1 to 6" in proc.stderr

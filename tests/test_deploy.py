@@ -195,7 +195,7 @@ def test_users_dictionary_and_client_configs(tmp_path: Path) -> None:
 def test_the_local_operator_credential(tmp_path: Path) -> None:
     """``make_credentials.py local``: the dictionary ``oetdm run`` asks for on loopback, 0640
     for the service user and the operators' group; kept when it exists."""
-    from daemon.credentials import ensure_credentials
+    from oetdm.daemon.credentials import ensure_credentials
 
     path = tmp_path / "local-users.txt"
     made = make_credentials("local", "--out", str(path), "--group", "root")
@@ -237,7 +237,7 @@ def test_certificates_chain_to_the_ca(tmp_path: Path) -> None:
 def test_the_realtime_drop_in_lifts_only_what_the_tick_thread_needs_and_is_installed() -> None:
     """The ticks run on their own SCHED_FIFO thread by default; the unit forbids real-time
     scheduling and the shipped drop-in allows exactly priority 10."""
-    from daemon.run import RunSettings
+    from oetdm.daemon.run import RunSettings
 
     assert RunSettings().tick_thread and RunSettings().tick_priority == 10
     assert unit_entries(UNIT)[("Service", "RestrictRealtime")] == ["yes"]

@@ -14,12 +14,12 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 from detect_scenes import angle_error_deg, hard_scene  # noqa: E402
 
-from pipeline.detect import DetectionParams, detect  # noqa: E402
-from sim.appearance import FAMILIES, Appearance  # noqa: E402
-from sim.layout import random_layout  # noqa: E402
-from sim.render import Renderer  # noqa: E402
-from sim.snapshot import trap_pattern  # noqa: E402
-from sim.world import World  # noqa: E402
+from oetdm.pipeline.detect import DetectionParams, detect  # noqa: E402
+from oetdm.sim.appearance import FAMILIES, Appearance  # noqa: E402
+from oetdm.sim.layout import random_layout  # noqa: E402
+from oetdm.sim.render import Renderer  # noqa: E402
+from oetdm.sim.snapshot import trap_pattern  # noqa: E402
+from oetdm.sim.world import World  # noqa: E402
 
 
 @pytest.fixture(scope="module")

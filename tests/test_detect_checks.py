@@ -12,16 +12,16 @@ import tifffile
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-from daemon.cli import main  # noqa: E402
-from pipeline.detect import DetectionParams  # noqa: E402
-from pipeline.detect_checks import frame_warnings, scene_problems  # noqa: E402
-from pipeline.detect_config import DetectionConfigError, load_detection, parse_detection, to_toml  # noqa: E402
-from pipeline.detect_tune import read_labels  # noqa: E402
-from pipeline.scene import Robot, Scene, Target  # noqa: E402
-from sim.appearance import FAMILIES  # noqa: E402
-from sim.layout import random_layout  # noqa: E402
-from sim.render import Renderer  # noqa: E402
-from sim.world import World  # noqa: E402
+from oetdm.daemon.cli import main  # noqa: E402
+from oetdm.pipeline.detect import DetectionParams  # noqa: E402
+from oetdm.pipeline.detect_checks import frame_warnings, scene_problems  # noqa: E402
+from oetdm.pipeline.detect_config import DetectionConfigError, load_detection, parse_detection, to_toml  # noqa: E402
+from oetdm.pipeline.detect_tune import read_labels  # noqa: E402
+from oetdm.pipeline.scene import Robot, Scene, Target  # noqa: E402
+from oetdm.sim.appearance import FAMILIES  # noqa: E402
+from oetdm.sim.layout import random_layout  # noqa: E402
+from oetdm.sim.render import Renderer  # noqa: E402
+from oetdm.sim.world import World  # noqa: E402
 
 
 def _scene(*scores):
@@ -153,7 +153,7 @@ def test_detect_warns_when_robots_are_missing(tmp_path, capsys):
 def test_detections_carry_scores_in_json(tmp_path):
     """Robots and spheres get a score in [0, 1]; a faint-ring look scores its spheres
     lower than the paper's strong rings."""
-    from pipeline.detect import detect
+    from oetdm.pipeline.detect import detect
 
     scores = {}
     for name in ("paper", "large_pixels_faint"):

@@ -11,7 +11,7 @@ import tifffile
 sys.path.insert(0, str(Path(__file__).parent))
 from detect_scenes import hard_scene  # noqa: E402
 
-from daemon.cli import main  # noqa: E402
+from oetdm.daemon.cli import main  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -10,9 +10,9 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 from detect_scenes import angle_error_deg, hard_scene  # noqa: E402
 
-from pipeline.detect import detect  # noqa: E402
-from pipeline.detect_prep import prepare_frame  # noqa: E402
-from pipeline.detect_robots import (RobotDetectionParams, aspect_ratio, count_branches,  # noqa: E402
+from oetdm.pipeline.detect import detect  # noqa: E402
+from oetdm.pipeline.detect_prep import prepare_frame  # noqa: E402
+from oetdm.pipeline.detect_robots import (RobotDetectionParams, aspect_ratio, count_branches,  # noqa: E402
                                     detect_robots, fill_holes, solidity)
 
 
@@ -58,7 +58,7 @@ def test_no_robot_in_an_empty_frame():
 def test_shape_measures_on_a_cogwheel_mask():
     p = RobotDetectionParams()
     shape = p.shape.scaled(0.2)  # 40 px across, as at the 4x-downsampled search
-    from pipeline.shapes import place
+    from oetdm.pipeline.shapes import place
     import cv2
 
     m = np.zeros((60, 60), np.uint8)

@@ -10,10 +10,10 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 from detect_scenes import hard_scene  # noqa: E402
 
-from pipeline.detect import detect, validate_frame  # noqa: E402
-from pipeline.detect_prep import FrameError  # noqa: E402
-from pipeline.frames import CameraModel  # noqa: E402
-from pipeline.occupancy import occupancy_from_mask  # noqa: E402
+from oetdm.pipeline.detect import detect, validate_frame  # noqa: E402
+from oetdm.pipeline.detect_prep import FrameError  # noqa: E402
+from oetdm.pipeline.frames import CameraModel  # noqa: E402
+from oetdm.pipeline.occupancy import occupancy_from_mask  # noqa: E402
 
 
 @pytest.fixture(scope="module")

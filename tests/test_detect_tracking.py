@@ -6,11 +6,11 @@ import time
 import numpy as np
 import pytest
 
-from pipeline.scene import Robot
-from pipeline.tracking import track_robots
-from sim.layout import random_layout
-from sim.render import Renderer
-from sim.world import World
+from oetdm.pipeline.scene import Robot
+from oetdm.pipeline.tracking import track_robots
+from oetdm.sim.layout import random_layout
+from oetdm.sim.render import Renderer
+from oetdm.sim.world import World
 
 
 @pytest.fixture(scope="module")

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 from devices_fixtures import anyio_backend  # noqa: F401
 
-import devices
-from devices.camera import MMCamera, MMCameraSettings, twin_camera
-from devices.errors import DeviceDisconnected, DeviceTimeout
-from sim.render import Renderer
-from sim.world import Layout, World
+from oetdm import devices
+from oetdm.devices.camera import MMCamera, MMCameraSettings, twin_camera
+from oetdm.devices.errors import DeviceDisconnected, DeviceTimeout
+from oetdm.sim.render import Renderer
+from oetdm.sim.world import Layout, World
 
 pytestmark = [pytest.mark.anyio, pytest.mark.timeout(60)]
 

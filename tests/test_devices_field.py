@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 from devices_fixtures import anyio_backend  # noqa: F401
 
-from devices.errors import DeviceDisconnected, DeviceError
-from devices.field import SIM_YAML, U2761A, U2761ASettings, U2761ATwin
+from oetdm.devices.errors import DeviceDisconnected, DeviceError
+from oetdm.devices.field import SIM_YAML, U2761A, U2761ASettings, U2761ATwin
 
 pytestmark = [pytest.mark.anyio, pytest.mark.timeout(30)]
 

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from devices_fixtures import anyio_backend, gl_headless, world  # noqa: F401
 
-from devices.errors import DeviceDisconnected
-from devices.projector import DirectProjector, ProjectorSettings, ProjectorTwin, WindowProjector
+from oetdm.devices.errors import DeviceDisconnected
+from oetdm.devices.projector import DirectProjector, ProjectorSettings, ProjectorTwin, WindowProjector
 
 pytestmark = [pytest.mark.anyio, pytest.mark.timeout(30)]
 

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 from devices_fixtures import anyio_backend, gl_headless, world  # noqa: F401
 
-from devices.camera import MMCamera
-from devices.config import RigConfigError, load_rig_config, parse_rig_config
-from devices.field import U2761A
-from devices.projector import DirectProjector, ProjectorTwin, WindowProjector
-from devices.rig import open_rig
-from devices.stage import ProScanStage
+from oetdm.devices.camera import MMCamera
+from oetdm.devices.config import RigConfigError, load_rig_config, parse_rig_config
+from oetdm.devices.field import U2761A
+from oetdm.devices.projector import DirectProjector, ProjectorTwin, WindowProjector
+from oetdm.devices.rig import open_rig
+from oetdm.devices.stage import ProScanStage
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 

@@ -9,9 +9,9 @@ import anyio
 import pytest
 from devices_fixtures import anyio_backend, world  # noqa: F401
 
-from devices.errors import DeviceDisconnected, DeviceProtocolError, DeviceReplyError, DeviceTimeout
-from devices.stage import ProScanSettings, ProScanStage, ProScanTwin, ProScanTwinSettings
-from devices.stage.motion import move_duration_s, trapezoid
+from oetdm.devices.errors import DeviceDisconnected, DeviceProtocolError, DeviceReplyError, DeviceTimeout
+from oetdm.devices.stage import ProScanSettings, ProScanStage, ProScanTwin, ProScanTwinSettings
+from oetdm.devices.stage.motion import move_duration_s, trapezoid
 
 pytestmark = [pytest.mark.anyio, pytest.mark.timeout(30)]
 

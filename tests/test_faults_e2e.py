@@ -23,12 +23,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from daemon.recording_reader import read_recording
-from daemon.run import RunSettings
+from oetdm.daemon.recording_reader import read_recording
+from oetdm.daemon.run import RunSettings
 from service_fixtures import (ROOT, SIM_CONFIG, ServiceThread, free_port, run_client,
                               wait_for_run_clock_to_pass)
-from sim.layout import random_layout
-from sim.world import DebrisShape, Layout, World
+from oetdm.sim.layout import random_layout
+from oetdm.sim.world import DebrisShape, Layout, World
 
 
 def _kill(proc: subprocess.Popen) -> None:
@@ -46,7 +46,7 @@ def _queued(svc: ServiceThread) -> int:
 #: query and prints the replies (the test SIGKILLs it before they come).
 CLIENT = """
 import sys, zenoh
-from daemon.bus import client_config
+from oetdm.daemon.bus import client_config
 session = zenoh.open(client_config(sys.argv[1], 5.0))
 print("ready", flush=True)
 verb, _, payload = sys.stdin.readline().strip().partition(" ")
@@ -153,7 +153,7 @@ def _daemon(port: int, record_dir: Path) -> subprocess.Popen:
         text = SIM_CONFIG.read_text().replace("[camera]\n", "[camera]\ncall_timeout_s = 10.0\n", 1)
         config.write_text(text)
     return subprocess.Popen(
-        [sys.executable, "-m", "daemon", "run", "--sim", "--config", str(config),
+        [sys.executable, "-m", "oetdm", "run", "--sim", "--config", str(config),
          "--port", str(port), "--record-dir", str(record_dir)],
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
 

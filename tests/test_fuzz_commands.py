@@ -9,9 +9,9 @@ import anyio
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from daemon.bus import Bus, BusConfig
-from daemon.requests import VERBS
-from daemon.state import State, StateMachine
+from oetdm.daemon.bus import Bus, BusConfig
+from oetdm.daemon.requests import VERBS
+from oetdm.daemon.state import State, StateMachine
 
 json_values = st.recursive(
     st.none() | st.booleans() | st.integers(-10**12, 10**12) | st.floats(allow_nan=False)

@@ -7,10 +7,10 @@ from dataclasses import asdict, replace
 import numpy as np
 import pytest
 
-from daemon.cli import main
-from sim.harvest import (FAILURE_GROUPS, OUTCOMES, StudySettings, build_environment, plot_study, read_journeys,
+from oetdm.daemon.cli import main
+from oetdm.sim.harvest import (FAILURE_GROUPS, OUTCOMES, StudySettings, build_environment, plot_study, read_journeys,
                          run_sweep, start_slots, summarize, write_journeys)
-from sim.tissue.model import load_default_model
+from oetdm.sim.tissue.model import load_default_model
 
 TINY = StudySettings(device_um=4000.0, resolution_um=10.0, dilutions=(1.0, 0.02), robots=(1, 3), environments=1,
                      min_targets=6, max_targets=6, plan_time_limit_s=1.0, cvrp_time_limit_s=0.1)

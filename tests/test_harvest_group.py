@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from scipy import ndimage as ndi
 
-from sim.harvest_env import KINDS, OUTCOMES, Environment, StudySettings, Task
-from sim.harvest_group import GroupRun, run_task
-from sim.tissue.model import load_default_model
+from oetdm.sim.harvest_env import KINDS, OUTCOMES, Environment, StudySettings, Task
+from oetdm.sim.harvest_group import GroupRun, run_task
+from oetdm.sim.tissue.model import load_default_model
 
 S = StudySettings(device_um=6000.0, resolution_um=10.0, plan_time_limit_s=30.0, cvrp_solutions=20, max_hops=6)
 

@@ -14,19 +14,19 @@ import anyio
 import numpy as np
 import pytest
 
-from daemon.harvest_run import HarvestRun
-from daemon.run import RunSettings
-from daemon.run_index import RunIndex
-from daemon.state import StateMachine
-from devices.config import parse_rig_config
-from devices.rig import open_rig
-from pipeline.harvest_rounds import (HarvestItem, depot_slots, find_on_the_way, follow_targets, next_round,
+from oetdm.daemon.harvest_run import HarvestRun
+from oetdm.daemon.run import RunSettings
+from oetdm.daemon.run_index import RunIndex
+from oetdm.daemon.state import StateMachine
+from oetdm.devices.config import parse_rig_config
+from oetdm.devices.rig import open_rig
+from oetdm.pipeline.harvest_rounds import (HarvestItem, depot_slots, find_on_the_way, follow_targets, next_round,
                                      targets_near)
-from pipeline.mission import MissionError
-from pipeline.scene import OccupancyGrid
-from sim.clock import RealTimeWorld
-from sim.layout import random_layout
-from sim.world import World
+from oetdm.pipeline.mission import MissionError
+from oetdm.pipeline.scene import OccupancyGrid
+from oetdm.sim.clock import RealTimeWorld
+from oetdm.sim.layout import random_layout
+from oetdm.sim.world import World
 from service_fixtures import ServiceThread, free_point
 
 

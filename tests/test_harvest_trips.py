@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.allocation import allocate
-from pipeline.harvest_rounds import (CargoTrip, HarvestItem, harvest_order, next_trip, place_drops,
+from oetdm.pipeline.allocation import allocate
+from oetdm.pipeline.harvest_rounds import (CargoTrip, HarvestItem, harvest_order, next_trip, place_drops,
                                      trip_stages)
-from pipeline.mission import MissionError
+from oetdm.pipeline.mission import MissionError
 
 
 def _scatter(n, seed, span=2500.0):

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from daemon.heap import freeze_startup_objects, trim_heap
+from oetdm.daemon.heap import freeze_startup_objects, trim_heap
 
 
 def rss_mib() -> float:

@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
-from sim.layout import LayoutOptions, debris_density_per_mm2, random_layout, working_area_for
-from sim.params import WorldParams
-from sim.world import World
+from oetdm.sim.layout import LayoutOptions, debris_density_per_mm2, random_layout, working_area_for
+from oetdm.sim.params import WorldParams
+from oetdm.sim.world import World
 
 PARAMS = WorldParams()
 R = PARAMS.robot.shape.outer_radius

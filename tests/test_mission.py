@@ -8,12 +8,12 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.mission import (MissionError, SwapTask, choose_swap, moved_apart, plan_swap,
+from oetdm.pipeline.mission import (MissionError, SwapTask, choose_swap, moved_apart, plan_swap,
                               reachable_targets, turn_then_follow, with_headings)
-from pipeline.patterns import PatternPainter
-from pipeline.scene import OccupancyGrid
-from sim.layout import random_layout
-from sim.world import World
+from oetdm.pipeline.patterns import PatternPainter
+from oetdm.pipeline.scene import OccupancyGrid
+from oetdm.sim.layout import random_layout
+from oetdm.sim.world import World
 
 RES = 5.0
 
@@ -139,7 +139,7 @@ def test_heading_helpers_turn_the_short_way_and_keep_the_path():
 
 
 def test_clearing_a_target_undoes_exactly_what_marking_it_did():
-    from pipeline.mission import _clear_disk, blocked_with_targets
+    from oetdm.pipeline.mission import _clear_disk, blocked_with_targets
 
     occ = OccupancyGrid(np.zeros((200, 200), bool), 5.0, (100.0, 50.0))
     occ.blocked[40:45, 40:45] = True  # debris the clearing must keep
@@ -155,8 +155,8 @@ def test_robots_carrying_their_spheres_are_all_detected_mid_swap():
     """After collect each robot carries a sphere off its chamber's centre, which pulls the
     chamber seed aside; detection must still find every robot where it is (this frame
     once lost two robots of three, and with them the closed loop's re-detection)."""
-    from pipeline.detect import detect
-    from sim.render import Renderer
+    from oetdm.pipeline.detect import detect
+    from oetdm.sim.render import Renderer
 
     world, tasks, stages, robots = swap_in_world(1)
     execute(world, stages, robots, stop_after="collect")

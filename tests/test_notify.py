@@ -12,9 +12,9 @@ import anyio
 import pytest
 import structlog
 
-from daemon.logs import configure_logging, under_systemd
-from daemon.notify import Notifier, socket_address, watchdog_loop
-from daemon.supervisor import RestartPolicy, Supervisor
+from oetdm.daemon.logs import configure_logging, under_systemd
+from oetdm.daemon.notify import Notifier, socket_address, watchdog_loop
+from oetdm.daemon.supervisor import RestartPolicy, Supervisor
 
 
 @pytest.fixture

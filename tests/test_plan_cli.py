@@ -10,9 +10,9 @@ import cv2
 import numpy as np
 import pytest
 
-from daemon.cli import main
-from daemon.commands.plan import EXIT_PARTIAL
-from pipeline.scenario import check_answer, load_scenario
+from oetdm.daemon.cli import main
+from oetdm.daemon.commands.plan import EXIT_PARTIAL
+from oetdm.pipeline.scenario import check_answer, load_scenario
 
 DATA = Path(__file__).parent / "data"
 

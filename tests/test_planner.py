@@ -8,12 +8,12 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.checker import ObstacleMap, RobotTask, check_plan
-from pipeline.planning import AgentSpec, GridProblem, plan_paths
-from pipeline.planning.cspace import Boundary, clearance_field, clearance_lattice, segment_is_clear
-from pipeline.planning.instances import random_instance
-from pipeline.planning.intervals import INF, departure_blocked_interval, point_blocked_interval
-from pipeline.planning.prioritized import PlannerOptions
+from oetdm.pipeline.checker import ObstacleMap, RobotTask, check_plan
+from oetdm.pipeline.planning import AgentSpec, GridProblem, plan_paths
+from oetdm.pipeline.planning.cspace import Boundary, clearance_field, clearance_lattice, segment_is_clear
+from oetdm.pipeline.planning.instances import random_instance
+from oetdm.pipeline.planning.intervals import INF, departure_blocked_interval, point_blocked_interval
+from oetdm.pipeline.planning.prioritized import PlannerOptions
 
 
 def violations(problem: GridProblem, result) -> list:

@@ -9,8 +9,8 @@ import sys
 import numpy as np
 import pytest
 
-from pipeline.planning import AgentSpec, GridProblem, PlannerOptions, plan_paths
-from pipeline.planning.instances import random_instance
+from oetdm.pipeline.planning import AgentSpec, GridProblem, PlannerOptions, plan_paths
+from oetdm.pipeline.planning.instances import random_instance
 
 BUSY = "while True:\n    pass\n"
 

@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.checker import ObstacleMap, RobotTask, check_plan
-from pipeline.planning import AgentSpec, GridProblem, PlannerOptions, plan_paths
-from pipeline.planning.cspace import Boundary, clearance_lattice, segment_is_clear
+from oetdm.pipeline.checker import ObstacleMap, RobotTask, check_plan
+from oetdm.pipeline.planning import AgentSpec, GridProblem, PlannerOptions, plan_paths
+from oetdm.pipeline.planning.cspace import Boundary, clearance_lattice, segment_is_clear
 
 EPS = 1.0e-3          # cells: 20 times finer than the old vertex margin of 0.02
 HALF = 5.5            # half the corridor width (cells): the centre line runs on cell centres

@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.checker import ObstacleMap, RobotTask, check_plan
-from pipeline.planning import PlannerOptions, plan_paths
-from pipeline.planning.conflicts import first_contact
-from pipeline.planning.instances import door_instance, random_instance
+from oetdm.pipeline.checker import ObstacleMap, RobotTask, check_plan
+from oetdm.pipeline.planning import PlannerOptions, plan_paths
+from oetdm.pipeline.planning.conflicts import first_contact
+from oetdm.pipeline.planning.instances import door_instance, random_instance
 
 
 def _violations(problem, result) -> list:

@@ -18,9 +18,9 @@ ROOT = Path(__file__).resolve().parents[1]
 PROBE = r"""
 import json, sys, time
 import numpy as np
-from pipeline.planning import AgentSpec, GridProblem, PlannerOptions, plan_paths, warm_up
-from pipeline.planning import cspace, heap, heuristic, intervals, sipp
-from pipeline.planning.instances import random_instance
+from oetdm.pipeline.planning import AgentSpec, GridProblem, PlannerOptions, plan_paths, warm_up
+from oetdm.pipeline.planning import cspace, heap, heuristic, intervals, sipp
+from oetdm.pipeline.planning.instances import random_instance
 
 def signatures():
     out = {}

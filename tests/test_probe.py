@@ -23,9 +23,9 @@ import anyio
 import pytest
 import zenoh
 
-from daemon.bus import MAX_MESSAGE_BYTES, Bus, BusConfig, client_config
-from daemon.credentials import CredentialsError, ensure_credentials, read_users
-from daemon.state import State, StateMachine
+from oetdm.daemon.bus import MAX_MESSAGE_BYTES, Bus, BusConfig, client_config
+from oetdm.daemon.credentials import CredentialsError, ensure_credentials, read_users
+from oetdm.daemon.state import State, StateMachine
 from service_fixtures import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -58,7 +58,7 @@ def probe_daemon(*extra: str):
 
 
 def client(port: int, *args: str, env: dict | None = None, timeout: float = 4.0) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "daemon", "client", "--connect", f"tcp/127.0.0.1:{port}",
+    return subprocess.run([sys.executable, "-m", "oetdm", "client", "--connect", f"tcp/127.0.0.1:{port}",
                            "--rig", "probe", "--timeout", str(timeout), *args],
                           capture_output=True, text=True, timeout=120, cwd=ROOT,
                           env={**os.environ, "OETDM_CREDENTIALS": "/nonexistent", **(env or {})})
@@ -118,7 +118,7 @@ def test_deep_json_and_lone_surrogates_get_clear_errors_over_the_bus():
 def test_a_100k_deep_scenario_is_refused_in_one_line(tmp_path):
     deep = tmp_path / "deep.json"
     deep.write_text("[" * 100_000 + "]" * 100_000)
-    proc = subprocess.run([sys.executable, "-m", "daemon", "plan", str(deep)], capture_output=True,
+    proc = subprocess.run([sys.executable, "-m", "oetdm", "plan", str(deep)], capture_output=True,
                           text=True, timeout=120, cwd=ROOT)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr and "RecursionError" not in proc.stderr
     assert "nested 100000 levels deep" in proc.stderr
@@ -140,7 +140,7 @@ def test_detect_refuses_a_huge_frame_before_decoding_it(tmp_path):
     """A 20000² frame took 10 GiB in 25 s; now its header is read and the frame refused."""
     frame = tmp_path / "huge.png"
     _huge_png(frame, 20000)
-    proc = subprocess.run([sys.executable, "-m", "daemon", "detect", str(frame), "--out", str(tmp_path / "out")],
+    proc = subprocess.run([sys.executable, "-m", "oetdm", "detect", str(frame), "--out", str(tmp_path / "out")],
                           capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert proc.returncode == 2, proc.stderr
     assert "20000 × 20000 px" in proc.stderr and "not read" in proc.stderr
@@ -178,7 +178,7 @@ def test_watch_survives_samples_it_cannot_parse():
         fake = _impersonator(port)
         try:
             watcher = subprocess.Popen(
-                [sys.executable, "-m", "daemon", "client", "--connect", f"tcp/127.0.0.1:{port}", "--rig",
+                [sys.executable, "-m", "oetdm", "client", "--connect", f"tcp/127.0.0.1:{port}", "--rig",
                  "probe", "watch", "--count", "2", "--duration", "120"],
                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
                 env={**os.environ, "OETDM_CREDENTIALS": "/nonexistent"})
@@ -238,7 +238,7 @@ def test_the_client_names_the_endpoint_of_its_zenoh_config(tmp_path):
     cfg = tmp_path / "ben.json5"
     cfg.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"],
                                                              "timeout_ms": 500, "exit_on_failure": True}}))
-    out = subprocess.run([sys.executable, "-m", "daemon", "client", "--zenoh-config", str(cfg), "status"],
+    out = subprocess.run([sys.executable, "-m", "oetdm", "client", "--zenoh-config", str(cfg), "status"],
                          capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert out.returncode == 3 and f"cannot connect to tcp/127.0.0.1:{port}" in out.stderr, out.stderr
     assert BusConfig(zenoh_config_file=cfg).endpoints() == []  # a client config listens on nothing
@@ -249,8 +249,8 @@ def test_the_client_names_the_endpoint_of_its_zenoh_config(tmp_path):
 
 # ------------------------------------------------------------------ the service's refusals
 def test_resume_while_holding_with_no_run_is_a_refusal_not_an_internal_error():
-    from daemon.service import RigService
-    from devices.config import parse_rig_config
+    from oetdm.daemon.service import RigService
+    from oetdm.devices.config import parse_rig_config
 
     service = RigService(parse_rig_config({"rig": {"sim": True}}))
     machine = service.machine

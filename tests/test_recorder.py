@@ -13,10 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-from daemon.recorder import Recorder, bin_to_u8
-from daemon.recording_reader import column_values, read_recording
-from daemon.state import StateMachine
-from pipeline.scene import Debris, Robot, Scene, Target
+from oetdm.daemon.recorder import Recorder, bin_to_u8
+from oetdm.daemon.recording_reader import column_values, read_recording
+from oetdm.daemon.state import StateMachine
+from oetdm.pipeline.scene import Debris, Robot, Scene, Target
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -143,7 +143,7 @@ def test_closed_recorders_leave_no_threads_behind_and_a_live_one_keeps_recording
 WRITER = textwrap.dedent("""
     import sys, time
     import numpy as np
-    from daemon.recorder import Recorder
+    from oetdm.daemon.recorder import Recorder
     rec = Recorder(sys.argv[1], run_id="crash", flush_every_s=0.2, preview_hz=5)
     rec.set_metadata({"seed": 1})
     rec.log_state({"seq": 1, "state": "running"})

@@ -10,13 +10,13 @@ import anyio
 import numpy as np
 import pytest
 
-from daemon.run import RunSettings, SwapRun
-from daemon.state import Stage, State, StateMachine
-from devices.config import parse_rig_config
-from devices.rig import open_rig
-from sim.clock import RealTimeWorld
-from sim.layout import random_layout
-from sim.world import World
+from oetdm.daemon.run import RunSettings, SwapRun
+from oetdm.daemon.state import Stage, State, StateMachine
+from oetdm.devices.config import parse_rig_config
+from oetdm.devices.rig import open_rig
+from oetdm.sim.clock import RealTimeWorld
+from oetdm.sim.layout import random_layout
+from oetdm.sim.world import World
 
 
 async def swap_with_a_knock(seed: int, knock_um: float, drops_load: bool = False):
@@ -146,9 +146,9 @@ def test_a_sphere_pulled_out_of_a_carrying_robot_is_collected_again_and_delivere
 def test_an_undelivered_target_is_named_with_where_it_lies_and_why():
     """The report of a run that ends with a target short of its goal: which target, its
     robot and goal, where it was seen (near its route) and why; one never seen is said so."""
-    from daemon.run import _describe
-    from pipeline.mission import SwapTask
-    from pipeline.scene import Scene, Target
+    from oetdm.daemon.run import _describe
+    from oetdm.pipeline.mission import SwapTask
+    from oetdm.pipeline.scene import Scene, Target
 
     run = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
     run.report.tasks = [SwapTask(0, 4, (1000.0, 1000.0), (1600.0, 1000.0)),

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 import tifffile
 
-from sim.layout import random_layout
-from sim.params import WorldParams
-from sim.render import CameraNoise, RenderParams, Renderer
-from sim.world import Layout, World
+from oetdm.sim.layout import random_layout
+from oetdm.sim.params import WorldParams
+from oetdm.sim.render import CameraNoise, RenderParams, Renderer
+from oetdm.sim.world import Layout, World
 
 PARAMS = WorldParams()
 SHAPE = PARAMS.robot.shape
@@ -171,7 +171,7 @@ def test_render_with_truth_serialises_world_truth(world):
 
 
 def test_snapshot_cli_writes_frame_truth_preview(tmp_path):
-    from daemon.cli import main
+    from oetdm.daemon.cli import main
 
     code = main(["sim", "snapshot", "--seed", "3", "--out", str(tmp_path), "--robots", "2",
                  "--spheres", "8", "--debris", "low", "--light", "none", "--preview"])
@@ -187,7 +187,7 @@ def test_snapshot_cli_writes_frame_truth_preview(tmp_path):
 @pytest.mark.parametrize("argv", [["--robots", "-1"], ["--debris", "lots"], ["--robots", "x"],
                                   ["--light-contrast", "2"]])
 def test_snapshot_bad_arguments_exit_2(tmp_path, argv, capsys):
-    from daemon.cli import main
+    from oetdm.daemon.cli import main
 
     with pytest.raises(SystemExit) as exc:
         main(["sim", "snapshot", "--out", str(tmp_path), *argv])
@@ -196,7 +196,7 @@ def test_snapshot_bad_arguments_exit_2(tmp_path, argv, capsys):
 
 
 def test_snapshot_impossible_request_exit_2(tmp_path, capsys):
-    from daemon.cli import main
+    from oetdm.daemon.cli import main
 
     code = main(["sim", "snapshot", "--out", str(tmp_path), "--robots", "0", "--chamber-spheres", "1"])
     assert code == 2
@@ -222,7 +222,7 @@ def test_moving_the_stage_shifts_the_picture_by_the_same_amount(world):
 
 # ------------------------------------------------------------------ appearance families
 def test_paper_family_is_the_default_look(world):
-    from sim.appearance import FAMILIES
+    from oetdm.sim.appearance import FAMILIES
 
     a = Renderer(world, 4).render(world)
     b = Renderer(world, 4, FAMILIES["paper"].render_params()).render(world)
@@ -232,9 +232,9 @@ def test_paper_family_is_the_default_look(world):
 def test_families_change_the_look_not_the_geometry(clean_world):
     """A dark body is darker than the substrate, a bright outline brighter at the rim; the
     8- and 12-bit cameras give their codes; the glow spreads light round the patterns."""
-    from sim.appearance import FAMILIES, random_appearance
+    from oetdm.sim.appearance import FAMILIES, random_appearance
 
-    from sim.snapshot import trap_pattern
+    from oetdm.sim.snapshot import trap_pattern
 
     w = clean_world
     x, y = w.camera.sample_to_camera(w.rob_xy[:1])[0]
@@ -271,7 +271,7 @@ def test_families_change_the_look_not_the_geometry(clean_world):
 
 
 def test_bad_appearance_is_refused():
-    from sim.appearance import Appearance, family
+    from oetdm.sim.appearance import Appearance, family
 
     with pytest.raises(ValueError, match="bit_depth"):
         Appearance(bit_depth=9)

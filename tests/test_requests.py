@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from daemon.requests import (
+from oetdm.daemon.requests import (
     VERBS, ConfigRequest, HarvestRequest, Limits, RequestError, StatusRequest, SwapRequest,
     decode_payload, parse_command,
 )

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from daemon.run_index import RunIndex, RunIndexError, config_digest, state_directory
+from oetdm.daemon.run_index import RunIndex, RunIndexError, config_digest, state_directory
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -63,7 +63,7 @@ def test_bad_calls_are_refused_and_change_nothing(tmp_path: Path) -> None:
 
 WRITER = textwrap.dedent("""
     import sys, time
-    from daemon.run_index import RunIndex
+    from oetdm.daemon.run_index import RunIndex
     index = RunIndex(sys.argv[1])
     index.begin("crashed", {"seed": 7, "recording": "/var/lib/oetdm/crashed.rrd"})
     index.begin("clean", {"seed": 8})

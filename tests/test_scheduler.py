@@ -11,11 +11,11 @@ import anyio
 import numpy as np
 import pytest
 
-from daemon.scheduler import Governor, PatternScheduler, RobotLost, tune_interpreter_for_ticks
-from pipeline.mission import StagePlan
-from pipeline.frames import CameraModel
-from pipeline.patterns import PatternPainter, draw_annulus, draw_robot_sprite
-from pipeline.shapes import CogwheelShape
+from oetdm.daemon.scheduler import Governor, PatternScheduler, RobotLost, tune_interpreter_for_ticks
+from oetdm.pipeline.mission import StagePlan
+from oetdm.pipeline.frames import CameraModel
+from oetdm.pipeline.patterns import PatternPainter, draw_annulus, draw_robot_sprite
+from oetdm.pipeline.shapes import CogwheelShape
 
 DMD = (800, 1280)
 CAMERA = CameraModel(1.61, (0.0, 0.0), (2048, 2048))

@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from daemon.bus import BusConfig
-from daemon.security import (
+from oetdm.daemon.bus import BusConfig
+from oetdm.daemon.security import (
     InsecureNetworkError, check_endpoint_security, check_loopback_bind, endpoint_exposure,
     network_exposures, security_problems, security_warnings)
 

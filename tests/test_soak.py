@@ -29,8 +29,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from daemon.heap import trim_heap
-from daemon.run import RunSettings
+from oetdm.daemon.heap import trim_heap
+from oetdm.daemon.run import RunSettings
 from service_fixtures import ServiceThread, free_point
 
 MINUTES = float(os.environ.get("OETDM_SOAK_MINUTES", "10"))
@@ -124,10 +124,10 @@ def scatter_again(svc: ServiceThread, layout_xy: np.ndarray) -> None:
 def live_objects() -> dict[str, int]:
     """How many runs, recorders, schedulers and painters are still alive (one each at most
     once a run is over: the service keeps the last run), and Python's threads by name."""
-    from daemon.recorder import Recorder
-    from daemon.run import SwapRun
-    from daemon.scheduler import PatternScheduler
-    from pipeline.patterns import PatternPainter
+    from oetdm.daemon.recorder import Recorder
+    from oetdm.daemon.run import SwapRun
+    from oetdm.daemon.scheduler import PatternScheduler
+    from oetdm.pipeline.patterns import PatternPainter
 
     gc.collect()
     kinds = (SwapRun, Recorder, PatternScheduler, PatternPainter)

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
-import devices.rig
-from daemon.cli import main
-from devices.config import parse_rig_config, reference_problems
+import oetdm.devices.rig as rig_module
+from oetdm.daemon.cli import main
+from oetdm.devices.config import parse_rig_config, reference_problems
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = (ROOT / "deploy" / "rig.sim.toml").read_text()
@@ -64,7 +64,7 @@ def _materialise(case: str, tmp_path: Path) -> tuple[Path, list[str]]:
 @pytest.mark.parametrize("case", list(CASES))
 def test_a_bad_start_is_refused_naming_the_field_before_any_device(case, tmp_path, monkeypatch, capsys):
     opened = []
-    monkeypatch.setattr(devices.rig, "open_rig", lambda *a, **k: opened.append(a))  # a spy only
+    monkeypatch.setattr(rig_module, "open_rig", lambda *a, **k: opened.append(a))  # a spy only
     config, extra = _materialise(case, tmp_path)
     rc = main(["run", "--config", str(config), *extra])
     err = capsys.readouterr().err
@@ -81,7 +81,7 @@ def test_gl_vulkan_is_one_problem_not_three():
 
 
 def test_the_example_config_names_what_this_machine_lacks():
-    from devices.config import load_rig_config
+    from oetdm.devices.config import load_rig_config
 
     problems = reference_problems(load_rig_config(ROOT / "deploy" / "rig.example.toml"))
     assert any(p.startswith("camera.config_file = '/etc/oetdm/orca.cfg'") for p in problems), problems
@@ -91,10 +91,30 @@ def test_the_example_config_names_what_this_machine_lacks():
 def test_the_refusal_is_one_line_and_exit_2_as_a_process(tmp_path):
     """As systemd sees it: exit 2 (the unit does not restart on it), one line, no traceback."""
     config, extra = _materialise("serial port missing", tmp_path)
-    proc = subprocess.run([sys.executable, "-m", "daemon", "run", "--config", str(config), *extra],
+    proc = subprocess.run([sys.executable, "-m", "oetdm", "run", "--config", str(config), *extra],
                           capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert proc.returncode == 2, proc.stderr
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
     assert "stage.url" in lines[0]
     assert not (tmp_path / "runs").exists()
+
+
+def test_run_sim_without_config_uses_the_packaged_simulated_rig(tmp_path, monkeypatch, capsys):
+    """A newcomer's first try, ``oetdm run --sim``, reads the simulated rig shipped in the
+    package rather than stopping on a missing /etc/oetdm/rig.toml (shown here by an option
+    refused after that config was read, so that nothing is opened)."""
+    import argparse
+
+    from oetdm.daemon.commands.run import SIM_CONFIG, SYSTEM_CONFIG, config_path
+    from oetdm.devices.config import load_rig_config
+
+    assert config_path(argparse.Namespace(config=None, sim=True)) == SIM_CONFIG
+    assert config_path(argparse.Namespace(config=None, sim=False)) == SYSTEM_CONFIG
+    assert load_rig_config(SIM_CONFIG).rig.name == "sim0"
+    opened = []
+    monkeypatch.setattr(rig_module, "open_rig", lambda *a, **k: opened.append(a))  # a spy only
+    rc = main(["run", "--sim", "--port", "70000", "--record-dir", str(tmp_path / "runs")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--port" in err and "rig.toml" not in err, err
+    assert opened == []

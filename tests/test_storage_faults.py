@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 import structlog
 
-from daemon.recorder import Recorder
-from daemon.run_index import RunIndex, RunIndexFull
+from oetdm.daemon.recorder import Recorder
+from oetdm.daemon.run_index import RunIndex, RunIndexFull
 
 
 def _mount_tmpfs(where: Path, size_mb: int) -> None:

@@ -17,8 +17,8 @@ import anyio
 import pytest
 import structlog
 
-from daemon.logs import configure_logging
-from daemon.supervisor import RestartPolicy, Supervisor, SupervisorGaveUp
+from oetdm.daemon.logs import configure_logging
+from oetdm.daemon.supervisor import RestartPolicy, Supervisor, SupervisorGaveUp
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST = RestartPolicy(initial_backoff_s=0.05, max_backoff_s=0.4, factor=2.0, stable_after_s=0.3,
@@ -140,9 +140,9 @@ def test_health_follows_heartbeats_of_critical_tasks():
 
 SERVICE = textwrap.dedent("""
     import sys, time, anyio
-    from daemon.logs import configure_logging
-    from daemon.notify import Notifier
-    from daemon.supervisor import Supervisor
+    from oetdm.daemon.logs import configure_logging
+    from oetdm.daemon.notify import Notifier
+    from oetdm.daemon.supervisor import Supervisor
     configure_logging()  # to stderr
 
     async def worker(handle):

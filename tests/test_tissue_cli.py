@@ -4,8 +4,8 @@ import json
 
 import pytest
 
-from daemon.cli import main
-from sim.tissue.model import TissueModel
+from oetdm.daemon.cli import main
+from oetdm.sim.tissue.model import TissueModel
 
 
 @pytest.fixture(scope="module")

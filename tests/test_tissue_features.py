@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from sim.tissue.features import FEATURES, label_features, region_features, skeleton_branches
-from sim.tissue.grow import fit_to_area, grow_region
+from oetdm.sim.tissue.features import FEATURES, label_features, region_features, skeleton_branches
+from oetdm.sim.tissue.grow import fit_to_area, grow_region
 
 
 def _disk(r: int) -> np.ndarray:

@@ -5,10 +5,10 @@ import json
 import numpy as np
 import pytest
 
-from sim.tissue.model import (FORMAT_VERSION, LabelledImage, TissueModel, TissueModelError, fit_tissue_model,
+from oetdm.sim.tissue.model import (FORMAT_VERSION, LabelledImage, TissueModel, TissueModelError, fit_tissue_model,
                               load_default_model)
-from sim.tissue.seed import seed_model
-from sim.tissue.synth import class_counts, free_space_fraction, synthesize
+from oetdm.sim.tissue.seed import seed_model
+from oetdm.sim.tissue.synth import class_counts, free_space_fraction, synthesize
 
 SHAPE = (512, 512)
 CONC = (1.0, 10.0, 50.0, 100.0, 200.0, 400.0)

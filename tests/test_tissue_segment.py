@@ -6,10 +6,10 @@ import cv2
 import numpy as np
 import pytest
 
-from sim.tissue.brightfield import render_brightfield
-from sim.tissue.model import load_default_model
-from sim.tissue.segment import AnnotationError, Annotation, gamma_to_mean, read_annotation, segment_image
-from sim.tissue.synth import synthesize
+from oetdm.sim.tissue.brightfield import render_brightfield
+from oetdm.sim.tissue.model import load_default_model
+from oetdm.sim.tissue.segment import AnnotationError, Annotation, gamma_to_mean, read_annotation, segment_image
+from oetdm.sim.tissue.synth import synthesize
 
 
 @pytest.fixture(scope="module")

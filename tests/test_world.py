@@ -8,9 +8,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from pipeline.patterns import annulus_radii_um, draw_annulus, draw_robot_sprite
-from sim.params import WorldParams
-from sim.world import DebrisShape, Layout, World
+from oetdm.pipeline.patterns import annulus_radii_um, draw_annulus, draw_robot_sprite
+from oetdm.sim.params import WorldParams
+from oetdm.sim.world import DebrisShape, Layout, World
 
 TICK = 1 / 60
 Y = 1600.0

@@ -24,9 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def simulated_rig(seed: int, debris: str = "low"):
     """``(world, renderer)`` of a simulated rig with robots, spheres and debris."""
-    from sim.layout import random_layout
-    from sim.render import Renderer
-    from sim.world import World
+    from oetdm.sim.layout import random_layout
+    from oetdm.sim.render import Renderer
+    from oetdm.sim.world import World
 
     layout = random_layout(seed, n_robots=3, n_spheres=20, debris=debris)
     world = World(layout, seed=seed)
@@ -34,8 +34,8 @@ def simulated_rig(seed: int, debris: str = "low"):
 
 
 def run(args: argparse.Namespace) -> int:
-    from daemon.cli import CommandError
-    from pipeline.calibration import ground_truth_error, run_calibration
+    from oetdm.daemon.cli import CommandError
+    from oetdm.pipeline.calibration import ground_truth_error, run_calibration
 
     if not args.sim:
         raise CommandError("only --sim is available from the command line; the service "

@@ -58,8 +58,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
-    from daemon.bus import BusError, client_config, key_prefix
-    from daemon.cli import CommandError
+    from oetdm.daemon.bus import BusError, client_config, key_prefix
+    from oetdm.daemon.cli import CommandError
 
     try:
         prefix = key_prefix(args.rig)
@@ -67,8 +67,8 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(str(exc)) from None
     if args.timeout <= 0:
         raise CommandError(f"--timeout must be > 0 s, got {args.timeout}")
-    from daemon.bus import bound_messages
-    from daemon.credentials import CredentialsError
+    from oetdm.daemon.bus import bound_messages
+    from oetdm.daemon.credentials import CredentialsError
 
     where, credential = args.connect, None
     try:
@@ -111,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
 def _login(args: argparse.Namespace) -> Any:
     """The credential to log in with: ``--credentials``, else ``$OETDM_CREDENTIALS``, else
     the default file (:func:`daemon.credentials.client_credential`)."""
-    from daemon.credentials import client_credential
+    from oetdm.daemon.credentials import client_credential
 
     return client_credential(args.credentials)
 

@@ -25,20 +25,20 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from daemon.cli import CommandError
+    from oetdm.daemon.cli import CommandError
 
     if not 1 <= args.robots <= 6:
         raise CommandError(f"--robots must be 1 to 6, got {args.robots}")
     import anyio
 
-    from daemon.demo import DemoOptions, print_comparison, print_summary, run_comparison, run_demo
-    from daemon.logs import configure_logging
+    from oetdm.daemon.demo import DemoOptions, print_comparison, print_summary, run_comparison, run_demo
+    from oetdm.daemon.logs import configure_logging
 
     configure_logging(level="warning")
     mode = "open" if args.open_loop else args.mode
     opts = DemoOptions(seed=args.seed, robots=args.robots, record=args.record,
                        open_loop=mode == "open", gl=args.gl)
-    from daemon.scheduler import tune_interpreter_for_ticks
+    from oetdm.daemon.scheduler import tune_interpreter_for_ticks
 
     tune_interpreter_for_ticks()  # before any thread starts
     summary = anyio.run(run_comparison if mode == "both" else run_demo, opts)

@@ -40,7 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def read_frame(path: Path) -> np.ndarray:
     """A frame from a TIFF, PNG/JPEG (any bit depth) or ``.npy`` file; ``ValueError``
     when it cannot be read."""
-    from devices.frame_files import check_frame_file
+    from oetdm.devices.frame_files import check_frame_file
 
     if not path.is_file():
         raise ValueError("no such file")
@@ -86,8 +86,8 @@ def draw_overlay(frame: np.ndarray, scene) -> np.ndarray:
 
 def detect_file(path: Path, out: Path, overlay: bool, params=None, expected_robots: int | None = None) -> Path:
     """Detect in one file and write its JSON (and overlay); returns the JSON path."""
-    from pipeline.detect import DetectionParams, detect
-    from pipeline.detect_checks import frame_warnings
+    from oetdm.pipeline.detect import DetectionParams, detect
+    from oetdm.pipeline.detect_checks import frame_warnings
 
     frame = read_frame(path)
     scene = detect(frame, params or DetectionParams())
@@ -104,11 +104,11 @@ def detect_file(path: Path, out: Path, overlay: bool, params=None, expected_robo
 
 
 def _section(args: argparse.Namespace):
-    from daemon.cli import CommandError
-    from pipeline.detect_config import DetectionConfigError, DetectionSection, load_detection
+    from oetdm.daemon.cli import CommandError
+    from oetdm.pipeline.detect_config import DetectionConfigError, DetectionSection, load_detection
 
     if args.config is None:
-        from pipeline.detect import DetectionParams
+        from oetdm.pipeline.detect import DetectionParams
 
         return DetectionSection(DetectionParams(), 0)
     try:
@@ -119,10 +119,10 @@ def _section(args: argparse.Namespace):
 
 def run_tune(args: argparse.Namespace) -> int:
     """``detect tune``: fit on labelled frames, write the [detection] section."""
-    from daemon.cli import CommandError
-    from pipeline.detect_config import to_toml
-    from pipeline.detect_prep import FrameError
-    from pipeline.detect_tune import CLASSES, read_labels, tune
+    from oetdm.daemon.cli import CommandError
+    from oetdm.pipeline.detect_config import to_toml
+    from oetdm.pipeline.detect_prep import FrameError
+    from oetdm.pipeline.detect_tune import CLASSES, read_labels, tune
 
     paths = args.frames[1:]
     if not paths:
@@ -174,8 +174,8 @@ def run_tune(args: argparse.Namespace) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from daemon.cli import CommandError
-    from pipeline.detect_prep import FrameError
+    from oetdm.daemon.cli import CommandError
+    from oetdm.pipeline.detect_prep import FrameError
 
     if args.frames and str(args.frames[0]) == "tune" and not args.frames[0].is_file():
         return run_tune(args)

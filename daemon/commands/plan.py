@@ -15,8 +15,8 @@ import json
 import sys
 from pathlib import Path
 
-from daemon.cli import CommandError
-from pipeline.scenario import ScenarioError, check_answer, load_scenario, plan_scenario
+from oetdm.daemon.cli import CommandError
+from oetdm.pipeline.scenario import ScenarioError, check_answer, load_scenario, plan_scenario
 
 EXIT_PARTIAL = 3
 

@@ -16,12 +16,26 @@ from pathlib import Path
 from typing import Any
 
 
+#: The rig config systemd's unit names; ``--sim`` without ``--config`` uses :data:`SIM_CONFIG`.
+SYSTEM_CONFIG = Path("/etc/oetdm/rig.toml")
+#: The simulated rig shipped inside the package (also ``deploy/rig.sim.toml``).
+SIM_CONFIG = Path(__file__).resolve().parents[2] / "devices" / "data" / "rig.sim.toml"
+
+
+def config_path(args: argparse.Namespace) -> Path:
+    """The config ``oetdm run`` loads: ``--config``, else the packaged sim rig with ``--sim``,
+    else the system file."""
+    if args.config is not None:
+        return args.config
+    return SIM_CONFIG if args.sim else SYSTEM_CONFIG
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="run the rig service (Zenoh commands, supervised tasks)",
                        description="Serve the rig named by a config: commands over Zenoh, state, "
                                    "events and previews published; --sim swaps every device for its twin.")
-    p.add_argument("--config", type=Path, default=Path("/etc/oetdm/rig.toml"),
-                   help="rig config (TOML; default /etc/oetdm/rig.toml)")
+    p.add_argument("--config", type=Path, default=None,
+                   help=f"rig config (TOML; default {SYSTEM_CONFIG}, or with --sim the packaged simulated rig)")
     p.add_argument("--sim", action="store_true", help="every device is its simulated twin")
     p.add_argument("--zenoh-config", type=Path, default=None, help="Zenoh session config (json5)")
     p.add_argument("--port", type=int, default=7447, help="loopback port when no --zenoh-config (7447)")
@@ -51,20 +65,20 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import anyio
 
-    from daemon.bus import BusConfig
-    from daemon.cli import CommandError
-    from daemon.logs import configure_logging
-    from daemon.service import RigService, ServiceOptions
-    from daemon.supervisor import SupervisorGaveUp
-    from devices.config import RigConfigError, load_rig_config
+    from oetdm.daemon.bus import BusConfig
+    from oetdm.daemon.cli import CommandError
+    from oetdm.daemon.logs import configure_logging
+    from oetdm.daemon.service import RigService, ServiceOptions
+    from oetdm.daemon.supervisor import SupervisorGaveUp
+    from oetdm.devices.config import RigConfigError, load_rig_config
 
     configure_logging(json=True if args.json_logs else None)
     config, bus = validate(args)
     bus = _with_credentials(bus, args.credentials)
     world = None
     if config.sim:
-        from sim.layout import random_layout
-        from sim.world import World
+        from oetdm.sim.layout import random_layout
+        from oetdm.sim.world import World
 
         world = World(random_layout(config.rig.seed, n_robots=3, n_spheres=14, debris="low"),
                       seed=config.rig.seed)
@@ -74,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
         options = dataclasses.replace(options, run=dataclasses.replace(options.run, tick_thread=args.tick_thread))
     service = RigService(config, options, world=world)
     try:
-        from daemon.scheduler import tune_interpreter_for_ticks
+        from oetdm.daemon.scheduler import tune_interpreter_for_ticks
 
         tune_interpreter_for_ticks()  # before any thread starts
         anyio.run(service.serve)
@@ -87,12 +101,12 @@ def run(args: argparse.Namespace) -> int:
 def validate(args: argparse.Namespace) -> tuple[Any, Any]:
     """The rig config and the bus config, or :class:`~daemon.cli.CommandError` (exit 2)
     naming the first field that is wrong. Opens nothing, creates nothing."""
-    from daemon.bus import BusConfig, BusError, key_prefix
-    from daemon.cli import CommandError
-    from devices.config import RIG_NAME, RigConfigError, check_references, load_rig_config
+    from oetdm.daemon.bus import BusConfig, BusError, key_prefix
+    from oetdm.daemon.cli import CommandError
+    from oetdm.devices.config import RIG_NAME, RigConfigError, check_references, load_rig_config
 
     try:
-        config = check_references(load_rig_config(args.config, sim=True if args.sim else None))
+        config = check_references(load_rig_config(config_path(args), sim=True if args.sim else None))
     except (OSError, RigConfigError) as exc:
         raise CommandError(str(exc)) from None
     rig = args.rig if args.rig is not None else config.rig.name
@@ -128,8 +142,8 @@ def validate(args: argparse.Namespace) -> tuple[Any, Any]:
 def _with_credentials(bus: Any, path: Path | None) -> Any:
     """The built-in loopback session asks every client for the operator's password (the
     dictionary is made at the first start); a ``--zenoh-config`` session brings its own."""
-    from daemon.cli import CommandError
-    from daemon.credentials import CredentialsError, ensure_credentials, service_credentials_path
+    from oetdm.daemon.cli import CommandError
+    from oetdm.daemon.credentials import CredentialsError, ensure_credentials, service_credentials_path
 
     if bus.zenoh_config_file is not None:
         return bus
@@ -142,7 +156,7 @@ def _with_credentials(bus: Any, path: Path | None) -> Any:
 
 
 def _check_readable(option: str, path: Path) -> None:
-    from daemon.cli import CommandError
+    from oetdm.daemon.cli import CommandError
 
     if not path.is_file():
         raise CommandError(f"{option} {path}: no such file")
@@ -159,7 +173,7 @@ def _existing_parent(path: Path) -> Path:
 
 def _check_folder(option: str, path: Path) -> None:
     """A folder that exists and can be written, or can be made (it is not made here)."""
-    from daemon.cli import CommandError
+    from oetdm.daemon.cli import CommandError
 
     if path.exists():
         if not path.is_dir():
@@ -173,7 +187,7 @@ def _check_folder(option: str, path: Path) -> None:
 
 
 def _check_file_target(option: str, path: Path) -> None:
-    from daemon.cli import CommandError
+    from oetdm.daemon.cli import CommandError
 
     if path.exists() and not path.is_file():
         raise CommandError(f"{option} {path}: exists and is not a file")
@@ -182,8 +196,8 @@ def _check_file_target(option: str, path: Path) -> None:
 
 def _check_calibration(path: Path) -> None:
     """An existing calibration file must load; else its folder must take the one made."""
-    from daemon.cli import CommandError
-    from pipeline.calibration import Calibration
+    from oetdm.daemon.cli import CommandError
+    from oetdm.pipeline.calibration import Calibration
 
     if not path.exists():
         _check_file_target("--calibration", path)
@@ -197,8 +211,8 @@ def _check_calibration(path: Path) -> None:
 def _check_security(bus, allow_insecure: bool) -> None:
     """Refuse a non-loopback endpoint without authentication and an ACL, unless allowed
     explicitly (then the exposures are logged as warnings)."""
-    from daemon.cli import CommandError
-    from daemon.security import check_endpoint_security
+    from oetdm.daemon.cli import CommandError
+    from oetdm.daemon.security import check_endpoint_security
 
     try:
         check_endpoint_security(bus, allow_insecure_network=allow_insecure)

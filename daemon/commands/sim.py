@@ -16,7 +16,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _register_snapshot(group: argparse._SubParsersAction) -> None:
     """``oetdm sim snapshot``: one rendered frame and its ground truth."""
-    from sim.snapshot import add_arguments, run
+    from oetdm.sim.snapshot import add_arguments, run
 
     p = group.add_parser("snapshot", help="render one frame (TIFF) with its ground truth (JSON)")
     add_arguments(p)
@@ -25,7 +25,7 @@ def _register_snapshot(group: argparse._SubParsersAction) -> None:
 
 def _register_drive(group: argparse._SubParsersAction) -> None:
     """``oetdm sim drive``: a scripted run of three robots along waypoints."""
-    from sim.drive import add_arguments, run
+    from oetdm.sim.drive import add_arguments, run
 
     p = group.add_parser("drive", help="scripted run: hand-drawn traps move robots along waypoints")
     add_arguments(p)
@@ -34,7 +34,7 @@ def _register_drive(group: argparse._SubParsersAction) -> None:
 
 def _register_tissue(group: argparse._SubParsersAction) -> None:
     """``oetdm sim tissue fit|generate``: the tissue generative model."""
-    from sim.tissue.cli import add_fit_arguments, add_generate_arguments, run_fit, run_generate
+    from oetdm.sim.tissue.cli import add_fit_arguments, add_generate_arguments, run_fit, run_generate
 
     p = group.add_parser("tissue", help="tissue generative model: fit on frames, generate synthetic frames")
     sub = p.add_subparsers(dest="tissue_command", metavar="TISSUE_COMMAND", required=True)
@@ -48,7 +48,7 @@ def _register_tissue(group: argparse._SubParsersAction) -> None:
 
 def _register_harvest(group: argparse._SubParsersAction) -> None:
     """``oetdm sim harvest``: journey success against free space (seed paper Fig. 5)."""
-    from sim.harvest import add_arguments, run
+    from oetdm.sim.harvest import add_arguments, run
 
     p = group.add_parser("harvest", help="cell-harvesting study: journey success vs free space, CSV and plot")
     add_arguments(p)

@@ -1,8 +1,8 @@
 """The camera: Micro-Manager through pymmcore-plus, and the simulated camera device that
 the same core loads."""
 
-from devices.camera.mm_camera import MMCamera, MMCameraSettings
-from devices.camera.mm_twin import WorldCamera
+from oetdm.devices.camera.mm_camera import MMCamera, MMCameraSettings
+from oetdm.devices.camera.mm_twin import WorldCamera
 
 __all__ = ["MMCamera", "MMCameraSettings", "WorldCamera", "twin_camera"]
 

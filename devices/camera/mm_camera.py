@@ -25,10 +25,10 @@ import numpy as np
 import pymmcore
 from pymmcore_plus.experimental.unicore import Device, UniMMCore
 
-from devices.camera.mm_twin import FRAME_INDEX_KEY
-from devices.errors import DeviceDisconnected, DeviceError, DeviceTimeout
-from devices.health import AsyncDriver, HealthTracker
-from devices.protocols import CameraFrame
+from oetdm.devices.camera.mm_twin import FRAME_INDEX_KEY
+from oetdm.devices.errors import DeviceDisconnected, DeviceError, DeviceTimeout
+from oetdm.devices.health import AsyncDriver, HealthTracker
+from oetdm.devices.protocols import CameraFrame
 
 T = TypeVar("T")
 _GONE = re.compile(r"not connected|disconnect|unplug|no camera|not initiali", re.I)

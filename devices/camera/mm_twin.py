@@ -2,7 +2,7 @@
 simulated world's renders.
 
 Loaded into the same core as a real camera (``UniMMCore.loadPyDevice``, or a ``.cfg``
-line ``#py pyDevice,Camera,devices.camera.mm_twin,WorldCamera``), so snaps and
+line ``#py pyDevice,Camera,oetdm.devices.camera.mm_twin,WorldCamera``), so snaps and
 sequences go through the ordinary core code path. Frames are uint16, the world's sensor
 shape divided by the binning (binned by averaging). Each frame carries the device's own
 frame counter (``CameraFrameIndex``) and the world time. A frame takes at least the
@@ -23,10 +23,10 @@ from typing import TYPE_CHECKING, Any, Callable, Iterator, Mapping, Sequence
 import numpy as np
 from pymmcore_plus.experimental.unicore import SimpleCameraDevice
 
-from devices.faults import FaultSwitch
+from oetdm.devices.faults import FaultSwitch
 
 if TYPE_CHECKING:
-    from sim.world import World
+    from oetdm.sim.world import World
 
 FAULT_KINDS = ("timeout", "drop", "unplug")
 FRAME_INDEX_KEY = "CameraFrameIndex"
@@ -61,11 +61,11 @@ class WorldCamera(SimpleCameraDevice):
 
     def _scene(self) -> tuple["World", Any]:
         if self._world is None:  # loaded from a .cfg with no world attached: an empty one
-            from sim.world import Layout, World
+            from oetdm.sim.world import Layout, World
 
             self._world = World(Layout(), seed=self._seed)
         if self._renderer is None:
-            from sim.render import Renderer
+            from oetdm.sim.render import Renderer
 
             self._renderer = Renderer(self._world, seed=self._seed)
         return self._world, self._renderer
@@ -79,7 +79,7 @@ class WorldCamera(SimpleCameraDevice):
         if self._world is not None:
             h, w = self._world.params.sensor_shape
         else:
-            from sim.params import WorldParams
+            from oetdm.sim.params import WorldParams
 
             h, w = WorldParams().sensor_shape
         return (h // self._binning, w // self._binning)

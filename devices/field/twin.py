@@ -10,8 +10,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from devices.faults import FaultSwitch
-from devices.field.u2761a import U2761A, U2761ASettings
+from oetdm.devices.faults import FaultSwitch
+from oetdm.devices.field.u2761a import U2761A, U2761ASettings
 
 SIM_YAML = Path(__file__).resolve().parent.parent / "data" / "u2761a_sim.yaml"
 SIM_RESOURCE = "USB0::0x0957::0x3C18::MY00000001::0::INSTR"

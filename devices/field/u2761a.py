@@ -17,8 +17,8 @@ from typing import Any, Callable, Mapping, TypeVar
 
 import anyio
 
-from devices.errors import DeviceDisconnected, DeviceError, DeviceReplyError, DeviceTimeout
-from devices.health import AsyncDriver, HealthTracker
+from oetdm.devices.errors import DeviceDisconnected, DeviceError, DeviceReplyError, DeviceTimeout
+from oetdm.devices.health import AsyncDriver, HealthTracker
 
 T = TypeVar("T")
 

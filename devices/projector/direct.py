@@ -12,15 +12,15 @@ from typing import TYPE_CHECKING
 import anyio
 import numpy as np
 
-from devices.errors import DeviceDisconnected, DeviceTimeout
-from devices.faults import FaultSwitch
-from devices.health import AsyncDriver, HealthTracker
-from devices.projector.pattern import checked_pattern
-from devices.projector.timing import PresentClock
-from devices.protocols import ProjectorTiming
+from oetdm.devices.errors import DeviceDisconnected, DeviceTimeout
+from oetdm.devices.faults import FaultSwitch
+from oetdm.devices.health import AsyncDriver, HealthTracker
+from oetdm.devices.projector.pattern import checked_pattern
+from oetdm.devices.projector.timing import PresentClock
+from oetdm.devices.protocols import ProjectorTiming
 
 if TYPE_CHECKING:
-    from sim.world import World
+    from oetdm.sim.world import World
 
 NOTICE = "no GL: patterns are handed to the world directly; the projector window is not exercised"
 

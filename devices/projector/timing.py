@@ -6,7 +6,7 @@ import collections
 import threading
 import time
 
-from devices.protocols import ProjectorTiming
+from oetdm.devices.protocols import ProjectorTiming
 
 
 class PresentClock:

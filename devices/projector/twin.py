@@ -18,12 +18,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from devices.errors import DeviceDisconnected
-from devices.faults import FaultSwitch
-from devices.projector.window import ProjectorSettings, WindowProjector
+from oetdm.devices.errors import DeviceDisconnected
+from oetdm.devices.faults import FaultSwitch
+from oetdm.devices.projector.window import ProjectorSettings, WindowProjector
 
 if TYPE_CHECKING:
-    from sim.world import World
+    from oetdm.sim.world import World
 
 FAULT_KINDS = ("window_lost",)
 

@@ -21,13 +21,13 @@ from typing import Any, Callable
 import anyio
 import numpy as np
 
-from devices.errors import DeviceDisconnected, DeviceTimeout
-from devices.health import AsyncDriver, HealthTracker
-from devices.projector.gl_backend import configure_pyglet
-from devices.projector.pattern import checked_pattern
-from devices.projector.timing import PresentClock
-from devices.protocols import ProjectorTiming
-from devices.realtime import request_fifo_priority
+from oetdm.devices.errors import DeviceDisconnected, DeviceTimeout
+from oetdm.devices.health import AsyncDriver, HealthTracker
+from oetdm.devices.projector.gl_backend import configure_pyglet
+from oetdm.devices.projector.pattern import checked_pattern
+from oetdm.devices.projector.timing import PresentClock
+from oetdm.devices.protocols import ProjectorTiming
+from oetdm.devices.realtime import request_fifo_priority
 
 
 @dataclass(frozen=True)

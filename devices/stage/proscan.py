@@ -16,10 +16,10 @@ from dataclasses import dataclass
 
 import anyio
 
-from devices.errors import DeviceDisconnected, DeviceError, DeviceProtocolError, DeviceReplyError, DeviceTimeout
-from devices.health import AsyncDriver, HealthTracker
-from devices.stage.motion import braking, move_duration_s
-from devices.stage.proscan_link import ProScanLink
+from oetdm.devices.errors import DeviceDisconnected, DeviceError, DeviceProtocolError, DeviceReplyError, DeviceTimeout
+from oetdm.devices.health import AsyncDriver, HealthTracker
+from oetdm.devices.stage.motion import braking, move_duration_s
+from oetdm.devices.stage.proscan_link import ProScanLink
 
 
 @dataclass(frozen=True)

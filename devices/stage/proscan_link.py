@@ -14,8 +14,8 @@ import time
 
 import serial
 
-from devices.errors import DeviceDisconnected, DeviceProtocolError, DeviceReplyError, DeviceTimeout
-from devices.stage import proscan_protocol as proto
+from oetdm.devices.errors import DeviceDisconnected, DeviceProtocolError, DeviceReplyError, DeviceTimeout
+from oetdm.devices.stage import proscan_protocol as proto
 
 POLL_S = 0.02
 #: What a vanished port raises (termios.error comes from tcflush on a dead pty).

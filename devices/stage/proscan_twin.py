@@ -25,12 +25,12 @@ import tty
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable
 
-from devices.faults import FaultSwitch
-from devices.stage import proscan_protocol as proto
-from devices.stage.motion import LineProfile, braking, trapezoid
+from oetdm.devices.faults import FaultSwitch
+from oetdm.devices.stage import proscan_protocol as proto
+from oetdm.devices.stage.motion import LineProfile, braking, trapezoid
 
 if TYPE_CHECKING:
-    from sim.world import World
+    from oetdm.sim.world import World
 
 FAULT_KINDS = ("error", "garbage", "silence", "unplug")
 GARBAGE = b"\x8f\xff#q\x00\xa7"

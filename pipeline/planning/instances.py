@@ -14,8 +14,8 @@ import math
 import numpy as np
 from scipy import ndimage
 
-from pipeline.planning.cspace import CELL_MARGIN, TRACE_MIN_STEP, clearance_field, free_cells
-from pipeline.planning.records import AgentSpec, GridProblem
+from oetdm.pipeline.planning.cspace import CELL_MARGIN, TRACE_MIN_STEP, clearance_field, free_cells
+from oetdm.pipeline.planning.records import AgentSpec, GridProblem
 
 
 def disk_obstacles(size: int, coverage: float, rng: np.random.Generator,

@@ -25,12 +25,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.planning.budget import Budget
-from pipeline.planning.conflicts import first_contact
-from pipeline.planning.prioritized import MapCache, _plan_one, conflict_order
-from pipeline.planning.records import AgentSpec
-from pipeline.planning.reservations import PAIR_MARGIN
-from pipeline.planning.sipp import FOUND
+from oetdm.pipeline.planning.budget import Budget
+from oetdm.pipeline.planning.conflicts import first_contact
+from oetdm.pipeline.planning.prioritized import MapCache, _plan_one, conflict_order
+from oetdm.pipeline.planning.records import AgentSpec
+from oetdm.pipeline.planning.reservations import PAIR_MARGIN
+from oetdm.pipeline.planning.sipp import FOUND
 
 
 @dataclass

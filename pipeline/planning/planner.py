@@ -18,11 +18,11 @@ import time
 
 import numpy as np
 
-from pipeline.planning.budget import Budget
-from pipeline.planning.pbs import PBSStats, plan_pbs
-from pipeline.planning.prioritized import MapCache, PlannerOptions, endpoint_failures, plan_prioritized
-from pipeline.planning.records import AgentPath, GridProblem, PlanResult
-from pipeline.planning.warmup import warm_up
+from oetdm.pipeline.planning.budget import Budget
+from oetdm.pipeline.planning.pbs import PBSStats, plan_pbs
+from oetdm.pipeline.planning.prioritized import MapCache, PlannerOptions, endpoint_failures, plan_prioritized
+from oetdm.pipeline.planning.records import AgentPath, GridProblem, PlanResult
+from oetdm.pipeline.planning.warmup import warm_up
 
 METHODS = ("best", "pbs", "prioritized")
 #: Fraction of ``time_limit_s`` after which the wall-clock guard stops the searches ...

@@ -21,19 +21,19 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipeline.planning.budget import Budget
-from pipeline.planning.cspace import Boundary, cell_clearance, clearance_lattice, exact_free_cells, segment_is_clear
-from pipeline.planning.heuristic import goal_distance_field
-from pipeline.planning.intervals import point_blocked_interval
-from pipeline.planning.records import AgentPath, AgentSpec, GridProblem, PlanResult
-from pipeline.planning.reservations import (
+from oetdm.pipeline.planning.budget import Budget
+from oetdm.pipeline.planning.cspace import Boundary, cell_clearance, clearance_lattice, exact_free_cells, segment_is_clear
+from oetdm.pipeline.planning.heuristic import goal_distance_field
+from oetdm.pipeline.planning.intervals import point_blocked_interval
+from oetdm.pipeline.planning.records import AgentPath, AgentSpec, GridProblem, PlanResult
+from oetdm.pipeline.planning.reservations import (
     PAIR_MARGIN,
     ReservationTable,
     build_table,
     path_segments,
     static_segment,
 )
-from pipeline.planning.sipp import BAD_START, BUDGET, FOUND, NO_PATH, TIMEOUT, sipp_search
+from oetdm.pipeline.planning.sipp import BAD_START, BUDGET, FOUND, NO_PATH, TIMEOUT, sipp_search
 
 _REASONS = {
     NO_PATH: "no collision-free path exists given the higher-priority robots",

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.planning.intervals import INF
+from oetdm.pipeline.planning.intervals import INF
 
 #: Extra centre distance (cells) added to every pair's sum of radii.
 PAIR_MARGIN = 1.0e-3

@@ -23,9 +23,9 @@ import time
 import numba as nb
 import numpy as np
 
-from pipeline.planning.cspace import segment_is_clear
-from pipeline.planning.heap import grow_heap, heap_pop, heap_push
-from pipeline.planning.intervals import (
+from oetdm.pipeline.planning.cspace import segment_is_clear
+from oetdm.pipeline.planning.heap import grow_heap, heap_pop, heap_push
+from oetdm.pipeline.planning.intervals import (
     INF,
     NEVER,
     complement_into,

@@ -27,8 +27,8 @@ def warm_up() -> float:
     with _lock:
         if _done:
             return 0.0
-        from pipeline.planning.planner import _plan
-        from pipeline.planning.prioritized import PlannerOptions
+        from oetdm.pipeline.planning.planner import _plan
+        from oetdm.pipeline.planning.prioritized import PlannerOptions
 
         t0 = time.perf_counter()
         _plan(warm_up_problem(), PlannerOptions(time_limit_s=3600.0), None)
@@ -40,7 +40,7 @@ def warm_up_problem():
     """Two robots crossing through a door, a third resting off their way, a fourth whose
     goal is walled off: corridors, waits, PBS branching, re-planning and the withdrawal
     of paths crossing an unplanned robot all run (grid units)."""
-    from pipeline.planning.records import AgentSpec, GridProblem
+    from oetdm.pipeline.planning.records import AgentSpec, GridProblem
 
     blocked = np.zeros((24, 64), bool)
     blocked[:, 23:25] = True

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 from scipy import ndimage as ndi
 
-from sim.tissue.synth import SynthImage
+from oetdm.sim.tissue.synth import SynthImage
 
 
 @dataclass(frozen=True)

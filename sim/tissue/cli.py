@@ -24,9 +24,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from sim.tissue.model import LabelledImage, TissueModel, TissueModelError, default_model_path, fit_tissue_model
-from sim.tissue.segment import AnnotationError, read_annotation, segment_image
-from sim.tissue.synth import free_space_fraction, synthesize
+from oetdm.sim.tissue.model import LabelledImage, TissueModel, TissueModelError, default_model_path, fit_tissue_model
+from oetdm.sim.tissue.segment import AnnotationError, read_annotation, segment_image
+from oetdm.sim.tissue.synth import free_space_fraction, synthesize
 
 _CONC = re.compile(r"(?:^|[_\-.])c(\d+(?:\.\d+)?)(?=[_\-.]|$)")
 
@@ -102,7 +102,7 @@ def run_fit(args: argparse.Namespace) -> int:
         model = fit_tissue_model(samples, args.debris_classes, args.seed,
                                  description=f"fitted by oetdm sim tissue fit on {len(samples)} images")
         if args.free_space_at_min is not None:
-            from sim.tissue.default import calibrate_density_scale
+            from oetdm.sim.tissue.default import calibrate_density_scale
 
             model = calibrate_density_scale(model, args.free_space_at_min)
     except (OSError, ValueError) as exc:   # TissueModelError, AnnotationError, FrameError are ValueErrors
@@ -135,7 +135,7 @@ def write_synthetic(out: Path, stem: str, img, render: bool, seed: int) -> dict:
         w.writerow(["x", "y"])
         w.writerows(np.round(img.cell_points(), 2).tolist())
     if render:
-        from sim.tissue.brightfield import render_brightfield
+        from oetdm.sim.tissue.brightfield import render_brightfield
 
         tifffile.imwrite(out / f"tissue_{stem}.tif", render_brightfield(img, seed=seed))
     info = {"concentration": img.concentration, "pixel_size_um": img.pixel_size_um,

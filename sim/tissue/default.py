@@ -8,7 +8,7 @@ ground-truth cell points as the annotation, and fitted (:func:`fit_tissue_model`
 Its manual ``density_scale`` is then set (bisection) so that a 1 cell/µL suspension
 leaves the paper's 1.1 % free space for a 200 µm robot.
 
-Run: ``python -m sim.tissue.default [--images-per-concentration N] [--out PATH]``.
+Run: ``python -m oetdm.sim.tissue.default [--images-per-concentration N] [--out PATH]``.
 """
 
 from __future__ import annotations
@@ -20,11 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.tissue.brightfield import render_brightfield
-from sim.tissue.model import DEFAULT_CONCENTRATIONS, LabelledImage, TissueModel, default_model_path, fit_tissue_model
-from sim.tissue.seed import seed_model
-from sim.tissue.segment import Annotation, segment_image
-from sim.tissue.synth import free_space_fraction, synthesize
+from oetdm.sim.tissue.brightfield import render_brightfield
+from oetdm.sim.tissue.model import DEFAULT_CONCENTRATIONS, LabelledImage, TissueModel, default_model_path, fit_tissue_model
+from oetdm.sim.tissue.seed import seed_model
+from oetdm.sim.tissue.segment import Annotation, segment_image
+from oetdm.sim.tissue.synth import free_space_fraction, synthesize
 
 PAPER_FREE_SPACE_AT_1 = 0.011   # seed paper III.B: 1 cell/µL leaves 1.1 % free space
 ROBOT_RADIUS_UM = 100.0

@@ -17,7 +17,7 @@ import numpy as np
 from scipy import ndimage as ndi
 from scipy.interpolate import splev, splprep
 
-from sim.tissue.features import FEATURES
+from oetdm.sim.tissue.features import FEATURES
 
 _I = {name: k for k, name in enumerate(FEATURES)}
 

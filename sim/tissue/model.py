@@ -20,7 +20,7 @@ from typing import Sequence
 
 import numpy as np
 
-from sim.tissue.features import FEATURES, N_FEATURES, label_features
+from oetdm.sim.tissue.features import FEATURES, N_FEATURES, label_features
 
 FORMAT_VERSION = 1
 DEFAULT_CONCENTRATIONS = (1.0, 10.0, 20.0, 50.0, 100.0, 200.0, 400.0)

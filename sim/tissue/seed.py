@@ -9,8 +9,8 @@ import math
 
 import numpy as np
 
-from sim.tissue.features import N_FEATURES
-from sim.tissue.model import DEFAULT_CONCENTRATIONS, FORMAT_VERSION, TissueModel, to_model_space
+from oetdm.sim.tissue.features import N_FEATURES
+from oetdm.sim.tissue.model import DEFAULT_CONCENTRATIONS, FORMAT_VERSION, TissueModel, to_model_space
 
 # (area µm², thickness µm, fibre length µm, solidity, branches), log-space spread
 _CELL = (75.0, 9.0, 3.5, 0.95, 1)

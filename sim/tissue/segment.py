@@ -21,10 +21,10 @@ import cv2
 import numpy as np
 from skimage.morphology import skeletonize
 
-from pipeline.detect_debris import DebrisDetectionParams, structure_mask
-from pipeline.detect_prep import component_stats, prepare_frame, validate_frame
-from pipeline.detect_robots import fill_holes, hysteresis
-from pipeline.detect_spheres import SphereDetectionParams, ring_test
+from oetdm.pipeline.detect_debris import DebrisDetectionParams, structure_mask
+from oetdm.pipeline.detect_prep import component_stats, prepare_frame, validate_frame
+from oetdm.pipeline.detect_robots import fill_holes, hysteresis
+from oetdm.pipeline.detect_spheres import SphereDetectionParams, ring_test
 
 
 class AnnotationError(ValueError):

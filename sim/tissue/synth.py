@@ -20,8 +20,8 @@ from typing import Literal
 import numpy as np
 from scipy import ndimage as ndi
 
-from sim.tissue.grow import grow_region
-from sim.tissue.model import TissueModel
+from oetdm.sim.tissue.grow import grow_region
+from oetdm.sim.tissue.model import TissueModel
 
 Mode = Literal["uniform", "variable"]
 _K3 = np.ones((3, 3), bool)

@@ -30,14 +30,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from daemon.bus import Bus, BusConfig  # noqa: E402
-from daemon.logs import configure_logging  # noqa: E402
-from daemon.recorder import Recorder  # noqa: E402
-from daemon.state import StateMachine  # noqa: E402
+from oetdm.daemon.bus import Bus, BusConfig  # noqa: E402
+from oetdm.daemon.logs import configure_logging  # noqa: E402
+from oetdm.daemon.recorder import Recorder  # noqa: E402
+from oetdm.daemon.state import StateMachine  # noqa: E402
 
 PEER = textwrap.dedent("""
     import json, sys, time, zenoh
-    from daemon.bus import client_config
+    from oetdm.daemon.bus import client_config
     mode, endpoint, n = sys.argv[1], sys.argv[2], float(sys.argv[3])
     s = zenoh.open(client_config(endpoint, 3.0))
     try:

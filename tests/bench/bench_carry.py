@@ -26,9 +26,9 @@ def follow(seed: int, speed_um_s: float, value: int, chunk_s: float, distance_um
            jitter: float = 0.5) -> dict:
     """One robot after a trap moving ``distance_um`` at ``speed_um_s``; the world sees the
     light every ``chunk_s`` (± ``jitter`` of it) and is stepped in 10 ms steps between."""
-    from pipeline.patterns import draw_robot_sprite
-    from sim.layout import random_layout
-    from sim.world import World
+    from oetdm.pipeline.patterns import draw_robot_sprite
+    from oetdm.sim.layout import random_layout
+    from oetdm.sim.world import World
 
     w = World(random_layout(seed, n_robots=3, n_spheres=0, debris="low"), seed=seed)
     ax0, ay0, ax1, ay1 = w.working_area_um()

@@ -20,13 +20,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from pipeline.calibration import fit_calibration  # noqa: E402
-from pipeline.detect import DetectionParams, detect  # noqa: E402
-from pipeline.scene import Robot  # noqa: E402
-from pipeline.tracking import track_robots  # noqa: E402
-from sim.layout import random_layout  # noqa: E402
-from sim.render import Renderer  # noqa: E402
-from sim.world import World  # noqa: E402
+from oetdm.pipeline.calibration import fit_calibration  # noqa: E402
+from oetdm.pipeline.detect import DetectionParams, detect  # noqa: E402
+from oetdm.pipeline.scene import Robot  # noqa: E402
+from oetdm.pipeline.tracking import track_robots  # noqa: E402
+from oetdm.sim.layout import random_layout  # noqa: E402
+from oetdm.sim.render import Renderer  # noqa: E402
+from oetdm.sim.world import World  # noqa: E402
 
 
 def cpu_name() -> str:

@@ -45,16 +45,16 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import daemon.run as run_module  # noqa: E402
-from daemon.bus import dumps  # noqa: E402
-from daemon.logs import configure_logging  # noqa: E402
-from daemon.scheduler import tune_interpreter_for_ticks  # noqa: E402
+import oetdm.daemon.run as run_module  # noqa: E402
+from oetdm.daemon.bus import dumps  # noqa: E402
+from oetdm.daemon.logs import configure_logging  # noqa: E402
+from oetdm.daemon.scheduler import tune_interpreter_for_ticks  # noqa: E402
 from machine import describe  # noqa: E402
 from service_fixtures import ServiceThread  # noqa: E402
 
 SUBSCRIBER = textwrap.dedent("""
     import json, sys, time, zenoh
-    from daemon.bus import client_config
+    from oetdm.daemon.bus import client_config
     endpoint, prefix = sys.argv[1], sys.argv[2]
     got = {"state": [], "frame": [], "tracking": []}
     lock = __import__("threading").Lock()

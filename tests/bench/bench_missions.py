@@ -31,7 +31,7 @@ TEST_SEEDS = {1, 2, 3}
 
 
 def _swap(seed: int, robots: int, record: Path) -> dict:
-    from daemon.demo import DemoOptions, run_demo
+    from oetdm.daemon.demo import DemoOptions, run_demo
 
     t = time.perf_counter()
     s = anyio.run(run_demo, DemoOptions(seed=seed, robots=robots, record=record, gl="none"))
@@ -52,14 +52,14 @@ def _cause(s: dict) -> str:
 
 
 async def _harvest_run(seed: int, robots: int) -> dict:
-    from daemon.harvest_run import HarvestRun
-    from daemon.run import RunSettings
-    from daemon.state import StateMachine
-    from devices.config import parse_rig_config
-    from devices.rig import open_rig
-    from sim.clock import RealTimeWorld
-    from sim.layout import random_layout
-    from sim.world import World
+    from oetdm.daemon.harvest_run import HarvestRun
+    from oetdm.daemon.run import RunSettings
+    from oetdm.daemon.state import StateMachine
+    from oetdm.devices.config import parse_rig_config
+    from oetdm.devices.rig import open_rig
+    from oetdm.sim.clock import RealTimeWorld
+    from oetdm.sim.layout import random_layout
+    from oetdm.sim.world import World
 
     world = World(random_layout(seed, n_robots=robots, n_spheres=3 * robots, debris="low"), seed=seed)
     x0, y0, x1, y1 = world.working_area_um()
@@ -144,8 +144,8 @@ def main(argv: list[str] | None = None) -> int:
     n_harvest = a.seeds if a.harvests is None else a.harvests
     harvest_seeds = [s for s in range(a.first + 1000, a.first + 1000 + n_harvest + len(TEST_SEEDS))
                      if s not in TEST_SEEDS][:n_harvest]
-    from daemon.logs import configure_logging
-    from daemon.scheduler import tune_interpreter_for_ticks
+    from oetdm.daemon.logs import configure_logging
+    from oetdm.daemon.scheduler import tune_interpreter_for_ticks
 
     configure_logging(level="error")
     tune_interpreter_for_ticks()

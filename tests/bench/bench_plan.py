@@ -43,10 +43,10 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from pipeline.allocation import allocate  # noqa: E402
-from pipeline.checker import ObstacleMap, RobotTask, check_plan  # noqa: E402
-from pipeline.planning import PlannerOptions, plan_paths, warm_up  # noqa: E402
-from pipeline.planning.instances import door_instance, random_instance  # noqa: E402
+from oetdm.pipeline.allocation import allocate  # noqa: E402
+from oetdm.pipeline.checker import ObstacleMap, RobotTask, check_plan  # noqa: E402
+from oetdm.pipeline.planning import PlannerOptions, plan_paths, warm_up  # noqa: E402
+from oetdm.pipeline.planning.instances import door_instance, random_instance  # noqa: E402
 from machine import describe as machine  # noqa: E402
 
 METHODS = ("prioritized", "pbs", "best")
@@ -54,8 +54,8 @@ METHODS = ("prioritized", "pbs", "best")
 COLD = r"""
 import json, time
 t = time.perf_counter()
-from pipeline.planning import PlannerOptions, plan_paths, warm_up
-from pipeline.planning.instances import random_instance
+from oetdm.pipeline.planning import PlannerOptions, plan_paths, warm_up
+from oetdm.pipeline.planning.instances import random_instance
 w = warm_up()
 r = plan_paths(random_instance(1024, 4, 60.0, 0.2, 2), PlannerOptions(time_limit_s=10.0))
 print(json.dumps({"warm_s": w, "seconds": r.seconds, "planned": len(r.paths), "robots": 4,

@@ -15,12 +15,12 @@ import time
 
 import numpy as np
 
-from pipeline.patterns import draw_robot_sprite
-from sim.layout import random_layout
-from sim.params import WorldParams
-from sim.render import Renderer
-from sim.snapshot import trap_pattern
-from sim.world import World
+from oetdm.pipeline.patterns import draw_robot_sprite
+from oetdm.sim.layout import random_layout
+from oetdm.sim.params import WorldParams
+from oetdm.sim.render import Renderer
+from oetdm.sim.snapshot import trap_pattern
+from oetdm.sim.world import World
 from machine import describe as machine
 
 

@@ -41,18 +41,18 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from daemon.heap import freeze_startup_objects  # noqa: E402
-from daemon.logs import configure_logging  # noqa: E402
-from daemon.scheduler import PatternScheduler, tune_interpreter_for_ticks  # noqa: E402
-from devices.config import load_rig_config  # noqa: E402
-from devices.rig import open_rig  # noqa: E402
+from oetdm.daemon.heap import freeze_startup_objects  # noqa: E402
+from oetdm.daemon.logs import configure_logging  # noqa: E402
+from oetdm.daemon.scheduler import PatternScheduler, tune_interpreter_for_ticks  # noqa: E402
+from oetdm.devices.config import load_rig_config  # noqa: E402
+from oetdm.devices.rig import open_rig  # noqa: E402
 from machine import describe  # noqa: E402
-from pipeline.mission import PoseTrack, StagePlan  # noqa: E402
-from pipeline.patterns import PatternPainter  # noqa: E402
-from pipeline.tracking import TrackingParams, track_robots  # noqa: E402
-from sim.clock import RealTimeWorld  # noqa: E402
-from sim.layout import random_layout  # noqa: E402
-from sim.world import World  # noqa: E402
+from oetdm.pipeline.mission import PoseTrack, StagePlan  # noqa: E402
+from oetdm.pipeline.patterns import PatternPainter  # noqa: E402
+from oetdm.pipeline.tracking import TrackingParams, track_robots  # noqa: E402
+from oetdm.sim.clock import RealTimeWorld  # noqa: E402
+from oetdm.sim.layout import random_layout  # noqa: E402
+from oetdm.sim.world import World  # noqa: E402
 
 SIM_CONFIG = ROOT / "deploy" / "rig.sim.toml"
 RATE_HZ = 60.0
@@ -124,7 +124,7 @@ async def run(minutes: float, beside: str, gl: str, seed: int, ticker: str, rt_p
         if beside != "none":
             physics = RealTimeWorld(world, lock=rig.world_lock).start()
         if beside == "daemon":
-            from daemon.recorder import Recorder
+            from oetdm.daemon.recorder import Recorder
 
             recorder = Recorder(Path(tmp.name) / "bench.rrd", run_id="bench")
 

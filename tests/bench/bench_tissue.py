@@ -19,11 +19,11 @@ from dataclasses import replace
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, ROOT)
 
-from sim.harvest import QUICK, StudySettings, run_sweep  # noqa: E402
-from sim.tissue.brightfield import render_brightfield  # noqa: E402
-from sim.tissue.model import load_default_model  # noqa: E402
-from sim.tissue.segment import segment_image  # noqa: E402
-from sim.tissue.synth import synthesize  # noqa: E402
+from oetdm.sim.harvest import QUICK, StudySettings, run_sweep  # noqa: E402
+from oetdm.sim.tissue.brightfield import render_brightfield  # noqa: E402
+from oetdm.sim.tissue.model import load_default_model  # noqa: E402
+from oetdm.sim.tissue.segment import segment_image  # noqa: E402
+from oetdm.sim.tissue.synth import synthesize  # noqa: E402
 
 
 def cpu_name() -> str:

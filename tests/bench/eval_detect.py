@@ -39,12 +39,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from machine import describe as machine_line  # noqa: E402
-from pipeline.detect import DetectionParams, detect  # noqa: E402
-from sim.appearance import FAMILIES, HELDOUT_FAMILIES, TUNING_FAMILIES, Appearance, random_appearance  # noqa: E402
-from sim.layout import random_layout  # noqa: E402
-from sim.render import Renderer  # noqa: E402
-from sim.snapshot import trap_pattern  # noqa: E402
-from sim.world import World  # noqa: E402
+from oetdm.pipeline.detect import DetectionParams, detect  # noqa: E402
+from oetdm.sim.appearance import FAMILIES, HELDOUT_FAMILIES, TUNING_FAMILIES, Appearance, random_appearance  # noqa: E402
+from oetdm.sim.layout import random_layout  # noqa: E402
+from oetdm.sim.render import Renderer  # noqa: E402
+from oetdm.sim.snapshot import trap_pattern  # noqa: E402
+from oetdm.sim.world import World  # noqa: E402
 
 TUNING_SEEDS = list(range(1000, 1020))
 HELDOUT_SEEDS = list(range(5000, 5030))
@@ -243,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
         seeds = list(range(args.first_seed, args.first_seed + n))
         params = DetectionParams()
         if args.config is not None:
-            from pipeline.detect_config import load_detection
+            from oetdm.pipeline.detect_config import load_detection
 
             params = load_detection(args.config).params
             print(f"parameters: [detection] of {args.config.name}")
@@ -302,8 +302,8 @@ def real_image_report() -> None:
     """Run the sphere detector on scikit-image's ``cell`` image (ships offline)."""
     from skimage import data
 
-    from pipeline.detect_prep import prepare_frame
-    from pipeline.detect_spheres import detect_spheres
+    from oetdm.pipeline.detect_prep import prepare_frame
+    from oetdm.pipeline.detect_spheres import detect_spheres
 
     img = data.cell()
     prep = prepare_frame(img, 4)

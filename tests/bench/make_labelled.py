@@ -20,7 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from eval_detect import make_frame  # noqa: E402
-from sim.appearance import FAMILIES, family  # noqa: E402
+from oetdm.sim.appearance import FAMILIES, family  # noqa: E402
 
 
 def write(out: Path, fam: str, seed: int) -> tuple[Path, Path]:

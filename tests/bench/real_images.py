@@ -25,10 +25,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from daemon.commands.detect import draw_overlay  # noqa: E402
+from oetdm.daemon.commands.detect import draw_overlay  # noqa: E402
 from machine import describe  # noqa: E402
-from pipeline.detect import DetectionParams, detect  # noqa: E402
-from pipeline.detect_checks import frame_warnings  # noqa: E402
+from oetdm.pipeline.detect import DetectionParams, detect  # noqa: E402
+from oetdm.pipeline.detect_checks import frame_warnings  # noqa: E402
 
 
 def cases():
