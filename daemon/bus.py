@@ -21,16 +21,16 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Awaitable, Callable, Mapping
+from typing import Any
 
 import anyio
 import anyio.abc
 import numpy as np
 import structlog
 import zenoh
-
 from oetdm.daemon.requests import Limits, Request, RequestError, parse_command
 from oetdm.daemon.state import CommandRefused, StateEvent, StateMachine, StateSnapshot, TransitionError
 
@@ -85,7 +85,7 @@ class BusConfig:
         return key_prefix(self.rig)
 
     @classmethod
-    def on_port(cls, port: int, **kw: Any) -> "BusConfig":
+    def on_port(cls, port: int, **kw: Any) -> BusConfig:
         """Peer mode listening on ``tcp/127.0.0.1:{port}`` (tests pick free ports)."""
         return cls(listen=(f"tcp/127.0.0.1:{port}",), **kw)
 
@@ -215,7 +215,7 @@ class Bus:
         extra reply fields (or None). Raise to refuse: the message becomes ``error``."""
         self._handlers[verb] = handler
 
-    async def open(self) -> "Bus":
+    async def open(self) -> Bus:
         """Open the session and declare publishers, the liveliness token and queryables."""
         if self._session is not None:
             return self
@@ -267,7 +267,7 @@ class Bus:
             session.close()
             log.info("bus closed", prefix=self.prefix)
 
-    async def __aenter__(self) -> "Bus":
+    async def __aenter__(self) -> Bus:
         return await self.open()
 
     async def __aexit__(self, *exc: Any) -> None:

@@ -20,7 +20,6 @@ from pathlib import Path
 
 import anyio
 import numpy as np
-
 from oetdm.daemon.bus import Bus, BusConfig
 from oetdm.daemon.recorder import Recorder, machine_to_recording
 from oetdm.daemon.run import RunReport, RunSettings, SwapRun

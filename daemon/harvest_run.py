@@ -15,13 +15,20 @@ import time
 
 import anyio
 import structlog
-
 from oetdm.daemon.run import RunSettings, SwapRun, _match_robots, _match_robots_px
 from oetdm.daemon.state import State, StateMachine
 from oetdm.devices.rig import Rig
 from oetdm.pipeline.calibration import Calibration
-from oetdm.pipeline.harvest_rounds import (HarvestItem, assign_round, depot_slots, find_on_the_way, follow_targets,
-                                     harvest_order, next_round, targets_near)
+from oetdm.pipeline.harvest_rounds import (
+    HarvestItem,
+    assign_round,
+    depot_slots,
+    find_on_the_way,
+    follow_targets,
+    harvest_order,
+    next_round,
+    targets_near,
+)
 from oetdm.pipeline.mission import MissionError, SwapTask, working_area_from_calibration
 from oetdm.pipeline.patterns import PatternPainter
 from oetdm.pipeline.scene import OccupancyGrid, Scene

@@ -37,17 +37,17 @@ import json
 import shutil
 import threading
 import time
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 import structlog
-from rerun import bindings
-
 from oetdm.pipeline.scene import Scene
+from rerun import bindings
 
 log = structlog.get_logger(__name__)
 
@@ -241,7 +241,7 @@ class Recorder:
         if self._worker.is_alive():
             log.warning("recorder worker did not finish in time", path=str(self.path))
 
-    def __enter__(self) -> "Recorder":
+    def __enter__(self) -> Recorder:
         return self
 
     def __exit__(self, *exc: Any) -> None:

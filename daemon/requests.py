@@ -10,10 +10,10 @@ Units: positions in µm (sample frame), speeds in µm/s, rates in Hz.
 
 from __future__ import annotations
 
-import json
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Mapping
+from typing import Any, ClassVar
 
 from oetdm.pipeline.jsonlimits import JSONDepthError, loads_limited
 
@@ -157,7 +157,7 @@ class Request:
         return True
 
     @classmethod
-    def parse(cls, data: Mapping[str, Any], limits: Limits = Limits()) -> "Request":
+    def parse(cls, data: Mapping[str, Any], limits: Limits = Limits()) -> Request:
         _only_fields(cls.verb, data, cls.fields)
         return cls()
 
@@ -173,7 +173,7 @@ class SwapRequest(Request):
     speed_um_s: float | None = None
 
     @classmethod
-    def parse(cls, data: Mapping[str, Any], limits: Limits = Limits()) -> "SwapRequest":
+    def parse(cls, data: Mapping[str, Any], limits: Limits = Limits()) -> SwapRequest:
         _only_fields(cls.verb, data, cls.fields)
         return cls(robots=_int(data, "robots", 1, limits.max_robots),
                    seed=_int(data, "seed", 0, 2**32 - 1),
@@ -195,7 +195,7 @@ class HarvestRequest(Request):
     speed_um_s: float | None = None
 
     @classmethod
-    def parse(cls, data: Mapping[str, Any], limits: Limits = Limits()) -> "HarvestRequest":
+    def parse(cls, data: Mapping[str, Any], limits: Limits = Limits()) -> HarvestRequest:
         _only_fields(cls.verb, data, cls.fields)
         depots = data.get("depots")
         if not isinstance(depots, list) or not depots:
@@ -262,7 +262,7 @@ class AbortRequest(Request):
     reason: str = ""
 
     @classmethod
-    def parse(cls, data: Mapping[str, Any], limits: Limits = Limits()) -> "AbortRequest":
+    def parse(cls, data: Mapping[str, Any], limits: Limits = Limits()) -> AbortRequest:
         _only_fields(cls.verb, data, cls.fields)
         reason = data.get("reason", "")
         if not isinstance(reason, str) or len(reason) > 200:
@@ -294,7 +294,7 @@ class ConfigRequest(Request):
 
     @classmethod
     def parse(cls, data: Mapping[str, Any], limits: Limits = Limits(),
-              keys: Mapping[str, ConfigKey] | None = None) -> "ConfigRequest":
+              keys: Mapping[str, ConfigKey] | None = None) -> ConfigRequest:
         _only_fields(cls.verb, data, cls.fields)
         changes = data.get("set", {})
         if not isinstance(changes, dict):

@@ -16,7 +16,6 @@ from dataclasses import dataclass, field, replace
 import anyio
 import numpy as np
 import structlog
-
 from oetdm.daemon.scheduler import CargoLost, Governor, PatternScheduler, RobotLost
 from oetdm.daemon.state import Stage, State, StateMachine, TransitionError
 from oetdm.devices.errors import DeviceError
@@ -25,9 +24,18 @@ from oetdm.pipeline.calibration import Calibration, CalibrationParams, run_calib
 from oetdm.pipeline.cargo import CargoParams, CargoWatch, chamber_spheres
 from oetdm.pipeline.detect import DetectionParams, detect
 from oetdm.pipeline.frames import CameraModel
-from oetdm.pipeline.mission import (MissionError, MissionSettings, PoseTrack, StagePlan, SwapTask,
-                              blocked_with_targets, choose_swap, plan_swap, reachable_targets,
-                              working_area_from_calibration)
+from oetdm.pipeline.mission import (
+    MissionError,
+    MissionSettings,
+    PoseTrack,
+    StagePlan,
+    SwapTask,
+    blocked_with_targets,
+    choose_swap,
+    plan_swap,
+    reachable_targets,
+    working_area_from_calibration,
+)
 from oetdm.pipeline.occupancy import occupancy_from_mask
 from oetdm.pipeline.patterns import PatternPainter
 from oetdm.pipeline.scene import OccupancyGrid, Scene

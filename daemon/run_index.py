@@ -28,9 +28,10 @@ import os
 import sqlite3
 import threading
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
 RUNNING = "running"
 #: Outcomes a finished run may have.
@@ -163,7 +164,7 @@ class RunIndex:
         with self._lock:
             self._db.close()
 
-    def __enter__(self) -> "RunIndex":
+    def __enter__(self) -> RunIndex:
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -258,7 +259,7 @@ class RunIndex:
             raise RunIndexError(f"run {run_id!r} is not in the index")
         return record
 
-    def _transaction(self) -> "_Transaction":
+    def _transaction(self) -> _Transaction:
         return _Transaction(self._db, self._lock)
 
     def _write(self, fn: Callable[[sqlite3.Connection], Any]) -> Any:

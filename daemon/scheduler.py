@@ -20,11 +20,9 @@ import anyio
 import anyio.from_thread
 import anyio.lowlevel
 import numpy as np
-
 from oetdm.devices.realtime import request_fifo_priority
 from oetdm.pipeline.mission import StagePlan
 from oetdm.pipeline.patterns import PatternPainter
-
 
 #: The interpreter switch interval the daemon runs with (s); Python's default is 5 ms.
 TICK_SWITCH_INTERVAL_S = 0.0005

@@ -22,11 +22,10 @@ import anyio
 import cv2
 import numpy as np
 import structlog
-
 from oetdm.daemon.bus import Bus, BusConfig
-from oetdm.daemon.recorder import Recorder, machine_to_recording
 from oetdm.daemon.harvest_run import HarvestRun
 from oetdm.daemon.heap import freeze_startup_objects, trim_heap
+from oetdm.daemon.recorder import Recorder, machine_to_recording
 from oetdm.daemon.run import RunSettings, SwapRun
 from oetdm.daemon.state import CommandRefused, State, StateMachine
 from oetdm.daemon.supervisor import RestartPolicy, Supervisor, TaskHandle

@@ -20,12 +20,12 @@ from __future__ import annotations
 import inspect
 import signal
 import time
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
-from typing import Any, Awaitable, Callable
+from typing import Any
 
 import anyio
 import structlog
-
 from oetdm.daemon.notify import Notifier, watchdog_loop
 
 log = structlog.get_logger(__name__)

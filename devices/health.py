@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Mapping
 
 from oetdm.devices.errors import DeviceDisconnected, DeviceError, DeviceTimeout
 
@@ -110,7 +110,7 @@ class AsyncDriver:
     """What every driver shares: ``async with driver:`` opens and closes it, and
     ``health()`` snapshots the :class:`HealthTracker` the driver keeps in ``_health``."""
 
-    _health: "HealthTracker"
+    _health: HealthTracker
 
     async def open(self) -> None:  # pragma: no cover - every driver defines it
         raise NotImplementedError

@@ -8,11 +8,11 @@ the field, seconds from ``time.monotonic()`` for timestamps.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
-
 from oetdm.devices.health import DeviceHealth
 
 

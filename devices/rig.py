@@ -37,7 +37,7 @@ class Rig:
     projector: Projector
     stage: Stage
     field: FieldGenerator | None = None
-    world: "World | None" = None
+    world: World | None = None
     world_lock: threading.RLock = dc_field(default_factory=threading.RLock)
     twins: dict[str, Any] = dc_field(default_factory=dict)
 
@@ -70,7 +70,7 @@ class Rig:
         if twin is not None:
             twin.close()
 
-    async def __aenter__(self) -> "Rig":
+    async def __aenter__(self) -> Rig:
         await self.open()
         return self
 
@@ -78,7 +78,7 @@ class Rig:
         await self.close()
 
 
-def open_rig(config: RigConfig, world: "World | None" = None) -> Rig:
+def open_rig(config: RigConfig, world: World | None = None) -> Rig:
     """The rig's drivers: real ones, or with ``config.sim`` the twins on ``world``."""
     if config.sim:
         return _sim_rig(config, world)
@@ -91,14 +91,14 @@ def open_rig(config: RigConfig, world: "World | None" = None) -> Rig:
     )
 
 
-def _sim_rig(config: RigConfig, world: "World | None") -> Rig:
+def _sim_rig(config: RigConfig, world: World | None) -> Rig:
     from oetdm.sim.render import Renderer
     from oetdm.sim.world import Layout, World
 
     world = world if world is not None else World(Layout(), seed=config.rig.seed)
     # The camera's view of the projected light is a per-pixel map that takes a second or
     # more to build; built here, the first lit frame does not outlast the snap timeout.
-    world.optics.camera_remap
+    _ = world.optics.camera_remap
     lock = threading.RLock()
     s = config.stage
     stage_twin = ProScanTwin(world, ProScanTwinSettings(
@@ -120,7 +120,7 @@ def _sim_rig(config: RigConfig, world: "World | None") -> Rig:
                world=world, world_lock=lock, twins=twins)
 
 
-def _sim_projector(config: RigConfig, world: "World", lock: threading.RLock) -> Any:
+def _sim_projector(config: RigConfig, world: World, lock: threading.RLock) -> Any:
     choice = {"egl": True, "display": False, "none": None}.get(config.rig.gl, "auto")
     if choice == "auto":
         choice = choose_headless()

@@ -21,7 +21,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import cv2
@@ -190,7 +190,7 @@ class PolyMap:
                 "coef": self.coef.tolist()}
 
     @classmethod
-    def from_json(cls, d: dict) -> "PolyMap":
+    def from_json(cls, d: dict) -> PolyMap:
         return cls(int(d["degree"]), tuple(d["centre"]), float(d["scale"]), np.asarray(d["coef"], float))
 
 
@@ -232,7 +232,7 @@ class Calibration:
     n_dots: int
     n_rejected: int
     fit_seconds: float
-    created: str = field(default_factory=lambda: datetime.now(timezone.utc).isoformat(timespec="seconds"))
+    created: str = field(default_factory=lambda: datetime.now(UTC).isoformat(timespec="seconds"))
     extras: dict = field(default_factory=dict)
 
     def camera_to_dmd(self, xy: np.ndarray) -> np.ndarray:
@@ -260,7 +260,7 @@ class Calibration:
         Path(path).write_text(json.dumps(self.to_json(), indent=1))
 
     @classmethod
-    def from_json(cls, d: dict) -> "Calibration":
+    def from_json(cls, d: dict) -> Calibration:
         if d.get("format") != FORMAT:
             raise ValueError(f"not a calibration file (format {d.get('format')!r})")
         if int(d.get("version", -1)) != FORMAT_VERSION:
@@ -272,7 +272,7 @@ class Calibration:
                    int(d["n_rejected"]), float(d["fit_seconds"]), d.get("created", ""), d.get("extras", {}))
 
     @classmethod
-    def load(cls, path: str | Path) -> "Calibration":
+    def load(cls, path: str | Path) -> Calibration:
         try:
             data = json.loads(Path(path).read_text())
         except (OSError, json.JSONDecodeError) as exc:

@@ -18,7 +18,6 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-
 from oetdm.pipeline.detect_prep import window
 from oetdm.pipeline.detect_spheres import SphereDetectionParams, ring_test
 from oetdm.pipeline.frames import DEFAULT_PIXEL_SIZE_UM

@@ -7,14 +7,12 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-
 from oetdm.pipeline.detect_debris import DebrisDetectionParams, detect_debris
 from oetdm.pipeline.detect_prep import FlatFieldParams, FrameError, prepare_frame, validate_frame
 from oetdm.pipeline.detect_robots import RobotDetectionParams, _is_cut, detect_robots
 from oetdm.pipeline.detect_robots_edges import EdgeFit, EdgeRobotParams, find_robots_by_edges
 from oetdm.pipeline.detect_spheres import SphereDetectionParams, detect_spheres
 from oetdm.pipeline.scene import Robot, Scene
-
 
 ROBOT_SOURCES = ("both", "paper", "edges")
 

@@ -9,7 +9,6 @@ from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
-
 from oetdm.pipeline.detect_prep import component_stats
 from oetdm.pipeline.detect_robots import fill_holes
 from oetdm.pipeline.scene import Debris, Robot, Target

@@ -31,12 +31,11 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
-from skimage.morphology import skeletonize
-
 from oetdm.pipeline.detect_prep import PreparedFrame, component_stats, nonzero_indices, to_uint8, window
 from oetdm.pipeline.frames import DEFAULT_PIXEL_SIZE_UM
 from oetdm.pipeline.scene import Robot
 from oetdm.pipeline.shapes import CogwheelShape
+from skimage.morphology import skeletonize
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,6 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
-
 from oetdm.pipeline.detect_prep import window
 from oetdm.pipeline.shapes import CogwheelShape
 

@@ -21,14 +21,13 @@ from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
-from skimage.filters import threshold_otsu
-from skimage.morphology import skeletonize
-
 from oetdm.pipeline.detect_prep import PreparedFrame, component_stats, window
 from oetdm.pipeline.detect_robots import fill_holes, hysteresis
 from oetdm.pipeline.detect_spheres_profile import ProfileSphereParams, find_profile_spheres
 from oetdm.pipeline.frames import DEFAULT_PIXEL_SIZE_UM
 from oetdm.pipeline.scene import Robot, Target
+from skimage.filters import threshold_otsu
+from skimage.morphology import skeletonize
 
 
 @dataclass(frozen=True)
@@ -65,7 +64,7 @@ class SphereDetectionParams:
     # second search for spheres without a visible ring (defocus, coarse ADC), either sign
     profile: ProfileSphereParams = field(default_factory=ProfileSphereParams)
 
-    def scaled(self) -> "SphereDetectionParams":
+    def scaled(self) -> SphereDetectionParams:
         """The thresholds with ``contrast_scale`` applied (and the scale reset to 1)."""
         k = self.contrast_scale
         if k == 1.0:
@@ -291,7 +290,7 @@ def detect_spheres(prep: PreparedFrame, params: SphereDetectionParams = SphereDe
     targets: list[Target] = []
     points = sphere_candidate_points(g, high, p) + chamber_candidate_points(g, list(robots), p, chamber_radius_px)
     pts = np.array(points, np.float64).reshape(-1, 2)
-    for k, (x, y) in enumerate(points):
+    for _k, (x, y) in enumerate(points):
         ok, sx, sy = ring_test(prep.norm, x, y, p)
         if not ok:
             # touching pair: two bright cores about one diameter apart in one structure

@@ -25,10 +25,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-
 from oetdm.pipeline.detect_prep import window
 from oetdm.pipeline.scene import Target
-
 
 PAD = 16  # px of reflected border for the annulus means (>= halo radius)
 

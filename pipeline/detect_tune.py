@@ -19,9 +19,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-
 from oetdm.pipeline.detect import DetectionParams, detect, merge_edge_fits
-from oetdm.pipeline.detect_debris import detect_debris
 from oetdm.pipeline.detect_prep import prepare_frame, validate_frame
 from oetdm.pipeline.detect_robots_edges import find_robots_by_edges
 from oetdm.pipeline.detect_spheres import detect_spheres
@@ -84,7 +82,7 @@ class Score:
     def f1(self) -> float:
         return 2 * self.tp / max(2 * self.tp + self.fp + self.fn, 1)
 
-    def add(self, o: "Score") -> None:
+    def add(self, o: Score) -> None:
         self.tp, self.fp, self.fn = self.tp + o.tp, self.fp + o.fp, self.fn + o.fn
 
 

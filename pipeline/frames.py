@@ -10,7 +10,6 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
-
 from oetdm.pipeline.scene import Debris, Robot, Scene, Target
 
 #: 4x objective on a 2048 x 2048 sensor: 3.3 mm field of view (seed paper, DESIGN §2).
@@ -44,7 +43,7 @@ class CameraModel:
         w, h = self.field_of_view_um
         return (ox - half, oy - half, ox - half + w, oy - half + h)
 
-    def moved_to(self, stage_offset_um: tuple[float, float]) -> "CameraModel":
+    def moved_to(self, stage_offset_um: tuple[float, float]) -> CameraModel:
         return replace(self, stage_offset_um=(float(stage_offset_um[0]), float(stage_offset_um[1])))
 
     def camera_to_sample(self, xy_px: np.ndarray) -> np.ndarray:

@@ -17,13 +17,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import distance_transform_edt
-from scipy.optimize import linear_sum_assignment
-
 from oetdm.pipeline.allocation import allocate
 from oetdm.pipeline.mission import MissionError, SwapTask
 from oetdm.pipeline.scene import OccupancyGrid
-
+from scipy.ndimage import distance_transform_edt
+from scipy.optimize import linear_sum_assignment
 
 Point = tuple[float, float]
 

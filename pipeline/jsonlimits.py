@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import json
 import re
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 #: Deeper than any scenario or command needs (a scenario is 4 levels deep).
 MAX_DEPTH = 64

@@ -15,7 +15,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-
 from oetdm.pipeline.checker import ObstacleMap, RobotTask, check_plan
 from oetdm.pipeline.scenario import Scenario, plan_scenario
 from oetdm.pipeline.scene import OccupancyGrid, cells_touching_disk

@@ -7,7 +7,6 @@ from collections.abc import Iterable
 
 import cv2
 import numpy as np
-
 from oetdm.pipeline.frames import CameraModel
 from oetdm.pipeline.scene import OccupancyGrid, Target
 

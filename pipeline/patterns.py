@@ -13,7 +13,6 @@ from collections.abc import Callable
 
 import cv2
 import numpy as np
-
 from oetdm.pipeline.shapes import CogwheelShape, place
 
 ToDmd = Callable[[np.ndarray], np.ndarray]

@@ -21,7 +21,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
 from oetdm.pipeline.checker import ObstacleMap, RobotTask, check_plan, segment_square_distance
 from oetdm.pipeline.jsonlimits import JSONDepthError, loads_limited
 from oetdm.pipeline.planning import AgentSpec, GridProblem, PlanResult, plan_paths

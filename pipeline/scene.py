@@ -140,7 +140,7 @@ class Scene:
     time_s: float = 0.0
     extras: dict = field(default_factory=dict)
 
-    def with_(self, **changes) -> "Scene":
+    def with_(self, **changes) -> Scene:
         """A copy with some fields replaced."""
         return replace(self, **changes)
 
@@ -162,7 +162,7 @@ class Scene:
         }
 
     @classmethod
-    def from_json(cls, data: dict, frame: Frame | None = None) -> "Scene":
+    def from_json(cls, data: dict, frame: Frame | None = None) -> Scene:
         """Inverse of :meth:`to_json`; ids are the list positions."""
         return cls(
             robots=tuple(

@@ -37,7 +37,7 @@ class CogwheelShape:
         if self.teeth < 1 or not 0 < self.tooth_fraction < 1:
             raise ValueError("need teeth >= 1 and 0 < tooth_fraction < 1")
 
-    def scaled(self, factor: float) -> "CogwheelShape":
+    def scaled(self, factor: float) -> CogwheelShape:
         """The same shape with every length multiplied by ``factor``."""
         return CogwheelShape(
             self.outer_radius * factor, self.root_radius * factor, self.teeth,

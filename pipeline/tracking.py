@@ -13,7 +13,6 @@ import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-
 from oetdm.pipeline.detect_prep import window
 from oetdm.pipeline.detect_robots import RobotDetectionParams, refine_centre, refine_heading, robot_template
 from oetdm.pipeline.scene import Robot

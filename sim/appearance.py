@@ -38,7 +38,6 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
-
 from oetdm.sim.params import WorldParams
 from oetdm.sim.render import RenderParams
 

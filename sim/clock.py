@@ -31,7 +31,7 @@ class RealTimeWorld:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
-    def start(self) -> "RealTimeWorld":
+    def start(self) -> RealTimeWorld:
         if self._thread is None:
             self._stop.clear()
             self._thread = threading.Thread(target=self._loop, name="sim-physics", daemon=True)
@@ -44,7 +44,7 @@ class RealTimeWorld:
             self._thread.join(timeout=2.0)
             self._thread = None
 
-    def __enter__(self) -> "RealTimeWorld":
+    def __enter__(self) -> RealTimeWorld:
         return self.start()
 
     def __exit__(self, *exc) -> None:

@@ -20,7 +20,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-
 from oetdm.pipeline.patterns import annulus_radii_um, draw_annulus, draw_robot_sprite
 from oetdm.sim.world import DebrisShape, Layout, World
 
@@ -66,7 +65,7 @@ def swap_script(origin_um: tuple[float, float] = (3350.0, 3350.0)) -> Script:
     ox, oy = origin_um
     robots, spheres, stages = [], [], {"collect": [], "transport": [], "release": []}
     goals = []
-    for k, dy in enumerate((1200.0, 1700.0, 2200.0)):
+    for _k, dy in enumerate((1200.0, 1700.0, 2200.0)):
         start = (ox + 900.0, oy + dy)
         sphere = (start[0] + 260.0, start[1])
         goal = (sphere[0] + 700.0, sphere[1] - 250.0)
@@ -157,7 +156,7 @@ class Driver:
 
     def _record(self, stage: str, poses) -> None:
         w = self.world
-        for k, (x, y, th) in enumerate(poses):
+        for k, (x, y, _th) in enumerate(poses):
             self.trace.append({
                 "t_s": round(w.t_s, 4), "stage": stage, "kind": "robot", "id": k,
                 "x_um": float(w.rob_xy[k, 0]), "y_um": float(w.rob_xy[k, 1]),
@@ -236,7 +235,6 @@ class _FrameSaver:
         if world.t_s + 1e-9 < self.next_t:
             return
         import tifffile
-
         from oetdm.sim.render import Renderer
 
         if self.renderer is None:

@@ -30,9 +30,19 @@ from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
-
-from oetdm.sim.harvest_env import (FULL_DILUTIONS, KINDS, OUTCOMES, QUICK, QUICK_DILUTIONS, Environment, Journey,
-                             StudySettings, Task, build_environment, start_slots)
+from oetdm.sim.harvest_env import (
+    FULL_DILUTIONS,
+    KINDS,
+    OUTCOMES,
+    QUICK,
+    QUICK_DILUTIONS,
+    Environment,
+    Journey,
+    StudySettings,
+    Task,
+    build_environment,
+    start_slots,
+)
 from oetdm.sim.harvest_group import GroupRun, run_task
 from oetdm.sim.tissue.model import TissueModel, TissueModelError, default_model_path
 
@@ -77,7 +87,8 @@ def run_sweep(model: TissueModel, s: StudySettings, workers: int = 2, dask_addre
             bar.update()
     else:
         import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor, as_completed as done
+        from concurrent.futures import ProcessPoolExecutor
+        from concurrent.futures import as_completed as done
 
         # "spawn": forking a process that already runs solver/numba threads can deadlock
         with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:

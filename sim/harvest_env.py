@@ -8,11 +8,10 @@ from dataclasses import dataclass, field, replace
 from functools import lru_cache
 
 import numpy as np
-from scipy import ndimage as ndi
-
 from oetdm.sim.tissue.grow import grow_region
 from oetdm.sim.tissue.model import TissueModel
 from oetdm.sim.tissue.synth import SynthImage, free_space_fraction, place_region, synthesize
+from scipy import ndimage as ndi
 
 OUTCOMES = ("success", "invalid_start", "invalid_goal", "out_of_view", "planning_failure", "time_limit",
             "check_failed")

@@ -22,13 +22,12 @@ import time
 
 import cv2
 import numpy as np
-from scipy import ndimage as ndi
-
 from oetdm.pipeline.allocation import allocate, assign_in_cluster, fits, poisson_disk_goals
 from oetdm.pipeline.checker import RobotTask
 from oetdm.pipeline.planning.prioritized import PlannerOptions
 from oetdm.pipeline.scenario import Scenario, check_answer, plan_scenario, robot_problems
 from oetdm.sim.harvest_env import Environment, Journey, StudySettings, Task, cached_environment, start_slots
+from scipy import ndimage as ndi
 
 Point = tuple[float, float]
 

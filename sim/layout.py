@@ -19,7 +19,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-
 from oetdm.sim.params import WorldParams
 from oetdm.sim.world import DebrisShape, Layout, World
 

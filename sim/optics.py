@@ -13,9 +13,7 @@ from functools import cached_property
 
 import cv2
 import numpy as np
-
 from oetdm.sim.params import ProjectorOptics
-
 
 _LUT_STEP = 8
 _LUT_MARGIN = 512
@@ -39,7 +37,7 @@ class OpticalMapping:
 
     @classmethod
     def random(cls, optics: ProjectorOptics, camera_shape: tuple[int, int],
-               rng: np.random.Generator) -> "OpticalMapping":
+               rng: np.random.Generator) -> OpticalMapping:
         """A seeded, plausible mapping that centres the DMD footprint in the camera."""
         s = optics.camera_px_per_dmd_px * (1 + rng.uniform(-0.01, 0.01))
         a = rng.uniform(-optics.rotation_rad_max, optics.rotation_rad_max)

@@ -29,7 +29,6 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-
 from oetdm.pipeline.shapes import CogwheelShape
 from oetdm.sim.params import WorldParams
 from oetdm.sim.world import DebrisShape, World

@@ -16,11 +16,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import tifffile
-
 from oetdm.pipeline.patterns import annulus_radii_um, draw_annulus, draw_robot_sprite
 from oetdm.sim.layout import DEBRIS_LEVELS, LayoutOptions, debris_density_per_mm2, random_layout
 from oetdm.sim.params import WorldParams
-from oetdm.sim.render import Illumination, RenderParams, Renderer, preview_image
+from oetdm.sim.render import Illumination, Renderer, RenderParams, preview_image
 from oetdm.sim.world import World
 
 LIGHT_CHOICES = ("none", "traps", "dots")

@@ -31,7 +31,6 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-
 from oetdm.pipeline.frames import CameraModel
 from oetdm.pipeline.scene import Debris, Robot, Scene, Target
 from oetdm.pipeline.shapes import CogwheelShape
@@ -419,7 +418,7 @@ class World:
         xy = self.sph_xy[idx]
         vel = np.broadcast_to(np.asarray(sp.drift_um_s, float), xy.shape).copy()
         near_robot = np.zeros(len(idx), bool)
-        for k, p in enumerate(self.rob_xy):
+        for p in self.rob_xy:
             d = xy - p
             dist = np.hypot(d[:, 0], d[:, 1])
             reach = shape.outer_radius + sp.attraction_range_um

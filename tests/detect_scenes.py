@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
 from oetdm.sim.layout import blob_polygon, fibre_polygon
 from oetdm.sim.render import Renderer
 from oetdm.sim.world import DebrisShape, Layout, World

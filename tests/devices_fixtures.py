@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import pytest
-
 from oetdm.sim.world import Layout, World
 
 

@@ -11,7 +11,6 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import anyio  # noqa: E402
-
 from oetdm.daemon.bus import Bus, BusConfig  # noqa: E402
 from oetdm.daemon.logs import configure_logging  # noqa: E402
 from oetdm.daemon.state import StateMachine  # noqa: E402

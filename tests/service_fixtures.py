@@ -16,7 +16,6 @@ from pathlib import Path
 
 import anyio
 import numpy as np
-
 from oetdm.daemon.bus import BusConfig
 from oetdm.daemon.run import RunSettings
 from oetdm.daemon.service import RigService, ServiceOptions
@@ -83,7 +82,7 @@ class ServiceThread:
             self.error = exc
             self.ready.set()
 
-    def __enter__(self) -> "ServiceThread":
+    def __enter__(self) -> ServiceThread:
         self.thread.start()
         assert self.ready.wait(60), "service did not start"
         assert self.error is None, self.error

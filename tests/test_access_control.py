@@ -24,7 +24,6 @@ from pathlib import Path
 import anyio
 import pytest
 import zenoh
-
 from oetdm.daemon.bus import Bus, BusConfig
 from oetdm.daemon.state import StateMachine
 

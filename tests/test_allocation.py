@@ -7,9 +7,7 @@ import math
 
 import numpy as np
 import pytest
-
-from oetdm.pipeline.allocation import (allocate, assign_in_cluster, cluster_targets, fits,
-                                 poisson_disk_goals, solve_cvrp)
+from oetdm.pipeline.allocation import allocate, assign_in_cluster, cluster_targets, fits, poisson_disk_goals, solve_cvrp
 from oetdm.pipeline.trajectory import trajectory_from_path
 
 

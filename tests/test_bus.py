@@ -15,7 +15,6 @@ from pathlib import Path
 
 import anyio
 import pytest
-
 from oetdm.daemon.bus import Bus, BusConfig, BusError, key_prefix
 from oetdm.daemon.requests import Limits, StatusRequest, SwapRequest
 from oetdm.daemon.state import StateMachine
@@ -176,10 +175,9 @@ def test_state_changes_are_published_and_the_latest_state_is_served():
     got: dict[str, list] = {"state": [], "events": []}
 
     async def main():
-        async with Bus(BusConfig.on_port(port, rig="lab-2"), sm) as bus:
+        async with Bus(BusConfig.on_port(port, rig="lab-2"), sm):
             # a second real session (client mode) subscribes in this process
             import zenoh
-
             from oetdm.daemon.bus import client_config
             session = await anyio.to_thread.run_sync(zenoh.open, client_config(f"tcp/127.0.0.1:{port}"))
             try:
@@ -222,7 +220,6 @@ def test_busy_when_the_buffer_is_full_and_handlers_run_in_order():
 
     async def main():
         import zenoh
-
         from oetdm.daemon.bus import client_config
         async with Bus(BusConfig.on_port(port, query_buffer=1)) as bus:
             bus.on("swap", slow_swap)

@@ -5,9 +5,15 @@ import json
 
 import numpy as np
 import pytest
-
-from oetdm.pipeline.calibration import (Calibration, calibration_patterns, detect_dots, dot_grid,
-                                  fit_calibration, ground_truth_error, run_calibration)
+from oetdm.pipeline.calibration import (
+    Calibration,
+    calibration_patterns,
+    detect_dots,
+    dot_grid,
+    fit_calibration,
+    ground_truth_error,
+    run_calibration,
+)
 from oetdm.sim.layout import random_layout
 from oetdm.sim.render import Renderer
 from oetdm.sim.world import World

@@ -8,7 +8,6 @@ import math
 
 import numpy as np
 import pytest
-
 from oetdm.pipeline.cargo import CargoSeen, CargoWatch, chamber_spheres
 from oetdm.pipeline.patterns import draw_robot_sprite
 from oetdm.pipeline.scene import Robot

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from oetdm.pipeline.checker import ObstacleMap, RobotTask, check_plan, segment_square_distance
 
 RES = 2.0  # µm per cell

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import anyio
 import zenoh
-
 from oetdm.daemon.bus import Bus, BusConfig
 from oetdm.daemon.state import StateMachine
 

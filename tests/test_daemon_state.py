@@ -5,9 +5,14 @@ from __future__ import annotations
 import json
 
 import pytest
-
 from oetdm.daemon.state import (
-    COMMAND_STATES, TRANSITIONS, CommandRefused, Stage, State, StateMachine, TransitionError,
+    COMMAND_STATES,
+    TRANSITIONS,
+    CommandRefused,
+    Stage,
+    State,
+    StateMachine,
+    TransitionError,
     command_allowed,
 )
 
@@ -67,7 +72,7 @@ def test_every_transition_not_in_the_table_raises_and_changes_nothing(src):
                                          (State.RUNNING, State.PAUSED, State.HOLDING) else None)
         before = sm.snapshot
         calls = []
-        sm.add_listener(lambda *a: calls.append(a))
+        sm.add_listener(lambda *a, calls=calls: calls.append(a))
         with pytest.raises(TransitionError, match=f"cannot go from {src.value} to {dst.value}"):
             sm.transition(dst)
         assert sm.snapshot is before and calls == []

@@ -9,7 +9,6 @@ import subprocess
 import sys
 
 import pytest
-
 from oetdm.daemon.recording_reader import read_recording
 
 

@@ -13,7 +13,6 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 from detect_scenes import angle_error_deg, hard_scene  # noqa: E402
-
 from oetdm.pipeline.detect import DetectionParams, detect  # noqa: E402
 from oetdm.sim.appearance import FAMILIES, Appearance  # noqa: E402
 from oetdm.sim.layout import random_layout  # noqa: E402

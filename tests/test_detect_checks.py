@@ -13,11 +13,10 @@ import tifffile
 sys.path.insert(0, str(Path(__file__).parent))
 
 from oetdm.daemon.cli import main  # noqa: E402
-from oetdm.pipeline.detect import DetectionParams  # noqa: E402
 from oetdm.pipeline.detect_checks import frame_warnings, scene_problems  # noqa: E402
 from oetdm.pipeline.detect_config import DetectionConfigError, load_detection, parse_detection, to_toml  # noqa: E402
 from oetdm.pipeline.detect_tune import read_labels  # noqa: E402
-from oetdm.pipeline.scene import Robot, Scene, Target  # noqa: E402
+from oetdm.pipeline.scene import Robot, Scene  # noqa: E402
 from oetdm.sim.appearance import FAMILIES  # noqa: E402
 from oetdm.sim.layout import random_layout  # noqa: E402
 from oetdm.sim.render import Renderer  # noqa: E402

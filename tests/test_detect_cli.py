@@ -10,7 +10,6 @@ import tifffile
 
 sys.path.insert(0, str(Path(__file__).parent))
 from detect_scenes import hard_scene  # noqa: E402
-
 from oetdm.daemon.cli import main  # noqa: E402
 
 

@@ -9,11 +9,16 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 from detect_scenes import angle_error_deg, hard_scene  # noqa: E402
-
 from oetdm.pipeline.detect import detect  # noqa: E402
 from oetdm.pipeline.detect_prep import prepare_frame  # noqa: E402
-from oetdm.pipeline.detect_robots import (RobotDetectionParams, aspect_ratio, count_branches,  # noqa: E402
-                                    detect_robots, fill_holes, solidity)
+from oetdm.pipeline.detect_robots import (  # noqa: E402
+    RobotDetectionParams,
+    aspect_ratio,
+    count_branches,
+    detect_robots,
+    fill_holes,
+    solidity,
+)
 
 
 @pytest.fixture(scope="module")
@@ -58,8 +63,8 @@ def test_no_robot_in_an_empty_frame():
 def test_shape_measures_on_a_cogwheel_mask():
     p = RobotDetectionParams()
     shape = p.shape.scaled(0.2)  # 40 px across, as at the 4x-downsampled search
-    from oetdm.pipeline.shapes import place
     import cv2
+    from oetdm.pipeline.shapes import place
 
     m = np.zeros((60, 60), np.uint8)
     outline = place(shape.outline(720), 30, 30, 0.3)

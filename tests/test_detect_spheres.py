@@ -9,7 +9,6 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 from detect_scenes import hard_scene  # noqa: E402
-
 from oetdm.pipeline.detect import detect, validate_frame  # noqa: E402
 from oetdm.pipeline.detect_prep import FrameError  # noqa: E402
 from oetdm.pipeline.frames import CameraModel  # noqa: E402

@@ -5,7 +5,6 @@ import time
 
 import numpy as np
 import pytest
-
 from oetdm.pipeline.scene import Robot
 from oetdm.pipeline.tracking import track_robots
 from oetdm.sim.layout import random_layout

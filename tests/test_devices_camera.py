@@ -10,7 +10,6 @@ import anyio
 import numpy as np
 import pytest
 from devices_fixtures import anyio_backend  # noqa: F401
-
 from oetdm import devices
 from oetdm.devices.camera import MMCamera, MMCameraSettings, twin_camera
 from oetdm.devices.errors import DeviceDisconnected, DeviceTimeout

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pytest
 from devices_fixtures import anyio_backend  # noqa: F401
-
 from oetdm.devices.errors import DeviceDisconnected, DeviceError
 from oetdm.devices.field import SIM_YAML, U2761A, U2761ASettings, U2761ATwin
 

@@ -10,7 +10,6 @@ import anyio
 import numpy as np
 import pytest
 from devices_fixtures import anyio_backend, gl_headless, world  # noqa: F401
-
 from oetdm.devices.errors import DeviceDisconnected
 from oetdm.devices.projector import DirectProjector, ProjectorSettings, ProjectorTwin, WindowProjector
 

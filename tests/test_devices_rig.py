@@ -7,7 +7,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 from devices_fixtures import anyio_backend, gl_headless, world  # noqa: F401
-
 from oetdm.devices.camera import MMCamera
 from oetdm.devices.config import RigConfigError, load_rig_config, parse_rig_config
 from oetdm.devices.field import U2761A

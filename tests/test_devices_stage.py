@@ -8,7 +8,6 @@ import time
 import anyio
 import pytest
 from devices_fixtures import anyio_backend, world  # noqa: F401
-
 from oetdm.devices.errors import DeviceDisconnected, DeviceProtocolError, DeviceReplyError, DeviceTimeout
 from oetdm.devices.stage import ProScanSettings, ProScanStage, ProScanTwin, ProScanTwinSettings
 from oetdm.devices.stage.motion import move_duration_s, trapezoid

@@ -22,13 +22,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from oetdm.daemon.recording_reader import read_recording
 from oetdm.daemon.run import RunSettings
-from service_fixtures import (ROOT, SIM_CONFIG, ServiceThread, free_port, run_client,
-                              wait_for_run_clock_to_pass)
 from oetdm.sim.layout import random_layout
 from oetdm.sim.world import DebrisShape, Layout, World
+from service_fixtures import ROOT, SIM_CONFIG, ServiceThread, free_port, run_client, wait_for_run_clock_to_pass
 
 
 def _kill(proc: subprocess.Popen) -> None:

@@ -8,7 +8,6 @@ import json
 import anyio
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
 from oetdm.daemon.bus import Bus, BusConfig
 from oetdm.daemon.requests import VERBS
 from oetdm.daemon.state import State, StateMachine

@@ -6,10 +6,19 @@ from dataclasses import asdict, replace
 
 import numpy as np
 import pytest
-
 from oetdm.daemon.cli import main
-from oetdm.sim.harvest import (FAILURE_GROUPS, OUTCOMES, StudySettings, build_environment, plot_study, read_journeys,
-                         run_sweep, start_slots, summarize, write_journeys)
+from oetdm.sim.harvest import (
+    FAILURE_GROUPS,
+    OUTCOMES,
+    StudySettings,
+    build_environment,
+    plot_study,
+    read_journeys,
+    run_sweep,
+    start_slots,
+    summarize,
+    write_journeys,
+)
 from oetdm.sim.tissue.model import load_default_model
 
 TINY = StudySettings(device_um=4000.0, resolution_um=10.0, dilutions=(1.0, 0.02), robots=(1, 3), environments=1,

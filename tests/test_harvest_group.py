@@ -8,11 +8,10 @@ from dataclasses import asdict, replace
 
 import numpy as np
 import pytest
-from scipy import ndimage as ndi
-
 from oetdm.sim.harvest_env import KINDS, OUTCOMES, Environment, StudySettings, Task
 from oetdm.sim.harvest_group import GroupRun, run_task
 from oetdm.sim.tissue.model import load_default_model
+from scipy import ndimage as ndi
 
 S = StudySettings(device_um=6000.0, resolution_um=10.0, plan_time_limit_s=30.0, cvrp_solutions=20, max_hops=6)
 
@@ -52,7 +51,7 @@ def open_run():
 def test_every_round_plans_the_whole_group_in_one_view(open_run):
     s, run, journeys = open_run
     half = s.field_of_view_um / 2
-    for rnd, js in _by_round(journeys).items():
+    for _rnd, js in _by_round(journeys).items():
         assert len({(j.fov_x, j.fov_y) for j in js}) == 1               # one view per round
         if js[0].kind != "return":
             assert sorted(j.robot for j in js) == [0, 1, 2]              # every robot counted
@@ -70,7 +69,7 @@ def test_every_round_plans_the_whole_group_in_one_view(open_run):
 def test_robots_start_where_the_last_round_left_them(open_run):
     _, run, journeys = open_run
     where = dict(enumerate(run.slots))
-    for rnd, js in sorted(_by_round(journeys).items()):
+    for _rnd, js in sorted(_by_round(journeys).items()):
         for j in js:
             assert (j.start_x, j.start_y) == pytest.approx(where[j.robot], abs=0.06)
         for j in js:

@@ -13,15 +13,20 @@ import time
 import anyio
 import numpy as np
 import pytest
-
 from oetdm.daemon.harvest_run import HarvestRun
 from oetdm.daemon.run import RunSettings
 from oetdm.daemon.run_index import RunIndex
 from oetdm.daemon.state import StateMachine
 from oetdm.devices.config import parse_rig_config
 from oetdm.devices.rig import open_rig
-from oetdm.pipeline.harvest_rounds import (HarvestItem, depot_slots, find_on_the_way, follow_targets, next_round,
-                                     targets_near)
+from oetdm.pipeline.harvest_rounds import (
+    HarvestItem,
+    depot_slots,
+    find_on_the_way,
+    follow_targets,
+    next_round,
+    targets_near,
+)
 from oetdm.pipeline.mission import MissionError
 from oetdm.pipeline.scene import OccupancyGrid
 from oetdm.sim.clock import RealTimeWorld

@@ -6,10 +6,8 @@ import math
 
 import numpy as np
 import pytest
-
 from oetdm.pipeline.allocation import allocate
-from oetdm.pipeline.harvest_rounds import (CargoTrip, HarvestItem, harvest_order, next_trip, place_drops,
-                                     trip_stages)
+from oetdm.pipeline.harvest_rounds import CargoTrip, HarvestItem, harvest_order, next_trip, place_drops, trip_stages
 from oetdm.pipeline.mission import MissionError
 
 

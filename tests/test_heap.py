@@ -11,7 +11,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from oetdm.daemon.heap import freeze_startup_objects, trim_heap
 
 

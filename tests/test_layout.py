@@ -7,7 +7,6 @@ import math
 import cv2
 import numpy as np
 import pytest
-
 from oetdm.sim.layout import LayoutOptions, debris_density_per_mm2, random_layout, working_area_for
 from oetdm.sim.params import WorldParams
 from oetdm.sim.world import World

@@ -7,9 +7,16 @@ import math
 import cv2
 import numpy as np
 import pytest
-
-from oetdm.pipeline.mission import (MissionError, SwapTask, choose_swap, moved_apart, plan_swap,
-                              reachable_targets, turn_then_follow, with_headings)
+from oetdm.pipeline.mission import (
+    MissionError,
+    SwapTask,
+    choose_swap,
+    moved_apart,
+    plan_swap,
+    reachable_targets,
+    turn_then_follow,
+    with_headings,
+)
 from oetdm.pipeline.patterns import PatternPainter
 from oetdm.pipeline.scene import OccupancyGrid
 from oetdm.sim.layout import random_layout

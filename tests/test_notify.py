@@ -11,7 +11,6 @@ import time
 import anyio
 import pytest
 import structlog
-
 from oetdm.daemon.logs import configure_logging, under_systemd
 from oetdm.daemon.notify import Notifier, socket_address, watchdog_loop
 from oetdm.daemon.supervisor import RestartPolicy, Supervisor

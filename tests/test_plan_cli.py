@@ -9,7 +9,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
 from oetdm.daemon.cli import main
 from oetdm.daemon.commands.plan import EXIT_PARTIAL
 from oetdm.pipeline.scenario import check_answer, load_scenario

@@ -7,7 +7,6 @@ import math
 
 import numpy as np
 import pytest
-
 from oetdm.pipeline.checker import ObstacleMap, RobotTask, check_plan
 from oetdm.pipeline.planning import AgentSpec, GridProblem, plan_paths
 from oetdm.pipeline.planning.cspace import Boundary, clearance_field, clearance_lattice, segment_is_clear

@@ -8,7 +8,6 @@ import sys
 
 import numpy as np
 import pytest
-
 from oetdm.pipeline.planning import AgentSpec, GridProblem, PlannerOptions, plan_paths
 from oetdm.pipeline.planning.instances import random_instance
 

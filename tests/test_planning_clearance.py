@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from oetdm.pipeline.checker import ObstacleMap, RobotTask, check_plan
 from oetdm.pipeline.planning import AgentSpec, GridProblem, PlannerOptions, plan_paths
 from oetdm.pipeline.planning.cspace import Boundary, clearance_lattice, segment_is_clear

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from oetdm.pipeline.checker import ObstacleMap, RobotTask, check_plan
 from oetdm.pipeline.planning import PlannerOptions, plan_paths
 from oetdm.pipeline.planning.conflicts import first_contact

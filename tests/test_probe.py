@@ -22,10 +22,9 @@ from pathlib import Path
 import anyio
 import pytest
 import zenoh
-
 from oetdm.daemon.bus import MAX_MESSAGE_BYTES, Bus, BusConfig, client_config
 from oetdm.daemon.credentials import CredentialsError, ensure_credentials, read_users
-from oetdm.daemon.state import State, StateMachine
+from oetdm.daemon.state import State
 from service_fixtures import free_port
 
 ROOT = Path(__file__).resolve().parents[1]

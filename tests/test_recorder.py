@@ -12,7 +12,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from oetdm.daemon.recorder import Recorder, bin_to_u8
 from oetdm.daemon.recording_reader import column_values, read_recording
 from oetdm.daemon.state import StateMachine

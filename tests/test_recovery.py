@@ -9,7 +9,6 @@ import math
 import anyio
 import numpy as np
 import pytest
-
 from oetdm.daemon.run import RunSettings, SwapRun
 from oetdm.daemon.state import Stage, State, StateMachine
 from oetdm.devices.config import parse_rig_config

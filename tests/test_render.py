@@ -11,10 +11,9 @@ import cv2
 import numpy as np
 import pytest
 import tifffile
-
 from oetdm.sim.layout import random_layout
 from oetdm.sim.params import WorldParams
-from oetdm.sim.render import CameraNoise, RenderParams, Renderer
+from oetdm.sim.render import CameraNoise, Renderer, RenderParams
 from oetdm.sim.world import Layout, World
 
 PARAMS = WorldParams()
@@ -233,7 +232,6 @@ def test_families_change_the_look_not_the_geometry(clean_world):
     """A dark body is darker than the substrate, a bright outline brighter at the rim; the
     8- and 12-bit cameras give their codes; the glow spreads light round the patterns."""
     from oetdm.sim.appearance import FAMILIES, random_appearance
-
     from oetdm.sim.snapshot import trap_pattern
 
     w = clean_world

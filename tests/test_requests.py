@@ -5,10 +5,16 @@ from __future__ import annotations
 import json
 
 import pytest
-
 from oetdm.daemon.requests import (
-    VERBS, ConfigRequest, HarvestRequest, Limits, RequestError, StatusRequest, SwapRequest,
-    decode_payload, parse_command,
+    VERBS,
+    ConfigRequest,
+    HarvestRequest,
+    Limits,
+    RequestError,
+    StatusRequest,
+    SwapRequest,
+    decode_payload,
+    parse_command,
 )
 
 

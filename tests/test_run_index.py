@@ -10,7 +10,6 @@ import textwrap
 from pathlib import Path
 
 import pytest
-
 from oetdm.daemon.run_index import RunIndex, RunIndexError, config_digest, state_directory
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -10,10 +10,9 @@ import time
 import anyio
 import numpy as np
 import pytest
-
 from oetdm.daemon.scheduler import Governor, PatternScheduler, RobotLost, tune_interpreter_for_ticks
-from oetdm.pipeline.mission import StagePlan
 from oetdm.pipeline.frames import CameraModel
+from oetdm.pipeline.mission import StagePlan
 from oetdm.pipeline.patterns import PatternPainter, draw_annulus, draw_robot_sprite
 from oetdm.pipeline.shapes import CogwheelShape
 

@@ -7,11 +7,16 @@ from pathlib import Path
 
 import pytest
 import zenoh
-
 from oetdm.daemon.bus import BusConfig
 from oetdm.daemon.security import (
-    InsecureNetworkError, check_endpoint_security, check_loopback_bind, endpoint_exposure,
-    network_exposures, security_problems, security_warnings)
+    InsecureNetworkError,
+    check_endpoint_security,
+    check_loopback_bind,
+    endpoint_exposure,
+    network_exposures,
+    security_problems,
+    security_warnings,
+)
 
 TEMPLATES = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
 

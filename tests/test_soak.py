@@ -28,7 +28,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from oetdm.daemon.heap import trim_heap
 from oetdm.daemon.run import RunSettings
 from service_fixtures import ServiceThread, free_point

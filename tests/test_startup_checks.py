@@ -9,9 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 import oetdm.devices.rig as rig_module
+import pytest
 from oetdm.daemon.cli import main
 from oetdm.devices.config import parse_rig_config, reference_problems
 

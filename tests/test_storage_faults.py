@@ -17,7 +17,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import structlog
-
 from oetdm.daemon.recorder import Recorder
 from oetdm.daemon.run_index import RunIndex, RunIndexFull
 

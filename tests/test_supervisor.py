@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import os
 import signal
 import socket
@@ -11,12 +12,9 @@ import textwrap
 import time
 from pathlib import Path
 
-import io
-
 import anyio
 import pytest
 import structlog
-
 from oetdm.daemon.logs import configure_logging
 from oetdm.daemon.supervisor import RestartPolicy, Supervisor, SupervisorGaveUp
 

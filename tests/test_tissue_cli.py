@@ -3,7 +3,6 @@
 import json
 
 import pytest
-
 from oetdm.daemon.cli import main
 from oetdm.sim.tissue.model import TissueModel
 

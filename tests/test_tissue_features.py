@@ -5,7 +5,6 @@ import math
 import cv2
 import numpy as np
 import pytest
-
 from oetdm.sim.tissue.features import FEATURES, label_features, region_features, skeleton_branches
 from oetdm.sim.tissue.grow import fit_to_area, grow_region
 

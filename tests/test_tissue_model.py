@@ -4,9 +4,14 @@ import json
 
 import numpy as np
 import pytest
-
-from oetdm.sim.tissue.model import (FORMAT_VERSION, LabelledImage, TissueModel, TissueModelError, fit_tissue_model,
-                              load_default_model)
+from oetdm.sim.tissue.model import (
+    FORMAT_VERSION,
+    LabelledImage,
+    TissueModel,
+    TissueModelError,
+    fit_tissue_model,
+    load_default_model,
+)
 from oetdm.sim.tissue.seed import seed_model
 from oetdm.sim.tissue.synth import class_counts, free_space_fraction, synthesize
 

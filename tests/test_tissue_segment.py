@@ -5,10 +5,9 @@ import json
 import cv2
 import numpy as np
 import pytest
-
 from oetdm.sim.tissue.brightfield import render_brightfield
 from oetdm.sim.tissue.model import load_default_model
-from oetdm.sim.tissue.segment import AnnotationError, Annotation, gamma_to_mean, read_annotation, segment_image
+from oetdm.sim.tissue.segment import Annotation, AnnotationError, gamma_to_mean, read_annotation, segment_image
 from oetdm.sim.tissue.synth import synthesize
 
 

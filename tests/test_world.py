@@ -7,7 +7,6 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-
 from oetdm.pipeline.patterns import annulus_radii_um, draw_annulus, draw_robot_sprite
 from oetdm.sim.params import WorldParams
 from oetdm.sim.world import DebrisShape, Layout, World

@@ -23,8 +23,9 @@ import json
 import queue
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 NO_REPLY = "no reply: daemon absent or access denied"
 EXIT_REFUSED = 1
@@ -57,7 +58,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import zenoh
-
     from oetdm.daemon.bus import BusError, client_config, key_prefix
     from oetdm.daemon.cli import CommandError
 

@@ -30,7 +30,6 @@ def run(args: argparse.Namespace) -> int:
     if not 1 <= args.robots <= 6:
         raise CommandError(f"--robots must be 1 to 6, got {args.robots}")
     import anyio
-
     from oetdm.daemon.demo import DemoOptions, print_comparison, print_summary, run_comparison, run_demo
     from oetdm.daemon.logs import configure_logging
 

@@ -15,7 +15,6 @@ import os
 from pathlib import Path
 from typing import Any
 
-
 #: The rig config systemd's unit names; ``--sim`` without ``--config`` uses :data:`SIM_CONFIG`.
 SYSTEM_CONFIG = Path("/etc/oetdm/rig.toml")
 #: The simulated rig shipped inside the package (also ``deploy/rig.sim.toml``).
@@ -64,13 +63,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import anyio
-
-    from oetdm.daemon.bus import BusConfig
-    from oetdm.daemon.cli import CommandError
     from oetdm.daemon.logs import configure_logging
     from oetdm.daemon.service import RigService, ServiceOptions
     from oetdm.daemon.supervisor import SupervisorGaveUp
-    from oetdm.devices.config import RigConfigError, load_rig_config
 
     configure_logging(json=True if args.json_logs else None)
     config, bus = validate(args)

@@ -14,21 +14,21 @@ from __future__ import annotations
 import atexit
 import re
 import threading
-import weakref
 import time
+import weakref
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping, TypeVar
+from typing import Any, TypeVar
 
 import anyio
 import numpy as np
 import pymmcore
-from pymmcore_plus.experimental.unicore import Device, UniMMCore
-
 from oetdm.devices.camera.mm_twin import FRAME_INDEX_KEY
 from oetdm.devices.errors import DeviceDisconnected, DeviceError, DeviceTimeout
 from oetdm.devices.health import AsyncDriver, HealthTracker
 from oetdm.devices.protocols import CameraFrame
+from pymmcore_plus.experimental.unicore import Device, UniMMCore
 
 T = TypeVar("T")
 _GONE = re.compile(r"not connected|disconnect|unplug|no camera|not initiali", re.I)
@@ -36,7 +36,7 @@ POLL_S = 0.001
 
 #: Cores still loaded: unloaded at exit, before interpreter teardown (a core left loaded at
 #: exit can abort the process with "FATAL: exception not rethrown").
-_LIVE_CORES: "weakref.WeakSet[UniMMCore]" = weakref.WeakSet()
+_LIVE_CORES: weakref.WeakSet[UniMMCore] = weakref.WeakSet()
 
 
 @atexit.register

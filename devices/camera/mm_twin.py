@@ -18,12 +18,12 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import TYPE_CHECKING, Any, Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from pymmcore_plus.experimental.unicore import SimpleCameraDevice
-
 from oetdm.devices.faults import FaultSwitch
+from pymmcore_plus.experimental.unicore import SimpleCameraDevice
 
 if TYPE_CHECKING:
     from oetdm.sim.world import World
@@ -36,7 +36,7 @@ BINNINGS = (1, 2, 4)
 class WorldCamera(SimpleCameraDevice):
     """A camera that photographs a :class:`sim.world.World` through :class:`sim.render.Renderer`."""
 
-    def __init__(self, world: "World | None" = None, renderer: Any = None,
+    def __init__(self, world: World | None = None, renderer: Any = None,
                  world_lock: threading.Lock | threading.RLock | None = None, seed: int = 0):
         super().__init__()
         self.faults = FaultSwitch(FAULT_KINDS)
@@ -52,14 +52,14 @@ class WorldCamera(SimpleCameraDevice):
         self.set_property_allowed_values("Binning", list(BINNINGS))
 
     # --------------------------------------------------------------- world
-    def attach(self, world: "World", renderer: Any = None,
+    def attach(self, world: World, renderer: Any = None,
                world_lock: threading.Lock | threading.RLock | None = None) -> None:
         """Photograph ``world`` (with ``renderer``, default ``sim.render.Renderer(world, seed)``)."""
         self._world, self._renderer = world, renderer
         if world_lock is not None:
             self._world_lock = world_lock
 
-    def _scene(self) -> tuple["World", Any]:
+    def _scene(self) -> tuple[World, Any]:
         if self._world is None:  # loaded from a .cfg with no world attached: an empty one
             from oetdm.sim.world import Layout, World
 

@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import math
 import threading
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, Callable, Mapping, TypeVar
+from typing import Any, TypeVar
 
 import anyio
-
 from oetdm.devices.errors import DeviceDisconnected, DeviceError, DeviceReplyError, DeviceTimeout
 from oetdm.devices.health import AsyncDriver, HealthTracker
 

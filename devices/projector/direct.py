@@ -11,7 +11,6 @@ from typing import TYPE_CHECKING
 
 import anyio
 import numpy as np
-
 from oetdm.devices.errors import DeviceDisconnected, DeviceTimeout
 from oetdm.devices.faults import FaultSwitch
 from oetdm.devices.health import AsyncDriver, HealthTracker
@@ -28,7 +27,7 @@ NOTICE = "no GL: patterns are handed to the world directly; the projector window
 class DirectProjector(AsyncDriver):
     kind = "projector"
 
-    def __init__(self, world: "World | None", name: str = "projector", reason: str | None = None,
+    def __init__(self, world: World | None, name: str = "projector", reason: str | None = None,
                  world_lock: threading.Lock | threading.RLock | None = None,
                  shape: tuple[int, int] = (800, 1280)):
         self.world = world

@@ -17,7 +17,6 @@ from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-
 from oetdm.devices.errors import DeviceDisconnected
 from oetdm.devices.faults import FaultSwitch
 from oetdm.devices.projector.window import ProjectorSettings, WindowProjector
@@ -29,7 +28,7 @@ FAULT_KINDS = ("window_lost",)
 
 
 class ProjectorTwin(WindowProjector):
-    def __init__(self, world: "World | None", settings: ProjectorSettings | None = None,
+    def __init__(self, world: World | None, settings: ProjectorSettings | None = None,
                  name: str = "projector", world_lock: threading.Lock | threading.RLock | None = None,
                  readback_every_frame: bool = False, headless: bool = True):
         base = settings or ProjectorSettings()

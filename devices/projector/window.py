@@ -15,12 +15,12 @@ import ctypes
 import queue
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import anyio
 import numpy as np
-
 from oetdm.devices.errors import DeviceDisconnected, DeviceTimeout
 from oetdm.devices.health import AsyncDriver, HealthTracker
 from oetdm.devices.projector.gl_backend import configure_pyglet

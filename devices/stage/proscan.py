@@ -15,7 +15,6 @@ import time
 from dataclasses import dataclass
 
 import anyio
-
 from oetdm.devices.errors import DeviceDisconnected, DeviceError, DeviceProtocolError, DeviceReplyError, DeviceTimeout
 from oetdm.devices.health import AsyncDriver, HealthTracker
 from oetdm.devices.stage.motion import braking, move_duration_s

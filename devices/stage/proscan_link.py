@@ -13,7 +13,6 @@ import threading
 import time
 
 import serial
-
 from oetdm.devices.errors import DeviceDisconnected, DeviceProtocolError, DeviceReplyError, DeviceTimeout
 from oetdm.devices.stage import proscan_protocol as proto
 

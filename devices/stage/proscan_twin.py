@@ -22,8 +22,9 @@ import tempfile
 import threading
 import time
 import tty
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING
 
 from oetdm.devices.faults import FaultSwitch
 from oetdm.devices.stage import proscan_protocol as proto
@@ -177,7 +178,7 @@ class ProScanTwin:
 
     def __init__(
         self,
-        world: "World | None" = None,
+        world: World | None = None,
         settings: ProScanTwinSettings | None = None,
         transport: str = "pty",
         world_lock: threading.Lock | threading.RLock | None = None,
@@ -230,7 +231,7 @@ class ProScanTwin:
             os.rmdir(self._tmpdir)
             self._tmpdir = None
 
-    def __enter__(self) -> "ProScanTwin":
+    def __enter__(self) -> ProScanTwin:
         self.start()
         return self
 

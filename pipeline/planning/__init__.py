@@ -22,9 +22,9 @@ Modules:
 - :mod:`.planner` — :func:`plan_paths`, the entry point.
 """
 
-from oetdm.pipeline.planning.records import AgentPath, AgentSpec, GridProblem, PlanResult
 from oetdm.pipeline.planning.planner import plan_paths
 from oetdm.pipeline.planning.prioritized import PlannerOptions
+from oetdm.pipeline.planning.records import AgentPath, AgentSpec, GridProblem, PlanResult
 from oetdm.pipeline.planning.warmup import warm_up
 
 __all__ = ["AgentPath", "AgentSpec", "GridProblem", "PlanResult", "PlannerOptions", "plan_paths", "warm_up"]

@@ -27,7 +27,7 @@ class Budget:
     guard_fired: bool = False
 
     @classmethod
-    def start(cls, expansions: int, per_search: int, time_limit_s: float) -> "Budget":
+    def start(cls, expansions: int, per_search: int, time_limit_s: float) -> Budget:
         return cls(int(expansions), int(per_search), time.perf_counter() + time_limit_s)
 
     def search_limit(self) -> int:
@@ -53,13 +53,13 @@ class Budget:
         """Whether the call must stop now (work exhausted or guard fired)."""
         return self.exhausted or self.guard()
 
-    def sub(self, expansions: int, per_search: int | None = None) -> "Budget":
+    def sub(self, expansions: int, per_search: int | None = None) -> Budget:
         """A budget for a sub-search of at most ``expansions`` from this one (same guard,
         optionally a smaller cap per search); charge the parent with :meth:`settle`."""
         cap = self.per_search if per_search is None else min(self.per_search, int(per_search))
         return Budget(min(int(expansions), self.expansions), cap, self.deadline,
                       guard_fired=self.guard_fired)
 
-    def settle(self, child: "Budget") -> None:
+    def settle(self, child: Budget) -> None:
         self.charge(child.spent)
         self.guard_fired |= child.guard_fired

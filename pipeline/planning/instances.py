@@ -12,10 +12,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import ndimage
-
 from oetdm.pipeline.planning.cspace import CELL_MARGIN, TRACE_MIN_STEP, clearance_field, free_cells
 from oetdm.pipeline.planning.records import AgentSpec, GridProblem
+from scipy import ndimage
 
 
 def disk_obstacles(size: int, coverage: float, rng: np.random.Generator,

@@ -24,7 +24,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
 from oetdm.pipeline.planning.budget import Budget
 from oetdm.pipeline.planning.conflicts import first_contact
 from oetdm.pipeline.planning.prioritized import MapCache, _plan_one, conflict_order

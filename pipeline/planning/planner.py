@@ -17,7 +17,6 @@ from __future__ import annotations
 import time
 
 import numpy as np
-
 from oetdm.pipeline.planning.budget import Budget
 from oetdm.pipeline.planning.pbs import PBSStats, plan_pbs
 from oetdm.pipeline.planning.prioritized import MapCache, PlannerOptions, endpoint_failures, plan_prioritized

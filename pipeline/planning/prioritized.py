@@ -20,12 +20,17 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-
 from oetdm.pipeline.planning.budget import Budget
-from oetdm.pipeline.planning.cspace import Boundary, cell_clearance, clearance_lattice, exact_free_cells, segment_is_clear
+from oetdm.pipeline.planning.cspace import (
+    Boundary,
+    cell_clearance,
+    clearance_lattice,
+    exact_free_cells,
+    segment_is_clear,
+)
 from oetdm.pipeline.planning.heuristic import goal_distance_field
 from oetdm.pipeline.planning.intervals import point_blocked_interval
-from oetdm.pipeline.planning.records import AgentPath, AgentSpec, GridProblem, PlanResult
+from oetdm.pipeline.planning.records import AgentSpec, GridProblem
 from oetdm.pipeline.planning.reservations import (
     PAIR_MARGIN,
     ReservationTable,
@@ -97,7 +102,7 @@ class MapCache:
             self._hfield[agent.id] = self._goal_field(agent) * self.options.heuristic_weight
         return self._hfield[agent.id]
 
-    def for_leg(self, agent: AgentSpec) -> "MapCache":
+    def for_leg(self, agent: AgentSpec) -> MapCache:
         """A view sharing the map fields but with fresh per-robot fields for ``agent``."""
         leg = object.__new__(MapCache)
         leg.__dict__.update(self.__dict__)

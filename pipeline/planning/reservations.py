@@ -13,7 +13,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-
 from oetdm.pipeline.planning.intervals import INF
 
 #: Extra centre distance (cells) added to every pair's sum of radii.

@@ -22,7 +22,6 @@ import time
 
 import numba as nb
 import numpy as np
-
 from oetdm.pipeline.planning.cspace import segment_is_clear
 from oetdm.pipeline.planning.heap import grow_heap, heap_pop, heap_push
 from oetdm.pipeline.planning.intervals import (

@@ -12,9 +12,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy import ndimage as ndi
-
 from oetdm.sim.tissue.synth import SynthImage
+from scipy import ndimage as ndi
 
 
 @dataclass(frozen=True)

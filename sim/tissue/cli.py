@@ -23,9 +23,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
 from oetdm.sim.tissue.model import LabelledImage, TissueModel, TissueModelError, default_model_path, fit_tissue_model
-from oetdm.sim.tissue.segment import AnnotationError, read_annotation, segment_image
+from oetdm.sim.tissue.segment import read_annotation, segment_image
 from oetdm.sim.tissue.synth import free_space_fraction, synthesize
 
 _CONC = re.compile(r"(?:^|[_\-.])c(\d+(?:\.\d+)?)(?=[_\-.]|$)")

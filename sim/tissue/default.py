@@ -19,9 +19,14 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-
 from oetdm.sim.tissue.brightfield import render_brightfield
-from oetdm.sim.tissue.model import DEFAULT_CONCENTRATIONS, LabelledImage, TissueModel, default_model_path, fit_tissue_model
+from oetdm.sim.tissue.model import (
+    DEFAULT_CONCENTRATIONS,
+    LabelledImage,
+    TissueModel,
+    default_model_path,
+    fit_tissue_model,
+)
 from oetdm.sim.tissue.seed import seed_model
 from oetdm.sim.tissue.segment import Annotation, segment_image
 from oetdm.sim.tissue.synth import free_space_fraction, synthesize

@@ -14,10 +14,9 @@ import math
 
 import cv2
 import numpy as np
+from oetdm.sim.tissue.features import FEATURES
 from scipy import ndimage as ndi
 from scipy.interpolate import splev, splprep
-
-from oetdm.sim.tissue.features import FEATURES
 
 _I = {name: k for k, name in enumerate(FEATURES)}
 

@@ -14,12 +14,11 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
-
 from oetdm.sim.tissue.features import FEATURES, N_FEATURES, label_features
 
 FORMAT_VERSION = 1
@@ -146,7 +145,7 @@ class TissueModel:
         Path(path).write_text(json.dumps(self.to_json(), indent=1))
 
     @classmethod
-    def from_json(cls, d: object) -> "TissueModel":
+    def from_json(cls, d: object) -> TissueModel:
         if not isinstance(d, dict):
             raise TissueModelError("a tissue model must be a JSON object")
         if d.get("format_version") != FORMAT_VERSION:
@@ -166,7 +165,7 @@ class TissueModel:
         return m
 
     @classmethod
-    def load(cls, path: str | Path) -> "TissueModel":
+    def load(cls, path: str | Path) -> TissueModel:
         path = Path(path)
         try:
             return cls.from_json(json.loads(path.read_text()))

@@ -8,7 +8,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
 from oetdm.sim.tissue.features import N_FEATURES
 from oetdm.sim.tissue.model import DEFAULT_CONCENTRATIONS, FORMAT_VERSION, TissueModel, to_model_space
 

@@ -19,12 +19,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from skimage.morphology import skeletonize
-
 from oetdm.pipeline.detect_debris import DebrisDetectionParams, structure_mask
 from oetdm.pipeline.detect_prep import component_stats, prepare_frame, validate_frame
 from oetdm.pipeline.detect_robots import fill_holes, hysteresis
 from oetdm.pipeline.detect_spheres import SphereDetectionParams, ring_test
+from skimage.morphology import skeletonize
 
 
 class AnnotationError(ValueError):
@@ -163,7 +162,7 @@ def cells_from_points(points: np.ndarray, candidates: np.ndarray, structures: np
 
 
 def segment_image(frame: np.ndarray, params: SegmentParams = SegmentParams(),
-                  annotation: "Annotation | None" = None) -> Segmentation:
+                  annotation: Annotation | None = None) -> Segmentation:
     """Cell and debris labels of one brightfield frame (camera px)."""
     p = params
     norm, g = corrected_frame(frame, p.target_mean, p.gamma_bounds)

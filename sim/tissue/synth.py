@@ -18,10 +18,9 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from scipy import ndimage as ndi
-
 from oetdm.sim.tissue.grow import grow_region
 from oetdm.sim.tissue.model import TissueModel
+from scipy import ndimage as ndi
 
 Mode = Literal["uniform", "variable"]
 _K3 = np.ones((3, 3), bool)

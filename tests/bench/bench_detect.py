@@ -62,7 +62,7 @@ def main() -> int:
     for src in ("paper", "edges"):  # each robot source alone (interleaved runs: same load)
         params = DetectionParams(robot_sources=src)
         detect(frame, params)
-        t = timed(lambda: detect(frame, params), args.repeats)
+        t = timed(lambda params=params: detect(frame, params), args.repeats)
         rows.append((f"  the same, robot_sources={src!r}", t, None))
     base = DetectionParams()
     no_profile = replace(base, spheres=replace(base.spheres, profile=replace(base.spheres.profile, enabled=False)))

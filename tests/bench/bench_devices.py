@@ -17,13 +17,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import anyio  # noqa: E402
 import numpy as np  # noqa: E402
-
+from machine import describe as machine
 from oetdm.devices.camera import MMCameraSettings, twin_camera  # noqa: E402
 from oetdm.devices.projector import ProjectorSettings, WindowProjector  # noqa: E402
 from oetdm.devices.stage import ProScanSettings, ProScanStage, ProScanTwin  # noqa: E402
 from oetdm.sim.render import Renderer  # noqa: E402
 from oetdm.sim.world import Layout, World  # noqa: E402
-from machine import describe as machine
 
 
 def scene() -> World:

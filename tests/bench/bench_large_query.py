@@ -22,9 +22,8 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
 import zenoh  # noqa: E402
-
-from oetdm.daemon.bus import MAX_MESSAGE_BYTES, ZENOH_DEFAULT_MAX_MESSAGE, client_config  # noqa: E402
 from machine import describe  # noqa: E402
+from oetdm.daemon.bus import MAX_MESSAGE_BYTES, ZENOH_DEFAULT_MAX_MESSAGE, client_config  # noqa: E402
 from service_fixtures import free_port  # noqa: E402
 
 

@@ -46,10 +46,10 @@ sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import oetdm.daemon.run as run_module  # noqa: E402
+from machine import describe  # noqa: E402
 from oetdm.daemon.bus import dumps  # noqa: E402
 from oetdm.daemon.logs import configure_logging  # noqa: E402
 from oetdm.daemon.scheduler import tune_interpreter_for_ticks  # noqa: E402
-from machine import describe  # noqa: E402
 from service_fixtures import ServiceThread  # noqa: E402
 
 SUBSCRIBER = textwrap.dedent("""

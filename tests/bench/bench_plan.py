@@ -43,11 +43,11 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from machine import describe as machine  # noqa: E402
 from oetdm.pipeline.allocation import allocate  # noqa: E402
 from oetdm.pipeline.checker import ObstacleMap, RobotTask, check_plan  # noqa: E402
 from oetdm.pipeline.planning import PlannerOptions, plan_paths, warm_up  # noqa: E402
 from oetdm.pipeline.planning.instances import door_instance, random_instance  # noqa: E402
-from machine import describe as machine  # noqa: E402
 
 METHODS = ("prioritized", "pbs", "best")
 
@@ -137,7 +137,7 @@ class PauseWatch:
             self.gaps.append(now - last)
             last = now
 
-    def __enter__(self) -> "PauseWatch":
+    def __enter__(self) -> PauseWatch:
         self._thread.start()
         return self
 

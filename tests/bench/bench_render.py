@@ -14,14 +14,13 @@ import math
 import time
 
 import numpy as np
-
+from machine import describe as machine
 from oetdm.pipeline.patterns import draw_robot_sprite
 from oetdm.sim.layout import random_layout
 from oetdm.sim.params import WorldParams
 from oetdm.sim.render import Renderer
 from oetdm.sim.snapshot import trap_pattern
 from oetdm.sim.world import World
-from machine import describe as machine
 
 
 def stats_ms(seconds: list[float]) -> tuple[float, float]:

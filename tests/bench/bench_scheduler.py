@@ -41,12 +41,12 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from machine import describe  # noqa: E402
 from oetdm.daemon.heap import freeze_startup_objects  # noqa: E402
 from oetdm.daemon.logs import configure_logging  # noqa: E402
 from oetdm.daemon.scheduler import PatternScheduler, tune_interpreter_for_ticks  # noqa: E402
 from oetdm.devices.config import load_rig_config  # noqa: E402
 from oetdm.devices.rig import open_rig  # noqa: E402
-from machine import describe  # noqa: E402
 from oetdm.pipeline.mission import PoseTrack, StagePlan  # noqa: E402
 from oetdm.pipeline.patterns import PatternPainter  # noqa: E402
 from oetdm.pipeline.tracking import TrackingParams, track_robots  # noqa: E402

@@ -53,7 +53,7 @@ def main() -> int:
     m = load_default_model()
     rows = []
     for c in (1.0, 100.0, 400.0):
-        t, img = timed(lambda: synthesize(m, c, (2048, 2048), seed=1), a.repeat)
+        t, img = timed(lambda c=c: synthesize(m, c, (2048, 2048), seed=1), a.repeat)
         rows.append((f"synthesis 2048² at {c:g} cells/µL ({len(img.classes) - 1} regions)", t))
     t, frame = timed(lambda: render_brightfield(img, seed=1), a.repeat)
     rows.append(("brightfield rendering 2048²", t))

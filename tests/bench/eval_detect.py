@@ -57,7 +57,7 @@ class Counts:
     fp: int = 0
     fn: int = 0
 
-    def add(self, other: "Counts") -> None:
+    def add(self, other: Counts) -> None:
         self.tp += other.tp
         self.fp += other.fp
         self.fn += other.fn
@@ -300,10 +300,9 @@ def main(argv: list[str] | None = None) -> int:
 
 def real_image_report() -> None:
     """Run the sphere detector on scikit-image's ``cell`` image (ships offline)."""
-    from skimage import data
-
     from oetdm.pipeline.detect_prep import prepare_frame
     from oetdm.pipeline.detect_spheres import detect_spheres
+    from skimage import data
 
     img = data.cell()
     prep = prepare_frame(img, 4)

@@ -16,17 +16,15 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import cv2
-import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from oetdm.daemon.commands.detect import draw_overlay  # noqa: E402
 from machine import describe  # noqa: E402
+from oetdm.daemon.commands.detect import draw_overlay  # noqa: E402
 from oetdm.pipeline.detect import DetectionParams, detect  # noqa: E402
 from oetdm.pipeline.detect_checks import frame_warnings  # noqa: E402
 
