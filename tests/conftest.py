@@ -1,0 +1,13 @@
+"""Every test gets its own operator credential path (``$OETDM_CREDENTIALS`` in a fresh
+temporary folder): a daemon a test starts with ``oetdm run`` makes its users file there,
+never in the user's own state folder, so that the clients of later tests (which talk to
+daemons without a login) do not find it and first try to log in."""
+
+from __future__ import annotations
+
+import pytest
+
+
+@pytest.fixture(autouse=True)
+def _private_credentials(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("OETDM_CREDENTIALS", str(tmp_path_factory.mktemp("credentials") / "local-users.txt"))
