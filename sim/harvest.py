@@ -43,11 +43,22 @@ from oetdm.sim.harvest_env import (
     build_environment,
     start_slots,
 )
-from oetdm.sim.harvest_group import GroupRun, run_task
 from oetdm.sim.tissue.model import TissueModel, TissueModelError, default_model_path
 
+
+def __getattr__(name: str):
+    """``GroupRun`` and ``run_task`` load on first use: the study's engine imports
+    scikit-learn and OR-Tools, which the command line (every ``oetdm`` call registers this
+    module's options) must not pay for."""
+    if name in ("GroupRun", "run_task"):
+        from oetdm.sim import harvest_group
+
+        return getattr(harvest_group, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 __all__ = ["FAILURE_GROUPS", "FULL_DILUTIONS", "KINDS", "OUTCOMES", "QUICK", "QUICK_DILUTIONS", "Environment",
-           "GroupRun", "Journey", "StudySettings", "Task", "build_environment", "run_task", "start_slots"]
+           "Journey", "StudySettings", "Task", "build_environment", "start_slots"]
 
 FAILURE_GROUPS = {"invalid start or goal": ("invalid_start", "invalid_goal"),
                   "out of the field of view": ("out_of_view",),
@@ -66,6 +77,7 @@ def run_sweep(model: TissueModel, s: StudySettings, workers: int = 2, dask_addre
     process) or on a Dask cluster at ``dask_address``; journeys sorted by task."""
     import json
 
+    from oetdm.sim.harvest_group import run_task
     from tqdm import tqdm
 
     model_json = json.dumps(model.to_json())

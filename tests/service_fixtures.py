@@ -84,7 +84,7 @@ class ServiceThread:
 
     def __enter__(self) -> ServiceThread:
         self.thread.start()
-        assert self.ready.wait(60), "service did not start"
+        assert self.ready.wait(600), "service did not start"  # a hang guard: the first start may compile the planner
         assert self.error is None, self.error
         return self
 
