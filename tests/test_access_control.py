@@ -34,9 +34,9 @@ NO_REPLY = "no reply: daemon absent or access denied"
 TIMEOUT_S = 1.5
 
 WITH_CONFIG = """
-import sys, zenoh, daemon.bus
+import sys, zenoh, oetdm.daemon.bus
 path = sys.argv[1]
-daemon.bus.client_config = lambda connect, timeout_s=2.0, credential=None: zenoh.Config.from_file(path)
+oetdm.daemon.bus.client_config = lambda connect, timeout_s=2.0, credential=None: zenoh.Config.from_file(path)
 from oetdm.daemon.cli import main
 sys.exit(main(sys.argv[2:]))
 """

@@ -43,8 +43,12 @@ def test_no_module_imports_a_room_by_its_bare_name():
     for room in (*ROOMS, "tests"):
         for path in (ROOT / room).rglob("*.py"):
             for number, line in enumerate(path.read_text().splitlines(), 1):
-                words = line.strip().split()
-                if len(words) >= 2 and words[0] in ("from", "import") and words[1].split(".")[0] in ROOMS:
+                words = line.strip().replace(",", " ").split()
+                if words[:1] == ["import"]:
+                    names = [w for w in words[1:] if w != "as"]
+                else:
+                    names = words[1:2] if words[:1] == ["from"] else []
+                if any(name.split(".")[0] in ROOMS for name in names):
                     offenders.append(f"{path.relative_to(ROOT)}:{number}: {line.strip()}")
     assert offenders == []
 
