@@ -38,6 +38,7 @@ from oetdm.pipeline.mission import (
 )
 from oetdm.pipeline.occupancy import occupancy_from_mask
 from oetdm.pipeline.patterns import PatternPainter
+from oetdm.pipeline.planning import warm_up
 from oetdm.pipeline.scene import OccupancyGrid, Scene
 from oetdm.pipeline.shapes import CogwheelShape
 from oetdm.pipeline.tracking import TrackingParams, track_robots
@@ -110,6 +111,7 @@ class SwapRun:
         self.report = RunReport(self.run_id, ok=False)
         self.scheduler: PatternScheduler | None = None
         self.camera_model: CameraModel | None = None
+        self.occupancy: OccupancyGrid | None = None  # the first detection's map (debris stays put)
         self.aborted = False
         self.moving = False  # True once robots follow traps (pause, resume and holds apply)
         self._stage: StagePlan | None = None  # the stage being run
@@ -353,7 +355,7 @@ class SwapRun:
                                                               self.scheduler.last_annuli))
         # debris does not move: the first detection's map stands (a detection mid-run can
         # take a robot's halo or a cluster of targets for debris, and close a drop's run-in)
-        plan_occ = occ if getattr(self, "occupancy", None) is None else self.occupancy
+        plan_occ = occ if self.occupancy is None else self.occupancy
         stages = await anyio.to_thread.run_sync(self._plan_from, found, plan_occ, from_stage)
         self._robots_px = tuple(_match_robots_px(scene, self.camera_model, found))
         if self.scheduler.governor is not None:
@@ -522,6 +524,12 @@ class SwapRun:
         """Calibrate (unless given), detect, plan and execute; the report says how it went."""
         s = self.settings
         try:
+            # The planning kernels compile (tens of seconds in a fresh checkout) before the
+            # scene is seen: compiled inside the first plan, the targets drifted away from
+            # where they were detected while it ran.
+            compiled_s = await anyio.to_thread.run_sync(warm_up)
+            if compiled_s > 1.0:
+                log.info("planning kernels ready", seconds=round(compiled_s, 1))
             if self.calibration is None:
                 self.calibration = await self.calibrate()
                 self._check_abort("calibration")

@@ -77,6 +77,7 @@ class RigService:
         self.index = None
         self._storage_pending: str | None = None  # a storage fault waiting for a run to hold
         self._space_low = False  # latched until the free space is back above the floor
+        self._reserve_said = False  # the run index's reserve use was reported
         if options.calibration_file is not None and options.calibration_file.exists():
             self.calibration = Calibration.load(options.calibration_file)
 
@@ -406,7 +407,7 @@ class RigService:
             log.error("run index write failed", run_id=run_id, outcome=outcome, error=str(exc))
             self._storage_fault(reason)
             return
-        if self.index.reserve_used and not getattr(self, "_reserve_said", False):
+        if self.index.reserve_used and not self._reserve_said:
             self._reserve_said = True
             log.warning("run index: the disk is full; its reserve was used", path=str(self.index.path))
             self.machine_event("storage", detail="the disk is full: the run index used its reserve")

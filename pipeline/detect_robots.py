@@ -399,8 +399,10 @@ def robot_template(shape: CogwheelShape, pixel_size_um: float, angle_step_deg: f
     return RobotTemplate(t, half, radii, angles, polar, np.conj(np.fft.rfft(polar, axis=1)))
 
 
-@lru_cache(maxsize=8)
-def _polar_offsets(radii_key: tuple, n_ang: int) -> tuple[np.ndarray, np.ndarray]:
+@lru_cache(maxsize=64)
+def polar_offsets(radii_key: tuple, n_ang: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(r cos a, r sin a)`` for every radius (rows) and ``n_ang`` even angles (columns), px,
+    float32: the sampling grid of a polar profile (cached per radii and angle count)."""
     radii = np.asarray(radii_key)
     a = np.arange(n_ang) * (2 * math.pi / n_ang)
     return ((radii[:, None] * np.cos(a)[None]).astype(np.float32),
@@ -411,7 +413,7 @@ def polar_samples(image: np.ndarray, cx: float, cy: float, radii: np.ndarray,
                   angles: np.ndarray) -> np.ndarray:
     """Bilinear samples ``image(cx + r cos a, cy + r sin a)`` as (radii, angles), float32
     (outside the image: 1.0)."""
-    ox, oy = _polar_offsets(tuple(float(r) for r in radii), len(angles))
+    ox, oy = polar_offsets(tuple(float(r) for r in radii), len(angles))
     return cv2.remap(image, ox + np.float32(cx), oy + np.float32(cy), cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_CONSTANT, borderValue=1.0)
 

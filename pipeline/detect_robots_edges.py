@@ -28,6 +28,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 from oetdm.pipeline.detect_prep import window
+from oetdm.pipeline.detect_robots import polar_offsets
 from oetdm.pipeline.shapes import CogwheelShape
 
 
@@ -69,17 +70,9 @@ def _fill(shape: tuple[int, int], pts: np.ndarray) -> np.ndarray:
     return m
 
 
-@lru_cache(maxsize=64)
-def _offsets(radii: tuple, n_ang: int) -> tuple[np.ndarray, np.ndarray]:
-    r = np.asarray(radii)
-    a = np.arange(n_ang) * (2 * math.pi / n_ang)
-    return ((r[:, None] * np.cos(a)[None]).astype(np.float32),
-            (r[:, None] * np.sin(a)[None]).astype(np.float32))
-
-
 def polar(image: np.ndarray, cx: float, cy: float, radii: np.ndarray, n_ang: int) -> np.ndarray:
     """Bilinear samples of ``image`` on circles about ``(cx, cy)`` (0 outside)."""
-    ox, oy = _offsets(tuple(float(r) for r in radii), n_ang)
+    ox, oy = polar_offsets(tuple(float(r) for r in radii), n_ang)
     return cv2.remap(image, ox + np.float32(cx), oy + np.float32(cy), cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
 

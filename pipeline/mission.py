@@ -283,7 +283,7 @@ def _plan_with_run_in(name: str, starts, ends, blocked: np.ndarray, occupancy: O
     and each run-in's heading."""
     final_blocked = blocked if final_blocked is None else final_blocked
     run_in = s.run_in_factor * radius_um
-    approach = _approach_points(ends, run_in, final_blocked, occupancy, radius_um, area, starts)
+    approach = _approach_points(ends, run_in, final_blocked, occupancy, radius_um, area, starts, stage=name)
     # A robot may start at the edge of the working area (its trap holds it there, or it
     # was caught again where it had been knocked to): the plan's area takes in every start.
     area = _including_disks(area, starts.values(), radius_um + s.robot_margin_um)
@@ -383,8 +383,8 @@ def _clear_disk(blocked: np.ndarray, occupancy: OccupancyGrid, xy, r: float, to:
 
 def _approach_points(drops: dict[int, tuple[float, float]], run_in_um: float, blocked: np.ndarray,
                      occupancy: OccupancyGrid, clearance_um: float,
-                     area: tuple[float, float, float, float], starts=None, directions: int = 24
-                     ) -> dict[int, tuple[tuple[float, float], float]]:
+                     area: tuple[float, float, float, float], starts=None, directions: int = 24,
+                     stage: str = "transport") -> dict[int, tuple[tuple[float, float], float]]:
     """For each end point, the point ``run_in_um`` before it and the heading of the run-in:
     of the directions whose run-in line is clear of obstacles and whose start keeps the
     robot inside the working area, the one whose start lies farthest from the other
@@ -415,7 +415,8 @@ def _approach_points(drops: dict[int, tuple[float, float]], run_in_um: float, bl
             if score > best_score:
                 best, best_score = (start, float(th)), score
         if best is None:
-            raise MissionError(f"transport: no clear straight run-in to the drop at ({x:.0f}, {y:.0f}) µm")
+            end = "pick" if stage == "collect" else "drop"
+            raise MissionError(f"{stage}: no clear straight run-in to the {end} at ({x:.0f}, {y:.0f}) µm")
         chosen[k] = best
     return chosen
 

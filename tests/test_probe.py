@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import resource
 import struct
 import subprocess
 import sys
@@ -139,12 +138,18 @@ def test_detect_refuses_a_huge_frame_before_decoding_it(tmp_path):
     """A 20000² frame took 10 GiB in 25 s; now its header is read and the frame refused."""
     frame = tmp_path / "huge.png"
     _huge_png(frame, 20000)
-    proc = subprocess.run([sys.executable, "-m", "oetdm", "detect", str(frame), "--out", str(tmp_path / "out")],
-                          capture_output=True, text=True, timeout=300, cwd=ROOT)
+    # The command runs under a fresh parent that reports its only child's peak memory (this
+    # process's own RUSAGE_CHILDREN is the largest of every child any earlier test started).
+    measure = ("import resource, subprocess, sys; "
+               "proc = subprocess.run(sys.argv[1:], capture_output=True, text=True); "
+               "sys.stderr.write(proc.stderr); "
+               "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss); sys.exit(proc.returncode)")
+    proc = subprocess.run([sys.executable, "-c", measure, sys.executable, "-m", "oetdm", "detect", str(frame),
+                           "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert proc.returncode == 2, proc.stderr
     assert "20000 × 20000 px" in proc.stderr and "not read" in proc.stderr
-    peak_mib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    assert peak_mib < 1500, peak_mib  # the largest child so far; a decoded frame alone is 381 MiB
+    peak_mib = int(proc.stdout.split()[-1]) / 1024
+    assert peak_mib < 1500, peak_mib  # a decoded frame alone is 381 MiB
 
 
 # ------------------------------------------------------------------ the client

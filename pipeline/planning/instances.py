@@ -75,9 +75,6 @@ def random_instance(size: int, n_robots: int, radius: float, coverage: float, se
     return GridProblem(blocked, agents)
 
 
-
-
-
 def door_instance(size: int, n_robots: int, radius: float, seed: int, door_cells: int | None = None,
                   doors: int = 2) -> GridProblem:
     """Tight passages: two walls (4 cells thick, at a third and two thirds of the side),
@@ -116,4 +113,6 @@ def door_instance(size: int, n_robots: int, radius: float, seed: int, door_cells
         goals.append(g)
     agents = tuple(AgentSpec(f"r{k}", starts[k], goals[k], radius) for k in range(n_robots))
     return GridProblem(blocked, agents)
+
+
 __all__ = ["disk_obstacles", "door_instance", "random_instance", "CELL_MARGIN"]
