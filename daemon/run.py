@@ -51,7 +51,7 @@ class RunSettings:
     """What a run needs to know beyond its devices (µm, µm/s, s)."""
 
     speed_um_s: float = 65.0
-    carry_light: int = 160  # the robots' light in transport, 1-255 (MissionSettings.carry_sprite_value)
+    carry_light: int = 255  # the robots' light in transport, 1-255 (MissionSettings.carry_sprite_value)
     max_speed_um_s: float = 1100.0
     closed_loop: bool = True
     rate_hz: float = 60.0

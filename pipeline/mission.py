@@ -129,10 +129,12 @@ class MissionSettings:
     robot_margin_um: float = 10.0  # planned robots keep this much more apart than touching
     run_in_factor: float = 1.3  # straight run-in before a drop, robot radii (> 1 + target/robot)
     plan_time_limit_s: float = 20.0
-    #: the robots' light while they carry (1-255): a carried sphere slips out when its robot
-    #: jerks, and a robot under full light dashes after a trap that moved while a frame was
-    #: late; dimmer light bounds that dash (tests/bench/bench_missions.py)
-    carry_sprite_value: int = 160
+    #: the robots' light while they carry (1-255). Dimmer light bounds the dash after a trap
+    #: that jumped (tests/bench/bench_carry.py), but it also weakens the torque that turns
+    #: the robot with its sprite: at 160 robots on the simulated rig fell a tooth (60°)
+    #: behind a turn in transport and pushed their target out sideways when they backed
+    #: out of the drop. The default is full light.
+    carry_sprite_value: int = 255
 
 
 def blocked_with_targets(occupancy: OccupancyGrid, targets: list[tuple[float, float, float]]) -> np.ndarray:

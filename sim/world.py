@@ -325,8 +325,7 @@ class World:
         q = self._quad
         c, s = np.cos(self.rob_theta), np.sin(self.rob_theta)
         rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (n, 2, 2)
-        pts = np.einsum("nij,kj->nki", rot, q.points) + self.rob_xy[:, None, :]
-        light = self.light_at(pts)  # (n, k)
+        light = self._light.sample(self._body_points_on_dmd(rot))  # (n, k)
         f_body = light @ q.w_force  # (n, 2)
         torque = light @ q.w_torque
         lit = light @ q.w_lit
@@ -337,6 +336,21 @@ class World:
         f *= np.minimum(1.0, rp.max_speed_um_s / np.maximum(speed, 1e-12))[:, None]
         omega = np.clip(torque * self._turn_scale * gain, -rp.max_turn_rad_s, rp.max_turn_rad_s)
         return f, omega
+
+    def _body_points_on_dmd(self, rot: np.ndarray) -> np.ndarray:
+        """The DMD positions (n, k, 2) of every robot's quadrature points. Over one robot
+        (a few hundred µm) the sample-to-DMD map is its first-order expansion at the robot's
+        centre (the optics' distortion bends it by under 0.1 DMD px there); mapping ~6000
+        points per robot exactly took three quarters of the physics step, and a physics
+        thread that cannot keep real time starves every other thread of the rig."""
+        h = 0.5 * self.params.robot.shape.outer_radius
+        centres = self.rob_xy
+        probes = np.concatenate([centres, centres + (h, 0.0), centres - (h, 0.0),
+                                 centres + (0.0, h), centres - (0.0, h)])
+        d = self.sample_to_dmd(probes).reshape(5, len(centres), 2)
+        jac = np.stack([(d[1] - d[2]) / (2 * h), (d[3] - d[4]) / (2 * h)], axis=-1)  # (n, 2, 2)
+        body_to_dmd = jac @ rot  # robot frame µm -> DMD px
+        return self._quad.points @ body_to_dmd.transpose(0, 2, 1) + d[0][:, None, :]
 
     def _step_robots(self, dt: float) -> None:
         if len(self.rob_xy) == 0:
