@@ -32,6 +32,7 @@ from oetdm.pipeline.mission import (
     SwapTask,
     blocked_with_targets,
     choose_swap,
+    clear_step,
     plan_swap,
     reachable_targets,
     working_area_from_calibration,
@@ -210,8 +211,9 @@ class SwapRun:
                                  run_in_um=MissionSettings().run_in_factor * radius)
 
     def _plan_from(self, robots: dict[int, tuple[float, float, float]], occ: OccupancyGrid,
-                   stage: str) -> list[StagePlan]:
-        """The remaining stages from ``stage`` on, for robots at the given poses."""
+                   stage: str, carrying: frozenset[int] = frozenset()) -> list[StagePlan]:
+        """The remaining stages from ``stage`` on, for robots at the given poses;
+        ``carrying``: robots that hold their target already and wait through a collect."""
         s = self.settings
         busy = {t.robot for t in self.report.tasks}
         idle = {k: p for k, p in robots.items() if k not in busy}
@@ -222,7 +224,7 @@ class SwapRun:
         stages = plan_swap({k: p for k, p in robots.items() if k in busy}, self.report.tasks, self.others,
                            occ, self.area, s.robot_shape.outer_radius, s.target_radius_um,
                            MissionSettings(speed_um_s=s.speed_um_s, carry_sprite_value=s.carry_light),
-                           from_stage=stage)
+                           from_stage=stage, carrying=carrying)
         for st in stages:
             for k, (x, y, th) in idle.items():
                 st.tracks[k] = PoseTrack(np.array([[0.0, x, y, th]]))
@@ -343,7 +345,17 @@ class SwapRun:
         dropped: list[int] = []
         if stage.name == "transport":
             force = {lost.robot} if cargo and lost.state == "mouth" else set()
-            dropped = self._collect_again(sample, found, force)
+            try:
+                dropped = self._collect_again(sample, found, force)
+            except TargetNotSeen as unseen:  # under its robot's body, most likely: step on, look
+                moved = await self._uncover(unseen.task.robot, found, stage)
+                if moved is None:
+                    raise self._never_seen(unseen) from lost
+                scene, sample, occ, found = moved
+                try:
+                    dropped = self._collect_again(sample, found, force)
+                except TargetNotSeen as still:
+                    raise self._never_seen(still) from lost
             if dropped:
                 from_stage = "collect"
                 log.warning("a robot lost its sphere, collecting it again", robots=dropped)
@@ -356,7 +368,9 @@ class SwapRun:
         # debris does not move: the first detection's map stands (a detection mid-run can
         # take a robot's halo or a cluster of targets for debris, and close a drop's run-in)
         plan_occ = occ if self.occupancy is None else self.occupancy
-        stages = await anyio.to_thread.run_sync(self._plan_from, found, plan_occ, from_stage)
+        # the robots that still carry theirs wait where they are while the others collect
+        carrying = frozenset(t.robot for t in self.report.tasks if t.robot not in dropped) if dropped else frozenset()
+        stages = await anyio.to_thread.run_sync(self._plan_from, found, plan_occ, from_stage, carrying)
         self._robots_px = tuple(_match_robots_px(scene, self.camera_model, found))
         if self.scheduler.governor is not None:
             self.scheduler.governor.clear()
@@ -370,6 +384,57 @@ class SwapRun:
         self.scheduler.resume()
         return stages
 
+    def _never_seen(self, unseen: TargetNotSeen) -> MissionError:
+        """Book a lost target that was looked for and not found; the error that ends the run."""
+        t = unseen.task
+        self.report.undelivered_detail.append({
+            "target": t.target, "robot": t.robot, "goal": [round(v, 1) for v in t.drop],
+            "seen_at": None, "error_um": None,
+            "why": "lost from view: it left its robot in transport and was not seen again"})
+        return MissionError(str(unseen))
+
+    async def _uncover(self, robot: int, found: dict[int, tuple[float, float, float]], stage: StagePlan):
+        """A target that left its robot and is nowhere in view lies under the robot's body
+        (it slipped out behind, the robot went on over it). Step that robot one radius on,
+        the way its trap was going (or to a side, where that is not clear), the others
+        held where they stand, and look again: ``(scene, sample, occupancy, found)``, or
+        None when no step is clear."""
+        assert self.scheduler is not None and self.occupancy is not None
+        r = self.settings.robot_shape.outer_radius
+        x, y, th = found[robot]
+        tau = self.scheduler.run_time_s
+        track = stage.tracks[robot]
+        ahead = np.subtract(track.pose_at(tau + 1.0)[:2], track.pose_at(tau)[:2])
+        way = math.atan2(ahead[1], ahead[0]) if np.hypot(*ahead) > 1.0 else th
+        others = [p[:2] for k, p in found.items() if k != robot]
+        for turn in (0.0, math.pi / 4, -math.pi / 4, math.pi / 2, -math.pi / 2):
+            end = (x + r * math.cos(way + turn), y + r * math.sin(way + turn))
+            if clear_step((x, y), end, others, r, self.occupancy, self.area):
+                break
+        else:
+            log.warning("no clear step to uncover a lost target", robot=robot)
+            return None
+        log.info("stepping a robot on to uncover its lost target", robot=robot, to=[round(v) for v in end])
+        step_s = r / self.settings.speed_um_s
+        tracks = {k: PoseTrack(np.array([[0.0, *p]])) for k, p in found.items()}
+        tracks[robot] = PoseTrack(np.array([[0.0, x, y, th], [step_s, *end, th]]))
+        step = StagePlan("uncover", tracks, hold_always=list(self.scheduler.last_annuli),
+                         sprite_value=stage.sprite_value)
+        self._stage = step  # no cargo is watched on this step: its robot's chamber is empty
+        self.scheduler.resume()
+        try:
+            await self.scheduler.run_stage(step)
+        finally:
+            self.scheduler.pause()
+            self._stage = stage
+        scene, sample, occ = await self.detect_again()
+        again = _match_robots(sample, self.scheduler.last_poses, sorted(stage.tracks))
+        if again is None:
+            return None
+        self.scheduler.last_poses = [again[k] for k in sorted(again)]
+        await self.scheduler.hold(self.settings.settle_s)
+        return scene, sample, occ, again
+
     def _collect_again(self, sample: Scene, found: dict[int, tuple[float, float, float]],
                        force: set[int] = frozenset()) -> list[int]:
         """After a robot was caught again in transport: does every robot still carry its
@@ -377,7 +442,7 @@ class SwapRun:
         it gets its pick moved to where the target now lies (the nearest free target not
         held as another's, within reach). The robots in ``force`` collect theirs again
         even when it is still near (at the chamber's mouth). Returns the robots that lost
-        theirs; with any, the run collects again. Raises :class:`MissionError` when a
+        theirs; with any, the run collects again. Raises :class:`TargetNotSeen` when a
         lost target is not seen."""
         chamber = self.settings.robot_shape.chamber_radius
         seen = [(t.x, t.y) for t in sample.targets]
@@ -388,8 +453,10 @@ class SwapRun:
         dropped = sorted(k for k in busy if k not in carried)
         if not dropped:
             return []
+        # every target that stays (or rides on) claims the nearest seen within a drift: a
+        # robot passing by pulls an unmoved target some tens of µm, and it is not the lost one
         held = [(x, y) for x, y, _ in self.others] + list(carried.values())
-        free = [p for p in seen if min((math.dist(p, h) for h in held), default=math.inf) > 20.0]
+        free = _unclaimed(seen, held, within_um=60.0)
         tasks = []
         for t in self.report.tasks:
             if t.robot in carried:
@@ -397,13 +464,7 @@ class SwapRun:
                 continue
             near = min(free, key=lambda p: math.dist(p, found[t.robot][:2]), default=None)
             if near is None or math.dist(near, found[t.robot][:2]) > 6 * self.settings.robot_shape.outer_radius:
-                self.report.undelivered_detail.append({
-                    "target": t.target, "robot": t.robot, "goal": [round(v, 1) for v in t.drop],
-                    "seen_at": None, "error_um": None,
-                    "why": "lost from view: it left its robot in transport and was not seen again"})
-                raise MissionError(f"robot {t.robot} lost its target {t.target} in transport and it was "
-                                   f"not seen again (robot at ({found[t.robot][0]:.0f}, "
-                                   f"{found[t.robot][1]:.0f}) µm)")
+                raise TargetNotSeen(t, found[t.robot])
             free.remove(near)
             tasks.append(replace(t, pick=near))
         self.report.tasks = tasks
@@ -702,6 +763,30 @@ def _match_robots_px(scene: Scene, camera: CameraModel, found: dict[int, tuple[f
         r = min(scene.robots, key=lambda r: math.hypot(r.x - px, r.y - py))
         out.append(replace(r, id=k))
     return out
+
+
+class TargetNotSeen(MissionError):
+    """A target that left its robot is nowhere in view."""
+
+    def __init__(self, task: SwapTask, robot_at: tuple[float, float, float]):
+        super().__init__(f"robot {task.robot} lost its target {task.target} in transport and it was "
+                         f"not seen again (robot at ({robot_at[0]:.0f}, {robot_at[1]:.0f}) µm)")
+        self.task = task
+
+
+def _unclaimed(seen: list[tuple[float, float]], known: list[tuple[float, float]],
+               within_um: float) -> list[tuple[float, float]]:
+    """The ``seen`` points left once each ``known`` point has claimed the nearest seen one
+    within ``within_um`` (µm), closest pairs first, each seen point claimed at most once."""
+    pairs = sorted((math.dist(p, q), i, j) for i, p in enumerate(seen) for j, q in enumerate(known)
+                   if math.dist(p, q) <= within_um)
+    taken: set[int] = set()
+    claimed: set[int] = set()
+    for _, i, j in pairs:
+        if i not in taken and j not in claimed:
+            taken.add(i)
+            claimed.add(j)
+    return [p for i, p in enumerate(seen) if i not in taken]
 
 
 def _to_segment(p, a, b) -> float:

@@ -192,11 +192,14 @@ def plan_swap(robots: dict[int, tuple[float, float, float]], tasks: list[SwapTas
               other_targets: list[tuple[float, float, float]], occupancy: OccupancyGrid,
               working_area_um: tuple[float, float, float, float], robot_radius_um: float,
               target_radius_um: float, settings: MissionSettings | None = None,
-              from_stage: str = "collect") -> list[StagePlan]:
+              from_stage: str = "collect", carrying: frozenset[int] | set[int] = frozenset()) -> list[StagePlan]:
     """The checked stages of a swap. ``robots``: id -> (x, y, θ) µm/rad, sample frame;
     ``other_targets``: targets not moved, ``(x, y, r)`` µm, kept clear of.
     ``from_stage="transport"`` re-plans from robots that already carry their targets
-    (after a robot was lost and caught again): transport and release only."""
+    (after a robot was lost and caught again): transport and release only. ``carrying``:
+    in a collect re-planned mid-transport, the robots that still hold their target (their
+    pick is where they stand); they stand still through the collect, obstacles to the
+    robots collecting again, and carry on in transport."""
     if from_stage not in ("collect", "transport"):
         raise MissionError(f"cannot re-plan from the {from_stage} stage")
     s = settings or MissionSettings()
@@ -211,6 +214,10 @@ def plan_swap(robots: dict[int, tuple[float, float, float]], tasks: list[SwapTas
     if from_stage == "transport":
         return _plan_transport_release(starts, {k: p[2] for k, p in robots.items()}, by_robot,
                                        clear, occupancy, working_area_um, robot_radius_um, s)
+    held = {k: robots[k] for k in sorted(carrying) if k in robots}
+    if len(held) == len(robots):
+        raise MissionError("collect: every robot already carries its target")
+    collecting = {k: p for k, p in robots.items() if k not in held}
     # Collect: every moved target but the robot's own blocks the way; a robot's own
     # target is cleared from the map so its chamber can close over it.
     blocked_collect = blocked_with_targets(
@@ -220,21 +227,28 @@ def plan_swap(robots: dict[int, tuple[float, float, float]], tasks: list[SwapTas
     for x, y, _ in robots.values():
         _clear_disk(blocked_collect, occupancy, (x, y), robot_radius_um + 2 * occupancy.resolution_um,
                     to=False)
+    # A robot that still carries its target waits where it stands, in the others' way.
+    for x, y, _ in held.values():
+        _clear_disk(blocked_collect, occupancy, (x, y), robot_radius_um, to=True)
     # The robots find their way to the run-in starts with every target in the way; only the
     # straight run-in may then close a chamber over its own target.
     blocked_run_in = blocked_collect.copy()
     for t in tasks:
-        _clear_disk(blocked_run_in, occupancy, t.pick, target_radius_um + s.target_clearance_um)
+        if t.robot in collecting:
+            _clear_disk(blocked_run_in, occupancy, t.pick, target_radius_um + s.target_clearance_um)
     collect_paths, collect_heading = _plan_with_run_in(
-        "collect", starts, picks, blocked_collect, occupancy, robot_radius_um, working_area_um, s,
-        final_blocked=blocked_run_in)
+        "collect", {k: starts[k] for k in collecting}, {k: picks[k] for k in collecting},
+        blocked_collect, occupancy, robot_radius_um, working_area_um, s, final_blocked=blocked_run_in)
     # Turn in place first, every robot for as long as the slowest turn, so the slot faces
     # the target all along the approach; shifting every path by the same time keeps the
     # plan collision-free.
-    turn_s = max(abs(_angle_diff(collect_heading[k], robots[k][2])) / s.turn_rad_s for k in robots)
-    collect = StagePlan("collect", {
-        k: turn_then_follow(collect_paths[k], robots[k][2], collect_heading[k], turn_s) for k in robots},
-        hold_until_arrival={k: picks[k] for k in robots})
+    turn_s = max(abs(_angle_diff(collect_heading[k], robots[k][2])) / s.turn_rad_s for k in collecting)
+    tracks = {k: turn_then_follow(collect_paths[k], robots[k][2], collect_heading[k], turn_s) for k in collecting}
+    for k, (x, y, th) in held.items():
+        tracks[k] = PoseTrack(np.array([[0.0, x, y, th]]))
+        collect_heading[k] = th
+    collect = StagePlan("collect", dict(sorted(tracks.items())),
+                        hold_until_arrival={k: picks[k] for k in collecting})
 
     return [collect] + _plan_transport_release(picks, collect_heading, by_robot, clear, occupancy,
                                                working_area_um, robot_radius_um, s)
@@ -391,36 +405,90 @@ def _approach_points(drops: dict[int, tuple[float, float]], run_in_um: float, bl
     of the directions whose run-in line is clear of obstacles and whose start keeps the
     robot inside the working area, the one whose start lies farthest from the other
     robots' ends and run-in starts (up to a robot's reach), and nearest the robot's own
-    start (``starts``: id -> (x, y)), so it need not go round its target."""
+    start (``starts``: id -> (x, y)), so it need not go round its target. Every robot runs
+    in at once, in the same time: no two run-ins may bring their robots (``clearance_um``
+    in radius) closer than touching on the way; the best-scored choice that keeps them
+    apart is taken."""
     from scipy.ndimage import distance_transform_edt
 
     res = occupancy.resolution_um
     free = distance_transform_edt(~blocked.astype(bool)) * res
     angles = np.arange(directions) * (2 * math.pi / directions)
-    chosen: dict[int, tuple[tuple[float, float], float]] = {}
+    options: dict[int, list[tuple[tuple[float, float], float]]] = {}
     for k in sorted(drops):
         x, y = drops[k]
-        others = [drops[j] for j in drops if j != k] + [chosen[j][0] for j in chosen]
-        best, best_score = None, -math.inf
+        options[k] = []
         for th in angles:
             line = [(x - f * run_in_um * math.cos(th), y - f * run_in_um * math.sin(th))
                     for f in np.linspace(0, 1, 9)]
             if any(_clearance_at(free, occupancy, p) < clearance_um + res for p in line):
                 continue
             start = line[-1]
-            if not (area[0] + clearance_um <= start[0] <= area[2] - clearance_um
+            if (area[0] + clearance_um <= start[0] <= area[2] - clearance_um
                     and area[1] + clearance_um <= start[1] <= area[3] - clearance_um):
-                continue
-            score = min(min((math.dist(start, o) for o in others), default=math.inf), 4 * clearance_um)
-            if starts is not None:
-                score -= 0.5 * math.dist(start, starts[k])
-            if score > best_score:
-                best, best_score = (start, float(th)), score
-        if best is None:
+                options[k].append((start, float(th)))
+        if not options[k]:
             end = "pick" if stage == "collect" else "drop"
             raise MissionError(f"{stage}: no clear straight run-in to the {end} at ({x:.0f}, {y:.0f}) µm")
-        chosen[k] = best
-    return chosen
+
+    def score(k: int, start, chosen) -> float:
+        others = [drops[j] for j in drops if j != k] + [chosen[j][0] for j in chosen]
+        value = min(min((math.dist(start, o) for o in others), default=math.inf), 4 * clearance_um)
+        return value - (0.5 * math.dist(start, starts[k]) if starts is not None else 0.0)
+
+    order = sorted(drops)
+    need = 2 * clearance_um + res
+    budget = [20000]  # choices tried before giving up (24 directions, a handful of robots)
+
+    def search(chosen: dict) -> dict | None:
+        if len(chosen) == len(order):
+            return chosen
+        k = order[len(chosen)]
+        for start, th in sorted(options[k], key=lambda o: -score(k, o[0], chosen)):
+            budget[0] -= 1
+            if budget[0] < 0:
+                return None
+            if all(run_ins_apart(start, drops[k], chosen[j][0], drops[j], need) for j in chosen):
+                found = search({**chosen, k: (start, th)})
+                if found is not None:
+                    return found
+        return None
+
+    found = search({})
+    if found is None:
+        raise MissionError(f"{stage}: no straight run-ins keep robots {order} apart as they run in together")
+    return found
+
+
+def run_ins_apart(a0, a1, b0, b1, need_um: float) -> bool:
+    """Whether two robots moving straight from ``a0`` to ``a1`` and from ``b0`` to ``b1``
+    (µm) at once, over the same time, keep their centres at least ``need_um`` apart."""
+    d0 = np.subtract(a0, b0, dtype=float)
+    dv = np.subtract(a1, a0, dtype=float) - np.subtract(b1, b0, dtype=float)
+    vv = float(dv @ dv)
+    f = 0.0 if vv < 1e-12 else min(max(-float(d0 @ dv) / vv, 0.0), 1.0)
+    return float(np.hypot(*(d0 + f * dv))) >= need_um
+
+
+def clear_step(start, end, others, radius_um: float, occupancy: OccupancyGrid,
+               area: tuple[float, float, float, float], gap_um: float = 10.0) -> bool:
+    """Whether one robot (``radius_um``) may move straight from ``start`` to ``end`` (µm)
+    while the robots at ``others`` stand still: clear of debris, at least ``gap_um``
+    from every other robot's disk, and inside ``area`` all the way."""
+    from scipy.ndimage import distance_transform_edt
+
+    free = distance_transform_edt(~occupancy.blocked.astype(bool)) * occupancy.resolution_um
+    a, b = np.asarray(start, float), np.asarray(end, float)
+    n = max(2, int(math.dist(a, b) / occupancy.resolution_um) + 2)
+    for p in (a + f * (b - a) for f in np.linspace(0.0, 1.0, n)):
+        if not (area[0] + radius_um <= p[0] <= area[2] - radius_um
+                and area[1] + radius_um <= p[1] <= area[3] - radius_um):
+            return False
+        if _clearance_at(free, occupancy, p) < radius_um + occupancy.resolution_um:
+            return False
+        if any(math.dist(p, o) < 2 * radius_um + gap_um for o in others):
+            return False
+    return True
 
 
 def _clearance_at(free: np.ndarray, occupancy: OccupancyGrid, xy) -> float:

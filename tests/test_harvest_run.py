@@ -89,7 +89,8 @@ def test_harvest_over_zenoh_brings_every_reachable_target_to_the_depot_in_rounds
             st = svc.state()
             if not seen or seen[-1] != (st["state"], st["stage"]):
                 seen.append((st["state"], st["stage"]))
-            if st["state"] in ("idle", "holding") and len(seen) > 2:
+            # the run's end, not its state: "holding" is also a step of a cargo recovery
+            if svc.service.run.finished.is_set():
                 break
             time.sleep(0.1)
         rc, status = svc.client("status")

@@ -14,6 +14,7 @@ from oetdm.pipeline.mission import (
     moved_apart,
     plan_swap,
     reachable_targets,
+    run_ins_apart,
     turn_then_follow,
     with_headings,
 )
@@ -222,3 +223,71 @@ def test_robots_apart_keep_their_starts():
     robots, tasks, occ, area, r = pressed_pair(15.0)
     starts = {k: p[:2] for k, p in robots.items()}
     assert moved_apart(starts, r, 20.0, occ.blocked, occ, area) == starts
+
+
+def test_run_ins_that_cross_are_told_from_run_ins_side_by_side():
+    # head on along one line: 260 µm apart at the start, 0 halfway
+    assert not run_ins_apart((1000, 0), (1260, 0), (1260, 0), (1000, 0), 200.0)
+    # side by side, both moving right: 250 µm apart all along
+    assert run_ins_apart((1000, 0), (1130, 0), (1000, 250), (1130, 250), 200.0)
+    # apart at both ends, crossing in the middle (an X)
+    assert not run_ins_apart((0, 0), (300, 300), (0, 300), (300, 0), 200.0)
+
+
+def carved(*segments, r: float = 120.0) -> OccupancyGrid:
+    """A map blocked everywhere but within ``r`` of the given segments ((x0, y0), (x1, y1))."""
+    n = 400
+    yy, xx = (np.mgrid[0:n, 0:n] + 0.5) * RES
+    free = np.zeros((n, n), bool)
+    for (x0, y0), (x1, y1) in segments:
+        d = np.subtract((x1, y1), (x0, y0))
+        f = np.clip(((xx - x0) * d[0] + (yy - y0) * d[1]) / max(d @ d, 1e-9), 0, 1)
+        free |= np.hypot(xx - x0 - f * d[0], yy - y0 - f * d[1]) <= r
+    return OccupancyGrid(~free, RES)
+
+
+def test_run_ins_together_never_bring_two_robots_closer_than_touching():
+    from oetdm.pipeline.mission import _approach_points
+
+    a, b = (1000.0, 1000.0), (1300.0, 1000.0)
+    # robot 0 can only come in from the right, robot 1 only from the left: their run-ins,
+    # run at once, start 40 µm apart
+    occ = carved((a, (1130.0, 1000.0)), (b, (1170.0, 1000.0)))
+    with pytest.raises(MissionError, match="collect: no straight run-ins keep robots"):
+        _approach_points({0: a, 1: b}, 130.0, occ.blocked, occ, 100.0, (0, 0, 2000, 2000), stage="collect")
+    # robot 0 may also come in from above: it does, and robot 1 from the left
+    occ = carved((a, (1130.0, 1000.0)), (a, (1000.0, 1130.0)), (b, (1170.0, 1000.0)))
+    chosen = _approach_points({0: a, 1: b}, 130.0, occ.blocked, occ, 100.0, (0, 0, 2000, 2000))
+    assert chosen[0][0] == pytest.approx((1000.0, 1130.0), abs=1e-6)
+    assert chosen[1][0] == pytest.approx((1170.0, 1000.0), abs=1e-6)
+    # in the open, three robots near each other: every pair of run-ins keeps them apart
+    occ = OccupancyGrid(np.zeros((400, 400), bool), RES)
+    ends = {0: (1000.0, 1000.0), 1: (1240.0, 1000.0), 2: (1120.0, 1220.0)}
+    chosen = _approach_points(ends, 130.0, occ.blocked, occ, 100.0, (0, 0, 2000, 2000),
+                              starts={0: (1400.0, 1000.0), 1: (800.0, 1000.0), 2: (1120.0, 700.0)})
+    for i in ends:
+        for j in ends:
+            if i < j:
+                assert run_ins_apart(chosen[i][0], ends[i], chosen[j][0], ends[j], 200.0), chosen
+
+
+def test_a_collect_again_leaves_the_robots_that_still_carry_standing_in_the_way():
+    """Mid-transport robot 1 lost its target, robot 0 still carries its own: robot 0
+    waits where it stands through the collect (it would back out and spill its target
+    if it ran in again) and robot 1 goes round it; then both carry on."""
+    r = 100.0
+    occ = OccupancyGrid(np.zeros((600, 600), bool), RES)
+    robots = {0: (1500.0, 1500.0, 0.3), 1: (1500.0, 1250.0, 0.0)}
+    tasks = [SwapTask(0, 0, (1500.0, 1500.0), (600.0, 2200.0)),   # robot 0's pick: where it stands
+             SwapTask(1, 1, (1500.0, 1800.0), (2400.0, 2200.0))]  # robot 1's target: beyond robot 0
+    collect, transport, release = plan_swap(robots, tasks, [], occ, (0.0, 0.0, 3000.0, 3000.0), r, 5.0,
+                                            carrying={0})
+    assert set(collect.tracks) == {0, 1} and set(collect.hold_until_arrival) == {1}
+    for t in np.linspace(0.0, collect.duration_s, 200):
+        assert collect.tracks[0].pose_at(t) == pytest.approx(robots[0])
+        assert math.dist(collect.tracks[1].pose_at(t)[:2], robots[0][:2]) >= 2 * r - 1e-6
+    assert collect.tracks[1].pose_at(collect.duration_s)[:2] == pytest.approx(tasks[1].pick)
+    assert transport.tracks[0].pose_at(0.0)[:2] == pytest.approx(robots[0][:2])
+    assert transport.tracks[0].pose_at(transport.duration_s)[:2] == pytest.approx(tasks[0].drop)
+    with pytest.raises(MissionError, match="every robot already carries"):
+        plan_swap(robots, tasks, [], occ, (0.0, 0.0, 3000.0, 3000.0), r, 5.0, carrying={0, 1})

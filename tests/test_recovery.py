@@ -44,6 +44,7 @@ async def swap_with_a_knock(seed: int, knock_um: float, drops_load: bool = False
                         world.sph_carrier[carried] = -1
                     knocked["robot"] = k
                     knocked["carrying"] = np.flatnonzero(carried).tolist()
+                    knocked["t_s"] = world.t_s
 
             async with anyio.create_task_group() as tg:
                 tg.start_soon(knock)
@@ -77,7 +78,12 @@ def test_a_robot_that_lost_its_sphere_collects_it_again():
     report, world, states, knocked = anyio.run(swap_with_a_knock, 1, 150.0, True)
     assert knocked["carrying"], "the knocked robot carried nothing"
     assert report.ok, report.error
-    assert any(r.get("from_stage") == "collect" for r in report.replans), report.replans
+    # The trap pulls the knocked robot back over the sphere it left behind: either its
+    # chamber closes over it again on the way (the world says so) or the run collects it.
+    caught_again = any(e.kind == "captured" and e.other in knocked["carrying"] and e.t_s > knocked["t_s"]
+                       for e in world.events)
+    assert caught_again or any(r.get("from_stage") == "collect" for r in report.replans), (
+        report.replans, _sphere_events(world))
     for task in report.tasks:
         final = min(world.sph_xy, key=lambda p: math.dist(p, task.drop))
         assert math.dist(final, task.drop) < 15.0, (task, report.replans, _sphere_events(world))

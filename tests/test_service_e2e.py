@@ -8,9 +8,11 @@ from __future__ import annotations
 import json
 import time
 
+import pytest
 from service_fixtures import ServiceThread, wait_for_run_clock_to_pass
 
 
+@pytest.mark.timeout(600)
 def test_swap_pause_resume_hostile_payloads_and_a_camera_fault(tmp_path):
     with ServiceThread(tmp_path) as svc:
         rc, reply = svc.client("status")
@@ -39,7 +41,11 @@ def test_swap_pause_resume_hostile_payloads_and_a_camera_fault(tmp_path):
         rc, reply = svc.client("swap", "{}")  # busy: refused, the run goes on
         assert not reply["ok"] and "swap" in reply["error"]
 
-        rc, reply = svc.client("pause")
+        for _ in range(20):  # a cargo recovery holds the rig for a few seconds: pause once it runs
+            svc.wait_for(lambda s: s["state"] == "running", 120, "the run to go on")
+            rc, reply = svc.client("pause")
+            if reply["ok"] or "while holding" not in reply["error"]:
+                break
         assert reply["ok"], reply
         sched = svc.service.run.scheduler
         frozen = sched.run_time_s
@@ -63,7 +69,7 @@ def test_swap_pause_resume_hostile_payloads_and_a_camera_fault(tmp_path):
         rc, reply = svc.client("resume")
         assert reply["ok"], reply
 
-        svc.wait_for(lambda s: s["state"] == "idle", 240, "the run to end")
+        svc.wait_for(lambda s: svc.service.run.finished.is_set(), 400, "the run to end")
         rc, reply = svc.client("status")
         assert reply["last_run"]["ok"], reply["last_run"]
         world = svc.service.rig.world
