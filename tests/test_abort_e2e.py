@@ -17,23 +17,29 @@ def test_abort_during_calibration_stops_it_at_once(tmp_path):
     with ServiceThread(tmp_path) as svc:
         # A longer exposure (at the camera itself) makes the dot sequence take seconds.
         svc.service.rig.twins["camera"].set_exposure(300.0)
+        camera = svc.service.rig.camera
+        snaps: list[float] = []  # when each calibration frame was asked for
+        snap = camera.snap
+
+        async def counted_snap(*args, **kwargs):
+            snaps.append(time.monotonic())
+            return await snap(*args, **kwargs)
+
+        camera.snap = counted_snap
         rc, reply = svc.client("swap", "{}")
         assert reply["ok"], reply
-        svc.wait_for(lambda s: s["state"] == "calibrating", 30, "calibrating")
-        time.sleep(0.5)
-        t0 = time.monotonic()
+        svc.wait_for(lambda s: s["state"] == "calibrating" and len(snaps) >= 2, 60, "calibrating")
         rc, reply = svc.client("abort", '{"reason": "wrong sample"}')
+        t_abort = time.monotonic()  # the abort is in once its reply is back
         assert reply["ok"], reply
-        svc.wait_for(lambda s: s["state"] == "idle", 10, "idle after the abort")
-        # The run itself ends at the next calibration frame, well before calibration would.
-        t_end = time.monotonic() + 10
-        while time.monotonic() < t_end and svc.service.run.report.error is None:
-            time.sleep(0.1)
-        ended_s = time.monotonic() - t0
+        svc.wait_for(lambda s: s["state"] == "idle", 60, "idle after the abort")  # hang guard
+        svc.wait_for(lambda s: svc.service.run.finished.is_set(), 60, "the run to end")
         report = svc.service.run.report
         assert report.error is not None and report.error.startswith("aborted"), report.error
         assert "calibration" in report.error
-        assert ended_s < 5.0, ended_s
+        # The run ends at the next calibration frame (counted, not timed: a busy machine
+        # makes frames slow, not more of them); a calibration takes dozens of frames.
+        assert sum(t > t_abort for t in snaps) <= 1, (len(snaps), snaps)
         assert svc.service.calibration is None  # nothing half-done was kept
         time.sleep(0.5)
         projector = svc.service.rig.projector

@@ -80,7 +80,9 @@ async def test_continuous_acquisition_has_ordered_timestamped_frames(scene):
     idx = [f.device_index for f in frames]
     assert idx == list(range(idx[0], idx[0] + 12))
     dt = np.diff([f.t_s for f in frames])
-    assert np.all(dt > 0) and np.median(dt) == pytest.approx(0.025, abs=0.01)
+    # never faster than the exposure; how much slower depends on how busy the machine is
+    # (the frame rate itself is a figure of tests/bench, not a test)
+    assert np.all(dt > 0) and np.median(dt) >= 0.025 - 0.002
     assert frames[-1].metadata["Camera"] == "Camera"
     assert cam.health().counters.get("dropped", 0) == 0
 

@@ -172,3 +172,17 @@ def test_an_undelivered_target_is_named_with_where_it_lies_and_why():
     assert by_target[9]["seen_at"] is None and by_target[9]["why"].startswith("slipped out")
     text = _describe(by_target[4])
     assert "target 4" in text and "robot 0" in text and "(1290, 1020)" in text
+
+
+def test_a_target_that_drifted_is_not_taken_for_the_lost_one():
+    """Each target that stays claims the nearest seen within its drift, one each; only the
+    seen targets left over may be the lost one."""
+    from oetdm.daemon.run import _unclaimed
+
+    known = [(1000.0, 1000.0), (1300.0, 1000.0)]
+    seen = [(1038.0, 1000.0),  # the first known target, pulled 38 µm by a passing robot
+            (1300.0, 1004.0),  # the second, where it was
+            (1100.0, 1000.0)]  # nearer the first than 100 µm, but the first is claimed already
+    assert _unclaimed(seen, known, within_um=60.0) == [(1100.0, 1000.0)]
+    assert _unclaimed(seen, known, within_um=20.0) == [(1038.0, 1000.0), (1100.0, 1000.0)]
+    assert _unclaimed(seen, [], within_um=60.0) == seen
