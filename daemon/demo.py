@@ -127,11 +127,13 @@ def summarise(report: RunReport, world: World, start_truth: np.ndarray, opts: De
     """The demo's JSON summary, scored against the world's ground truth (sample µm)."""
     spheres = []
     for task in report.tasks:
-        i = int(np.argmin(np.hypot(*(start_truth - task.pick).T)))  # the world's sphere
+        # the world's sphere: the one where the run first chose it (a re-collect moves the pick)
+        first = report.first_picks.get(task.target, task.pick)
+        i = int(np.argmin(np.hypot(*(start_truth - first).T)))
         final = world.sph_xy[i]
         spheres.append({
             "id": task.target, "robot": task.robot,
-            "start": [round(float(v), 2) for v in task.pick],
+            "start": [round(float(v), 2) for v in first],
             "goal": [round(float(v), 2) for v in task.drop],
             "final": [round(float(v), 2) for v in final],
             "error_um": round(math.dist(final, task.drop), 2),

@@ -83,6 +83,9 @@ class RunReport:
     plan_s: float | None = None
     durations_s: dict[str, float] = field(default_factory=dict)
     tasks: list[SwapTask] = field(default_factory=list)
+    #: target id -> where it lay when the run chose it (µm); a task's pick moves when the
+    #: target is collected again, this does not
+    first_picks: dict[int, tuple[float, float]] = field(default_factory=dict)
     detected_final: dict[int, tuple[float, float]] = field(default_factory=dict)
     scheduler: dict = field(default_factory=dict)
     max_lag_um: dict[int, float] = field(default_factory=dict)
@@ -202,6 +205,7 @@ class SwapRun:
         moved = {t.target for t in tasks}
         self.others = [(x, y, s.target_radius_um) for i, (x, y) in enumerate(targets) if i not in moved]
         self.report.tasks = tasks
+        self.report.first_picks = {t.target: t.pick for t in tasks}
         return self._plan_from(robots, occ, "collect")
 
     def _reachable(self, targets: list[tuple[float, float]], occ: OccupancyGrid) -> list[int]:
@@ -348,7 +352,7 @@ class SwapRun:
             try:
                 dropped = self._collect_again(sample, found, force)
             except TargetNotSeen as unseen:  # under its robot's body, most likely: step on, look
-                moved = await self._uncover(unseen.task.robot, found, stage)
+                moved = await self._uncover(unseen.task.robot, scene, found, stage)
                 if moved is None:
                     raise self._never_seen(unseen) from lost
                 scene, sample, occ, found = moved
@@ -393,7 +397,8 @@ class SwapRun:
             "why": "lost from view: it left its robot in transport and was not seen again"})
         return MissionError(str(unseen))
 
-    async def _uncover(self, robot: int, found: dict[int, tuple[float, float, float]], stage: StagePlan):
+    async def _uncover(self, robot: int, scene: Scene, found: dict[int, tuple[float, float, float]],
+                       stage: StagePlan):
         """A target that left its robot and is nowhere in view lies under the robot's body
         (it slipped out behind, the robot went on over it). Step that robot one radius on,
         the way its trap was going (or to a side, where that is not clear), the others
@@ -421,9 +426,16 @@ class SwapRun:
         step = StagePlan("uncover", tracks, hold_always=list(self.scheduler.last_annuli),
                          sprite_value=stage.sprite_value)
         self._stage = step  # no cargo is watched on this step: its robot's chamber is empty
+        self._robots_px = tuple(_match_robots_px(scene, self.camera_model, found))  # tracked from here
+        if self.scheduler.governor is not None:
+            self.scheduler.governor.clear()
+        self._traps_at_frame = {}
         self.scheduler.resume()
         try:
             await self.scheduler.run_stage(step)
+        except (RobotLost, CargoLost) as exc:
+            log.warning("the step to uncover a lost target failed", robot=robot, error=str(exc))
+            return None
         finally:
             self.scheduler.pause()
             self._stage = stage
