@@ -375,10 +375,7 @@ class SwapRun:
         # the robots that still carry theirs wait where they are while the others collect
         carrying = frozenset(t.robot for t in self.report.tasks if t.robot not in dropped) if dropped else frozenset()
         stages = await anyio.to_thread.run_sync(self._plan_from, found, plan_occ, from_stage, carrying)
-        self._robots_px = tuple(_match_robots_px(scene, self.camera_model, found))
-        if self.scheduler.governor is not None:
-            self.scheduler.governor.clear()
-        self._traps_at_frame = {}
+        self._track_from(scene, found)
         why = f"{lost}; collecting it again" if cargo and dropped else str(lost)
         self.report.replans.append({"why": why, "stage": stage.name, "from_stage": from_stage})
         if cargo:
@@ -387,6 +384,14 @@ class SwapRun:
         self.machine.transition(State.RUNNING, "robot caught again, stage re-planned")
         self.scheduler.resume()
         return stages
+
+    def _track_from(self, scene: Scene, found: dict[int, tuple[float, float, float]]) -> None:
+        """Track the robots on from where they were caught again, with no lag remembered."""
+        assert self.scheduler is not None
+        self._robots_px = tuple(_match_robots_px(scene, self.camera_model, found))
+        if self.scheduler.governor is not None:
+            self.scheduler.governor.clear()
+        self._traps_at_frame = {}
 
     def _never_seen(self, unseen: TargetNotSeen) -> MissionError:
         """Book a lost target that was looked for and not found; the error that ends the run."""
@@ -426,10 +431,7 @@ class SwapRun:
         step = StagePlan("uncover", tracks, hold_always=list(self.scheduler.last_annuli),
                          sprite_value=stage.sprite_value)
         self._stage = step  # no cargo is watched on this step: its robot's chamber is empty
-        self._robots_px = tuple(_match_robots_px(scene, self.camera_model, found))  # tracked from here
-        if self.scheduler.governor is not None:
-            self.scheduler.governor.clear()
-        self._traps_at_frame = {}
+        self._track_from(scene, found)
         self.scheduler.resume()
         try:
             await self.scheduler.run_stage(step)
