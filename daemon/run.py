@@ -122,6 +122,9 @@ class SwapRun:
         self._cargo = CargoWatch()
         self._lost_from: dict[int, str] = {}  # target -> why it left its robot (for the report)
         self._traps_at_frame: dict[int, tuple[float, float]] = {}  # traps the last tracked frame saw
+        # bumped whenever tracking restarts from a fresh detection; a frame tracked from
+        # before (in flight across a recovery) is dropped rather than undo the restart
+        self._track_epoch = 0
         self.finished = anyio.Event()  # set by whoever runs this task, once it has returned
 
     def abort(self) -> None:
@@ -252,6 +255,7 @@ class SwapRun:
         self.scheduler.last_poses = first_poses
         self._robots_px = tuple(robots_px)
         self._traps_at_frame = {}
+        self._track_epoch += 1
         await self.scheduler.hold(s.settle_s)
         if s.closed_loop and look_first:
             stages = await self._replan_if_drifted(stages)
@@ -392,6 +396,7 @@ class SwapRun:
         if self.scheduler.governor is not None:
             self.scheduler.governor.clear()
         self._traps_at_frame = {}
+        self._track_epoch += 1
 
     def _never_seen(self, unseen: TargetNotSeen) -> MissionError:
         """Book a lost target that was looked for and not found; the error that ends the run."""
@@ -478,7 +483,7 @@ class SwapRun:
                 continue
             near = min(free, key=lambda p: math.dist(p, found[t.robot][:2]), default=None)
             if near is None or math.dist(near, found[t.robot][:2]) > 6 * self.settings.robot_shape.outer_radius:
-                raise TargetNotSeen(t, found[t.robot])
+                raise TargetNotSeen(t, found[t.robot], seen=seen, free=free)
             free.remove(near)
             tasks.append(replace(t, pick=near))
         self.report.tasks = tasks
@@ -519,9 +524,17 @@ class SwapRun:
             except Exception as exc:  # camera fault: hold every trap, wait for the camera
                 await self._hold_for_camera(exc)
                 continue
+            if self.scheduler is not None and self.scheduler.paused:
+                # held (a recovery looks and re-plans, or an operator paused): the robots
+                # are caught again from a fresh detection before anything moves
+                await anyio.sleep(period)
+                continue
+            epoch = self._track_epoch
             carrying = self._carrying(stage)
             robots_px = self._predicted(self._robots_px, traps)
             result, cargo = await anyio.to_thread.run_sync(self._track_frame, frame, robots_px, carrying)
+            if epoch != self._track_epoch:  # tracking restarted while this frame was tracked
+                continue
             self._robots_px = result.robots
             for r in result.robots:
                 if r.id in result.lost:
@@ -755,17 +768,24 @@ class SwapRun:
 
 def _match_robots(sample: Scene, last_poses, ids: list[int], within_um: float = 300.0
                   ) -> dict[int, tuple[float, float, float]] | None:
-    """Each planned robot's detected pose: the detection nearest its last trap (one each)."""
+    """Each planned robot's detected pose: detections and last traps paired one to one
+    with the least total distance (a robot knocked towards a neighbour's trap is not
+    taken for the neighbour), or None when one is farther than ``within_um`` (µm)."""
+    from scipy.optimize import linear_sum_assignment
+
+    traps = [(x, y) for x, y, _th in last_poses]
+    if not traps:
+        return {}
+    if len(sample.robots) < len(traps):
+        return None
+    cost = np.array([[math.dist(t, (r.x, r.y)) for r in sample.robots] for t in traps]).reshape(len(traps), -1)
+    rows, cols = linear_sum_assignment(cost)
+    if np.any(cost[rows, cols] > within_um):
+        return None
     found: dict[int, tuple[float, float, float]] = {}
-    taken: set[int] = set()
-    for k, (x, y, _th) in zip(ids, last_poses):
-        best = min(((math.dist((x, y), (r.x, r.y)), i) for i, r in enumerate(sample.robots)
-                    if i not in taken), default=None)
-        if best is None or best[0] > within_um:
-            return None
-        taken.add(best[1])
-        r = sample.robots[best[1]]
-        found[k] = (r.x, r.y, r.theta)
+    for i, j in zip(rows, cols):
+        r = sample.robots[j]
+        found[ids[i]] = (r.x, r.y, r.theta)
     return found
 
 
@@ -782,9 +802,15 @@ def _match_robots_px(scene: Scene, camera: CameraModel, found: dict[int, tuple[f
 class TargetNotSeen(MissionError):
     """A target that left its robot is nowhere in view."""
 
-    def __init__(self, task: SwapTask, robot_at: tuple[float, float, float]):
+    def __init__(self, task: SwapTask, robot_at: tuple[float, float, float],
+                 seen: list[tuple[float, float]] = (), free: list[tuple[float, float]] = ()):
+        at = robot_at[:2]
+        nearest = sorted(seen, key=lambda p: math.dist(p, at))[:3]
+        told = ", ".join(f"({p[0]:.0f}, {p[1]:.0f}) {math.dist(p, at):.0f} µm"
+                         f"{'' if p in free else ' held as another'}" for p in nearest)
         super().__init__(f"robot {task.robot} lost its target {task.target} in transport and it was "
-                         f"not seen again (robot at ({robot_at[0]:.0f}, {robot_at[1]:.0f}) µm)")
+                         f"not seen again (robot at ({at[0]:.0f}, {at[1]:.0f}) µm; nearest targets seen: "
+                         f"{told or 'none'})")
         self.task = task
 
 

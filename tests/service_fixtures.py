@@ -114,12 +114,13 @@ class ServiceThread:
 
 
 def wait_for_run_clock_to_pass(scheduler, frozen_s: float, timeout_s: float = 60.0) -> None:
-    """Wait until a run's clock has moved past ``frozen_s`` (closed loop: as soon as the
-    robots keep up); fail after ``timeout_s``."""
+    """Wait until a run's clock has moved on from ``frozen_s`` (closed loop: as soon as the
+    robots keep up); fail after ``timeout_s``. Moved on means changed: a stage that ends,
+    or a recovery that re-plans, starts the next stage's clock from zero."""
     t_end = time.monotonic() + timeout_s
     while scheduler.run_time_s == frozen_s and time.monotonic() < t_end:
         time.sleep(0.2)
-    assert scheduler.run_time_s > frozen_s, f"the run clock stayed at {frozen_s} s"
+    assert scheduler.run_time_s != frozen_s, f"the run clock stayed at {frozen_s} s for {timeout_s:.0f} s"
 
 
 def free_point(world: World, margin_um: float = 250.0) -> tuple[float, float]:

@@ -5,6 +5,7 @@ re-plans the stage, and still delivers every sphere."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import anyio
 import numpy as np
@@ -186,3 +187,66 @@ def test_a_target_that_drifted_is_not_taken_for_the_lost_one():
     assert _unclaimed(seen, known, within_um=60.0) == [(1100.0, 1000.0)]
     assert _unclaimed(seen, known, within_um=20.0) == [(1038.0, 1000.0), (1100.0, 1000.0)]
     assert _unclaimed(seen, [], within_um=60.0) == seen
+
+
+def test_robots_caught_again_are_paired_with_their_traps_as_a_whole():
+    """A robot knocked towards its neighbour's trap is still paired with its own: the
+    pairing with the least total distance, not each trap's nearest in turn."""
+    from oetdm.daemon.run import _match_robots
+    from oetdm.pipeline.scene import Robot, Scene
+
+    traps = [(1000.0, 1000.0, 0.0), (1250.0, 1000.0, 0.0)]
+    # robot 1 knocked 110 µm towards trap 0, robot 0 150 µm the other way: trap 0's
+    # nearest detection is robot 1 (140 µm), and taking it would leave robot 0 unmatched
+    seen = Scene(robots=(Robot(1140.0, 1000.0, 100.0, 0.3), Robot(850.0, 1000.0, 100.0, 0.1)), frame="sample")
+    found = _match_robots(seen, traps, [0, 1])
+    assert found == {0: (850.0, 1000.0, 0.1), 1: (1140.0, 1000.0, 0.3)}
+    assert _match_robots(seen, traps, [0, 1], within_um=120.0) is None  # robot 0 is 150 µm off
+    assert _match_robots(Scene(robots=seen.robots[:1], frame="sample"), traps, [0, 1]) is None
+    assert _match_robots(seen, [], []) == {}
+
+
+def test_a_frame_tracked_across_a_restart_of_tracking_is_dropped():
+    """A recovery restarts tracking from a fresh detection while the tracker may be busy
+    with a frame taken before it; that frame's verdicts (robot not found where it was)
+    must not overwrite the restart, or the robot caught again is lost again at once."""
+    from types import SimpleNamespace
+
+    from oetdm.daemon.scheduler import Governor
+    from oetdm.pipeline.scene import Robot
+
+    run = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
+    run.camera_model = SimpleNamespace(camera_to_sample=lambda p: p)
+    run.scheduler = SimpleNamespace(last_traps={}, paused=False, interrupt=None)  # type: ignore[assignment]
+    governor = Governor()
+    stale = Robot(100.0, 100.0, 60.0, id=0)
+    fresh = Robot(400.0, 100.0, 60.0, id=0)
+    run._robots_px = (stale,)
+    frames: list[tuple[float, float]] = []
+
+    async def snap():
+        return np.zeros((8, 8), np.uint16)
+
+    def track_frame(frame, robots_px, carrying):
+        frames.append((robots_px[0].x, robots_px[0].y))
+        if len(frames) == 1:  # the recovery catches the robot again meanwhile
+            run._robots_px = (fresh,)
+            run._track_epoch += 1
+            return SimpleNamespace(robots=(stale,), lost={0}), []
+        return SimpleNamespace(robots=(replace(fresh, x=fresh.x + 1.0),), lost=set()), []
+
+    run._snap = snap  # type: ignore[method-assign]
+    run._track_frame = track_frame  # type: ignore[method-assign]
+
+    async def main():
+        with anyio.move_on_after(60.0):  # a guard only: the loop is stopped by the frame count
+            async with anyio.create_task_group() as tg:
+                tg.start_soon(run._track, governor)
+                while len(frames) < 3:
+                    await anyio.sleep(0.01)
+                tg.cancel_scope.cancel()
+
+    anyio.run(main)
+    assert frames[1] == (fresh.x, fresh.y)  # the second frame looked where the restart said
+    assert governor.missing == {}  # the stale "not found" was dropped
+    assert governor.positions[0][:2] == (401.0, 100.0)
