@@ -430,6 +430,9 @@ class SwapRun:
             log.warning("no clear step to uncover a lost target", robot=robot)
             return None
         log.info("stepping a robot on to uncover its lost target", robot=robot, to=[round(v) for v in end])
+        # still holding (the lost target is not found yet), but one robot moves: say which
+        self.machine.update_progress("uncovering a lost target", uncovering={
+            "robot": robot, "to": [round(v, 1) for v in end]})
         step_s = r / self.settings.speed_um_s
         tracks = {k: PoseTrack(np.array([[0.0, *p]])) for k, p in found.items()}
         tracks[robot] = PoseTrack(np.array([[0.0, x, y, th], [step_s, *end, th]]))
@@ -446,6 +449,7 @@ class SwapRun:
         finally:
             self.scheduler.pause()
             self._stage = stage
+            self.machine.update_progress("uncovering step done", uncovering=None)
         scene, sample, occ = await self.detect_again()
         again = _match_robots(sample, self.scheduler.last_poses, sorted(stage.tracks))
         if again is None:

@@ -39,6 +39,7 @@ def _swap(seed: int, robots: int, record: Path) -> dict:
     return {"task": f"swap, {robots} robots", "seed": seed, "ok": s["ok"], "spheres": len(errors),
             "delivered": sum(e <= 15.0 for e in errors), "errors_um": errors,
             "recollects": len(s["recollects"]), "replans": len(s["replans"]), "robots_lost": s["robots_lost"],
+            "max_lag_um": max(s["max_lag_um"].values(), default=None),
             "wall_s": time.perf_counter() - t, "cause": None if s["ok"] else _cause(s)}
 
 
@@ -83,6 +84,7 @@ async def _harvest_run(seed: int, robots: int) -> dict:
             "delivered": sum(e <= 15.0 for e in errors), "errors_um": errors,
             "recollects": len(report.recollects), "replans": len(report.replans),
             "robots_lost": sum(" lost:" in str(r.get("why", "")) for r in report.replans),
+            "max_lag_um": max(report.max_lag_um.values(), default=None),
             "cause": None if report.ok else (report.error or "unknown"), "moved": int(np.sum(
                 np.hypot(*(world.sph_xy - start).T) > 20.0))}
 
@@ -112,7 +114,8 @@ def _harvest(seed: int, robots: int) -> dict:
 
 def _table(rows: list[dict]) -> str:
     lines = ["| task | runs ok | spheres delivered | median error µm | worst error µm (ok runs) | re-collects "
-             "| re-plans | robots lost | wall s (median) |", "|---|---|---|---|---|---|---|---|---|"]
+             "| re-plans | robots lost | largest lag µm (median of runs) | wall s (median) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for task in dict.fromkeys(r["task"] for r in rows):
         rs = [r for r in rows if r["task"] == task]
         errs = [e for r in rs for e in r["errors_um"]]
@@ -122,12 +125,20 @@ def _table(rows: list[dict]) -> str:
             f"| {sum(r['delivered'] for r in rs)}/{sum(r['spheres'] for r in rs)} "
             f"| {statistics.median(errs):.1f} | {max(ok_errs, default=math.nan):.1f} "
             f"| {sum(r['recollects'] for r in rs)} | {sum(r['replans'] for r in rs)} "
-            f"| {sum(r['robots_lost'] for r in rs)} | {statistics.median(r['wall_s'] for r in rs):.0f} |")
+            f"| {sum(r['robots_lost'] for r in rs)} | {_median_lag(rs)} "
+            f"| {statistics.median(r['wall_s'] for r in rs):.0f} |")
     failed = [r for r in rows if not r["ok"]]
     if failed:
         lines.append("")
         lines += [f"- failed: {r['task']}, seed {r['seed']}: {r['cause']}" for r in failed]
     return "\n".join(lines)
+
+
+def _median_lag(rows: list[dict]) -> str:
+    """The median over runs of each run's largest robot lag behind its trap (µm); a lag of
+    a robot that was lost (infinite) counts as such."""
+    lags = [r["max_lag_um"] for r in rows if r.get("max_lag_um") is not None]
+    return f"{statistics.median(lags):.1f}" if lags else "-"
 
 
 def main(argv: list[str] | None = None) -> int:
