@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import time
 import uuid
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 import anyio
@@ -807,7 +808,7 @@ class TargetNotSeen(MissionError):
     """A target that left its robot is nowhere in view."""
 
     def __init__(self, task: SwapTask, robot_at: tuple[float, float, float],
-                 seen: list[tuple[float, float]] = (), free: list[tuple[float, float]] = ()):
+                 seen: Sequence[tuple[float, float]] = (), free: Sequence[tuple[float, float]] = ()):
         at = robot_at[:2]
         nearest = sorted(seen, key=lambda p: math.dist(p, at))[:3]
         told = ", ".join(f"({p[0]:.0f}, {p[1]:.0f}) {math.dist(p, at):.0f} µm"

@@ -33,7 +33,10 @@ def scene() -> World:
 
 
 def settings(**kw) -> MMCameraSettings:
-    base = dict(exposure_ms=5.0, call_timeout_s=3.0, frame_timeout_s=3.0)
+    # Generous call and frame limits: on a busy machine a render of the simulated frame
+    # took more than 3 s, and these tests are about what the driver does, not how fast the
+    # machine is (frame rates are benchmark figures). The tests of timeouts set their own.
+    base = dict(exposure_ms=5.0, call_timeout_s=30.0, frame_timeout_s=30.0)
     base.update(kw)
     return MMCameraSettings(**base)
 
