@@ -14,7 +14,7 @@ import anyio
 import numpy as np
 import pytest
 from oetdm.daemon.harvest_run import HarvestRun
-from oetdm.daemon.run import RunSettings
+from oetdm.daemon.run import RunSettings, _to_segment
 from oetdm.daemon.run_index import RunIndex
 from oetdm.daemon.state import StateMachine
 from oetdm.devices.config import parse_rig_config
@@ -134,11 +134,17 @@ def test_harvest_near_points_picks_the_targets_detect_gave_in_the_sample_frame(t
     target near it is refused with the point named, before anything moves."""
     world = World(random_layout(4, n_robots=2, n_spheres=4, debris="low"), seed=4)
     with ServiceThread(tmp_path, world=world) as svc:
+        # a sphere near a robot is drawn towards it meanwhile (a busy machine makes the
+        # command's round trip long): the frame was taken somewhere on each sphere's way
+        with svc.service.rig.world_lock:
+            before = world.sph_xy.copy()
         rc, reply = svc.client("detect")
+        with svc.service.rig.world_lock:
+            after = world.sph_xy.copy()
         assert rc == 0 and reply["ok"], reply
         seen = [(t["x"], t["y"]) for t in reply["sample"]["targets"]]
         assert len(seen) == 4
-        assert all(min(math.dist(p, q) for q in world.sph_xy) < 5.0 for p in seen), (seen, world.sph_xy)
+        assert all(min(_to_segment(p, a, b) for a, b in zip(before, after)) < 5.0 for p in seen), (seen, before, after)
         far = free_point(world)
         rc, reply = svc.client("harvest", json.dumps({"depots": [list(far)], "near": [list(far)]}))
         assert rc == 0 and reply["ok"], reply
