@@ -254,9 +254,7 @@ class SwapRun:
         self.moving = True
         self.scheduler.governor = governor
         self.scheduler.last_poses = first_poses
-        self._robots_px = tuple(robots_px)
-        self._traps_at_frame = {}
-        self._track_epoch += 1
+        self._restart_tracking(robots_px)
         await self.scheduler.hold(s.settle_s)
         if s.closed_loop and look_first:
             stages = await self._replan_if_drifted(stages)
@@ -393,9 +391,13 @@ class SwapRun:
     def _track_from(self, scene: Scene, found: dict[int, tuple[float, float, float]]) -> None:
         """Track the robots on from where they were caught again, with no lag remembered."""
         assert self.scheduler is not None
-        self._robots_px = tuple(_match_robots_px(scene, self.camera_model, found))
         if self.scheduler.governor is not None:
             self.scheduler.governor.clear()
+        self._restart_tracking(_match_robots_px(scene, self.camera_model, found))
+
+    def _restart_tracking(self, robots_px) -> None:
+        """Track on from these camera-frame robots; a frame still being tracked is dropped."""
+        self._robots_px = tuple(robots_px)
         self._traps_at_frame = {}
         self._track_epoch += 1
 
