@@ -525,7 +525,7 @@ class SwapRun:
             # traps of when the tracker is done (they moved on meanwhile)
             traps = dict(self.scheduler.last_traps) if self.scheduler is not None else {}
             stage = self._stage
-            t = time.monotonic()
+            t = self.scheduler.clock.now() if self.scheduler is not None else time.monotonic()  # the governor's time
             try:
                 frame = await self._snap()
             except Exception as exc:  # camera fault: hold every trap, wait for the camera

@@ -20,6 +20,7 @@ import anyio
 import anyio.from_thread
 import anyio.lowlevel
 import numpy as np
+from oetdm.daemon.clock import Clock, WallClock
 from oetdm.devices.realtime import request_fifo_priority
 from oetdm.pipeline.mission import StagePlan
 from oetdm.pipeline.patterns import PatternPainter
@@ -171,11 +172,15 @@ class PatternScheduler:
     cannot delay a tick; ``realtime_priority`` (1-99, Linux) asks for ``SCHED_FIFO`` for that
     thread, best effort (:attr:`priority` says what it got). ``on_tick`` then runs on the
     ticker thread; ``hold`` and ``blank`` always use ``show`` on the loop.
+
+    Every deadline is on ``clock`` (:mod:`daemon.clock`; the wall clock by default), and so
+    is the governor's time: a :class:`~oetdm.daemon.clock.SteppedClock` runs the ticks in
+    simulated time, as fast as the CPU allows.
     """
 
     def __init__(self, painter: PatternPainter, show: Callable[[np.ndarray], Awaitable[object]],
                  rate_hz: float = 60.0, max_speed_um_s: float = 1100.0,
-                 governor: Governor | None = None, clock: Callable[[], float] = time.monotonic,
+                 governor: Governor | None = None, clock: Clock | None = None,
                  on_tick: Callable[[str, float, list], None] | None = None,
                  submit: Callable[[np.ndarray], object] | None = None,
                  realtime_priority: int | None = None):
@@ -189,10 +194,9 @@ class PatternScheduler:
         self.period_s = 1.0 / rate_hz
         self.max_speed_um_s = max_speed_um_s
         self.governor = governor  # None: open loop
-        self.clock = clock
+        self.clock: Clock = clock if clock is not None else WallClock()
         self.on_tick = on_tick
         self.stats = TickStats()
-        self.spin_s = 0.002  # last stretch before a deadline waited precisely, s
         self.paused = False
         self.aborted = False
         self.last_poses: list[tuple[float, float, float]] = []
@@ -240,10 +244,10 @@ class PatternScheduler:
         if self.submit is not None:
             return await self._run_stage_on_thread(stage)
         tau = 0.0
-        deadline = self.clock()
+        deadline = self.clock.now()
         while not self.aborted:
             deadline += self.period_s
-            await self._sleep_until(deadline)
+            await self.clock.sleep_until(deadline)
             deadline, now, lateness = self._started(deadline)
             tau, image, render = self._render(stage, tau, now)
             await self.show(image)
@@ -254,7 +258,7 @@ class PatternScheduler:
     def _started(self, deadline: float) -> tuple[float, float, float]:
         """A tick starts: (its deadline, now, lateness) in s; a whole period lost is
         counted as missed and the deadlines re-anchored on now."""
-        now = self.clock()
+        now = self.clock.now()
         lateness = max(0.0, now - deadline)
         if lateness > self.period_s:
             self.stats.missed += int(lateness // self.period_s)
@@ -284,17 +288,6 @@ class PatternScheduler:
         if self.on_tick is not None:
             self.on_tick(stage.name, tau, self.last_poses)
         return tau >= stage.duration_s + stage.settle_s and self._settled(stage, tau, now)
-
-    async def _sleep_until(self, deadline: float) -> None:
-        """Sleep on the event loop until just before ``deadline``, then wait out the last
-        stretch precisely (the loop's timers are only good to about a millisecond). The
-        spin keeps the GIL: giving it away (``time.sleep(0)``) to a busy thread costs up to
-        a switch interval to get it back."""
-        now = self.clock()
-        if deadline - now > self.spin_s:
-            await anyio.sleep(deadline - now - self.spin_s)
-        while self.clock() < deadline:
-            pass
 
     # ---------------------------------------------------------- ticker thread
     async def _run_stage_on_thread(self, stage: StagePlan) -> float:
@@ -332,10 +325,10 @@ class PatternScheduler:
     def _tick_on_thread(self, stage: StagePlan, stop: threading.Event) -> float:
         assert self.submit is not None
         tau = 0.0
-        deadline = self.clock()
+        deadline = self.clock.now()
         while not (self.aborted or stop.is_set()):
             deadline += self.period_s
-            self._wait_until(deadline)
+            self.clock.wait_until(deadline)
             deadline, now, lateness = self._started(deadline)
             tau, image, render = self._render(stage, tau, now)
             self.submit(image)
@@ -343,21 +336,12 @@ class PatternScheduler:
                 break
         return tau
 
-    def _wait_until(self, deadline: float) -> None:
-        """Block this thread until ``deadline`` (s, ``clock``): sleep, then spin the last
-        ``spin_s``."""
-        rest = deadline - self.clock() - self.spin_s
-        if rest > 0:
-            time.sleep(rest)
-        while self.clock() < deadline:
-            pass
-
     async def hold(self, duration_s: float) -> None:
         """Keep showing the last traps (a safe hold) for a while."""
-        t_end = self.clock() + duration_s
-        while self.clock() < t_end:
+        t_end = self.clock.now() + duration_s
+        while self.clock.now() < t_end:
             await self.show(self.painter.paint(self.last_poses, self.last_annuli))
-            await anyio.sleep(self.period_s)
+            await self.clock.sleep_until(min(self.clock.now() + self.period_s, t_end))
 
     async def blank(self) -> None:
         """Switch every trap off."""

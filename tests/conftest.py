@@ -32,3 +32,37 @@ def _planner_compiled():
     from oetdm.pipeline.planning import warm_up
 
     warm_up()
+
+
+# How long the interpreter may take to exit once the session is over, s.
+EXIT_GRACE_S = 90.0
+
+
+def pytest_sessionfinish(session, exitstatus):
+    session.config._oetdm_exit_status = int(exitstatus)
+
+
+def pytest_unconfigure(config):
+    """Bound the exit. Once pytest is done, the interpreter still joins the threads left
+    behind (executor workers, a library's own threads); beside two busy processes one such
+    join once never returned and the run hung after printing its summary. If exiting takes
+    longer than :data:`EXIT_GRACE_S`, every thread's stack is printed and the process ends
+    with the session's own status; a watchdog outside the interpreter (``faulthandler``)
+    ends it with status 1 should even that thread not get to run."""
+    import faulthandler
+    import os
+    import sys
+    import threading
+
+    status = getattr(config, "_oetdm_exit_status", 1)
+
+    def watchdog() -> None:
+        threading.Event().wait(EXIT_GRACE_S)
+        print(f"\nconftest: the interpreter did not exit within {EXIT_GRACE_S:.0f} s of the session's end; "
+              "threads still alive:", ", ".join(t.name for t in threading.enumerate()),
+              file=sys.__stderr__, flush=True)
+        faulthandler.dump_traceback(file=sys.__stderr__, all_threads=True)
+        os._exit(status)
+
+    threading.Thread(target=watchdog, name="exit-watchdog", daemon=True).start()
+    faulthandler.dump_traceback_later(2 * EXIT_GRACE_S, exit=True, file=sys.__stderr__)

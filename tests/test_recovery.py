@@ -10,6 +10,7 @@ from dataclasses import replace
 import anyio
 import numpy as np
 import pytest
+from oetdm.daemon.clock import SteppedClock
 from oetdm.daemon.run import RunSettings, SwapRun
 from oetdm.daemon.state import Stage, State, StateMachine
 from oetdm.devices.config import parse_rig_config
@@ -222,7 +223,8 @@ def test_a_frame_tracked_across_a_restart_of_tracking_is_dropped():
 
     run = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
     run.camera_model = SimpleNamespace(camera_to_sample=lambda p: p)
-    run.scheduler = SimpleNamespace(last_traps={}, paused=False, interrupt=None)  # type: ignore[assignment]
+    run.scheduler = SimpleNamespace(last_traps={}, paused=False, interrupt=None,  # type: ignore[assignment]
+                                    clock=SteppedClock())
     governor = Governor()
     stale = Robot(100.0, 100.0, 60.0, id=0)
     fresh = Robot(400.0, 100.0, 60.0, id=0)

@@ -5,11 +5,11 @@ from __future__ import annotations
 import math
 import sys
 import threading
-import time
 
 import anyio
 import numpy as np
 import pytest
+from oetdm.daemon.clock import SteppedClock
 from oetdm.daemon.scheduler import Governor, PatternScheduler, RobotLost, tune_interpreter_for_ticks
 from oetdm.pipeline.frames import CameraModel
 from oetdm.pipeline.mission import StagePlan
@@ -104,10 +104,13 @@ class Recorder:
 
 @pytest.fixture(params=["loop", "thread"])
 def ticker(request):
-    """Make a scheduler ticking on the event loop, or on its ticker thread."""
+    """Make a scheduler ticking on the event loop in simulated time (a stepped clock: the
+    same ticks at any load), or on its ticker thread on the wall clock."""
     def make(show, **kw):
-        submit = show.submit if request.param == "thread" else None
-        return PatternScheduler(painter(), show, submit=submit, **kw)
+        if request.param == "thread":
+            return PatternScheduler(painter(), show, submit=show.submit, **kw)
+        return PatternScheduler(painter(), show, clock=SteppedClock(), **kw)
+    make.simulated = request.param == "loop"
     return make
 
 
@@ -122,8 +125,10 @@ def test_stage_moves_the_trap_at_the_set_speed_and_ends_after_settling(ticker):
     assert np.max(np.diff(xs)) < per_tick_dmd * 1.5
     assert xs[-1] - xs[0] == pytest.approx(65.0 / 1.61 / 1.5, abs=0.5)
     assert s.stats.ticks == len(show.frames) >= 70
-    # Missed ticks depend on the machine's load: bench_scheduler.py measures them.
-    assert s.stats.missed < s.stats.ticks
+    if ticker.simulated:  # simulated time: each tick on its deadline, 1.2 s at 60 Hz
+        assert s.stats.ticks in (72, 73) and s.stats.missed == 0
+    else:  # missed ticks depend on the machine's load: bench_scheduler.py measures them
+        assert s.stats.missed < s.stats.ticks
 
 
 def test_pause_freezes_every_trap_and_resume_continues(ticker):
@@ -133,11 +138,11 @@ def test_pause_freezes_every_trap_and_resume_continues(ticker):
                                     1: Line((1000.0, 1700.0), (1130.0, 1700.0), 65.0)}, settle_s=0.0)
 
     async def pause_then_resume():
-        await anyio.sleep(0.5)
+        await s.clock.sleep(0.5)
         s.pause()
-        await anyio.sleep(0.3)
+        await s.clock.sleep(0.3)
         frozen = s.run_time_s
-        await anyio.sleep(0.3)
+        await s.clock.sleep(0.3)
         assert s.run_time_s == frozen
         s.resume()
 
@@ -145,7 +150,11 @@ def test_pause_freezes_every_trap_and_resume_continues(ticker):
     assert tau == pytest.approx(2.0)
     xs = np.array([f[0] for f in show.frames])
     still = np.sum(np.abs(np.diff(xs)) < 1e-9)
-    assert still >= 3  # about 0.6 s of frozen ticks: 36 at 60 Hz, fewer on a loaded machine
+    if ticker.simulated:  # 0.6 s of frozen ticks at 60 Hz, then 2 s of moving ones
+        assert 35 <= still <= 37
+        assert len(show.frames) == pytest.approx(2.6 * 60, abs=2)
+    else:  # on the wall clock a loaded machine shows fewer of them
+        assert still >= 3
 
 
 def test_stages_are_barriers_the_next_starts_after_the_slowest_robot(ticker):
@@ -189,7 +198,7 @@ def test_governor_slows_for_a_lagging_robot_and_reports_a_lost_one(ticker):
     assert g.rate({0: 25.0}) == 0.0
     show = Recorder()
     s = ticker(show, governor=g)
-    g.update(0, 900.0, 1200.0, s.clock())  # 100 µm behind the trap's start
+    g.update(0, 900.0, 1200.0, s.clock.now())  # 100 µm behind the trap's start
     stage = StagePlan("transport", {0: Line((1000.0, 1200.0), (1065.0, 1200.0), 65.0)})
     with pytest.raises(RobotLost):
         run(s, [stage])
@@ -207,8 +216,8 @@ def test_a_robot_that_stops_the_run_clock_too_long_is_lost(ticker, lag_um, where
 
     async def park():  # the tracker keeps seeing the robot where it is stuck
         while True:
-            g.update(0, x, 1200.0, s.clock())
-            await anyio.sleep(0.02)
+            g.update(0, x, 1200.0, s.clock.now())
+            await s.clock.sleep(0.02)
 
     async def main():
         async with anyio.create_task_group() as tg:
@@ -220,12 +229,15 @@ def test_a_robot_that_stops_the_run_clock_too_long_is_lost(ticker, lag_um, where
             finally:
                 tg.cancel_scope.cancel()
 
-    t0 = time.monotonic()
+    t0 = s.clock.now()
     lost = anyio.run(main)
     assert isinstance(lost, RobotLost), "the stage ended although the robot never caught up"
     assert lost.robot == 0 and lost.lag_um == pytest.approx(lag_um, abs=0.5)
-    assert 0.5 <= lost.waited_s < 2.0
-    assert time.monotonic() - t0 >= 0.5
+    assert s.clock.now() - t0 >= 0.5
+    if ticker.simulated:  # given up on the first tick past the wait
+        assert 0.5 < lost.waited_s <= 0.5 + 2 * s.period_s
+    else:
+        assert 0.5 <= lost.waited_s < 2.0
     assert "not catching up for" in str(lost)
 
 
@@ -298,3 +310,42 @@ def test_tune_interpreter_lowers_the_switch_interval_and_never_raises_it():
         assert sys.getswitchinterval() == pytest.approx(0.0005)
     finally:
         sys.setswitchinterval(before)
+
+
+def test_loop_ticks_in_simulated_time_are_the_same_beside_a_busy_thread():
+    """On a stepped clock the ticks do not depend on how busy the machine is: a paced run
+    beside a thread that keeps the interpreter busy shows the same images as one without."""
+    def one_run(busy: bool) -> tuple[np.ndarray, float]:
+        show = Recorder()
+        g = Governor(follow_um=5.0, wait_um=20.0, lost_um=50.0)
+        s = PatternScheduler(painter(), show, governor=g, clock=SteppedClock())
+        stage = StagePlan("transport", {0: Line((1000.0, 1200.0), (1065.0, 1200.0), 65.0)}, settle_s=0.1)
+
+        async def follow():  # 8 µm behind a moving trap (the run clock slows to 0.8), then on it
+            while True:
+                x, y = s.last_traps.get(0, (1000.0, 1200.0))
+                lag = 8.0 if s.run_time_s < 1.0 else 0.0
+                g.update(0, x - lag, y, s.clock.now())
+                await s.clock.sleep(0.1)
+
+        stop = threading.Event()
+
+        def spin():
+            while not stop.is_set():
+                pass
+
+        spinner = threading.Thread(target=spin, daemon=True)
+        if busy:
+            spinner.start()
+        try:
+            run(s, [stage], during=follow)
+        finally:
+            stop.set()
+            if busy:
+                spinner.join()
+        return np.array(show.frames), s.clock.now()
+
+    quiet, t_quiet = one_run(False)
+    busy, t_busy = one_run(True)
+    assert t_quiet == t_busy and t_quiet > 1.2  # slowed: more than the 1.2 s of an unpaced run
+    assert np.array_equal(quiet, busy)

@@ -42,6 +42,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from machine import describe  # noqa: E402
+from oetdm.daemon.clock import WallClock  # noqa: E402
 from oetdm.daemon.heap import freeze_startup_objects  # noqa: E402
 from oetdm.daemon.logs import configure_logging  # noqa: E402
 from oetdm.daemon.scheduler import PatternScheduler, tune_interpreter_for_ticks  # noqa: E402
@@ -95,13 +96,15 @@ async def track_loop(rig, world: World, counts: dict) -> None:
         await anyio.sleep(1.0 / 8.0)
 
 
-async def _sleep_until_yielding(self: PatternScheduler, deadline: float) -> None:
+class YieldingClock(WallClock):
     """The loop ticks' wait before this benchmark's remedies: the spin gave the GIL away."""
-    now = self.clock()
-    if deadline - now > self.spin_s:
-        await anyio.sleep(deadline - now - self.spin_s)
-    while self.clock() < deadline:
-        time.sleep(0)
+
+    async def sleep_until(self, t_s: float) -> None:
+        rest = t_s - time.monotonic() - self.spin_s
+        if rest > 0:
+            await anyio.sleep(rest)
+        while time.monotonic() < t_s:
+            time.sleep(0)
 
 
 async def run(minutes: float, beside: str, gl: str, seed: int, ticker: str, rt_priority: int | None,
@@ -145,13 +148,12 @@ async def run(minutes: float, beside: str, gl: str, seed: int, ticker: str, rt_p
             if recorder is not None:
                 recorder.log_pattern(image)
 
-        sched = PatternScheduler(painter, show, rate_hz=RATE_HZ, on_tick=on_tick,
+        clock = YieldingClock() if ticker == "loop-yield" else WallClock()
+        if spin_ms is not None:
+            clock.spin_s = spin_ms / 1e3
+        sched = PatternScheduler(painter, show, rate_hz=RATE_HZ, on_tick=on_tick, clock=clock,
                                  submit=submit if ticker == "thread" else None,
                                  realtime_priority=rt_priority or None)
-        if spin_ms is not None:
-            sched.spin_s = spin_ms / 1e3
-        if ticker == "loop-yield":
-            sched._sleep_until = _sleep_until_yielding.__get__(sched)  # type: ignore[method-assign]
         if freeze:
             freeze_startup_objects()  # as RigService.serve does once it is up
         cpu0 = time.process_time()
@@ -178,7 +180,7 @@ async def run(minutes: float, beside: str, gl: str, seed: int, ticker: str, rt_p
                camera_errors=counts["camera_errors"],
                jitter_ms_p999=float(np.percentile(late, 99.9)), jitter_ms_max=float(late.max()),
                late_over_2ms=int(np.sum(late > 2.0)), cpu_cores=cpu / wall, priority=sched.priority,
-               spin_ms=sched.spin_s * 1e3, gl_priority=getattr(rig.projector, "priority", "—"),
+               spin_ms=clock.spin_s * 1e3, gl_priority=getattr(rig.projector, "priority", "—"),
                physics_lost_s=physics.time_lost_s if physics is not None else 0.0)
     return out
 
