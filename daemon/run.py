@@ -67,6 +67,9 @@ class RunSettings:
     working_margin_um: float = 10.0
     delivered_within_um: float = 20.0  # a target seen this near its goal at the end is delivered
     watch_cargo: bool = True  # closed loop: every tracking frame checks the carried targets
+    #: the run clock waits for the projector to show each moving image (a projector that
+    #: falls behind slows the traps rather than making them jump)
+    pace_by_projector: bool = True
     max_recollects: int = 4  # targets collected again in one run before it gives up
     tick_thread: bool = True  # ticks on a dedicated thread (tests/bench/bench_scheduler.py)
     tick_priority: int | None = 10  # SCHED_FIFO for that thread, best effort (Linux)
@@ -640,7 +643,8 @@ class SwapRun:
             self.scheduler = PatternScheduler(painter, self._show, s.rate_hz, s.max_speed_um_s,
                                               on_tick=self._on_tick,
                                               submit=self._submit if s.tick_thread else None,
-                                              realtime_priority=s.tick_priority if s.tick_thread else None)
+                                              realtime_priority=s.tick_priority if s.tick_thread else None,
+                                              presented=self._presented_seq if s.pace_by_projector else None)
             if self.aborted:
                 self.scheduler.abort()
             await self.work(scene, sample, occ, painter)
@@ -721,29 +725,35 @@ class SwapRun:
         self.recorder.log_timing("tick_lateness_ms", stats.lateness_s[-1] * 1e3)
         self.recorder.log_timing("run_time_s", tau)
 
-    async def _show(self, image: np.ndarray) -> None:
-        """Hand a tick's image to the projector. A projector fault (the window lost, the
-        display unplugged) freezes every trap and holds the rig; the ticks keep offering
-        the frozen image, which shows as soon as the window is back, and the run goes on
-        after an operator's ``resume``."""
+    async def _show(self, image: np.ndarray) -> int | None:
+        """Hand a tick's image to the projector; its pattern number. A projector fault (the
+        window lost, the display unplugged) freezes every trap and holds the rig; the ticks
+        keep offering the frozen image, which shows as soon as the window is back, and the
+        run goes on after an operator's ``resume``."""
         try:
-            await self.rig.projector.show(image)
+            seq = await self.rig.projector.show(image)
         except DeviceError as exc:
             self._projector_fault(exc)
-            return
+            return None
         if self.recorder is not None:
             self.recorder.log_pattern(image)
+        return seq
 
-    def _submit(self, image: np.ndarray) -> None:
+    def _submit(self, image: np.ndarray) -> int | None:
         """:meth:`_show` for the ticker thread (``RunSettings.tick_thread``): a projector
         fault freezes the traps and holds the rig the same way."""
         try:
-            self.rig.projector.submit(image)
+            seq = self.rig.projector.submit(image)
         except DeviceError as exc:
             self._projector_fault(exc)
-            return
+            return None
         if self.recorder is not None:
             self.recorder.log_pattern(image)
+        return seq
+
+    def _presented_seq(self) -> int:
+        """The newest pattern the projector has on screen (its number)."""
+        return self.rig.projector.timing().presented_seq
 
     def _projector_fault(self, exc: DeviceError) -> None:
         """Freeze every trap and hold the rig, once; after an abort only freeze (the abort

@@ -13,6 +13,7 @@ import math
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 
@@ -46,6 +47,7 @@ class TickStats:
 
     ticks: int = 0
     missed: int = 0
+    waited: int = 0  # ticks that showed nothing new: the projector had not shown the last image yet
     render_s: list[float] = field(default_factory=list)
     lateness_s: list[float] = field(default_factory=list)
 
@@ -61,7 +63,7 @@ class TickStats:
             return float(np.percentile(values, p)) * 1e3 if values else 0.0
 
         return {
-            "ticks": self.ticks, "missed": self.missed,
+            "ticks": self.ticks, "missed": self.missed, "waited": self.waited,
             "render_ms_median": q(self.render_s, 50), "render_ms_p99": q(self.render_s, 99),
             "jitter_ms_median": q(self.lateness_s, 50), "jitter_ms_p99": q(self.lateness_s, 99),
         }
@@ -176,6 +178,15 @@ class PatternScheduler:
     Every deadline is on ``clock`` (:mod:`daemon.clock`; the wall clock by default), and so
     is the governor's time: a :class:`~oetdm.daemon.clock.SteppedClock` runs the ticks in
     simulated time, as fast as the CPU allows.
+
+    Given ``presented`` (the sequence number of the newest pattern on screen) and a
+    ``show`` / ``submit`` that return each pattern's number, the run clock keeps at most
+    ``max_lead_ticks`` moving images ahead of the projector: a projector that falls behind
+    (a busy machine starving its window) slows the traps instead of making them jump, each
+    jump a kick under a carrying robot; between two images on screen a trap moves at most
+    that many ticks' steps. A tick that finds the projector behind shows nothing new
+    (:attr:`TickStats.waited`); after ``max_present_wait_s`` the ticks go on regardless (a
+    projector that stopped is the health check's to report).
     """
 
     def __init__(self, painter: PatternPainter, show: Callable[[np.ndarray], Awaitable[object]],
@@ -183,7 +194,9 @@ class PatternScheduler:
                  governor: Governor | None = None, clock: Clock | None = None,
                  on_tick: Callable[[str, float, list], None] | None = None,
                  submit: Callable[[np.ndarray], object] | None = None,
-                 realtime_priority: int | None = None):
+                 realtime_priority: int | None = None,
+                 presented: Callable[[], int] | None = None, max_lead_ticks: int = 3,
+                 max_present_wait_s: float = 0.5):
         if not rate_hz > 0:
             raise ValueError("rate_hz must be > 0")
         self.painter = painter
@@ -195,6 +208,12 @@ class PatternScheduler:
         self.max_speed_um_s = max_speed_um_s
         self.governor = governor  # None: open loop
         self.clock: Clock = clock if clock is not None else WallClock()
+        if max_lead_ticks < 1:
+            raise ValueError("max_lead_ticks must be >= 1")
+        self.presented = presented
+        self.max_present_wait_s = max_present_wait_s
+        self._moving_seqs: deque[int] = deque(maxlen=max_lead_ticks)  # the last images that moved the traps
+        self._behind_since: float | None = None  # projector behind since (clock s)
         self.on_tick = on_tick
         self.stats = TickStats()
         self.paused = False
@@ -249,11 +268,37 @@ class PatternScheduler:
             deadline += self.period_s
             await self.clock.sleep_until(deadline)
             deadline, now, lateness = self._started(deadline)
+            if self._projector_behind(now):
+                continue
             tau, image, render = self._render(stage, tau, now)
-            await self.show(image)
+            self._shown(await self.show(image))
             if self._ticked(stage, tau, now, render, lateness):
                 break
         return tau
+
+    def _projector_behind(self, now: float) -> bool:
+        """Whether this tick waits for the projector to catch up with the moving images."""
+        seqs = self._moving_seqs
+        if self.presented is None or len(seqs) < (seqs.maxlen or 1):
+            return False
+        if self.presented() >= seqs[0]:
+            self._behind_since = None
+            return False
+        if self._behind_since is None:
+            self._behind_since = now
+        elif now - self._behind_since > self.max_present_wait_s:
+            self._behind_since = None
+            return False
+        self.stats.waited += 1
+        return True
+
+    def _shown(self, seq: object) -> None:
+        """Book the number the projector gave the image just handed over (None: unknown,
+        and nothing is waited for)."""
+        if isinstance(seq, int) and not isinstance(seq, bool):
+            self._moving_seqs.append(seq)
+        else:
+            self._moving_seqs.clear()
 
     def _started(self, deadline: float) -> tuple[float, float, float]:
         """A tick starts: (its deadline, now, lateness) in s; a whole period lost is
@@ -330,8 +375,10 @@ class PatternScheduler:
             deadline += self.period_s
             self.clock.wait_until(deadline)
             deadline, now, lateness = self._started(deadline)
+            if self._projector_behind(now):
+                continue
             tau, image, render = self._render(stage, tau, now)
-            self.submit(image)
+            self._shown(self.submit(image))
             if self._ticked(stage, tau, now, render, lateness):
                 break
         return tau

@@ -44,6 +44,7 @@ class ProjectorTiming:
     mean_interval_s: float | None
     max_interval_s: float | None
     intervals_s: tuple[float, ...] = ()  # the most recent intervals, oldest first
+    presented_seq: int = 0  # the number of the newest pattern on screen
 
 
 @runtime_checkable

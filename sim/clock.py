@@ -3,8 +3,17 @@
 The devices' twins (camera, projector, stage) act on the world from other threads while
 a physics thread advances it by the time that has passed. Everything touching the world
 holds :attr:`RealTimeWorld.lock`. If a step falls behind (the machine is busy) the world
-advances by the time that passed, up to ``max_lag_s`` at once; beyond that simulated
-time slows down, and :attr:`RealTimeWorld.time_lost_s` says by how much.
+catches up by the time that passed, up to ``max_lag_s`` at once (0.5 s); beyond that
+simulated time slows down, and :attr:`RealTimeWorld.time_lost_s` says by how much. Lost
+time is a trap jump as the sample sees it (the patterns of the lost time never act):
+with 0.1 s, a busy 2-core machine lost 9 % of a run's time and the carrying robots
+lurched at 300-600 µm/s where a sphere slips out within a second or two.
+
+While it runs, the world reads the time of each projector image from it
+(:attr:`World.time_source <sim.world.World.time_source>`): an image shown while the
+physics is stepping acts from the world time of its showing, so a chunk of physics that
+catches up after a busy spell still sees each pattern for as long as it was up, instead of
+the last one for the whole chunk (which moved the traps in jumps of a chunk's length).
 """
 
 from __future__ import annotations
@@ -18,7 +27,7 @@ from oetdm.sim.world import World
 class RealTimeWorld:
     """A world stepped in real time on its own thread (``with rtw.lock:`` to touch it)."""
 
-    def __init__(self, world: World, dt_s: float = 0.01, max_lag_s: float = 0.1,
+    def __init__(self, world: World, dt_s: float = 0.01, max_lag_s: float = 0.5,
                  clock=time.monotonic, lock: threading.RLock | None = None):
         self.world = world
         self.dt_s = dt_s
@@ -28,12 +37,15 @@ class RealTimeWorld:
         self.time_lost_s = 0.0
         self.min_pause_s = 0.002
         self.steps = 0
+        self._anchor = (self.clock(), world.t_s)  # (wall s, world s) the physics is stepping to
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
     def start(self) -> RealTimeWorld:
         if self._thread is None:
             self._stop.clear()
+            self._anchor = (self.clock(), self.world.t_s)
+            self.world.time_source = self.world_time_now
             self._thread = threading.Thread(target=self._loop, name="sim-physics", daemon=True)
             self._thread.start()
         return self
@@ -43,6 +55,15 @@ class RealTimeWorld:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
+        with self.lock:
+            if self.world.time_source == self.world_time_now:
+                self.world.time_source = None
+            self.world.settle_light()
+
+    def world_time_now(self) -> float:
+        """The world time (s) that corresponds to now on the wall clock."""
+        wall, world_s = self._anchor
+        return world_s + (self.clock() - wall)
 
     def __enter__(self) -> RealTimeWorld:
         return self.start()
@@ -61,6 +82,7 @@ class RealTimeWorld:
                 elapsed = self.max_lag_s
             if elapsed > 0:
                 with self.lock:
+                    self._anchor = (now, self.world.t_s + elapsed)
                     self.world.advance(elapsed, self.dt_s)
                 self.steps += 1
             # Always pause a little: a thread that takes the lock straight back starves the

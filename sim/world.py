@@ -27,6 +27,8 @@ of images and steps give the same world.
 from __future__ import annotations
 
 import math
+from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -180,6 +182,10 @@ class World:
         self.optics = OpticalMapping.random(self.params.optics, self.params.sensor_shape, optics_rng)
         self._gain = projector_gain(self.params.optics)
         self._light = LightField(np.zeros(self.params.optics.dmd_shape, np.uint8), self.params.optics, self._gain)
+        self._pending_light: deque[tuple[float, LightField]] = deque()  # (world time s, light) still to come
+        #: where :meth:`show` reads the world time an image is shown at (s); set while a
+        #: :class:`sim.clock.RealTimeWorld` runs the world, None when the caller steps it
+        self.time_source: Callable[[], float] | None = None
         self.t_s = 0.0
         self.stage_offset_um = (float(layout.stage_offset_um[0]), float(layout.stage_offset_um[1]))
         self._quad = _BodyQuadrature(self.params.robot.shape, self.params.robot.edge_softness_um)
@@ -243,8 +249,17 @@ class World:
 
     @property
     def light(self) -> LightField:
-        """The light currently shown (DMD coordinates)."""
-        return self._light
+        """The light shown last (DMD coordinates): what a camera sees now. The physics may
+        still be stepping through the time before it took effect (:meth:`show`)."""
+        try:
+            return self._pending_light[-1][1]
+        except IndexError:  # none pending (or the physics took the last one just now)
+            return self._light
+
+    def settle_light(self) -> None:
+        """Put the light shown last in force now (a time source is going away)."""
+        while self._pending_light:
+            self._light = self._pending_light.popleft()[1]
 
     @property
     def robots(self) -> tuple[RobotState, ...]:
@@ -283,9 +298,21 @@ class World:
         return (float(a[0]), float(a[1]), float(b[0]), float(b[1]))
 
     # ----------------------------------------------------------------- inputs
-    def show(self, image: np.ndarray) -> None:
-        """Project an image (DMD pixels: uint8, bool, or float in [0, 1])."""
-        self._light = LightField(image, self.params.optics, self._gain)
+    def show(self, image: np.ndarray, at_s: float | None = None) -> None:
+        """Project an image (DMD pixels: uint8, bool, or float in [0, 1]) from world time
+        ``at_s`` (s; by default :attr:`time_source`'s now, or at once when there is none).
+
+        An image shown ahead of the world's time acts from ``at_s`` on, at the first step
+        that starts there: a world stepped in chunks (a busy machine) still sees every image
+        for the time it was up, as a sample sees each frame of a projector. With a time
+        source set this may be called from any thread without the world's lock."""
+        light = LightField(image, self.params.optics, self._gain)
+        if at_s is None and self.time_source is not None:
+            at_s = self.time_source()
+        if at_s is None or (at_s <= self.t_s and not self._pending_light):
+            self._light = light
+        else:
+            self._pending_light.append((float(at_s), light))
 
     def set_stage_offset_um(self, xy: tuple[float, float]) -> None:
         """Place the stage so camera pixel (0, 0) sees sample point ``xy`` (µm)."""
@@ -310,6 +337,9 @@ class World:
         """Advance the world by ``dt_s`` seconds under the current light."""
         if not dt_s > 0:
             raise ValueError(f"dt_s must be > 0, got {dt_s}")
+        pending = self._pending_light
+        while pending and pending[0][0] <= self.t_s + 1e-9:
+            self._light = pending.popleft()[1]
         old_xy = self.rob_xy.copy()
         self._step_robots(dt_s)
         self._step_spheres(dt_s, old_xy)

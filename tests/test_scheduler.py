@@ -349,3 +349,48 @@ def test_loop_ticks_in_simulated_time_are_the_same_beside_a_busy_thread():
     busy, t_busy = one_run(True)
     assert t_quiet == t_busy and t_quiet > 1.2  # slowed: more than the 1.2 s of an unpaced run
     assert np.array_equal(quiet, busy)
+
+
+def test_a_projector_that_falls_behind_slows_the_traps_instead_of_making_them_jump():
+    """A window that draws at 20 Hz while the ticks come at 60 Hz (a starved window): paced
+    by what it presented with a lead of one image, the traps move at most one tick's step
+    between images on screen and the stage takes three times as long; with a lead of two,
+    two steps and half as long again; unpaced they jump three ticks' worth."""
+    def one_run(paced: bool, lead: int = 1) -> tuple[np.ndarray, float, int]:
+        clock = SteppedClock()
+        on_screen: list[np.ndarray] = []
+        state = {"seq": 0, "shown": 0, "pending": None, "next_draw_s": 0.0}
+
+        def draw():  # the window draws the newest image it has at 20 Hz
+            while clock.now() >= state["next_draw_s"] - 1e-9:
+                state["next_draw_s"] += 3 / 60
+                if state["pending"] is not None and state["pending"][0] > state["shown"]:
+                    state["shown"], img = state["pending"]
+                    on_screen.append(lit_centroid(img))
+
+        async def show(image):
+            draw()
+            state["seq"] += 1
+            state["pending"] = (state["seq"], image)
+            return state["seq"]
+
+        def presented():
+            draw()
+            return state["shown"]
+
+        s = PatternScheduler(painter(), show, clock=clock,
+                             presented=presented if paced else None, max_lead_ticks=lead)
+        stage = StagePlan("transport", {0: Line((1000.0, 1200.0), (1065.0, 1200.0), 65.0)}, settle_s=0.0)
+        run(s, [stage])
+        return np.array(on_screen), clock.now(), s.stats.waited
+
+    per_tick_dmd = 65.0 / 60 / 1.61 / 1.5
+    paced, t_paced, waited = one_run(True)
+    led, t_led, _ = one_run(True, lead=2)
+    jumpy, t_jumpy, _ = one_run(False)
+    assert np.max(np.diff(paced[:, 0])) < 1.5 * per_tick_dmd
+    assert 1.5 * per_tick_dmd < np.max(np.diff(led[:, 0])) < 2.5 * per_tick_dmd
+    assert np.max(np.diff(jumpy[:, 0])) > 2.5 * per_tick_dmd
+    assert t_jumpy == pytest.approx(1.0, abs=0.05)
+    assert t_paced == pytest.approx(3.0, abs=0.1) and waited > 100
+    assert t_led == pytest.approx(1.5, abs=0.1)

@@ -76,7 +76,7 @@ def test_a_recording_on_a_disk_that_fills_stops_once_and_says_why(small_disk):
         for _ in range(20):
             assert not rec.log_frame(frame, full=True)
         rec.log_event({"kind": "after"})
-        rec.close()
+        rec.close(timeout_s=120.0)  # a bound, not a timing: beside busy processes 10 s was too few
     assert len(calls) == 1, calls
     assert str(small_disk / "run.rrd") in calls[0] and "MiB free" in calls[0], calls[0]
     assert rec.failed == calls[0]

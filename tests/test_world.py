@@ -229,3 +229,47 @@ def test_light_moves_with_the_stage():
     lit_before = w.light_at(np.array([1000.0, Y + 60.0]))
     w.set_stage_offset_um((500.0, 0.0))
     assert w.light_at(np.array([1500.0, Y + 60.0])) == pytest.approx(lit_before, abs=1e-6)
+
+
+def test_an_image_shown_ahead_of_the_world_acts_from_its_own_time():
+    """A world stepped in chunks (a busy machine) takes each image from the time it was
+    shown: the camera sees the newest at once, the robot feels it only from then on."""
+    w = one_robot()
+    w.show(sprite_image(w, [(1000.0, Y, 0.0)]))
+    w.advance(0.3)
+    held, before = w.rob_xy[0].copy(), w.light.intensity.copy()
+    w.show(sprite_image(w, [(1030.0, Y, 0.0)]), at_s=w.t_s + 0.2)
+    shown = w.light.intensity.copy()
+    assert not np.array_equal(shown, before)  # what a camera sees: the new image
+    w.advance(0.19)  # before the image's time: the robot stays in the old trap
+    assert math.dist(w.rob_xy[0], held) < 0.5
+    w.advance(0.5)
+    assert math.dist(w.rob_xy[0], (1030.0, Y)) < 2.0
+    assert np.array_equal(w.light.intensity, shown)
+
+
+def test_a_real_time_world_takes_images_without_its_lock_and_in_time_order():
+    """While the physics holds the world's lock, a projector hands images over at once
+    (it used to wait for the chunk and miss frames); each is stamped with the world time
+    of its showing, in order."""
+    import threading
+
+    from oetdm.devices.projector.pattern import show_on_world
+    from oetdm.sim.clock import RealTimeWorld
+
+    w = one_robot()
+    rtw = RealTimeWorld(w).start()
+    try:
+        images = [sprite_image(w, [(1000.0 + 2.0 * i, Y, 0.0)]) for i in range(3)]
+        with rtw.lock:  # a chunk of physics in progress
+            done = threading.Event()
+            t = threading.Thread(target=lambda: ([show_on_world(w, rtw.lock, im) for im in images], done.set()))
+            t.start()
+            assert done.wait(30), "the hand-over waited for the world's lock"
+            stamps = [at for at, _ in w._pending_light]
+            newest = w.light.intensity.copy()
+        assert len(stamps) == 3 and stamps == sorted(stamps) and stamps[0] >= w.t_s
+    finally:
+        rtw.stop()
+    assert w.time_source is None and not w._pending_light
+    assert np.array_equal(w.light.intensity, newest)  # the last image is in force

@@ -14,7 +14,7 @@ import numpy as np
 from oetdm.devices.errors import DeviceDisconnected, DeviceTimeout
 from oetdm.devices.faults import FaultSwitch
 from oetdm.devices.health import AsyncDriver, HealthTracker
-from oetdm.devices.projector.pattern import checked_pattern
+from oetdm.devices.projector.pattern import checked_pattern, show_on_world
 from oetdm.devices.projector.timing import PresentClock
 from oetdm.devices.protocols import ProjectorTiming
 
@@ -60,8 +60,7 @@ class DirectProjector(AsyncDriver):
             raise DeviceDisconnected("projector output is lost (fault 'window_lost')")
         seq = self._clock.submitted_one(replaced=False)
         if self.world is not None:
-            with self._world_lock:
-                self.world.show(pattern)
+            show_on_world(self.world, self._world_lock, pattern)
         self.last_pattern = pattern
         self._clock.presented_one(seq)
         self._health.ok("presented")

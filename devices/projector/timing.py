@@ -64,4 +64,5 @@ class PresentClock:
                 mean_interval_s=(sum(iv) / len(iv)) if iv else None,
                 max_interval_s=max(iv) if iv else None,
                 intervals_s=iv[-120:],
+                presented_seq=self.presented_seq,
             )

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from oetdm.devices.errors import DeviceDisconnected
 from oetdm.devices.faults import FaultSwitch
+from oetdm.devices.projector.pattern import show_on_world
 from oetdm.devices.projector.window import ProjectorSettings, WindowProjector
 
 if TYPE_CHECKING:
@@ -66,12 +67,12 @@ class ProjectorTwin(WindowProjector):
         with self._readback_lock:
             self._last_readback = (seq, image)
         self._health.count("readbacks")
+        self._to_world(image)
+
+    def _to_world(self, image: np.ndarray) -> None:
         if self.world is not None:
-            with self._world_lock:
-                self.world.show(image)
+            show_on_world(self.world, self._world_lock, image)
 
     def _window_lost(self) -> None:
-        if self.world is not None:  # dark first, so anyone who sees the loss sees the dark
-            with self._world_lock:
-                self.world.show(np.zeros(self.shape, np.uint8))
+        self._to_world(np.zeros(self.shape, np.uint8))  # dark first: whoever sees the loss sees the dark
         super()._window_lost()
