@@ -503,14 +503,25 @@ class SwapRun:
         """Detection during a run: the camera model and state stay as they are. With
         ``dark`` the projector goes dark for the one frame (robot detection is tuned on
         unlit frames; an untrapped robot stays where it is), then the traps come back."""
-        if dark and self.scheduler is not None:
-            await self._show_presented(np.zeros(self.rig.projector.shape, np.uint8))
-        try:
-            frame = await self._snap()
-        finally:
+        while True:
             if dark and self.scheduler is not None:
-                await self._show(self.scheduler.painter.paint(self.scheduler.last_poses,
-                                                              self.scheduler.last_annuli))
+                await self._show_presented(np.zeros(self.rig.projector.shape, np.uint8))
+            try:
+                frame = await self._snap()
+                break
+            except Exception as exc:
+                if self.scheduler is None:
+                    raise
+                fault = exc
+            finally:
+                if dark and self.scheduler is not None:
+                    await self._show(self.scheduler.painter.paint(self.scheduler.last_poses,
+                                                                  self.scheduler.last_annuli))
+            # a camera fault while the rig looks (a recovery): the traps are back on, the
+            # rig holds until the camera answers and an operator resumes, then looks again
+            await self._hold_for_camera(fault)
+            await self._operator_resumed("a camera fault")
+            self.scheduler.pause()  # the look and the re-plan still to come hold the traps
         scene = await anyio.to_thread.run_sync(lambda: detect(frame, DetectionParams(), keep_masks=True))
         scene = scene.with_(robots=tuple(replace(r, id=i) for i, r in enumerate(scene.robots)))
         occ = occupancy_from_mask(scene.extras["debris_mask"], self.camera_model,
@@ -606,8 +617,7 @@ class SwapRun:
         operator resumes (the scheduler's clock resumes with the state machine)."""
         assert self.scheduler is not None
         self.scheduler.pause()
-        if self.machine.state is not State.HOLDING:
-            self.machine.fault(f"camera: {exc}", "camera")
+        self.machine.fault(f"camera: {exc}", "camera")  # while holding already: the last fault says so
         log.error("camera fault, holding", error=str(exc))
         while True:
             await anyio.sleep(0.5)
@@ -616,6 +626,13 @@ class SwapRun:
                 return
             except Exception:
                 continue
+
+    async def _operator_resumed(self, after: str) -> None:
+        """Wait while the rig holds (an operator's ``resume`` ends it); an abort ends the run."""
+        while self.machine.state is State.HOLDING:
+            self._check_abort(f"the hold after {after}")
+            await anyio.sleep(0.1)
+        self._check_abort(f"the hold after {after}")
 
     # -------------------------------------------------------------------- run
     async def run(self) -> RunReport:

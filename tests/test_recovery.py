@@ -257,3 +257,54 @@ def test_a_frame_tracked_across_a_restart_of_tracking_is_dropped():
     assert frames[1] == (fresh.x, fresh.y)  # the second frame looked where the restart said
     assert governor.missing == {}  # the stale "not found" was dropped
     assert governor.positions[0][:2] == (401.0, 100.0)
+
+
+def test_a_camera_fault_while_the_rig_looks_holds_until_an_operator_resumes():
+    """A recovery looks in the dark; the camera is unplugged at that moment. Before, the
+    snap's error ended the run. Now the traps come back on, the rig holds with the camera
+    named as its last fault, and once the camera answers and an operator resumes, it looks
+    again and goes on (with the traps still held for the re-plan)."""
+    from oetdm.daemon.scheduler import PatternScheduler
+    from oetdm.pipeline.patterns import PatternPainter
+
+    seed = 3
+    world = World(random_layout(seed, n_robots=2, n_spheres=4, debris="low"), seed=seed)
+    config = parse_rig_config({"rig": {"name": "look", "sim": True, "seed": seed}}, source="<test>")
+    rig = open_rig(config, world)
+    machine = StateMachine()
+
+    async def main():
+        async with rig:
+            run = SwapRun(rig, machine, RunSettings(closed_loop=True))
+            run.camera_model = world.camera
+            painter = PatternPainter(rig.projector.shape, world.optics.camera_to_dmd_fast, world.camera,
+                                     world.params.robot.shape)
+            run.scheduler = PatternScheduler(painter, run._show)
+            run.scheduler.last_poses = [(float(x), float(y), float(t)) for (x, y), t in zip(world.rob_xy, world.rob_theta)]
+            machine.fault("robot 0 lost: not found near its trap", "tracking")  # a recovery holds the rig
+            run.scheduler.pause()
+            camera = rig.twins["camera"]
+            camera.faults.inject("unplug")
+            seen: dict = {}
+
+            async def operator():
+                while "camera" not in (machine.snapshot.last_fault.source or ""):
+                    await anyio.sleep(0.05)
+                seen["held"] = machine.state
+                seen["traps_back"] = bool(np.any(rig.projector.last_readback[1]))
+                camera.faults.clear()
+                while not rig.health()["camera"].connected:
+                    await anyio.sleep(0.1)
+                machine.transition(State.RUNNING, "resume command")
+                run.scheduler.resume()
+
+            async with anyio.create_task_group() as tg:
+                tg.start_soon(operator)
+                with anyio.fail_after(120):
+                    scene, sample, _ = await run.detect_again()
+            return scene, seen, run.scheduler.paused
+
+    scene, seen, paused = anyio.run(main)
+    assert seen["held"] is State.HOLDING and seen["traps_back"]
+    assert len(scene.robots) == 2
+    assert paused  # the re-plan that follows the look still holds the traps

@@ -56,17 +56,24 @@ def test_swap_pause_resume_hostile_payloads_and_a_camera_fault(tmp_path):
         assert reply["ok"], reply
         wait_for_run_clock_to_pass(sched, frozen)
 
-        # A camera fault: the rig holds, says so, and resumes once the camera is back.
+        # A camera fault: the rig holds, says so, and resumes once the camera is back and
+        # an operator resumes. (A cargo recovery may be holding the rig already: its look
+        # then meets the unplugged camera and holds for it the same way.)
         camera = svc.service.rig.twins["camera"]
         camera.faults.inject("unplug")
-        held = svc.wait_for(lambda s: s["state"] == "holding", 30, "holding")
-        assert "camera" in json.dumps(held["last_fault"])
+        svc.wait_for(lambda s: s["state"] == "holding" and "camera" in json.dumps(s["last_fault"]), 60,
+                     "a hold for the camera")
         frozen = sched.run_time_s
         time.sleep(1.0)
         assert sched.run_time_s == frozen
+        assert svc.state()["state"] == "holding"
         camera.faults.clear()
-        time.sleep(2.0)
-        rc, reply = svc.client("resume")
+        for _ in range(60):  # refused ("still faulty") until the camera has answered again
+            rc, reply = svc.client("resume")
+            if reply["ok"]:
+                break
+            assert "camera" in reply["error"], reply
+            time.sleep(0.5)
         assert reply["ok"], reply
 
         svc.wait_for(lambda s: svc.service.run.finished.is_set(), 400, "the run to end")

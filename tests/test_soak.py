@@ -80,7 +80,8 @@ def _one_run(svc: ServiceThread, rng: np.random.Generator, figures: dict, comman
             camera = svc.service.rig.twins["camera"]
             camera.faults.inject("unplug")
             try:
-                held = svc.wait_for(lambda s: s["state"] in ("holding", "idle"), 30, "holding")
+                held = svc.wait_for(lambda s: s["state"] == "idle" or (
+                    s["state"] == "holding" and "camera" in json.dumps(s["last_fault"])), 60, "a hold for the camera")
             finally:
                 camera.faults.clear()
             if held["state"] == "holding":
