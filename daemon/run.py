@@ -375,6 +375,13 @@ class SwapRun:
                 self.scheduler.last_annuli = list(self.scheduler.last_annuli) + picks
                 await self._show(self.scheduler.painter.paint(self.scheduler.last_poses,
                                                               self.scheduler.last_annuli))
+                roomy = await self._make_room(dropped, scene, found, stage)
+                if roomy is not None:  # the lost ones were looked for again: fresh picks
+                    scene, sample, occ, found = roomy
+                    try:
+                        dropped = self._collect_again(sample, found, force)
+                    except TargetNotSeen as still:
+                        raise self._never_seen(still) from lost
         # debris does not move: the first detection's map stands (a detection mid-run can
         # take a robot's halo or a cluster of targets for debris, and close a drop's run-in)
         plan_occ = occ if self.occupancy is None else self.occupancy
@@ -436,26 +443,76 @@ class SwapRun:
             log.warning("no clear step to uncover a lost target", robot=robot)
             return None
         log.info("stepping a robot on to uncover its lost target", robot=robot, to=[round(v) for v in end])
-        # still holding (the lost target is not found yet), but one robot moves: say which
-        self.machine.update_progress("uncovering a lost target", uncovering={
-            "robot": robot, "to": [round(v, 1) for v in end]})
-        step_s = r / self.settings.speed_um_s
+        return await self._step_and_look({robot: end}, scene, found, stage, "uncovering",
+                                         "uncovering a lost target")
+
+    async def _make_room(self, dropped: list[int], scene: Scene, found: dict[int, tuple[float, float, float]],
+                         stage: StagePlan):
+        """A lost target that lies beside a robot still carrying its own (which waits where
+        it stands while the target is collected) leaves no room for the collecting robot
+        at the pick. Step each such robot straight away from the pick until a robot fits
+        beside it, the others held, and look again: ``(scene, sample, occupancy, found)``,
+        or None when no robot is in the way (or no step is clear)."""
+        assert self.scheduler is not None and self.occupancy is not None
+        r = self.settings.robot_shape.outer_radius
+        res = self.occupancy.resolution_um
+        need = 2 * r + 4 * res  # centre to centre: a robot at the pick, clear of the one beside it
+        picks = [t.pick for t in self.report.tasks if t.robot in dropped]
+        moves: dict[int, tuple[float, float]] = {}
+        for k, (x, y, _th) in found.items():
+            if k in dropped:
+                continue
+            near = [p for p in picks if math.dist(p, (x, y)) < need]
+            if not near:
+                continue
+            px, py = min(near, key=lambda p: math.dist(p, (x, y)))
+            away = math.atan2(y - py, x - px)
+            others = [q[:2] for j, q in found.items() if j != k]
+            for turn in (0.0, math.pi / 6, -math.pi / 6, math.pi / 3, -math.pi / 3):
+                end = (px + need * math.cos(away + turn), py + need * math.sin(away + turn))
+                if clear_step((x, y), end, others, r, self.occupancy, self.area, gap_um=5.0):
+                    moves[k] = end
+                    break
+            else:
+                log.warning("no clear step to make room at a lost target", robot=k)
+                return None
+        if not moves:
+            return None
+        log.info("stepping carrying robots aside to make room at a lost target",
+                 robots={k: [round(v) for v in e] for k, e in moves.items()})
+        return await self._step_and_look(moves, scene, found, stage, "making_room",
+                                         "making room at a lost target")
+
+    async def _step_and_look(self, moves: dict[int, tuple[float, float]], scene: Scene,
+                             found: dict[int, tuple[float, float, float]], stage: StagePlan,
+                             progress_key: str, progress: str):
+        """Move each robot in ``moves`` straight to its point (µm) at the run's speed,
+        heading kept, the others held where they stand and every annulus lit, then look
+        again and catch every robot: ``(scene, sample, occupancy, found)``, or None when
+        the step failed or a robot was not found again. The rig stays ``holding``; the
+        step is published as progress (``progress_key``: which robot goes where)."""
+        assert self.scheduler is not None
+        self.machine.update_progress(progress, **{progress_key: {
+            str(k): [round(v, 1) for v in e] for k, e in moves.items()}})
         tracks = {k: PoseTrack(np.array([[0.0, *p]])) for k, p in found.items()}
-        tracks[robot] = PoseTrack(np.array([[0.0, x, y, th], [step_s, *end, th]]))
-        step = StagePlan("uncover", tracks, hold_always=list(self.scheduler.last_annuli),
+        for k, end in moves.items():
+            x, y, th = found[k]
+            step_s = math.dist((x, y), end) / self.settings.speed_um_s
+            tracks[k] = PoseTrack(np.array([[0.0, x, y, th], [step_s, *end, th]]))
+        step = StagePlan(progress_key, tracks, hold_always=list(self.scheduler.last_annuli),
                          sprite_value=stage.sprite_value)
-        self._stage = step  # no cargo is watched on this step: its robot's chamber is empty
+        self._stage = step  # no cargo is watched on a step
         self._track_from(scene, found)
         self.scheduler.resume()
         try:
             await self.scheduler.run_stage(step)
         except (RobotLost, CargoLost) as exc:
-            log.warning("the step to uncover a lost target failed", robot=robot, error=str(exc))
+            log.warning("a recovery's step failed", step=progress_key, error=str(exc))
             return None
         finally:
             self.scheduler.pause()
             self._stage = stage
-            self.machine.update_progress("uncovering step done", uncovering=None)
+            self.machine.update_progress(f"{progress} done", **{progress_key: None})
         scene, sample, occ = await self.detect_again()
         again = _match_robots(sample, self.scheduler.last_poses, sorted(stage.tracks))
         if again is None:

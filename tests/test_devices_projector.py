@@ -61,7 +61,9 @@ async def test_disk_drawn_lands_where_asked_and_reaches_the_world(world, gl_head
 async def test_frame_timing_counts_presented_frames_at_the_set_rate(world, gl_headless):
     settings = ProjectorSettings(rate_hz=60.0)
     async with ProjectorTwin(world, settings, headless=gl_headless) as p:
-        await p.wait_presented(await p.show(disk(100, 100, 10)))
+        seq = await p.show(disk(100, 100, 10))
+        await p.wait_presented(seq)
+        assert p.timing().presented_seq == seq  # what the run clock paces itself by
         before = p.timing().presented
         await anyio.sleep(0.5)
         t = p.timing()

@@ -308,3 +308,42 @@ def test_a_camera_fault_while_the_rig_looks_holds_until_an_operator_resumes():
     assert seen["held"] is State.HOLDING and seen["traps_back"]
     assert len(scene.robots) == 2
     assert paused  # the re-plan that follows the look still holds the traps
+
+
+def test_a_carrying_robot_beside_a_lost_target_steps_aside_to_make_room():
+    """A target lost 150 µm from a robot that still carries its own (and so waits where it
+    stands): no robot fits at the pick beside it, and the collection could not be planned
+    ("no clear straight run-in"). The robot in the way steps straight away from the pick
+    until one fits; a robot far from it, and the one that collects, stay."""
+    from types import SimpleNamespace
+
+    from oetdm.pipeline.mission import SwapTask
+    from oetdm.pipeline.scene import OccupancyGrid
+
+    run = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
+    run.occupancy = OccupancyGrid(np.zeros((400, 400), bool), 5.0)
+    run.area = (0.0, 0.0, 2000.0, 2000.0)
+    run.scheduler = SimpleNamespace()  # type: ignore[assignment]
+    pick = (1000.0, 1000.0)
+    run.report.tasks = [SwapTask(0, 10, pick, (1500.0, 1500.0)),       # lost its target
+                        SwapTask(1, 11, (1140.0, 1050.0), (400.0, 400.0)),  # carries, beside it
+                        SwapTask(2, 12, (400.0, 1700.0), (1700.0, 400.0))]  # carries, far away
+    found = {0: (900.0, 700.0, 0.0), 1: (1140.0, 1050.0, 0.5), 2: (400.0, 1700.0, 1.0)}
+    steps = {}
+
+    async def step_and_look(moves, scene, found_, stage, key, progress):  # the step itself is the e2e tests'
+        steps.update(moves)
+        return "looked again"
+
+    run._step_and_look = step_and_look  # type: ignore[method-assign]
+    out = anyio.run(run._make_room, [0], None, found, None)
+    r = run.settings.robot_shape.outer_radius
+    assert out == "looked again" and set(steps) == {1}
+    end = steps[1]
+    assert math.dist(end, pick) >= 2 * r + 10.0  # a robot now fits at the pick beside it
+    away = np.subtract(found[1][:2], pick)
+    assert np.dot(np.subtract(end, found[1][:2]), away) > 0  # straight away from the pick
+    # nobody in the way: no step
+    found[1] = (1400.0, 1050.0, 0.5)
+    steps.clear()
+    assert anyio.run(run._make_room, [0], None, found, None) is None and not steps

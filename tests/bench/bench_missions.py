@@ -30,11 +30,11 @@ from machine import describe  # noqa: E402
 TEST_SEEDS = {1, 2, 3}
 
 
-def _swap(seed: int, robots: int, record: Path) -> dict:
+def _swap(seed: int, robots: int, record: Path, gl: str = "none") -> dict:
     from oetdm.daemon.demo import DemoOptions, run_demo
 
     t = time.perf_counter()
-    s = anyio.run(run_demo, DemoOptions(seed=seed, robots=robots, record=record, gl="none"))
+    s = anyio.run(run_demo, DemoOptions(seed=seed, robots=robots, record=record, gl=gl))
     errors = [sp["error_um"] for sp in s["spheres"]]
     return {"task": f"swap, {robots} robots", "seed": seed, "ok": s["ok"], "spheres": len(errors),
             "delivered": sum(e <= 15.0 for e in errors), "errors_um": errors,
@@ -52,7 +52,7 @@ def _cause(s: dict) -> str:
     return "; ".join(f"sphere {sp['id']} {sp['error_um']:.0f} µm from its goal" for sp in far) or "unknown"
 
 
-async def _harvest_run(seed: int, robots: int) -> dict:
+async def _harvest_run(seed: int, robots: int, gl: str = "none") -> dict:
     from oetdm.daemon.harvest_run import HarvestRun
     from oetdm.daemon.run import RunSettings
     from oetdm.daemon.state import StateMachine
@@ -65,7 +65,7 @@ async def _harvest_run(seed: int, robots: int) -> dict:
     world = World(random_layout(seed, n_robots=robots, n_spheres=3 * robots, debris="low"), seed=seed)
     x0, y0, x1, y1 = world.working_area_um()
     depot = _free_point(world, (x0, y0, x1, y1))
-    config = parse_rig_config({"rig": {"name": "bench", "sim": True, "seed": seed, "gl": "none"}},
+    config = parse_rig_config({"rig": {"name": "bench", "sim": True, "seed": seed, "gl": gl}},
                               source="<bench>")
     rig = open_rig(config, world)
     start = world.sph_xy.copy()
@@ -105,9 +105,9 @@ def _free_point(world, area) -> tuple[float, float]:
     return best[1]
 
 
-def _harvest(seed: int, robots: int) -> dict:
+def _harvest(seed: int, robots: int, gl: str = "none") -> dict:
     t = time.perf_counter()
-    out = anyio.run(_harvest_run, seed, robots)
+    out = anyio.run(_harvest_run, seed, robots, gl)
     out.update(task=f"harvest, {robots} robots", seed=seed, wall_s=time.perf_counter() - t)
     return out
 
@@ -149,6 +149,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--harvests", type=int, default=None, help="harvest seeds (default: as --seeds)")
     ap.add_argument("--busy", type=int, default=0, help="busy processes to run beside (python -c 'while True: pass')")
     ap.add_argument("--json", type=Path, default=None, help="also write every run's row here")
+    ap.add_argument("--gl", default="none",
+                    help="projector twin: none (the direct hand-over, default), egl or auto (the window, as the demo)")
     ap.add_argument("--record-dir", type=Path, default=Path("runs/bench"))
     a = ap.parse_args(argv)
     seeds = [s for s in range(a.first, a.first + a.seeds + len(TEST_SEEDS)) if s not in TEST_SEEDS][:a.seeds]
@@ -164,14 +166,14 @@ def main(argv: list[str] | None = None) -> int:
     busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(a.busy)]
     rows, loads = [], []
     try:
-        print(describe(), f"; {a.busy} busy process(es) beside", flush=True)
+        print(describe(), f"; {a.busy} busy process(es) beside; projector twin gl={a.gl}", flush=True)
         for robots in a.robots:
             for seed in seeds:
-                rows.append(_swap(seed, robots, a.record_dir / f"swap_{robots}_{seed}.rrd"))
+                rows.append(_swap(seed, robots, a.record_dir / f"swap_{robots}_{seed}.rrd", a.gl))
                 loads.append(__import__("os").getloadavg()[0])
                 print(json.dumps(rows[-1]), flush=True)
         for seed in harvest_seeds:
-            rows.append(_harvest(seed, 3))
+            rows.append(_harvest(seed, 3, a.gl))
             loads.append(__import__("os").getloadavg()[0])
             print(json.dumps(rows[-1]), flush=True)
     finally:
@@ -181,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.json is not None:
         a.json.write_text(json.dumps(rows, indent=1))
     print()
-    print(describe(), f"; {a.busy} busy process(es) beside; load average during the runs "
+    print(describe(), f"; {a.busy} busy process(es) beside; gl={a.gl}; load average during the runs "
           f"{min(loads):.1f}-{max(loads):.1f} (median {statistics.median(loads):.1f})")
     print(_table(rows))
     return 0
