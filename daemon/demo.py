@@ -20,7 +20,7 @@ from pathlib import Path
 
 import anyio
 import numpy as np
-from oetdm.daemon.bus import Bus, BusConfig
+from oetdm.daemon.bus import Bus, BusConfig, BusError
 from oetdm.daemon.recorder import Recorder, machine_to_recording
 from oetdm.daemon.run import RunReport, RunSettings, SwapRun
 from oetdm.daemon.state import State, StateMachine
@@ -41,15 +41,27 @@ class DemoOptions:
     gl: str = "auto"
 
 
-def _free_port(preferred: int = 7447) -> int:
-    for port in (preferred, 0):
-        with socket.socket() as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return s.getsockname()[1]
-    raise RuntimeError("no free TCP port on loopback")
+def _free_port() -> int:
+    """A port the system had free a moment ago (another process may take it before us)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+async def _open_bus(port: int | None, machine: StateMachine) -> tuple[Bus, int]:
+    """The demo's bus, open, and its port: ``port`` if given, else 7447 or, when another
+    process listens there (a second demo, a service), a free port. Trying the bind itself
+    leaves no gap for another process to take the port between the check and the use."""
+    if port:
+        return await Bus(BusConfig.on_port(port, rig="rig0"), state=machine).open(), port
+    error: BusError | None = None
+    for candidate in (7447, _free_port(), _free_port()):
+        try:
+            return await Bus(BusConfig.on_port(candidate, rig="rig0"), state=machine).open(), candidate
+        except BusError as exc:
+            error = exc
+    assert error is not None
+    raise error
 
 
 def build_world(seed: int, robots: int) -> World:
@@ -67,7 +79,6 @@ async def run_demo(opts: DemoOptions) -> dict:
     record = opts.record or Path("runs") / f"demo_{opts.seed}.rrd"
     record.parent.mkdir(parents=True, exist_ok=True)
     machine = StateMachine()
-    port = opts.zenoh_port or _free_port()
     settings = RunSettings(closed_loop=not opts.open_loop)
     start_truth = world.sph_xy.copy()
     t_wall = time.perf_counter()
@@ -79,7 +90,8 @@ async def run_demo(opts: DemoOptions) -> dict:
         async with rig:
             physics = RealTimeWorld(world, lock=rig.world_lock).start()
             try:
-                async with Bus(BusConfig.on_port(port, rig="rig0"), state=machine) as bus:
+                bus, port = await _open_bus(opts.zenoh_port, machine)
+                async with bus:
                     run = SwapRun(rig, machine, settings, recorder=recorder)
                     _serve_commands(bus, run, machine)
                     async with anyio.create_task_group() as tg:

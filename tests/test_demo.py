@@ -90,3 +90,25 @@ def test_demo_delivers_on_seeds_that_lost_spheres_in_transport(tmp_path, seed):
     assert summary["undelivered"] == []
     for r in summary["recollects"]:  # each lost target was noticed and brought back
         assert r["collected_again"] or r["state"] == "held", r
+
+
+def test_a_second_demo_finds_its_own_port_when_7447_is_taken():
+    """Two demos at once (or a demo beside a service on 7447): the second opens its bus on
+    another port instead of failing on the first's (before, a free-port check let the
+    second pick 7447 when the first had not bound it yet)."""
+    from oetdm.daemon.demo import _open_bus
+    from oetdm.daemon.state import StateMachine
+
+    async def main():
+        first, p1 = await _open_bus(None, StateMachine())
+        try:
+            second, p2 = await _open_bus(None, StateMachine())
+            second.close()
+        finally:
+            first.close()
+        return p1, p2
+
+    import anyio
+
+    p1, p2 = anyio.run(main)
+    assert p1 != p2
