@@ -14,6 +14,9 @@ While it runs, the world reads the time of each projector image from it
 physics is stepping acts from the world time of its showing, so a chunk of physics that
 catches up after a busy spell still sees each pattern for as long as it was up, instead of
 the last one for the whole chunk (which moved the traps in jumps of a chunk's length).
+A camera brings the world up to now before it looks (:meth:`RealTimeWorld.catch_up`), so
+the world seen is never older than the frame's time however far the physics thread fell
+behind.
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ class RealTimeWorld:
             self._stop.clear()
             self._anchor = (self.clock(), self.world.t_s)
             self.world.time_source = self.world_time_now
+            self.world.catch_up = self.catch_up
             self._thread = threading.Thread(target=self._loop, name="sim-physics", daemon=True)
             self._thread.start()
         return self
@@ -58,6 +62,7 @@ class RealTimeWorld:
         with self.lock:
             if self.world.time_source == self.world_time_now:
                 self.world.time_source = None
+                self.world.catch_up = None
             self.world.settle_light()
 
     def world_time_now(self) -> float:
@@ -71,21 +76,28 @@ class RealTimeWorld:
     def __exit__(self, *exc) -> None:
         self.stop()
 
-    def _loop(self) -> None:
-        last = self.clock()
-        while not self._stop.is_set():
+    def catch_up(self) -> None:
+        """Advance the world to the time that corresponds to now (up to ``max_lag_s`` at
+        once; beyond that the time is lost). The physics thread calls this in a loop; a
+        camera calls it before it looks (:attr:`World.catch_up`), so a frame never shows
+        the world as it was a chunk of physics ago (a robot would seem to lag its trap)."""
+        with self.lock:
             now = self.clock()
-            elapsed = now - last
-            last = now
-            if elapsed > self.max_lag_s:
-                self.time_lost_s += elapsed - self.max_lag_s
-                elapsed = self.max_lag_s
-            if elapsed > 0:
-                with self.lock:
-                    self._anchor = (now, self.world.t_s + elapsed)
-                    self.world.advance(elapsed, self.dt_s)
+            wall, world_s = self._anchor
+            behind = world_s + (now - wall) - self.world.t_s
+            if behind > self.max_lag_s:
+                self.time_lost_s += behind - self.max_lag_s
+                behind = self.max_lag_s
+            self._anchor = (now, self.world.t_s + max(behind, 0.0))
+            if behind > 0:
+                self.world.advance(behind, self.dt_s)
                 self.steps += 1
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            started = self.clock()
+            self.catch_up()
             # Always pause a little: a thread that takes the lock straight back starves the
             # camera and projector threads waiting on it (Python's locks are not fair).
-            spare = self.dt_s - (self.clock() - now)
+            spare = self.dt_s - (self.clock() - started)
             self._stop.wait(max(spare, self.min_pause_s))

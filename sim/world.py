@@ -186,6 +186,9 @@ class World:
         #: where :meth:`show` reads the world time an image is shown at (s); set while a
         #: :class:`sim.clock.RealTimeWorld` runs the world, None when the caller steps it
         self.time_source: Callable[[], float] | None = None
+        #: brings the world up to :attr:`time_source`'s now (a camera calls it before it
+        #: looks); set with it
+        self.catch_up: Callable[[], None] | None = None
         self.t_s = 0.0
         self.stage_offset_um = (float(layout.stage_offset_um[0]), float(layout.stage_offset_um[1]))
         self._quad = _BodyQuadrature(self.params.robot.shape, self.params.robot.edge_softness_um)

@@ -149,6 +149,8 @@ class WorldCamera(SimpleCameraDevice):
     def _expose(self, t0: float) -> tuple[np.ndarray, float]:
         world, renderer = self._scene()
         with self._world_lock:
+            if world.catch_up is not None:  # run in real time: the world as it is now
+                world.catch_up()
             frame = renderer.render(world)
             world_t = float(world.t_s)
         b = self._binning
