@@ -164,6 +164,7 @@ def summarise(report: RunReport, world: World, start_truth: np.ndarray, opts: De
         "recollects": report.recollects,
         "robots_lost": sum(" lost:" in str(r.get("why", "")) for r in report.replans),
         "undelivered": report.undelivered_detail,
+        "left_out": [d for d in report.skipped if "robot" in d],
         "error": report.error, "wall_s": round(wall_s, 2),
         "zenoh": f"tcp/127.0.0.1:{port}", "projector": projector,
         "contacts": sum(e.kind.startswith("contact") for e in world.events),
@@ -224,6 +225,8 @@ def print_summary(s: dict) -> None:
               f" jitter p99 {sch['jitter_ms_p99']:.2f} ms; projector: {s['projector']}")
     for r in s.get("replans", []):
         print(f"  re-planned: {r['why']}")
+    for d in s.get("left_out", []):
+        print(f"  robot {d['robot']} {d['why']}")
     for d in s.get("undelivered", []):
         print(f"  undelivered: target {d['target']} (robot {d['robot']}): {d['why']}"
               + (f", seen at ({d['seen_at'][0]:.0f}, {d['seen_at'][1]:.0f}) µm" if d.get("seen_at") else ""))

@@ -208,12 +208,25 @@ class SwapRun:
                                                   self.camera_model, s.working_margin_um)
         radius = s.robot_shape.outer_radius
         candidates = self._reachable(targets, occ)
-        tasks = choose_swap(robots, targets, candidates, 2 * radius + 30.0)
-        moved = {t.target for t in tasks}
-        self.others = [(x, y, s.target_radius_um) for i, (x, y) in enumerate(targets) if i not in moved]
-        self.report.tasks = tasks
-        self.report.first_picks = {t.target: t.pick for t in tasks}
-        return self._plan_from(robots, occ, "collect")
+        swapping = dict(robots)
+        while True:
+            tasks = choose_swap(swapping, targets, candidates, 2 * radius + 30.0)
+            moved = {t.target for t in tasks}
+            self.others = [(x, y, s.target_radius_um) for i, (x, y) in enumerate(targets) if i not in moved]
+            self.report.tasks = tasks
+            self.report.first_picks = {t.target: t.pick for t in tasks}
+            try:  # a robot left out stands still, an obstacle to the others
+                return self._plan_from(robots, occ, "collect")
+            except MissionError as exc:
+                stuck = [k for k in exc.robots if k in swapping]
+                if not stuck or len(swapping) - len(stuck) < 2:
+                    raise
+                # a robot boxed in where it stands (a pile of targets round it, the edge of
+                # the working area) would end the whole run: the others swap without it
+                for k in stuck:
+                    del swapping[k]
+                    self.report.skipped.append({"robot": k, "why": f"left out of the swap: {exc}"})
+                log.warning("robots left out of the swap: no path for them", robots=stuck, error=str(exc))
 
     def _reachable(self, targets: list[tuple[float, float]], occ: OccupancyGrid) -> list[int]:
         """Indices of the targets a robot can sit on and reach by a straight run-in."""

@@ -21,7 +21,12 @@ from oetdm.pipeline.scene import OccupancyGrid, cells_touching_disk
 
 
 class MissionError(RuntimeError):
-    """A stage could not be planned or failed the independent check; says which and why."""
+    """A stage could not be planned or failed the independent check; says which and why.
+    ``robots``: the robots the planner found no path for (empty when not one robot's)."""
+
+    def __init__(self, message: str, robots: tuple[int, ...] = ()):
+        super().__init__(message)
+        self.robots = tuple(robots)
 
 
 @dataclass(frozen=True)
@@ -158,7 +163,7 @@ def _plan_stage(name: str, starts: dict[int, tuple[float, float]], goals: dict[i
     # The planner's grid starts at its own origin: plan in the grid's frame, shift back.
     ox, oy = occupancy.origin_um
     local_area = (area[0] - ox, area[1] - oy, area[2] - ox, area[3] - oy)
-    why = ""
+    why, failed = "", ()
     for margin in sorted({s.robot_margin_um, s.robot_margin_um / 2, 0.0}, reverse=True):
         r = radius_um + margin
         robots = tuple(RobotTask(str(k), (starts[k][0] - ox, starts[k][1] - oy),
@@ -171,7 +176,8 @@ def _plan_stage(name: str, starts: dict[int, tuple[float, float]], goals: dict[i
             _check(name, paths, tasks, blocked, occupancy, s.speed_um_s, area)
             return paths
         why = "; ".join(f"robot {k}: {v}" for k, v in answer["failed"].items())
-    raise MissionError(f"{name}: planning failed ({why})")
+        failed = tuple(int(k) for k in answer["failed"])
+    raise MissionError(f"{name}: planning failed ({why})", robots=failed)
 
 
 def _check(name: str, paths: dict[int, np.ndarray], robots: list[RobotTask], blocked: np.ndarray,

@@ -347,3 +347,40 @@ def test_a_carrying_robot_beside_a_lost_target_steps_aside_to_make_room():
     found[1] = (1400.0, 1050.0, 0.5)
     steps.clear()
     assert anyio.run(run._make_room, [0], None, found, None) is None and not steps
+
+
+def test_a_robot_boxed_in_by_targets_is_left_out_and_the_others_swap():
+    """A robot stands in a ring of targets (a pile of spheres round it): the planner finds
+    no way out for it, and before, the whole run failed at its first plan ("goal not
+    reachable from start", 2 of 5 unseen seeds with 5 robots). Now it is left out, says
+    so in the report, stands still as an obstacle, and the others swap."""
+    from types import SimpleNamespace
+
+    from oetdm.pipeline.frames import CameraModel
+    from oetdm.pipeline.mission import MissionError
+    from oetdm.pipeline.scene import OccupancyGrid, Robot, Scene, Target
+
+    run = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
+    run.camera_model = CameraModel(1.61, (0.0, 0.0), (2048, 2048))
+    run.calibration = SimpleNamespace(dmd_to_camera=lambda p: np.asarray(p, float) * 1.5 + 40.0)  # type: ignore[assignment]
+    painter = SimpleNamespace(dmd_shape=(800, 1280))
+    boxed = (1500.0, 1000.0)
+    ring = [Target(boxed[0] + 135.0 * math.cos(a), boxed[1] + 135.0 * math.sin(a), 5.0)
+            for a in np.arange(16) * (2 * math.pi / 16)]
+    free = [Target(500.0, 500.0, 5.0), Target(700.0, 1500.0, 5.0), Target(2500.0, 600.0, 5.0),
+            Target(2600.0, 1500.0, 5.0)]
+    robots = (Robot(*boxed, 100.0, 0.0, id=0), Robot(600.0, 900.0, 100.0, 0.0, id=1),
+              Robot(2400.0, 1100.0, 100.0, 0.0, id=2))
+    sample = Scene(robots=robots, targets=tuple(free + ring), frame="sample")
+    occ = OccupancyGrid(np.zeros((440, 640), bool), 5.0)
+    stages = run.plan(sample, occ, painter)  # type: ignore[arg-type]
+    assert {t.robot for t in run.report.tasks} == {1, 2}
+    assert [d["robot"] for d in run.report.skipped] == [0] and "left out" in run.report.skipped[0]["why"]
+    collect = stages[0]
+    assert math.dist(collect.tracks[0].pose_at(0.0)[:2], boxed) < 1e-6  # stands where it is
+    assert math.dist(collect.tracks[0].pose_at(collect.duration_s)[:2], boxed) < 1e-6
+    # with only one robot that could swap, the run still refuses, naming the boxed one
+    run2 = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]
+    run2.camera_model, run2.calibration = run.camera_model, run.calibration
+    with pytest.raises(MissionError, match="robot 0"):
+        run2.plan(Scene(robots=robots[:2], targets=tuple(free + ring), frame="sample"), occ, painter)  # type: ignore[arg-type]
