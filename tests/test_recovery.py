@@ -291,7 +291,10 @@ def test_a_camera_fault_while_the_rig_looks_holds_until_an_operator_resumes():
                 while "camera" not in (machine.snapshot.last_fault.source or ""):
                     await anyio.sleep(0.05)
                 seen["held"] = machine.state
-                seen["traps_back"] = bool(np.any(rig.projector.last_readback[1]))
+                with anyio.fail_after(30):  # the traps handed back to the window, drawn once it gets to
+                    while not np.any(rig.projector.last_readback[1]):
+                        await anyio.sleep(0.05)
+                seen["traps_back"] = True
                 camera.faults.clear()
                 while not rig.health()["camera"].connected:
                     await anyio.sleep(0.1)
