@@ -67,8 +67,11 @@ class RealTimeWorld:
 
     def world_time_now(self) -> float:
         """The world time (s) that corresponds to now on the wall clock."""
+        return self._world_time_at(self.clock())
+
+    def _world_time_at(self, wall_s: float) -> float:
         wall, world_s = self._anchor
-        return world_s + (self.clock() - wall)
+        return world_s + (wall_s - wall)
 
     def __enter__(self) -> RealTimeWorld:
         return self.start()
@@ -83,8 +86,7 @@ class RealTimeWorld:
         the world as it was a chunk of physics ago (a robot would seem to lag its trap)."""
         with self.lock:
             now = self.clock()
-            wall, world_s = self._anchor
-            behind = world_s + (now - wall) - self.world.t_s
+            behind = self._world_time_at(now) - self.world.t_s
             if behind > self.max_lag_s:
                 self.time_lost_s += behind - self.max_lag_s
                 behind = self.max_lag_s
