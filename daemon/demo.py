@@ -122,8 +122,7 @@ def _serve_commands(bus: Bus, run: SwapRun, machine: StateMachine) -> None:
     async def resume(_req):
         if run.scheduler is None:
             raise ValueError("nothing to resume")
-        machine.transition(State.RUNNING, "resume command")
-        run.scheduler.resume()
+        run.resume_by_operator()
         return {}
 
     async def abort(_req):

@@ -18,7 +18,7 @@ import anyio
 import numpy as np
 import structlog
 from oetdm.daemon.scheduler import CargoLost, Governor, PatternScheduler, RobotLost
-from oetdm.daemon.state import Stage, State, StateMachine, TransitionError
+from oetdm.daemon.state import Fault, Stage, State, StateMachine, TransitionError
 from oetdm.devices.errors import DeviceError
 from oetdm.devices.rig import Rig
 from oetdm.pipeline.calibration import Calibration, CalibrationParams, run_calibration
@@ -122,6 +122,9 @@ class SwapRun:
         self.occupancy: OccupancyGrid | None = None  # the first detection's map (debris stays put)
         self.aborted = False
         self.moving = False  # True once robots follow traps (pause, resume and holds apply)
+        # True while a lost robot or target is caught again: the recovery, not an
+        # operator's resume, lets the traps move again
+        self.recovering = False
         self._stage: StagePlan | None = None  # the stage being run
         self._cargo = CargoWatch()
         self._lost_from: dict[int, str] = {}  # target -> why it left its robot (for the report)
@@ -137,6 +140,14 @@ class SwapRun:
         self.aborted = True
         if self.scheduler is not None:
             self.scheduler.abort()
+
+    def resume_by_operator(self) -> None:
+        """An operator's ``resume``: the rig is running again; the traps move on at once
+        unless a recovery is still looking and re-planning (it lets them go when its plan
+        is ready)."""
+        self.machine.transition(State.RUNNING, "resume command")
+        if self.scheduler is not None and not self.recovering:
+            self.scheduler.resume()
 
     def _check_abort(self, during: str) -> None:
         if self.aborted:
@@ -341,8 +352,17 @@ class SwapRun:
         stage from there (collecting again what was lost), and go on."""
         assert self.scheduler is not None
         self.scheduler.pause()
+        self.recovering = True
+        try:
+            return await self._recover_held(lost, stage)
+        finally:
+            self.recovering = False
+
+    async def _recover_held(self, lost: RobotLost | CargoLost, stage: StagePlan) -> list[StagePlan]:
+        assert self.scheduler is not None
         cargo = isinstance(lost, CargoLost)
         self.machine.fault(str(lost), "cargo" if cargo else "tracking")
+        own_fault = self.machine.snapshot.last_fault
         if cargo:
             self._lost_from[lost.target] = "slipped out of its robot in transport"
             event = {"kind": "cargo_lost", "robot": lost.robot, "target": lost.target, "state": lost.state,
@@ -407,9 +427,20 @@ class SwapRun:
         if cargo:
             self.report.recollects.append({"robot": lost.robot, "target": lost.target, "state": lost.state,
                                            "collected_again": bool(dropped)})
-        self.machine.transition(State.RUNNING, "robot caught again, stage re-planned")
-        self.scheduler.resume()
+        await self._end_recovery(own_fault)
         return stages
+
+    async def _end_recovery(self, own_fault: Fault | None) -> None:
+        """Let the traps go after a recovery's re-plan. A fault that came while the rig
+        re-planned (the camera, say) holds on until an operator resumes, as it would
+        outside a recovery; an operator who resumed meanwhile already made it running."""
+        assert self.scheduler is not None
+        last = self.machine.snapshot.last_fault
+        if self.machine.state is State.HOLDING and last is not own_fault:
+            await self._operator_resumed(last.reason if last else "a fault")
+        if self.machine.state is State.HOLDING:
+            self.machine.transition(State.RUNNING, "robot caught again, stage re-planned")
+        self.scheduler.resume()
 
     def _track_from(self, scene: Scene, found: dict[int, tuple[float, float, float]]) -> None:
         """Track the robots on from where they were caught again, with no lag remembered."""

@@ -445,8 +445,8 @@ class RigService:
             moved = await self._stage_moved()
             if moved is not None:
                 raise CommandRefused(f"resume: {moved}; move it back or abort")
-        self.machine.transition(State.RUNNING, "resume command")
-        sched.resume()
+        assert self.run is not None and sched is self.run.scheduler
+        self.run.resume_by_operator()
         return {}
 
     async def cmd_abort(self, req) -> dict:

@@ -298,19 +298,80 @@ def test_a_camera_fault_while_the_rig_looks_holds_until_an_operator_resumes():
                 camera.faults.clear()
                 while not rig.health()["camera"].connected:
                     await anyio.sleep(0.1)
-                machine.transition(State.RUNNING, "resume command")
-                run.scheduler.resume()
+                run.resume_by_operator()
+                seen["paused_after_resume"] = run.scheduler.paused
+                while not seen.get("looked"):  # the traps stay held all the while it looks again
+                    seen["paused_after_resume"] &= run.scheduler.paused
+                    await anyio.sleep(0.01)
 
+            run.recovering = True
             async with anyio.create_task_group() as tg:
                 tg.start_soon(operator)
                 with anyio.fail_after(120):
                     scene, sample, _ = await run.detect_again()
+                seen["looked"] = True
             return scene, seen, run.scheduler.paused
 
     scene, seen, paused = anyio.run(main)
     assert seen["held"] is State.HOLDING and seen["traps_back"]
+    assert machine.state is State.RUNNING  # the operator's resume ended the camera's hold
+    assert seen["paused_after_resume"]  # ... but the recovery, not the resume, lets the traps go
     assert len(scene.robots) == 2
     assert paused  # the re-plan that follows the look still holds the traps
+
+
+@pytest.mark.parametrize("meanwhile", ["nothing", "camera fault, resumed", "camera fault, held"])
+def test_a_recovery_ends_its_own_hold_and_leaves_another_fault_to_the_operator(meanwhile):
+    """A recovery holds the rig for its lost robot; while it re-plans the camera may fault
+    too. Before, an operator's resume of the camera's hold made the rig running, and the
+    recovery's own "running again" then failed the run ("cannot go from running to
+    running"); a camera hold not yet resumed was skipped over. Now the recovery lets the
+    traps go only once no other fault holds the rig."""
+    from types import SimpleNamespace
+
+    machine = StateMachine()
+    machine.transition(State.DETECTING, "test", run_id="r")
+    machine.transition(State.PLANNING, "test")
+    machine.transition(State.RUNNING, "test", stage="transport")
+    run = SwapRun(rig=None, machine=machine)  # type: ignore[arg-type]  # no device is touched
+    resumed = []
+    run.scheduler = SimpleNamespace(resume=lambda: resumed.append(machine.state))  # type: ignore[assignment]
+    machine.fault("robot 0 lost: not found near its trap", "tracking")
+    own = machine.snapshot.last_fault
+    run.recovering = True
+    if meanwhile != "nothing":
+        machine.fault("camera: not connected", "camera")
+    if meanwhile == "camera fault, resumed":
+        run.resume_by_operator()
+        assert resumed == []  # not while the recovery re-plans
+
+    waiting = anyio.Event()
+    check_abort = run._check_abort
+
+    def waits(during: str) -> None:  # called each time round the wait for an operator
+        waiting.set()
+        check_abort(during)
+
+    run._check_abort = waits  # type: ignore[method-assign]
+
+    async def main():
+        if meanwhile != "camera fault, held":
+            with anyio.fail_after(10):
+                await run._end_recovery(own)
+            return waiting.is_set(), None
+        async with anyio.create_task_group() as tg:
+            tg.start_soon(run._end_recovery, own)
+            with anyio.fail_after(10):
+                await waiting.wait()
+            before = list(resumed)  # held, until the operator resumes
+            run.resume_by_operator()
+        return True, before
+
+    waited, before = anyio.run(main)
+    assert machine.state is State.RUNNING and resumed == [State.RUNNING]
+    assert waited is (meanwhile == "camera fault, held")
+    if before is not None:
+        assert before == []
 
 
 def test_a_carrying_robot_beside_a_lost_target_steps_aside_to_make_room():
