@@ -33,6 +33,7 @@ Time: the ``time`` timeline is a duration, seconds since the recorder started (m
 from __future__ import annotations
 
 import collections
+import errno
 import json
 import shutil
 import threading
@@ -132,6 +133,8 @@ class RecorderStats:
     skipped_rate: int = 0
     errors: int = 0
     flushes: int = 0
+    #: Flushes that timed out and were tried again at the next one.
+    slow_flushes: int = 0
     #: Records dropped because the recording had stopped (see ``Recorder.failed``).
     lost: int = 0
 
@@ -145,6 +148,17 @@ class _Record:
 
 class Recorder:
     """One run's recording. ``with Recorder(path, run_id=...) as rec: rec.log_frame(...)``."""
+
+    #: Seconds one flush may wait for the file writer.
+    flush_timeout_s = 5.0
+    #: Flushes in a row that time out before the recording is taken as stuck and stopped.
+    max_slow_flushes = 12
+    #: Seconds the worker waits for rerun to close the file before it leaves it.
+    disconnect_timeout_s = 60.0
+    #: Free space (bytes) the recording leaves on its disk: it stops before a write would
+    #: go below it. rerun-sdk's writer, once the disk refuses it, can block every later
+    #: call on its stream for good (seen: a flush, a close, the exit's shutdown).
+    reserve_bytes = 4 * 2**20
 
     def __init__(self, path: str | Path, *, run_id: str, app_id: str = "oetdm",
                  queue_size: int = 64, preview_hz: float = 2.0, preview_bin: int = 4,
@@ -171,6 +185,8 @@ class Recorder:
         self._critical: collections.deque[_Record] = collections.deque()
         self._cond = threading.Condition()
         self._closing = False
+        self._slow_in_a_row = 0
+        self._unflushed_bytes = 0  # handed to rerun since the last flush that went through
         self._scaled_preview = False
         self.path.parent.mkdir(parents=True, exist_ok=True)
         # The batcher's own tick matches our flush period, so data reaches the file at
@@ -305,23 +321,68 @@ class Recorder:
         finally:
             if self.failed is None:
                 self._flush()
-            self._rec.disconnect()
+            closed = self._disconnect(self.disconnect_timeout_s)
             # Drop the last reference here, in the worker, then sweep: rerun-sdk keeps every
             # stream made from Python (a batcher and a sender thread each) in a registry
             # until a sweep finds it orphaned, and RecordingStream.__del__ does not sweep
             # that far.
             self._rec = None  # type: ignore[assignment]
-            sweep_orphaned_streams()
+            if closed:  # a sweep flushes every live stream, and would wait on a stuck one
+                sweep_orphaned_streams()
+
+    def _disconnect(self, timeout_s: float) -> bool:
+        """Close the file; False (and one log line) if rerun's writer did not let go within
+        ``timeout_s``: the stream is then left to the process's exit, never waited on."""
+        rec = self._rec
+        done = threading.Event()
+
+        def disconnect() -> None:
+            rec.disconnect()
+            done.set()
+
+        threading.Thread(target=disconnect, name=f"recorder-close-{self.run_id}", daemon=True).start()
+        if done.wait(timeout_s):
+            return True
+        log.error("recording file not closed: rerun's writer is stuck", run_id=self.run_id,
+                  path=str(self.path), waited_s=timeout_s)
+        return False
 
     def _flush(self) -> None:
+        """Push what is batched to the file. A flush that times out (a busy machine) is
+        slow, not failed: the next one tries again, and only ``max_slow_flushes`` in a row
+        stop the recording. Stopping on the first timeout left rerun's writer half-way
+        on a full disk, and closing the stream then hung for good."""
         if self.failed is not None:
             return
         try:
-            self._rec.flush(timeout_sec=5.0)
-            self.stats.flushes += 1
+            self._rec.flush(timeout_sec=self.flush_timeout_s)
         except Exception as exc:
+            if "timed out" in str(exc).lower():
+                self.stats.slow_flushes += 1
+                self._slow_in_a_row += 1
+                if self._slow_in_a_row < self.max_slow_flushes:
+                    return
             self.stats.errors += 1
             self._stop(exc)
+            return
+        self._slow_in_a_row = 0
+        self._unflushed_bytes = 0
+        self.stats.flushes += 1
+
+    def _room_for(self, size: int) -> bool:
+        """Whether ``size`` more bytes (and what rerun still holds) leave the reserve free;
+        if not, the recording stops here, before the disk refuses a write."""
+        try:
+            free = shutil.disk_usage(self.path.parent).free
+        except OSError as exc:
+            self._stop(exc)
+            return False
+        if free - self._unflushed_bytes - size >= self.reserve_bytes:
+            return True
+        self._stop(OSError(errno.ENOSPC, f"the disk is full: a {size / 2**20:.1f} MiB record would "
+                                         f"leave less than the recording's reserve of "
+                                         f"{self.reserve_bytes / 2**20:.0f} MiB"))
+        return False
 
     def _stop(self, exc: BaseException) -> None:
         """The file cannot be written any more: say so once, drop what is queued."""
@@ -341,6 +402,10 @@ class Recorder:
     def _write_safely(self, record: _Record) -> None:
         if self.failed is not None:
             return
+        size = _payload_bytes(record.payload)
+        if not self._room_for(size):
+            return
+        self._unflushed_bytes += size
         try:
             self._rec.set_time(TIMELINE, duration=max(0.0, record.t - self._t0))
             getattr(self, f"_write_{record.kind}")(record.payload)
@@ -410,6 +475,15 @@ class Recorder:
                 for k, v in metadata.items()}
         self._rec.send_property("run", rr.AnyValues(**flat))
 
+
+
+def _payload_bytes(payload: Any) -> int:
+    """What a record may take on disk, over-estimated: its arrays' bytes, else 4 KiB."""
+    if isinstance(payload, np.ndarray):
+        return int(payload.nbytes)
+    if isinstance(payload, Mapping) and payload and all(isinstance(v, np.ndarray) for v in payload.values()):
+        return int(sum(v.nbytes for v in payload.values()))
+    return 4096
 
 
 def free_space_note(path: Path) -> str:

@@ -112,13 +112,19 @@ async def test_the_window_thread_runs_at_the_real_time_priority_asked_for(world,
 @pytest.mark.gl
 async def test_newest_pattern_wins_and_bad_patterns_change_nothing(world, gl_headless):
     async with ProjectorTwin(world, headless=gl_headless) as p:
+        # the window's thread waits while all six are handed in, so that the last one
+        # replaces the others however fast or slow either thread runs (a busy machine)
+        holding, release = threading.Event(), threading.Event()
+        p.post(lambda _win: (holding.set(), release.wait(30)))
+        assert await anyio.to_thread.run_sync(holding.wait, 30)
         for x in range(100, 600, 100):
             p.submit(disk(x, 300, 20))
         last = p.submit(disk(700, 300, 20))
-        await p.wait_presented(last)
+        release.set()
+        await p.wait_presented(last, timeout_s=30)
         await anyio.sleep(0.05)
         t = p.timing()
-        assert t.submitted == 6 and t.replaced >= 1
+        assert t.submitted == 6 and t.replaced == 5
         assert centroid(p.last_readback[1]) == pytest.approx((700, 300), abs=0.01)
         with pytest.raises(ValueError, match=r"shape \(800, 1280\)"):
             await p.show(np.zeros((1080, 1920), np.uint8))

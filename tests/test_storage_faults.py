@@ -85,6 +85,35 @@ def test_a_recording_on_a_disk_that_fills_stops_once_and_says_why(small_disk):
     assert [e["event"] for e in ours] == ["recording stopped"], ours
 
 
+def test_a_slow_flush_is_not_a_fault_and_a_full_disk_still_stops_the_recording(small_disk):
+    """Every flush times out here (a flush may wait 1 ms), as flushes do beside busy
+    processes. Before, the first timeout stopped the recording as if the disk had failed,
+    and on a disk that then filled, rerun's stream never closed (the worker hung past its
+    bound). Now a timeout is tried again at the next flush; the recording stops when the
+    disk is full, once, and closes."""
+    calls: list[str] = []
+    stopped = threading.Event()
+
+    def on_fault(reason: str) -> None:
+        calls.append(reason)
+        stopped.set()
+
+    frame = np.random.default_rng(1).integers(0, 65535, (1024, 1024), dtype=np.uint16)
+    rec = Recorder(small_disk / "run.rrd", run_id="slow", preview_hz=1e6, flush_every_s=0.01,
+                   on_fault=on_fault)
+    rec.flush_timeout_s = 0.001
+    rec.max_slow_flushes = 10**6
+    for _ in range(400):
+        if stopped.wait(0.02):
+            break
+        rec.log_frame(frame, full=True)
+    assert stopped.wait(60), "the recording never noticed the full disk"
+    rec.close(timeout_s=120.0)
+    assert not rec._worker.is_alive(), "the recording did not close"
+    assert len(calls) == 1 and "timed out" not in calls[0].lower(), calls
+    assert "MiB free" in calls[0] and rec.failed == calls[0]
+
+
 def test_the_run_index_records_the_end_of_a_run_on_a_full_disk(small_disk):
     """The disk fills between a run's start and its end: the end is still written (the
     index frees its reserve for it), and a second index opened on the same file reads it.
