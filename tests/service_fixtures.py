@@ -1,15 +1,22 @@
 """Shared by the end-to-end tests: the rig service in-process on its own event loop, a
-free loopback port, and clients as ``python -m oetdm client`` subprocesses."""
+free loopback port, and clients as ``python -m oetdm client`` subprocesses.
+
+A rig calibrates once and keeps its calibration (``ServiceOptions.calibration_file``), and
+so do these tests: the first service of a session on a given simulated optics calibrates
+for real, from projected dots and camera frames (about 30 s), and the later ones load the
+file it left. A test about calibration itself asks for ``calibrated=False``."""
 
 from __future__ import annotations
 
 import dataclasses
 import gc
+import hashlib
 import json
 import math
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -25,6 +32,16 @@ from oetdm.sim.world import World
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM_CONFIG = ROOT / "deploy" / "rig.sim.toml"
+_CALIBRATIONS = Path(tempfile.mkdtemp(prefix="oetdm-test-calibrations-"))
+
+
+def calibration_file_for(world: World) -> Path:
+    """Where this session keeps the calibration of ``world``'s optics (DMD <-> camera,
+    which the layout and the stage do not change)."""
+    o = world.optics
+    key = repr((np.round(o.affine, 12).tolist(), o.k1, o.k2, o.centre_px, o.norm_px, o.dmd_shape,
+                o.camera_shape, world.params.optics))
+    return _CALIBRATIONS / f"{hashlib.sha256(key.encode()).hexdigest()[:16]}.json"
 
 
 def free_port() -> int:
@@ -58,12 +75,16 @@ class ServiceThread:
     """
 
     def __init__(self, tmp_path: Path, seed: int = 1, *, world: World | None = None,
-                 run: RunSettings | None = None, rig: str = "e2e", **options):
+                 run: RunSettings | None = None, rig: str = "e2e", calibrated: bool = True, **options):
         self.port = free_port()
         self.rig_name = rig
         config = load_rig_config(SIM_CONFIG, sim=True)
         if world is None:
             world = World(random_layout(seed, n_robots=3, n_spheres=14, debris="low"), seed=seed)
+        #: where the calibration of this world's optics is kept for the session's later tests
+        self.keep_calibration = calibration_file_for(world) if calibrated else None
+        if self.keep_calibration is not None and "calibration_file" not in options:
+            options["calibration_file"] = self.keep_calibration  # loaded at start when it is there
         opts = ServiceOptions(record_dir=tmp_path, bus=BusConfig.on_port(self.port, rig=rig),
                               handle_signals=False)
         if run is not None:
@@ -91,6 +112,9 @@ class ServiceThread:
     def __exit__(self, *exc) -> None:
         self.service.request_stop("test over")
         self.thread.join(15)
+        cal, keep = self.service.calibration, self.keep_calibration
+        if cal is not None and keep is not None and not keep.exists():
+            cal.save(keep)
         gc.unfreeze()  # the service froze what was alive at its start: hand it back
         assert not self.thread.is_alive(), "service did not stop"
 

@@ -14,7 +14,7 @@ from service_fixtures import ServiceThread
 
 
 def test_abort_during_calibration_stops_it_at_once(tmp_path):
-    with ServiceThread(tmp_path) as svc:
+    with ServiceThread(tmp_path, calibrated=False) as svc:  # not from an earlier test's file
         # A longer exposure (at the camera itself) makes the dot sequence take seconds.
         svc.service.rig.twins["camera"].set_exposure(300.0)
         camera = svc.service.rig.camera

@@ -43,15 +43,10 @@ def check_swap(summary: dict) -> None:
 
 
 @pytest.mark.timeout(900)
-def test_demo_swaps_three_spheres_closed_and_open_loop_and_the_recording_reads_back(tmp_path):
-    both = run_demo(tmp_path, "--seed", "1")  # the default: closed loop, then open loop, compared
-    assert both["ok"] == both["closed"]["ok"] and both["returncode"] == (0 if both["ok"] else 1)
-    summary = {**both["closed"], "returncode": both["returncode"]}
+def test_demo_swaps_three_spheres_in_closed_loop_and_the_recording_reads_back(tmp_path):
+    summary = run_demo(tmp_path, "--seed", "1", "--mode", "closed")
     check_swap(summary)
-    assert summary["mode"] == "closed loop" and both["open"]["mode"] == "open loop"
-    assert both["open"]["max_lag_um"] == {}  # open loop has no camera feedback to measure lag
-    assert len(both["open"]["spheres"]) == 3 and both["open"]["scheduler"]["ticks"] > 100
-    assert both["open"]["recording"] != summary["recording"]
+    assert summary["mode"] == "closed loop"
     rec = read_recording(summary["recording"])
     assert rec.complete
     entities = set(rec.rows)
@@ -62,6 +57,19 @@ def test_demo_swaps_three_spheres_closed_and_open_loop_and_the_recording_reads_b
     assert rec.rows.get("events", 0) >= 6
     assert rec.properties["run"]["seed"] == 1
     assert rec.blueprints >= 1
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_demo_by_default_runs_closed_then_open_loop_and_compares(tmp_path):
+    """The README's first command as it is: both modes, each in a recording of its own."""
+    both = run_demo(tmp_path, "--seed", "1")
+    assert both["ok"] == both["closed"]["ok"] and both["returncode"] == (0 if both["ok"] else 1)
+    check_swap({**both["closed"], "returncode": both["returncode"]})
+    assert both["closed"]["mode"] == "closed loop" and both["open"]["mode"] == "open loop"
+    assert both["open"]["max_lag_um"] == {}  # open loop has no camera feedback to measure lag
+    assert len(both["open"]["spheres"]) == 3 and both["open"]["scheduler"]["ticks"] > 100
+    assert both["open"]["recording"] != both["closed"]["recording"]
 
 
 @pytest.mark.slow
