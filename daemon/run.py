@@ -128,6 +128,7 @@ class SwapRun:
         self._stage: StagePlan | None = None  # the stage being run
         self._cargo = CargoWatch()
         self._lost_from: dict[int, str] = {}  # target -> why it left its robot (for the report)
+        self._given_up: list[SwapTask] = []  # tasks taken out of the run after a loss (see _give_up)
         self._traps_at_frame: dict[int, tuple[float, float]] = {}  # traps the last tracked frame saw
         # bumped whenever tracking restarts from a fresh detection; a frame tracked from
         # before (in flight across a recovery) is dropped rather than undo the restart
@@ -265,6 +266,8 @@ class SwapRun:
                 st.tracks[k] = PoseTrack(np.array([[0.0, x, y, th]]))
             if self.hold_others:
                 st.hold_always = list(st.hold_always) + [(x, y) for x, y, _ in self.others]
+            elif self._given_up:  # a target left where it fell stays caged there
+                st.hold_always = list(st.hold_always) + [t.pick for t in self._given_up]
         if self.recorder is not None:
             for st in stages:
                 self.recorder.log_plan({f"{st.name}/{k}": tr.path.tolist() for k, tr in st.tracks.items()})
@@ -418,9 +421,8 @@ class SwapRun:
         # debris does not move: the first detection's map stands (a detection mid-run can
         # take a robot's halo or a cluster of targets for debris, and close a drop's run-in)
         plan_occ = occ if self.occupancy is None else self.occupancy
-        # the robots that still carry theirs wait where they are while the others collect
-        carrying = frozenset(t.robot for t in self.report.tasks if t.robot not in dropped) if dropped else frozenset()
-        stages = await anyio.to_thread.run_sync(self._plan_from, found, plan_occ, from_stage, carrying)
+        stages, dropped = await anyio.to_thread.run_sync(self._plan_after_loss, found, plan_occ,
+                                                         stage.name, dropped)
         self._track_from(scene, found)
         why = f"{lost}; collecting it again" if cargo and dropped else str(lost)
         self.report.replans.append({"why": why, "stage": stage.name, "from_stage": from_stage})
@@ -441,6 +443,44 @@ class SwapRun:
         if self.machine.state is State.HOLDING:
             self.machine.transition(State.RUNNING, "robot caught again, stage re-planned")
         self.scheduler.resume()
+
+    def _plan_after_loss(self, found: dict[int, tuple[float, float, float]], occ: OccupancyGrid,
+                         stage: str, dropped: list[int]) -> tuple[list[StagePlan], list[int]]:
+        """The stages left after a recovery, from where the robots were caught again; the
+        ``dropped`` ones collect their targets again first while the others wait with theirs.
+        A robot that cannot get back to its target (no clear run-in to where it fell: hard
+        by debris or other targets) is left out with it, standing as an obstacle, the target
+        caged where it lies and reported undelivered: the others go on and deliver. Returns
+        the stages and the robots still collecting again."""
+        dropped = list(dropped)
+        while True:
+            # the robots that still carry theirs wait where they are while the others collect
+            carrying = frozenset(t.robot for t in self.report.tasks if t.robot not in dropped)
+            try:
+                if dropped:
+                    return self._plan_from(found, occ, "collect", carrying), dropped
+                return self._plan_from(found, occ, stage), dropped
+            except MissionError as exc:
+                stuck = [k for k in exc.robots if k in dropped]
+                if not stuck or len(stuck) == len(self.report.tasks):
+                    raise
+                for k in stuck:
+                    self._give_up(k, f"left out with its target, caged where it fell: {exc}")
+                    dropped.remove(k)
+                log.warning("robots left out with their lost targets: no way back to them",
+                            robots=stuck, error=str(exc))
+
+    def _give_up(self, robot: int, why: str) -> None:
+        """Take ``robot``'s task out of the run: the robot stands still (an obstacle), its
+        target becomes one the others keep clear of, and the report says so and why."""
+        task = next(t for t in self.report.tasks if t.robot == robot)
+        self.report.tasks = [t for t in self.report.tasks if t.robot != robot]
+        self._given_up.append(task)
+        self.others = list(self.others) + [(*task.pick, self.settings.target_radius_um)]
+        self.report.undelivered.append(task.target)
+        lost = self._lost_from.get(task.target)
+        self._lost_from[task.target] = f"{lost}; {why}" if lost else why
+        self.report.skipped.append({"robot": robot, "target": task.target, "why": why})
 
     def _track_from(self, scene: Scene, found: dict[int, tuple[float, float, float]]) -> None:
         """Track the robots on from where they were caught again, with no lag remembered."""
@@ -795,7 +835,7 @@ class SwapRun:
 
     def _explain_undelivered(self, final: Scene, missed: list[int]) -> None:
         """For each target not delivered: which, where it was last seen, and why."""
-        by_target = {t.target: t for t in self.report.tasks}
+        by_target = {t.target: t for t in [*self.report.tasks, *self._given_up]}
         seen = [(t.x, t.y) for t in final.targets]
         listed = {d["target"] for d in self.report.undelivered_detail}
         for target in list(missed) + [i for i in self.report.undelivered if i not in missed]:

@@ -435,7 +435,8 @@ def _approach_points(drops: dict[int, tuple[float, float]], run_in_um: float, bl
                 options[k].append((start, float(th)))
         if not options[k]:
             end = "pick" if stage == "collect" else "drop"
-            raise MissionError(f"{stage}: no clear straight run-in to the {end} at ({x:.0f}, {y:.0f}) µm")
+            raise MissionError(f"{stage}: no clear straight run-in to the {end} at ({x:.0f}, {y:.0f}) µm",
+                               robots=(k,))
 
     def score(k: int, start, chosen) -> float:
         others = [drops[j] for j in drops if j != k] + [chosen[j][0] for j in chosen]

@@ -448,3 +448,50 @@ def test_a_robot_boxed_in_by_targets_is_left_out_and_the_others_swap():
     run2.camera_model, run2.calibration = run.camera_model, run.calibration
     with pytest.raises(MissionError, match="robot 0"):
         run2.plan(Scene(robots=robots[:2], targets=tuple(free + ring), frame="sample"), occ, painter)  # type: ignore[arg-type]
+
+
+def test_a_lost_target_with_no_way_back_to_it_is_left_and_the_others_deliver():
+    """A sphere slipped out where debris closes round it: no straight run-in reaches where
+    it lies. Before, that re-plan failed the whole run, and the other robots stopped with
+    their spheres mid-route. Now its robot is left out with it (an obstacle standing still,
+    the sphere reported undelivered with why), and the others go on to their drops."""
+    from oetdm.pipeline.mission import MissionError, SwapTask
+    from oetdm.pipeline.scene import OccupancyGrid
+
+    blocked = np.zeros((440, 640), bool)
+    yy, xx = np.mgrid[0:440, 0:640] * 5.0
+    lost_at = (1500.0, 1000.0)
+    ring = np.hypot(xx - lost_at[0], yy - lost_at[1])
+    blocked[(ring > 40.0) & (ring < 55.0)] = True  # debris all round the fallen sphere
+    occ = OccupancyGrid(blocked, 5.0)
+
+    def a_run() -> SwapRun:
+        run = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
+        run.occupancy, run.area, run.others = occ, (0.0, 0.0, 3200.0, 2200.0), []
+        run.report.tasks = [SwapTask(0, 10, lost_at, (1500.0, 1800.0)),
+                            SwapTask(1, 11, (600.0, 900.0), (600.0, 1700.0)),
+                            SwapTask(2, 12, (2400.0, 1100.0), (2400.0, 400.0))]
+        return run
+
+    found = {0: (1500.0, 1400.0, 0.0), 1: (600.0, 900.0, 1.5), 2: (2400.0, 1100.0, -1.5)}
+    run = a_run()
+    stages, collecting = run._plan_after_loss(found, occ, "transport", [0])
+    assert collecting == [] and [st.name for st in stages] == ["transport", "release"]
+    assert {t.robot for t in run.report.tasks} == {1, 2}
+    assert run.report.undelivered == [10]
+    assert run.report.skipped[0]["robot"] == 0 and run.report.skipped[0]["target"] == 10
+    assert "run-in" in run.report.skipped[0]["why"]
+    assert any(math.dist(o[:2], lost_at) < 1e-6 for o in run.others)  # the others keep clear of it
+    for st in stages:  # the robot left out stands where it was caught again
+        track = st.tracks[0]
+        assert math.dist(track.pose_at(0.0)[:2], found[0][:2]) < 1e-6
+        assert math.dist(track.pose_at(st.duration_s)[:2], found[0][:2]) < 1e-6
+        assert any(math.dist(p, lost_at) < 1e-6 for p in st.hold_always)  # caged where it fell
+    transport = stages[0]
+    for k, task in ((1, run.report.tasks[0]), (2, run.report.tasks[1])):
+        assert math.dist(transport.tracks[k].pose_at(transport.duration_s)[:2], task.drop) < 1e-6
+    # a run whose only task is the lost one still fails, and says why
+    alone = a_run()
+    alone.report.tasks = alone.report.tasks[:1]
+    with pytest.raises(MissionError, match="run-in"):
+        alone._plan_after_loss({0: found[0]}, occ, "transport", [0])
