@@ -79,7 +79,7 @@ async def run_demo(opts: DemoOptions) -> dict:
     record = opts.record or Path("runs") / f"demo_{opts.seed}.rrd"
     record.parent.mkdir(parents=True, exist_ok=True)
     machine = StateMachine()
-    settings = RunSettings(closed_loop=not opts.open_loop)
+    settings = RunSettings(closed_loop=not opts.open_loop, resume_when_camera_back=True)  # unattended
     start_truth = world.sph_xy.copy()
     t_wall = time.perf_counter()
     recorder = Recorder(record, run_id=f"demo-{opts.seed}")

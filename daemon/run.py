@@ -73,6 +73,9 @@ class RunSettings:
     max_recollects: int = 4  # targets collected again in one run before it gives up
     tick_thread: bool = True  # ticks on a dedicated thread (tests/bench/bench_scheduler.py)
     tick_priority: int | None = 10  # SCHED_FIFO for that thread, best effort (Linux)
+    #: an unattended run (the demo, a benchmark) goes on by itself once the camera answers
+    #: again after a camera fault; with an operator (the service) the hold waits for ``resume``
+    resume_when_camera_back: bool = False
 
 
 @dataclass
@@ -142,13 +145,21 @@ class SwapRun:
         if self.scheduler is not None:
             self.scheduler.abort()
 
-    def resume_by_operator(self) -> None:
+    def resume_by_operator(self, reason: str = "resume command") -> None:
         """An operator's ``resume``: the rig is running again; the traps move on at once
         unless a recovery is still looking and re-planning (it lets them go when its plan
         is ready)."""
-        self.machine.transition(State.RUNNING, "resume command")
+        self.machine.transition(State.RUNNING, reason)
         if self.scheduler is not None and not self.recovering:
             self.scheduler.resume()
+
+    def _resume_if_unattended(self) -> None:
+        """After a camera hold, with ``resume_when_camera_back``: go on as an operator would."""
+        fault = self.machine.snapshot.last_fault
+        if (self.settings.resume_when_camera_back and self.machine.state is State.HOLDING
+                and fault is not None and fault.source == "camera"):
+            log.info("camera answers again: the unattended run goes on")
+            self.resume_by_operator("camera back (unattended run)")
 
     def _check_abort(self, during: str) -> None:
         if self.aborted:
@@ -661,6 +672,7 @@ class SwapRun:
             # a camera fault while the rig looks (a recovery): the traps are back on, the
             # rig holds until the camera answers and an operator resumes, then looks again
             await self._hold_for_camera(fault)
+            self._resume_if_unattended()
             await self._operator_resumed("a camera fault")
             self.scheduler.pause()  # the look and the re-plan still to come hold the traps
         scene = await anyio.to_thread.run_sync(lambda: detect(frame, DetectionParams(), keep_masks=True))
@@ -685,6 +697,7 @@ class SwapRun:
                 frame = await self._snap()
             except Exception as exc:  # camera fault: hold every trap, wait for the camera
                 await self._hold_for_camera(exc)
+                self._resume_if_unattended()
                 continue
             if self.scheduler is not None and self.scheduler.paused:
                 # held (a recovery looks and re-plans, or an operator paused): the robots

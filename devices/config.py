@@ -33,6 +33,8 @@ from oetdm.devices.projector.window import ProjectorSettings
 from oetdm.devices.stage.proscan import ProScanSettings
 
 SIM_STAGE_URL = "sim://proscan"
+#: Seconds a simulated camera call may take (the twin renders on the CPU), unless set.
+SIM_CAMERA_CALL_TIMEOUT_S = 10.0
 #: A rig name is one plain key chunk of ``oetdm/{rig}`` (and a file-name-safe word).
 RIG_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")
 
@@ -162,6 +164,10 @@ def parse_rig_config(data: dict[str, Any], source: str = "<config>", sim: bool |
     camera_table = dict(data.get("camera", {}))
     if not is_sim and "config_file" not in camera_table:
         problems.append("camera.config_file is required (the rig's Micro-Manager .cfg)")
+    if is_sim:
+        # the twin renders each 2048² frame on the CPU it shares with the daemon: on a busy
+        # 2-core machine a snap took over 2 s, and a slow frame is not an unplugged camera
+        camera_table.setdefault("call_timeout_s", SIM_CAMERA_CALL_TIMEOUT_S)
     field_table = dict(data.get("field", {}))
     field_enabled = field_table.pop("enabled", "field" in data)
     if not isinstance(field_enabled, bool):

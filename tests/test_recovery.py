@@ -495,3 +495,24 @@ def test_a_lost_target_with_no_way_back_to_it_is_left_and_the_others_deliver():
     alone.report.tasks = alone.report.tasks[:1]
     with pytest.raises(MissionError, match="run-in"):
         alone._plan_after_loss({0: found[0]}, occ, "transport", [0])
+
+
+@pytest.mark.parametrize("unattended, source, goes_on", [
+    (True, "camera", True), (False, "camera", False), (True, "stage", False)])
+def test_an_unattended_run_goes_on_by_itself_once_the_camera_is_back(unattended, source, goes_on):
+    """The demo and the benchmarks have no operator to resume a camera hold: a snap that
+    timed out on a busy machine held them for good. With ``resume_when_camera_back`` a
+    camera hold ends once the camera answers; any other fault still waits for an operator,
+    and the service's runs (the flag off) wait as before."""
+    from types import SimpleNamespace
+
+    machine = StateMachine()
+    machine.transition(State.DETECTING, "test", run_id="r")
+    machine.transition(State.PLANNING, "test")
+    machine.transition(State.RUNNING, "test", stage="transport")
+    run = SwapRun(rig=None, machine=machine, settings=RunSettings(resume_when_camera_back=unattended))  # type: ignore[arg-type]
+    resumed = []
+    run.scheduler = SimpleNamespace(resume=lambda: resumed.append(True))  # type: ignore[assignment]
+    machine.fault(f"{source}: did not answer", source)
+    run._resume_if_unattended()
+    assert (machine.state is State.RUNNING) is goes_on and bool(resumed) is goes_on

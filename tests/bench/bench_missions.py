@@ -72,7 +72,7 @@ async def _harvest_run(seed: int, robots: int, gl: str = "none") -> dict:
     async with rig:
         physics = RealTimeWorld(world, lock=rig.world_lock).start()
         try:
-            run = HarvestRun(rig, StateMachine(), [depot], settings=RunSettings())
+            run = HarvestRun(rig, StateMachine(), [depot], settings=RunSettings(resume_when_camera_back=True))
             report = await run.run()
         finally:
             physics.stop()
