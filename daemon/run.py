@@ -434,6 +434,7 @@ class SwapRun:
         plan_occ = occ if self.occupancy is None else self.occupancy
         stages, dropped = await anyio.to_thread.run_sync(self._plan_after_loss, found, plan_occ,
                                                          stage.name, dropped)
+        from_stage = "collect" if dropped else stage.name  # a robot left out collects nothing
         self._track_from(scene, found)
         why = f"{lost}; collecting it again" if cargo and dropped else str(lost)
         self.report.replans.append({"why": why, "stage": stage.name, "from_stage": from_stage})
