@@ -132,6 +132,7 @@ class SwapRun:
         self._cargo = CargoWatch()
         self._lost_from: dict[int, str] = {}  # target -> why it left its robot (for the report)
         self._given_up: list[SwapTask] = []  # tasks taken out of the run after a loss (see _give_up)
+        self._caged_where_left: list[tuple[float, float]] = []  # their targets left in the open
         self._traps_at_frame: dict[int, tuple[float, float]] = {}  # traps the last tracked frame saw
         # bumped whenever tracking restarts from a fresh detection; a frame tracked from
         # before (in flight across a recovery) is dropped rather than undo the restart
@@ -277,8 +278,8 @@ class SwapRun:
                 st.tracks[k] = PoseTrack(np.array([[0.0, x, y, th]]))
             if self.hold_others:
                 st.hold_always = list(st.hold_always) + [(x, y) for x, y, _ in self.others]
-            elif self._given_up:  # a target left where it fell stays caged there
-                st.hold_always = list(st.hold_always) + [t.pick for t in self._given_up]
+            elif self._caged_where_left:  # a target left where it lies stays caged there
+                st.hold_always = list(st.hold_always) + list(self._caged_where_left)
         if self.recorder is not None:
             for st in stages:
                 self.recorder.log_plan({f"{st.name}/{k}": tr.path.tolist() for k, tr in st.tracks.items()})
@@ -473,22 +474,31 @@ class SwapRun:
                     return self._plan_from(found, occ, "collect", carrying), dropped
                 return self._plan_from(found, occ, stage), dropped
             except MissionError as exc:
-                stuck = [k for k in exc.robots if k in dropped]
-                if not stuck or len(stuck) == len(self.report.tasks):
+                tasked = {t.robot for t in self.report.tasks}
+                stuck = [k for k in exc.robots if k in tasked]
+                if not stuck or len(stuck) == len(tasked):
                     raise
                 for k in stuck:
-                    self._give_up(k, f"left out with its target, caged where it fell: {exc}")
-                    dropped.remove(k)
-                log.warning("robots left out with their lost targets: no way back to them",
+                    if k in dropped or stage == "collect":  # its target lies in the open
+                        self._give_up(k, f"left out with its target, caged where it lies: {exc}")
+                        if k in dropped:
+                            dropped.remove(k)
+                    else:  # it still carries it: it stands, the target kept in its chamber
+                        self._give_up(k, f"left standing with its target in its chamber: {exc}",
+                                      caged_at_pick=False)
+                log.warning("robots left out of the rest of the run: no way on for them",
                             robots=stuck, error=str(exc))
 
-    def _give_up(self, robot: int, why: str) -> None:
-        """Take ``robot``'s task out of the run: the robot stands still (an obstacle), its
-        target becomes one the others keep clear of, and the report says so and why."""
+    def _give_up(self, robot: int, why: str, caged_at_pick: bool = True) -> None:
+        """Take ``robot``'s task out of the run: the robot stands still (an obstacle) and
+        the report says so and why. With ``caged_at_pick`` its target lies at the task's
+        pick: the others keep clear of it and it stays caged there."""
         task = next(t for t in self.report.tasks if t.robot == robot)
         self.report.tasks = [t for t in self.report.tasks if t.robot != robot]
         self._given_up.append(task)
-        self.others = list(self.others) + [(*task.pick, self.settings.target_radius_um)]
+        if caged_at_pick:
+            self._caged_where_left.append(task.pick)
+            self.others = list(self.others) + [(*task.pick, self.settings.target_radius_um)]
         self.report.undelivered.append(task.target)
         lost = self._lost_from.get(task.target)
         self._lost_from[task.target] = f"{lost}; {why}" if lost else why
@@ -955,11 +965,14 @@ class SwapRun:
             pass
 
 
-def _match_robots(sample: Scene, last_poses, ids: list[int], within_um: float = 300.0
-                  ) -> dict[int, tuple[float, float, float]] | None:
+def _match_robots(sample: Scene, last_poses, ids: list[int], within_um: float = 300.0,
+                  all_seen_within_um: float = 600.0) -> dict[int, tuple[float, float, float]] | None:
     """Each planned robot's detected pose: detections and last traps paired one to one
     with the least total distance (a robot knocked towards a neighbour's trap is not
-    taken for the neighbour), or None when one is farther than ``within_um`` (µm)."""
+    taken for the neighbour), or None when one is farther than ``within_um`` (µm). When
+    exactly as many robots are seen as there are traps, no other robot can be the one
+    that strayed: then a pair may be up to ``all_seen_within_um`` apart (two robots that
+    pushed each other 200-400 µm from their traps were given up before)."""
     from scipy.optimize import linear_sum_assignment
 
     traps = [(x, y) for x, y, _th in last_poses]
@@ -969,7 +982,8 @@ def _match_robots(sample: Scene, last_poses, ids: list[int], within_um: float = 
         return None
     cost = np.array([[math.dist(t, (r.x, r.y)) for r in sample.robots] for t in traps]).reshape(len(traps), -1)
     rows, cols = linear_sum_assignment(cost)
-    if np.any(cost[rows, cols] > within_um):
+    bound = all_seen_within_um if len(sample.robots) == len(traps) else within_um
+    if np.any(cost[rows, cols] > bound):
         return None
     found: dict[int, tuple[float, float, float]] = {}
     for i, j in zip(rows, cols):

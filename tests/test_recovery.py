@@ -207,7 +207,13 @@ def test_robots_caught_again_are_paired_with_their_traps_as_a_whole():
     seen = Scene(robots=(Robot(1140.0, 1000.0, 100.0, 0.3), Robot(850.0, 1000.0, 100.0, 0.1)), frame="sample")
     found = _match_robots(seen, traps, [0, 1])
     assert found == {0: (850.0, 1000.0, 0.1), 1: (1140.0, 1000.0, 0.3)}
-    assert _match_robots(seen, traps, [0, 1], within_um=120.0) is None  # robot 0 is 150 µm off
+    assert _match_robots(seen, traps, [0, 1], within_um=120.0, all_seen_within_um=120.0) is None  # robot 0 is 150 µm off
+    # two robots that pushed each other far from their traps: with every robot seen (and
+    # no stranger among them) they are still told apart and caught again where they are
+    pushed = Scene(robots=(Robot(1000.0, 1230.0, 100.0, 0.0), Robot(1290.0, 1390.0, 100.0, 0.0)), frame="sample")
+    assert _match_robots(pushed, traps, [0, 1]) == {0: (1000.0, 1230.0, 0.0), 1: (1290.0, 1390.0, 0.0)}
+    stranger = Scene(robots=(*pushed.robots, Robot(3000.0, 3000.0, 100.0, 0.0)), frame="sample")
+    assert _match_robots(stranger, traps, [0, 1]) is None  # one more than the traps: 300 µm holds
     assert _match_robots(Scene(robots=seen.robots[:1], frame="sample"), traps, [0, 1]) is None
     assert _match_robots(seen, [], []) == {}
 
@@ -516,3 +522,32 @@ def test_an_unattended_run_goes_on_by_itself_once_the_camera_is_back(unattended,
     machine.fault(f"{source}: did not answer", source)
     run._resume_if_unattended()
     assert (machine.state is State.RUNNING) is goes_on and bool(resumed) is goes_on
+
+
+def test_a_carrying_robot_whose_drop_cannot_be_reached_after_a_recovery_stands_with_its_target():
+    """Re-planned from where the robots were caught again, one drop has no clear straight
+    run-in any more. Before, the run failed there and every robot stopped mid-route. Now
+    that robot stands where it is, its target kept in its chamber (not caged in the open,
+    not kept clear of as if it lay there), reported undelivered; the others deliver."""
+    from oetdm.pipeline.mission import SwapTask
+    from oetdm.pipeline.scene import OccupancyGrid
+
+    blocked = np.zeros((440, 640), bool)
+    yy, xx = np.mgrid[0:440, 0:640] * 5.0
+    walled = (1500.0, 1800.0)
+    ring = np.hypot(xx - walled[0], yy - walled[1])
+    blocked[(ring > 40.0) & (ring < 55.0)] = True  # debris closed round robot 0's drop
+    occ = OccupancyGrid(blocked, 5.0)
+    run = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
+    run.occupancy, run.area, run.others = occ, (0.0, 0.0, 3200.0, 2200.0), []
+    run.report.tasks = [SwapTask(0, 10, (1500.0, 1000.0), walled),
+                        SwapTask(1, 11, (600.0, 900.0), (600.0, 1700.0)),
+                        SwapTask(2, 12, (2400.0, 1100.0), (2400.0, 400.0))]
+    found = {0: (1500.0, 1300.0, 1.5), 1: (600.0, 900.0, 1.5), 2: (2400.0, 1100.0, -1.5)}
+    stages, collecting = run._plan_after_loss(found, occ, "transport", [])
+    assert collecting == [] and {t.robot for t in run.report.tasks} == {1, 2}
+    assert run.report.undelivered == [10] and "in its chamber" in run.report.skipped[0]["why"]
+    assert run.others == [] and all(not st.hold_always or all(math.dist(p, (1500.0, 1000.0)) > 1 for p in st.hold_always)
+                                    for st in stages)
+    for st in stages:
+        assert math.dist(st.tracks[0].pose_at(st.duration_s)[:2], found[0][:2]) < 1e-6
