@@ -137,7 +137,7 @@ def summarise(report: RunReport, world: World, start_truth: np.ndarray, opts: De
               record: Path, wall_s: float, port: int, projector: str) -> dict:
     """The demo's JSON summary, scored against the world's ground truth (sample µm)."""
     spheres = []
-    for task in report.tasks:
+    for task in [*report.tasks, *report.given_up]:  # a task given up mid-run is scored too
         # the world's sphere: the one where the run first chose it (a re-collect moves the pick)
         first = report.first_picks.get(task.target, task.pick)
         i = int(np.argmin(np.hypot(*(start_truth - first).T)))

@@ -98,6 +98,7 @@ class RunReport:
     max_lag_um: dict[int, float] = field(default_factory=dict)
     replans: list[dict] = field(default_factory=list)
     skipped: list[dict] = field(default_factory=list)  # targets left where they are, and why
+    given_up: list[SwapTask] = field(default_factory=list)  # tasks taken out mid-run (in ``skipped`` too)
     undelivered: list[int] = field(default_factory=list)  # targets lost on the way, given up
     rounds: int = 0
     recollects: list[dict] = field(default_factory=list)  # a carried target lost and collected again
@@ -131,7 +132,6 @@ class SwapRun:
         self._stage: StagePlan | None = None  # the stage being run
         self._cargo = CargoWatch()
         self._lost_from: dict[int, str] = {}  # target -> why it left its robot (for the report)
-        self._given_up: list[SwapTask] = []  # tasks taken out of the run after a loss (see _give_up)
         self._caged_where_left: list[tuple[float, float]] = []  # their targets left in the open
         self._traps_at_frame: dict[int, tuple[float, float]] = {}  # traps the last tracked frame saw
         # bumped whenever tracking restarts from a fresh detection; a frame tracked from
@@ -495,7 +495,7 @@ class SwapRun:
         pick: the others keep clear of it and it stays caged there."""
         task = next(t for t in self.report.tasks if t.robot == robot)
         self.report.tasks = [t for t in self.report.tasks if t.robot != robot]
-        self._given_up.append(task)
+        self.report.given_up.append(task)
         if caged_at_pick:
             self._caged_where_left.append(task.pick)
             self.others = list(self.others) + [(*task.pick, self.settings.target_radius_um)]
@@ -859,7 +859,7 @@ class SwapRun:
 
     def _explain_undelivered(self, final: Scene, missed: list[int]) -> None:
         """For each target not delivered: which, where it was last seen, and why."""
-        by_target = {t.target: t for t in [*self.report.tasks, *self._given_up]}
+        by_target = {t.target: t for t in [*self.report.tasks, *self.report.given_up]}
         seen = [(t.x, t.y) for t in final.targets]
         listed = {d["target"] for d in self.report.undelivered_detail}
         for target in list(missed) + [i for i in self.report.undelivered if i not in missed]:
