@@ -233,6 +233,7 @@ class SwapRun:
         radius = s.robot_shape.outer_radius
         candidates = self._reachable(targets, occ)
         swapping = dict(robots)
+        strikes: dict[int, int] = {}  # plans that failed for each robot
         while True:
             tasks = choose_swap(swapping, targets, candidates, 2 * radius + 30.0)
             moved = {t.target for t in tasks}
@@ -243,14 +244,27 @@ class SwapRun:
                 return self._plan_from(robots, occ, "collect")
             except MissionError as exc:
                 stuck = [k for k in exc.robots if k in swapping]
-                if not stuck or len(swapping) - len(stuck) < 2:
+                if not stuck:
                     raise
-                # a robot boxed in where it stands (a pile of targets round it, the edge of
-                # the working area) would end the whole run: the others swap without it
+                # first another target for it (one with a neighbour pressed against it
+                # has no clear run-in), then, a robot boxed in where it stands (a pile of
+                # targets round it, the edge of the working area) would end the whole run:
+                # the others swap without it
                 for k in stuck:
+                    strikes[k] = strikes.get(k, 0) + 1
+                    chosen = next((t.target for t in tasks if t.robot == k), None)
+                    if chosen in candidates and len(candidates) > len(swapping):
+                        candidates = [c for c in candidates if c != chosen]
+                out = [k for k in stuck if strikes[k] > 2]
+                if not out:
+                    log.info("re-allocating: no plan for these robots' targets", robots=stuck, error=str(exc))
+                    continue
+                if len(swapping) - len(out) < 2:
+                    raise
+                for k in out:
                     del swapping[k]
                     self.report.skipped.append({"robot": k, "why": f"left out of the swap: {exc}"})
-                log.warning("robots left out of the swap: no path for them", robots=stuck, error=str(exc))
+                log.warning("robots left out of the swap: no path for them", robots=out, error=str(exc))
 
     def _reachable(self, targets: list[tuple[float, float]], occ: OccupancyGrid) -> list[int]:
         """Indices of the targets a robot can sit on and reach by a straight run-in."""

@@ -551,3 +551,59 @@ def test_a_carrying_robot_whose_drop_cannot_be_reached_after_a_recovery_stands_w
                                     for st in stages)
     for st in stages:
         assert math.dist(st.tracks[0].pose_at(st.duration_s)[:2], found[0][:2]) < 1e-6
+
+
+def test_a_robot_whose_target_cannot_be_planned_for_gets_another_before_it_is_left_out():
+    """The first plan finds no way to one robot's target (in the README's demo, seed 0:
+    "collect: no clear straight run-in to the pick", a target the reachability check had
+    passed). Before, that robot was left out at once and the demo swapped two spheres, not
+    three. Now the allocation first gives it another target; only a robot that fails with
+    three targets is left out."""
+    from types import SimpleNamespace
+
+    from oetdm.pipeline.frames import CameraModel
+    from oetdm.pipeline.mission import MissionError
+    from oetdm.pipeline.scene import OccupancyGrid, Robot, Scene, Target
+
+    run = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
+    run.camera_model = CameraModel(1.61, (0.0, 0.0), (2048, 2048))
+    run.calibration = SimpleNamespace(dmd_to_camera=lambda p: np.asarray(p, float) * 1.5 + 40.0)  # type: ignore[assignment]
+    painter = SimpleNamespace(dmd_shape=(800, 1280))
+    targets = [Target(500.0, 500.0, 5.0), Target(2500.0, 600.0, 5.0), Target(1500.0, 1650.0, 5.0),
+               Target(2600.0, 1500.0, 5.0), Target(1500.0, 1000.0, 5.0), Target(700.0, 1700.0, 5.0)]
+    robots = (Robot(600.0, 900.0, 100.0, 0.0, id=0), Robot(1500.0, 1250.0, 100.0, 0.0, id=1),
+              Robot(2400.0, 1100.0, 100.0, 0.0, id=2))
+    sample = Scene(robots=robots, targets=tuple(targets), frame="sample")
+    occ = OccupancyGrid(np.zeros((440, 640), bool), 5.0)
+    plan_from = run._plan_from
+    unplannable = {4}  # robot 1's nearest target: say its run-in is closed
+    tried: list[int] = []
+
+    def refusing(robots_, occ_, stage, carrying=frozenset()):
+        mine = next(t.target for t in run.report.tasks if t.robot == 1)
+        tried.append(mine)
+        if mine in unplannable:
+            raise MissionError(f"collect: no clear straight run-in to target {mine}", robots=(1,))
+        return plan_from(robots_, occ_, stage, carrying)
+
+    run._plan_from = refusing  # type: ignore[method-assign]
+    run.plan(sample, occ, painter)  # type: ignore[arg-type]
+    assert tried[0] == 4 and tried[-1] != 4  # offered its nearest first, then another
+    assert {t.robot for t in run.report.tasks} == {0, 1, 2} and run.report.skipped == []
+    # a robot that no target can be planned for is still left out, after three tries
+    run2 = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]
+    run2.camera_model, run2.calibration = run.camera_model, run.calibration
+    robots4 = (*robots, Robot(2000.0, 400.0, 100.0, 0.0, id=3))
+    targets4 = (*targets, Target(2000.0, 1900.0, 5.0), Target(300.0, 1200.0, 5.0))
+    tries: list[int] = []
+
+    def never_robot_1(robots_, occ_, stage, carrying=frozenset()):
+        if 1 in {t.robot for t in run2.report.tasks}:
+            tries.append(1)
+            raise MissionError("collect: planning failed (robot 1: goal not reachable)", robots=(1,))
+        return plan_from.__func__(run2, robots_, occ_, stage, carrying)
+
+    run2._plan_from = never_robot_1  # type: ignore[method-assign]
+    run2.plan(Scene(robots=robots4, targets=targets4, frame="sample"), occ, painter)  # type: ignore[arg-type]
+    assert len(tries) == 3 and [d["robot"] for d in run2.report.skipped] == [1]
+    assert {t.robot for t in run2.report.tasks} == {0, 2, 3}
