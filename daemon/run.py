@@ -697,7 +697,6 @@ class SwapRun:
             # a camera fault while the rig looks (a recovery): the traps are back on, the
             # rig holds until the camera answers and an operator resumes, then looks again
             await self._hold_for_camera(fault)
-            self._resume_if_unattended()
             await self._operator_resumed("a camera fault")
             self.scheduler.pause()  # the look and the re-plan still to come hold the traps
         scene = await anyio.to_thread.run_sync(lambda: detect(frame, DetectionParams(), keep_masks=True))
@@ -722,7 +721,6 @@ class SwapRun:
                 frame = await self._snap()
             except Exception as exc:  # camera fault: hold every trap, wait for the camera
                 await self._hold_for_camera(exc)
-                self._resume_if_unattended()
                 continue
             if self.scheduler is not None and self.scheduler.paused:
                 # held (a recovery looks and re-plans, or an operator paused): the robots
@@ -793,7 +791,8 @@ class SwapRun:
 
     async def _hold_for_camera(self, exc: Exception) -> None:
         """Freeze the traps and report; once the camera answers again, stay held until an
-        operator resumes (the scheduler's clock resumes with the state machine)."""
+        operator resumes (the scheduler's clock resumes with the state machine), or, in an
+        unattended run, go on at once (:meth:`_resume_if_unattended`)."""
         assert self.scheduler is not None
         self.scheduler.pause()
         self.machine.fault(f"camera: {exc}", "camera")  # while holding already: the last fault says so
@@ -802,9 +801,10 @@ class SwapRun:
             await anyio.sleep(0.5)
             try:
                 await self._snap()
-                return
+                break
             except Exception:
                 continue
+        self._resume_if_unattended()
 
     async def _operator_resumed(self, after: str) -> None:
         """Wait while the rig holds (an operator's ``resume`` ends it); an abort ends the run."""
