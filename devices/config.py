@@ -72,6 +72,7 @@ RANGES: dict[str, Range | tuple[Any, ...]] = {
     "camera.call_timeout_s": Range(0, 60, lo_open=True),
     "camera.frame_timeout_s": Range(0, 60, lo_open=True),
     "camera.buffer_mb": Range(16, 65_536),
+    "camera.max_frame_pixels": Range(1, 2**31 - 1),
     "projector.pattern_shape": Range(1, 8192),
     "projector.window_size": Range(1, 16_384),
     "projector.screen": Range(0, 16),

@@ -25,3 +25,7 @@ class DeviceReplyError(DeviceError):
     def __init__(self, message: str, code: int):
         super().__init__(message)
         self.code = code
+
+
+class DeviceFrameTooLarge(DeviceError):
+    """The camera would deliver a frame larger than the rig allows (``camera.max_frame_pixels``)."""

@@ -12,7 +12,7 @@ import pytest
 from devices_fixtures import anyio_backend  # noqa: F401
 from oetdm import devices
 from oetdm.devices.camera import MMCamera, MMCameraSettings, twin_camera
-from oetdm.devices.errors import DeviceDisconnected, DeviceTimeout
+from oetdm.devices.errors import DeviceDisconnected, DeviceFrameTooLarge, DeviceTimeout
 from oetdm.sim.render import Renderer
 from oetdm.sim.world import Layout, World
 
@@ -173,6 +173,25 @@ async def test_unplug_during_a_stream_ends_it_clearly_and_it_restarts(scene):
         await cam.start_stream()
         assert (await cam.next_frame()).image.shape == (2048, 2048)
         await cam.stop_stream()
+
+
+async def test_a_frame_larger_than_allowed_is_refused_before_it_is_exposed(scene):
+    # 2048² is 4.2 Mpx; the rig allows 1 Mpx, so only a binned frame may be taken.
+    cam, device = twin_camera(scene, Renderer(scene, seed=3), settings(max_frame_pixels=1_000_000))
+    async with cam:
+        with pytest.raises(DeviceFrameTooLarge, match=r"2048 × 2048 px \(4.2 Mpx\) is larger than the 1.0 Mpx"):
+            await cam.snap()
+        with pytest.raises(DeviceFrameTooLarge, match="camera.max_frame_pixels"):
+            await cam.start_stream()
+        assert device.frame_counter == 0  # nothing was exposed or read out
+        await cam.set_binning(4)
+        assert (await cam.snap()).image.shape == (512, 512)
+        assert device.frame_counter == 1 and cam.health().ok
+
+
+def test_the_frame_bound_is_a_checked_rig_setting():
+    with pytest.raises(ValueError, match="max_frame_pixels must be >= 1"):
+        MMCameraSettings(max_frame_pixels=0)
 
 
 async def test_a_rig_config_file_loads_the_simulated_camera():

@@ -25,7 +25,8 @@ import anyio
 import numpy as np
 import pymmcore
 from oetdm.devices.camera.mm_twin import FRAME_INDEX_KEY
-from oetdm.devices.errors import DeviceDisconnected, DeviceError, DeviceTimeout
+from oetdm.devices.errors import DeviceDisconnected, DeviceError, DeviceFrameTooLarge, DeviceTimeout
+from oetdm.devices.frame_files import MAX_FRAME_PIXELS
 from oetdm.devices.health import AsyncDriver, HealthTracker
 from oetdm.devices.protocols import CameraFrame
 from pymmcore_plus.experimental.unicore import Device, UniMMCore
@@ -61,12 +62,17 @@ class MMCameraSettings:
     call_timeout_s: float = 2.0  # plus the exposure, for snaps
     frame_timeout_s: float = 2.0
     buffer_mb: int = 256
+    #: Largest frame (rows × cols, after binning) the daemon takes from the camera; a
+    #: larger one is refused before it is read out (a mistyped ROI or a swapped camera).
+    max_frame_pixels: int = MAX_FRAME_PIXELS
 
     def __post_init__(self) -> None:
         if not self.exposure_ms > 0:
             raise ValueError(f"exposure_ms must be > 0, got {self.exposure_ms}")
         if self.binning < 1:
             raise ValueError(f"binning must be >= 1, got {self.binning}")
+        if self.max_frame_pixels < 1:
+            raise ValueError(f"max_frame_pixels must be >= 1, got {self.max_frame_pixels}")
 
 
 class MMCamera(AsyncDriver):
@@ -147,6 +153,7 @@ class MMCamera(AsyncDriver):
 
     def _snap_blocking(self) -> CameraFrame:
         core = self._core()
+        self._check_frame_size(core)
         core.snapImage()
         image = core.getImage()
         self._frames += 1
@@ -181,11 +188,21 @@ class MMCamera(AsyncDriver):
 
     def _start_stream_blocking(self) -> None:
         core = self._core()
+        self._check_frame_size(core)
         core.startContinuousSequenceAcquisition(0)
         self._streaming = True
         self._stream_t0 = time.monotonic()
         self._last_image_number = None
         self._last_device_index = None
+
+    def _check_frame_size(self, core: UniMMCore) -> None:
+        """Refuse, before any exposure, a frame larger than ``max_frame_pixels``."""
+        rows, cols = int(core.getImageHeight()), int(core.getImageWidth())
+        limit = self.settings.max_frame_pixels
+        if rows * cols > limit:
+            raise DeviceFrameTooLarge(
+                f"camera frame {rows} × {cols} px ({rows * cols / 1e6:.1f} Mpx) is larger than the "
+                f"{limit / 1e6:.1f} Mpx allowed (camera.max_frame_pixels); not taken")
 
     def _next_frame_blocking(self, deadline: float, cancel: threading.Event) -> CameraFrame:
         core = self._core()
