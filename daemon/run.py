@@ -34,6 +34,7 @@ from oetdm.pipeline.mission import (
     blocked_with_targets,
     choose_swap,
     clear_step,
+    plan_move_aside,
     plan_swap,
     reachable_targets,
     working_area_from_calibration,
@@ -290,14 +291,19 @@ class SwapRun:
         for st in stages:
             for k, (x, y, th) in idle.items():
                 st.tracks[k] = PoseTrack(np.array([[0.0, x, y, th]]))
-            if self.hold_others:
-                st.hold_always = list(st.hold_always) + [(x, y) for x, y, _ in self.others]
-            elif self._caged_where_left:  # a target left where it lies stays caged there
-                st.hold_always = list(st.hold_always) + list(self._caged_where_left)
+            self._with_holds(st)
         if self.recorder is not None:
             for st in stages:
                 self.recorder.log_plan({f"{st.name}/{k}": tr.path.tolist() for k, tr in st.tracks.items()})
         return stages
+
+    def _with_holds(self, st: StagePlan) -> None:
+        """Add the annuli every stage keeps: round the targets not moved (``hold_others``),
+        or at least round each target left where it lies."""
+        if self.hold_others:
+            st.hold_always = list(st.hold_always) + [(x, y) for x, y, _ in self.others]
+        elif self._caged_where_left:
+            st.hold_always = list(st.hold_always) + list(self._caged_where_left)
 
     async def execute(self, stages: list[StagePlan], first_poses: list[tuple[float, float, float]],
                       robots_px, look_first: bool = True) -> None:
@@ -476,17 +482,22 @@ class SwapRun:
         """The stages left after a recovery, from where the robots were caught again; the
         ``dropped`` ones collect their targets again first while the others wait with theirs.
         A robot that cannot get back to its target (no clear run-in to where it fell: hard
-        by debris or other targets) is left out with it, standing as an obstacle, the target
-        caged where it lies and reported undelivered: the others go on and deliver. Returns
-        the stages and the robots still collecting again."""
+        by debris or other targets) is left out with it, the target caged where it lies and
+        reported undelivered: the others go on and deliver. A robot left out first moves out
+        of the others' way (:meth:`_aside_stage`; standing where it was caught, next to
+        where another robot drops, it closed that run-in too, and one robot after another
+        was left out), else it stands there as an obstacle. Returns the stages and the
+        robots still collecting again."""
         dropped = list(dropped)
+        found = dict(found)  # where each robot will be when the re-planned stages start
+        aside: list[StagePlan] = []
         while True:
             # the robots that still carry theirs wait where they are while the others collect
             carrying = frozenset(t.robot for t in self.report.tasks if t.robot not in dropped)
             try:
                 if dropped:
-                    return self._plan_from(found, occ, "collect", carrying), dropped
-                return self._plan_from(found, occ, stage), dropped
+                    return aside + self._plan_from(found, occ, "collect", carrying), dropped
+                return aside + self._plan_from(found, occ, stage), dropped
             except MissionError as exc:
                 tasked = {t.robot for t in self.report.tasks}
                 stuck = [k for k in exc.robots if k in tasked]
@@ -502,6 +513,39 @@ class SwapRun:
                                       caged_at_pick=False)
                 log.warning("robots left out of the rest of the run: no way on for them",
                             robots=stuck, error=str(exc))
+                for k in stuck:
+                    step = self._aside_stage(k, found, occ, "collect" if dropped else stage, dropped)
+                    if step is not None:
+                        aside.append(step)
+                        found[k] = step.tracks[k].pose_at(step.duration_s)
+
+    def _aside_stage(self, robot: int, found: dict[int, tuple[float, float, float]], occ: OccupancyGrid,
+                     stage: str, dropped: list[int]) -> StagePlan | None:
+        """A stage that moves ``robot`` (left out) to the nearest spot clear of what the
+        others still need: every remaining drop and lost target with its run-in and a
+        robot's width round it, the other robots, the targets. None when it cannot get
+        clear, or already clear: it then stands where it is."""
+        s = self.settings
+        r = s.robot_shape.outer_radius
+        reach = (MissionSettings().run_in_factor + 3.0) * r  # run-in start, its robot, a way past it
+        ends = [t.drop for t in self.report.tasks] + [t.pick for t in self.report.tasks if t.robot in dropped]
+        targets = [(x, y, s.target_radius_um) for x, y, _ in self.others]
+        keep = ([(x, y, reach) for x, y in ends] + targets
+                + [(x, y, 2 * r) for k, (x, y, _) in found.items() if k != robot])
+        try:
+            step = plan_move_aside(stage, robot, found[robot], {k: p for k, p in found.items() if k != robot},
+                                      keep, targets, occ, self.area, r,
+                                      MissionSettings(speed_um_s=s.speed_um_s),
+                                      sprite_value=s.carry_light if stage == "transport" else 255)
+        except MissionError as exc:
+            log.warning("a robot left out stands where it is", robot=robot, error=str(exc))
+            return None
+        if step is None:
+            return None
+        log.info("a robot left out moves out of the others' way", robot=robot,
+                 to=[round(v) for v in step.tracks[robot].pose_at(step.duration_s)[:2]])
+        self._with_holds(step)
+        return step
 
     def _give_up(self, robot: int, why: str, caged_at_pick: bool = True) -> None:
         """Take ``robot``'s task out of the run: the robot stands still (an obstacle) and

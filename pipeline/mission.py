@@ -374,6 +374,72 @@ def moved_apart(starts: dict[int, tuple[float, float]], radius_um: float, gap_um
     return {k: (float(p[0]), float(p[1])) for k, p in pos.items()}
 
 
+def spots_aside(start: tuple[float, float], keep_clear: list[tuple[float, float, float]],
+                occupancy: OccupancyGrid, area: tuple[float, float, float, float], radius_um: float,
+                margin_um: float = 10.0) -> list[tuple[float, float]]:
+    """Where a robot (``radius_um``) that has nothing left to do could stand out of the
+    others' way, nearest ``start`` first (``start`` itself when it is such a point): points
+    of a half-radius lattice whose disk, grown
+    by ``margin_um``, stays inside ``area``, clear of debris, and clear of every
+    ``keep_clear`` disk ``(x, y, r)`` µm (what the others still need: their run-ins and
+    the room round them, the robots, the targets)."""
+    from scipy.ndimage import distance_transform_edt
+
+    res = occupancy.resolution_um
+    free = distance_transform_edt(~occupancy.blocked.astype(bool)) * res
+    grow = radius_um + margin_um
+    step = radius_um / 2
+    xs = np.arange(area[0] + grow, area[2] - grow + 1e-9, step)
+    ys = np.arange(area[1] + grow, area[3] - grow + 1e-9, step)
+    if not len(xs) or not len(ys):
+        return []
+    gx, gy = (np.append(a.ravel(), v) for a, v in zip(np.meshgrid(xs, ys), start))  # and where it is
+    ok = np.ones(gx.shape, bool)
+    for x, y, r in keep_clear:
+        ok &= np.hypot(gx - x, gy - y) >= r + grow
+    i = np.floor((gy - occupancy.origin_um[1]) / res).astype(int)
+    j = np.floor((gx - occupancy.origin_um[0]) / res).astype(int)
+    inside = (i >= 0) & (i < free.shape[0]) & (j >= 0) & (j < free.shape[1])
+    ok &= inside
+    ok[inside] &= free[i[inside], j[inside]] >= grow + res
+    order = np.argsort(np.hypot(gx[ok] - start[0], gy[ok] - start[1]), kind="stable")
+    return [(float(gx[ok][n]), float(gy[ok][n])) for n in order]
+
+
+def plan_move_aside(name: str, robot: int, pose: tuple[float, float, float],
+                    standing: dict[int, tuple[float, float, float]], keep_clear: list[tuple[float, float, float]],
+                    obstacles: list[tuple[float, float, float]], occupancy: OccupancyGrid,
+                    area: tuple[float, float, float, float], radius_um: float,
+                    settings: MissionSettings | None = None, sprite_value: int = 255,
+                    tries: int = 4) -> StagePlan | None:
+    """One stage in which ``robot`` (at ``pose``) moves to the nearest spot out of the
+    others' way (:func:`spots_aside` with ``keep_clear``), planned round the ``standing``
+    robots and the ``obstacles`` (targets, ``(x, y, r)`` µm), heading along its way; the
+    others stand still. None when it stands out of the way already. Raises
+    :class:`MissionError` when none of the ``tries`` nearest spots can be reached."""
+    s = settings or MissionSettings()
+    start = (pose[0], pose[1])
+    blocked = blocked_with_targets(occupancy, _away_from(obstacles, [start], radius_um)
+                                   + [(x, y, radius_um) for x, y, _ in standing.values()])
+    _clear_disk(blocked, occupancy, start, radius_um + 2 * occupancy.resolution_um, to=False)
+    spots = spots_aside(start, keep_clear, occupancy, area, radius_um, s.robot_margin_um)
+    if spots and spots[0] == start:
+        return None
+    why = "no free spot in the working area"
+    for spot in spots[:tries]:
+        try:
+            path = _plan_stage(name, {robot: start}, {robot: spot}, blocked, occupancy, radius_um,
+                               _including_disks(area, [start], radius_um + s.robot_margin_um), s)[robot]
+        except MissionError as exc:
+            why = str(exc)
+            continue
+        heading = math.atan2(spot[1] - start[1], spot[0] - start[0])
+        tracks = {k: PoseTrack(np.array([[0.0, *p]])) for k, p in standing.items()}
+        tracks[robot] = with_headings(path, pose[2], heading, s.turn_rad_s)
+        return StagePlan(name, dict(sorted(tracks.items())), sprite_value=sprite_value)
+    raise MissionError(f"{name}: robot {robot} cannot move out of the way ({why})", robots=(robot,))
+
+
 def _including_disks(area, centres, radius: float) -> tuple[float, float, float, float]:
     """The smallest rectangle holding ``area`` and every disk of ``radius`` at ``centres``."""
     x0, y0, x1, y1 = area

@@ -553,6 +553,46 @@ def test_a_carrying_robot_whose_drop_cannot_be_reached_after_a_recovery_stands_w
         assert math.dist(st.tracks[0].pose_at(st.duration_s)[:2], found[0][:2]) < 1e-6
 
 
+def test_a_robot_left_out_moves_out_of_the_way_of_the_others_drops():
+    """A robot left out (its lost sphere ringed by debris) was caught again at the mouth of
+    the only way into another robot's drop. Standing there, it closed that run-in too, and
+    the other robot was left out as well (mission benchmark, 5 robots, seed 405: four of
+    five left out one after another, then the run failed). Now it first moves to the
+    nearest spot clear of every remaining drop's run-in, and the other robot delivers."""
+    from oetdm.pipeline.mission import SwapTask
+    from oetdm.pipeline.scene import OccupancyGrid
+
+    blocked = np.zeros((440, 640), bool)
+    yy, xx = np.mgrid[0:440, 0:640] * 5.0
+    drop = (1500.0, 1000.0)  # robot 1's: walls west, east and south, open to the north
+    blocked[(yy >= 830) & (yy < 1200) & (((xx >= 1330) & (xx < 1340)) | ((xx >= 1660) & (xx < 1670)))] = True
+    blocked[(yy >= 830) & (yy < 840) & (xx >= 1330) & (xx < 1670)] = True
+    lost_at = (2600.0, 1800.0)
+    ring = np.hypot(xx - lost_at[0], yy - lost_at[1])
+    blocked[(ring > 40.0) & (ring < 55.0)] = True  # no way back to robot 0's fallen sphere
+    occ = OccupancyGrid(blocked, 5.0)
+    run = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
+    run.occupancy, run.area, run.others = occ, (0.0, 0.0, 3200.0, 2200.0), []
+    run.report.tasks = [SwapTask(0, 10, lost_at, (300.0, 300.0)),
+                        SwapTask(1, 11, (600.0, 900.0), drop),
+                        SwapTask(2, 12, (2400.0, 1100.0), (2400.0, 400.0))]
+    found = {0: (1500.0, 1240.0, 1.5), 1: (600.0, 900.0, 0.0), 2: (2400.0, 1100.0, -1.5)}
+    stages, collecting = run._plan_after_loss(found, occ, "transport", [0])
+    assert collecting == [] and [k["robot"] for k in run.report.skipped] == [0]
+    assert {t.robot for t in run.report.tasks} == {1, 2}  # before: robot 1 was left out too
+    aside, transport = stages[0], stages[1]
+    assert [st.name for st in stages] == ["transport", "transport", "release"]
+    spot = aside.tracks[0].pose_at(aside.duration_s)[:2]
+    assert math.dist(spot, drop) >= 4.3 * 100.0  # clear of the run-in and of a way past it
+    for k in (1, 2):  # the others stand still while it moves
+        assert math.dist(aside.tracks[k].pose_at(aside.duration_s)[:2], found[k][:2]) < 1e-6
+    for st in stages[1:]:  # then it stands on its spot
+        assert math.dist(st.tracks[0].pose_at(0.0)[:2], spot) < 1e-6
+        assert math.dist(st.tracks[0].pose_at(st.duration_s)[:2], spot) < 1e-6
+    assert math.dist(transport.tracks[1].pose_at(transport.duration_s)[:2], drop) < 1e-6
+    assert all(any(math.dist(p, lost_at) < 1e-6 for p in st.hold_always) for st in stages)  # caged
+
+
 def test_a_robot_whose_target_cannot_be_planned_for_gets_another_before_it_is_left_out():
     """The first plan finds no way to one robot's target (in the README's demo, seed 0:
     "collect: no clear straight run-in to the pick", a target the reachability check had
