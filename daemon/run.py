@@ -22,7 +22,7 @@ from oetdm.daemon.state import Fault, Stage, State, StateMachine, TransitionErro
 from oetdm.devices.errors import DeviceError
 from oetdm.devices.rig import Rig
 from oetdm.pipeline.calibration import Calibration, CalibrationParams, run_calibration
-from oetdm.pipeline.cargo import CargoParams, CargoWatch, chamber_spheres
+from oetdm.pipeline.cargo import CargoParams, CargoSeen, CargoWatch, chamber_spheres
 from oetdm.pipeline.detect import DetectionParams, detect
 from oetdm.pipeline.frames import CameraModel
 from oetdm.pipeline.mission import (
@@ -345,6 +345,7 @@ class SwapRun:
                 t0 = time.monotonic()
                 try:
                     await self.scheduler.run_stage(st)
+                    await self._check_cargo_at_drops(st)
                 except (RobotLost, CargoLost) as lost:
                     stages = await self._recover(lost, st)
                     continue
@@ -811,6 +812,38 @@ class SwapRun:
             return {}
         return {t.robot: t.target for t in self.report.tasks if t.robot in stage.tracks}
 
+    async def _check_cargo_at_drops(self, stage: StagePlan, frames: int = 3) -> None:
+        """At the end of transport, with every robot standing at its drop, look into each
+        carrying robot's chamber on ``frames`` fresh frames: a target held in fewer than
+        half of them is lost (:class:`CargoLost`, and the usual recovery collects it
+        again) instead of an empty chamber being released. A net under the per-frame
+        watch: a sphere that slipped under its robot 100 µm before the run-in went
+        unnoticed there (5 robots, seed 405) and the robot released nothing."""
+        carrying = self._carrying(stage)
+        if not carrying or not self.settings.closed_loop or not self._robots_px:
+            return
+        held: dict[int, int] = {}
+        last: dict[int, CargoSeen] = {}
+        for _ in range(frames):
+            frame = await self._snap()
+            _, cargo = await anyio.to_thread.run_sync(self._track_frame, frame, self._robots_px, carrying)
+            for seen in cargo:
+                last[seen.robot] = seen
+                held[seen.robot] = held.get(seen.robot, 0) + (seen.state == "held")
+        lost = [k for k in sorted(carrying) if 2 * held.get(k, 0) < frames]
+        if not lost:
+            return
+        seen = last.get(lost[0], CargoSeen(lost[0], "gone"))
+        log.warning("a target is not in its robot's chamber at the drop", robots=lost)
+        raise CargoLost(lost[0], carrying[lost[0]], seen.state, self._seen_at(seen))
+
+    def _seen_at(self, seen: CargoSeen) -> tuple[float, float] | None:
+        """Where (sample µm) the first sphere of a chamber verdict was seen, if any."""
+        if not seen.spheres or self.camera_model is None:
+            return None
+        x, y = self.camera_model.camera_to_sample(np.array(seen.spheres[0]))
+        return float(x), float(y)
+
     def _track_frame(self, frame: np.ndarray, robots_px, carrying: dict[int, int]):
         """Track the robots, then check the chamber of each carrying robot (off the loop)."""
         result = track_robots(frame, robots_px, TrackingParams())
@@ -826,10 +859,8 @@ class SwapRun:
             return
         for seen in cargo:
             if self._cargo.see(seen):
-                where = None
-                if seen.spheres and self.camera_model is not None:
-                    where = tuple(float(v) for v in self.camera_model.camera_to_sample(np.array(seen.spheres[0])))
-                self.scheduler.interrupt = CargoLost(seen.robot, carrying[seen.robot], seen.state, where)
+                self.scheduler.interrupt = CargoLost(seen.robot, carrying[seen.robot], seen.state,
+                                                     self._seen_at(seen))
                 self._cargo.reset()
                 return
 

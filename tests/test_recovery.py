@@ -593,6 +593,46 @@ def test_a_robot_left_out_moves_out_of_the_way_of_the_others_drops():
     assert all(any(math.dist(p, lost_at) < 1e-6 for p in st.hold_always) for st in stages)  # caged
 
 
+@pytest.mark.parametrize("slipped_um", [None, 60.0, 110.0])
+def test_an_empty_chamber_at_the_drop_is_a_lost_target_not_a_release(slipped_um):
+    """At the end of transport every carrying robot's chamber is looked into again, on
+    fresh frames of its own. A sphere that slipped under its robot on the way (60 µm back:
+    under its body; 110 µm: behind it) makes that a lost target, which the recovery
+    collects again; before, the robot backed out of its drop with an empty chamber and the
+    run ended with the sphere where it fell (5 robots, seed 405). Full chambers pass."""
+    from types import SimpleNamespace
+
+    from oetdm.daemon.scheduler import CargoLost
+    from oetdm.pipeline.mission import PoseTrack, StagePlan, SwapTask
+    from test_cargo import _frame_with_cargo
+
+    placements = {0: (-8.0, 5.0), 1: (-6.0, -4.0), 2: (5.0, 6.0)}
+    if slipped_um is not None:
+        placements[1] = (-slipped_um, 0.0)  # robot 1's went on without it
+    frame, robots = _frame_with_cargo(5, placements)
+    snaps = []
+
+    async def snap():
+        snaps.append(1)
+        return SimpleNamespace(image=frame)
+
+    run = SwapRun(rig=SimpleNamespace(camera=SimpleNamespace(snap=snap)), machine=StateMachine(),  # type: ignore[arg-type]
+                  settings=RunSettings(closed_loop=True))
+    run.report.tasks = [SwapTask(k, 10 + k, (0.0, 0.0), (1.0, 1.0)) for k in range(3)]
+    run._robots_px = tuple(robots)
+    transport = StagePlan("transport", {k: PoseTrack(np.array([[0.0, 0.0, 0.0, 0.0]])) for k in range(3)})
+    if slipped_um is None:
+        anyio.run(run._check_cargo_at_drops, transport)
+    else:
+        with pytest.raises(CargoLost) as lost:
+            anyio.run(run._check_cargo_at_drops, transport)
+        assert (lost.value.robot, lost.value.target, lost.value.state) == (1, 11, "gone")
+    assert len(snaps) == 3  # three frames of its own, not the watch's last verdicts
+    release = StagePlan("release", transport.tracks)
+    anyio.run(run._check_cargo_at_drops, release)  # the chamber is meant to empty in release
+    assert len(snaps) == 3
+
+
 def test_a_robot_whose_target_cannot_be_planned_for_gets_another_before_it_is_left_out():
     """The first plan finds no way to one robot's target (in the README's demo, seed 0:
     "collect: no clear straight run-in to the pick", a target the reachability check had
