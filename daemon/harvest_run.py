@@ -29,7 +29,7 @@ from oetdm.pipeline.harvest_rounds import (
     next_round,
     targets_near,
 )
-from oetdm.pipeline.mission import MissionError, SwapTask, working_area_from_calibration
+from oetdm.pipeline.mission import MissionError, NoRunIn, SwapTask, working_area_from_calibration
 from oetdm.pipeline.patterns import PatternPainter
 from oetdm.pipeline.scene import OccupancyGrid, Scene
 
@@ -117,8 +117,8 @@ class HarvestRun(SwapRun):
                 try:
                     stages = await anyio.to_thread.run_sync(self._plan_from, poses, occ, "collect")
                     break
-                except MissionError as exc:
-                    if "run-in" not in str(exc) or attempt == 2:
+                except NoRunIn as exc:
+                    if attempt == 2:
                         raise
                     log.warning("harvest: release points refused, choosing others", error=str(exc))
                     refused += [t.drop for t in tasks]

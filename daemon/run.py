@@ -17,6 +17,7 @@ from dataclasses import dataclass, field, replace
 import anyio
 import numpy as np
 import structlog
+from oetdm.daemon.outcomes import Aborted, Outcome
 from oetdm.daemon.scheduler import CargoLost, Governor, PatternScheduler, RobotLost
 from oetdm.daemon.state import Fault, Stage, State, StateMachine, TransitionError
 from oetdm.devices.errors import DeviceError
@@ -105,6 +106,12 @@ class RunReport:
     recollects: list[dict] = field(default_factory=list)  # a carried target lost and collected again
     #: each target not delivered: {"target", "robot", "goal", "seen_at" (µm or None), "error_um", "why"}
     undelivered_detail: list[dict] = field(default_factory=list)
+    aborted: bool = False  # an operator's abort ended it
+
+    @property
+    def outcome(self) -> Outcome:
+        """How the run ended (an abort, every target delivered, or not)."""
+        return Outcome.ABORTED if self.aborted else Outcome.OK if self.ok else Outcome.FAILED
 
 
 class SwapRun:
@@ -165,7 +172,7 @@ class SwapRun:
 
     def _check_abort(self, during: str) -> None:
         if self.aborted:
-            raise MissionError(f"aborted during {during}")
+            raise Aborted(during)
 
     # ---------------------------------------------------------------- devices
     async def _show_presented(self, image: np.ndarray) -> None:
@@ -934,6 +941,8 @@ class SwapRun:
                 log.error("run ended without every delivery", undelivered=self.report.undelivered_detail)
                 if self.recorder is not None:
                     self.recorder.log_event({"kind": "undelivered", "targets": self.report.undelivered_detail})
+        except Aborted as exc:
+            await self._hold(str(exc), aborted=True)
         except (MissionError, RobotLost) as exc:
             await self._hold(str(exc))
         except Exception as exc:  # a device fault: hold, report, keep the daemon alive
@@ -1036,10 +1045,14 @@ class SwapRun:
         log.error("projector fault, holding", error=str(exc))
         self.machine.fault(f"projector: {exc}", "projector")
 
-    async def _hold(self, reason: str) -> None:
+    async def _hold(self, reason: str, aborted: bool = False) -> None:
+        """End the run on ``reason``: after an operator's abort (``aborted``: the abort
+        itself stopped it; else a step that failed as the abort came) the rig goes idle,
+        otherwise it holds with the reason as its fault."""
         self.report.error = reason
-        if self.aborted or self.machine.state in (State.ABORTING, State.IDLE):  # an operator's abort
-            self.report.error = reason if reason.startswith("aborted") else f"aborted ({reason})"
+        if aborted or self.aborted or self.machine.state in (State.ABORTING, State.IDLE):
+            self.report.aborted = True
+            self.report.error = reason if aborted else f"aborted ({reason})"
             log.info("run ended by abort", reason=reason)
             if self.machine.state not in (State.ABORTING, State.IDLE):
                 try:  # the abort finished while this step still ran: end where it left the rig

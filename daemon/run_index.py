@@ -33,9 +33,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-RUNNING = "running"
+from oetdm.daemon.outcomes import Outcome
+
+RUNNING = Outcome.RUNNING.value
 #: Outcomes a finished run may have.
-OUTCOMES = ("ok", "failed", "aborted", "error", "interrupted")
+OUTCOMES = tuple(o.value for o in Outcome if o is not Outcome.RUNNING)
 _META_COLUMNS = ("config_digest", "seed", "recording")
 
 _SCHEMA = """
@@ -195,11 +197,13 @@ class RunIndex:
             raise RunIndexError(f"run {run_id!r} is already in the index") from None
         return self._require(run_id)
 
-    def finish(self, run_id: str, outcome: str, **extra: Any) -> RunRecord:
-        """Record the end of a running run: ``outcome`` (one of :data:`OUTCOMES`), the end
-        time (now, or ``ended_at=``) and extra fields merged into ``extra``."""
+    def finish(self, run_id: str, outcome: Outcome | str, **extra: Any) -> RunRecord:
+        """Record the end of a running run: ``outcome`` (an :class:`Outcome` other than
+        ``running``, or its value), the end time (now, or ``ended_at=``) and extra fields
+        merged into ``extra``."""
         if outcome not in OUTCOMES:
             raise RunIndexError(f"outcome: expected one of {', '.join(OUTCOMES)}, got {outcome!r}")
+        outcome = Outcome(outcome).value
         ended = float(extra.pop("ended_at", time.time()))
 
         def update(db: sqlite3.Connection) -> None:
@@ -230,8 +234,8 @@ class RunIndex:
                     continue
                 extra = {**json.loads(row["extra"]), "recovered_at": now,
                          "detail": f"process {row['pid']} ended before the run finished"}
-                db.execute("UPDATE runs SET outcome = 'interrupted', extra = ? WHERE run_id = ?",
-                           (_dumps(extra), row["run_id"]))
+                db.execute("UPDATE runs SET outcome = ?, extra = ? WHERE run_id = ?",
+                           (Outcome.INTERRUPTED.value, _dumps(extra), row["run_id"]))
                 marked.append(row["run_id"])
 
         self._write(mark)

@@ -25,6 +25,7 @@ import structlog
 from oetdm.daemon.bus import Bus, BusConfig
 from oetdm.daemon.harvest_run import HarvestRun
 from oetdm.daemon.heap import freeze_startup_objects, trim_heap
+from oetdm.daemon.outcomes import Outcome
 from oetdm.daemon.recorder import Recorder, machine_to_recording
 from oetdm.daemon.run import RunSettings, SwapRun
 from oetdm.daemon.state import CommandRefused, State, StateMachine
@@ -329,7 +330,7 @@ class RigService:
         try:
             recorder = Recorder(path, run_id=run.run_id, on_fault=self._recording_failed)
         except Exception as exc:  # nothing has moved: the run is over before it began
-            self._index_finish(run.run_id, "failed", error=f"the recording could not be opened: {exc}")
+            self._index_finish(run.run_id, Outcome.FAILED, error=f"the recording could not be opened: {exc}")
             raise
         run.recorder = recorder
         remove = machine_to_recording(self.machine, recorder)
@@ -344,11 +345,10 @@ class RigService:
                                  "durations_s": report.durations_s, "rounds": report.rounds,
                                  "delivered": len(report.detected_final), "skipped": report.skipped,
                                  "undelivered": report.undelivered_detail, "recollects": report.recollects})
-            outcome = "ok" if report.ok else "aborted" if (report.error or "").startswith("aborted") else "failed"
-            self._index_finish(run.run_id, outcome, error=report.error, durations_s=report.durations_s,
+            self._index_finish(run.run_id, report.outcome, error=report.error, durations_s=report.durations_s,
                                delivered=len(report.detected_final), **recording_extra(recorder))
         except BaseException:
-            self._index_finish(run.run_id, "error", **recording_extra(recorder))
+            self._index_finish(run.run_id, Outcome.ERROR, **recording_extra(recorder))
             raise
         finally:
             remove()
@@ -396,15 +396,15 @@ class RigService:
         self._storage_pending = None
         self.machine.fault(reason, "storage")
 
-    def _index_finish(self, run_id: str, outcome: str, **extra: Any) -> None:
+    def _index_finish(self, run_id: str, outcome: Outcome, **extra: Any) -> None:
         """The end of a run into the index; a write that fails is a storage fault, never
         the run's or the service's failure."""
         assert self.index is not None
         try:
             self.index.finish(run_id, outcome, **extra)
         except (sqlite3.Error, OSError) as exc:
-            reason = f"run index: the end of run {run_id} ({outcome}) was not recorded: {exc}"
-            log.error("run index write failed", run_id=run_id, outcome=outcome, error=str(exc))
+            reason = f"run index: the end of run {run_id} ({outcome.value}) was not recorded: {exc}"
+            log.error("run index write failed", run_id=run_id, outcome=outcome.value, error=str(exc))
             self._storage_fault(reason)
             return
         if self.index.reserve_used and not self._reserve_said:

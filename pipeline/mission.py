@@ -29,6 +29,11 @@ class MissionError(RuntimeError):
         self.robots = tuple(robots)
 
 
+class NoRunIn(MissionError):
+    """No clear straight run-in reaches an end point (a pick or a drop), or none keeps the
+    robots that run in together apart."""
+
+
 @dataclass(frozen=True)
 class PoseTrack:
     """A robot's planned motion: rows ``(t s, x µm, y µm, θ rad)``, piecewise linear,
@@ -501,8 +506,8 @@ def _approach_points(drops: dict[int, tuple[float, float]], run_in_um: float, bl
                 options[k].append((start, float(th)))
         if not options[k]:
             end = "pick" if stage == "collect" else "drop"
-            raise MissionError(f"{stage}: no clear straight run-in to the {end} at ({x:.0f}, {y:.0f}) µm",
-                               robots=(k,))
+            raise NoRunIn(f"{stage}: no clear straight run-in to the {end} at ({x:.0f}, {y:.0f}) µm",
+                          robots=(k,))
 
     def score(k: int, start, chosen) -> float:
         others = [drops[j] for j in drops if j != k] + [chosen[j][0] for j in chosen]
@@ -529,7 +534,7 @@ def _approach_points(drops: dict[int, tuple[float, float]], run_in_um: float, bl
 
     found = search({})
     if found is None:
-        raise MissionError(f"{stage}: no straight run-ins keep robots {order} apart as they run in together")
+        raise NoRunIn(f"{stage}: no straight run-ins keep robots {order} apart as they run in together")
     return found
 
 
