@@ -738,7 +738,7 @@ class SwapRun:
             try:
                 frame = await self._snap()
                 break
-            except Exception as exc:
+            except DeviceError as exc:
                 if self.scheduler is None:
                     raise
                 fault = exc
@@ -771,7 +771,7 @@ class SwapRun:
             t = self.scheduler.clock.now() if self.scheduler is not None else time.monotonic()  # the governor's time
             try:
                 frame = await self._snap()
-            except Exception as exc:  # camera fault: hold every trap, wait for the camera
+            except DeviceError as exc:  # camera fault: hold every trap, wait for the camera
                 await self._hold_for_camera(exc)
                 continue
             if self.scheduler is not None and self.scheduler.paused:
@@ -884,7 +884,7 @@ class SwapRun:
             try:
                 await self._snap()
                 break
-            except Exception:
+            except DeviceError:
                 continue
         self._resume_if_unattended()
 
@@ -1061,10 +1061,7 @@ class SwapRun:
                     pass
             return
         log.error("run holding", reason=reason)
-        try:
-            self.machine.fault(reason, "run")
-        except Exception:  # already holding
-            pass
+        self.machine.fault(reason, "run")  # while holding already: the last fault says so
 
 
 def _match_robots(sample: Scene, last_poses, ids: list[int], within_um: float = 300.0,
