@@ -220,10 +220,11 @@ class Recorder:
         frozen = {k: np.asarray(v, dtype=np.float64).reshape(-1, 3) for k, v in paths.items()}
         return self._put(_Record("plan", self._now(t), frozen))
 
-    def log_pattern(self, image: np.ndarray, t: float | None = None) -> bool:
-        """Queue the projector image (DMD pixels), at most ``pattern_hz``. Not copied."""
+    def log_pattern(self, image: np.ndarray, t: float | None = None, *, force: bool = False) -> bool:
+        """Queue the projector image (DMD pixels), at most ``pattern_hz`` unless ``force``
+        (an image that stays on, such as the hold a run ends with). Not copied."""
         t = self._now(t)
-        if t - self._last_pattern < self._pattern_period:
+        if not force and t - self._last_pattern < self._pattern_period:
             self.stats.skipped_rate += 1
             return False
         self._last_pattern = t

@@ -213,6 +213,8 @@ class SwapRun:
         and the occupancy grid for the planner."""
         if self.machine.state is not State.DETECTING:
             self.machine.transition(State.DETECTING, "detection")
+        # unlit: the last run's hold may still be on (detection is tuned on unlit frames)
+        await self._show_presented(np.zeros(self.rig.projector.shape, np.uint8))
         frame = await self._snap()
         scene = await anyio.to_thread.run_sync(lambda: detect(frame, DetectionParams(), keep_masks=True))
         self.report.detect_s = float(scene.extras["seconds"])
@@ -395,6 +397,10 @@ class SwapRun:
         stage from there (collecting again what was lost), and go on."""
         assert self.scheduler is not None
         self.scheduler.pause()
+        # a verdict booked between the tick that raised ``lost`` and this pause is about
+        # the same loss; left pending, the next step of this recovery raised it (a busy
+        # machine: "a recovery's step failed", the lost target never collected again)
+        self.scheduler.interrupt = None
         self.recovering = True
         try:
             return await self._recover_held(lost, stage)
@@ -675,6 +681,7 @@ class SwapRun:
                          sprite_value=stage.sprite_value)
         self._stage = step  # no cargo is watched on a step
         self._track_from(scene, found)
+        self.scheduler.interrupt = None
         self.scheduler.resume()
         try:
             await self.scheduler.run_stage(step)
@@ -926,9 +933,15 @@ class SwapRun:
             if self.aborted:
                 self.scheduler.abort()
             await self.work(scene, sample, occ, painter)
-            await self.scheduler.blank()
+            # The closing look is taken unlit, then the last traps come back on and stay
+            # after the run: an annulus round every target where it was put, each robot in
+            # its trap. Dark, the robots (backed out one run-in from their targets) drew
+            # the targets back towards them, 12-19 µm within a minute on the simulated rig.
             self.machine.transition(State.DETECTING, "released")
-            final, final_sample, _ = await self.detect()
+            final, final_sample, _ = await self.detect_again(dark=True)
+            if self.recorder is not None:  # what stays on the sample after the run
+                self.recorder.log_pattern(self.scheduler.painter.paint(self.scheduler.last_poses,
+                                                                       self.scheduler.last_annuli), force=True)
             self.report.detected_final = _nearest_targets(final_sample, self.report.tasks)
             self.machine.transition(State.IDLE, "run complete")
             missed = [t.target for t in self.report.tasks

@@ -136,9 +136,20 @@ async def swap_with_a_pull(seed: int, behind_um: float = 70.0):
                 tg.start_soon(pull)
                 report = await run.run()
                 tg.cancel_scope.cancel()
+            # the rig after the run: does what was delivered stay where it was put?
+            with rig.world_lock:
+                at_end, t_end = world.sph_xy.copy(), world.t_s
+            while world.t_s < t_end + AFTER_RUN_S:  # simulated time
+                await anyio.sleep(0.1)
+            with rig.world_lock:
+                pulled["moved_after_run_um"] = np.hypot(*(world.sph_xy - at_end).T).tolist()
         finally:
             physics.stop()
     return report, world, pulled
+
+
+#: World seconds the pull test watches the delivered spheres after the run has ended.
+AFTER_RUN_S = 8.0
 
 
 @pytest.mark.timeout(900)
@@ -153,6 +164,13 @@ def test_a_sphere_pulled_out_of_a_carrying_robot_is_collected_again_and_delivere
         final = min(world.sph_xy, key=lambda p: math.dist(p, task.drop))
         assert math.dist(final, task.drop) < 15.0, (task, report.replans, _sphere_events(world))
     assert not world.sph_carrier[pulled["sphere"]] >= 0
+    # After the run the delivered spheres stay put: their annuli stay on. Before, the rig
+    # went dark and each sphere crept back towards its robot, one run-in away (about
+    # 2 µm/s at first on the simulated rig; seed 411 scored 12-19 µm off after teardown).
+    moved = pulled["moved_after_run_um"]
+    for task in report.tasks:
+        i = int(np.argmin([math.dist(p, task.drop) for p in world.sph_xy]))
+        assert moved[i] < 3.0, (task, moved[i], f"over {AFTER_RUN_S} s after the run")
 
 
 def test_an_undelivered_target_is_named_with_where_it_lies_and_why():
