@@ -17,6 +17,7 @@ import socket
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import anyio
 import numpy as np
@@ -136,7 +137,7 @@ def _serve_commands(bus: Bus, run: SwapRun, machine: StateMachine) -> None:
 def summarise(report: RunReport, world: World, start_truth: np.ndarray, opts: DemoOptions,
               record: Path, wall_s: float, port: int, projector: str) -> dict:
     """The demo's JSON summary, scored against the world's ground truth (sample µm)."""
-    spheres = []
+    spheres: list[dict[str, Any]] = []
     for task in [*report.tasks, *report.given_up]:  # a task given up mid-run is scored too
         # the world's sphere: the one where the run first chose it (a re-collect moves the pick)
         first = report.first_picks.get(task.target, task.pick)

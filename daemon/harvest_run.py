@@ -62,6 +62,7 @@ class HarvestRun(SwapRun):
     async def work(self, scene: Scene, sample: Scene, occ: OccupancyGrid, painter: PatternPainter) -> None:
         s = self.settings
         radius = s.robot_shape.outer_radius
+        assert self.calibration is not None  # run() calibrates (or was given one) before the work
         self.area = working_area_from_calibration(self.calibration.dmd_to_camera, painter.dmd_shape,
                                                   self.camera_model, s.working_margin_um)
         x0, y0, x1, y1 = self.area
@@ -163,7 +164,7 @@ class HarvestRun(SwapRun):
         self.report.rounds = n
 
     def _round(self, queue: list[HarvestItem], poses, targets, occ: OccupancyGrid,
-               refused: list[tuple[float, float]] = ()) -> list[SwapTask]:
+               refused: list[tuple[float, float]] | tuple[tuple[float, float], ...] = ()) -> list[SwapTask]:
         """This round's tasks: targets robots can sit on all at once, each robot to one,
         each target to a free release point near its depot (not near a ``refused`` one)."""
         s = self.settings

@@ -473,7 +473,7 @@ class Recorder:
     def _write_metadata(self, metadata: dict) -> None:
         flat = {k: v if isinstance(v, (bool, int, float, str)) else json.dumps(v, default=str)
                 for k, v in metadata.items()}
-        self._rec.send_property("run", rr.AnyValues(**flat))
+        self._rec.send_property("run", rr.AnyValues(drop_untyped_nones=True, **flat))
 
 
 

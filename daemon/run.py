@@ -184,7 +184,7 @@ class SwapRun:
 
     async def _camera(self, frame: np.ndarray) -> CameraModel:
         x, y = await self.rig.stage.position_um()
-        return CameraModel(self.settings.pixel_size_um, (x, y), tuple(frame.shape[:2]))  # type: ignore[arg-type]
+        return CameraModel(self.settings.pixel_size_um, (x, y), tuple(frame.shape[:2]))
 
     # ------------------------------------------------------------------ steps
     async def calibrate(self) -> Calibration:
@@ -236,6 +236,7 @@ class SwapRun:
         if not robots:
             raise MissionError("no whole robot in view")
         targets = [(t.x, t.y) for t in sample.targets]
+        assert self.calibration is not None  # run() calibrates (or was given one) before it plans
         self.area = working_area_from_calibration(self.calibration.dmd_to_camera, painter.dmd_shape,
                                                   self.camera_model, s.working_margin_um)
         radius = s.robot_shape.outer_radius
@@ -335,6 +336,7 @@ class SwapRun:
             raise
 
     async def _run_stages(self, stages: list[StagePlan], governor: Governor | None) -> None:
+        assert self.scheduler is not None
         entered: set[str] = set()
         async with anyio.create_task_group() as tg:
             if governor is not None:
@@ -379,6 +381,7 @@ class SwapRun:
         log.info("targets drifted, re-planning", moved=moved)
         robots = {k: stages[0].tracks[k].pose_at(0.0) for k in stages[0].tracks}
         planned, self.report.tasks = self.report.tasks, tasks
+        assert self.occupancy is not None  # run() keeps the first detection's map before it executes
         try:  # debris does not drift: the first detection's map stands
             stages = await anyio.to_thread.run_sync(self._plan_from, robots, self.occupancy, "collect")
         except MissionError as exc:
@@ -406,7 +409,7 @@ class SwapRun:
         cargo = isinstance(lost, CargoLost)
         self.machine.fault(str(lost), "cargo" if cargo else "tracking")
         own_fault = self.machine.snapshot.last_fault
-        if cargo:
+        if isinstance(lost, CargoLost):
             self._lost_from[lost.target] = "slipped out of its robot in transport"
             event = {"kind": "cargo_lost", "robot": lost.robot, "target": lost.target, "state": lost.state,
                      "stage": stage.name}
@@ -430,7 +433,7 @@ class SwapRun:
         from_stage = stage.name
         dropped: list[int] = []
         if stage.name == "transport":
-            force = {lost.robot} if cargo and lost.state == "mouth" else set()
+            force = {lost.robot} if isinstance(lost, CargoLost) and lost.state == "mouth" else set()
             try:
                 dropped = self._collect_again(sample, found, force)
             except TargetNotSeen as unseen:  # under its robot's body, most likely: step on, look
@@ -467,7 +470,7 @@ class SwapRun:
         self._track_from(scene, found)
         why = f"{lost}; collecting it again" if cargo and dropped else str(lost)
         self.report.replans.append({"why": why, "stage": stage.name, "from_stage": from_stage})
-        if cargo:
+        if isinstance(lost, CargoLost):
             self.report.recollects.append({"robot": lost.robot, "target": lost.target, "state": lost.state,
                                            "collected_again": bool(dropped)})
         await self._end_recovery(own_fault)
@@ -573,6 +576,7 @@ class SwapRun:
     def _track_from(self, scene: Scene, found: dict[int, tuple[float, float, float]]) -> None:
         """Track the robots on from where they were caught again, with no lag remembered."""
         assert self.scheduler is not None
+        assert self.camera_model is not None  # a detection came first
         if self.scheduler.governor is not None:
             self.scheduler.governor.clear()
         self._restart_tracking(_match_robots_px(scene, self.camera_model, found))
@@ -694,7 +698,7 @@ class SwapRun:
         return scene, sample, occ, again
 
     def _collect_again(self, sample: Scene, found: dict[int, tuple[float, float, float]],
-                       force: set[int] = frozenset()) -> list[int]:
+                       force: set[int] | frozenset[int] = frozenset()) -> list[int]:
         """After a robot was caught again in transport: does every robot still carry its
         target? Each robot that does gets its pick moved to where it stands; each that lost
         it gets its pick moved to where the target now lies (the nearest free target not
@@ -705,8 +709,8 @@ class SwapRun:
         chamber = self.settings.robot_shape.chamber_radius
         seen = [(t.x, t.y) for t in sample.targets]
         busy = [t.robot for t in self.report.tasks]
-        carried = {k: min(seen, key=lambda p: math.dist(p, found[k][:2]), default=None) for k in busy}
-        carried = {k: p for k, p in carried.items()
+        nearest = {k: min(seen, key=lambda p: math.dist(p, found[k][:2]), default=None) for k in busy}
+        carried = {k: p for k, p in nearest.items()
                    if p is not None and math.dist(p, found[k][:2]) < chamber and k not in force}
         dropped = sorted(k for k in busy if k not in carried)
         if not dropped:
@@ -753,6 +757,7 @@ class SwapRun:
             self.scheduler.pause()  # the look and the re-plan still to come hold the traps
         scene = await anyio.to_thread.run_sync(lambda: detect(frame, DetectionParams(), keep_masks=True))
         scene = scene.with_(robots=tuple(replace(r, id=i) for i, r in enumerate(scene.robots)))
+        assert self.camera_model is not None  # a run looks again only after detect()
         occ = occupancy_from_mask(scene.extras["debris_mask"], self.camera_model,
                                   self.settings.occupancy_resolution_um)
         if self.recorder is not None:
@@ -762,6 +767,7 @@ class SwapRun:
     async def _track(self, governor: Governor) -> None:
         """Refresh robot positions from the camera for the closed loop."""
         cam = self.camera_model
+        assert cam is not None  # tracking starts once a detection placed the camera
         period = 1.0 / self.settings.tracking_hz
         while True:
             # the traps the frame is taken under: a lag is measured against these, not the

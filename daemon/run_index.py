@@ -244,7 +244,8 @@ class RunIndex:
     # ---- reading
     def runs(self, outcome: str | None = None) -> list[RunRecord]:
         """Every run (or those with ``outcome``), oldest first."""
-        sql, args = "SELECT * FROM runs", ()
+        sql = "SELECT * FROM runs"
+        args: tuple[str, ...] = ()
         if outcome is not None:
             sql, args = sql + " WHERE outcome = ?", (outcome,)
         with self._lock:

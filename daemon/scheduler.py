@@ -404,7 +404,7 @@ class PatternScheduler:
         return poses, annuli
 
     def _traps(self, stage: StagePlan, tau: float) -> dict[int, tuple[float, float]]:
-        return {k: tuple(tr.pose_at(tau)[:2]) for k, tr in stage.tracks.items()}
+        return {k: tr.pose_at(tau)[:2] for k, tr in stage.tracks.items()}
 
     def _rate(self, stage: StagePlan, tau: float, now: float) -> float:
         if self.governor is None:

@@ -162,7 +162,7 @@ def _name_exposure(name: str) -> str | None:
         infos = socket.getaddrinfo(name, None)
     except OSError:
         return f"host name {name!r} (not resolvable here; assumed reachable)"
-    outside = sorted({i[4][0] for i in infos if host_exposure(i[4][0]) is not None})
+    outside = sorted({str(i[4][0]) for i in infos if host_exposure(str(i[4][0])) is not None})  # inet: a str
     return f"host name {name!r} -> {', '.join(outside)}" if outside else None
 
 

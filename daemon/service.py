@@ -16,7 +16,7 @@ import sqlite3
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import anyio
 import cv2
@@ -34,6 +34,9 @@ from oetdm.devices.config import RigConfig
 from oetdm.devices.errors import DeviceError
 from oetdm.devices.rig import Rig, open_rig
 from oetdm.pipeline.calibration import Calibration
+
+if TYPE_CHECKING:
+    from oetdm.daemon.run_index import RunIndex
 
 log = structlog.get_logger(__name__)
 
@@ -75,7 +78,7 @@ class RigService:
         self.run_settings = options.run
         self.reports: list[dict] = []
         self._work: anyio.abc.TaskGroup | None = None
-        self.index = None
+        self.index: RunIndex | None = None  # opened by serve()
         self._storage_pending: str | None = None  # a storage fault waiting for a run to hold
         self._space_low = False  # latched until the free space is back above the floor
         self._reserve_said = False  # the run index's reserve use was reported
@@ -176,11 +179,12 @@ class RigService:
                 moved = await self._stage_moved()
             bad = {name: h for name, h in self.rig.health().items() if not h.connected}
             if (bad or moved) and moving and self.machine.state is not State.HOLDING:
+                assert self.run is not None and self.run.scheduler is not None  # a moving run has its scheduler
                 self.run.scheduler.pause()
                 if bad:
                     reason = "; ".join(f"{n}: {h.last_error or 'disconnected'}" for n, h in bad.items())
                     self.machine.fault(reason, next(iter(bad)))
-                else:
+                elif moved is not None:  # not bad: the stage moved
                     self.machine.fault(moved, "stage")
             await anyio.sleep(self.options.health_period_s)
 
@@ -324,6 +328,7 @@ class RigService:
 
         path = self.options.record_dir / f"run_{run.run_id}.rrd"
         source = Path(self.config.source)
+        assert self.index is not None  # serve() opened it before any task runs
         self.index.begin(run.run_id, {
             "kind": kind, "recording": str(path), "rig": self.config.rig.name, "seed": self.config.rig.seed,
             "config_digest": config_digest(source) if source.is_file() else self.config.source})
@@ -387,7 +392,7 @@ class RigService:
             return
         state, run = self.machine.state, self.run
         in_run = run is not None and run.moving and not run.finished.is_set()
-        if in_run and state in (State.RUNNING, State.PAUSED) and run.scheduler is not None:
+        if in_run and state in (State.RUNNING, State.PAUSED) and run is not None and run.scheduler is not None:
             run.scheduler.pause()
         elif state is not State.IDLE and not (state is State.HOLDING and not in_run):
             # detecting, planning, calibrating, aborting, or a run's own hold (a robot being

@@ -140,7 +140,7 @@ class Supervisor:
 
     def add_cleanup(self, fn: Cleanup, name: str | None = None) -> None:
         """Run ``fn()`` (sync or async) at shutdown; last registered runs first."""
-        self._cleanups.append((name or getattr(fn, "__name__", repr(fn)), fn))
+        self._cleanups.append((name or str(getattr(fn, "__name__", repr(fn))), fn))
 
     # ---------------------------------------------------------------- health
     def tasks(self) -> dict[str, TaskState]:

@@ -81,7 +81,9 @@ class HealthTracker:
                 kinds: tuple[tuple[type[DeviceError], str], ...] = ()) -> None:
         """Record a driver error under the counter its kind names: ``kinds`` (the
         driver's own, checked first), then disconnects (link down), timeouts, errors."""
-        for kind, counter in (*kinds, (DeviceDisconnected, "disconnects"), (DeviceTimeout, "timeouts")):
+        checks: tuple[tuple[type[DeviceError], str], ...] = (
+            *kinds, (DeviceDisconnected, "disconnects"), (DeviceTimeout, "timeouts"))
+        for kind, counter in checks:
             if isinstance(exc, kind):
                 self.error(exc, counter=counter,
                            connected=False if isinstance(exc, DeviceDisconnected) else None)

@@ -121,9 +121,8 @@ def _sim_rig(config: RigConfig, world: World | None) -> Rig:
 
 
 def _sim_projector(config: RigConfig, world: World, lock: threading.RLock) -> Any:
-    choice = {"egl": True, "display": False, "none": None}.get(config.rig.gl, "auto")
-    if choice == "auto":
-        choice = choose_headless()
+    choices: dict[str, bool | None] = {"egl": True, "display": False, "none": None}
+    choice = choices[config.rig.gl] if config.rig.gl in choices else choose_headless()  # else "auto"
     if choice is False and not os.environ.get("DISPLAY"):
         choice = None
     if choice is None:

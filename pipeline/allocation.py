@@ -15,6 +15,7 @@ demonstration (pair robots with spheres, swap the spheres) is
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -190,8 +191,8 @@ def assign_in_cluster(robots: np.ndarray, targets: np.ndarray,
     number for all, or each robot's room left (targets already in its chamber count)."""
     pos = np.asarray(robots, float).reshape(-1, 2).copy()
     tg = np.asarray(targets, float).reshape(-1, 2)
-    room = ([int(capacity_per_robot)] * len(pos) if np.isscalar(capacity_per_robot)
-            else [int(c) for c in capacity_per_robot])
+    room = ([int(c) for c in capacity_per_robot] if isinstance(capacity_per_robot, Iterable)
+            else [int(capacity_per_robot)] * len(pos))
     if len(room) != len(pos):
         raise ValueError(f"{len(room)} capacities for {len(pos)} robots")
     left = list(range(len(tg)))

@@ -315,8 +315,9 @@ def fit_calibration(cam: np.ndarray, dmd: np.ndarray, dmd_shape: tuple[int, int]
     held = hold & good & (res < 3 * gate)  # held-out dots that are not gross mismatches
     rms = float(np.sqrt(np.mean(res[fit] ** 2)))
     hres = res[held]
+    (dr, dc), (cr, cc) = dmd_shape, camera_shape  # plain 2-tuples (a shape read from a file is a list)
     return Calibration(
-        c2d, d2c, tuple(dmd_shape), tuple(camera_shape), rms, float(res[fit].max()),
+        c2d, d2c, (dr, dc), (cr, cc), rms, float(res[fit].max()),
         float(np.sqrt(np.mean(hres**2))) if len(hres) else float("nan"),
         float(hres.max()) if len(hres) else float("nan"),
         int(fit.sum()), int(n - fit.sum() - held.sum()), time.perf_counter() - t0,
@@ -358,13 +359,14 @@ def run_calibration(show: Callable[[np.ndarray], None], grab: Callable[[], np.nd
     """Project the sequence with ``show(image)``, capture each with ``grab()``, fit."""
     t0 = time.perf_counter()
     captured: dict = {}
-    camera_shape = None
+    camera_shape: tuple[int, int] | None = None
     for pat in calibration_patterns(dmd_shape, p.pattern):
         show(pat.image)
         acc = None
         for _ in range(max(p.frames_per_pattern, 1)):
             f = np.asarray(grab(), np.float32)
             acc = f if acc is None else acc + f
+        assert acc is not None  # at least one frame
         acc /= max(p.frames_per_pattern, 1)
         camera_shape = acc.shape
         captured[(pat.kind, pat.bit, pat.inverse)] = acc
@@ -372,6 +374,7 @@ def run_calibration(show: Callable[[np.ndarray], None], grab: Callable[[], np.nd
     dark = captured.pop(("dark", -1, False))
     all_dots = captured.pop(("all", -1, False))
     cam, dmd = pair_dots(captured, dark, all_dots, dmd_shape, p)
+    assert camera_shape is not None  # the sequence has patterns (the dark and all-dots ones at least)
     cal = fit_calibration(cam, dmd, dmd_shape, camera_shape, p.fit)
     cal.extras["procedure_seconds"] = time.perf_counter() - t0
     cal.extras["n_paired"] = int(len(cam))

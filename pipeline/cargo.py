@@ -80,7 +80,8 @@ def chamber_spheres(frame: np.ndarray, robot: Robot, params: CargoParams = Cargo
     inside = sh.in_slot_or_chamber(u, v, margin=0.5 * a) & (np.hypot(u, v) < sh.outer_radius)
     rise = g - cv2.filter2D(g, -1, _ring_kernel(params.spheres.radius_px))
     peaks = (rise >= cv2.dilate(rise, np.ones((3, 3), np.uint8))) & inside & (rise > params.min_core_rise)
-    found, local = [], []
+    found: list[tuple[float, float]] = []
+    local: list[tuple[float, float]] = []
     for py, pxx in zip(*np.nonzero(peaks)):
         ok, sx, sy = ring_test(norm, float(pxx), float(py), params.spheres)
         if not ok:

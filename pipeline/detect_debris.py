@@ -56,7 +56,7 @@ def debris_from_mask(mask: np.ndarray, p: DebrisDetectionParams) -> list[Debris]
     n, _, stats, cents = component_stats(mask)
     area = stats[:, cv2.CC_STAT_AREA]
     keep = np.nonzero((area >= p.min_area) & (area <= p.max_area))[0]
-    out = []
+    out: list[Debris] = []
     for k in keep:
         if k == 0:
             continue

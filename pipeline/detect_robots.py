@@ -330,7 +330,7 @@ def border_candidates(small: np.ndarray, p: RobotDetectionParams, scale: int) ->
         (g[::-1, :][:depth, :].T, lambda u, v: (v, h - 1 - u), (0.0, -1.0)),
     ]
     for strip, to_frame, inward in strips:
-        mask = ((strip > p.body_low + 0.01) | (strip < 0.9)).astype(np.uint8)
+        mask: np.ndarray = ((strip > p.body_low + 0.01) | (strip < 0.9)).astype(np.uint8)
         mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _disk(2))
         n, labels = cv2.connectedComponents(mask, connectivity=8)
         if n <= 1:
@@ -387,7 +387,7 @@ def robot_template(shape: CogwheelShape, pixel_size_um: float, angle_step_deg: f
     body = np.clip(full - chamber, 0, 1)
     inside = np.clip(chamber * full, 0, 1)
     grad = cv2.morphologyEx(body, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8))
-    line = cv2.GaussianBlur(grad, (0, 0), 1.2 * os_)
+    line: np.ndarray = cv2.GaussianBlur(grad, (0, 0), 1.2 * os_)
     line /= max(float(line.max()), 1e-6)
     t = 1 + 0.05 * body + 0.18 * inside - 0.45 * line
     t = cv2.resize(t, (2 * half + 1, 2 * half + 1), interpolation=cv2.INTER_AREA).astype(np.float32)
@@ -566,6 +566,7 @@ def _border_robot(norm: np.ndarray, c: RobotCandidate, p: RobotDetectionParams) 
             best = pose
         if best[3] > 0.7:  # clearly a robot: no need to try the other starts
             break
+    assert best is not None  # there is a start
     x, y, th, score = best
     lim = p.border_max_outside * r
     if not (-lim <= x <= w - 1 + lim and -lim <= y <= h - 1 + lim):

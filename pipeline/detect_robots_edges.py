@@ -93,9 +93,9 @@ def edge_template(shape: CogwheelShape, pixel_size_um: float, size: float, band_
     k = np.ones((3, 3), np.uint8)
     lines = np.maximum(cv2.morphologyEx(full, cv2.MORPH_GRADIENT, k),
                        cv2.morphologyEx(chamber * full, cv2.MORPH_GRADIENT, k)).astype(np.float32)
-    t = cv2.resize(lines, (2 * half + 1, 2 * half + 1), interpolation=cv2.INTER_AREA)
+    t: np.ndarray = cv2.resize(lines, (2 * half + 1, 2 * half + 1), interpolation=cv2.INTER_AREA)
     t = cv2.GaussianBlur(t, (0, 0), band_sigma)
-    t /= max(float(t.max()), 1e-6)
+    t = t / max(float(t.max()), 1e-6)  # float32 still
     radii = np.arange(max(0.5 * shape.chamber_radius / px, 3.0), r_px + 2 * band_sigma + 2, 1.0)
     n_ang = int(round(360 / angle_step_deg))
     pol = polar(t, half, half, radii, n_ang)

@@ -271,7 +271,7 @@ def chamber_candidate_points(g: np.ndarray, robots: list[Robot], p: SphereDetect
 
 
 def detect_spheres(prep: PreparedFrame, params: SphereDetectionParams = SphereDetectionParams(),
-                   robots: list[Robot] = (), chamber_radius_px: float = 26.0,
+                   robots: list[Robot] | tuple[Robot, ...] = (), chamber_radius_px: float = 26.0,
                    ) -> tuple[list[Target], SphereMasks]:
     """Microspheres (camera px) and the low-threshold structure mask for debris.
     ``robots`` (already detected) are searched for spheres in their chambers."""

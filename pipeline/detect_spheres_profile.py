@@ -177,7 +177,7 @@ def _annulus_mean(pad: np.ndarray, radius_px: float, lo: float, hi: float,
 
 
 def find_profile_spheres(norm: np.ndarray, radius_px: float, p: ProfileSphereParams,
-                         known: list[tuple[float, float]] = ()) -> list[Target]:
+                         known: list[tuple[float, float]] | tuple[tuple[float, float], ...] = ()) -> list[Target]:
     """Spheres found by the matched profile filter, away from ``known`` centres (camera px)."""
     t = _template(radius_px, p)
     resp = cv2.filter2D(norm, cv2.CV_32F, t, borderType=cv2.BORDER_REFLECT)

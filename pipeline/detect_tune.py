@@ -160,17 +160,17 @@ def tune(frames: list[np.ndarray], labels: list[list[Label]], base: DetectionPar
     for prep, lab in zip(preps, labels):
         fits = find_robots_by_edges(prep.norm, prep.small, prep.scale, rp.shape, rp.pixel_size_um, wide)
         rl = [l for l in lab if l.cls == "robot"]
-        best: dict[int, float] = {}
+        best_match: dict[int, float] = {}
         for f in fits:
             d = [math.hypot(f.x - l.x, f.y - l.y) for l in rl]
             j = int(np.argmin(d)) if d else -1
             if j >= 0 and d[j] < 0.25 * rp.radius_px:
-                best[j] = max(best.get(j, -1.0), f.score)
+                best_match[j] = max(best_match.get(j, -1.0), f.score)
                 if f.score > 0.3:
                     sizes.append(f.size)
             elif j < 0 or d[j] > 0.6 * rp.radius_px:  # a match on no robot at all
                 false_s.append(f.score)
-        true_s += list(best.values())  # each labelled robot's best match
+        true_s += list(best_match.values())  # each labelled robot's best match
     section: dict = {"robot_sources": "both"}
     if sizes:
         s = float(np.median(sizes))
@@ -208,6 +208,7 @@ def tune(frames: list[np.ndarray], labels: list[list[Label]], base: DetectionPar
             tot.add(score_scene(Scene(targets=tuple(t)), lab, p.robots.radius_px, sp.radius_px)["sphere"])
         if best is None or tot.f1 > best[0] + 1e-9:
             best = (tot.f1, k)
+    assert best is not None  # the ladder has rungs
     section["sphere_contrast_scale"] = best[1]
     p = parse_detection(section, p).params
     # 4: debris darkness level, on the whole detection (robots and spheres as fitted)
@@ -217,6 +218,7 @@ def tune(frames: list[np.ndarray], labels: list[list[Label]], base: DetectionPar
         f1 = _total(frames, labels, trial)["debris"].f1
         if best is None or f1 > best[0] + 1e-9:
             best = (f1, lvl)
+    assert best is not None  # the levels are not empty
     section["debris_dark_level"] = best[1]
     if expected_robots:
         section["expected_robots"] = int(expected_robots)

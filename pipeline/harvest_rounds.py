@@ -123,10 +123,11 @@ def trip_stages(trips: list[CargoTrip]) -> list[dict[int, tuple[int | None, Poin
     missing = [t.robot for t in trips if t.drop is None]
     if missing:
         raise MissionError(f"harvest: robot(s) {missing} have no release point yet")
-    stages = [{t.robot: (t.targets[k], t.picks[k]) for t in trips if k < len(t.targets)}
-              for k in range(max((len(t.targets) for t in trips), default=0))]
+    stages: list[dict[int, tuple[int | None, Point]]] = [
+        {t.robot: (t.targets[k], t.picks[k]) for t in trips if k < len(t.targets)}
+        for k in range(max((len(t.targets) for t in trips), default=0))]
     if trips:
-        stages.append({t.robot: (None, t.drop) for t in trips})
+        stages.append({t.robot: (None, t.drop) for t in trips if t.drop is not None})  # none is missing
     return stages
 
 

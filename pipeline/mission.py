@@ -168,12 +168,13 @@ def _plan_stage(name: str, starts: dict[int, tuple[float, float]], goals: dict[i
     # The planner's grid starts at its own origin: plan in the grid's frame, shift back.
     ox, oy = occupancy.origin_um
     local_area = (area[0] - ox, area[1] - oy, area[2] - ox, area[3] - oy)
-    why, failed = "", ()
+    why = ""
+    failed: tuple[int, ...] = ()
     for margin in sorted({s.robot_margin_um, s.robot_margin_um / 2, 0.0}, reverse=True):
         r = radius_um + margin
         robots = tuple(RobotTask(str(k), (starts[k][0] - ox, starts[k][1] - oy),
                                  (goals[k][0] - ox, goals[k][1] - oy), r) for k in sorted(starts))
-        scenario = Scenario(blocked, occupancy.resolution_um, robots, s.speed_um_s, local_area)  # type: ignore[arg-type]
+        scenario = Scenario(blocked, occupancy.resolution_um, robots, s.speed_um_s, local_area)
         answer, _ = plan_scenario(scenario, time_limit_s=s.plan_time_limit_s)
         if not answer["failed"]:
             paths = {int(k): np.asarray(v, float) + [0.0, ox, oy] for k, v in answer["paths"].items()}

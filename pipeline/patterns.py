@@ -129,7 +129,8 @@ class PatternPainter:
 
     def __init__(self, dmd_shape: tuple[int, int], camera_to_dmd: Callable[[np.ndarray], np.ndarray],
                  camera, shape: CogwheelShape, target_radius_um: float = 5.0):
-        self.dmd_shape = tuple(dmd_shape)
+        rows, cols = dmd_shape
+        self.dmd_shape = (rows, cols)
         h, w = camera.sensor_shape
         self._cam_to_dmd = GridMapping(camera_to_dmd, (-256.0, w + 256.0), (-256.0, h + 256.0), 8.0)
         self.camera = camera
@@ -150,7 +151,7 @@ class PatternPainter:
         return self._cam_to_dmd(self.camera.sample_to_camera(xy_um))
 
     def paint(self, poses: list[tuple[float, float, float]],
-              annuli: list[tuple[float, float]] = (), sprite_value: int = 255) -> np.ndarray:
+              annuli: list[tuple[float, float]] | tuple[tuple[float, float], ...] = (), sprite_value: int = 255) -> np.ndarray:
         """A fresh frame with a sprite at each pose ``(x µm, y µm, θ rad)`` and an annulus
         round each point ``(x µm, y µm)``; sprites lit at ``sprite_value`` (1-255, annuli
         always full). The returned array is reused by the next call."""

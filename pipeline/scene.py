@@ -91,7 +91,7 @@ class OccupancyGrid:
 
     @property
     def shape(self) -> tuple[int, int]:
-        return self.blocked.shape  # type: ignore[return-value]
+        return self.blocked.shape
 
     @property
     def extent_um(self) -> tuple[float, float, float, float]:

@@ -18,10 +18,14 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from oetdm.pipeline.patterns import annulus_radii_um, draw_annulus, draw_robot_sprite
 from oetdm.sim.world import DebrisShape, Layout, World
+
+if TYPE_CHECKING:
+    from oetdm.sim.render import Renderer
 
 TICK_S = 1 / 60  # projector refresh
 
@@ -63,7 +67,8 @@ def swap_script(origin_um: tuple[float, float] = (3350.0, 3350.0)) -> Script:
     """Three robots in a column, a sphere ahead of each; each carries its sphere along a
     dog-leg route and sets it down. Sample frame, µm; ``origin_um`` is the stage offset."""
     ox, oy = origin_um
-    robots, spheres, stages = [], [], {"collect": [], "transport": [], "release": []}
+    robots, spheres = [], []
+    stages: dict[str, list[Leg]] = {"collect": [], "transport": [], "release": []}
     goals = []
     for _k, dy in enumerate((1200.0, 1700.0, 2200.0)):
         start = (ox + 900.0, oy + dy)
@@ -229,7 +234,7 @@ class _FrameSaver:
         self.next_t = 0.0
         self.count = 0
         self.seed = seed
-        self.renderer = None
+        self.renderer: Renderer | None = None  # made at the first frame
 
     def __call__(self, world: World) -> None:
         if world.t_s + 1e-9 < self.next_t:

@@ -169,7 +169,7 @@ def write_summary(path: Path, summary: list[SummaryRow]) -> None:
 
 def failure_shares(summary: list[SummaryRow], n_robots: int) -> dict[str, float]:
     """Share of each failure group among all failures of ``n_robots`` (pooled)."""
-    tot = Counter()
+    tot: Counter[str] = Counter()
     for r in summary:
         if r.n_robots == n_robots:
             for g, members in FAILURE_GROUPS.items():
@@ -178,7 +178,7 @@ def failure_shares(summary: list[SummaryRow], n_robots: int) -> dict[str, float]
     return {g: (tot[g] / n if n else 0.0) for g in FAILURE_GROUPS}
 
 
-def by_kind(rows: list[dict]) -> dict[tuple[int, str], Counter]:
+def by_kind(rows: list[dict] | list[Journey]) -> dict[tuple[int, str], Counter]:
     """Outcome counts per (robots, journey kind), from journey rows (CSV dicts or
     :class:`Journey`): which legs fail, and why, as robots are added."""
     out: dict[tuple[int, str], Counter] = defaultdict(Counter)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
 from oetdm.sim.tissue.grow import grow_region
@@ -57,6 +58,7 @@ class StudySettings:
         return self.field_of_view_um - 2 * (self.robot_radius_um + self.fov_edge_um + self.resolution_um)
 
 
+QUICK: dict[str, Any]  # StudySettings fields for a quick study
 QUICK = dict(dilutions=QUICK_DILUTIONS, environments=1, min_targets=30, max_targets=30, plan_time_limit_s=5.0,
              cvrp_solutions=100)
 

@@ -127,6 +127,7 @@ class LightField:
         img = np.asarray(image)
         if img.shape != tuple(optics.dmd_shape):
             raise ValueError(f"projector image must have shape {optics.dmd_shape}, got {img.shape}")
+        f: np.ndarray  # the image as float32 in [0, 1]
         if img.dtype == np.uint8:
             f = img.astype(np.float32) / 255.0
         elif img.dtype == np.bool_:

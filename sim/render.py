@@ -194,8 +194,8 @@ def robot_sprite(shape: CogwheelShape, look: RobotLook, pixel_um: float, oversam
     t -= look.edge_darkness * _gauss(sd, look.edge_inset_um, look.edge_sigma_um)
     t -= look.inner_line_darkness * _gauss(sd, look.inner_line_inset_um, 1.2)
     t += look.halo * _gauss(sd, -look.halo_offset_um, look.halo_sigma_um)
-    t = cv2.GaussianBlur(t, (0, 0), 0.45 * oversample)  # anti-alias before resampling
-    return np.clip(t, 0.05, None).astype(np.float32), c
+    blurred = cv2.GaussianBlur(t, (0, 0), 0.45 * oversample)  # anti-alias before resampling
+    return np.clip(blurred, 0.05, None).astype(np.float32), c
 
 
 def sphere_sprites(look: SphereLook, pixel_um: float, shifts: int,
@@ -388,7 +388,7 @@ class Renderer:
             ix, iy = int(math.floor(q[0])), int(math.floor(q[1]))
             fx, fy = q[0] - ix, q[1] - iy
             ph, pw = patch.shape
-            m = np.float32([[1, 0, fx], [0, 1, fy]])
+            m = np.array([[1, 0, fx], [0, 1, fy]], np.float32)
             shifted = cv2.warpAffine(patch, m, (pw + 1, ph + 1), flags=cv2.INTER_LINEAR,
                                      borderMode=cv2.BORDER_CONSTANT, borderValue=1.0)
             multiply_window(layer, shifted, ix, iy)

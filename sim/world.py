@@ -228,7 +228,7 @@ class World:
             d = np.hypot(*(self.rob_xy[:, None] - self.rob_xy[None]).transpose(2, 0, 1))
             np.fill_diagonal(d, np.inf)
             if d.min() < 2 * r:
-                i, j = np.unravel_index(np.argmin(d), d.shape)
+                i, j = (int(v) for v in np.unravel_index(np.argmin(d), d.shape))
                 raise ValueError(f"robots {i} and {j} overlap at the start")
 
     def _reference_gains(self) -> tuple[float, float]:
@@ -417,7 +417,7 @@ class World:
                 now.add(("contact_edge", i, -1))
             if len(self._debris_centre):
                 d = np.hypot(*(self._debris_centre - (x, y)).T)
-                for j in np.flatnonzero(d < r + self._debris_reach + 1.0):
+                for j in np.flatnonzero(d < r + self._debris_reach + 1.0).tolist():
                     dist = cv2.pointPolygonTest(self._debris_poly[j], (float(x), float(y)), True)
                     if dist > -r:  # inside (positive) or closer than a radius
                         blocked[i] = True
@@ -518,7 +518,7 @@ class World:
                     scale = (shape.outer_radius + a) / max(r[t], 1e-9)
                     self.sph_xy[i] = p + d[t] * scale
 
-    def _release(self, i: int, kind: str) -> None:
+    def _release(self, i: int | np.integer, kind: str) -> None:
         k = int(self.sph_carrier[i])
         self.sph_carrier[i] = -1
         self.events.append(WorldEvent(self.t_s, kind, k, int(i), *map(float, self.sph_xy[i])))
@@ -562,10 +562,10 @@ class World:
         def inside(x: float, y: float, m: float) -> bool:
             return -m <= x <= w - 1 + m and -m <= y <= h - 1 + m
 
-        robots = tuple(
+        seen_robots = tuple(
             Robot(b.x, b.y, b.radius, b.theta, b.id, cut_by_border=not inside(b.x, b.y, -rp))
             for b in scene.robots if inside(b.x, b.y, rp))
-        targets = tuple(t for t in scene.targets if inside(t.x, t.y, -t.radius))
-        debris = tuple(d for d in scene.debris
-                       if d.bbox[2] >= 0 and d.bbox[3] >= 0 and d.bbox[0] <= w - 1 and d.bbox[1] <= h - 1)
-        return scene.with_(robots=robots, targets=targets, debris=debris)
+        seen_targets = tuple(t for t in scene.targets if inside(t.x, t.y, -t.radius))
+        seen_debris = tuple(d for d in scene.debris
+                            if d.bbox[2] >= 0 and d.bbox[3] >= 0 and d.bbox[0] <= w - 1 and d.bbox[1] <= h - 1)
+        return scene.with_(robots=seen_robots, targets=seen_targets, debris=seen_debris)

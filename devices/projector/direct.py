@@ -32,7 +32,8 @@ class DirectProjector(AsyncDriver):
                  shape: tuple[int, int] = (800, 1280)):
         self.world = world
         self.name = name
-        self.shape = tuple(world.params.optics.dmd_shape) if world is not None else tuple(shape)
+        rows, cols = world.params.optics.dmd_shape if world is not None else shape
+        self.shape = (rows, cols)
         notice = NOTICE if reason is None else f"{NOTICE} ({reason})"
         self._health = HealthTracker(name, self.kind, simulated=True, notice=notice)
         self._clock = PresentClock()

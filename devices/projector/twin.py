@@ -34,7 +34,8 @@ class ProjectorTwin(WindowProjector):
                  readback_every_frame: bool = False, headless: bool = True):
         base = settings or ProjectorSettings()
         if world is not None:
-            base = replace(base, pattern_shape=tuple(world.params.optics.dmd_shape))
+            rows, cols = world.params.optics.dmd_shape
+            base = replace(base, pattern_shape=(rows, cols))
         rows, cols = base.pattern_shape
         super().__init__(replace(base, headless=headless, fullscreen=False, window_size=(cols, rows)),
                          name=name, simulated=True)

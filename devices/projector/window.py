@@ -53,12 +53,14 @@ class WindowProjector(AsyncDriver):
     """The :class:`~devices.protocols.Projector` for a DLP projector driven as a display."""
 
     kind = "projector"
+    _sprite: Any  # the pyglet sprite drawn each frame, set with the GL (None once the window is closed)
 
     def __init__(self, settings: ProjectorSettings | None = None, name: str = "projector",
                  simulated: bool = False):
         self.settings = settings or ProjectorSettings()
         self.name = name
-        self.shape = tuple(self.settings.pattern_shape)
+        rows, cols = self.settings.pattern_shape
+        self.shape = (rows, cols)
         self._health = HealthTracker(name, self.kind, simulated)
         self._clock = PresentClock()
         self._mail_lock = threading.Lock()
@@ -276,6 +278,7 @@ class WindowProjector(AsyncDriver):
     def read_framebuffer(self) -> np.ndarray:
         """The drawn frame as uint8 (rows, cols) top-down, red channel. GL thread only."""
         gl = self._gl
+        assert self.window_size is not None  # set with the GL
         w, h = self.window_size
         buf = np.empty((h, w, 4), np.uint8)
         gl.glPixelStorei(gl.GL_PACK_ALIGNMENT, 1)

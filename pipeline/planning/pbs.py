@@ -123,8 +123,8 @@ def plan_pbs(cache: MapCache, budget: Budget, failed: dict[str, str],
     root: dict[str, np.ndarray] = {}
     for aid in sorted(agents, key=rank.__getitem__):
         if static:
-            status, pts, _ = _plan_one(cache, agents[aid], [], static, budget)
-            pts = pts if status == FOUND else None
+            status, found, _ = _plan_one(cache, agents[aid], [], static, budget)
+            pts = found if status == FOUND else None
         else:
             pts = cache.static_path(agents[aid], budget)
         if pts is None:

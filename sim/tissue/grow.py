@@ -118,7 +118,7 @@ def fit_to_area(mask: np.ndarray, area_px: float) -> np.ndarray:
     else:
         key = np.where(m, np.inf, -ndi.distance_transform_edt(~m) - towards)
     flat = np.argpartition(key.ravel(), key.size - target)[key.size - target:] if target < key.size else np.arange(key.size)
-    out = np.zeros(m.size, np.uint8)
+    out: np.ndarray = np.zeros(m.size, np.uint8)
     out[flat] = 1
     out = out.reshape(m.shape)
     if have > target:

@@ -120,7 +120,7 @@ class TissueModel:
 
     def labels_per_image(self, c: float) -> float:
         """The fitted polynomial f(c): labels per training-size image at ``c`` cells/µL."""
-        return float(max(np.polyval(self.label_poly, c), 0.0))
+        return max(float(np.polyval(self.label_poly, c)), 0.0)
 
     def nearest_index(self, c: float) -> int:
         """Index of the distribution model with the nearest concentration."""

@@ -179,6 +179,7 @@ def segment_image(frame: np.ndarray, params: SegmentParams = SegmentParams(),
         cells = _relabel_by_size((annotation.mask > 0).astype(np.uint8), 1)
     else:
         structures = trim_to_contrast(structure_mask(low, norm, p.debris), norm, p.min_deviation)
+        assert annotation.points is not None  # an annotation holds points or a mask (read_annotation)
         cells = cells_from_points(annotation.points, cand, structures, p)
     debris = _relabel_by_size(debris_mask(low, norm, cells, p), p.debris_min_area)
     return Segmentation(cells, debris, g)
