@@ -9,7 +9,7 @@ just the centre, keeps sprites true to shape where the optics distort.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import cv2
 import numpy as np
@@ -151,7 +151,7 @@ class PatternPainter:
         return self._cam_to_dmd(self.camera.sample_to_camera(xy_um))
 
     def paint(self, poses: list[tuple[float, float, float]],
-              annuli: list[tuple[float, float]] | tuple[tuple[float, float], ...] = (), sprite_value: int = 255) -> np.ndarray:
+              annuli: Sequence[tuple[float, float]] = (), sprite_value: int = 255) -> np.ndarray:
         """A fresh frame with a sprite at each pose ``(x µm, y µm, θ rad)`` and an annulus
         round each point ``(x µm, y µm)``; sprites lit at ``sprite_value`` (1-255, annuli
         always full). The returned array is reused by the next call."""
