@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 from oetdm.pipeline.detect_prep import PreparedFrame, component_stats, window
 from oetdm.pipeline.detect_robots import fill_holes, hysteresis
+from oetdm.pipeline.detect_spheres_population import PopulationSphereParams, find_population_spheres
 from oetdm.pipeline.detect_spheres_profile import ProfileSphereParams, find_profile_spheres
 from oetdm.pipeline.frames import DEFAULT_PIXEL_SIZE_UM
 from oetdm.pipeline.scene import Robot, Target
@@ -61,8 +62,10 @@ class SphereDetectionParams:
     contrast_scale: float = 0.6
     noise_factor_low: float = 2.5  # structure threshold >= this x the frame's median gradient
     noise_factor_high: float = 4.0  # sphere threshold >= this x the frame's median gradient
-    # second search for spheres without a visible ring (defocus, coarse ADC), either sign
-    profile: ProfileSphereParams = field(default_factory=ProfileSphereParams)
+    # second search: every sphere alike to the frame's sphere population (any look)
+    population: PopulationSphereParams = field(default_factory=PopulationSphereParams)
+    # the previous second search (spheres without a visible ring), off by default
+    profile: ProfileSphereParams = field(default_factory=lambda: ProfileSphereParams(enabled=False))
 
     def scaled(self) -> SphereDetectionParams:
         """The thresholds with ``contrast_scale`` applied (and the scale reset to 1)."""
@@ -305,6 +308,10 @@ def detect_spheres(prep: PreparedFrame, params: SphereDetectionParams = SphereDe
         if any(math.hypot(sx - t.x, sy - t.y) < 1.2 * p.radius_px for t in targets):
             continue
         targets.append(Target(sx, sy, p.radius_px, id=len(targets), score=ring_score(g, sx, sy, p)))
+    if p.population.enabled:
+        seeds = [(t.x, t.y) for t in targets]
+        for t in find_population_spheres(prep.norm, p.radius_px, p.population, seeds):
+            targets.append(replace(t, id=len(targets)))
     if p.profile.enabled:
         known = [(t.x, t.y) for t in targets]
         for t in find_profile_spheres(prep.norm, p.radius_px, p.profile, known):

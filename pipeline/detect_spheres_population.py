@@ -1,0 +1,320 @@
+"""Microspheres as one population: a radial template learned from the frame itself.
+
+The spheres of one batch are identical silica lenses, so in one frame they share one
+image — a radially symmetric profile (ring, disc or donut, of either sign, whatever the
+focus, the optics or the camera make of it) of one size and one contrast. Debris specks
+of sphere size are irregular and vary in size and contrast. So instead of assuming a look:
+
+1. candidates: local maxima of the magnitude of two zero-mean difference-of-Gaussian
+   responses at the sphere's apparent radius R (core against ring, ring against
+   surround), above the frame's own robust level (median + ``k_mad`` × 1.48 MAD);
+2. each candidate's centre of point symmetry (peak of the self-convolution of its
+   windowed patch: the same for bright and dark, ring and disc), then its radial
+   profile (bins in R, the outer bin subtracted), its departure from radial symmetry,
+   and the frame's pixel noise (from differences of neighbouring pixels);
+3. the template: the median profile of the spheres the ring test found (``seeds``), or
+   else the median of the largest mode of the candidates' profiles (profiles that
+   match each other as in 4., at least ``min_population``) that is sphere-like: of a
+   sphere's size and not darkest at its centre (a blurred absorbing speck);
+4. every candidate whose profile is the template times a gain in ``gain_range``, within
+   the noise expected from the pixel noise plus ``model_error`` of the amplitude, is a
+   sphere; the template is then re-learned from them once.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import cv2
+import numpy as np
+from oetdm.pipeline.scene import Target
+
+#: Radial bin edges in sphere radii R; the last bin (2.85-3.6 R) is the surround.
+EDGES = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.8, 2.1, 2.45, 2.85, 3.6)
+N_BINS = len(EDGES) - 1
+SUBPIXEL = 4  # sub-pixel centre classes per axis of the profile matrices
+SYM_HALF = 8  # px: half window of the point-symmetry centre
+FFT_N = 32  # >= 2 SYM_HALF + 1 (self-convolution without wrap-round near the centre)
+
+
+@dataclass(frozen=True)
+class PopulationSphereParams:
+    """Thresholds of the population search (lengths in sphere radii R unless marked,
+    contrasts in relative transmission, noise in the frame's pixel noise)."""
+
+    enabled: bool = True
+    k_mad: float = 6.0  # candidate response above median + k x 1.48 MAD
+    min_snr: float = 8.0  # profile amplitude / pixel noise
+    max_asym: float = 0.3  # rms departure from radial symmetry (inside 1.8 R) / amplitude
+    max_tail: float = 0.4  # |profile| beyond 2.1 R / amplitude (a compact object)
+    min_population: int = 3
+    size_range: tuple[float, float] = (0.4, 1.8)  # template's half-depth radius
+    gain_range: tuple[float, float] = (0.8, 1.25)  # candidate = gain x template
+    model_error: float = 0.03  # profile error allowed beyond the noise, x amplitude
+    centre_error_px: float = 0.25  # centre uncertainty allowed for in the profile match
+    max_chi2: float = 2.0  # mean squared normalised profile residual
+    mode_tries: int = 5  # largest modes tried for a sphere-like median
+    max_centre_shift: float = 2.0  # px: symmetry centre at most this far from the peak
+    point_peak: float = 1.15  # centre / inner-annulus depth above which a dark template is a speck
+
+
+@dataclass
+class Profiles:
+    """Candidates with their radial profiles: centres ``x``, ``y`` (camera px),
+    ``prof`` (n x N_BINS, surround subtracted), ``asym`` (rms departure from radial
+    symmetry), ``counts`` (pixels per bin)."""
+
+    x: np.ndarray
+    y: np.ndarray
+    prof: np.ndarray
+    asym: np.ndarray
+    counts: np.ndarray
+
+    def take(self, keep: np.ndarray) -> Profiles:
+        return Profiles(self.x[keep], self.y[keep], self.prof[keep], self.asym[keep], self.counts)
+
+    @property
+    def amplitude(self) -> np.ndarray:
+        return np.abs(self.prof).max(axis=1)
+
+
+def pixel_noise(norm: np.ndarray) -> float:
+    """Pixel noise of the frame (relative transmission): 1.48 MAD of differences of
+    horizontal neighbours over sqrt(2) (structure is sparse, noise is everywhere)."""
+    sub = norm[::4]
+    d = (sub[:, 1::2] - sub[:, :-1:2]).ravel()
+    return float(1.4826 * np.median(np.abs(d - np.median(d))) / math.sqrt(2))
+
+
+def candidate_peaks(norm: np.ndarray, radius_px: float, p: PopulationSphereParams) -> tuple[np.ndarray, np.ndarray]:
+    """Integer ``(x, y)`` of local maxima of the centre-surround response energy."""
+    b1 = cv2.GaussianBlur(norm, (0, 0), 0.45 * radius_px)
+    b2 = cv2.GaussianBlur(norm, (0, 0), 0.9 * radius_px)
+    b3 = cv2.GaussianBlur(norm, (0, 0), 1.8 * radius_px)
+    energy = cv2.magnitude(b1 - b2, b2 - b3)
+    sub = energy[::4, ::4]
+    med = float(np.median(sub))
+    level = med + p.k_mad * 1.4826 * float(np.median(np.abs(sub - med)))
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * int(radius_px) + 1,) * 2)
+    peaks = ((energy >= cv2.dilate(energy, k)) & (energy > level)).astype(np.uint8)
+    pts = cv2.findNonZero(peaks)
+    if pts is None:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    pts = pts.reshape(-1, 2).astype(np.int64)
+    return pts[:, 0], pts[:, 1]
+
+
+def _parabola(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Sub-sample offset of the vertex of the parabola through (-1, a), (0, b), (1, c)."""
+    d = a - 2 * b + c
+    safe = np.where(d < 0, d, -1.0)
+    return np.clip(np.where(d < 0, 0.5 * (a - c) / safe, 0.0), -0.5, 0.5)
+
+
+def symmetry_centres(norm: np.ndarray, xs: np.ndarray, ys: np.ndarray,
+                     radius_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Centres of point symmetry near ``(xs, ys)`` (camera px): a patch ``D`` symmetric
+    about ``c`` has its self-convolution ``D * D`` peak at ``2 c``, whatever its sign."""
+    h = SYM_HALF
+    oy, ox = np.mgrid[-h:h + 1, -h:h + 1]
+    patches = norm[ys[:, None, None] + oy[None], xs[:, None, None] + ox[None]]
+    edge = np.hypot(ox, oy) > h - 1.5
+    sur = np.median(patches[:, edge], axis=1)
+    win = np.exp(-0.5 * (np.hypot(ox, oy) / (1.6 * radius_px)) ** 2).astype(np.float32)
+    d = (patches - sur[:, None, None].astype(np.float32)) * win
+    f = np.fft.rfft2(d, s=(FFT_N, FFT_N))
+    conv = np.fft.irfft2(f * f, s=(FFT_N, FFT_N))[:, 2 * h - 4:2 * h + 5, 2 * h - 4:2 * h + 5]
+    n = len(xs)
+    py, px = np.divmod(conv.reshape(n, -1).argmax(axis=1), 9)
+    py, px = np.clip(py, 1, 7), np.clip(px, 1, 7)
+    i = np.arange(n)
+    fy = _parabola(conv[i, py - 1, px], conv[i, py, px], conv[i, py + 1, px])
+    fx = _parabola(conv[i, py, px - 1], conv[i, py, px], conv[i, py, px + 1])
+    return xs + (px + fx - 4) / 2.0, ys + (py + fy - 4) / 2.0
+
+
+@lru_cache(maxsize=8)
+def _bin_matrices(radius_px: float, half: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per sub-pixel class ``(SUBPIXEL², N_BINS, P)`` averaging matrices over the
+    ``(2 half + 1)²`` patch, the bin index of each pixel ``(SUBPIXEL², P)`` and the
+    pixels per bin ``(SUBPIXEL², N_BINS)``."""
+    yy, xx = np.mgrid[-half:half + 1, -half:half + 1]
+    edges = np.array(EDGES)
+    q = SUBPIXEL
+    mats = np.zeros((q * q, N_BINS, yy.size), np.float32)
+    bins = np.zeros((q * q, yy.size), np.int64)
+    counts = np.zeros((q * q, N_BINS))
+    for k in range(q * q):
+        dy, dx = (k // q + 0.5) / q - 0.5, (k % q + 0.5) / q - 0.5
+        rr = np.hypot(xx - dx, yy - dy).ravel() / radius_px
+        b = np.clip(np.searchsorted(edges, rr, side="right") - 1, 0, N_BINS - 1)
+        b[rr >= edges[-1]] = N_BINS  # outside every bin
+        bins[k] = b
+        for j in range(N_BINS):
+            m = b == j
+            counts[k, j] = m.sum()
+            mats[k, j, m] = 1.0 / max(m.sum(), 1)
+    return mats, bins, counts
+
+
+def radial_profiles(norm: np.ndarray, x: np.ndarray, y: np.ndarray, radius_px: float) -> Profiles:
+    """Radial profiles about sub-pixel centres (candidates too near the border dropped)."""
+    half = int(math.ceil(EDGES[-1] * radius_px))
+    h, w = norm.shape
+    ix, iy = np.round(x).astype(np.int64), np.round(y).astype(np.int64)
+    ok = (ix >= half) & (iy >= half) & (ix < w - half) & (iy < h - half)
+    x, y, ix, iy = x[ok], y[ok], ix[ok], iy[ok]
+    q = SUBPIXEL
+    cls = (np.clip(((y - iy + 0.5) * q).astype(int), 0, q - 1) * q
+           + np.clip(((x - ix + 0.5) * q).astype(int), 0, q - 1))
+    mats, bins, counts = _bin_matrices(float(radius_px), half)
+    oy, ox = np.mgrid[-half:half + 1, -half:half + 1]
+    patches = norm[iy[:, None] + oy.ravel()[None], ix[:, None] + ox.ravel()[None]]
+    prof = np.einsum("np,nbp->nb", patches, mats[cls], optimize=True)
+    inner_bin = int(np.searchsorted(EDGES, 1.8) - 1)
+    b = bins[cls]
+    model = np.take_along_axis(np.pad(prof, ((0, 0), (0, 1))), b, axis=1)
+    inner = b < inner_bin
+    asym = np.sqrt(((patches - model) ** 2 * inner).sum(axis=1) / np.maximum(inner.sum(axis=1), 1))
+    prof = prof - prof[:, -1:]
+    return Profiles(x, y, prof[:, :-1], asym, counts.mean(axis=0)[:-1])
+
+
+BIN_CENTRES = 0.5 * (np.array(EDGES[:-2]) + np.array(EDGES[1:-1]))  # R, the profile's bins
+
+
+def half_depth_radius(prof: np.ndarray) -> np.ndarray:
+    """Radius (R) of the outermost bin where each |profile| (n x bins) is still at least
+    half its amplitude."""
+    a = np.abs(np.atleast_2d(prof))
+    above = a >= 0.5 * a.max(axis=1, keepdims=True)
+    last = a.shape[1] - 1 - np.argmax(above[:, ::-1], axis=1)
+    return BIN_CENTRES[last]
+
+
+def point_like(prof: np.ndarray, p: PopulationSphereParams) -> np.ndarray:
+    """An absorbing speck below the resolution images as the point spread: darkest at
+    the centre, fading outwards. A silica sphere is a transparent lens and resolved:
+    the light its ring loses goes to its core, so its centre is never much darker than
+    its ring (0.75-1.0 R). True per profile (n x bins) that is such a speck."""
+    prof = np.atleast_2d(prof)
+    return (prof[:, 0] < 0) & (prof[:, 0] < p.point_peak * np.minimum(prof[:, 3], 0.0))
+
+
+def sphere_sized(prof: np.ndarray, p: PopulationSphereParams) -> np.ndarray:
+    """Profiles (n x bins) of a sphere's size and not point-like."""
+    r = half_depth_radius(prof)
+    return (r >= p.size_range[0]) & (r <= p.size_range[1]) & ~point_like(prof, p)
+
+
+def screen(pr: Profiles, noise: float, p: PopulationSphereParams) -> np.ndarray:
+    """Compact, radially symmetric, clearly above the noise."""
+    amp = pr.amplitude
+    tail = np.abs(pr.prof[:, int(np.searchsorted(EDGES, 2.1)) - 1:]).max(axis=1)
+    return (amp >= p.min_snr * noise) & (pr.asym <= p.max_asym * amp + noise) & (tail <= p.max_tail * amp)
+
+
+def _weights(tpl: np.ndarray, counts: np.ndarray, noise: float, radius_px: float,
+             p: PopulationSphereParams) -> np.ndarray:
+    """Inverse variance per bin of a profile's difference from templates ``tpl`` (k x
+    bins): the pixel noise of two profiles, ``model_error`` of the amplitude, and the
+    change of the profile over a centre error of ``centre_error_px``."""
+    amp = np.abs(tpl).max(axis=1, keepdims=True)
+    slope = np.gradient(tpl, BIN_CENTRES * radius_px, axis=1)  # per px
+    return 1.0 / (2 * noise ** 2 / counts[None] + (p.model_error * amp) ** 2 + (p.centre_error_px * slope) ** 2)
+
+
+def match_scores(prof: np.ndarray, tpl: np.ndarray, counts: np.ndarray, noise: float, radius_px: float,
+                 p: PopulationSphereParams) -> tuple[np.ndarray, np.ndarray]:
+    """Gain (n x k) of each profile on each template and the mean squared normalised
+    residual of ``prof - gain x tpl`` (n x k)."""
+    wt = _weights(tpl, counts, noise, radius_px, p)
+    gain = prof @ tpl.T / (tpl * tpl).sum(axis=1)[None]
+    chi2 = ((prof ** 2) @ wt.T - 2 * gain * (prof @ (wt * tpl).T) + gain ** 2 * (wt * tpl ** 2).sum(axis=1)[None])
+    return gain, chi2 / prof.shape[1]
+
+
+def _alike(gain: np.ndarray, chi2: np.ndarray, p: PopulationSphereParams) -> np.ndarray:
+    return (gain >= p.gain_range[0]) & (gain <= p.gain_range[1]) & (chi2 <= p.max_chi2)
+
+
+def population_template(pr: Profiles, noise: float, radius_px: float,
+                        p: PopulationSphereParams) -> np.ndarray | None:
+    """The median profile of the largest mode (profiles that match each other within
+    the noise) centred on a sphere-like profile (:func:`sphere_sized`) and itself
+    sphere-like, or None when no such mode has ``min_population`` members."""
+    centres = np.nonzero(sphere_sized(pr.prof, p))[0]
+    if len(centres) < p.min_population:
+        return None
+    counts = np.zeros(len(centres), np.int64)
+    for lo in range(0, len(centres), 256):
+        gain, chi2 = match_scores(pr.prof, pr.prof[centres[lo:lo + 256]], pr.counts, noise, radius_px, p)
+        counts[lo:lo + 256] = _alike(gain, chi2, p).sum(axis=0)
+    for k in np.argsort(-counts)[:p.mode_tries]:
+        if counts[k] < p.min_population:
+            break
+        gain, chi2 = match_scores(pr.prof, pr.prof[centres[k]][None], pr.counts, noise, radius_px, p)
+        tpl = np.median(pr.prof[_alike(gain[:, 0], chi2[:, 0], p)], axis=0)
+        if sphere_sized(tpl, p)[0]:
+            return tpl
+    return None
+
+
+def template_match(pr: Profiles, tpl: np.ndarray, noise: float, radius_px: float,
+                   p: PopulationSphereParams) -> tuple[np.ndarray, np.ndarray]:
+    """Whether each profile is ``gain x tpl`` within the expected noise; returns the
+    accept mask and the mean squared normalised residual."""
+    gain, chi2 = match_scores(pr.prof, tpl[None], pr.counts, noise, radius_px, p)
+    return _alike(gain[:, 0], chi2[:, 0], p), chi2[:, 0]
+
+
+def _apart(pr: Profiles, chi2: np.ndarray, known: np.ndarray, min_dist: float) -> list[int]:
+    """Indices, best match first, at least ``min_dist`` px from ``known`` and each other."""
+    kept: list[int] = []
+    pts = [tuple(k) for k in known]
+    for i in np.argsort(chi2):
+        if all(math.hypot(pr.x[i] - a, pr.y[i] - b) >= min_dist for a, b in pts):
+            kept.append(int(i))
+            pts.append((pr.x[i], pr.y[i]))
+    return kept
+
+
+def find_population_spheres(norm: np.ndarray, radius_px: float, p: PopulationSphereParams,
+                            seeds: list[tuple[float, float]] = ()) -> list[Target]:
+    """Spheres alike to the frame's sphere population, away from ``seeds`` (spheres found
+    already, whose profiles define the population when there are enough), camera px."""
+    noise = max(pixel_noise(norm), 1e-4)
+    xs, ys = candidate_peaks(norm, radius_px, p)
+    h, w = norm.shape
+    m = SYM_HALF + 2
+    ok = (xs >= m) & (ys >= m) & (xs < w - m) & (ys < h - m)
+    xs, ys = xs[ok], ys[ok]
+    x, y = symmetry_centres(norm, xs, ys, radius_px)
+    near = np.hypot(x - xs, y - ys) <= p.max_centre_shift
+    pr = radial_profiles(norm, x[near], y[near], radius_px)
+    pr = pr.take(screen(pr, noise, p))
+    seed_xy = np.array(list(seeds), np.float64).reshape(-1, 2)
+    tpl = None
+    if len(seed_xy) >= p.min_population:
+        sp = radial_profiles(norm, seed_xy[:, 0], seed_xy[:, 1], radius_px)
+        if len(sp.x) >= p.min_population:
+            tpl = np.median(sp.prof, axis=0)
+    if tpl is None:
+        tpl = population_template(pr, noise, radius_px, p)
+    if tpl is None or len(pr.x) == 0:
+        return []
+    ok, chi2 = template_match(pr, tpl, noise, radius_px, p)
+    if np.count_nonzero(ok) >= p.min_population:
+        tpl = np.median(pr.prof[ok], axis=0)
+        ok, chi2 = template_match(pr, tpl, noise, radius_px, p)
+    sel = pr.take(ok)
+    chi2 = chi2[ok]
+    kept = _apart(sel, chi2, seed_xy, 1.5 * radius_px)
+    return [Target(float(sel.x[i]), float(sel.y[i]), radius_px, score=float(1.0 / (1.0 + chi2[i] / p.max_chi2)))
+            for i in kept]
+
+
+__all__ = ["PopulationSphereParams", "find_population_spheres", "pixel_noise", "population_template",
+           "radial_profiles", "symmetry_centres", "template_match"]
