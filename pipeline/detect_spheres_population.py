@@ -55,7 +55,8 @@ class PopulationSphereParams:
     model_error: float = 0.03  # profile error allowed beyond the noise, x amplitude
     centre_error_px: float = 0.25  # centre uncertainty allowed for in the profile match
     max_chi2: float = 2.0  # mean squared normalised profile residual
-    mode_tries: int = 5  # largest modes tried for a sphere-like median
+    mode_chi2: float = 0.5  # a mode is ranked by its members this close (identical beads)
+    mode_tries: int = 40  # largest modes tried for a sphere-like median
     max_centre_shift: float = 2.0  # px: symmetry centre at most this far from the peak
     point_peak: float = 1.15  # centre / inner-annulus depth above which a dark template is a speck
 
@@ -195,12 +196,14 @@ def half_depth_radius(prof: np.ndarray) -> np.ndarray:
 
 
 def point_like(prof: np.ndarray, p: PopulationSphereParams) -> np.ndarray:
-    """An absorbing speck below the resolution images as the point spread: darkest at
-    the centre, fading outwards. A silica sphere is a transparent lens and resolved:
-    the light its ring loses goes to its core, so its centre is never much darker than
-    its ring (0.75-1.0 R). True per profile (n x bins) that is such a speck."""
+    """An object below the resolution (an absorbing speck, a bright glint) images as the
+    point spread: peaked at its centre, fading outwards, of either sign. A silica sphere
+    is resolved, and a transparent lens: the light its ring loses goes to its core, so
+    its centre is never much farther from the surround than its ring (0.75-1.0 R) on
+    the same side. True per profile (n x bins) that is point-like."""
     prof = np.atleast_2d(prof)
-    return (prof[:, 0] < 0) & (prof[:, 0] < p.point_peak * np.minimum(prof[:, 3], 0.0))
+    c, ring = prof[:, 0], prof[:, 3]
+    return (c * ring > 0) & (np.abs(c) > p.point_peak * np.abs(ring))
 
 
 def sphere_sized(prof: np.ndarray, p: PopulationSphereParams) -> np.ndarray:
@@ -242,16 +245,18 @@ def _alike(gain: np.ndarray, chi2: np.ndarray, p: PopulationSphereParams) -> np.
 
 def population_template(pr: Profiles, noise: float, radius_px: float,
                         p: PopulationSphereParams) -> np.ndarray | None:
-    """The median profile of the largest mode (profiles that match each other within
-    the noise) centred on a sphere-like profile (:func:`sphere_sized`) and itself
-    sphere-like, or None when no such mode has ``min_population`` members."""
+    """The median profile of the largest mode centred on a sphere-like profile
+    (:func:`sphere_sized`) and itself sphere-like, or None when no such mode has
+    ``min_population`` members. Modes are ranked by their members within ``mode_chi2``
+    (identical beads match to the noise; a continuum of debris specks does not), the
+    median taken over all members within ``max_chi2``."""
     centres = np.nonzero(sphere_sized(pr.prof, p))[0]
     if len(centres) < p.min_population:
         return None
     counts = np.zeros(len(centres), np.int64)
     for lo in range(0, len(centres), 256):
         gain, chi2 = match_scores(pr.prof, pr.prof[centres[lo:lo + 256]], pr.counts, noise, radius_px, p)
-        counts[lo:lo + 256] = _alike(gain, chi2, p).sum(axis=0)
+        counts[lo:lo + 256] = (_alike(gain, chi2, p) & (chi2 <= p.mode_chi2)).sum(axis=0)
     for k in np.argsort(-counts)[:p.mode_tries]:
         if counts[k] < p.min_population:
             break
