@@ -64,8 +64,10 @@ class SphereDetectionParams:
     noise_factor_high: float = 4.0  # sphere threshold >= this x the frame's median gradient
     # second search: every sphere alike to the frame's sphere population (any look)
     population: PopulationSphereParams = field(default_factory=PopulationSphereParams)
-    # the previous second search (spheres without a visible ring), off by default
-    profile: ProfileSphereParams = field(default_factory=lambda: ProfileSphereParams(enabled=False))
+    # last resort, only when the two searches above found fewer than
+    # ``profile.min_population`` spheres: the matched-profile search with its
+    # disc-and-halo mode (a defocused frame whose spheres the debris specks outnumber)
+    profile: ProfileSphereParams = field(default_factory=ProfileSphereParams)
 
     def scaled(self) -> SphereDetectionParams:
         """The thresholds with ``contrast_scale`` applied (and the scale reset to 1)."""
@@ -312,7 +314,7 @@ def detect_spheres(prep: PreparedFrame, params: SphereDetectionParams = SphereDe
         seeds = [(t.x, t.y) for t in targets]
         for t in find_population_spheres(prep.norm, p.radius_px, p.population, seeds):
             targets.append(replace(t, id=len(targets)))
-    if p.profile.enabled:
+    if p.profile.enabled and len(targets) < p.profile.min_population:
         known = [(t.x, t.y) for t in targets]
         for t in find_profile_spheres(prep.norm, p.radius_px, p.profile, known):
             targets.append(replace(t, id=len(targets)))

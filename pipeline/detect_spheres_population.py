@@ -57,6 +57,8 @@ class PopulationSphereParams:
     max_chi2: float = 2.0  # mean squared normalised profile residual
     mode_chi2: float = 0.5  # a mode is ranked by its members this close (identical beads)
     mode_tries: int = 40  # largest modes tried for a sphere-like median
+    asym_factor: float = 2.0  # departure from radial symmetry at most this x the population's median
+    asym_slack: float = 0.01  # ... plus this (x amplitude)
     max_centre_shift: float = 2.0  # px: symmetry centre at most this far from the peak
     point_peak: float = 1.15  # centre / inner-annulus depth above which a dark template is a speck
 
@@ -244,12 +246,13 @@ def _alike(gain: np.ndarray, chi2: np.ndarray, p: PopulationSphereParams) -> np.
 
 
 def population_template(pr: Profiles, noise: float, radius_px: float,
-                        p: PopulationSphereParams) -> np.ndarray | None:
+                        p: PopulationSphereParams) -> tuple[np.ndarray, np.ndarray] | None:
     """The median profile of the largest mode centred on a sphere-like profile
     (:func:`sphere_sized`) and itself sphere-like, or None when no such mode has
     ``min_population`` members. Modes are ranked by their members within ``mode_chi2``
     (identical beads match to the noise; a continuum of debris specks does not), the
-    median taken over all members within ``max_chi2``."""
+    median taken over all members within ``max_chi2``. Returns the median and the
+    mask of the mode's close members."""
     centres = np.nonzero(sphere_sized(pr.prof, p))[0]
     if len(centres) < p.min_population:
         return None
@@ -261,9 +264,10 @@ def population_template(pr: Profiles, noise: float, radius_px: float,
         if counts[k] < p.min_population:
             break
         gain, chi2 = match_scores(pr.prof, pr.prof[centres[k]][None], pr.counts, noise, radius_px, p)
-        tpl = np.median(pr.prof[_alike(gain[:, 0], chi2[:, 0], p)], axis=0)
+        alike = _alike(gain[:, 0], chi2[:, 0], p)
+        tpl = np.median(pr.prof[alike], axis=0)
         if sphere_sized(tpl, p)[0]:
-            return tpl
+            return tpl, alike & (chi2[:, 0] <= p.mode_chi2)
     return None
 
 
@@ -273,6 +277,21 @@ def template_match(pr: Profiles, tpl: np.ndarray, noise: float, radius_px: float
     accept mask and the mean squared normalised residual."""
     gain, chi2 = match_scores(pr.prof, tpl[None], pr.counts, noise, radius_px, p)
     return _alike(gain[:, 0], chi2[:, 0], p), chi2[:, 0]
+
+
+def asym_excess(pr: Profiles, noise: float) -> np.ndarray:
+    """Departure from radial symmetry beyond the pixel noise, over the amplitude."""
+    return np.sqrt(np.maximum(pr.asym ** 2 - noise ** 2, 0.0)) / np.maximum(pr.amplitude, 1e-9)
+
+
+def round_as_population(pr: Profiles, members: np.ndarray, noise: float, p: PopulationSphereParams) -> np.ndarray:
+    """Profiles as round as the population's ``members`` (its close core): identical
+    beads are equally round, a blurred debris speck that matches their radial profile
+    is less so."""
+    ex = asym_excess(pr, noise)
+    if not members.any():
+        return np.zeros(len(ex), bool)
+    return ex <= p.asym_factor * float(np.median(ex[members])) + p.asym_slack
 
 
 def _apart(pr: Profiles, chi2: np.ndarray, known: np.ndarray, min_dist: float) -> list[int]:
@@ -301,19 +320,24 @@ def find_population_spheres(norm: np.ndarray, radius_px: float, p: PopulationSph
     pr = radial_profiles(norm, x[near], y[near], radius_px)
     pr = pr.take(screen(pr, noise, p))
     seed_xy = np.array(list(seeds), np.float64).reshape(-1, 2)
-    tpl = None
+    found = None
     if len(seed_xy) >= p.min_population:
         sp = radial_profiles(norm, seed_xy[:, 0], seed_xy[:, 1], radius_px)
         if len(sp.x) >= p.min_population:
             tpl = np.median(sp.prof, axis=0)
-    if tpl is None:
-        tpl = population_template(pr, noise, radius_px, p)
-    if tpl is None or len(pr.x) == 0:
+            found = tpl, template_match(pr, tpl, noise, radius_px, p)[0]
+    if found is None:
+        found = population_template(pr, noise, radius_px, p)
+    if found is None or len(pr.x) == 0:
         return []
+    tpl, core = found
+    round_enough = round_as_population(pr, core, noise, p)
     ok, chi2 = template_match(pr, tpl, noise, radius_px, p)
+    ok &= round_enough
     if np.count_nonzero(ok) >= p.min_population:
         tpl = np.median(pr.prof[ok], axis=0)
         ok, chi2 = template_match(pr, tpl, noise, radius_px, p)
+        ok &= round_enough
     sel = pr.take(ok)
     chi2 = chi2[ok]
     kept = _apart(sel, chi2, seed_xy, 1.5 * radius_px)
