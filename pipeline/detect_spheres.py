@@ -312,7 +312,8 @@ def detect_spheres(prep: PreparedFrame, params: SphereDetectionParams = SphereDe
         targets.append(Target(sx, sy, p.radius_px, id=len(targets), score=ring_score(g, sx, sy, p)))
     if p.population.enabled:
         seeds = [(t.x, t.y) for t in targets]
-        for t in find_population_spheres(prep.norm, p.radius_px, p.population, seeds):
+        bodies = [(r.x, r.y, 0.5 * r.radius, 1.1 * r.radius) for r in robots]
+        for t in find_population_spheres(prep.norm, p.radius_px, p.population, seeds, bodies):
             targets.append(replace(t, id=len(targets)))
     if p.profile.enabled and len(targets) < p.profile.min_population:
         known = [(t.x, t.y) for t in targets]

@@ -197,21 +197,22 @@ def half_depth_radius(prof: np.ndarray) -> np.ndarray:
     return BIN_CENTRES[last]
 
 
-def point_like(prof: np.ndarray, p: PopulationSphereParams) -> np.ndarray:
+def point_like(prof: np.ndarray, p: PopulationSphereParams, margin: float = 0.0) -> np.ndarray:
     """An object below the resolution (an absorbing speck, a bright glint) images as the
     point spread: peaked at its centre, fading outwards, of either sign. A silica sphere
     is resolved, and a transparent lens: the light its ring loses goes to its core, so
     its centre is never much farther from the surround than its ring (0.75-1.0 R) on
-    the same side. True per profile (n x bins) that is point-like."""
+    the same side. True per profile (n x bins) that is point-like (beyond ``margin``:
+    the noise of a single profile's centre bin)."""
     prof = np.atleast_2d(prof)
     c, ring = prof[:, 0], prof[:, 3]
-    return (c * ring > 0) & (np.abs(c) > p.point_peak * np.abs(ring))
+    return (c * ring > 0) & (np.abs(c) > p.point_peak * np.abs(ring) + margin)
 
 
-def sphere_sized(prof: np.ndarray, p: PopulationSphereParams) -> np.ndarray:
-    """Profiles (n x bins) of a sphere's size and not point-like."""
+def sphere_sized(prof: np.ndarray, p: PopulationSphereParams, margin: float = 0.0) -> np.ndarray:
+    """Profiles (n x bins) of a sphere's size and not point-like (beyond ``margin``)."""
     r = half_depth_radius(prof)
-    return (r >= p.size_range[0]) & (r <= p.size_range[1]) & ~point_like(prof, p)
+    return (r >= p.size_range[0]) & (r <= p.size_range[1]) & ~point_like(prof, p, margin)
 
 
 def screen(pr: Profiles, noise: float, p: PopulationSphereParams) -> np.ndarray:
@@ -253,7 +254,8 @@ def population_template(pr: Profiles, noise: float, radius_px: float,
     (identical beads match to the noise; a continuum of debris specks does not), the
     median taken over all members within ``max_chi2``. Returns the median and the
     mask of the mode's close members."""
-    centres = np.nonzero(sphere_sized(pr.prof, p))[0]
+    margin = 2 * noise * math.sqrt(2 / pr.counts[0])  # noise of one profile's centre bin, x 2
+    centres = np.nonzero(sphere_sized(pr.prof, p, margin))[0]
     if len(centres) < p.min_population:
         return None
     counts = np.zeros(len(centres), np.int64)
@@ -266,7 +268,7 @@ def population_template(pr: Profiles, noise: float, radius_px: float,
         gain, chi2 = match_scores(pr.prof, pr.prof[centres[k]][None], pr.counts, noise, radius_px, p)
         alike = _alike(gain[:, 0], chi2[:, 0], p)
         tpl = np.median(pr.prof[alike], axis=0)
-        if sphere_sized(tpl, p)[0]:
+        if sphere_sized(tpl, p, margin / math.sqrt(np.count_nonzero(alike)))[0]:
             return tpl, alike & (chi2[:, 0] <= p.mode_chi2)
     return None
 
@@ -305,16 +307,30 @@ def _apart(pr: Profiles, chi2: np.ndarray, known: np.ndarray, min_dist: float) -
     return kept
 
 
+def off_annuli(x: np.ndarray, y: np.ndarray, annuli: list[tuple[float, float, float, float]]) -> np.ndarray:
+    """True where ``(x, y)`` lies in none of the annuli ``(cx, cy, r_in, r_out)`` (px)."""
+    ok = np.ones(len(x), bool)
+    for cx, cy, r0, r1 in annuli:
+        d = np.hypot(x - cx, y - cy)
+        ok &= (d < r0) | (d > r1)
+    return ok
+
+
 def find_population_spheres(norm: np.ndarray, radius_px: float, p: PopulationSphereParams,
-                            seeds: list[tuple[float, float]] = ()) -> list[Target]:
+                            seeds: list[tuple[float, float]] = (),
+                            exclude: list[tuple[float, float, float, float]] = ()) -> list[Target]:
     """Spheres alike to the frame's sphere population, away from ``seeds`` (spheres found
-    already, whose profiles define the population when there are enough), camera px."""
+    already, whose profiles define the population when there are enough) and outside
+    the ``exclude`` annuli ``(x, y, r_in, r_out)`` (robot bodies: their features are not
+    the population's), camera px."""
     noise = max(pixel_noise(norm), 1e-4)
     xs, ys = candidate_peaks(norm, radius_px, p)
     h, w = norm.shape
     m = SYM_HALF + 2
     ok = (xs >= m) & (ys >= m) & (xs < w - m) & (ys < h - m)
     xs, ys = xs[ok], ys[ok]
+    keep = off_annuli(xs.astype(np.float64), ys.astype(np.float64), list(exclude))
+    xs, ys = xs[keep], ys[keep]
     x, y = symmetry_centres(norm, xs, ys, radius_px)
     near = np.hypot(x - xs, y - ys) <= p.max_centre_shift
     pr = radial_profiles(norm, x[near], y[near], radius_px)
