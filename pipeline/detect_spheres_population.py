@@ -331,10 +331,14 @@ def find_population_spheres(norm: np.ndarray, radius_px: float, p: PopulationSph
     xs, ys = xs[ok], ys[ok]
     keep = off_annuli(xs.astype(np.float64), ys.astype(np.float64), list(exclude))
     xs, ys = xs[keep], ys[keep]
+    if len(xs) < p.min_population:
+        return []
     x, y = symmetry_centres(norm, xs, ys, radius_px)
     near = np.hypot(x - xs, y - ys) <= p.max_centre_shift
     pr = radial_profiles(norm, x[near], y[near], radius_px)
     pr = pr.take(screen(pr, noise, p))
+    if len(pr.x) == 0:
+        return []
     seed_xy = np.array(list(seeds), np.float64).reshape(-1, 2)
     found = None
     if len(seed_xy) >= p.min_population:

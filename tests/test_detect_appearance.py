@@ -124,7 +124,8 @@ def test_defocused_spheres_without_a_ring_are_found(scene_world):
     # five free; at least the free ones and one in a chamber must be found
     assert tp >= 0.65 * (tp + fn), (tp, fp, fn)
     assert fp <= 1, (tp, fp, fn)
-    # without the profile search the ring test alone sees (almost) none of them
-    off = replace(params, spheres=replace(params.spheres, profile=replace(params.spheres.profile, enabled=False)))
+    # without the profile and population searches the ring test alone sees (almost) none of them
+    off = replace(params, spheres=replace(params.spheres, profile=replace(params.spheres.profile, enabled=False),
+                                          population=replace(params.spheres.population, enabled=False)))
     tp0, _, fn0 = _sphere_hits(detect(frame, off), truth)
     assert tp0 < 0.3 * (tp0 + fn0), (tp0, fn0)
