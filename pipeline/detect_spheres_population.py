@@ -36,7 +36,7 @@ EDGES = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.8, 2.1, 2.45, 2.85, 3.6)
 N_BINS = len(EDGES) - 1
 SUBPIXEL = 4  # sub-pixel centre classes per axis of the profile matrices
 SYM_HALF = 8  # px: half window of the point-symmetry centre
-FFT_N = 32  # >= 2 SYM_HALF + 1 (self-convolution without wrap-round near the centre)
+FFT_N = 24  # > 2 SYM_HALF + 4 - (2 SYM_HALF + 1): no wrap-round within 4 of the centre
 
 
 @dataclass(frozen=True)
@@ -92,15 +92,18 @@ def pixel_noise(norm: np.ndarray) -> float:
 
 
 def candidate_peaks(norm: np.ndarray, radius_px: float, p: PopulationSphereParams) -> tuple[np.ndarray, np.ndarray]:
-    """Integer ``(x, y)`` of local maxima of the centre-surround response energy."""
+    """Integer ``(x, y)`` of local maxima of the centre-surround response energy (the
+    widest Gaussian, 1.8 R, taken at half resolution: it is smooth there)."""
+    h, w = norm.shape
     b1 = cv2.GaussianBlur(norm, (0, 0), 0.45 * radius_px)
     b2 = cv2.GaussianBlur(norm, (0, 0), 0.9 * radius_px)
-    b3 = cv2.GaussianBlur(norm, (0, 0), 1.8 * radius_px)
+    half = cv2.resize(norm, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    b3 = cv2.resize(cv2.GaussianBlur(half, (0, 0), 0.9 * radius_px), (w, h), interpolation=cv2.INTER_LINEAR)
     energy = cv2.magnitude(b1 - b2, b2 - b3)
     sub = energy[::4, ::4]
     med = float(np.median(sub))
     level = med + p.k_mad * 1.4826 * float(np.median(np.abs(sub - med)))
-    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * int(radius_px) + 1,) * 2)
+    k = np.ones((2 * int(radius_px) + 1,) * 2, np.uint8)
     peaks = ((energy >= cv2.dilate(energy, k)) & (energy > level)).astype(np.uint8)
     pts = cv2.findNonZero(peaks)
     if pts is None:
@@ -124,7 +127,7 @@ def symmetry_centres(norm: np.ndarray, xs: np.ndarray, ys: np.ndarray,
     oy, ox = np.mgrid[-h:h + 1, -h:h + 1]
     patches = norm[ys[:, None, None] + oy[None], xs[:, None, None] + ox[None]]
     edge = np.hypot(ox, oy) > h - 1.5
-    sur = np.median(patches[:, edge], axis=1)
+    sur = patches[:, edge].mean(axis=1)
     win = np.exp(-0.5 * (np.hypot(ox, oy) / (1.6 * radius_px)) ** 2).astype(np.float32)
     d = (patches - sur[:, None, None].astype(np.float32)) * win
     f = np.fft.rfft2(d, s=(FFT_N, FFT_N))
