@@ -24,7 +24,7 @@ of sphere size are irregular and vary in size and contrast. So instead of assumi
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import cv2
@@ -36,7 +36,8 @@ EDGES = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.8, 2.1, 2.45, 2.85, 3.6)
 N_BINS = len(EDGES) - 1
 SUBPIXEL = 4  # sub-pixel centre classes per axis of the profile matrices
 SYM_HALF = 8  # px: half window of the point-symmetry centre
-FFT_N = 24  # > 2 SYM_HALF + 4 - (2 SYM_HALF + 1): no wrap-round within 4 of the centre
+SYM_REACH = 4  # px: the symmetry centre is searched this far from the candidate
+FFT_N = 32  # > 2 SYM_HALF + 2 SYM_REACH - (2 SYM_HALF + 1): no wrap-round in the search
 
 
 @dataclass(frozen=True)
@@ -55,11 +56,17 @@ class PopulationSphereParams:
     model_error: float = 0.03  # profile error allowed beyond the noise, x amplitude
     centre_error_px: float = 0.25  # centre uncertainty allowed for in the profile match
     max_chi2: float = 2.0  # mean squared normalised profile residual
-    mode_chi2: float = 0.5  # a mode is ranked by its members this close (identical beads)
+    mode_chi2: float = 0.5  # a mode is ranked by its members this close (identical beads) ...
+    mode_model_error: float = 0.03  # ... with this model error
+    mode_gain_range: tuple[float, float] = (0.9, 1.11)  # ... and this gain (one batch, one contrast)
     mode_tries: int = 40  # largest modes tried for a sphere-like median
+    core_chi2_factor: float = 4.0  # members' residual at most this x the core's 90th percentile
+    min_chi2_limit: float = 0.3  # ... but this is always allowed
+    core_gain_factor: float = 4.0  # members' gain within this x 1.48 MAD of the core's
+    min_gain_tol: float = 0.1  # ... or within this
     asym_factor: float = 2.0  # departure from radial symmetry at most this x the population's median
     asym_slack: float = 0.01  # ... plus this (x amplitude)
-    max_centre_shift: float = 2.0  # px: symmetry centre at most this far from the peak
+    max_centre_shift: float = 3.5  # px: symmetry centre at most this far from the peak
     point_peak: float = 1.15  # centre / inner-annulus depth above which a dark template is a speck
 
 
@@ -86,7 +93,7 @@ class Profiles:
 def pixel_noise(norm: np.ndarray) -> float:
     """Pixel noise of the frame (relative transmission): 1.48 MAD of differences of
     horizontal neighbours over sqrt(2) (structure is sparse, noise is everywhere)."""
-    sub = norm[::4]
+    sub = norm[::8]
     d = (sub[:, 1::2] - sub[:, :-1:2]).ravel()
     return float(1.4826 * np.median(np.abs(d - np.median(d))) / math.sqrt(2))
 
@@ -131,14 +138,15 @@ def symmetry_centres(norm: np.ndarray, xs: np.ndarray, ys: np.ndarray,
     win = np.exp(-0.5 * (np.hypot(ox, oy) / (1.6 * radius_px)) ** 2).astype(np.float32)
     d = (patches - sur[:, None, None].astype(np.float32)) * win
     f = np.fft.rfft2(d, s=(FFT_N, FFT_N))
-    conv = np.fft.irfft2(f * f, s=(FFT_N, FFT_N))[:, 2 * h - 4:2 * h + 5, 2 * h - 4:2 * h + 5]
+    q = 2 * SYM_REACH
+    conv = np.fft.irfft2(f * f, s=(FFT_N, FFT_N))[:, 2 * h - q:2 * h + q + 1, 2 * h - q:2 * h + q + 1]
     n = len(xs)
-    py, px = np.divmod(conv.reshape(n, -1).argmax(axis=1), 9)
-    py, px = np.clip(py, 1, 7), np.clip(px, 1, 7)
+    py, px = np.divmod(conv.reshape(n, -1).argmax(axis=1), 2 * q + 1)
+    py, px = np.clip(py, 1, 2 * q - 1), np.clip(px, 1, 2 * q - 1)
     i = np.arange(n)
     fy = _parabola(conv[i, py - 1, px], conv[i, py, px], conv[i, py + 1, px])
     fx = _parabola(conv[i, py, px - 1], conv[i, py, px], conv[i, py, px + 1])
-    return xs + (px + fx - 4) / 2.0, ys + (py + fy - 4) / 2.0
+    return xs + (px + fx - q) / 2.0, ys + (py + fy - q) / 2.0
 
 
 @lru_cache(maxsize=8)
@@ -262,8 +270,9 @@ def population_template(pr: Profiles, noise: float, radius_px: float,
     if len(centres) < p.min_population:
         return None
     counts = np.zeros(len(centres), np.int64)
+    tight = replace(p, model_error=p.mode_model_error, gain_range=p.mode_gain_range)
     for lo in range(0, len(centres), 256):
-        gain, chi2 = match_scores(pr.prof, pr.prof[centres[lo:lo + 256]], pr.counts, noise, radius_px, p)
+        gain, chi2 = match_scores(pr.prof, pr.prof[centres[lo:lo + 256]], pr.counts, noise, radius_px, tight)
         counts[lo:lo + 256] = (_alike(gain, chi2, p) & (chi2 <= p.mode_chi2)).sum(axis=0)
     for k in np.argsort(-counts)[:p.mode_tries]:
         if counts[k] < p.min_population:
@@ -272,7 +281,8 @@ def population_template(pr: Profiles, noise: float, radius_px: float,
         alike = _alike(gain[:, 0], chi2[:, 0], p)
         tpl = np.median(pr.prof[alike], axis=0)
         if sphere_sized(tpl, p, margin / math.sqrt(np.count_nonzero(alike)))[0]:
-            return tpl, alike & (chi2[:, 0] <= p.mode_chi2)
+            gain, chi2 = match_scores(pr.prof, pr.prof[centres[k]][None], pr.counts, noise, radius_px, tight)
+            return tpl, _alike(gain[:, 0], chi2[:, 0], p) & (chi2[:, 0] <= p.mode_chi2)
     return None
 
 
@@ -297,6 +307,22 @@ def round_as_population(pr: Profiles, members: np.ndarray, noise: float, p: Popu
     if not members.any():
         return np.zeros(len(ex), bool)
     return ex <= p.asym_factor * float(np.median(ex[members])) + p.asym_slack
+
+
+def alike_as_population(pr: Profiles, tpl: np.ndarray, core: np.ndarray, noise: float, radius_px: float,
+                        p: PopulationSphereParams) -> np.ndarray:
+    """Profiles as close to ``tpl`` as the population's ``core`` is, in residual and gain:
+    identical beads at a high signal-to-noise ratio match far better than the noise
+    model allows, and a debris speck that passes the noise model does not."""
+    gain, chi2 = match_scores(pr.prof, tpl[None], pr.counts, noise, radius_px, p)
+    gain, chi2 = gain[:, 0], chi2[:, 0]
+    if np.count_nonzero(core) < p.min_population:
+        return np.ones(len(gain), bool)
+    limit = p.core_chi2_factor * float(np.percentile(chi2[core], 90))
+    g = gain[core]
+    g_med = float(np.median(g))
+    g_tol = max(p.core_gain_factor * 1.4826 * float(np.median(np.abs(g - g_med))), p.min_gain_tol)
+    return (chi2 <= max(limit, p.min_chi2_limit)) & (np.abs(gain - g_med) <= g_tol)
 
 
 def _apart(pr: Profiles, chi2: np.ndarray, known: np.ndarray, min_dist: float) -> list[int]:
@@ -356,11 +382,11 @@ def find_population_spheres(norm: np.ndarray, radius_px: float, p: PopulationSph
     tpl, core = found
     round_enough = round_as_population(pr, core, noise, p)
     ok, chi2 = template_match(pr, tpl, noise, radius_px, p)
-    ok &= round_enough
+    ok &= round_enough & alike_as_population(pr, tpl, core, noise, radius_px, p)
     if np.count_nonzero(ok) >= p.min_population:
         tpl = np.median(pr.prof[ok], axis=0)
         ok, chi2 = template_match(pr, tpl, noise, radius_px, p)
-        ok &= round_enough
+        ok &= round_enough & alike_as_population(pr, tpl, core, noise, radius_px, p)
     sel = pr.take(ok)
     chi2 = chi2[ok]
     kept = _apart(sel, chi2, seed_xy, 1.5 * radius_px)
