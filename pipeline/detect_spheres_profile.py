@@ -25,7 +25,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from oetdm.pipeline.detect_prep import window
 from oetdm.pipeline.scene import Target
 
 PAD = 16  # px of reflected border for the annulus means (>= halo radius)
@@ -77,41 +76,63 @@ def _template(radius_px: float, p: ProfileSphereParams, inner: float | None = No
     return t / float(np.linalg.norm(t))
 
 
-def _sector_profile(win: np.ndarray, cx: float, cy: float, radius_px: float,
-                    p: ProfileSphereParams) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """Per-sector (8) means of core, ring and surround about ``(cx, cy)`` in ``win``."""
-    yy, xx = np.mgrid[0:win.shape[0], 0:win.shape[1]]
-    dx, dy = xx - cx, yy - cy
-    rr = np.hypot(dx, dy)
-    sector = ((np.arctan2(dy, dx) + math.pi) / (2 * math.pi) * 8).astype(int) % 8
+DEPTH_RANGES = ((0.0, 0.33), (0.8, 1.15), (2.1, 2.45), (1.3, 1.6))  # R: centre, shoulder, tail, edge
+
+
+@dataclass
+class SectorStats:
+    """Per candidate (rows): 8 sector means of core and ring, 8 sector medians of the
+    surround, and the mean over each of ``DEPTH_RANGES`` and ``halo_frac`` (in R)."""
+
+    cores: np.ndarray
+    rings: np.ndarray
+    surs: np.ndarray
+    ranges: np.ndarray  # n x (len(DEPTH_RANGES) + 1), the halo last
+    sur: np.ndarray  # n: median of the 8 sector surrounds
+
+
+def sector_stats(norm: np.ndarray, xs: np.ndarray, ys: np.ndarray, radius_px: float,
+                 p: ProfileSphereParams) -> SectorStats:
+    """The sector statistics about integer centres ``(xs, ys)``, all at once (the window
+    is padded with 1.0, clear substrate, beyond the frame)."""
+    half = int(math.ceil(p.halo_frac[1] * radius_px)) + 1
+    yy, xx = np.mgrid[-half:half + 1, -half:half + 1]
+    rr = np.hypot(xx, yy)
+    sector = ((np.arctan2(yy, xx) + math.pi) / (2 * math.pi) * 8).astype(int) % 8
+    pad = np.pad(norm, half, mode="constant", constant_values=1.0)
+    patches = pad[ys[:, None] + half + yy.ravel()[None], xs[:, None] + half + xx.ravel()[None]]
     r_core, r_ring, r_sur = (p.core_frac * radius_px, p.ring_frac * radius_px, p.surround_frac * radius_px)
-    cores, rings, surs = np.zeros(8), np.zeros(8), np.zeros(8)
-    core_all = win[rr <= max(r_core, 1.0)]
-    for s in range(8):
-        in_s = sector == s
-        ring = win[in_s & (rr > r_core) & (rr <= r_ring)]
-        sur = win[in_s & (rr > r_ring + 0.5) & (rr <= r_sur)]
-        if ring.size == 0 or sur.size == 0:
-            return None
-        core = win[in_s & (rr <= r_core)]
-        cores[s] = float(core.mean()) if core.size else float(core_all.mean())
-        rings[s] = float(ring.mean())
-        surs[s] = float(np.median(sur))
-    return cores, rings, surs
+    rr, sector = rr.ravel(), sector.ravel()
+    core_all = patches[:, rr <= max(r_core, 1.0)].mean(axis=1)
+    n = len(xs)
+    cores, rings, surs = np.zeros((n, 8)), np.zeros((n, 8)), np.zeros((n, 8))
+    for k in range(8):
+        in_s = sector == k
+        core = in_s & (rr <= r_core)
+        cores[:, k] = patches[:, core].mean(axis=1) if core.any() else core_all
+        rings[:, k] = patches[:, in_s & (rr > r_core) & (rr <= r_ring)].mean(axis=1)
+        surs[:, k] = np.median(patches[:, in_s & (rr > r_ring + 0.5) & (rr <= r_sur)], axis=1)
+    rel = rr / radius_px
+    ranges = np.stack([patches[:, (rel >= lo) & (rel < hi)].mean(axis=1)
+                       for lo, hi in (*DEPTH_RANGES, p.halo_frac)], axis=1)
+    return SectorStats(cores, rings, surs, ranges, np.median(surs, axis=1))
 
 
 def profile_test(norm: np.ndarray, x: float, y: float, radius_px: float, sign: int,
                  p: ProfileSphereParams) -> tuple[bool, float]:
-    """Whether ``(x, y)`` holds a radially symmetric sphere profile of ``sign`` (+1: the
-    core brighter than the ring); returns ``(ok, contrast)``, the core-to-ring contrast
-    for a ring, the core-to-surround contrast for a disc."""
-    half = int(math.ceil(p.halo_frac[1] * radius_px)) + 1
-    win, x0, y0 = window(norm, x, y, half)
-    prof = _sector_profile(win, x - x0, y - y0, radius_px, p)
-    if prof is None:
-        return False, 0.0
-    cores, rings, surs = prof
-    sur = float(np.median(surs))
+    """Whether ``(x, y)`` (rounded to the pixel) holds a radially symmetric sphere
+    profile of ``sign`` (+1: the core brighter than the ring, 0: a donut); returns
+    ``(ok, contrast)``."""
+    st = sector_stats(norm, np.array([int(round(x))]), np.array([int(round(y))]), radius_px, p)
+    return profile_test_stats(st, 0, sign, p)
+
+
+def profile_test_stats(st: SectorStats, i: int, sign: int, p: ProfileSphereParams) -> tuple[bool, float]:
+    """:func:`profile_test` on row ``i`` of precomputed :class:`SectorStats`: the
+    contrast is the core-to-ring one for a ring, the core-to-surround one for a disc,
+    the ring-to-surround one for a donut."""
+    cores, rings, surs = st.cores[i], st.rings[i], st.surs[i]
+    sur = float(st.sur[i])
     if sign == 0:
         # a donut: core and ring on the same side of the surround, the ring the deeper
         s = 1 if float(rings.mean()) > sur else -1
@@ -137,18 +158,11 @@ def profile_test(norm: np.ndarray, x: float, y: float, radius_px: float, sign: i
         # the radial profile: still deep at one radius, back near the surround beyond,
         # and a brighter halo round it (the lens sends the light it takes from the
         # centre outwards; an absorbing speck has none)
-        yy, xx = np.mgrid[0:win.shape[0], 0:win.shape[1]]
-        rr = np.hypot(xx - (x - x0), yy - (y - y0)) / radius_px
-        sur = float(np.median(surs))
-
-        def depth(lo: float, hi: float) -> float:
-            return sign * (float(win[(rr >= lo) & (rr < hi)].mean()) - sur)
-
-        d0 = depth(0.0, 0.33)
-        if d0 <= 0 or depth(0.8, 1.15) < p.disc_shoulder * d0 or abs(depth(2.1, 2.45)) > p.disc_tail * d0 \
-                or depth(1.3, 1.6) > 0.5 * d0 or float(np.ptp(cores)) > p.max_core_spread * contrast:
+        d0, shoulder, tail, edge, halo = (sign * (v - sur) for v in st.ranges[i])
+        if d0 <= 0 or shoulder < p.disc_shoulder * d0 or abs(tail) > p.disc_tail * d0 \
+                or edge > 0.5 * d0 or float(np.ptp(cores)) > p.max_core_spread * contrast:
             return False, contrast
-        if depth(*p.halo_frac) > -p.disc_halo * d0:
+        if halo > -p.disc_halo * d0:
             return False, contrast
     if contrast < p.min_contrast or int(np.count_nonzero(good)) < p.min_sectors:
         return False, contrast
@@ -229,7 +243,8 @@ def find_profile_spheres(norm: np.ndarray, radius_px: float, p: ProfileSpherePar
     out: list[Target] = []
     depths: list[float] = []
     h, w = norm.shape
-    for i in order:
+    stats = sector_stats(norm, px[order], py[order], radius_px, p)
+    for j, i in enumerate(order):
         x, y = float(px[i]), float(py[i])
         if x < radius_px or y < radius_px or x > w - 1 - radius_px or y > h - 1 - radius_px:
             continue
@@ -242,7 +257,7 @@ def find_profile_spheres(norm: np.ndarray, radius_px: float, p: ProfileSpherePar
             continue
         if any(math.hypot(x - o.x, y - o.y) < 2.0 * radius_px for o in out):
             continue
-        ok, contrast = profile_test(norm, x, y, radius_px, sign, p)
+        ok, contrast = profile_test_stats(stats, j, sign, p)
         if not ok:
             continue
         score = float(np.clip(a[py[i], px[i]] / (2 * level), 0.0, 1.0))
