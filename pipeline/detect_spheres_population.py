@@ -67,6 +67,7 @@ class PopulationSphereParams:
     asym_factor: float = 2.0  # departure from radial symmetry at most this x the population's median
     asym_slack: float = 0.01  # ... plus this (x amplitude)
     max_centre_shift: float = 3.5  # px: symmetry centre at most this far from the peak
+    halo_min: float = 0.1  # a lens halo: beyond 1.8 R, this x the main lobe on the other side
     point_peak: float = 1.15  # centre / inner-annulus depth above which a dark template is a speck
 
 
@@ -257,16 +258,31 @@ def _alike(gain: np.ndarray, chi2: np.ndarray, p: PopulationSphereParams) -> np.
     return (gain >= p.gain_range[0]) & (gain <= p.gain_range[1]) & (chi2 <= p.max_chi2)
 
 
+def lens_halo(prof: np.ndarray, p: PopulationSphereParams, margin: np.ndarray | float = 0.0) -> np.ndarray:
+    """A lens's signature: beyond 1.8 R the profile crosses to the other side of the
+    surround from its main lobe (inside 1.5 R) by ``halo_min`` of it (plus ``margin``):
+    the sphere sends outwards the light it takes from its centre; an absorbing speck
+    has no such halo. Per profile (n x bins)."""
+    prof = np.atleast_2d(prof)
+    inner = prof[:, :6]
+    lobe = inner[np.arange(len(prof)), np.abs(inner).argmax(axis=1)]
+    outer = -np.sign(lobe)[:, None] * prof[:, 7:10]
+    return outer.max(axis=1) >= p.halo_min * np.abs(lobe) + margin
+
+
 def population_template(pr: Profiles, noise: float, radius_px: float,
                         p: PopulationSphereParams) -> tuple[np.ndarray, np.ndarray] | None:
-    """The median profile of the largest mode centred on a sphere-like profile
-    (:func:`sphere_sized`) and itself sphere-like, or None when no such mode has
-    ``min_population`` members. Modes are ranked by their members within ``mode_chi2``
-    (identical beads match to the noise; a continuum of debris specks does not), the
-    median taken over all members within ``max_chi2``. Returns the median and the
-    mask of the mode's close members."""
+    """The median profile of the largest sphere-like mode, or None when no such mode
+    has ``min_population`` members. Sphere-like: of a sphere's size and either not
+    point-like (:func:`sphere_sized`) or with a lens halo (:func:`lens_halo`); a mode
+    with a halo goes before one without. Modes are ranked by their members within
+    ``mode_chi2`` (identical beads match to the noise; a continuum of debris specks
+    does not), the median taken over all members within ``max_chi2``. Returns the
+    median and the mask of the mode's close members."""
     margin = 2 * noise * math.sqrt(2 / pr.counts[0])  # noise of one profile's centre bin, x 2
-    centres = np.nonzero(sphere_sized(pr.prof, p, margin))[0]
+    halo_margin = 2 * noise * math.sqrt(2 / pr.counts[7:10].min())
+    sized = (half_depth_radius(pr.prof) >= p.size_range[0]) & (half_depth_radius(pr.prof) <= p.size_range[1])
+    centres = np.nonzero(sphere_sized(pr.prof, p, margin) | (sized & lens_halo(pr.prof, p, halo_margin)))[0]
     if len(centres) < p.min_population:
         return None
     counts = np.zeros(len(centres), np.int64)
@@ -274,16 +290,23 @@ def population_template(pr: Profiles, noise: float, radius_px: float,
     for lo in range(0, len(centres), 256):
         gain, chi2 = match_scores(pr.prof, pr.prof[centres[lo:lo + 256]], pr.counts, noise, radius_px, tight)
         counts[lo:lo + 256] = (_alike(gain, chi2, p) & (chi2 <= p.mode_chi2)).sum(axis=0)
+    plain = None
     for k in np.argsort(-counts)[:p.mode_tries]:
         if counts[k] < p.min_population:
             break
         gain, chi2 = match_scores(pr.prof, pr.prof[centres[k]][None], pr.counts, noise, radius_px, p)
         alike = _alike(gain[:, 0], chi2[:, 0], p)
         tpl = np.median(pr.prof[alike], axis=0)
-        if sphere_sized(tpl, p, margin / math.sqrt(np.count_nonzero(alike)))[0]:
-            gain, chi2 = match_scores(pr.prof, pr.prof[centres[k]][None], pr.counts, noise, radius_px, tight)
-            return tpl, _alike(gain[:, 0], chi2[:, 0], p) & (chi2[:, 0] <= p.mode_chi2)
-    return None
+        n = math.sqrt(np.count_nonzero(alike))
+        halo = bool(lens_halo(tpl, p, halo_margin / n)[0]) and bool(sized[centres[k]])
+        if not halo and (plain is not None or not sphere_sized(tpl, p, margin / n)[0]):
+            continue
+        gain, chi2 = match_scores(pr.prof, pr.prof[centres[k]][None], pr.counts, noise, radius_px, tight)
+        found = tpl, _alike(gain[:, 0], chi2[:, 0], p) & (chi2[:, 0] <= p.mode_chi2)
+        if halo:
+            return found
+        plain = found
+    return plain
 
 
 def template_match(pr: Profiles, tpl: np.ndarray, noise: float, radius_px: float,
