@@ -2,6 +2,7 @@
 
     .venv/bin/python tests/bench/eval_detect.py [--set heldout|tuning] [--n N]
     .venv/bin/python tests/bench/eval_detect.py --families [--n N]   # per appearance family
+    .venv/bin/python tests/bench/eval_detect.py --families --set tuning   # the tuning draws
 
 Appearance families (``sim.appearance``): the detector's parameters were tuned on the
 families of ``TUNING_FAMILIES`` (and the default look) only; the table reports the
@@ -13,6 +14,11 @@ robots, 5–60 spheres, debris from low to high, hard cases mixed in (touching s
 pairs, spheres in a chamber, a fibre across a robot, debris on rims, a robot cut by the
 border), with and without projected trap light. Tuning used seeds 1000–1019 only; the
 held-out set is seeds 5000–5029 (never looked at while tuning).
+
+Family runs: held out are frame seeds 6000– (``--first-seed``; ``random``: 2 N frames from
+6000, each its own random look). ``--set tuning`` runs the tuning draws instead: frame
+seeds 8000– per family and ``random`` looks 8000–8029 (``RANDOM_TUNING_SEEDS``), the ones
+the population sphere search was tuned on; never tune on 6000–.
 
 Matching is one-to-one (Hungarian on centre distance with a gate):
 robots: gate 0.5 robot radius; spheres: gate 1 sphere radius (3.1 px);
@@ -48,6 +54,9 @@ from oetdm.sim.world import World  # noqa: E402
 
 TUNING_SEEDS = list(range(1000, 1020))
 HELDOUT_SEEDS = list(range(5000, 5030))
+FAMILY_HELDOUT_FIRST_SEED = 6000
+FAMILY_TUNING_FIRST_SEED = 8000
+RANDOM_TUNING_SEEDS = list(range(8000, 8030))
 DEBRIS_LEVELS = ["low", "medium", "high"]
 
 
@@ -203,14 +212,15 @@ def family_row(fam: str, seeds: list[int], params: DetectionParams, min_area: fl
 
 def print_family_table(rows: list[dict]) -> None:
     print("| family | set | frames | robots F1 (tp/fp/fn) | centre err median px | heading err median ° "
-          "| spheres F1 | debris F1 | s/frame median |")
+          "| spheres F1 (tp/fp/fn) | debris F1 | s/frame median |")
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         tag = "tuned on" if r["fam"] in TUNING_FAMILIES else "held out"
         med = (lambda v: f"{np.median(v):.2f}" if v else "–")
         rb = r["rob"]
         print(f"| {r['fam']} | {tag} | {len(r['secs'])} | {rb.f1:.3f} ({rb.tp}/{rb.fp}/{rb.fn}) | {med(r['cerr'])} | "
-              f"{med(r['herr'])} | {r['sph'].f1:.3f} | {r['deb'].f1:.3f} | {np.median(r['secs']):.2f} |")
+              f"{med(r['herr'])} | {r['sph'].f1:.3f} ({r['sph'].tp}/{r['sph'].fp}/{r['sph'].fn}) | {r['deb'].f1:.3f} | "
+              f"{np.median(r['secs']):.2f} |")
     held = [r for r in rows if r["fam"] not in TUNING_FAMILIES]
     if held:
         rob, sph, deb = Counts(), Counts(), Counts()
@@ -221,7 +231,8 @@ def print_family_table(rows: list[dict]) -> None:
             herr += r["herr"]
             secs += r["secs"]
         print(f"| **all held out** | | {len(secs)} | **{rob.f1:.3f}** ({rob.tp}/{rob.fp}/{rob.fn}) | "
-              f"{np.median(cerr):.2f} | {np.median(herr):.2f} | **{sph.f1:.3f}** | **{deb.f1:.3f}** | "
+              f"{np.median(cerr):.2f} | {np.median(herr):.2f} | **{sph.f1:.3f}** ({sph.tp}/{sph.fp}/{sph.fn}) | "
+              f"**{deb.f1:.3f}** | "
               f"{np.median(secs):.2f} |")
 
 
@@ -229,7 +240,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--families", nargs="*", default=None,
                     help="per appearance family (no names: every family and 'random')")
-    ap.add_argument("--first-seed", type=int, default=6000, help="first frame seed of the family runs")
+    ap.add_argument("--first-seed", type=int, default=None,
+                    help="first frame seed of the family runs (default 6000, held out; 8000 with --set tuning)")
     ap.add_argument("--config", type=Path, default=None, help="a TOML with a [detection] section (detect tune)")
     ap.add_argument("--set", choices=["heldout", "tuning"], default="heldout")
     ap.add_argument("--n", type=int, default=None, help="number of seeds (default: all)")
@@ -240,7 +252,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.families is not None:
         fams = args.families or [*TUNING_FAMILIES, *HELDOUT_FAMILIES, "random"]
         n = args.n or 6
-        seeds = list(range(args.first_seed, args.first_seed + n))
+        tuning = args.set == "tuning"
+        first = args.first_seed if args.first_seed is not None else (
+            FAMILY_TUNING_FIRST_SEED if tuning else FAMILY_HELDOUT_FIRST_SEED)
+        seeds = list(range(first, first + n))
+        random_seeds = RANDOM_TUNING_SEEDS[:args.n] if tuning and args.first_seed is None and args.n else (
+            RANDOM_TUNING_SEEDS if tuning and args.first_seed is None else list(range(first, first + 2 * n)))
         params = DetectionParams()
         if args.config is not None:
             from oetdm.pipeline.detect_config import load_detection
@@ -249,11 +266,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"parameters: [detection] of {args.config.name}")
         rows = []
         for fam in fams:
-            rows.append(family_row(fam, seeds if fam != "random" else
-                                   list(range(args.first_seed, args.first_seed + 2 * n)), params,
-                                   args.min_debris_area))
+            rows.append(family_row(fam, seeds if fam != "random" else random_seeds, params, args.min_debris_area))
             print(f"{fam}: done", file=sys.stderr, flush=True)
-        print(f"frame seeds {seeds[0]}–{seeds[-1]} per family (random: {2 * n} frames); {machine_line()}")
+        print(f"{'TUNING draws' if tuning else 'held-out frames'}: seeds {seeds[0]}–{seeds[-1]} per family "
+              f"(random: {random_seeds[0]}–{random_seeds[-1]}); {machine_line()}")
         print_family_table(rows)
         return 0
     seeds = HELDOUT_SEEDS if args.set == "heldout" else TUNING_SEEDS
