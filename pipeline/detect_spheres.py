@@ -241,6 +241,35 @@ def ring_test(norm: np.ndarray, x: float, y: float, p: SphereDetectionParams,
     return True, x0 + cx, y0 + cy
 
 
+def sector_prescreen(norm: np.ndarray, points: np.ndarray, p: SphereDetectionParams,
+                     slack: float = 0.5) -> np.ndarray:
+    """A necessary condition of :func:`ring_test`, for all candidates at once: in at
+    least ``min_sectors`` of 8 sectors the ring's darkest pixel is below the sector's
+    surround median by ``slack`` x the ring contrast (the slack covers the window-edge
+    blur of the exact test). ``points``: n x 2 ``(x, y)``."""
+    c = p.window_half
+    if len(points) == 0:
+        return np.zeros(0, bool)
+    g = cv2.GaussianBlur(norm, (0, 0), 0.5)
+    yy, xx = np.mgrid[-c:c + 1, -c:c + 1]
+    rr = np.hypot(xx, yy)
+    sector = ((np.arctan2(yy, xx) + math.pi) / (2 * math.pi) * 8).astype(int) % 8
+    pad = np.pad(g, c, mode="constant", constant_values=1.0)
+    ix = np.round(points[:, 0]).astype(np.int64) + c
+    iy = np.round(points[:, 1]).astype(np.int64) + c
+    good = np.zeros(len(points), np.int64)
+    rad = p.radius_px
+    for k in range(8):
+        ins = (sector == k) & (rr >= 1.2) & (rr <= rad + 0.3)
+        out = (sector == k) & (rr > rad + 1.2) & (rr <= c)
+        if not ins.any() or not out.any():
+            continue
+        ring_min = pad[iy[:, None] + yy[ins][None], ix[:, None] + xx[ins][None]].min(axis=1)
+        sur = np.median(pad[iy[:, None] + yy[out][None], ix[:, None] + xx[out][None]], axis=1)
+        good += ring_min + slack * p.min_ring_contrast < sur
+    return good >= p.min_sectors
+
+
 def ring_score(g: np.ndarray, x: float, y: float, p: SphereDetectionParams) -> float:
     """Confidence in [0, 1] of a sphere that passed the ring test: the depth of its
     darkest ring pixel below the brighter of core and surround (smoothed frame), over
@@ -295,8 +324,9 @@ def detect_spheres(prep: PreparedFrame, params: SphereDetectionParams = SphereDe
     targets: list[Target] = []
     points = sphere_candidate_points(g, high, p) + chamber_candidate_points(g, list(robots), p, chamber_radius_px)
     pts = np.array(points, np.float64).reshape(-1, 2)
-    for _k, (x, y) in enumerate(points):
-        ok, sx, sy = ring_test(prep.norm, x, y, p)
+    maybe = sector_prescreen(prep.norm, pts, p)
+    for k, (x, y) in enumerate(points):
+        ok, sx, sy = ring_test(prep.norm, x, y, p) if maybe[k] else (False, x, y)
         if not ok:
             # touching pair: two bright cores about one diameter apart in one structure
             d = np.hypot(pts[:, 0] - x, pts[:, 1] - y)
