@@ -200,7 +200,8 @@ def tune(frames: list[np.ndarray], labels: list[list[Label]], base: DetectionPar
         robots.append(rb)
     chamber = p.robots.shape.chamber_radius / p.robots.pixel_size_um
     best = None
-    for k in (1.0, 0.8, 0.6, 0.45, 0.35):
+    # the current scale first: a tie keeps it
+    for k in dict.fromkeys((p.spheres.contrast_scale, 1.0, 0.8, 0.6, 0.45, 0.35)):
         sp = replace(p.spheres, contrast_scale=k)
         tot = Score()
         for prep, lab, rb in zip(preps, labels, robots):
