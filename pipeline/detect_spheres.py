@@ -11,7 +11,13 @@ binarisation, fill, invert -> outer area; Otsu of the filled part -> bright cent
 dark ring. The ring's skeleton must be one 8-connected component with two contours
 (inner and outer) and no branch end points, and the ring must be darker than both the
 centre and the surround (also sector by sector, so a touching neighbour or debris on one
-side cannot pass for a surround).
+side cannot pass for a surround). A vectorised pre-screen (the sector condition alone,
+with slack) skips the candidates that cannot pass.
+
+Then the population search (:mod:`pipeline.detect_spheres_population`): every sphere
+alike to the frame's own sphere population, whatever its look; and, only when both
+found fewer than 3 spheres, the matched-profile search
+(:mod:`pipeline.detect_spheres_profile`) as a last resort.
 """
 
 from __future__ import annotations

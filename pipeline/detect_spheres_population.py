@@ -7,17 +7,26 @@ of sphere size are irregular and vary in size and contrast. So instead of assumi
 
 1. candidates: local maxima of the magnitude of two zero-mean difference-of-Gaussian
    responses at the sphere's apparent radius R (core against ring, ring against
-   surround), above the frame's own robust level (median + ``k_mad`` × 1.48 MAD);
-2. each candidate's centre of point symmetry (peak of the self-convolution of its
-   windowed patch: the same for bright and dark, ring and disc), then its radial
-   profile (bins in R, the outer bin subtracted), its departure from radial symmetry,
-   and the frame's pixel noise (from differences of neighbouring pixels);
+   surround; the widest Gaussian at half resolution), above the frame's own robust
+   level (median + ``k_mad`` x 1.48 MAD); robot bodies excluded;
+2. each candidate's centre of point symmetry within 4 px (peak of the self-convolution
+   of its windowed patch: the same for bright and dark, ring and disc), then its radial
+   profile (bins in R about the sub-pixel centre, the outer bin 2.85-3.6 R subtracted),
+   its departure from radial symmetry, and the frame's pixel noise (from differences of
+   neighbouring pixels); screened: compact, symmetric, ``min_snr`` above the noise;
 3. the template: the median profile of the spheres the ring test found (``seeds``), or
-   else the median of the largest mode of the candidates' profiles (profiles that
-   match each other as in 4., at least ``min_population``) that is sphere-like: of a
-   sphere's size and not darkest at its centre (a blurred absorbing speck);
-4. every candidate whose profile is the template times a gain in ``gain_range``, within
-   the noise expected from the pixel noise plus ``model_error`` of the amplitude, is a
+   else the median of the largest mode of the candidates' profiles. A mode is ranked by
+   its *close* members (profile within ``mode_chi2`` and gain within
+   ``mode_gain_range``: identical beads match each other to the noise, a continuum of
+   debris specks does not) and must be sphere-like: of a sphere's size and either not
+   point-like (a sub-resolution speck images as the point spread, peaked at its centre;
+   a lens is not) or with a lens halo (the profile crosses the surround beyond 1.8 R:
+   the lens sends outwards the light it takes from its centre); a halo mode goes first;
+4. every candidate whose profile is the template times a gain (``gain_range``) within
+   the noise expected from the pixel noise, ``model_error`` of the amplitude and a
+   ``centre_error_px`` shift, *and* as close to it and as round as the mode's close
+   members are (identical beads at a high signal-to-noise ratio match far better than
+   the noise model allows, a debris speck that passes the noise model does not), is a
    sphere; the template is then re-learned from them once.
 """
 

@@ -210,19 +210,21 @@ def family_row(fam: str, seeds: list[int], params: DetectionParams, min_area: fl
     return dict(fam=fam, rob=rob, sph=sph, deb=deb, cerr=cerr, herr=herr, secs=secs)
 
 
-def print_family_table(rows: list[dict]) -> None:
+def print_family_table(rows: list[dict], tuning: bool = False) -> None:
+    """The per-family markdown table; with ``tuning`` every row is a tuning draw and no
+    held-out total is printed."""
     print("| family | set | frames | robots F1 (tp/fp/fn) | centre err median px | heading err median ° "
           "| spheres F1 (tp/fp/fn) | debris F1 | s/frame median |")
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        tag = "tuned on" if r["fam"] in TUNING_FAMILIES else "held out"
+        tag = "tuning draw" if tuning else "tuned on" if r["fam"] in TUNING_FAMILIES else "held out"
         med = (lambda v: f"{np.median(v):.2f}" if v else "–")
         rb = r["rob"]
         print(f"| {r['fam']} | {tag} | {len(r['secs'])} | {rb.f1:.3f} ({rb.tp}/{rb.fp}/{rb.fn}) | {med(r['cerr'])} | "
               f"{med(r['herr'])} | {r['sph'].f1:.3f} ({r['sph'].tp}/{r['sph'].fp}/{r['sph'].fn}) | {r['deb'].f1:.3f} | "
               f"{np.median(r['secs']):.2f} |")
     held = [r for r in rows if r["fam"] not in TUNING_FAMILIES]
-    if held:
+    if held and not tuning:
         rob, sph, deb = Counts(), Counts(), Counts()
         cerr, herr, secs = [], [], []
         for r in held:
@@ -270,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{fam}: done", file=sys.stderr, flush=True)
         print(f"{'TUNING draws' if tuning else 'held-out frames'}: seeds {seeds[0]}–{seeds[-1]} per family "
               f"(random: {random_seeds[0]}–{random_seeds[-1]}); {machine_line()}")
-        print_family_table(rows)
+        print_family_table(rows, tuning)
         return 0
     seeds = HELDOUT_SEEDS if args.set == "heldout" else TUNING_SEEDS
     if args.n:
