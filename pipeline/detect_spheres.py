@@ -11,7 +11,13 @@ binarisation, fill, invert -> outer area; Otsu of the filled part -> bright cent
 dark ring. The ring's skeleton must be one 8-connected component with two contours
 (inner and outer) and no branch end points, and the ring must be darker than both the
 centre and the surround (also sector by sector, so a touching neighbour or debris on one
-side cannot pass for a surround).
+side cannot pass for a surround). A vectorised pre-screen (the sector condition alone,
+with slack) skips the candidates that cannot pass.
+
+Then the population search (:mod:`pipeline.detect_spheres_population`): every sphere
+alike to the frame's own sphere population, whatever its look; and, only when both
+found fewer than 3 spheres, the matched-profile search
+(:mod:`pipeline.detect_spheres_profile`) as a last resort.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ import cv2
 import numpy as np
 from oetdm.pipeline.detect_prep import PreparedFrame, component_stats, window
 from oetdm.pipeline.detect_robots import fill_holes, hysteresis
+from oetdm.pipeline.detect_spheres_population import PopulationSphereParams, find_population_spheres
 from oetdm.pipeline.detect_spheres_profile import ProfileSphereParams, find_profile_spheres
 from oetdm.pipeline.frames import DEFAULT_PIXEL_SIZE_UM
 from oetdm.pipeline.scene import Robot, Target
@@ -61,7 +68,11 @@ class SphereDetectionParams:
     contrast_scale: float = 0.6
     noise_factor_low: float = 2.5  # structure threshold >= this x the frame's median gradient
     noise_factor_high: float = 4.0  # sphere threshold >= this x the frame's median gradient
-    # second search for spheres without a visible ring (defocus, coarse ADC), either sign
+    # second search: every sphere alike to the frame's sphere population (any look)
+    population: PopulationSphereParams = field(default_factory=PopulationSphereParams)
+    # last resort, only when the two searches above found fewer than
+    # ``profile.min_population`` spheres: the matched-profile search with its
+    # disc-and-halo mode (a defocused frame whose spheres the debris specks outnumber)
     profile: ProfileSphereParams = field(default_factory=ProfileSphereParams)
 
     def scaled(self) -> SphereDetectionParams:
@@ -236,6 +247,35 @@ def ring_test(norm: np.ndarray, x: float, y: float, p: SphereDetectionParams,
     return True, x0 + cx, y0 + cy
 
 
+def sector_prescreen(norm: np.ndarray, points: np.ndarray, p: SphereDetectionParams,
+                     slack: float = 0.5) -> np.ndarray:
+    """A necessary condition of :func:`ring_test`, for all candidates at once: in at
+    least ``min_sectors`` of 8 sectors the ring's darkest pixel is below the sector's
+    surround median by ``slack`` x the ring contrast (the slack covers the window-edge
+    blur of the exact test). ``points``: n x 2 ``(x, y)``."""
+    c = p.window_half
+    if len(points) == 0:
+        return np.zeros(0, bool)
+    g = cv2.GaussianBlur(norm, (0, 0), 0.5)
+    yy, xx = np.mgrid[-c:c + 1, -c:c + 1]
+    rr = np.hypot(xx, yy)
+    sector = ((np.arctan2(yy, xx) + math.pi) / (2 * math.pi) * 8).astype(int) % 8
+    pad = np.pad(g, c, mode="constant", constant_values=1.0)
+    ix = np.round(points[:, 0]).astype(np.int64) + c
+    iy = np.round(points[:, 1]).astype(np.int64) + c
+    good = np.zeros(len(points), np.int64)
+    rad = p.radius_px
+    for k in range(8):
+        ins = (sector == k) & (rr >= 1.2) & (rr <= rad + 0.3)
+        out = (sector == k) & (rr > rad + 1.2) & (rr <= c)
+        if not ins.any() or not out.any():
+            continue
+        ring_min = pad[iy[:, None] + yy[ins][None], ix[:, None] + xx[ins][None]].min(axis=1)
+        sur = np.median(pad[iy[:, None] + yy[out][None], ix[:, None] + xx[out][None]], axis=1)
+        good += ring_min + slack * p.min_ring_contrast < sur
+    return good >= p.min_sectors
+
+
 def ring_score(g: np.ndarray, x: float, y: float, p: SphereDetectionParams) -> float:
     """Confidence in [0, 1] of a sphere that passed the ring test: the depth of its
     darkest ring pixel below the brighter of core and surround (smoothed frame), over
@@ -290,8 +330,9 @@ def detect_spheres(prep: PreparedFrame, params: SphereDetectionParams = SphereDe
     targets: list[Target] = []
     points = sphere_candidate_points(g, high, p) + chamber_candidate_points(g, list(robots), p, chamber_radius_px)
     pts = np.array(points, np.float64).reshape(-1, 2)
-    for _k, (x, y) in enumerate(points):
-        ok, sx, sy = ring_test(prep.norm, x, y, p)
+    maybe = sector_prescreen(prep.norm, pts, p)
+    for k, (x, y) in enumerate(points):
+        ok, sx, sy = ring_test(prep.norm, x, y, p) if maybe[k] else (False, x, y)
         if not ok:
             # touching pair: two bright cores about one diameter apart in one structure
             d = np.hypot(pts[:, 0] - x, pts[:, 1] - y)
@@ -305,7 +346,12 @@ def detect_spheres(prep: PreparedFrame, params: SphereDetectionParams = SphereDe
         if any(math.hypot(sx - t.x, sy - t.y) < 1.2 * p.radius_px for t in targets):
             continue
         targets.append(Target(sx, sy, p.radius_px, id=len(targets), score=ring_score(g, sx, sy, p)))
-    if p.profile.enabled:
+    if p.population.enabled:
+        seeds = [(t.x, t.y) for t in targets]
+        bodies = [(r.x, r.y, 0.5 * r.radius, 1.1 * r.radius) for r in robots]
+        for t in find_population_spheres(prep.norm, p.radius_px, p.population, seeds, bodies):
+            targets.append(replace(t, id=len(targets)))
+    if p.profile.enabled and len(targets) < p.profile.min_population:
         known = [(t.x, t.y) for t in targets]
         for t in find_profile_spheres(prep.norm, p.radius_px, p.profile, known):
             targets.append(replace(t, id=len(targets)))

@@ -1,0 +1,430 @@
+"""Microspheres as one population: a radial template learned from the frame itself.
+
+The spheres of one batch are identical silica lenses, so in one frame they share one
+image — a radially symmetric profile (ring, disc or donut, of either sign, whatever the
+focus, the optics or the camera make of it) of one size and one contrast. Debris specks
+of sphere size are irregular and vary in size and contrast. So instead of assuming a look:
+
+1. candidates: local maxima of the magnitude of two zero-mean difference-of-Gaussian
+   responses at the sphere's apparent radius R (core against ring, ring against
+   surround; the widest Gaussian at half resolution), above the frame's own robust
+   level (median + ``k_mad`` x 1.48 MAD); robot bodies excluded;
+2. each candidate's centre of point symmetry within 4 px (peak of the self-convolution
+   of its windowed patch: the same for bright and dark, ring and disc), then its radial
+   profile (bins in R about the sub-pixel centre, the outer bin 2.85-3.6 R subtracted),
+   its departure from radial symmetry, and the frame's pixel noise (from differences of
+   neighbouring pixels); screened: compact, symmetric, ``min_snr`` above the noise;
+3. the template: the median profile of the spheres the ring test found (``seeds``), or
+   else the median of the largest mode of the candidates' profiles. A mode is ranked by
+   its *close* members (profile within ``mode_chi2`` and gain within
+   ``mode_gain_range``: identical beads match each other to the noise, a continuum of
+   debris specks does not) and must be sphere-like: of a sphere's size and either not
+   point-like (a sub-resolution speck images as the point spread, peaked at its centre;
+   a lens is not) or with a lens halo (the profile crosses the surround beyond 1.8 R:
+   the lens sends outwards the light it takes from its centre); a halo mode goes first;
+4. every candidate whose profile is the template times a gain (``gain_range``) within
+   the noise expected from the pixel noise, ``model_error`` of the amplitude and a
+   ``centre_error_px`` shift, *and* as close to it and as round as the mode's close
+   members are (identical beads at a high signal-to-noise ratio match far better than
+   the noise model allows, a debris speck that passes the noise model does not), is a
+   sphere; the template is then re-learned from them once.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from functools import lru_cache
+
+import cv2
+import numpy as np
+from oetdm.pipeline.scene import Target
+
+#: Radial bin edges in sphere radii R; the last bin (2.85-3.6 R) is the surround.
+EDGES = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.8, 2.1, 2.45, 2.85, 3.6)
+N_BINS = len(EDGES) - 1
+SUBPIXEL = 4  # sub-pixel centre classes per axis of the profile matrices
+SYM_HALF = 8  # px: half window of the point-symmetry centre
+SYM_REACH = 4  # px: the symmetry centre is searched this far from the candidate
+FFT_N = 32  # > 2 SYM_HALF + 2 SYM_REACH - (2 SYM_HALF + 1): no wrap-round in the search
+
+
+@dataclass(frozen=True)
+class PopulationSphereParams:
+    """Thresholds of the population search (lengths in sphere radii R unless marked,
+    contrasts in relative transmission, noise in the frame's pixel noise)."""
+
+    enabled: bool = True
+    k_mad: float = 6.0  # candidate response above median + k x 1.48 MAD
+    min_snr: float = 8.0  # profile amplitude / pixel noise
+    max_asym: float = 0.3  # rms departure from radial symmetry (inside 1.8 R) / amplitude
+    max_tail: float = 0.4  # |profile| beyond 2.1 R / amplitude (a compact object)
+    min_population: int = 3
+    size_range: tuple[float, float] = (0.4, 1.8)  # template's half-depth radius
+    gain_range: tuple[float, float] = (0.8, 1.25)  # candidate = gain x template
+    model_error: float = 0.03  # profile error allowed beyond the noise, x amplitude
+    centre_error_px: float = 0.25  # centre uncertainty allowed for in the profile match
+    max_chi2: float = 2.0  # mean squared normalised profile residual
+    mode_chi2: float = 0.5  # a mode is ranked by its members this close (identical beads) ...
+    mode_model_error: float = 0.03  # ... with this model error
+    mode_gain_range: tuple[float, float] = (0.9, 1.11)  # ... and this gain (one batch, one contrast)
+    mode_tries: int = 40  # largest modes tried for a sphere-like median
+    core_chi2_factor: float = 4.0  # members' residual at most this x the core's 90th percentile
+    min_chi2_limit: float = 0.3  # ... but this is always allowed
+    core_gain_factor: float = 4.0  # members' gain within this x 1.48 MAD of the core's
+    min_gain_tol: float = 0.1  # ... or within this
+    asym_factor: float = 2.0  # departure from radial symmetry at most this x the population's median
+    asym_slack: float = 0.01  # ... plus this (x amplitude)
+    max_centre_shift: float = 3.5  # px: symmetry centre at most this far from the peak
+    halo_min: float = 0.1  # a lens halo: beyond 1.8 R, this x the main lobe on the other side
+    point_peak: float = 1.15  # centre / inner-annulus depth above which a dark template is a speck
+
+
+@dataclass
+class Profiles:
+    """Candidates with their radial profiles: centres ``x``, ``y`` (camera px),
+    ``prof`` (n x N_BINS, surround subtracted), ``asym`` (rms departure from radial
+    symmetry), ``counts`` (pixels per bin)."""
+
+    x: np.ndarray
+    y: np.ndarray
+    prof: np.ndarray
+    asym: np.ndarray
+    counts: np.ndarray
+
+    def take(self, keep: np.ndarray) -> Profiles:
+        return Profiles(self.x[keep], self.y[keep], self.prof[keep], self.asym[keep], self.counts)
+
+    @property
+    def amplitude(self) -> np.ndarray:
+        return np.abs(self.prof).max(axis=1)
+
+
+def pixel_noise(norm: np.ndarray) -> float:
+    """Pixel noise of the frame (relative transmission): 1.48 MAD of differences of
+    horizontal neighbours over sqrt(2) (structure is sparse, noise is everywhere)."""
+    sub = norm[::8]
+    d = (sub[:, 1::2] - sub[:, :-1:2]).ravel()
+    return float(1.4826 * np.median(np.abs(d - np.median(d))) / math.sqrt(2))
+
+
+def candidate_peaks(norm: np.ndarray, radius_px: float, p: PopulationSphereParams) -> tuple[np.ndarray, np.ndarray]:
+    """Integer ``(x, y)`` of local maxima of the centre-surround response energy (the
+    widest Gaussian, 1.8 R, taken at half resolution: it is smooth there)."""
+    h, w = norm.shape
+    b1 = cv2.GaussianBlur(norm, (0, 0), 0.45 * radius_px)
+    b2 = cv2.GaussianBlur(norm, (0, 0), 0.9 * radius_px)
+    half = cv2.resize(norm, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    b3 = cv2.resize(cv2.GaussianBlur(half, (0, 0), 0.9 * radius_px), (w, h), interpolation=cv2.INTER_LINEAR)
+    energy = cv2.magnitude(b1 - b2, b2 - b3)
+    sub = energy[::4, ::4]
+    med = float(np.median(sub))
+    level = med + p.k_mad * 1.4826 * float(np.median(np.abs(sub - med)))
+    k = np.ones((2 * int(radius_px) + 1,) * 2, np.uint8)
+    peaks = ((energy >= cv2.dilate(energy, k)) & (energy > level)).astype(np.uint8)
+    pts = cv2.findNonZero(peaks)
+    if pts is None:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    pts = pts.reshape(-1, 2).astype(np.int64)
+    return pts[:, 0], pts[:, 1]
+
+
+def _parabola(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Sub-sample offset of the vertex of the parabola through (-1, a), (0, b), (1, c)."""
+    d = a - 2 * b + c
+    safe = np.where(d < 0, d, -1.0)
+    return np.clip(np.where(d < 0, 0.5 * (a - c) / safe, 0.0), -0.5, 0.5)
+
+
+def symmetry_centres(norm: np.ndarray, xs: np.ndarray, ys: np.ndarray,
+                     radius_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Centres of point symmetry near ``(xs, ys)`` (camera px): a patch ``D`` symmetric
+    about ``c`` has its self-convolution ``D * D`` peak at ``2 c``, whatever its sign."""
+    h = SYM_HALF
+    oy, ox = np.mgrid[-h:h + 1, -h:h + 1]
+    patches = norm[ys[:, None, None] + oy[None], xs[:, None, None] + ox[None]]
+    edge = np.hypot(ox, oy) > h - 1.5
+    sur = patches[:, edge].mean(axis=1)
+    win = np.exp(-0.5 * (np.hypot(ox, oy) / (1.6 * radius_px)) ** 2).astype(np.float32)
+    d = (patches - sur[:, None, None].astype(np.float32)) * win
+    f = np.fft.rfft2(d, s=(FFT_N, FFT_N))
+    q = 2 * SYM_REACH
+    conv = np.fft.irfft2(f * f, s=(FFT_N, FFT_N))[:, 2 * h - q:2 * h + q + 1, 2 * h - q:2 * h + q + 1]
+    n = len(xs)
+    py, px = np.divmod(conv.reshape(n, -1).argmax(axis=1), 2 * q + 1)
+    py, px = np.clip(py, 1, 2 * q - 1), np.clip(px, 1, 2 * q - 1)
+    i = np.arange(n)
+    fy = _parabola(conv[i, py - 1, px], conv[i, py, px], conv[i, py + 1, px])
+    fx = _parabola(conv[i, py, px - 1], conv[i, py, px], conv[i, py, px + 1])
+    return xs + (px + fx - q) / 2.0, ys + (py + fy - q) / 2.0
+
+
+@lru_cache(maxsize=8)
+def _bin_matrices(radius_px: float, half: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per sub-pixel class ``(SUBPIXEL², N_BINS, P)`` averaging matrices over the
+    ``(2 half + 1)²`` patch, the bin index of each pixel ``(SUBPIXEL², P)`` and the
+    pixels per bin ``(SUBPIXEL², N_BINS)``."""
+    yy, xx = np.mgrid[-half:half + 1, -half:half + 1]
+    edges = np.array(EDGES)
+    q = SUBPIXEL
+    mats = np.zeros((q * q, N_BINS, yy.size), np.float32)
+    bins = np.zeros((q * q, yy.size), np.int64)
+    counts = np.zeros((q * q, N_BINS))
+    for k in range(q * q):
+        dy, dx = (k // q + 0.5) / q - 0.5, (k % q + 0.5) / q - 0.5
+        rr = np.hypot(xx - dx, yy - dy).ravel() / radius_px
+        b = np.clip(np.searchsorted(edges, rr, side="right") - 1, 0, N_BINS - 1)
+        b[rr >= edges[-1]] = N_BINS  # outside every bin
+        bins[k] = b
+        for j in range(N_BINS):
+            m = b == j
+            counts[k, j] = m.sum()
+            mats[k, j, m] = 1.0 / max(m.sum(), 1)
+    return mats, bins, counts
+
+
+def radial_profiles(norm: np.ndarray, x: np.ndarray, y: np.ndarray, radius_px: float) -> Profiles:
+    """Radial profiles about sub-pixel centres (candidates too near the border dropped)."""
+    half = int(math.ceil(EDGES[-1] * radius_px))
+    h, w = norm.shape
+    ix, iy = np.round(x).astype(np.int64), np.round(y).astype(np.int64)
+    ok = (ix >= half) & (iy >= half) & (ix < w - half) & (iy < h - half)
+    x, y, ix, iy = x[ok], y[ok], ix[ok], iy[ok]
+    q = SUBPIXEL
+    cls = (np.clip(((y - iy + 0.5) * q).astype(int), 0, q - 1) * q
+           + np.clip(((x - ix + 0.5) * q).astype(int), 0, q - 1))
+    mats, bins, counts = _bin_matrices(float(radius_px), half)
+    oy, ox = np.mgrid[-half:half + 1, -half:half + 1]
+    patches = norm[iy[:, None] + oy.ravel()[None], ix[:, None] + ox.ravel()[None]]
+    prof = np.einsum("np,nbp->nb", patches, mats[cls], optimize=True)
+    inner_bin = int(np.searchsorted(EDGES, 1.8) - 1)
+    b = bins[cls]
+    model = np.take_along_axis(np.pad(prof, ((0, 0), (0, 1))), b, axis=1)
+    inner = b < inner_bin
+    asym = np.sqrt(((patches - model) ** 2 * inner).sum(axis=1) / np.maximum(inner.sum(axis=1), 1))
+    prof = prof - prof[:, -1:]
+    return Profiles(x, y, prof[:, :-1], asym, counts.mean(axis=0)[:-1])
+
+
+BIN_CENTRES = 0.5 * (np.array(EDGES[:-2]) + np.array(EDGES[1:-1]))  # R, the profile's bins
+
+
+def half_depth_radius(prof: np.ndarray) -> np.ndarray:
+    """Radius (R) of the outermost bin where each |profile| (n x bins) is still at least
+    half its amplitude."""
+    a = np.abs(np.atleast_2d(prof))
+    above = a >= 0.5 * a.max(axis=1, keepdims=True)
+    last = a.shape[1] - 1 - np.argmax(above[:, ::-1], axis=1)
+    return BIN_CENTRES[last]
+
+
+def point_like(prof: np.ndarray, p: PopulationSphereParams, margin: float = 0.0) -> np.ndarray:
+    """An object below the resolution (an absorbing speck, a bright glint) images as the
+    point spread: peaked at its centre, fading outwards, of either sign. A silica sphere
+    is resolved, and a transparent lens: the light its ring loses goes to its core, so
+    its centre is never much farther from the surround than its ring (0.75-1.0 R) on
+    the same side. True per profile (n x bins) that is point-like (beyond ``margin``:
+    the noise of a single profile's centre bin)."""
+    prof = np.atleast_2d(prof)
+    c, ring = prof[:, 0], prof[:, 3]
+    return (c * ring > 0) & (np.abs(c) > p.point_peak * np.abs(ring) + margin)
+
+
+def sphere_sized(prof: np.ndarray, p: PopulationSphereParams, margin: float = 0.0) -> np.ndarray:
+    """Profiles (n x bins) of a sphere's size and not point-like (beyond ``margin``)."""
+    r = half_depth_radius(prof)
+    return (r >= p.size_range[0]) & (r <= p.size_range[1]) & ~point_like(prof, p, margin)
+
+
+def screen(pr: Profiles, noise: float, p: PopulationSphereParams) -> np.ndarray:
+    """Compact, radially symmetric, clearly above the noise."""
+    amp = pr.amplitude
+    tail = np.abs(pr.prof[:, int(np.searchsorted(EDGES, 2.1)) - 1:]).max(axis=1)
+    return (amp >= p.min_snr * noise) & (pr.asym <= p.max_asym * amp + noise) & (tail <= p.max_tail * amp)
+
+
+def _weights(tpl: np.ndarray, counts: np.ndarray, noise: float, radius_px: float,
+             p: PopulationSphereParams) -> np.ndarray:
+    """Inverse variance per bin of a profile's difference from templates ``tpl`` (k x
+    bins): the pixel noise of two profiles, ``model_error`` of the amplitude, and the
+    change of the profile over a centre error of ``centre_error_px``."""
+    amp = np.abs(tpl).max(axis=1, keepdims=True)
+    slope = np.gradient(tpl, BIN_CENTRES * radius_px, axis=1)  # per px
+    return 1.0 / (2 * noise ** 2 / counts[None] + (p.model_error * amp) ** 2 + (p.centre_error_px * slope) ** 2)
+
+
+def match_scores(prof: np.ndarray, tpl: np.ndarray, counts: np.ndarray, noise: float, radius_px: float,
+                 p: PopulationSphereParams) -> tuple[np.ndarray, np.ndarray]:
+    """Gain (n x k) of each profile on each template and the mean squared normalised
+    residual of ``prof - gain x tpl`` (n x k)."""
+    wt = _weights(tpl, counts, noise, radius_px, p)
+    gain = prof @ tpl.T / (tpl * tpl).sum(axis=1)[None]
+    chi2 = ((prof ** 2) @ wt.T - 2 * gain * (prof @ (wt * tpl).T) + gain ** 2 * (wt * tpl ** 2).sum(axis=1)[None])
+    return gain, chi2 / prof.shape[1]
+
+
+def _alike(gain: np.ndarray, chi2: np.ndarray, p: PopulationSphereParams) -> np.ndarray:
+    return (gain >= p.gain_range[0]) & (gain <= p.gain_range[1]) & (chi2 <= p.max_chi2)
+
+
+def lens_halo(prof: np.ndarray, p: PopulationSphereParams, margin: np.ndarray | float = 0.0) -> np.ndarray:
+    """A lens's signature: beyond 1.8 R the profile crosses to the other side of the
+    surround from its main lobe (inside 1.5 R) by ``halo_min`` of it (plus ``margin``):
+    the sphere sends outwards the light it takes from its centre; an absorbing speck
+    has no such halo. Per profile (n x bins)."""
+    prof = np.atleast_2d(prof)
+    inner = prof[:, :6]
+    lobe = inner[np.arange(len(prof)), np.abs(inner).argmax(axis=1)]
+    outer = -np.sign(lobe)[:, None] * prof[:, 7:10]
+    return outer.max(axis=1) >= p.halo_min * np.abs(lobe) + margin
+
+
+def population_template(pr: Profiles, noise: float, radius_px: float,
+                        p: PopulationSphereParams) -> tuple[np.ndarray, np.ndarray] | None:
+    """The median profile of the largest sphere-like mode, or None when no such mode
+    has ``min_population`` members. Sphere-like: of a sphere's size and either not
+    point-like (:func:`sphere_sized`) or with a lens halo (:func:`lens_halo`); a mode
+    with a halo goes before one without. Modes are ranked by their members within
+    ``mode_chi2`` (identical beads match to the noise; a continuum of debris specks
+    does not), the median taken over all members within ``max_chi2``. Returns the
+    median and the mask of the mode's close members."""
+    margin = 2 * noise * math.sqrt(2 / pr.counts[0])  # noise of one profile's centre bin, x 2
+    halo_margin = 2 * noise * math.sqrt(2 / pr.counts[7:10].min())
+    sized = (half_depth_radius(pr.prof) >= p.size_range[0]) & (half_depth_radius(pr.prof) <= p.size_range[1])
+    centres = np.nonzero(sphere_sized(pr.prof, p, margin) | (sized & lens_halo(pr.prof, p, halo_margin)))[0]
+    if len(centres) < p.min_population:
+        return None
+    counts = np.zeros(len(centres), np.int64)
+    tight = replace(p, model_error=p.mode_model_error, gain_range=p.mode_gain_range)
+    for lo in range(0, len(centres), 256):
+        gain, chi2 = match_scores(pr.prof, pr.prof[centres[lo:lo + 256]], pr.counts, noise, radius_px, tight)
+        counts[lo:lo + 256] = (_alike(gain, chi2, p) & (chi2 <= p.mode_chi2)).sum(axis=0)
+    plain = None
+    for k in np.argsort(-counts)[:p.mode_tries]:
+        if counts[k] < p.min_population:
+            break
+        gain, chi2 = match_scores(pr.prof, pr.prof[centres[k]][None], pr.counts, noise, radius_px, p)
+        alike = _alike(gain[:, 0], chi2[:, 0], p)
+        tpl = np.median(pr.prof[alike], axis=0)
+        n = math.sqrt(np.count_nonzero(alike))
+        halo = bool(lens_halo(tpl, p, halo_margin / n)[0]) and bool(sized[centres[k]])
+        if not halo and (plain is not None or not sphere_sized(tpl, p, margin / n)[0]):
+            continue
+        gain, chi2 = match_scores(pr.prof, pr.prof[centres[k]][None], pr.counts, noise, radius_px, tight)
+        found = tpl, _alike(gain[:, 0], chi2[:, 0], p) & (chi2[:, 0] <= p.mode_chi2)
+        if halo:
+            return found
+        plain = found
+    return plain
+
+
+def template_match(pr: Profiles, tpl: np.ndarray, noise: float, radius_px: float,
+                   p: PopulationSphereParams) -> tuple[np.ndarray, np.ndarray]:
+    """Whether each profile is ``gain x tpl`` within the expected noise; returns the
+    accept mask and the mean squared normalised residual."""
+    gain, chi2 = match_scores(pr.prof, tpl[None], pr.counts, noise, radius_px, p)
+    return _alike(gain[:, 0], chi2[:, 0], p), chi2[:, 0]
+
+
+def asym_excess(pr: Profiles, noise: float) -> np.ndarray:
+    """Departure from radial symmetry beyond the pixel noise, over the amplitude."""
+    return np.sqrt(np.maximum(pr.asym ** 2 - noise ** 2, 0.0)) / np.maximum(pr.amplitude, 1e-9)
+
+
+def round_as_population(pr: Profiles, members: np.ndarray, noise: float, p: PopulationSphereParams) -> np.ndarray:
+    """Profiles as round as the population's ``members`` (its close core): identical
+    beads are equally round, a blurred debris speck that matches their radial profile
+    is less so."""
+    ex = asym_excess(pr, noise)
+    if not members.any():
+        return np.zeros(len(ex), bool)
+    return ex <= p.asym_factor * float(np.median(ex[members])) + p.asym_slack
+
+
+def alike_as_population(pr: Profiles, tpl: np.ndarray, core: np.ndarray, noise: float, radius_px: float,
+                        p: PopulationSphereParams) -> np.ndarray:
+    """Profiles as close to ``tpl`` as the population's ``core`` is, in residual and gain:
+    identical beads at a high signal-to-noise ratio match far better than the noise
+    model allows, and a debris speck that passes the noise model does not."""
+    gain, chi2 = match_scores(pr.prof, tpl[None], pr.counts, noise, radius_px, p)
+    gain, chi2 = gain[:, 0], chi2[:, 0]
+    if np.count_nonzero(core) < p.min_population:
+        return np.ones(len(gain), bool)
+    limit = p.core_chi2_factor * float(np.percentile(chi2[core], 90))
+    g = gain[core]
+    g_med = float(np.median(g))
+    g_tol = max(p.core_gain_factor * 1.4826 * float(np.median(np.abs(g - g_med))), p.min_gain_tol)
+    return (chi2 <= max(limit, p.min_chi2_limit)) & (np.abs(gain - g_med) <= g_tol)
+
+
+def _apart(pr: Profiles, chi2: np.ndarray, known: np.ndarray, min_dist: float) -> list[int]:
+    """Indices, best match first, at least ``min_dist`` px from ``known`` and each other."""
+    kept: list[int] = []
+    pts = [tuple(k) for k in known]
+    for i in np.argsort(chi2):
+        if all(math.hypot(pr.x[i] - a, pr.y[i] - b) >= min_dist for a, b in pts):
+            kept.append(int(i))
+            pts.append((pr.x[i], pr.y[i]))
+    return kept
+
+
+def off_annuli(x: np.ndarray, y: np.ndarray, annuli: list[tuple[float, float, float, float]]) -> np.ndarray:
+    """True where ``(x, y)`` lies in none of the annuli ``(cx, cy, r_in, r_out)`` (px)."""
+    ok = np.ones(len(x), bool)
+    for cx, cy, r0, r1 in annuli:
+        d = np.hypot(x - cx, y - cy)
+        ok &= (d < r0) | (d > r1)
+    return ok
+
+
+def find_population_spheres(norm: np.ndarray, radius_px: float, p: PopulationSphereParams,
+                            seeds: list[tuple[float, float]] = (),
+                            exclude: list[tuple[float, float, float, float]] = ()) -> list[Target]:
+    """Spheres alike to the frame's sphere population, away from ``seeds`` (spheres found
+    already, whose profiles define the population when there are enough) and outside
+    the ``exclude`` annuli ``(x, y, r_in, r_out)`` (robot bodies: their features are not
+    the population's), camera px."""
+    noise = max(pixel_noise(norm), 1e-4)
+    xs, ys = candidate_peaks(norm, radius_px, p)
+    h, w = norm.shape
+    m = SYM_HALF + 2
+    ok = (xs >= m) & (ys >= m) & (xs < w - m) & (ys < h - m)
+    xs, ys = xs[ok], ys[ok]
+    keep = off_annuli(xs.astype(np.float64), ys.astype(np.float64), list(exclude))
+    xs, ys = xs[keep], ys[keep]
+    if len(xs) < p.min_population:
+        return []
+    x, y = symmetry_centres(norm, xs, ys, radius_px)
+    near = np.hypot(x - xs, y - ys) <= p.max_centre_shift
+    pr = radial_profiles(norm, x[near], y[near], radius_px)
+    pr = pr.take(screen(pr, noise, p))
+    if len(pr.x) == 0:
+        return []
+    seed_xy = np.array(list(seeds), np.float64).reshape(-1, 2)
+    found = None
+    if len(seed_xy) >= p.min_population:
+        sp = radial_profiles(norm, seed_xy[:, 0], seed_xy[:, 1], radius_px)
+        if len(sp.x) >= p.min_population:
+            tpl = np.median(sp.prof, axis=0)
+            found = tpl, template_match(pr, tpl, noise, radius_px, p)[0]
+    if found is None:
+        found = population_template(pr, noise, radius_px, p)
+    if found is None or len(pr.x) == 0:
+        return []
+    tpl, core = found
+    round_enough = round_as_population(pr, core, noise, p)
+    ok, chi2 = template_match(pr, tpl, noise, radius_px, p)
+    ok &= round_enough & alike_as_population(pr, tpl, core, noise, radius_px, p)
+    if np.count_nonzero(ok) >= p.min_population:
+        tpl = np.median(pr.prof[ok], axis=0)
+        ok, chi2 = template_match(pr, tpl, noise, radius_px, p)
+        ok &= round_enough & alike_as_population(pr, tpl, core, noise, radius_px, p)
+    sel = pr.take(ok)
+    chi2 = chi2[ok]
+    kept = _apart(sel, chi2, seed_xy, 1.5 * radius_px)
+    return [Target(float(sel.x[i]), float(sel.y[i]), radius_px, score=float(1.0 / (1.0 + chi2[i] / p.max_chi2)))
+            for i in kept]
+
+
+__all__ = ["PopulationSphereParams", "find_population_spheres", "pixel_noise", "population_template",
+           "radial_profiles", "symmetry_centres", "template_match"]
