@@ -33,6 +33,7 @@ of sphere size are irregular and vary in size and contrast. So instead of assumi
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from functools import lru_cache
 
@@ -378,8 +379,8 @@ def off_annuli(x: np.ndarray, y: np.ndarray, annuli: list[tuple[float, float, fl
 
 
 def find_population_spheres(norm: np.ndarray, radius_px: float, p: PopulationSphereParams,
-                            seeds: list[tuple[float, float]] = (),
-                            exclude: list[tuple[float, float, float, float]] = ()) -> list[Target]:
+                            seeds: Sequence[tuple[float, float]] = (),
+                            exclude: Sequence[tuple[float, float, float, float]] = ()) -> list[Target]:
     """Spheres alike to the frame's sphere population, away from ``seeds`` (spheres found
     already, whose profiles define the population when there are enough) and outside
     the ``exclude`` annuli ``(x, y, r_in, r_out)`` (robot bodies: their features are not
