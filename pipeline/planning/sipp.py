@@ -38,6 +38,8 @@ NO_PATH = 1
 TIMEOUT = 2
 BAD_START = 3
 BUDGET = 4
+#: Line-of-sight results of the any-angle shortcuts kept per search (direct-mapped, 2^bits).
+LOS_CACHE_BITS = 16
 
 
 @nb.njit(cache=True)
@@ -105,6 +107,10 @@ def _earliest_departure(px, py, qx, qy, tau, dep_lo, dep_hi, seg, b_start, b_ite
     by1 = min(max(int(max(py, qy) / bsize), 0), nby - 1)
     n = 0
     t_end = dep_hi + tau
+    mx0 = min(px, qx)
+    mx1 = max(px, qx)
+    my0 = min(py, qy)
+    my1 = max(py, qy)
     for by in range(by0, by1 + 1):
         for bx in range(bx0, bx1 + 1):
             b = by * nbx + bx
@@ -114,6 +120,19 @@ def _earliest_departure(px, py, qx, qy, tau, dep_lo, dep_hi, seg, b_start, b_ite
                     continue
                 stamp[s] = tag
                 if seg[s, 1] < dep_lo or seg[s, 0] > t_end:
+                    continue
+                # exact prefilter: the other robot's trace while both move, inflated by R,
+                # must meet the bounding box of the move
+                rr = seg[s, 6]
+                ta = max(seg[s, 0], dep_lo) - seg[s, 0]
+                tb = min(seg[s, 1], t_end) - seg[s, 0]
+                xa = seg[s, 2] + seg[s, 4] * ta
+                xb = seg[s, 2] + seg[s, 4] * tb
+                if min(xa, xb) - rr > mx1 or max(xa, xb) + rr < mx0:
+                    continue
+                ya = seg[s, 3] + seg[s, 5] * ta
+                yb = seg[s, 3] + seg[s, 5] * tb
+                if min(ya, yb) - rr > my1 or max(ya, yb) + rr < my0:
                     continue
                 found, a, z = departure_blocked_interval(
                     px, py, qx, qy, tau, seg[s, 0], seg[s, 1], seg[s, 2], seg[s, 3],
@@ -163,9 +182,13 @@ def sipp_search(lattice, brow, bcol, free, radius, sx, sy, gx, gy, start_lo, sta
     buf_lo = np.empty(m_seg + 1, np.float64)
     buf_hi = np.empty(m_seg + 1, np.float64)
 
-    # the start vertex and its interval
     lo = np.empty(m_seg + 1, np.float64)
     hi = np.empty(m_seg + 1, np.float64)
+    # a goal taken forever by a robot at rest: no search can end there
+    n_iv = _vertex_intervals(gx, gy, seg, b_start, b_items, bsize, nbx, nby, buf_lo, buf_hi, lo, hi, 0)
+    if n_iv == 0 or hi[n_iv - 1] < INF:
+        return NO_PATH, empty, 0
+    # the start vertex and its interval
     n_iv = _vertex_intervals(sx, sy, seg, b_start, b_items, bsize, nbx, nby, buf_lo, buf_hi, lo, hi, 0)
     k_start = -1
     for k in range(n_iv):
@@ -194,6 +217,12 @@ def sipp_search(lattice, brow, bcol, free, radius, sx, sy, gx, gy, start_lo, sta
     hsize = heap_push(hk1, hk2, hval, hsize, start_lo + h_start, -start_lo, 0)
 
     succ = np.empty(10, np.int64)
+    vis_node = np.empty(max_ancestors + 1, np.int64)
+    los_mask = (1 << LOS_CACHE_BITS) - 1
+    los_key = np.full(los_mask + 1, -1, np.int64)
+    los_val = np.zeros(los_mask + 1, np.uint8)
+    vis_x = np.empty(max_ancestors + 1, np.float64)
+    vis_y = np.empty(max_ancestors + 1, np.float64)
     expansions = 0
     goal_node = -1
     while hsize > 0:
@@ -257,6 +286,7 @@ def sipp_search(lattice, brow, bcol, free, radius, sx, sy, gx, gy, start_lo, sta
                 for k in range(n_pool, n_pool + n_iv):
                     pool_node[k] = -1
                 n_pool += n_iv
+            n_vis = -1                       # ancestors in line of sight of q: found once
             for k in range(iv_first[q], iv_first[q] + iv_count[q]):
                 ivlo = pool_lo[k]
                 ivhi = pool_hi[k]
@@ -265,33 +295,56 @@ def sipp_search(lattice, brow, bcol, free, radius, sx, sy, gx, gy, start_lo, sta
                 qn = pool_node[k]
                 if qn >= 0 and node_closed[qn]:
                     continue
+                if n_vis < 0:
+                    n_vis = 0
+                    a = nd
+                    while a >= 0 and n_vis <= max_ancestors:
+                        av = node_v[a]
+                        if av == V_START:
+                            ax, ay = sx, sy
+                        elif av == V_GOAL:
+                            ax, ay = gx, gy
+                        else:
+                            ai = av // w
+                            ax = av - ai * w + 0.5
+                            ay = ai + 0.5
+                        if n_vis == 0:
+                            seen = segment_is_clear(lattice, brow, bcol, ax, ay, qx, qy, radius, True)
+                        else:                # the shortcuts repeat across siblings: cached
+                            key = av * nv + q
+                            slot = ((av * 2654435761) ^ (q * 40503)) & los_mask
+                            if los_key[slot] == key:
+                                seen = los_val[slot] == 1
+                            else:
+                                seen = segment_is_clear(lattice, brow, bcol, ax, ay, qx, qy, radius, False)
+                                los_key[slot] = key
+                                los_val[slot] = 1 if seen else 0
+                        if not seen:
+                            break
+                        vis_node[n_vis] = a
+                        vis_x[n_vis] = ax
+                        vis_y[n_vis] = ay
+                        n_vis += 1
+                        a = node_par[a]
                 best_t = INF
                 best_par = -1
-                a = nd
-                depth = 0
-                while a >= 0 and depth <= max_ancestors:
-                    av = node_v[a]
-                    if av == V_START:
-                        ax, ay = sx, sy
-                    elif av == V_GOAL:
-                        ax, ay = gx, gy
-                    else:
-                        ai = av // w
-                        ax = av - ai * w + 0.5
-                        ay = ai + 0.5
-                    if not segment_is_clear(lattice, brow, bcol, ax, ay, qx, qy, radius, depth == 0):
-                        break
+                # farthest ancestor first (without waits it arrives first); a nearer one
+                # only when it could arrive earlier by more than 1e-9
+                for d in range(n_vis - 1, -1, -1):
+                    a = vis_node[d]
+                    ax = vis_x[d]
+                    ay = vis_y[d]
                     dist = math.hypot(qx - ax, qy - ay)
                     dep_lo = max(node_g[a], ivlo - dist)
+                    if dep_lo + dist >= best_t - 1e-9:
+                        continue
                     dep_hi = min(pool_hi[node_iv[a]], ivhi - dist)
                     tag += 1
                     td = _earliest_departure(ax, ay, qx, qy, dist, dep_lo, dep_hi, seg, b_start,
                                              b_items, bsize, nbx, nby, stamp, tag, buf_lo, buf_hi)
-                    if td >= 0.0 and td + dist <= best_t + 1e-9:
+                    if td >= 0.0 and td + dist < best_t - 1e-9:
                         best_t = td + dist
                         best_par = a
-                    a = node_par[a]
-                    depth += 1
                 if best_par < 0:
                     continue
                 if qn < 0:
