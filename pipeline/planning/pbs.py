@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 from oetdm.pipeline.planning.budget import Budget
 from oetdm.pipeline.planning.conflicts import first_contact
+from oetdm.pipeline.planning.intervals import INF
 from oetdm.pipeline.planning.prioritized import MapCache, _plan_one, conflict_order
 from oetdm.pipeline.planning.records import AgentSpec
 from oetdm.pipeline.planning.reservations import PAIR_MARGIN
@@ -85,8 +86,13 @@ def _earliest_collision(agents: dict[str, AgentSpec], paths: dict[str, np.ndarra
 
 def _update(cache: MapCache, agents: dict[str, AgentSpec], paths: dict[str, np.ndarray],
             above: frozenset[tuple[str, str]], moved: str, static: list[AgentSpec],
-            budget: Budget) -> dict[str, np.ndarray] | None:
-    """Re-plan ``moved`` and the robots below it that collide with a robot above them."""
+            budget: Budget, bound: float = INF) -> dict[str, np.ndarray] | None:
+    """Re-plan ``moved`` and the robots below it that collide with a robot above them.
+
+    ``bound``: only a node cheaper than this sum of costs is wanted; as re-planning never
+    makes a robot arrive earlier, each search may stop once its robot cannot arrive by
+    ``bound`` minus the others' arrivals (None then, as for a robot that cannot be planned).
+    """
     ids = list(paths)
     higher = _higher(above, ids)
     below = [k for k in ids if k == moved or moved in higher[k]]
@@ -97,7 +103,8 @@ def _update(cache: MapCache, agents: dict[str, AgentSpec], paths: dict[str, np.n
                                   for j in higher[k]):
             continue
         planned = [(agents[j], new[j]) for j in sorted(higher[k])]
-        status, pts, _ = _plan_one(cache, agents[k], planned, static, budget)
+        cap = bound - (_cost(new) - float(new[k][-1, 0])) - 1e-9
+        status, pts, _ = _plan_one(cache, agents[k], planned, static, budget, max_arrival=cap)
         if status != FOUND:
             return None
         new[k] = pts
@@ -147,7 +154,7 @@ def plan_pbs(cache: MapCache, budget: Budget, failed: dict[str, str],
                 continue                     # children cost at least their parent
             stats.nodes += 1
             above = parent.above | {(hi, lo)}
-            paths = _update(cache, agents, parent.paths, above, lo, static, work)
+            paths = _update(cache, agents, parent.paths, above, lo, static, work, best_cost)
             if paths is not None:
                 stack.append(_Node(above, paths, _cost(paths)))
             continue

@@ -60,11 +60,14 @@ def _plan(problem: GridProblem, opts: PlannerOptions, order: list[str] | None) -
     stats = PBSStats()
     pbs_expansions = int(opts.max_expansions * opts.pbs_share)
     if opts.method == "best":
-        # prioritised first: when it plans everyone, its cost bounds PBS from the start
-        sub = budget.sub(opts.max_expansions - pbs_expansions)
+        # prioritised first, keeping PBS's improvement budget (at most its share) in hand: when it plans
+        # everyone, its cost bounds PBS from the start; when not, PBS gets what is left
+        reserve = min(opts.pbs_improve_expansions, pbs_expansions)
+        sub = budget.sub(opts.max_expansions - reserve)
         paths, failed, final_order, attempts = plan_prioritized(cache, sub, failed0, order)
         budget.settle(sub)
         answers.append(("prioritized", paths, failed, final_order, attempts))
+        pbs_expansions = budget.expansions
     if opts.method in ("best", "pbs"):
         bound = _soc(answers[0][1]) if answers and len(answers[0][2]) == len(failed0) else float("inf")
         sub = budget.sub(pbs_expansions, opts.pbs_search_expansions)

@@ -29,7 +29,7 @@ from oetdm.pipeline.planning.cspace import (
     segment_is_clear,
 )
 from oetdm.pipeline.planning.heuristic import goal_distance_field
-from oetdm.pipeline.planning.intervals import point_blocked_interval
+from oetdm.pipeline.planning.intervals import INF, point_blocked_interval
 from oetdm.pipeline.planning.records import AgentSpec, GridProblem
 from oetdm.pipeline.planning.reservations import (
     PAIR_MARGIN,
@@ -46,6 +46,10 @@ _REASONS = {
     BAD_START: "start is not safe at its start time",
     BUDGET: "search budget exhausted (expansions)",
 }
+
+
+#: The 8-connected cost-to-go times this is a lower bound of the any-angle one (cos 22.5°).
+H_LOWER = math.cos(math.pi / 8)
 
 
 @dataclass
@@ -73,8 +77,8 @@ class PlannerOptions:
     pbs_nodes: int = 48
     pbs_share: float = 0.5          # fraction of max_expansions PBS may use
     pbs_search_expansions: int = 100_000
-    pbs_improve_expansions: int = 150_000  # branch and bound after PBS's first solution
-    pbs_improve_search: int = 25_000
+    pbs_improve_expansions: int = 100_000  # branch and bound after PBS's first solution
+    pbs_improve_search: int = 15_000
     seed: int = 0
 
 
@@ -201,11 +205,12 @@ def _path_band(pts: np.ndarray, shape: tuple[int, int], halfwidth: int) -> np.nd
 
 
 def _plan_one(cache: MapCache, agent: AgentSpec, planned, static, budget: Budget,
-              cache_key: bool = True) -> tuple[int, np.ndarray, int]:
+              cache_key: bool = True, max_arrival: float = INF) -> tuple[int, np.ndarray, int]:
     """Corridor around the static path first, then the whole free space.
 
     ``cache_key=False`` for ad-hoc legs whose start or goal differ from the robot's own
-    (their cost-to-go field is computed afresh).
+    (their cost-to-go field is computed afresh). ``max_arrival``: only paths arriving by
+    then are wanted (time units; :func:`.sipp.sipp_search`).
     """
     if not cache_key:
         cache = cache.for_leg(agent)
@@ -214,16 +219,16 @@ def _plan_one(cache: MapCache, agent: AgentSpec, planned, static, budget: Budget
     if cache.options.corridor_halfwidth >= 0 and table.count > 0:
         band = cache.corridor(agent, budget)
         if band is not None:
-            status, pts, exp = _search(cache, agent, band, table, budget)
+            status, pts, exp = _search(cache, agent, band, table, budget, max_arrival)
             total += exp
             if status in (FOUND, TIMEOUT, BAD_START) or budget.exhausted:
                 return status, pts, total
-    status, pts, exp = _search(cache, agent, cache.free(agent.radius), table, budget)
+    status, pts, exp = _search(cache, agent, cache.free(agent.radius), table, budget, max_arrival)
     return status, pts, total + exp
 
 
 def _search(cache: MapCache, agent: AgentSpec, free: np.ndarray, table: ReservationTable,
-            budget: Budget) -> tuple[int, np.ndarray, int]:
+            budget: Budget, max_arrival: float = INF) -> tuple[int, np.ndarray, int]:
     """One SIPP search within the budget (charged with its expansions)."""
     opts = cache.options
     limit = budget.search_limit()
@@ -237,7 +242,8 @@ def _search(cache: MapCache, agent: AgentSpec, free: np.ndarray, table: Reservat
         float(agent.start[0]), float(agent.start[1]), float(agent.goal[0]), float(agent.goal[1]),
         float(s_lo), float(min(s_hi, 1e18)), cache.hfield(agent),
         table.segments, table.bucket_start, table.bucket_items, float(table.bucket_size),
-        int(table.n_bx), int(table.n_by), int(opts.max_ancestors), int(limit), float(budget.deadline))
+        int(table.n_bx), int(table.n_by), int(opts.max_ancestors), int(limit), float(budget.deadline),
+        float(min(max_arrival, INF)), H_LOWER / float(opts.heuristic_weight))
     budget.charge(int(expansions))
     if status == TIMEOUT:
         budget.guard_fired = True
@@ -282,6 +288,7 @@ def plan_prioritized(cache: MapCache, budget: Budget, failed: dict[str, str],
     max_attempts = opts.max_attempts or max(1, len(order) ** 2)
     attempts = 0
     paths: dict[str, np.ndarray] = {}
+    best_kept: dict[str, np.ndarray] = {}
     while order:
         attempts += 1
         tried.add(tuple(order))
@@ -298,6 +305,12 @@ def plan_prioritized(cache: MapCache, budget: Budget, failed: dict[str, str],
             break
         if first_fail is None:
             break
+        # the robots planned so far, less those crossing one left at its start: kept
+        # in case the work runs out in a later round that gets fewer robots through
+        rest = dict(failed, **{k: "" for k in order if k not in paths})
+        kept = _withdraw_crossing(dict(paths), agents, rest)
+        if len(kept) > len(best_kept):
+            best_kept = kept
         aid, status = first_fail
         if status == TIMEOUT or budget.stop():
             why = _REASONS[TIMEOUT] if budget.guard_fired else "work budget exhausted (expansions)"
@@ -318,6 +331,10 @@ def plan_prioritized(cache: MapCache, budget: Budget, failed: dict[str, str],
         else:
             order = new_order
     paths = _withdraw_crossing(paths, agents, failed)
+    if len(best_kept) > len(paths):
+        why = next((v for v in failed.values() if v.startswith("not planned")), "not planned")
+        paths = best_kept
+        failed = {k: failed.get(k, why) for k in agents if k not in paths}
     return paths, failed, order, attempts
 
 

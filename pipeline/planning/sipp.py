@@ -149,8 +149,16 @@ def _earliest_departure(px, py, qx, qy, tau, dep_lo, dep_hi, seg, b_start, b_ite
 
 @nb.njit(cache=True, nogil=True)  # other threads (the pattern ticks) run meanwhile
 def sipp_search(lattice, brow, bcol, free, radius, sx, sy, gx, gy, start_lo, start_hi, hfield,
-                seg, b_start, b_items, bsize, nbx, nby, max_ancestors, max_expansions, deadline):
-    """Plan one robot. Returns ``(status, path (K, 3) of t, x, y, expansions)``."""
+                seg, b_start, b_items, bsize, nbx, nby, max_ancestors, max_expansions, deadline,
+                max_arrival, h_scale):
+    """Plan one robot. Returns ``(status, path (K, 3) of t, x, y, expansions)``.
+
+    ``max_arrival`` (time units; ``INF``: none): states that cannot reach the goal by then
+    are not generated — arrival time plus ``h_scale`` times the cost-to-go, a lower bound of
+    the remaining time (the 8-connected distance is at most 1 / cos 22.5° of the
+    any-angle one) — so a search for something cheaper than a known answer (PBS's branch
+    and bound) ends with ``NO_PATH`` as soon as it cannot succeed.
+    """
     h, w = free.shape
     n_cells = h * w
     nv = n_cells + 2
@@ -345,7 +353,7 @@ def sipp_search(lattice, brow, bcol, free, radius, sx, sy, gx, gy, start_lo, sta
                     if td >= 0.0 and td + dist < best_t - 1e-9:
                         best_t = td + dist
                         best_par = a
-                if best_par < 0:
+                if best_par < 0 or best_t + h_scale * hq > max_arrival:
                     continue
                 if qn < 0:
                     if n_nodes == node_v.shape[0]:

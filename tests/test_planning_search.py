@@ -1,0 +1,74 @@
+"""The SIPP search's cuts (a goal taken forever, the arrival bound of PBS's branch and
+bound) and the budget split of ``method="best"``: each answer still passes the checker."""
+
+from __future__ import annotations
+
+import numpy as np
+from oetdm.pipeline.checker import ObstacleMap, RobotTask, check_plan
+from oetdm.pipeline.planning import AgentSpec, GridProblem, PlannerOptions, plan_paths
+from oetdm.pipeline.planning.budget import Budget
+from oetdm.pipeline.planning.instances import door_instance
+from oetdm.pipeline.planning.prioritized import MapCache, _plan_one
+from oetdm.pipeline.planning.sipp import FOUND, NO_PATH
+
+
+def _violations(problem, result) -> list:
+    tasks = [RobotTask(a.id, a.start, a.goal, a.radius) for a in problem.agents]
+    return check_plan({k: p.points for k, p in result.paths.items()},
+                      [t for t in tasks if t.id in result.paths], ObstacleMap(problem.blocked, 1.0), 1.0,
+                      working_area=problem.area, robots_at_rest=[t for t in tasks if t.id in result.failed])
+
+
+def _open_map() -> tuple[GridProblem, MapCache]:
+    blocked = np.zeros((64, 64), bool)
+    blocked[20:44, 30:34] = True                  # one wall to go round
+    me = AgentSpec("a", (6.5, 32.5), (57.5, 32.5), 3.0)
+    problem = GridProblem(blocked, (me,))
+    return problem, MapCache(problem, PlannerOptions())
+
+
+def _budget() -> Budget:
+    return Budget.start(10**6, 10**6, 3600.0)
+
+
+def test_a_goal_taken_forever_fails_without_expanding_anything():
+    problem, cache = _open_map()
+    me = problem.agents[0]
+    sitter = AgentSpec("s", (56.0, 33.0), (56.0, 33.0), 3.0)      # rests on the goal
+    status, _, expansions = _plan_one(cache, me, [], [sitter], _budget())
+    assert status == NO_PATH and expansions == 0
+    # a robot that leaves the goal in time does not block it
+    passer = AgentSpec("p", (57.5, 32.5), (57.5, 5.5), 3.0)
+    free_b = MapCache(GridProblem(problem.blocked, (passer,)), PlannerOptions())
+    st_p, path_p, _ = _plan_one(free_b, passer, [], [], _budget())
+    assert st_p == FOUND
+    status, _, _ = _plan_one(cache, me, [(passer, path_p)], [], _budget())
+    assert status == FOUND
+
+
+def test_arrival_bound_keeps_what_meets_it_and_cuts_what_cannot():
+    _, cache = _open_map()
+    me = cache.problem.agents[0]
+    status, path, expansions = _plan_one(cache, me, [], [], _budget())
+    assert status == FOUND
+    arrival = float(path[-1, 0])
+    st2, path2, _ = _plan_one(cache, me, [], [], _budget(), max_arrival=arrival + 1e-6)
+    assert st2 == FOUND and np.array_equal(path, path2)
+    st3, _, exp3 = _plan_one(cache, me, [], [], _budget(), max_arrival=0.9 * arrival)
+    assert st3 == NO_PATH and exp3 < expansions
+
+
+def test_best_gives_prioritised_planning_all_but_the_improvement_budget():
+    """Tuning instance (door seed 0): with a call budget of what prioritised planning
+    needs plus PBS's improvement budget, ``best`` still plans every robot (when each
+    method had half of the budget, prioritised planning ran out)."""
+    problem = door_instance(128, 3, 7.5, 0)
+    pri = plan_paths(problem, PlannerOptions(method="prioritized", time_limit_s=600.0))
+    assert pri.failed == {}
+    improve = max(200, pri.expansions // 4)
+    opts = PlannerOptions(method="best", time_limit_s=600.0, max_expansions=pri.expansions + improve,
+                          pbs_improve_expansions=improve)
+    best = plan_paths(problem, opts)
+    assert best.failed == {} and _violations(problem, best) == []
+    assert best.sum_of_costs <= pri.sum_of_costs + 1e-9
+    assert best.expansions <= opts.max_expansions + opts.pbs_improve_search
