@@ -19,7 +19,7 @@ fully solved, median / worst planning seconds, sum of costs over the Euclidean l
 (sum of straight-line distances of the solved robots), and over the prioritised planner's
 on the instances both solve in full (median, worst), and how many instances are within 5 %
 of the best method. Tuning used seeds 0-9 of ``random_instance`` (1024², 4 robots) and
-seeds 0-1 of ``door_instance``; the reported seeds are held out. The reference C++ planner
+seeds 0-1 of ``door_instance`` (``TUNING_SEEDS``); the reported seeds are held out. The reference C++ planner
 is not available here: the comparison is between our own methods and the lower bound.
 """
 
@@ -50,6 +50,10 @@ from oetdm.pipeline.planning import PlannerOptions, plan_paths, warm_up  # noqa:
 from oetdm.pipeline.planning.instances import door_instance, random_instance  # noqa: E402
 
 METHODS = ("prioritized", "pbs", "best")
+#: Instances the planner was tuned on (never reported): ``random_instance(1024, n, 60, 0.2,
+#: seed)`` for n = 4 and 5 robots, and ``door_instance`` seeds 0-1. Every set below uses
+#: other seeds (5000+, 6000+, 1000+).
+TUNING_SEEDS = {"random_instance(1024, 4 or 5, 60, 0.2)": range(0, 10), "door_instance": range(0, 2)}
 
 COLD = r"""
 import json, time
@@ -188,6 +192,8 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, default=12, help="seeds per set (the mixed set: twice)")
     ap.add_argument("--only", choices=("issue", "doors", "mixed", "alloc"), action="append",
                     help="run only these sets (repeatable)")
+    ap.add_argument("--sizes", type=int, nargs="+", default=[128, 256, 512, 1024],
+                    help="grid sizes of the issue's worlds")
     args = ap.parse_args()
     n_seeds = max(1, args.seeds // 3) if args.quick else args.seeds
     only = set(args.only or ("issue", "doors", "mixed", "alloc"))
@@ -205,7 +211,7 @@ def main() -> int:
           "| SoC / prioritised, median / worst | within 5 % of best | guard fired | checker "
           "| another thread's longest pause (whole set), p99 / max ms |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for size in (128, 256, 512, 1024) if "issue" in only else ():
+    for size in args.sizes if "issue" in only else ():
         problems, used = issue_worlds(size, range(5000 + size, 5000 + size + n_seeds))
         print_rows(f"{size}², 20 %, 5 robots, r = {60 * size / 1024:g}", used, problems)
     for r, label in ((15.5, "2r"), (15.495, "2r + 0.01"), (15.505, "2r - 0.01")) if "doors" in only else ():
