@@ -170,9 +170,9 @@ def mixed_worlds(seeds: range) -> tuple[list, list[int]]:
     return problems, list(seeds)
 
 
-def print_rows(name: str, seeds: list[int], problems: list) -> None:
+def print_rows(name: str, seeds: list[int], problems: list, time_limit: float = 10.0) -> None:
     with PauseWatch() as watch:
-        summary = run_set(problems)
+        summary = run_set(problems, time_limit)
     gaps = np.asarray(watch.gaps) * 1e3
     pause = f"{np.percentile(gaps, 99):.1f} / {gaps.max():.0f}"
     label = f"{seeds[0]}-{seeds[-1]} ({len(seeds)})" if seeds else "-"
@@ -194,6 +194,8 @@ def main() -> int:
                     help="run only these sets (repeatable)")
     ap.add_argument("--sizes", type=int, nargs="+", default=[128, 256, 512, 1024],
                     help="grid sizes of the issue's worlds")
+    ap.add_argument("--limit", type=float, default=10.0,
+                    help="time_limit_s, the wall-clock guard (s); a large one shows the work-limited answers")
     args = ap.parse_args()
     n_seeds = max(1, args.seeds // 3) if args.quick else args.seeds
     only = set(args.only or ("issue", "doors", "mixed", "alloc"))
@@ -213,14 +215,14 @@ def main() -> int:
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for size in args.sizes if "issue" in only else ():
         problems, used = issue_worlds(size, range(5000 + size, 5000 + size + n_seeds))
-        print_rows(f"{size}², 20 %, 5 robots, r = {60 * size / 1024:g}", used, problems)
+        print_rows(f"{size}², 20 %, 5 robots, r = {60 * size / 1024:g}", used, problems, args.limit)
     for r, label in ((15.5, "2r"), (15.495, "2r + 0.01"), (15.505, "2r - 0.01")) if "doors" in only else ():
         seeds = list(range(6000, 6000 + n_seeds))
         problems = [door_instance(256, 4, r, s, door_cells=31) for s in seeds]
-        print_rows(f"doors of 31 cells = {label}, 256², 4 robots, r = {r:g}", seeds, problems)
+        print_rows(f"doors of 31 cells = {label}, 256², 4 robots, r = {r:g}", seeds, problems, args.limit)
     if "mixed" in only:
         problems, used = mixed_worlds(range(1000, 1000 + 2 * n_seeds))
-        print_rows("1024², 10-30 %, 3-5 robots, r = 60", used, problems)
+        print_rows("1024², 10-30 %, 3-5 robots, r = 60", used, problems, args.limit)
     if "alloc" not in only:
         return 0
     print("\n| allocation + CVRP, 500 targets, 5 robots (Q_s = 40), 10 mm device, 3.3 mm working area | seconds | clusters | trips |")
