@@ -19,7 +19,7 @@ fully solved, median / worst planning seconds, sum of costs over the Euclidean l
 (sum of straight-line distances of the solved robots), and over the prioritised planner's
 on the instances both solve in full (median, worst), and how many instances are within 5 %
 of the best method. Tuning used seeds 0-9 of ``random_instance`` (1024², 4 robots) and
-seeds 0-1 of ``door_instance``; the reported seeds are held out. The reference C++ planner
+seeds 0-1 of ``door_instance`` (``TUNING_SEEDS``); the reported seeds are held out. The reference C++ planner
 is not available here: the comparison is between our own methods and the lower bound.
 """
 
@@ -50,6 +50,10 @@ from oetdm.pipeline.planning import PlannerOptions, plan_paths, warm_up  # noqa:
 from oetdm.pipeline.planning.instances import door_instance, random_instance  # noqa: E402
 
 METHODS = ("prioritized", "pbs", "best")
+#: Instances the planner was tuned on (never reported): ``random_instance(1024, n, 60, 0.2,
+#: seed)`` for n = 4 and 5 robots, and ``door_instance`` seeds 0-1. Every set below uses
+#: other seeds (5000+, 6000+, 1000+).
+TUNING_SEEDS = {"random_instance(1024, 4 or 5, 60, 0.2)": range(0, 10), "door_instance": range(0, 2)}
 
 COLD = r"""
 import json, time
@@ -166,9 +170,9 @@ def mixed_worlds(seeds: range) -> tuple[list, list[int]]:
     return problems, list(seeds)
 
 
-def print_rows(name: str, seeds: list[int], problems: list) -> None:
+def print_rows(name: str, seeds: list[int], problems: list, time_limit: float = 10.0) -> None:
     with PauseWatch() as watch:
-        summary = run_set(problems)
+        summary = run_set(problems, time_limit)
     gaps = np.asarray(watch.gaps) * 1e3
     pause = f"{np.percentile(gaps, 99):.1f} / {gaps.max():.0f}"
     label = f"{seeds[0]}-{seeds[-1]} ({len(seeds)})" if seeds else "-"
@@ -188,6 +192,10 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, default=12, help="seeds per set (the mixed set: twice)")
     ap.add_argument("--only", choices=("issue", "doors", "mixed", "alloc"), action="append",
                     help="run only these sets (repeatable)")
+    ap.add_argument("--sizes", type=int, nargs="+", default=[128, 256, 512, 1024],
+                    help="grid sizes of the issue's worlds")
+    ap.add_argument("--limit", type=float, default=10.0,
+                    help="time_limit_s, the wall-clock guard (s); a large one shows the work-limited answers")
     args = ap.parse_args()
     n_seeds = max(1, args.seeds // 3) if args.quick else args.seeds
     only = set(args.only or ("issue", "doors", "mixed", "alloc"))
@@ -205,16 +213,16 @@ def main() -> int:
           "| SoC / prioritised, median / worst | within 5 % of best | guard fired | checker "
           "| another thread's longest pause (whole set), p99 / max ms |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for size in (128, 256, 512, 1024) if "issue" in only else ():
+    for size in args.sizes if "issue" in only else ():
         problems, used = issue_worlds(size, range(5000 + size, 5000 + size + n_seeds))
-        print_rows(f"{size}², 20 %, 5 robots, r = {60 * size / 1024:g}", used, problems)
+        print_rows(f"{size}², 20 %, 5 robots, r = {60 * size / 1024:g}", used, problems, args.limit)
     for r, label in ((15.5, "2r"), (15.495, "2r + 0.01"), (15.505, "2r - 0.01")) if "doors" in only else ():
         seeds = list(range(6000, 6000 + n_seeds))
         problems = [door_instance(256, 4, r, s, door_cells=31) for s in seeds]
-        print_rows(f"doors of 31 cells = {label}, 256², 4 robots, r = {r:g}", seeds, problems)
+        print_rows(f"doors of 31 cells = {label}, 256², 4 robots, r = {r:g}", seeds, problems, args.limit)
     if "mixed" in only:
         problems, used = mixed_worlds(range(1000, 1000 + 2 * n_seeds))
-        print_rows("1024², 10-30 %, 3-5 robots, r = 60", used, problems)
+        print_rows("1024², 10-30 %, 3-5 robots, r = 60", used, problems, args.limit)
     if "alloc" not in only:
         return 0
     print("\n| allocation + CVRP, 500 targets, 5 robots (Q_s = 40), 10 mm device, 3.3 mm working area | seconds | clusters | trips |")
