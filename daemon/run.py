@@ -551,9 +551,8 @@ class SwapRun:
                 + [(x, y, 2 * r) for k, (x, y, _) in found.items() if k != robot])
         try:
             step = plan_move_aside(stage, robot, found[robot], {k: p for k, p in found.items() if k != robot},
-                                      keep, targets, occ, self.area, r,
-                                      MissionSettings(speed_um_s=s.speed_um_s),
-                                      sprite_value=s.carry_light if stage == "transport" else 255)
+                                   keep, targets, occ, self.area, r, MissionSettings(speed_um_s=s.speed_um_s),
+                                   sprite_value=s.carry_light if stage == "transport" else 255)
         except MissionError as exc:
             log.warning("a robot left out stands where it is", robot=robot, error=str(exc))
             return None
