@@ -74,3 +74,16 @@ def border_scene(seed: int = 5) -> tuple[np.ndarray, dict, World]:
     world = World(layout, seed=seed)
     frame, truth = Renderer(world, seed).render_with_truth(world)
     return frame, truth, world
+
+
+def sphere_hits(scene, truth, gate: float = 3.1) -> tuple[int, int, int]:
+    """(true positives, false positives, misses) of the spheres, one-to-one by distance."""
+    tru = [(t["x"], t["y"]) for t in truth["targets"]]
+    used: set[int] = set()
+    tp = 0
+    for t in scene.targets:
+        d = [math.hypot(t.x - x, t.y - y) if j not in used else 1e9 for j, (x, y) in enumerate(tru)]
+        if d and min(d) <= gate:
+            used.add(int(np.argmin(d)))
+            tp += 1
+    return tp, len(scene.targets) - tp, len(tru) - tp

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from detect_scenes import angle_error_deg, hard_scene  # noqa: E402
+from detect_scenes import angle_error_deg, hard_scene, sphere_hits  # noqa: E402
 from oetdm.pipeline.detect import DetectionParams, detect  # noqa: E402
 from oetdm.sim.appearance import FAMILIES, Appearance  # noqa: E402
 from oetdm.sim.layout import random_layout  # noqa: E402
@@ -99,19 +99,6 @@ def test_other_pixel_size_measured():
         assert abs(r.radius - t["radius"]) < 0.04 * t["radius"]
 
 
-def _sphere_hits(scene, truth, gate: float = 3.1) -> tuple[int, int, int]:
-    """(true positives, false positives, misses) of the spheres, one-to-one by distance."""
-    tru = [(t["x"], t["y"]) for t in truth["targets"]]
-    used: set[int] = set()
-    tp = 0
-    for t in scene.targets:
-        d = [math.hypot(t.x - x, t.y - y) if j not in used else 1e9 for j, (x, y) in enumerate(tru)]
-        if d and min(d) <= gate:
-            used.add(int(np.argmin(d)))
-            tp += 1
-    return tp, len(scene.targets) - tp, len(tru) - tp
-
-
 def test_defocused_spheres_without_a_ring_are_found(scene_world):
     """Defocus blurs a sphere's ring into a dark disc the paper's ring test cannot pass;
     the matched radial-profile search finds them, and not the debris specks the same
@@ -119,7 +106,7 @@ def test_defocused_spheres_without_a_ring_are_found(scene_world):
     world, truth = scene_world
     frame = _render(world, FAMILIES["defocus_12bit"])
     params = DetectionParams()
-    tp, fp, fn = _sphere_hits(detect(frame, params), truth)
+    tp, fp, fn = sphere_hits(detect(frame, params), truth)
     # 9 spheres: a touching pair (the blur merges it into one disc), two in chambers,
     # five free; at least the free ones and one in a chamber must be found
     assert tp >= 0.65 * (tp + fn), (tp, fp, fn)
@@ -127,5 +114,5 @@ def test_defocused_spheres_without_a_ring_are_found(scene_world):
     # without the profile and population searches the ring test alone sees (almost) none of them
     off = replace(params, spheres=replace(params.spheres, profile=replace(params.spheres.profile, enabled=False),
                                           population=replace(params.spheres.population, enabled=False)))
-    tp0, _, fn0 = _sphere_hits(detect(frame, off), truth)
+    tp0, _, fn0 = sphere_hits(detect(frame, off), truth)
     assert tp0 < 0.3 * (tp0 + fn0), (tp0, fn0)

@@ -4,7 +4,6 @@ the population search (``pipeline.detect_spheres_population``) learns the frame'
 sphere profile and finds them. Each look is taken from a tuning draw
 (``random_appearance`` seeds 8000-8015 of ``tests/bench/eval_detect.py``)."""
 
-import math
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -13,7 +12,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from detect_scenes import hard_scene  # noqa: E402
+from detect_scenes import hard_scene, sphere_hits  # noqa: E402
 from oetdm.pipeline.detect import DetectionParams, detect  # noqa: E402
 from oetdm.pipeline.detect_spheres_population import (
     PopulationSphereParams,  # noqa: E402
@@ -38,19 +37,6 @@ def scene_world():
     return world, truth
 
 
-def _hits(scene, truth, gate: float = 3.1) -> tuple[int, int, int]:
-    """(true positives, false positives, misses) of spheres, one-to-one by distance."""
-    tru = [(t["x"], t["y"]) for t in truth["targets"]]
-    used: set[int] = set()
-    tp = 0
-    for t in scene.targets:
-        d = [math.hypot(t.x - x, t.y - y) if j not in used else 1e9 for j, (x, y) in enumerate(tru)]
-        if d and min(d) <= gate:
-            used.add(int(np.argmin(d)))
-            tp += 1
-    return tp, len(scene.targets) - tp, len(tru) - tp
-
-
 def _old_params() -> DetectionParams:
     """The detector before the population search: ring test, then the profile search."""
     p = DetectionParams()
@@ -61,11 +47,11 @@ def _old_params() -> DetectionParams:
 def test_population_search_finds_the_spheres(scene_world, name):
     world, truth = scene_world
     frame = Renderer(world, 3, LOOKS[name].render_params()).render(world)
-    tp, fp, fn = _hits(detect(frame), truth)
+    tp, fp, fn = sphere_hits(detect(frame), truth)
     # the five free spheres at least, and no false ones beyond one
     assert tp >= 6, (tp, fp, fn)
     assert fp <= 1, (tp, fp, fn)
-    tp0, fp0, fn0 = _hits(detect(frame, _old_params()), truth)
+    tp0, fp0, fn0 = sphere_hits(detect(frame, _old_params()), truth)
     assert tp0 <= 3 or fp0 > 1, (tp0, fp0, fn0)
 
 
