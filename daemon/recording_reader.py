@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import rerun as rr
 
 PROPERTIES = "__properties"
@@ -98,25 +97,3 @@ def column_values(path: str | Path, entity: str, column: str) -> list[Any]:
         if column in batch.schema.names:
             out.extend(_first(v) for v in batch.column(column).to_pylist())
     return out
-
-
-def last_image(path: str | Path, entity: str, timeline: str = "time") -> np.ndarray | None:
-    """The ``entity``'s image (an 8-bit grey ``rr.Image``, as the recorder writes the
-    projector's patterns and previews) latest on ``timeline``; None when it has none."""
-    _, chunks, _ = _chunks(Path(path))
-    want = "/" + entity.lstrip("/")
-    best: tuple[Any, Any, Any] | None = None
-    for chunk in chunks:
-        if chunk.entity_path != want:
-            continue
-        batch = chunk.to_record_batch()
-        if "Image:buffer" not in batch.schema.names or timeline not in batch.schema.names:
-            continue
-        for t, buf, fmt in zip(batch.column(timeline).to_pylist(), batch.column("Image:buffer").to_pylist(),
-                               batch.column("Image:format").to_pylist()):
-            if buf is not None and (best is None or t > best[0]):
-                best = (t, _first(buf), _first(fmt))
-    if best is None:
-        return None
-    _, buf, fmt = best
-    return np.frombuffer(bytes(buf), np.uint8).reshape(int(fmt["height"]), int(fmt["width"]))
