@@ -277,11 +277,16 @@ class SwapRun:
                     self.report.skipped.append({"robot": k, "why": f"left out of the swap: {exc}"})
                 log.warning("robots left out of the swap: no path for them", robots=out, error=str(exc))
 
+    @property
+    def _mission(self) -> MissionSettings:
+        """The mission planner's settings for this run (speed, carry light; run-in as default)."""
+        return MissionSettings(speed_um_s=self.settings.speed_um_s, carry_sprite_value=self.settings.carry_light)
+
     def _reachable(self, targets: list[tuple[float, float]], occ: OccupancyGrid) -> list[int]:
         """Indices of the targets a robot can sit on and reach by a straight run-in."""
         radius = self.settings.robot_shape.outer_radius
         return reachable_targets(targets, occ, radius, self.area,
-                                 run_in_um=MissionSettings().run_in_factor * radius)
+                                 run_in_um=self._mission.run_in_factor * radius)
 
     def _plan_from(self, robots: dict[int, tuple[float, float, float]], occ: OccupancyGrid,
                    stage: str, carrying: frozenset[int] = frozenset()) -> list[StagePlan]:
@@ -296,8 +301,7 @@ class SwapRun:
                 occ.resolution_um, occ.origin_um)
         stages = plan_swap({k: p for k, p in robots.items() if k in busy}, self.report.tasks, self.others,
                            occ, self.area, s.robot_shape.outer_radius, s.target_radius_um,
-                           MissionSettings(speed_um_s=s.speed_um_s, carry_sprite_value=s.carry_light),
-                           from_stage=stage, carrying=carrying)
+                           self._mission, from_stage=stage, carrying=carrying)
         for st in stages:
             for k, (x, y, th) in idle.items():
                 st.tracks[k] = PoseTrack(np.array([[0.0, x, y, th]]))
@@ -544,14 +548,14 @@ class SwapRun:
         clear, or already clear: it then stands where it is."""
         s = self.settings
         r = s.robot_shape.outer_radius
-        reach = (MissionSettings().run_in_factor + 3.0) * r  # run-in start, its robot, a way past it
+        reach = (self._mission.run_in_factor + 3.0) * r  # run-in start, its robot, a way past it
         ends = [t.drop for t in self.report.tasks] + [t.pick for t in self.report.tasks if t.robot in dropped]
         targets = [(x, y, s.target_radius_um) for x, y, _ in self.others]
         keep = ([(x, y, reach) for x, y in ends] + targets
                 + [(x, y, 2 * r) for k, (x, y, _) in found.items() if k != robot])
         try:
             step = plan_move_aside(stage, robot, found[robot], {k: p for k, p in found.items() if k != robot},
-                                   keep, targets, occ, self.area, r, MissionSettings(speed_um_s=s.speed_um_s),
+                                   keep, targets, occ, self.area, r, self._mission,
                                    sprite_value=s.carry_light if stage == "transport" else 255)
         except MissionError as exc:
             log.warning("a robot left out stands where it is", robot=robot, error=str(exc))
