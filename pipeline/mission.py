@@ -403,13 +403,9 @@ def spots_aside(start: tuple[float, float], keep_clear: list[tuple[float, float,
     ok = np.ones(gx.shape, bool)
     for x, y, r in keep_clear:
         ok &= np.hypot(gx - x, gy - y) >= r + grow
-    i = np.floor((gy - occupancy.origin_um[1]) / res).astype(int)
-    j = np.floor((gx - occupancy.origin_um[0]) / res).astype(int)
-    inside = (i >= 0) & (i < free.shape[0]) & (j >= 0) & (j < free.shape[1])
-    ok &= inside
-    ok[inside] &= free[i[inside], j[inside]] >= grow + res
-    order = np.argsort(np.hypot(gx[ok] - start[0], gy[ok] - start[1]), kind="stable")
-    return [(float(gx[ok][n]), float(gy[ok][n])) for n in order]
+    spots = [(float(x), float(y)) for x, y in zip(gx[ok], gy[ok])
+             if _clearance_at(free, occupancy, (x, y)) >= grow + res]
+    return sorted(spots, key=lambda p: math.dist(p, start))  # stable: ties keep lattice order
 
 
 def plan_move_aside(name: str, robot: int, pose: tuple[float, float, float],
