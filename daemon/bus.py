@@ -53,8 +53,7 @@ class BusError(RuntimeError):
 def key_prefix(rig: str) -> str:
     """``oetdm/{rig}``; the rig name must be one plain key chunk."""
     if not rig or set(rig) & _FORBIDDEN_IN_RIG or rig.strip() != rig:
-        raise BusError(f"rig name must be a non-empty key chunk without / * $ ? # or spaces, "
-                       f"got {rig!r}")
+        raise BusError(f"rig name must be a non-empty key chunk without / * $ ? # or spaces, got {rig!r}")
     return f"oetdm/{rig}"
 
 
@@ -130,8 +129,7 @@ def bound_messages(cfg: zenoh.Config, max_bytes: int = MAX_MESSAGE_BYTES) -> zen
     return cfg
 
 
-def client_config(connect: str | list[str], timeout_s: float = 2.0,
-                  credential: Any = None) -> zenoh.Config:
+def client_config(connect: str | list[str], timeout_s: float = 2.0, credential: Any = None) -> zenoh.Config:
     """Client mode connecting to ``connect``; ``zenoh.open`` fails after ``timeout_s`` when
     nobody answers (used by ``oetdm client`` and tests). ``credential`` (``.user``,
     ``.password``): log in to a daemon that asks for a password."""
@@ -230,7 +228,8 @@ class Bus:
             p = self.prefix
             self._pubs["state"] = session.declare_publisher(f"{p}/state", encoding=json_enc)
             self._pubs["events"] = session.declare_publisher(
-                f"{p}/events", encoding=json_enc, congestion_control=zenoh.CongestionControl.BLOCK)
+                f"{p}/events", encoding=json_enc, congestion_control=zenoh.CongestionControl.BLOCK
+            )
             self._pubs["frame"] = session.declare_publisher(f"{p}/frame")
             self._declared.append(session.liveliness().declare_token(f"{p}/alive"))
             self._declared.append(session.declare_queryable(f"{p}/cmd/*", self._on_query))
@@ -240,8 +239,12 @@ class Bus:
             raise
         if self.state is not None:
             self._remove_listener = self.attach(self.state)
-        log.info("bus open", prefix=p, listen=self.config.endpoints(),
-                 config=str(self.config.zenoh_config_file or "built in"))
+        log.info(
+            "bus open",
+            prefix=p,
+            listen=self.config.endpoints(),
+            config=str(self.config.zenoh_config_file or "built in"),
+        )
         return self
 
     def close(self) -> None:
@@ -316,8 +319,7 @@ class Bus:
         self.counters.frames += 1
 
     # ---------------------------------------------------------------- commands
-    async def serve(self, *, task_status: anyio.abc.TaskStatus[None] = anyio.TASK_STATUS_IGNORED
-                    ) -> None:
+    async def serve(self, *, task_status: anyio.abc.TaskStatus[None] = anyio.TASK_STATUS_IGNORED) -> None:
         """Answer queued commands until cancelled or the bus closes."""
         task_status.started()
         async with self._recv.clone() as queries:
@@ -350,8 +352,7 @@ class Bus:
             key = str(query.key_expr)
             verb = key.rsplit("/", 1)[-1]
             if "*" in key or "$" in key:
-                self._reply_error_raw(query, f"verb: a command needs a concrete key "
-                                             f"{self.prefix}/cmd/VERB, got {key}")
+                self._reply_error_raw(query, f"verb: a command needs a concrete key {self.prefix}/cmd/VERB, got {key}")
                 return
             raw = self._payload_bytes(query)
             reply = error_reply(raw) if isinstance(raw, str) else await self.dispatch(verb, raw)
@@ -430,7 +431,6 @@ class Bus:
         try:
             latest = self._latest_state
             if latest is not None:
-                query.reply(f"{self.prefix}/state", latest,
-                            encoding=zenoh.Encoding.APPLICATION_JSON)
+                query.reply(f"{self.prefix}/state", latest, encoding=zenoh.Encoding.APPLICATION_JSON)
         finally:
             query.drop()

@@ -94,9 +94,11 @@ def ensure_credentials(path: Path) -> Credential:
             os.chmod(path, 0o640)  # whatever the umask
     users = read_users(path)
     if not users:
-        raise CredentialsError(f"{path}: no user:password line (an empty dictionary would let "
-                               f"anyone in); delete it to have one made, or run "
-                               f"deploy/make_credentials.py local")
+        raise CredentialsError(
+            f"{path}: no user:password line (an empty dictionary would let "
+            f"anyone in); delete it to have one made, or run "
+            f"deploy/make_credentials.py local"
+        )
     mode = path.stat().st_mode & 0o777
     if mode & 0o007:
         raise CredentialsError(f"{path}: readable by every user (mode {mode:o}); chmod 0640")

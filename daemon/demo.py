@@ -74,8 +74,7 @@ def build_world(seed: int, robots: int) -> World:
 async def run_demo(opts: DemoOptions) -> dict:
     """Run the demo; returns the DESIGN §5 summary (µm, s)."""
     world = build_world(opts.seed, opts.robots)
-    config = parse_rig_config({"rig": {"name": "demo", "sim": True, "seed": opts.seed, "gl": opts.gl}},
-                              source="<demo>")
+    config = parse_rig_config({"rig": {"name": "demo", "sim": True, "seed": opts.seed, "gl": opts.gl}}, source="<demo>")
     rig = open_rig(config, world)
     record = opts.record or Path("runs") / f"demo_{opts.seed}.rrd"
     record.parent.mkdir(parents=True, exist_ok=True)
@@ -85,8 +84,14 @@ async def run_demo(opts: DemoOptions) -> dict:
     t_wall = time.perf_counter()
     recorder = Recorder(record, run_id=f"demo-{opts.seed}")
     try:
-        recorder.set_metadata({"seed": opts.seed, "robots": opts.robots, "mode":
-                               "open loop" if opts.open_loop else "closed loop", "rig": "simulated"})
+        recorder.set_metadata(
+            {
+                "seed": opts.seed,
+                "robots": opts.robots,
+                "mode": "open loop" if opts.open_loop else "closed loop",
+                "rig": "simulated",
+            }
+        )
         machine_to_recording(machine, recorder)
         async with rig:
             physics = RealTimeWorld(world, lock=rig.world_lock).start()
@@ -103,8 +108,9 @@ async def run_demo(opts: DemoOptions) -> dict:
                 physics.stop()
     finally:
         recorder.close()
-    return summarise(report, world, start_truth, opts, record, time.perf_counter() - t_wall, port,
-                     rig.projector.__class__.__name__)
+    return summarise(
+        report, world, start_truth, opts, record, time.perf_counter() - t_wall, port, rig.projector.__class__.__name__
+    )
 
 
 def _serve_commands(bus: Bus, run: SwapRun, machine: StateMachine) -> None:
@@ -134,8 +140,16 @@ def _serve_commands(bus: Bus, run: SwapRun, machine: StateMachine) -> None:
         bus.on(verb, fn)
 
 
-def summarise(report: RunReport, world: World, start_truth: np.ndarray, opts: DemoOptions,
-              record: Path, wall_s: float, port: int, projector: str) -> dict:
+def summarise(
+    report: RunReport,
+    world: World,
+    start_truth: np.ndarray,
+    opts: DemoOptions,
+    record: Path,
+    wall_s: float,
+    port: int,
+    projector: str,
+) -> dict:
     """The demo's JSON summary, scored against the world's ground truth (sample µm)."""
     spheres: list[dict[str, Any]] = []
     for task in [*report.tasks, *report.given_up]:  # a task given up mid-run is scored too
@@ -143,20 +157,27 @@ def summarise(report: RunReport, world: World, start_truth: np.ndarray, opts: De
         first = report.first_picks.get(task.target, task.pick)
         i = int(np.argmin(np.hypot(*(start_truth - first).T)))
         final = world.sph_xy[i]
-        spheres.append({
-            "id": task.target, "robot": task.robot,
-            "start": [round(float(v), 2) for v in first],
-            "goal": [round(float(v), 2) for v in task.drop],
-            "final": [round(float(v), 2) for v in final],
-            "error_um": round(math.dist(final, task.drop), 2),
-            "carried": bool(world.sph_carrier[i] >= 0),
-        })
+        spheres.append(
+            {
+                "id": task.target,
+                "robot": task.robot,
+                "start": [round(float(v), 2) for v in first],
+                "goal": [round(float(v), 2) for v in task.drop],
+                "final": [round(float(v), 2) for v in final],
+                "error_um": round(math.dist(final, task.drop), 2),
+                "carried": bool(world.sph_carrier[i] >= 0),
+            }
+        )
     ok = report.ok and bool(spheres) and all(s["error_um"] <= 15.0 and not s["carried"] for s in spheres)
     return {
-        "ok": ok, "seed": opts.seed, "recording": str(record),
+        "ok": ok,
+        "seed": opts.seed,
+        "recording": str(record),
         "mode": "open loop" if opts.open_loop else "closed loop",
-        "spheres": spheres, "durations_s": report.durations_s,
-        "detect_s": report.detect_s, "plan_s": report.plan_s,
+        "spheres": spheres,
+        "durations_s": report.durations_s,
+        "detect_s": report.detect_s,
+        "plan_s": report.plan_s,
         "calibration_rms_px": report.calibration_rms_px,
         "scheduler": report.scheduler,
         "max_lag_um": {str(k): round(v, 2) for k, v in report.max_lag_um.items()},
@@ -165,8 +186,10 @@ def summarise(report: RunReport, world: World, start_truth: np.ndarray, opts: De
         "robots_lost": sum(" lost:" in str(r.get("why", "")) for r in report.replans),
         "undelivered": report.undelivered_detail,
         "left_out": [d for d in report.skipped if "robot" in d],
-        "error": report.error, "wall_s": round(wall_s, 2),
-        "zenoh": f"tcp/127.0.0.1:{port}", "projector": projector,
+        "error": report.error,
+        "wall_s": round(wall_s, 2),
+        "zenoh": f"tcp/127.0.0.1:{port}",
+        "projector": projector,
         "contacts": sum(e.kind.startswith("contact") for e in world.events),
     }
 
@@ -192,14 +215,25 @@ def print_comparison(c: dict) -> None:
     closed, open_ = c["closed"], c["open"]
     rows = [("result", "OK" if closed["ok"] else "FAILED", "OK" if open_["ok"] else "FAILED")]
     for a, b in zip(closed["spheres"], open_["spheres"]):
-        rows.append((f"sphere error (robot {a['robot']} / {b['robot']}), µm", f"{a['error_um']:.1f}",
-                     f"{b['error_um']:.1f}"))
+        rows.append(
+            (f"sphere error (robot {a['robot']} / {b['robot']}), µm", f"{a['error_um']:.1f}", f"{b['error_um']:.1f}")
+        )
     for stage in ("collect", "transport", "release"):
-        rows.append((f"{stage}, s", f"{closed['durations_s'].get(stage, float('nan')):.1f}",
-                     f"{open_['durations_s'].get(stage, float('nan')):.1f}"))
+        rows.append(
+            (
+                f"{stage}, s",
+                f"{closed['durations_s'].get(stage, float('nan')):.1f}",
+                f"{open_['durations_s'].get(stage, float('nan')):.1f}",
+            )
+        )
     lag = [max(s["max_lag_um"].values(), default=float("nan")) for s in (closed, open_)]
-    rows.append(("largest lag behind a trap, µm", f"{lag[0]:.1f}" if closed["max_lag_um"] else "not measured",
-                 f"{lag[1]:.1f}" if open_["max_lag_um"] else "not measured (no camera feedback)"))
+    rows.append(
+        (
+            "largest lag behind a trap, µm",
+            f"{lag[0]:.1f}" if closed["max_lag_um"] else "not measured",
+            f"{lag[1]:.1f}" if open_["max_lag_um"] else "not measured (no camera feedback)",
+        )
+    )
     rows.append(("re-plans", str(len(closed["replans"])), str(len(open_["replans"]))))
     rows.append(("contacts", str(closed["contacts"]), str(open_["contacts"])))
     width = max(len(r[0]) for r in rows)
@@ -209,25 +243,35 @@ def print_comparison(c: dict) -> None:
 
 
 def print_summary(s: dict) -> None:
-    print(f"oetdm demo: seed {s['seed']}, {s['mode']}, {'OK' if s['ok'] else 'FAILED'}"
-          + (f" ({s['error']})" if s["error"] else ""))
+    print(
+        f"oetdm demo: seed {s['seed']}, {s['mode']}, {'OK' if s['ok'] else 'FAILED'}"
+        + (f" ({s['error']})" if s["error"] else "")
+    )
     if s["calibration_rms_px"] is not None:
-        print(f"  calibration {s['calibration_rms_px']:.3f} DMD px RMS; detection {s['detect_s'] or 0:.3f} s;"
-              f" planning {s['plan_s'] or 0:.2f} s")
+        print(
+            f"  calibration {s['calibration_rms_px']:.3f} DMD px RMS; detection {s['detect_s'] or 0:.3f} s;"
+            f" planning {s['plan_s'] or 0:.2f} s"
+        )
     for stage, d in s["durations_s"].items():
         print(f"  {stage:<10} {d:7.2f} s")
     for sp in s["spheres"]:
-        print(f"  sphere {sp['id']} (robot {sp['robot']}): ({sp['start'][0]:.0f}, {sp['start'][1]:.0f}) -> "
-              f"({sp['goal'][0]:.0f}, {sp['goal'][1]:.0f}) µm, ended {sp['error_um']:.1f} µm from its goal")
+        print(
+            f"  sphere {sp['id']} (robot {sp['robot']}): ({sp['start'][0]:.0f}, {sp['start'][1]:.0f}) -> "
+            f"({sp['goal'][0]:.0f}, {sp['goal'][1]:.0f}) µm, ended {sp['error_um']:.1f} µm from its goal"
+        )
     sch = s.get("scheduler") or {}
     if sch:
-        print(f"  ticks {sch['ticks']} (missed {sch['missed']}), render {sch['render_ms_median']:.2f} ms median,"
-              f" jitter p99 {sch['jitter_ms_p99']:.2f} ms; projector: {s['projector']}")
+        print(
+            f"  ticks {sch['ticks']} (missed {sch['missed']}), render {sch['render_ms_median']:.2f} ms median,"
+            f" jitter p99 {sch['jitter_ms_p99']:.2f} ms; projector: {s['projector']}"
+        )
     for r in s.get("replans", []):
         print(f"  re-planned: {r['why']}")
     for d in s.get("left_out", []):
         print(f"  robot {d['robot']} {d['why']}")
     for d in s.get("undelivered", []):
-        print(f"  undelivered: target {d['target']} (robot {d['robot']}): {d['why']}"
-              + (f", seen at ({d['seen_at'][0]:.0f}, {d['seen_at'][1]:.0f}) µm" if d.get("seen_at") else ""))
+        print(
+            f"  undelivered: target {d['target']} (robot {d['robot']}): {d['why']}"
+            + (f", seen at ({d['seen_at'][0]:.0f}, {d['seen_at'][1]:.0f}) µm" if d.get("seen_at") else "")
+        )
     print(f"  recording {s['recording']}; Zenoh {s['zenoh']}; {s['wall_s']:.1f} s")

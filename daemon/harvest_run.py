@@ -46,10 +46,17 @@ class HarvestRun(SwapRun):
     retries = 2  # times a target that did not arrive is collected again
     pick_within_um = 25.0  # how far from a ``near`` point its target may have drifted
 
-    def __init__(self, rig: Rig, machine: StateMachine, depots_um: list[tuple[float, float]],
-                 target_ids: list[int] | None = None, settings: RunSettings = RunSettings(),
-                 recorder=None, calibration: Calibration | None = None,
-                 near_um: list[tuple[float, float]] | None = None):
+    def __init__(
+        self,
+        rig: Rig,
+        machine: StateMachine,
+        depots_um: list[tuple[float, float]],
+        target_ids: list[int] | None = None,
+        settings: RunSettings = RunSettings(),
+        recorder=None,
+        calibration: Calibration | None = None,
+        near_um: list[tuple[float, float]] | None = None,
+    ):
         super().__init__(rig, machine, settings, recorder, calibration)
         if not depots_um:
             raise ValueError("harvest: at least one depot is needed")
@@ -63,15 +70,19 @@ class HarvestRun(SwapRun):
         s = self.settings
         radius = s.robot_shape.outer_radius
         assert self.calibration is not None  # run() calibrates (or was given one) before the work
-        self.area = working_area_from_calibration(self.calibration.dmd_to_camera, painter.dmd_shape,
-                                                  self.camera_model, s.working_margin_um)
+        self.area = working_area_from_calibration(
+            self.calibration.dmd_to_camera, painter.dmd_shape, self.camera_model, s.working_margin_um
+        )
         x0, y0, x1, y1 = self.area
-        outside = [d for d in self.depots if not (x0 + radius <= d[0] <= x1 - radius
-                                                  and y0 + radius <= d[1] <= y1 - radius)]
+        outside = [
+            d for d in self.depots if not (x0 + radius <= d[0] <= x1 - radius and y0 + radius <= d[1] <= y1 - radius)
+        ]
         if outside:
-            raise MissionError(f"harvest: depot(s) {[tuple(round(v) for v in d) for d in outside]} µm are "
-                               f"not inside the working area ({x0:.0f}, {y0:.0f})–({x1:.0f}, {y1:.0f}) µm "
-                               f"by a robot radius")
+            raise MissionError(
+                f"harvest: depot(s) {[tuple(round(v) for v in d) for d in outside]} µm are "
+                f"not inside the working area ({x0:.0f}, {y0:.0f})–({x1:.0f}, {y1:.0f}) µm "
+                f"by a robot radius"
+            )
         poses = {r.id: (r.x, r.y, r.theta) for r in sample.robots if not r.cut_by_border}
         if not poses:
             raise MissionError("harvest: no whole robot in view")
@@ -82,26 +93,31 @@ class HarvestRun(SwapRun):
             wanted = sorted(targets) if self.target_ids is None else self.target_ids
         unknown = [i for i in wanted if i not in targets]
         if unknown:
-            raise MissionError(f"harvest: no target with id {unknown} in this detection "
-                               f"(ids 0–{len(targets) - 1})")
+            raise MissionError(f"harvest: no target with id {unknown} in this detection (ids 0–{len(targets) - 1})")
         order = list(targets)
         reachable = {order[i] for i in self._reachable([targets[k] for k in order], occ)}
         at_depot = {i for i in wanted if min(math.dist(targets[i], d) for d in self.depots) < 2 * radius}
-        self.report.skipped = ([{"target": i, "why": "already at a depot"} for i in sorted(at_depot)]
-                               + [{"target": i, "why": "no robot can sit on it (debris, another target "
-                                   "or the edge of the working area too near)"}
-                                  for i in wanted if i not in reachable and i not in at_depot])
+        self.report.skipped = [{"target": i, "why": "already at a depot"} for i in sorted(at_depot)] + [
+            {
+                "target": i,
+                "why": "no robot can sit on it (debris, another target or the edge of the working area too near)",
+            }
+            for i in wanted
+            if i not in reachable and i not in at_depot
+        ]
         todo = [i for i in wanted if i in reachable and i not in at_depot]
         t0 = time.perf_counter()
         order_items = await anyio.to_thread.run_sync(
-            lambda: harvest_order([targets[i] for i in todo], self.depots, len(poses), (x1 - x0, y1 - y0)))
+            lambda: harvest_order([targets[i] for i in todo], self.depots, len(poses), (x1 - x0, y1 - y0))
+        )
         self.report.plan_s = round(time.perf_counter() - t0, 3)
         queue = [HarvestItem(todo[it.target], it.depot) for it in order_items]
         robots_px = [r for r in scene.robots if not r.cut_by_border]
         self._robot_ids = sorted(poses)
         delivered: list[SwapTask] = []
-        self.machine.update_progress("harvest planned", targets=len(queue), delivered=0,
-                                     skipped=len(self.report.skipped))
+        self.machine.update_progress(
+            "harvest planned", targets=len(queue), delivered=0, skipped=len(self.report.skipped)
+        )
         n = 0
         tries: dict[int, int] = {}
         while queue:
@@ -145,48 +161,72 @@ class HarvestRun(SwapRun):
                 tries[t.target] = tries.get(t.target, 0) + 1
                 if where is None or tries[t.target] > self.retries:
                     self.report.undelivered.append(t.target)
-                    self.report.undelivered_detail.append({
-                        "target": t.target, "robot": t.robot, "goal": [round(v, 1) for v in t.drop],
-                        "seen_at": [round(v, 1) for v in where] if where is not None else None,
-                        "error_um": round(math.dist(where, t.drop), 1) if where is not None else None,
-                        "why": (f"did not arrive in {tries[t.target]} tries" if where is not None
-                                else "lost from view: not seen on its way to the depot")})
+                    self.report.undelivered_detail.append(
+                        {
+                            "target": t.target,
+                            "robot": t.robot,
+                            "goal": [round(v, 1) for v in t.drop],
+                            "seen_at": [round(v, 1) for v in where] if where is not None else None,
+                            "error_um": round(math.dist(where, t.drop), 1) if where is not None else None,
+                            "why": (
+                                f"did not arrive in {tries[t.target]} tries"
+                                if where is not None
+                                else "lost from view: not seen on its way to the depot"
+                            ),
+                        }
+                    )
                     log.error("harvest: a target was lost on its way", target=t.target, seen_at=where)
                     continue
                 targets[t.target] = where
                 again.append(HarvestItem(t.target, depot_of[t.target]))
-                self.report.replans.append({"why": f"target {t.target} did not arrive; collecting it again",
-                                            "at": [round(v, 1) for v in where]})
+                self.report.replans.append(
+                    {
+                        "why": f"target {t.target} did not arrive; collecting it again",
+                        "at": [round(v, 1) for v in where],
+                    }
+                )
             queue = again + queue
             self.machine.update_progress("round done", round=n, delivered=len(delivered), left=len(queue))
             log.info("harvest round done", round=n, delivered=len(delivered), left=len(queue))
         self.report.tasks = delivered
         self.report.rounds = n
 
-    def _round(self, queue: list[HarvestItem], poses, targets, occ: OccupancyGrid,
-               refused: list[tuple[float, float]] | tuple[tuple[float, float], ...] = ()) -> list[SwapTask]:
+    def _round(
+        self,
+        queue: list[HarvestItem],
+        poses,
+        targets,
+        occ: OccupancyGrid,
+        refused: list[tuple[float, float]] | tuple[tuple[float, float], ...] = (),
+    ) -> list[SwapTask]:
         """This round's tasks: targets robots can sit on all at once, each robot to one,
         each target to a free release point near its depot (not near a ``refused`` one)."""
         s = self.settings
         radius = s.robot_shape.outer_radius
         apart = 2 * radius + 30.0
         items = next_round(queue, targets, len(poses), apart)
-        pairs = assign_round({k: p[:2] for k, p in poses.items()}, {it.target: targets[it.target] for it in items},
-                             {it.target: targets[it.target] for it in items})
+        pairs = assign_round(
+            {k: p[:2] for k, p in poses.items()},
+            {it.target: targets[it.target] for it in items},
+            {it.target: targets[it.target] for it in items},
+        )
         busy = {t.robot for t in pairs}
         moved = {t.target for t in pairs}
         # A robot on a slot stays beyond its reach of attraction (about 60 µm past its rim)
         # from the targets already released near it.
         keep = radius + s.target_radius_um + 60.0
-        clear = ([(x, y, keep) for i, (x, y) in targets.items() if i not in moved]
-                 + [(x, y, apart) for k, (x, y, _) in poses.items() if k not in busy]
-                 + [(x, y, radius) for x, y in refused])
+        clear = (
+            [(x, y, keep) for i, (x, y) in targets.items() if i not in moved]
+            + [(x, y, apart) for k, (x, y, _) in poses.items() if k not in busy]
+            + [(x, y, radius) for x, y in refused]
+        )
         drops: dict[int, tuple[float, float]] = {}
         taken: list[tuple[float, float]] = []
         for depot in sorted({it.depot for it in items}):
             mine = [t for t in pairs if next(it.depot for it in items if it.target == t.target) == depot]
-            slots = depot_slots(self.depots[depot], len(mine), clear + [(x, y, apart) for x, y in taken], occ,
-                                self.area, radius, apart)
+            slots = depot_slots(
+                self.depots[depot], len(mine), clear + [(x, y, apart) for x, y in taken], occ, self.area, radius, apart
+            )
             # nearest slot to each pick, one each
             for t in sorted(mine, key=lambda t: math.dist(t.pick, self.depots[depot])):
                 best = min(slots, key=lambda p: math.dist(p, t.pick))

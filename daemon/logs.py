@@ -15,8 +15,13 @@ from typing import TextIO
 import structlog
 import structlog.tracebacks
 
-LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNING,
-          "error": logging.ERROR, "critical": logging.CRITICAL}
+LEVELS = {
+    "debug": logging.DEBUG,
+    "info": logging.INFO,
+    "warning": logging.WARNING,
+    "error": logging.ERROR,
+    "critical": logging.CRITICAL,
+}
 
 
 def under_systemd(env: Mapping[str, str] | None = None) -> bool:
@@ -25,8 +30,7 @@ def under_systemd(env: Mapping[str, str] | None = None) -> bool:
     return bool(env.get("JOURNAL_STREAM") or env.get("INVOCATION_ID"))
 
 
-def configure_logging(json: bool | None = None, level: str = "info",
-                      stream: TextIO | None = None) -> None:
+def configure_logging(json: bool | None = None, level: str = "info", stream: TextIO | None = None) -> None:
     """Configure structlog for the process. ``json=None``: JSON lines under systemd,
     console otherwise. Lines go to ``stream`` (default stderr)."""
     if level not in LEVELS:
@@ -42,11 +46,16 @@ def configure_logging(json: bool | None = None, level: str = "info",
     # occupancy maps, hundreds of lines per error in the journal.
     if use_json:
         no_locals = structlog.tracebacks.ExceptionDictTransformer(show_locals=False)
-        processors += [structlog.processors.ExceptionRenderer(no_locals),
-                       structlog.processors.JSONRenderer(sort_keys=False)]
+        processors += [
+            structlog.processors.ExceptionRenderer(no_locals),
+            structlog.processors.JSONRenderer(sort_keys=False),
+        ]
     else:
-        processors += [structlog.dev.ConsoleRenderer(colors=(stream or sys.stderr).isatty(),
-                                                     exception_formatter=structlog.dev.plain_traceback)]
+        processors += [
+            structlog.dev.ConsoleRenderer(
+                colors=(stream or sys.stderr).isatty(), exception_formatter=structlog.dev.plain_traceback
+            )
+        ]
     structlog.configure(
         processors=processors,
         wrapper_class=structlog.make_filtering_bound_logger(LEVELS[level]),

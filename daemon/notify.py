@@ -96,9 +96,12 @@ def _watchdog_usec(env: Mapping[str, str]) -> int | None:
     return usec if usec > 0 else None
 
 
-async def watchdog_loop(notifier: Notifier, healthy: Callable[[], bool],
-                        interval_s: float | None = None,
-                        describe: Callable[[], str] | None = None) -> None:
+async def watchdog_loop(
+    notifier: Notifier,
+    healthy: Callable[[], bool],
+    interval_s: float | None = None,
+    describe: Callable[[], str] | None = None,
+) -> None:
     """Send ``WATCHDOG=1`` every ``interval_s`` (default: half of ``WATCHDOG_USEC``) while
     ``healthy()``; otherwise skip it (and say why in ``STATUS``, from ``describe()``).
     Returns at once when there is no watchdog."""

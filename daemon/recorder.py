@@ -60,14 +60,15 @@ def default_blueprint() -> rrb.Blueprint:
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial2DView(name="camera", origin="/",
-                                  contents=["camera/**", "detections/**",
-                                            "- detections/sample/**"]),
+                rrb.Spatial2DView(
+                    name="camera", origin="/", contents=["camera/**", "detections/**", "- detections/sample/**"]
+                ),
                 rrb.Spatial2DView(name="projector", origin="projector"),
             ),
             rrb.Vertical(
-                rrb.Spatial2DView(name="sample (µm)", origin="/",
-                                  contents=["plan/**", "robots/**", "detections/sample/**"]),
+                rrb.Spatial2DView(
+                    name="sample (µm)", origin="/", contents=["plan/**", "robots/**", "detections/sample/**"]
+                ),
                 rrb.TimeSeriesView(name="timing", origin="timing"),
                 rrb.TextLogView(name="events", origin="events"),
             ),
@@ -77,8 +78,7 @@ def default_blueprint() -> rrb.Blueprint:
     )
 
 
-def save_with_blueprint(rec: rr.RecordingStream, path: Path, blueprint: rrb.BlueprintLike,
-                        app_id: str) -> None:
+def save_with_blueprint(rec: rr.RecordingStream, path: Path, blueprint: rrb.BlueprintLike, app_id: str) -> None:
     """``rec.save(path, default_blueprint=blueprint)``, leaving no stream behind.
 
     ``save`` logs the blueprint into a stream of its own whose memory sink refers back to
@@ -87,14 +87,15 @@ def save_with_blueprint(rec: rr.RecordingStream, path: Path, blueprint: rrb.Blue
     disconnected once the file sink holds the blueprint, so the next
     :func:`sweep_orphaned_streams` frees it. (The in-memory blueprint is drained by the sink
     that reads it, so it cannot be made once and shared.)"""
-    stream = rr.RecordingStream._from_native(bindings.new_blueprint(
-        application_id=app_id, make_default=False, make_thread_default=False,
-        default_enabled=True))
+    stream = rr.RecordingStream._from_native(
+        bindings.new_blueprint(
+            application_id=app_id, make_default=False, make_thread_default=False, default_enabled=True
+        )
+    )
     try:
         stream.set_time("blueprint", sequence=0)
         blueprint.to_blueprint()._log_to_stream(stream)
-        bindings.save(path=str(path), default_blueprint=stream.memory_recording().storage,
-                      recording=rec.to_native())
+        bindings.save(path=str(path), default_blueprint=stream.memory_recording().storage, recording=rec.to_native())
     finally:
         stream.disconnect()  # drops the memory sink, and with it the reference back
         del stream  # the only reference from Python: freed here, in this thread
@@ -160,12 +161,21 @@ class Recorder:
     #: call on its stream for good (seen: a flush, a close, the exit's shutdown).
     reserve_bytes = 4 * 2**20
 
-    def __init__(self, path: str | Path, *, run_id: str, app_id: str = "oetdm",
-                 queue_size: int = 64, preview_hz: float = 2.0, preview_bin: int = 4,
-                 pattern_hz: float = 2.0, flush_every_s: float = 1.0,
-                 blueprint: rrb.Blueprint | None = None,
-                 clock: Callable[[], float] = time.monotonic,
-                 on_fault: Callable[[str], None] | None = None) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        run_id: str,
+        app_id: str = "oetdm",
+        queue_size: int = 64,
+        preview_hz: float = 2.0,
+        preview_bin: int = 4,
+        pattern_hz: float = 2.0,
+        flush_every_s: float = 1.0,
+        blueprint: rrb.Blueprint | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        on_fault: Callable[[str], None] | None = None,
+    ) -> None:
         self.path = Path(path)
         self.run_id = run_id
         self.stats = RecorderStats()
@@ -214,8 +224,7 @@ class Recorder:
         """Queue a detection result (robots, targets, debris) in the scene's frame."""
         return self._put(_Record("detections", self._now(t), scene))
 
-    def log_plan(self, paths: Mapping[Any, Sequence[Sequence[float]]],
-                 t: float | None = None) -> bool:
+    def log_plan(self, paths: Mapping[Any, Sequence[Sequence[float]]], t: float | None = None) -> bool:
         """Queue planned paths ``{robot id: [[t, x, y], ...]}`` (sample frame, µm, s)."""
         frozen = {k: np.asarray(v, dtype=np.float64).reshape(-1, 3) for k, v in paths.items()}
         return self._put(_Record("plan", self._now(t), frozen))
@@ -344,8 +353,12 @@ class Recorder:
         threading.Thread(target=disconnect, name=f"recorder-close-{self.run_id}", daemon=True).start()
         if done.wait(timeout_s):
             return True
-        log.error("recording file not closed: rerun's writer is stuck", run_id=self.run_id,
-                  path=str(self.path), waited_s=timeout_s)
+        log.error(
+            "recording file not closed: rerun's writer is stuck",
+            run_id=self.run_id,
+            path=str(self.path),
+            waited_s=timeout_s,
+        )
         return False
 
     def _flush(self) -> None:
@@ -380,9 +393,14 @@ class Recorder:
             return False
         if free - self._unflushed_bytes - size >= self.reserve_bytes:
             return True
-        self._stop(OSError(errno.ENOSPC, f"the disk is full: a {size / 2**20:.1f} MiB record would "
-                                         f"leave less than the recording's reserve of "
-                                         f"{self.reserve_bytes / 2**20:.0f} MiB"))
+        self._stop(
+            OSError(
+                errno.ENOSPC,
+                f"the disk is full: a {size / 2**20:.1f} MiB record would "
+                f"leave less than the recording's reserve of "
+                f"{self.reserve_bytes / 2**20:.0f} MiB",
+            )
+        )
         return False
 
     def _stop(self, exc: BaseException) -> None:
@@ -432,24 +450,26 @@ class Recorder:
         robots = scene.robots
         centres = np.array([r.xy for r in robots], dtype=np.float32).reshape(-1, 2)
         radii = np.array([r.radius for r in robots], dtype=np.float32)
-        self._rec.log(f"{base}/robots", rr.Ellipses2D(centers=centres,
-                                                      half_sizes=np.stack([radii, radii], -1),
-                                                      colors=[0, 200, 255]))
-        heads = np.array([[np.cos(r.theta) * r.radius, np.sin(r.theta) * r.radius]
-                          for r in robots], dtype=np.float32).reshape(-1, 2)
-        self._rec.log(f"{base}/headings", rr.Arrows2D(origins=centres, vectors=heads,
-                                                      colors=[0, 200, 255]))
+        self._rec.log(
+            f"{base}/robots",
+            rr.Ellipses2D(centers=centres, half_sizes=np.stack([radii, radii], -1), colors=[0, 200, 255]),
+        )
+        heads = np.array(
+            [[np.cos(r.theta) * r.radius, np.sin(r.theta) * r.radius] for r in robots], dtype=np.float32
+        ).reshape(-1, 2)
+        self._rec.log(f"{base}/headings", rr.Arrows2D(origins=centres, vectors=heads, colors=[0, 200, 255]))
         tc = np.array([t.xy for t in scene.targets], dtype=np.float32).reshape(-1, 2)
         tr = np.array([t.radius for t in scene.targets], dtype=np.float32)
-        self._rec.log(f"{base}/targets", rr.Ellipses2D(centers=tc, half_sizes=np.stack([tr, tr], -1),
-                                                       colors=[255, 200, 0]))
+        self._rec.log(
+            f"{base}/targets", rr.Ellipses2D(centers=tc, half_sizes=np.stack([tr, tr], -1), colors=[255, 200, 0])
+        )
         boxes = np.array([d.bbox for d in scene.debris], dtype=np.float32).reshape(-1, 4)
-        self._rec.log(f"{base}/debris", rr.Boxes2D(mins=boxes[:, :2], sizes=boxes[:, 2:] - boxes[:, :2],
-                                                   colors=[255, 60, 60]))
+        self._rec.log(
+            f"{base}/debris", rr.Boxes2D(mins=boxes[:, :2], sizes=boxes[:, 2:] - boxes[:, :2], colors=[255, 60, 60])
+        )
         for r in robots:
             if r.id >= 0:
-                self._rec.log(f"robots/{r.id}", rr.Points2D([r.xy], radii=[r.radius],
-                                                            labels=[str(r.id)]))
+                self._rec.log(f"robots/{r.id}", rr.Points2D([r.xy], radii=[r.radius], labels=[str(r.id)]))
 
     def _write_plan(self, paths: Mapping[Any, np.ndarray]) -> None:
         for rid, path in paths.items():
@@ -466,16 +486,19 @@ class Recorder:
         self._rec.log("state", rr.TextDocument(json.dumps(state, indent=1, default=str)))
 
     def _write_event(self, event: dict) -> None:
-        text = (f"{event['from']} -> {event['to']}: {event.get('reason', '')}"
-                if "from" in event and "to" in event else json.dumps(event, default=str))
+        text = (
+            f"{event['from']} -> {event['to']}: {event.get('reason', '')}"
+            if "from" in event and "to" in event
+            else json.dumps(event, default=str)
+        )
         level = "WARN" if str(event.get("reason", "")).startswith("fault") else "INFO"
         self._rec.log("events", rr.TextLog(text, level=level))
 
     def _write_metadata(self, metadata: dict) -> None:
-        flat = {k: v if isinstance(v, (bool, int, float, str)) else json.dumps(v, default=str)
-                for k, v in metadata.items()}
+        flat = {
+            k: v if isinstance(v, (bool, int, float, str)) else json.dumps(v, default=str) for k, v in metadata.items()
+        }
         self._rec.send_property("run", rr.AnyValues(drop_untyped_nones=True, **flat))
-
 
 
 def _payload_bytes(payload: Any) -> int:

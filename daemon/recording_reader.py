@@ -67,7 +67,7 @@ def read_recording(path: str | Path) -> RecordingSummary:
     for chunk in chunks:
         entity = chunk.entity_path.lstrip("/")
         if entity == PROPERTIES or entity.startswith(PROPERTIES + "/"):
-            prop = entity[len(PROPERTIES) + 1:] or "recording"
+            prop = entity[len(PROPERTIES) + 1 :] or "recording"
             for row in chunk.to_record_batch().to_pylist():
                 for key, value in row.items():
                     if key == "rerun.controls.RowId":
@@ -78,10 +78,17 @@ def read_recording(path: str | Path) -> RecordingSummary:
             continue
         (static if chunk.is_static else rows)[entity] += chunk.num_rows
     first = recordings[0]
-    return RecordingSummary(path=path, application_id=first.application_id,
-                            recording_id=first.recording_id, recording_name=name,
-                            rows=dict(rows), static_rows=dict(static), properties=dict(props),
-                            blueprints=len(reader.blueprints()), complete=complete)
+    return RecordingSummary(
+        path=path,
+        application_id=first.application_id,
+        recording_id=first.recording_id,
+        recording_name=name,
+        rows=dict(rows),
+        static_rows=dict(static),
+        properties=dict(props),
+        blueprints=len(reader.blueprints()),
+        complete=complete,
+    )
 
 
 def column_values(path: str | Path, entity: str, column: str) -> list[Any]:

@@ -54,8 +54,7 @@ def default_config_keys(limits: Limits) -> dict[str, ConfigKey]:
     return {
         "speed_um_s": ConfigKey(float, 1.0, limits.max_speed_um_s, "pattern speed, µm/s"),
         "preview_hz": ConfigKey(float, 0.0, 30.0, "preview frame rate on the bus, Hz"),
-        "record_full_frame_s": ConfigKey(float, 0.0, 3600.0,
-                                         "period of full frames in the recording, s (0: never)"),
+        "record_full_frame_s": ConfigKey(float, 0.0, 3600.0, "period of full frames in the recording, s (0: never)"),
         "closed_loop": ConfigKey(bool, doc="correct patterns from tracking"),
         "hold_annuli": ConfigKey(bool, doc="annuli hold targets in collect/release"),
         "annulus_radius_um": ConfigKey(float, 5.0, 100.0, "annulus inner radius, µm"),
@@ -74,14 +73,16 @@ def _show(value: Any, width: int = 40) -> str:
 
 
 def _typename(value: Any) -> str:
-    return "null" if value is None else {dict: "object", list: "array", str: "string",
-                                          bool: "boolean"}.get(type(value), type(value).__name__)
+    return (
+        "null"
+        if value is None
+        else {dict: "object", list: "array", str: "string", bool: "boolean"}.get(type(value), type(value).__name__)
+    )
 
 
 def _int_value(value: Any, where: str, low: int, high: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
-        raise RequestError(f"{where}: expected an integer in [{low}, {high}], got "
-                           f"{_typename(value)} {_show(value)}")
+        raise RequestError(f"{where}: expected an integer in [{low}, {high}], got {_typename(value)} {_show(value)}")
     if not low <= value <= high:
         raise RequestError(f"{where}: expected an integer in [{low}, {high}], got {_show(value)}")
     return value
@@ -121,8 +122,7 @@ def _point(value: Any, where: str, limits: Limits) -> tuple[float, float]:
     if limits.area_um is not None:
         x0, y0, x1, y1 = limits.area_um
         if not (x0 <= x <= x1 and y0 <= y <= y1):
-            raise RequestError(f"{where}: expected a point inside {list(limits.area_um)} µm, "
-                               f"got [{x:g}, {y:g}]")
+            raise RequestError(f"{where}: expected a point inside {list(limits.area_um)} µm, got [{x:g}, {y:g}]")
     return (x, y)
 
 
@@ -132,8 +132,9 @@ def _text(value: str, where: str) -> str:
     try:
         value.encode("utf-8")
     except UnicodeEncodeError:
-        raise RequestError(f"{where}: expected valid Unicode text, got a lone surrogate "
-                           f"(an unpaired \\ud800-\\udfff escape)") from None
+        raise RequestError(
+            f"{where}: expected valid Unicode text, got a lone surrogate (an unpaired \\ud800-\\udfff escape)"
+        ) from None
     return value
 
 
@@ -175,9 +176,11 @@ class SwapRequest(Request):
     @classmethod
     def parse(cls, data: Mapping[str, Any], limits: Limits = Limits()) -> SwapRequest:
         _only_fields(cls.verb, data, cls.fields)
-        return cls(robots=_int(data, "robots", 1, limits.max_robots),
-                   seed=_int(data, "seed", 0, 2**32 - 1),
-                   speed_um_s=_speed(data, limits))
+        return cls(
+            robots=_int(data, "robots", 1, limits.max_robots),
+            seed=_int(data, "seed", 0, 2**32 - 1),
+            speed_um_s=_speed(data, limits),
+        )
 
 
 @dataclass(frozen=True)
@@ -199,16 +202,23 @@ class HarvestRequest(Request):
         _only_fields(cls.verb, data, cls.fields)
         depots = data.get("depots")
         if not isinstance(depots, list) or not depots:
-            raise RequestError(f"depots: expected a non-empty array of [x, y] µm, got "
-                               f"{_typename(depots)}" + (" (empty)" if depots == [] else ""))
+            raise RequestError(
+                f"depots: expected a non-empty array of [x, y] µm, got "
+                f"{_typename(depots)}" + (" (empty)" if depots == [] else "")
+            )
         if len(depots) > limits.max_depots:
             raise RequestError(f"depots: expected at most {limits.max_depots}, got {len(depots)}")
         points = tuple(_point(p, f"depots[{i}]", limits) for i, p in enumerate(depots))
         if data.get("targets") is not None and data.get("near") is not None:
-            raise RequestError("targets and near: give one of them (ids, or points to pick the "
-                               "nearest target at), not both")
-        return cls(depots=points, targets=_target_ids(data.get("targets"), limits),
-                   near=_near_points(data.get("near"), limits), speed_um_s=_speed(data, limits))
+            raise RequestError(
+                "targets and near: give one of them (ids, or points to pick the nearest target at), not both"
+            )
+        return cls(
+            depots=points,
+            targets=_target_ids(data.get("targets"), limits),
+            near=_near_points(data.get("near"), limits),
+            speed_um_s=_speed(data, limits),
+        )
 
 
 def _target_ids(targets: Any, limits: Limits) -> tuple[int, ...] | None:
@@ -228,8 +238,9 @@ def _near_points(near: Any, limits: Limits) -> tuple[tuple[float, float], ...] |
     if near is None:
         return None
     if not isinstance(near, list) or not near:
-        raise RequestError(f"near: expected a non-empty array of [x, y] µm, got {_typename(near)}"
-                           + (" (empty)" if near == [] else ""))
+        raise RequestError(
+            f"near: expected a non-empty array of [x, y] µm, got {_typename(near)}" + (" (empty)" if near == [] else "")
+        )
     if len(near) > limits.max_targets:
         raise RequestError(f"near: expected at most {limits.max_targets} points, got {len(near)}")
     return tuple(_point(p, f"near[{i}]", limits) for i, p in enumerate(near))
@@ -266,8 +277,7 @@ class AbortRequest(Request):
         _only_fields(cls.verb, data, cls.fields)
         reason = data.get("reason", "")
         if not isinstance(reason, str) or len(reason) > 200:
-            raise RequestError(f"reason: expected a string of at most 200 characters, got "
-                               f"{_typename(reason)}")
+            raise RequestError(f"reason: expected a string of at most 200 characters, got {_typename(reason)}")
         return cls(reason=_text(reason, "reason"))
 
 
@@ -293,8 +303,9 @@ class ConfigRequest(Request):
         return bool(self.set)
 
     @classmethod
-    def parse(cls, data: Mapping[str, Any], limits: Limits = Limits(),
-              keys: Mapping[str, ConfigKey] | None = None) -> ConfigRequest:
+    def parse(
+        cls, data: Mapping[str, Any], limits: Limits = Limits(), keys: Mapping[str, ConfigKey] | None = None
+    ) -> ConfigRequest:
         _only_fields(cls.verb, data, cls.fields)
         changes = data.get("set", {})
         if not isinstance(changes, dict):
@@ -315,8 +326,18 @@ class ConfigRequest(Request):
 
 
 REQUEST_TYPES: Mapping[str, type[Request]] = {
-    r.verb: r for r in (SwapRequest, HarvestRequest, DetectRequest, CalibrateRequest,
-                        PauseRequest, ResumeRequest, AbortRequest, StatusRequest, ConfigRequest)
+    r.verb: r
+    for r in (
+        SwapRequest,
+        HarvestRequest,
+        DetectRequest,
+        CalibrateRequest,
+        PauseRequest,
+        ResumeRequest,
+        AbortRequest,
+        StatusRequest,
+        ConfigRequest,
+    )
 }
 VERBS = tuple(REQUEST_TYPES)
 
@@ -327,8 +348,7 @@ def decode_payload(payload: bytes | str | None, limits: Limits = Limits()) -> di
         return {}
     raw = payload.encode() if isinstance(payload, str) else bytes(payload)
     if len(raw) > limits.max_payload_bytes:
-        raise RequestError(f"payload: expected at most {limits.max_payload_bytes} bytes, "
-                           f"got {len(raw)}")
+        raise RequestError(f"payload: expected at most {limits.max_payload_bytes} bytes, got {len(raw)}")
     if not raw.strip():
         return {}
     try:
@@ -346,8 +366,12 @@ def decode_payload(payload: bytes | str | None, limits: Limits = Limits()) -> di
     return data
 
 
-def parse_command(verb: str, payload: bytes | str | None, limits: Limits = Limits(),
-                  config_keys: Mapping[str, ConfigKey] | None = None) -> Request:
+def parse_command(
+    verb: str,
+    payload: bytes | str | None,
+    limits: Limits = Limits(),
+    config_keys: Mapping[str, ConfigKey] | None = None,
+) -> Request:
     """Validate one command; raises :class:`RequestError`."""
     cls = REQUEST_TYPES.get(verb)
     if cls is None:
@@ -356,4 +380,3 @@ def parse_command(verb: str, payload: bytes | str | None, limits: Limits = Limit
     if cls is ConfigRequest:
         return ConfigRequest.parse(data, limits, config_keys)
     return cls.parse(data, limits)
-

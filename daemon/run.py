@@ -120,8 +120,14 @@ class SwapRun:
     #: Hold the targets that are not being moved in annuli through every stage.
     hold_others: bool = False
 
-    def __init__(self, rig: Rig, machine: StateMachine, settings: RunSettings = RunSettings(),
-                 recorder=None, calibration: Calibration | None = None):
+    def __init__(
+        self,
+        rig: Rig,
+        machine: StateMachine,
+        settings: RunSettings = RunSettings(),
+        recorder=None,
+        calibration: Calibration | None = None,
+    ):
         self.rig = rig
         self.machine = machine
         self.settings = settings
@@ -165,8 +171,12 @@ class SwapRun:
     def _resume_if_unattended(self) -> None:
         """After a camera hold, with ``resume_when_camera_back``: go on as an operator would."""
         fault = self.machine.snapshot.last_fault
-        if (self.settings.resume_when_camera_back and self.machine.state is State.HOLDING
-                and fault is not None and fault.source == "camera"):
+        if (
+            self.settings.resume_when_camera_back
+            and self.machine.state is State.HOLDING
+            and fault is not None
+            and fault.source == "camera"
+        ):
             log.info("camera answers again: the unattended run goes on")
             self.resume_by_operator("camera back (unattended run)")
 
@@ -202,8 +212,9 @@ class SwapRun:
 
         cal = await anyio.to_thread.run_sync(run_calibration, show, grab, shape, CalibrationParams())
         if cal.rms_px > self.settings.max_calibration_rms_px:
-            raise MissionError(f"calibration residual {cal.rms_px:.2f} DMD px RMS is above "
-                               f"{self.settings.max_calibration_rms_px} px")
+            raise MissionError(
+                f"calibration residual {cal.rms_px:.2f} DMD px RMS is above {self.settings.max_calibration_rms_px} px"
+            )
         self.report.calibration_rms_px = float(cal.rms_px)
         log.info("calibrated", rms_px=cal.rms_px, max_px=cal.max_px)
         return cal
@@ -218,8 +229,10 @@ class SwapRun:
         frame = await self._snap()
         scene = await anyio.to_thread.run_sync(lambda: detect(frame, DetectionParams(), keep_masks=True))
         self.report.detect_s = float(scene.extras["seconds"])
-        scene = scene.with_(robots=tuple(replace(r, id=i) for i, r in enumerate(scene.robots)),
-                            targets=tuple(replace(t, id=i) for i, t in enumerate(scene.targets)))
+        scene = scene.with_(
+            robots=tuple(replace(r, id=i) for i, r in enumerate(scene.robots)),
+            targets=tuple(replace(t, id=i) for i, t in enumerate(scene.targets)),
+        )
         cam = await self._camera(frame)
         self.camera_model = cam
         occ = occupancy_from_mask(scene.extras["debris_mask"], cam, self.settings.occupancy_resolution_um)
@@ -227,8 +240,13 @@ class SwapRun:
         if self.recorder is not None:
             self.recorder.log_frame(frame, full=True)
             self.recorder.log_detections(scene)
-        log.info("detected", robots=len(scene.robots), targets=len(scene.targets),
-                 debris=len(scene.debris), seconds=scene.extras["seconds"])
+        log.info(
+            "detected",
+            robots=len(scene.robots),
+            targets=len(scene.targets),
+            debris=len(scene.debris),
+            seconds=scene.extras["seconds"],
+        )
         return scene, sample, occ
 
     def plan(self, sample: Scene, occ: OccupancyGrid, painter: PatternPainter) -> list[StagePlan]:
@@ -239,8 +257,9 @@ class SwapRun:
             raise MissionError("no whole robot in view")
         targets = [(t.x, t.y) for t in sample.targets]
         assert self.calibration is not None  # run() calibrates (or was given one) before it plans
-        self.area = working_area_from_calibration(self.calibration.dmd_to_camera, painter.dmd_shape,
-                                                  self.camera_model, s.working_margin_um)
+        self.area = working_area_from_calibration(
+            self.calibration.dmd_to_camera, painter.dmd_shape, self.camera_model, s.working_margin_um
+        )
         radius = s.robot_shape.outer_radius
         candidates = self._reachable(targets, occ)
         swapping = dict(robots)
@@ -285,23 +304,38 @@ class SwapRun:
     def _reachable(self, targets: list[tuple[float, float]], occ: OccupancyGrid) -> list[int]:
         """Indices of the targets a robot can sit on and reach by a straight run-in."""
         radius = self.settings.robot_shape.outer_radius
-        return reachable_targets(targets, occ, radius, self.area,
-                                 run_in_um=self._mission.run_in_factor * radius)
+        return reachable_targets(targets, occ, radius, self.area, run_in_um=self._mission.run_in_factor * radius)
 
-    def _plan_from(self, robots: dict[int, tuple[float, float, float]], occ: OccupancyGrid,
-                   stage: str, carrying: frozenset[int] = frozenset()) -> list[StagePlan]:
+    def _plan_from(
+        self,
+        robots: dict[int, tuple[float, float, float]],
+        occ: OccupancyGrid,
+        stage: str,
+        carrying: frozenset[int] = frozenset(),
+    ) -> list[StagePlan]:
         """The remaining stages from ``stage`` on, for robots at the given poses;
         ``carrying``: robots that hold their target already and wait through a collect."""
         s = self.settings
         busy = {t.robot for t in self.report.tasks}
         idle = {k: p for k, p in robots.items() if k not in busy}
         if idle:  # robots without a task stand still, as obstacles to the others
-            occ = OccupancyGrid(blocked_with_targets(
-                occ, [(x, y, s.robot_shape.outer_radius) for x, y, _ in idle.values()]),
-                occ.resolution_um, occ.origin_um)
-        stages = plan_swap({k: p for k, p in robots.items() if k in busy}, self.report.tasks, self.others,
-                           occ, self.area, s.robot_shape.outer_radius, s.target_radius_um,
-                           self._mission, from_stage=stage, carrying=carrying)
+            occ = OccupancyGrid(
+                blocked_with_targets(occ, [(x, y, s.robot_shape.outer_radius) for x, y, _ in idle.values()]),
+                occ.resolution_um,
+                occ.origin_um,
+            )
+        stages = plan_swap(
+            {k: p for k, p in robots.items() if k in busy},
+            self.report.tasks,
+            self.others,
+            occ,
+            self.area,
+            s.robot_shape.outer_radius,
+            s.target_radius_um,
+            self._mission,
+            from_stage=stage,
+            carrying=carrying,
+        )
         for st in stages:
             for k, (x, y, th) in idle.items():
                 st.tracks[k] = PoseTrack(np.array([[0.0, x, y, th]]))
@@ -319,8 +353,9 @@ class SwapRun:
         elif self._caged_where_left:
             st.hold_always = list(st.hold_always) + list(self._caged_where_left)
 
-    async def execute(self, stages: list[StagePlan], first_poses: list[tuple[float, float, float]],
-                      robots_px, look_first: bool = True) -> None:
+    async def execute(
+        self, stages: list[StagePlan], first_poses: list[tuple[float, float, float]], robots_px, look_first: bool = True
+    ) -> None:
         """Hold the robots in their first traps, then run the stages as barriers. In closed
         loop, targets that drifted before collection are re-planned for, and a lost robot
         is re-detected, caught again where it is, and its stage re-planned."""
@@ -367,7 +402,8 @@ class SwapRun:
                 finally:
                     self._stage = None
                 self.report.durations_s[st.name] = round(
-                    self.report.durations_s.get(st.name, 0.0) + time.monotonic() - t0, 3)
+                    self.report.durations_s.get(st.name, 0.0) + time.monotonic() - t0, 3
+                )
                 stages = stages[1:]
             tg.cancel_scope.cancel()
 
@@ -392,8 +428,9 @@ class SwapRun:
             stages = await anyio.to_thread.run_sync(self._plan_from, robots, self.occupancy, "collect")
         except MissionError as exc:
             self.report.tasks = planned  # the first plan still holds every target in its annulus
-            self.report.replans.append({"why": f"target drift; re-plan failed, first plan kept ({exc})",
-                                        "targets": moved})
+            self.report.replans.append(
+                {"why": f"target drift; re-plan failed, first plan kept ({exc})", "targets": moved}
+            )
             return stages
         self.report.replans.append({"why": "target drift", "targets": moved})
         return stages
@@ -421,8 +458,13 @@ class SwapRun:
         own_fault = self.machine.snapshot.last_fault
         if isinstance(lost, CargoLost):
             self._lost_from[lost.target] = "slipped out of its robot in transport"
-            event = {"kind": "cargo_lost", "robot": lost.robot, "target": lost.target, "state": lost.state,
-                     "stage": stage.name}
+            event = {
+                "kind": "cargo_lost",
+                "robot": lost.robot,
+                "target": lost.target,
+                "state": lost.state,
+                "stage": stage.name,
+            }
             log.warning("a carried target left its chamber, holding", **event)
             if self.recorder is not None:
                 self.recorder.log_event(event)
@@ -435,8 +477,9 @@ class SwapRun:
         if found is None:
             seen = [(round(r.x), round(r.y)) for r in sample.robots]
             traps = [(round(x), round(y)) for x, y, _ in self.scheduler.last_poses]
-            raise MissionError(f"{lost}; not found again after looking (robots seen at {seen}, "
-                               f"traps at {traps})") from lost
+            raise MissionError(
+                f"{lost}; not found again after looking (robots seen at {seen}, traps at {traps})"
+            ) from lost
         poses = [found[k] for k in sorted(found)]
         self.scheduler.last_poses = poses
         await self.scheduler.hold(self.settings.settle_s)
@@ -462,8 +505,7 @@ class SwapRun:
                 # cage every lost target where it lies at once, so it stops drifting while
                 # the collection is planned
                 self.scheduler.last_annuli = list(self.scheduler.last_annuli) + picks
-                await self._show(self.scheduler.painter.paint(self.scheduler.last_poses,
-                                                              self.scheduler.last_annuli))
+                await self._show(self.scheduler.painter.paint(self.scheduler.last_poses, self.scheduler.last_annuli))
                 roomy = await self._make_room(dropped, scene, found, stage)
                 if roomy is not None:  # the lost ones were looked for again: fresh picks
                     scene, sample, occ, found = roomy
@@ -474,15 +516,15 @@ class SwapRun:
         # debris does not move: the first detection's map stands (a detection mid-run can
         # take a robot's halo or a cluster of targets for debris, and close a drop's run-in)
         plan_occ = occ if self.occupancy is None else self.occupancy
-        stages, dropped = await anyio.to_thread.run_sync(self._plan_after_loss, found, plan_occ,
-                                                         stage.name, dropped)
+        stages, dropped = await anyio.to_thread.run_sync(self._plan_after_loss, found, plan_occ, stage.name, dropped)
         from_stage = "collect" if dropped else stage.name  # a robot left out collects nothing
         self._track_from(scene, found)
         why = f"{lost}; collecting it again" if cargo and dropped else str(lost)
         self.report.replans.append({"why": why, "stage": stage.name, "from_stage": from_stage})
         if isinstance(lost, CargoLost):
-            self.report.recollects.append({"robot": lost.robot, "target": lost.target, "state": lost.state,
-                                           "collected_again": bool(dropped)})
+            self.report.recollects.append(
+                {"robot": lost.robot, "target": lost.target, "state": lost.state, "collected_again": bool(dropped)}
+            )
         await self._end_recovery(own_fault)
         return stages
 
@@ -498,8 +540,9 @@ class SwapRun:
             self.machine.transition(State.RUNNING, "robot caught again, stage re-planned")
         self.scheduler.resume()
 
-    def _plan_after_loss(self, found: dict[int, tuple[float, float, float]], occ: OccupancyGrid,
-                         stage: str, dropped: list[int]) -> tuple[list[StagePlan], list[int]]:
+    def _plan_after_loss(
+        self, found: dict[int, tuple[float, float, float]], occ: OccupancyGrid, stage: str, dropped: list[int]
+    ) -> tuple[list[StagePlan], list[int]]:
         """The stages left after a recovery, from where the robots were caught again; the
         ``dropped`` ones collect their targets again first while the others wait with theirs.
         A robot that cannot get back to its target (no clear run-in to where it fell: hard
@@ -530,18 +573,22 @@ class SwapRun:
                         if k in dropped:
                             dropped.remove(k)
                     else:  # it still carries it: it stands, the target kept in its chamber
-                        self._give_up(k, f"left standing with its target in its chamber: {exc}",
-                                      caged_at_pick=False)
-                log.warning("robots left out of the rest of the run: no way on for them",
-                            robots=stuck, error=str(exc))
+                        self._give_up(k, f"left standing with its target in its chamber: {exc}", caged_at_pick=False)
+                log.warning("robots left out of the rest of the run: no way on for them", robots=stuck, error=str(exc))
                 for k in stuck:
                     step = self._aside_stage(k, found, occ, "collect" if dropped else stage, dropped)
                     if step is not None:
                         aside.append(step)
                         found[k] = step.tracks[k].pose_at(step.duration_s)
 
-    def _aside_stage(self, robot: int, found: dict[int, tuple[float, float, float]], occ: OccupancyGrid,
-                     stage: str, dropped: list[int]) -> StagePlan | None:
+    def _aside_stage(
+        self,
+        robot: int,
+        found: dict[int, tuple[float, float, float]],
+        occ: OccupancyGrid,
+        stage: str,
+        dropped: list[int],
+    ) -> StagePlan | None:
         """A stage that moves ``robot`` (left out) to the nearest spot clear of what the
         others still need: every remaining drop and lost target with its run-in and a
         robot's width round it, the other robots, the targets. None when it cannot get
@@ -551,19 +598,33 @@ class SwapRun:
         reach = (self._mission.run_in_factor + 3.0) * r  # run-in start, its robot, a way past it
         ends = [t.drop for t in self.report.tasks] + [t.pick for t in self.report.tasks if t.robot in dropped]
         targets = [(x, y, s.target_radius_um) for x, y, _ in self.others]
-        keep = ([(x, y, reach) for x, y in ends] + targets
-                + [(x, y, 2 * r) for k, (x, y, _) in found.items() if k != robot])
+        keep = (
+            [(x, y, reach) for x, y in ends] + targets + [(x, y, 2 * r) for k, (x, y, _) in found.items() if k != robot]
+        )
         try:
-            step = plan_move_aside(stage, robot, found[robot], {k: p for k, p in found.items() if k != robot},
-                                   keep, targets, occ, self.area, r, self._mission,
-                                   sprite_value=s.carry_light if stage == "transport" else 255)
+            step = plan_move_aside(
+                stage,
+                robot,
+                found[robot],
+                {k: p for k, p in found.items() if k != robot},
+                keep,
+                targets,
+                occ,
+                self.area,
+                r,
+                self._mission,
+                sprite_value=s.carry_light if stage == "transport" else 255,
+            )
         except MissionError as exc:
             log.warning("a robot left out stands where it is", robot=robot, error=str(exc))
             return None
         if step is None:
             return None
-        log.info("a robot left out moves out of the others' way", robot=robot,
-                 to=[round(v) for v in step.tracks[robot].pose_at(step.duration_s)[:2]])
+        log.info(
+            "a robot left out moves out of the others' way",
+            robot=robot,
+            to=[round(v) for v in step.tracks[robot].pose_at(step.duration_s)[:2]],
+        )
         self._with_holds(step)
         return step
 
@@ -599,14 +660,19 @@ class SwapRun:
     def _never_seen(self, unseen: TargetNotSeen) -> MissionError:
         """Book a lost target that was looked for and not found; the error that ends the run."""
         t = unseen.task
-        self.report.undelivered_detail.append({
-            "target": t.target, "robot": t.robot, "goal": [round(v, 1) for v in t.drop],
-            "seen_at": None, "error_um": None,
-            "why": "lost from view: it left its robot in transport and was not seen again"})
+        self.report.undelivered_detail.append(
+            {
+                "target": t.target,
+                "robot": t.robot,
+                "goal": [round(v, 1) for v in t.drop],
+                "seen_at": None,
+                "error_um": None,
+                "why": "lost from view: it left its robot in transport and was not seen again",
+            }
+        )
         return MissionError(str(unseen))
 
-    async def _uncover(self, robot: int, scene: Scene, found: dict[int, tuple[float, float, float]],
-                       stage: StagePlan):
+    async def _uncover(self, robot: int, scene: Scene, found: dict[int, tuple[float, float, float]], stage: StagePlan):
         """A target that left its robot and is nowhere in view lies under the robot's body
         (it slipped out behind, the robot went on over it). Step that robot one radius on,
         the way its trap was going (or to a side, where that is not clear), the others
@@ -628,11 +694,11 @@ class SwapRun:
             log.warning("no clear step to uncover a lost target", robot=robot)
             return None
         log.info("stepping a robot on to uncover its lost target", robot=robot, to=[round(v) for v in end])
-        return await self._step_and_look({robot: end}, scene, found, stage, "uncovering",
-                                         "uncovering a lost target")
+        return await self._step_and_look({robot: end}, scene, found, stage, "uncovering", "uncovering a lost target")
 
-    async def _make_room(self, dropped: list[int], scene: Scene, found: dict[int, tuple[float, float, float]],
-                         stage: StagePlan):
+    async def _make_room(
+        self, dropped: list[int], scene: Scene, found: dict[int, tuple[float, float, float]], stage: StagePlan
+    ):
         """A lost target that lies beside a robot still carrying its own (which waits where
         it stands while the target is collected) leaves no room for the collecting robot
         at the pick. Step each such robot straight away from the pick until a robot fits
@@ -663,29 +729,38 @@ class SwapRun:
                 return None
         if not moves:
             return None
-        log.info("stepping carrying robots aside to make room at a lost target",
-                 robots={k: [round(v) for v in e] for k, e in moves.items()})
-        return await self._step_and_look(moves, scene, found, stage, "making_room",
-                                         "making room at a lost target")
+        log.info(
+            "stepping carrying robots aside to make room at a lost target",
+            robots={k: [round(v) for v in e] for k, e in moves.items()},
+        )
+        return await self._step_and_look(moves, scene, found, stage, "making_room", "making room at a lost target")
 
-    async def _step_and_look(self, moves: dict[int, tuple[float, float]], scene: Scene,
-                             found: dict[int, tuple[float, float, float]], stage: StagePlan,
-                             progress_key: str, progress: str):
+    async def _step_and_look(
+        self,
+        moves: dict[int, tuple[float, float]],
+        scene: Scene,
+        found: dict[int, tuple[float, float, float]],
+        stage: StagePlan,
+        progress_key: str,
+        progress: str,
+    ):
         """Move each robot in ``moves`` straight to its point (µm) at the run's speed,
         heading kept, the others held where they stand and every annulus lit, then look
         again and catch every robot: ``(scene, sample, occupancy, found)``, or None when
         the step failed or a robot was not found again. The rig stays ``holding``; the
         step is published as progress (``progress_key``: which robot goes where)."""
         assert self.scheduler is not None
-        self.machine.update_progress(progress, **{progress_key: {
-            str(k): [round(v, 1) for v in e] for k, e in moves.items()}})
+        self.machine.update_progress(
+            progress, **{progress_key: {str(k): [round(v, 1) for v in e] for k, e in moves.items()}}
+        )
         tracks = {k: PoseTrack(np.array([[0.0, *p]])) for k, p in found.items()}
         for k, end in moves.items():
             x, y, th = found[k]
             step_s = math.dist((x, y), end) / self.settings.speed_um_s
             tracks[k] = PoseTrack(np.array([[0.0, x, y, th], [step_s, *end, th]]))
-        step = StagePlan(progress_key, tracks, hold_always=list(self.scheduler.last_annuli),
-                         sprite_value=stage.sprite_value)
+        step = StagePlan(
+            progress_key, tracks, hold_always=list(self.scheduler.last_annuli), sprite_value=stage.sprite_value
+        )
         self._stage = step  # no cargo is watched on a step
         self._track_from(scene, found)
         self.scheduler.interrupt = None
@@ -707,8 +782,12 @@ class SwapRun:
         await self.scheduler.hold(self.settings.settle_s)
         return scene, sample, occ, again
 
-    def _collect_again(self, sample: Scene, found: dict[int, tuple[float, float, float]],
-                       force: set[int] | frozenset[int] = frozenset()) -> list[int]:
+    def _collect_again(
+        self,
+        sample: Scene,
+        found: dict[int, tuple[float, float, float]],
+        force: set[int] | frozenset[int] = frozenset(),
+    ) -> list[int]:
         """After a robot was caught again in transport: does every robot still carry its
         target? Each robot that does gets its pick moved to where it stands; each that lost
         it gets its pick moved to where the target now lies (the nearest free target not
@@ -720,8 +799,11 @@ class SwapRun:
         seen = [(t.x, t.y) for t in sample.targets]
         busy = [t.robot for t in self.report.tasks]
         nearest = {k: min(seen, key=lambda p: math.dist(p, found[k][:2]), default=None) for k in busy}
-        carried = {k: p for k, p in nearest.items()
-                   if p is not None and math.dist(p, found[k][:2]) < chamber and k not in force}
+        carried = {
+            k: p
+            for k, p in nearest.items()
+            if p is not None and math.dist(p, found[k][:2]) < chamber and k not in force
+        }
         dropped = sorted(k for k in busy if k not in carried)
         if not dropped:
             return []
@@ -758,8 +840,9 @@ class SwapRun:
                 fault = exc
             finally:
                 if dark and self.scheduler is not None:
-                    await self._show(self.scheduler.painter.paint(self.scheduler.last_poses,
-                                                                  self.scheduler.last_annuli))
+                    await self._show(
+                        self.scheduler.painter.paint(self.scheduler.last_poses, self.scheduler.last_annuli)
+                    )
             # a camera fault while the rig looks (a recovery): the traps are back on, the
             # rig holds until the camera answers and an operator resumes, then looks again
             await self._hold_for_camera(fault)
@@ -768,8 +851,7 @@ class SwapRun:
         scene = await anyio.to_thread.run_sync(lambda: detect(frame, DetectionParams(), keep_masks=True))
         scene = scene.with_(robots=tuple(replace(r, id=i) for i, r in enumerate(scene.robots)))
         assert self.camera_model is not None  # a run looks again only after detect()
-        occ = occupancy_from_mask(scene.extras["debris_mask"], self.camera_model,
-                                  self.settings.occupancy_resolution_um)
+        occ = occupancy_from_mask(scene.extras["debris_mask"], self.camera_model, self.settings.occupancy_resolution_um)
         if self.recorder is not None:
             self.recorder.log_detections(scene)
         return scene, self.camera_model.scene_to_sample(scene), occ
@@ -871,8 +953,9 @@ class SwapRun:
         """Track the robots, then check the chamber of each carrying robot (off the loop)."""
         result = track_robots(frame, robots_px, TrackingParams())
         params = CargoParams(shape=self.settings.robot_shape, pixel_size_um=self.settings.pixel_size_um)
-        cargo = [chamber_spheres(frame, r, params) for r in result.robots
-                 if r.id in carrying and r.id not in result.lost]
+        cargo = [
+            chamber_spheres(frame, r, params) for r in result.robots if r.id in carrying and r.id not in result.lost
+        ]
         return result, cargo
 
     def _watch(self, cargo, carrying: dict[int, int]) -> None:
@@ -882,8 +965,7 @@ class SwapRun:
             return
         for seen in cargo:
             if self._cargo.see(seen):
-                self.scheduler.interrupt = CargoLost(seen.robot, carrying[seen.robot], seen.state,
-                                                     self._seen_at(seen))
+                self.scheduler.interrupt = CargoLost(seen.robot, carrying[seen.robot], seen.state, self._seen_at(seen))
                 self._cargo.reset()
                 return
 
@@ -931,14 +1013,24 @@ class SwapRun:
             scene, sample, occ = await self.detect()
             self._check_abort("detection")
             self.machine.transition(State.PLANNING, "detected")
-            painter = PatternPainter(self.rig.projector.shape, self.calibration.camera_to_dmd,
-                                     self.camera_model, s.robot_shape, s.target_radius_um)
+            painter = PatternPainter(
+                self.rig.projector.shape,
+                self.calibration.camera_to_dmd,
+                self.camera_model,
+                s.robot_shape,
+                s.target_radius_um,
+            )
             self.occupancy = occ
-            self.scheduler = PatternScheduler(painter, self._show, s.rate_hz, s.max_speed_um_s,
-                                              on_tick=self._on_tick,
-                                              submit=self._submit if s.tick_thread else None,
-                                              realtime_priority=s.tick_priority if s.tick_thread else None,
-                                              presented=self._presented_seq if s.pace_by_projector else None)
+            self.scheduler = PatternScheduler(
+                painter,
+                self._show,
+                s.rate_hz,
+                s.max_speed_um_s,
+                on_tick=self._on_tick,
+                submit=self._submit if s.tick_thread else None,
+                realtime_priority=s.tick_priority if s.tick_thread else None,
+                presented=self._presented_seq if s.pace_by_projector else None,
+            )
             if self.aborted:
                 self.scheduler.abort()
             await self.work(scene, sample, occ, painter)
@@ -949,13 +1041,17 @@ class SwapRun:
             self.machine.transition(State.DETECTING, "released")
             final, final_sample, _ = await self.detect_again(dark=True)
             if self.recorder is not None:  # what stays on the sample after the run
-                self.recorder.log_pattern(self.scheduler.painter.paint(self.scheduler.last_poses,
-                                                                       self.scheduler.last_annuli), force=True)
+                self.recorder.log_pattern(
+                    self.scheduler.painter.paint(self.scheduler.last_poses, self.scheduler.last_annuli), force=True
+                )
             self.report.detected_final = _nearest_targets(final_sample, self.report.tasks)
             self.machine.transition(State.IDLE, "run complete")
-            missed = [t.target for t in self.report.tasks
-                      if math.dist(self.report.detected_final.get(t.target, (math.inf, math.inf)), t.drop)
-                      > s.delivered_within_um]
+            missed = [
+                t.target
+                for t in self.report.tasks
+                if math.dist(self.report.detected_final.get(t.target, (math.inf, math.inf)), t.drop)
+                > s.delivered_within_um
+            ]
             self.report.ok = not missed and not self.report.undelivered
             if missed or self.report.undelivered:
                 self._explain_undelivered(final_sample, missed)
@@ -998,14 +1094,21 @@ class SwapRun:
                         where = None
             why = self._lost_from.get(target)
             if why is None:
-                why = ("left behind on the way (slipped out of its robot unnoticed)" if where is not None
-                       else "lost from view: not seen near its route after release")
-            self.report.undelivered_detail.append({
-                "target": target, "robot": task.robot if task is not None else None,
-                "goal": [round(v, 1) for v in goal] if goal is not None else None,
-                "seen_at": [round(v, 1) for v in where] if where is not None else None,
-                "error_um": round(math.dist(where, goal), 1) if where is not None and goal is not None else None,
-                "why": why})
+                why = (
+                    "left behind on the way (slipped out of its robot unnoticed)"
+                    if where is not None
+                    else "lost from view: not seen near its route after release"
+                )
+            self.report.undelivered_detail.append(
+                {
+                    "target": target,
+                    "robot": task.robot if task is not None else None,
+                    "goal": [round(v, 1) for v in goal] if goal is not None else None,
+                    "seen_at": [round(v, 1) for v in where] if where is not None else None,
+                    "error_um": round(math.dist(where, goal), 1) if where is not None and goal is not None else None,
+                    "why": why,
+                }
+            )
 
     async def work(self, scene: Scene, sample: Scene, occ: OccupancyGrid, painter: PatternPainter) -> None:
         """The task itself, once the rig is calibrated and the scene seen: plan the swap
@@ -1014,8 +1117,7 @@ class SwapRun:
         stages = await anyio.to_thread.run_sync(self.plan, sample, occ, painter)
         self.report.plan_s = round(time.perf_counter() - t0, 3)
         self._check_abort("planning")
-        first = [(r.x, r.y, r.theta) for r in sorted(sample.robots, key=lambda r: r.id)
-                 if not r.cut_by_border]
+        first = [(r.x, r.y, r.theta) for r in sorted(sample.robots, key=lambda r: r.id) if not r.cut_by_border]
         await self.execute(stages, first, [r for r in scene.robots if not r.cut_by_border])
 
     def _on_tick(self, stage: str, tau: float, poses) -> None:
@@ -1086,8 +1188,9 @@ class SwapRun:
         self.machine.fault(reason, "run")  # while holding already: the last fault says so
 
 
-def _match_robots(sample: Scene, last_poses, ids: list[int], within_um: float = 300.0,
-                  all_seen_within_um: float = 600.0) -> dict[int, tuple[float, float, float]] | None:
+def _match_robots(
+    sample: Scene, last_poses, ids: list[int], within_um: float = 300.0, all_seen_within_um: float = 600.0
+) -> dict[int, tuple[float, float, float]] | None:
     """Each planned robot's detected pose: detections and last traps paired one to one
     with the least total distance (a robot knocked towards a neighbour's trap is not
     taken for the neighbour), or None when one is farther than ``within_um`` (µm). When
@@ -1126,24 +1229,35 @@ def _match_robots_px(scene: Scene, camera: CameraModel, found: dict[int, tuple[f
 class TargetNotSeen(MissionError):
     """A target that left its robot is nowhere in view."""
 
-    def __init__(self, task: SwapTask, robot_at: tuple[float, float, float],
-                 seen: Sequence[tuple[float, float]] = (), free: Sequence[tuple[float, float]] = ()):
+    def __init__(
+        self,
+        task: SwapTask,
+        robot_at: tuple[float, float, float],
+        seen: Sequence[tuple[float, float]] = (),
+        free: Sequence[tuple[float, float]] = (),
+    ):
         at = robot_at[:2]
         nearest = sorted(seen, key=lambda p: math.dist(p, at))[:3]
-        told = ", ".join(f"({p[0]:.0f}, {p[1]:.0f}) {math.dist(p, at):.0f} µm"
-                         f"{'' if p in free else ' held as another'}" for p in nearest)
-        super().__init__(f"robot {task.robot} lost its target {task.target} in transport and it was "
-                         f"not seen again (robot at ({at[0]:.0f}, {at[1]:.0f}) µm; nearest targets seen: "
-                         f"{told or 'none'})")
+        told = ", ".join(
+            f"({p[0]:.0f}, {p[1]:.0f}) {math.dist(p, at):.0f} µm{'' if p in free else ' held as another'}"
+            for p in nearest
+        )
+        super().__init__(
+            f"robot {task.robot} lost its target {task.target} in transport and it was "
+            f"not seen again (robot at ({at[0]:.0f}, {at[1]:.0f}) µm; nearest targets seen: "
+            f"{told or 'none'})"
+        )
         self.task = task
 
 
-def _unclaimed(seen: list[tuple[float, float]], known: list[tuple[float, float]],
-               within_um: float) -> list[tuple[float, float]]:
+def _unclaimed(
+    seen: list[tuple[float, float]], known: list[tuple[float, float]], within_um: float
+) -> list[tuple[float, float]]:
     """The ``seen`` points left once each ``known`` point has claimed the nearest seen one
     within ``within_um`` (µm), closest pairs first, each seen point claimed at most once."""
-    pairs = sorted((math.dist(p, q), i, j) for i, p in enumerate(seen) for j, q in enumerate(known)
-                   if math.dist(p, q) <= within_um)
+    pairs = sorted(
+        (math.dist(p, q), i, j) for i, p in enumerate(seen) for j, q in enumerate(known) if math.dist(p, q) <= within_um
+    )
     taken: set[int] = set()
     claimed: set[int] = set()
     for _, i, j in pairs:
@@ -1162,8 +1276,11 @@ def _to_segment(p, a, b) -> float:
 
 def _describe(d: dict) -> str:
     """One undelivered target in words."""
-    where = (f"seen at ({d['seen_at'][0]:.0f}, {d['seen_at'][1]:.0f}) µm, {d['error_um']:.0f} µm from its goal"
-             if d.get("seen_at") else "not seen")
+    where = (
+        f"seen at ({d['seen_at'][0]:.0f}, {d['seen_at'][1]:.0f}) µm, {d['error_um']:.0f} µm from its goal"
+        if d.get("seen_at")
+        else "not seen"
+    )
     return f"target {d['target']} (robot {d['robot']}) not delivered: {where}; {d['why']}"
 
 

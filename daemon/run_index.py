@@ -88,10 +88,17 @@ class RunRecord:
         return self.outcome != RUNNING
 
     def to_json(self) -> dict[str, Any]:
-        return {"run_id": self.run_id, "started_at": self.started_at, "outcome": self.outcome,
-                "config_digest": self.config_digest, "seed": self.seed,
-                "recording": self.recording, "ended_at": self.ended_at, "pid": self.pid,
-                "extra": self.extra}
+        return {
+            "run_id": self.run_id,
+            "started_at": self.started_at,
+            "outcome": self.outcome,
+            "config_digest": self.config_digest,
+            "seed": self.seed,
+            "recording": self.recording,
+            "ended_at": self.ended_at,
+            "pid": self.pid,
+            "extra": self.extra,
+        }
 
 
 # ------------------------------------------------------------------ helpers
@@ -105,8 +112,11 @@ def state_directory() -> Path:
 
 def config_digest(source: bytes | str | Path) -> str:
     """``sha256:<hex>`` of a config file's bytes (a path) or of the given bytes/text."""
-    data = Path(source).read_bytes() if isinstance(source, Path) else (
-        source.encode() if isinstance(source, str) else source)
+    data = (
+        Path(source).read_bytes()
+        if isinstance(source, Path)
+        else (source.encode() if isinstance(source, str) else source)
+    )
     return "sha256:" + hashlib.sha256(data).hexdigest()
 
 
@@ -154,8 +164,7 @@ class RunIndex:
         #: True once a write needed the reserve (the disk filled up).
         self.reserve_used = False
         self._lock = threading.Lock()
-        self._db = sqlite3.connect(self.path, timeout=10.0, isolation_level=None,
-                                   check_same_thread=False)
+        self._db = sqlite3.connect(self.path, timeout=10.0, isolation_level=None, check_same_thread=False)
         self._db.row_factory = sqlite3.Row
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
@@ -181,18 +190,31 @@ class RunIndex:
         meta = dict(meta or {})
         started = float(meta.pop("started_at", time.time()))
         columns = {k: meta.pop(k, None) for k in _META_COLUMNS}
-        if columns["seed"] is not None and (isinstance(columns["seed"], bool)
-                                            or not isinstance(columns["seed"], int)):
+        if columns["seed"] is not None and (isinstance(columns["seed"], bool) or not isinstance(columns["seed"], int)):
             raise RunIndexError(f"seed: expected an integer, got {columns['seed']!r}")
         if columns["recording"] is not None:
             columns["recording"] = str(columns["recording"])
         pid = os.getpid()
-        row = (run_id, started, columns["config_digest"], columns["seed"], columns["recording"],
-               RUNNING, pid, process_start_ticks(pid), boot_id(), _dumps(meta))
+        row = (
+            run_id,
+            started,
+            columns["config_digest"],
+            columns["seed"],
+            columns["recording"],
+            RUNNING,
+            pid,
+            process_start_ticks(pid),
+            boot_id(),
+            _dumps(meta),
+        )
         try:
-            self._write(lambda db: db.execute(
-                "INSERT INTO runs (run_id, started_at, config_digest, seed, recording, outcome,"
-                " pid, proc_start, boot_id, extra) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", row))
+            self._write(
+                lambda db: db.execute(
+                    "INSERT INTO runs (run_id, started_at, config_digest, seed, recording, outcome,"
+                    " pid, proc_start, boot_id, extra) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    row,
+                )
+            )
         except sqlite3.IntegrityError:
             raise RunIndexError(f"run {run_id!r} is already in the index") from None
         return self._require(run_id)
@@ -213,8 +235,10 @@ class RunIndex:
             if row["outcome"] != RUNNING:
                 raise RunIndexError(f"run {run_id!r} already finished ({row['outcome']})")
             merged = {**json.loads(row["extra"]), **extra}
-            db.execute("UPDATE runs SET outcome = ?, ended_at = ?, extra = ? WHERE run_id = ?",
-                       (outcome, ended, _dumps(merged), run_id))
+            db.execute(
+                "UPDATE runs SET outcome = ?, ended_at = ?, extra = ? WHERE run_id = ?",
+                (outcome, ended, _dumps(merged), run_id),
+            )
 
         self._write(update)
         return self._require(run_id)
@@ -227,15 +251,21 @@ class RunIndex:
 
         def mark(db: sqlite3.Connection) -> None:
             marked.clear()
-            rows = db.execute("SELECT run_id, pid, proc_start, boot_id, extra FROM runs "
-                              "WHERE outcome = ?", (RUNNING,)).fetchall()
+            rows = db.execute(
+                "SELECT run_id, pid, proc_start, boot_id, extra FROM runs WHERE outcome = ?", (RUNNING,)
+            ).fetchall()
             for row in rows:
                 if process_alive(row["pid"], row["proc_start"], row["boot_id"]):
                     continue
-                extra = {**json.loads(row["extra"]), "recovered_at": now,
-                         "detail": f"process {row['pid']} ended before the run finished"}
-                db.execute("UPDATE runs SET outcome = ?, extra = ? WHERE run_id = ?",
-                           (Outcome.INTERRUPTED.value, _dumps(extra), row["run_id"]))
+                extra = {
+                    **json.loads(row["extra"]),
+                    "recovered_at": now,
+                    "detail": f"process {row['pid']} ended before the run finished",
+                }
+                db.execute(
+                    "UPDATE runs SET outcome = ?, extra = ? WHERE run_id = ?",
+                    (Outcome.INTERRUPTED.value, _dumps(extra), row["run_id"]),
+                )
                 marked.append(row["run_id"])
 
         self._write(mark)
@@ -347,7 +377,14 @@ def _dumps(data: Mapping[str, Any]) -> str:
 
 
 def _record(row: sqlite3.Row) -> RunRecord:
-    return RunRecord(run_id=row["run_id"], started_at=row["started_at"], outcome=row["outcome"],
-                     config_digest=row["config_digest"], seed=row["seed"],
-                     recording=row["recording"], ended_at=row["ended_at"], pid=row["pid"],
-                     extra=json.loads(row["extra"]))
+    return RunRecord(
+        run_id=row["run_id"],
+        started_at=row["started_at"],
+        outcome=row["outcome"],
+        config_digest=row["config_digest"],
+        seed=row["seed"],
+        recording=row["recording"],
+        ended_at=row["ended_at"],
+        pid=row["pid"],
+        extra=json.loads(row["extra"]),
+    )

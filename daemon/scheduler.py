@@ -63,9 +63,13 @@ class TickStats:
             return float(np.percentile(values, p)) * 1e3 if values else 0.0
 
         return {
-            "ticks": self.ticks, "missed": self.missed, "waited": self.waited,
-            "render_ms_median": q(self.render_s, 50), "render_ms_p99": q(self.render_s, 99),
-            "jitter_ms_median": q(self.lateness_s, 50), "jitter_ms_p99": q(self.lateness_s, 99),
+            "ticks": self.ticks,
+            "missed": self.missed,
+            "waited": self.waited,
+            "render_ms_median": q(self.render_s, 50),
+            "render_ms_p99": q(self.render_s, 99),
+            "jitter_ms_median": q(self.lateness_s, 50),
+            "jitter_ms_p99": q(self.lateness_s, 99),
         }
 
 
@@ -99,8 +103,7 @@ class Governor:
     max_wait_s: float = 10.0
     stalled_rate: float = 0.05  # below this rate the run clock counts as stopped
 
-    def update(self, robot: int, x_um: float, y_um: float, t_s: float,
-               trap: tuple[float, float] | None = None) -> None:
+    def update(self, robot: int, x_um: float, y_um: float, t_s: float, trap: tuple[float, float] | None = None) -> None:
         """A tracked position (µm) from a frame taken at ``t_s``; ``trap``: where the
         robot's trap stood then (µm), the reference of its lag."""
         self.positions[robot] = (x_um, y_um, t_s)
@@ -189,14 +192,21 @@ class PatternScheduler:
     projector that stopped is the health check's to report).
     """
 
-    def __init__(self, painter: PatternPainter, show: Callable[[np.ndarray], Awaitable[object]],
-                 rate_hz: float = 60.0, max_speed_um_s: float = 1100.0,
-                 governor: Governor | None = None, clock: Clock | None = None,
-                 on_tick: Callable[[str, float, list], None] | None = None,
-                 submit: Callable[[np.ndarray], object] | None = None,
-                 realtime_priority: int | None = None,
-                 presented: Callable[[], int] | None = None, max_lead_ticks: int = 3,
-                 max_present_wait_s: float = 0.5):
+    def __init__(
+        self,
+        painter: PatternPainter,
+        show: Callable[[np.ndarray], Awaitable[object]],
+        rate_hz: float = 60.0,
+        max_speed_um_s: float = 1100.0,
+        governor: Governor | None = None,
+        clock: Clock | None = None,
+        on_tick: Callable[[str, float, list], None] | None = None,
+        submit: Callable[[np.ndarray], object] | None = None,
+        realtime_priority: int | None = None,
+        presented: Callable[[], int] | None = None,
+        max_lead_ticks: int = 3,
+        max_present_wait_s: float = 0.5,
+    ):
         if not rate_hz > 0:
             raise ValueError("rate_hz must be > 0")
         self.painter = painter
@@ -250,8 +260,10 @@ class PatternScheduler:
             if len(pts) > 1:
                 v = np.max(np.hypot(*np.diff(pts, axis=0).T)) / dt_s
                 if v > self.max_speed_um_s * 1.01:
-                    raise ValueError(f"stage {stage.name}: robot {k} moves at {v:.0f} µm/s, "
-                                     f"above the maximum {self.max_speed_um_s:.0f} µm/s")
+                    raise ValueError(
+                        f"stage {stage.name}: robot {k} moves at {v:.0f} µm/s, "
+                        f"above the maximum {self.max_speed_um_s:.0f} µm/s"
+                    )
 
     async def run_stage(self, stage: StagePlan) -> float:
         """Run one stage to its end (all robots arrived and settled); returns its run time (s).

@@ -38,8 +38,7 @@ LOCAL_PROTOCOLS = frozenset({"unixsock-stream", "unixpipe", "serial", "vsock"})
 #: Link protocols whose peers the TLS settings authenticate (with ``enable_mtls``).
 TLS_PROTOCOLS = frozenset({"tls", "quic"})
 LOOPBACK_NAMES = frozenset({"localhost", "localhost.localdomain", "ip6-localhost"})
-TEMPLATES_HINT = ("user/password (deploy/zenoh/rig-auth.json5) or mTLS (deploy/zenoh/rig-mtls.json5) "
-                  "with an ACL")
+TEMPLATES_HINT = "user/password (deploy/zenoh/rig-auth.json5) or mTLS (deploy/zenoh/rig-mtls.json5) with an ACL"
 
 
 class InsecureNetworkError(ValueError):
@@ -50,18 +49,18 @@ class InsecureNetworkError(ValueError):
 class Exposure:
     """One way the session reaches beyond this host."""
 
-    setting: str   # "listen/endpoints", "connect/endpoints" or "scouting/multicast/enabled"
-    value: str     # the endpoint, or "true"
-    reason: str    # e.g. "all interfaces", "address 192.168.1.5"
+    setting: str  # "listen/endpoints", "connect/endpoints" or "scouting/multicast/enabled"
+    value: str  # the endpoint, or "true"
+    reason: str  # e.g. "all interfaces", "address 192.168.1.5"
 
 
 @dataclass(frozen=True)
 class SessionProtection:
     """What the session config does to keep strangers out."""
 
-    password_auth: bool    # usrpwd dictionary: every incoming link must log in
-    pubkey_auth: bool      # pubkey known keys: every incoming link must prove its key
-    mtls: bool             # tls/quic links need a client certificate from the CA
+    password_auth: bool  # usrpwd dictionary: every incoming link must log in
+    pubkey_auth: bool  # pubkey known keys: every incoming link must prove its key
+    mtls: bool  # tls/quic links need a client certificate from the CA
     acl_default_deny: bool
 
     def authenticates(self, protocol: str) -> bool:
@@ -111,8 +110,14 @@ def dictionary_users(path: Any) -> int:
         lines = Path(str(path)).read_text().splitlines()
     except (OSError, UnicodeDecodeError):
         return 0
-    return sum(1 for ln in lines if ln.strip() and not ln.lstrip().startswith("#")
-               and ln.partition(":")[0].strip() and ln.partition(":")[2].strip())
+    return sum(
+        1
+        for ln in lines
+        if ln.strip()
+        and not ln.lstrip().startswith("#")
+        and ln.partition(":")[0].strip()
+        and ln.partition(":")[2].strip()
+    )
 
 
 def session_protection(cfg: zenoh.Config) -> SessionProtection:
@@ -185,8 +190,7 @@ def network_exposures(source: Any) -> list[Exposure]:
             if reason is not None:
                 found.append(Exposure(key, ep, reason))
     if _get(cfg, "scouting/multicast/enabled") is not False:
-        found.append(Exposure("scouting/multicast/enabled", "true",
-                              "discovers and joins peers on the local network"))
+        found.append(Exposure("scouting/multicast/enabled", "true", "discovers and joins peers on the local network"))
     return found
 
 
@@ -200,12 +204,15 @@ def security_problems(source: Any) -> list[str]:
         where = f"{exp.setting} {exp.value} ({exp.reason})"
         if exp.setting == "listen/endpoints" and not guard.authenticates(split_endpoint(exp.value)[0]):
             dictionary = _get(cfg, "transport/auth/usrpwd/dictionary_file")
-            why = (f" (the users dictionary {dictionary} has no user:password line, or cannot be "
-                   f"read: Zenoh then lets anyone in)" if dictionary else "")
+            why = (
+                f" (the users dictionary {dictionary} has no user:password line, or cannot be "
+                f"read: Zenoh then lets anyone in)"
+                if dictionary
+                else ""
+            )
             problems.append(f"{where} accepts connections without authentication{why}")
         elif not guard.acl_default_deny:
-            problems.append(f"{where} is reachable but access_control is not enabled with "
-                            f'default_permission "deny"')
+            problems.append(f'{where} is reachable but access_control is not enabled with default_permission "deny"')
     return problems
 
 
@@ -215,14 +222,15 @@ def security_warnings(source: Any) -> list[str]:
     guard = session_protection(cfg)
     warnings: list[str] = []
     exposed = network_exposures(cfg)
-    plain = [e.value for e in exposed if e.setting == "listen/endpoints"
-             and split_endpoint(e.value)[0] not in TLS_PROTOCOLS]
+    plain = [
+        e.value for e in exposed if e.setting == "listen/endpoints" and split_endpoint(e.value)[0] not in TLS_PROTOCOLS
+    ]
     if plain and guard.password_auth:
-        warnings.append(f"{', '.join(plain)}: passwords authenticate but do not encrypt; "
-                        f"use TLS on untrusted networks")
+        warnings.append(f"{', '.join(plain)}: passwords authenticate but do not encrypt; use TLS on untrusted networks")
     if exposed and guard.acl_default_deny and _get(cfg, "transport/shared_memory/enabled"):
-        warnings.append("transport/shared_memory/enabled: local peers exchange large payloads "
-                        "through shared memory, outside TLS")
+        warnings.append(
+            "transport/shared_memory/enabled: local peers exchange large payloads through shared memory, outside TLS"
+        )
     return warnings
 
 
@@ -243,7 +251,8 @@ def check_endpoint_security(zenoh_config: Any, *, allow_insecure_network: bool =
     raise InsecureNetworkError(
         "refusing to start: " + "; ".join(problems) + f". Configure {TEMPLATES_HINT}, keep "
         "every endpoint on 127.0.0.1 with scouting/multicast/enabled false, or pass "
-        "--allow-insecure-network")
+        "--allow-insecure-network"
+    )
 
 
 def check_loopback_bind(host: str) -> str:
@@ -262,4 +271,5 @@ def check_loopback_bind(host: str) -> str:
     raise InsecureNetworkError(
         f"Rerun viewer bind address {host!r} is not loopback: the viewer server has no "
         f"authentication; bind 127.0.0.1 and reach it through an SSH tunnel "
-        f"(ssh -L 9876:127.0.0.1:9876 rig-pc)")
+        f"(ssh -L 9876:127.0.0.1:9876 rig-pc)"
+    )

@@ -110,8 +110,9 @@ class RigService:
             async with rig, Bus(self.options.bus, state=self.machine) as bus:
                 self.bus = bus
                 self._register(bus)
-                sup = Supervisor(RestartPolicy(), handle_signals=self.options.handle_signals,
-                                 on_failure=self._task_failed)
+                sup = Supervisor(
+                    RestartPolicy(), handle_signals=self.options.handle_signals, on_failure=self._task_failed
+                )
                 sup.add("bus", self._bus_task, critical=True, heartbeat_timeout_s=10.0)
                 sup.add("state", self._state_task, critical=True, heartbeat_timeout_s=10.0)
                 sup.add("health", self._health_task, critical=True, heartbeat_timeout_s=10.0)
@@ -202,8 +203,10 @@ class RigService:
         d = math.dist((x, y), cam.stage_offset_um)
         if d <= self.options.stage_tolerance_um:
             return None
-        return (f"stage: moved {d:.1f} µm during the run (now at ({x:.1f}, {y:.1f}) µm); the camera no "
-                f"longer sees where the plan thinks, so the rig holds")
+        return (
+            f"stage: moved {d:.1f} µm during the run (now at ({x:.1f}, {y:.1f}) µm); the camera no "
+            f"longer sees where the plan thinks, so the rig holds"
+        )
 
     async def _preview_task(self, handle: TaskHandle) -> None:
         """Binned 8-bit previews at a low rate while the camera is not needed by a run.
@@ -268,8 +271,7 @@ class RigService:
         finally:
             self.machine.transition(State.IDLE, "detected")
             run.finished.set()
-        return {"detections": scene.to_json(), "sample": sample.to_json(),
-                "seconds": scene.extras["seconds"]}
+        return {"detections": scene.to_json(), "sample": sample.to_json(), "seconds": scene.extras["seconds"]}
 
     async def cmd_calibrate(self, _req) -> dict:
         self._check_space("calibrate")
@@ -303,10 +305,15 @@ class RigService:
         if req.speed_um_s is not None:
             settings = dataclasses.replace(settings, speed_um_s=float(req.speed_um_s))
         assert self.rig is not None
-        self.run = HarvestRun(self.rig, self.machine, list(req.depots),
-                              None if req.targets is None else list(req.targets), settings,
-                              calibration=self.calibration,
-                              near_um=None if req.near is None else list(req.near))
+        self.run = HarvestRun(
+            self.rig,
+            self.machine,
+            list(req.depots),
+            None if req.targets is None else list(req.targets),
+            settings,
+            calibration=self.calibration,
+            near_um=None if req.near is None else list(req.near),
+        )
         self._start(self._execute, self.run, "harvest")
         return {"started": "harvest", "run_id": self.run.run_id}
 
@@ -329,9 +336,16 @@ class RigService:
         path = self.options.record_dir / f"run_{run.run_id}.rrd"
         source = Path(self.config.source)
         assert self.index is not None  # serve() opened it before any task runs
-        self.index.begin(run.run_id, {
-            "kind": kind, "recording": str(path), "rig": self.config.rig.name, "seed": self.config.rig.seed,
-            "config_digest": config_digest(source) if source.is_file() else self.config.source})
+        self.index.begin(
+            run.run_id,
+            {
+                "kind": kind,
+                "recording": str(path),
+                "rig": self.config.rig.name,
+                "seed": self.config.rig.seed,
+                "config_digest": config_digest(source) if source.is_file() else self.config.source,
+            },
+        )
         try:
             recorder = Recorder(path, run_id=run.run_id, on_fault=self._recording_failed)
         except Exception as exc:  # nothing has moved: the run is over before it began
@@ -340,18 +354,39 @@ class RigService:
         run.recorder = recorder
         remove = machine_to_recording(self.machine, recorder)
         try:
-            recorder.set_metadata({"rig": self.config.rig.name, "sim": self.config.sim,
-                                   "speed_um_s": run.settings.speed_um_s,
-                                   "closed_loop": run.settings.closed_loop})
+            recorder.set_metadata(
+                {
+                    "rig": self.config.rig.name,
+                    "sim": self.config.sim,
+                    "speed_um_s": run.settings.speed_um_s,
+                    "closed_loop": run.settings.closed_loop,
+                }
+            )
             report = await run.run()
             if run.calibration is not None:
                 self.calibration = run.calibration
-            self.reports.append({"run_id": report.run_id, "kind": kind, "ok": report.ok, "error": report.error,
-                                 "durations_s": report.durations_s, "rounds": report.rounds,
-                                 "delivered": len(report.detected_final), "skipped": report.skipped,
-                                 "undelivered": report.undelivered_detail, "recollects": report.recollects})
-            self._index_finish(run.run_id, report.outcome, error=report.error, durations_s=report.durations_s,
-                               delivered=len(report.detected_final), **recording_extra(recorder))
+            self.reports.append(
+                {
+                    "run_id": report.run_id,
+                    "kind": kind,
+                    "ok": report.ok,
+                    "error": report.error,
+                    "durations_s": report.durations_s,
+                    "rounds": report.rounds,
+                    "delivered": len(report.detected_final),
+                    "skipped": report.skipped,
+                    "undelivered": report.undelivered_detail,
+                    "recollects": report.recollects,
+                }
+            )
+            self._index_finish(
+                run.run_id,
+                report.outcome,
+                error=report.error,
+                durations_s=report.durations_s,
+                delivered=len(report.detected_final),
+                **recording_extra(recorder),
+            )
         except BaseException:
             self._index_finish(run.run_id, Outcome.ERROR, **recording_extra(recorder))
             raise
@@ -372,8 +407,10 @@ class RigService:
         """Refuse to start a run that would fill the disk (nothing is changed)."""
         free, floor = self.free_mb(), self.options.min_free_mb
         if free is not None and free < floor:
-            raise CommandRefused(f"{verb}: only {free:.0f} MiB free in {self.options.record_dir} "
-                                 f"(a run needs {floor:g} MiB): free some space or record elsewhere")
+            raise CommandRefused(
+                f"{verb}: only {free:.0f} MiB free in {self.options.record_dir} "
+                f"(a run needs {floor:g} MiB): free some space or record elsewhere"
+            )
 
     def _recording_failed(self, reason: str) -> None:
         """The recorder's worker thread: the recording stopped (a full disk)."""
@@ -430,8 +467,10 @@ class RigService:
             elif free is not None and active and not self._space_low:
                 self._space_low = True
                 log.error("free space below the floor", free_mb=round(free, 1), floor_mb=floor)
-                self._storage_fault(f"storage: {free:.0f} MiB free in {self.options.record_dir}, below "
-                                    f"the floor of {floor:g} MiB; the recording would fill the disk")
+                self._storage_fault(
+                    f"storage: {free:.0f} MiB free in {self.options.record_dir}, below "
+                    f"the floor of {floor:g} MiB; the recording would fill the disk"
+                )
             await anyio.sleep(self.options.storage_period_s)
 
     async def cmd_pause(self, _req) -> dict:
@@ -479,8 +518,9 @@ class RigService:
                 await run.finished.wait()
             if waited.cancelled_caught:
                 log.error("aborted run still busy", run_id=run.run_id, waited_s=self.options.abort_wait_s)
-                self.machine.transition(State.IDLE, f"aborted; the run's last step had not returned "
-                                                    f"after {self.options.abort_wait_s:g} s")
+                self.machine.transition(
+                    State.IDLE, f"aborted; the run's last step had not returned after {self.options.abort_wait_s:g} s"
+                )
                 return
             if run.scheduler is not None:  # the run's last tick may have shown
                 await self._dark()
@@ -509,15 +549,18 @@ class RigService:
             self.options.preview_period_s = 1.0 / hz if hz > 0 else 3600.0
         if changes:
             self.run_settings = dataclasses.replace(self.run_settings, **changes)
-        return {"config": {"speed_um_s": self.run_settings.speed_um_s,
-                           "max_speed_um_s": self.run_settings.max_speed_um_s,
-                           "closed_loop": self.run_settings.closed_loop,
-                           "preview_hz": 1.0 / self.options.preview_period_s}}
+        return {
+            "config": {
+                "speed_um_s": self.run_settings.speed_um_s,
+                "max_speed_um_s": self.run_settings.max_speed_um_s,
+                "closed_loop": self.run_settings.closed_loop,
+                "preview_hz": 1.0 / self.options.preview_period_s,
+            }
+        }
 
     def _new_run(self, settings: RunSettings | None = None) -> SwapRun:
         assert self.rig is not None
-        self.run = SwapRun(self.rig, self.machine, settings or self.run_settings,
-                           calibration=self.calibration)
+        self.run = SwapRun(self.rig, self.machine, settings or self.run_settings, calibration=self.calibration)
         return self.run
 
     def _scheduler(self):
@@ -530,15 +573,22 @@ def recording_extra(recorder: Recorder) -> dict[str, Any]:
     """What the run index says of a run's recording: whole, or where it stopped."""
     if recorder.failed is None:
         return {"recording_complete": True}
-    return {"recording_complete": False, "recording_error": recorder.failed,
-            "records_lost": recorder.stats.lost}
+    return {"recording_complete": False, "recording_error": recorder.failed, "records_lost": recorder.stats.lost}
 
 
 def health_json(h) -> dict:
     """A device's health as plain JSON."""
-    return {"kind": h.kind, "connected": h.connected, "ok": h.ok, "simulated": h.simulated,
-            "last_error": h.last_error, "last_error_t": h.last_error_t, "last_ok_t": h.last_ok_t,
-            "counters": dict(h.counters), "notice": h.notice}
+    return {
+        "kind": h.kind,
+        "connected": h.connected,
+        "ok": h.ok,
+        "simulated": h.simulated,
+        "last_error": h.last_error,
+        "last_error_t": h.last_error_t,
+        "last_ok_t": h.last_ok_t,
+        "counters": dict(h.counters),
+        "notice": h.notice,
+    }
 
 
 def preview_u8(frame: np.ndarray, binning: int = 4) -> np.ndarray:

@@ -179,8 +179,9 @@ class StateMachine:
     the lock, and a listener that raises is logged and skipped.
     """
 
-    def __init__(self, clock: Callable[[], float] = time.monotonic,
-                 wall_clock: Callable[[], float] = time.time) -> None:
+    def __init__(
+        self, clock: Callable[[], float] = time.monotonic, wall_clock: Callable[[], float] = time.time
+    ) -> None:
         self._clock = clock
         self._wall = wall_clock
         self._lock = threading.Lock()
@@ -210,8 +211,9 @@ class StateMachine:
         return lambda: self._listeners.remove(listener) if listener in self._listeners else None
 
     # ---- changing
-    def transition(self, to: State | str, reason: str = "", *, stage: Stage | str | None = None,
-                   run_id: str | None = None) -> StateEvent:
+    def transition(
+        self, to: State | str, reason: str = "", *, stage: Stage | str | None = None, run_id: str | None = None
+    ) -> StateEvent:
         """Move to state ``to``.
 
         ``stage`` is required when entering ``running`` from ``planning`` (it is kept when
@@ -225,11 +227,9 @@ class StateMachine:
             cur = self._snap
             if to not in TRANSITIONS[cur.state]:
                 allowed = ", ".join(sorted(s.value for s in TRANSITIONS[cur.state]))
-                raise TransitionError(
-                    f"cannot go from {cur.state.value} to {to.value} (allowed: {allowed})")
+                raise TransitionError(f"cannot go from {cur.state.value} to {to.value} (allowed: {allowed})")
             if run_id is not None and cur.state is not State.IDLE:
-                raise TransitionError(f"a run id can only be set when leaving idle, "
-                                      f"not in {cur.state.value}")
+                raise TransitionError(f"a run id can only be set when leaving idle, not in {cur.state.value}")
             stage_after = self._stage_after(cur, to, new_stage)
             changes: dict[str, Any] = {"state": to, "stage": stage_after}
             if cur.state is State.IDLE and run_id is not None:
@@ -251,7 +251,8 @@ class StateMachine:
                 allowed = ", ".join(s.value for s in STAGE_TRANSITIONS[cur.stage]) if cur.stage else "-"
                 raise TransitionError(
                     f"cannot go from stage {cur.stage.value if cur.stage else None} to "
-                    f"{stage.value} (allowed: {allowed})")
+                    f"{stage.value} (allowed: {allowed})"
+                )
             event, snap = self._commit("stage", cur, reason, {"stage": stage})
         self._notify(event, snap)
         return event
@@ -260,8 +261,7 @@ class StateMachine:
         """Merge ``values`` into the progress dict (JSON-ready values)."""
         with self._lock:
             cur = self._snap
-            event, snap = self._commit("progress", cur, reason,
-                                       {"progress": {**cur.progress, **values}})
+            event, snap = self._commit("progress", cur, reason, {"progress": {**cur.progress, **values}})
         self._notify(event, snap)
         return event
 
@@ -296,26 +296,36 @@ class StateMachine:
     def _stage_after(cur: StateSnapshot, to: State, stage: Stage | None) -> Stage | None:
         if to not in STAGE_STATES:
             if stage is not None:
-                raise TransitionError(f"a stage is only valid in running, paused or holding, "
-                                      f"not {to.value}")
+                raise TransitionError(f"a stage is only valid in running, paused or holding, not {to.value}")
             return None
         if to is State.RUNNING and cur.state is State.PLANNING:
             if stage is None:
                 raise TransitionError("entering running from planning needs a stage")
             return stage
         if stage is not None and stage is not cur.stage:
-            raise TransitionError(f"stage {stage.value} given, but {to.value} keeps the current "
-                                  f"stage {cur.stage.value if cur.stage else None}")
+            raise TransitionError(
+                f"stage {stage.value} given, but {to.value} keeps the current "
+                f"stage {cur.stage.value if cur.stage else None}"
+            )
         return cur.stage
 
-    def _commit(self, kind: str, cur: StateSnapshot, reason: str,
-                changes: dict[str, Any]) -> tuple[StateEvent, StateSnapshot]:
+    def _commit(
+        self, kind: str, cur: StateSnapshot, reason: str, changes: dict[str, Any]
+    ) -> tuple[StateEvent, StateSnapshot]:
         now = self._clock()
         new = replace(cur, seq=cur.seq + 1, time_s=now, wall_time=self._wall(), **changes)
         self._snap = new
-        event = StateEvent(kind=kind, from_state=cur.state, to_state=new.state,
-                           from_stage=cur.stage, to_stage=new.stage, reason=reason,
-                           seq=new.seq, time_s=now, run_id=new.run_id or cur.run_id)
+        event = StateEvent(
+            kind=kind,
+            from_state=cur.state,
+            to_state=new.state,
+            from_stage=cur.stage,
+            to_stage=new.stage,
+            reason=reason,
+            seq=new.seq,
+            time_s=now,
+            run_id=new.run_id or cur.run_id,
+        )
         return event, new
 
     def _notify(self, event: StateEvent, snap: StateSnapshot) -> None:

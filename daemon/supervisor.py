@@ -68,8 +68,10 @@ class TaskState:
     next_backoff_s: float = 0.0
 
     def to_json(self) -> dict[str, Any]:
-        return {k: getattr(self, k) for k in ("name", "critical", "running", "done", "starts",
-                                              "failures", "last_error", "last_beat")}
+        return {
+            k: getattr(self, k)
+            for k in ("name", "critical", "running", "done", "starts", "failures", "last_error", "last_beat")
+        }
 
 
 class TaskHandle:
@@ -108,10 +110,16 @@ class _Failures:
 class Supervisor:
     """Runs tasks until a signal, :meth:`stop`, all tasks done, or too many failures."""
 
-    def __init__(self, policy: RestartPolicy = RestartPolicy(), *,
-                 notifier: Notifier | None = None, cleanup_deadline_s: float = 3.0,
-                 handle_signals: bool = True, on_failure: FailureCallback | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        policy: RestartPolicy = RestartPolicy(),
+        *,
+        notifier: Notifier | None = None,
+        cleanup_deadline_s: float = 3.0,
+        handle_signals: bool = True,
+        on_failure: FailureCallback | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.policy = policy
         self.notifier = notifier or Notifier()
         self.cleanup_deadline_s = cleanup_deadline_s
@@ -128,13 +136,18 @@ class Supervisor:
         self._live = 0
 
     # ---------------------------------------------------------------- setup
-    def add(self, name: str, fn: TaskFn, *, critical: bool = False,
-            heartbeat_timeout_s: float = 5.0, restart: bool = True) -> TaskHandle:
+    def add(
+        self, name: str, fn: TaskFn, *, critical: bool = False, heartbeat_timeout_s: float = 5.0, restart: bool = True
+    ) -> TaskHandle:
         """Register task ``fn(handle)`` before :meth:`run`."""
         if name in self._specs:
             raise ValueError(f"task {name!r} already registered")
-        state = TaskState(name=name, critical=critical, heartbeat_timeout_s=heartbeat_timeout_s,
-                          next_backoff_s=self.policy.initial_backoff_s)
+        state = TaskState(
+            name=name,
+            critical=critical,
+            heartbeat_timeout_s=heartbeat_timeout_s,
+            next_backoff_s=self.policy.initial_backoff_s,
+        )
         self._specs[name] = _Spec(name, fn, state, restart)
         return TaskHandle(state, self._clock)
 
@@ -182,8 +195,9 @@ class Supervisor:
                     tg.cancel_scope.cancel()
                 if self.handle_signals:
                     tg.start_soon(self._watch_signals)
-                tg.start_soon(watchdog_loop, self.notifier, self.healthy, None,
-                              lambda: "stalled: " + ", ".join(self.unhealthy()))
+                tg.start_soon(
+                    watchdog_loop, self.notifier, self.healthy, None, lambda: "stalled: " + ", ".join(self.unhealthy())
+                )
                 tg.start_soon(self._announce_ready)
                 self._live = len(self._specs)
                 for spec in self._specs.values():
@@ -210,8 +224,9 @@ class Supervisor:
                     st.running = False
                     if not self._after_failure(spec, exc) or not spec.restart:
                         return
-                    log.warning("task failed; restarting", task=spec.name,
-                                error=st.last_error, backoff_s=st.next_backoff_s)
+                    log.warning(
+                        "task failed; restarting", task=spec.name, error=st.last_error, backoff_s=st.next_backoff_s
+                    )
                     await anyio.sleep(st.next_backoff_s)
                     st.next_backoff_s = min(st.next_backoff_s * policy.factor, policy.max_backoff_s)
                     continue
@@ -232,8 +247,7 @@ class Supervisor:
         st.last_error = f"{type(exc).__name__}: {exc}"
         if now - st.started_at >= policy.stable_after_s:
             st.next_backoff_s = policy.initial_backoff_s
-        log.error("task raised", task=spec.name, error=st.last_error,
-                  exc_info=(type(exc), exc, exc.__traceback__))
+        log.error("task raised", task=spec.name, error=st.last_error, exc_info=(type(exc), exc, exc.__traceback__))
         if self.on_failure is not None:
             try:
                 self.on_failure(spec.name, exc)
@@ -241,8 +255,7 @@ class Supervisor:
                 log.exception("on_failure callback failed")
         recent = self._failures.add(now, policy.window_s)
         if recent >= policy.max_failures:
-            msg = (f"{recent} task failures within {policy.window_s:g} s "
-                   f"(last: {spec.name}: {st.last_error})")
+            msg = f"{recent} task failures within {policy.window_s:g} s (last: {spec.name}: {st.last_error})"
             self._gave_up = SupervisorGaveUp(msg)
             self.stop(f"gave up: {msg}")
             return False
@@ -278,5 +291,4 @@ class Supervisor:
                     log.exception("cleanup failed", cleanup=name)
                 pending.pop(0)
         if scope.cancelled_caught:
-            log.error("cleanup deadline passed", deadline_s=self.cleanup_deadline_s,
-                      unfinished=[n for n, _ in pending])
+            log.error("cleanup deadline passed", deadline_s=self.cleanup_deadline_s, unfinished=[n for n, _ in pending])

@@ -53,8 +53,9 @@ class User:
 def check_name(name: str) -> str:
     """User and certificate names: letters, digits, ``._-``, at most 64 characters."""
     if not NAME_RE.match(name):
-        raise CredentialError(f"name {name!r}: expected letters, digits, '.', '_' or '-' "
-                              f"(at most 64, starting with a letter or digit)")
+        raise CredentialError(
+            f"name {name!r}: expected letters, digits, '.', '_' or '-' (at most 64, starting with a letter or digit)"
+        )
     return name
 
 
@@ -77,8 +78,7 @@ def add_users(path: Path, wanted: list[tuple[str, str]]) -> list[User]:
     """Add (name, role) users with new random passwords to the dictionary at ``path``;
     users already in it are kept unchanged and not returned. Writes atomically, mode 0600."""
     existing = read_dictionary(path)
-    added = [User(check_name(name), role, secrets.token_urlsafe(24))
-             for name, role in wanted if name not in existing]
+    added = [User(check_name(name), role, secrets.token_urlsafe(24)) for name, role in wanted if name not in existing]
     lines = [f"{name}:{pw}" for name, pw in existing.items()]
     lines += [f"{u.name}:{u.password}" for u in added]
     write_private(path, "\n".join(lines) + "\n")
@@ -115,14 +115,27 @@ def make_ca(out: Path, days: int, name: str = "oetdm rig CA") -> tuple[Path, Pat
     if cert.exists() and key.exists():
         return cert, key
     make_key(key)
-    openssl("req", "-x509", "-new", "-key", str(key), "-out", str(cert), "-days", str(days),
-            "-subj", f"/CN={name}", "-addext", "basicConstraints=critical,CA:TRUE",
-            "-addext", "keyUsage=critical,keyCertSign,cRLSign")
+    openssl(
+        "req",
+        "-x509",
+        "-new",
+        "-key",
+        str(key),
+        "-out",
+        str(cert),
+        "-days",
+        str(days),
+        "-subj",
+        f"/CN={name}",
+        "-addext",
+        "basicConstraints=critical,CA:TRUE",
+        "-addext",
+        "keyUsage=critical,keyCertSign,cRLSign",
+    )
     return cert, key
 
 
-def sign(out: Path, stem: str, common_name: str, ca: tuple[Path, Path], days: int,
-         extensions: list[str]) -> Path:
+def sign(out: Path, stem: str, common_name: str, ca: tuple[Path, Path], days: int, extensions: list[str]) -> Path:
     """Key ``{stem}-key.pem`` and certificate ``{stem}.pem`` signed by ``ca``."""
     key, cert = out / f"{stem}-key.pem", out / f"{stem}.pem"
     make_key(key)
@@ -130,8 +143,24 @@ def sign(out: Path, stem: str, common_name: str, ca: tuple[Path, Path], days: in
         csr, ext = Path(tmp) / "req.csr", Path(tmp) / "ext.cnf"
         ext.write_text("\n".join(extensions) + "\n")
         openssl("req", "-new", "-key", str(key), "-out", str(csr), "-subj", f"/CN={common_name}")
-        openssl("x509", "-req", "-in", str(csr), "-CA", str(ca[0]), "-CAkey", str(ca[1]),
-                "-set_serial", str(secrets.randbits(63)), "-out", str(cert), "-days", str(days), "-extfile", str(ext))
+        openssl(
+            "x509",
+            "-req",
+            "-in",
+            str(csr),
+            "-CA",
+            str(ca[0]),
+            "-CAkey",
+            str(ca[1]),
+            "-set_serial",
+            str(secrets.randbits(63)),
+            "-out",
+            str(cert),
+            "-days",
+            str(days),
+            "-extfile",
+            str(ext),
+        )
     return cert
 
 
@@ -145,16 +174,36 @@ def make_server_cert(out: Path, ca: tuple[Path, Path], host: str, ips: list[str]
             raise CredentialError(f"--server-ip {ip!r} is not an IP address") from None
     sans = [f"DNS:{h}" for h in dict.fromkeys([host, "localhost"])]
     sans += [f"IP:{ip}" for ip in dict.fromkeys([*ips, "127.0.0.1"])]
-    return sign(out, "server", host, ca, days, [
-        "basicConstraints=critical,CA:FALSE", "keyUsage=critical,digitalSignature",
-        "extendedKeyUsage=serverAuth", f"subjectAltName={','.join(sans)}"])
+    return sign(
+        out,
+        "server",
+        host,
+        ca,
+        days,
+        [
+            "basicConstraints=critical,CA:FALSE",
+            "keyUsage=critical,digitalSignature",
+            "extendedKeyUsage=serverAuth",
+            f"subjectAltName={','.join(sans)}",
+        ],
+    )
 
 
 def make_client_cert(out: Path, ca: tuple[Path, Path], name: str, days: int) -> Path:
     """``{name}.pem`` with CN = name (the ACL subject) for client authentication."""
-    return sign(out, name, check_name(name), ca, days, [
-        "basicConstraints=critical,CA:FALSE", "keyUsage=critical,digitalSignature",
-        "extendedKeyUsage=clientAuth", f"subjectAltName=DNS:{name}"])
+    return sign(
+        out,
+        name,
+        check_name(name),
+        ca,
+        days,
+        [
+            "basicConstraints=critical,CA:FALSE",
+            "keyUsage=critical,digitalSignature",
+            "extendedKeyUsage=clientAuth",
+            f"subjectAltName=DNS:{name}",
+        ],
+    )
 
 
 def client_config_mtls(out: Path, name: str, endpoint: str) -> str:
@@ -183,8 +232,7 @@ def cmd_users(args: argparse.Namespace) -> int:
     out = Path(args.out)
     added = add_users(out / "users.txt", wanted)
     for user in added:
-        write_private(out / "clients" / f"{user.name}.json5",
-                      client_config_usrpwd(user, args.endpoint))
+        write_private(out / "clients" / f"{user.name}.json5", client_config_usrpwd(user, args.endpoint))
         print(f"added {user.role} {user.name}: {out / 'clients' / (user.name + '.json5')}")
     for name in sorted({n for n, _ in wanted} - {u.name for u in added}):
         print(f"kept {name} (already in {out / 'users.txt'})")
@@ -220,8 +268,10 @@ def cmd_certs(args: argparse.Namespace) -> int:
         make_client_cert(out, ca, name, args.days)
         write_private(out / "clients" / f"{name}.json5", client_config_mtls(out, name, args.endpoint))
         print(f"client {name}: {out / (name + '.pem')}, {out / 'clients' / (name + '.json5')}")
-    print(f"CA {ca[0]} (keep ca-key.pem offline), server {out / 'server.pem'}; every client "
-          f"name must be listed under its role's `cert_common_names` in the rig's ACL")
+    print(
+        f"CA {ca[0]} (keep ca-key.pem offline), server {out / 'server.pem'}; every client "
+        f"name must be listed under its role's `cert_common_names` in the rig's ACL"
+    )
     return 0
 
 
@@ -242,8 +292,13 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", required=True, help="folder for the PEM files and clients/")
     c.add_argument("--server-name", required=True, help="the rig PC's host name (certificate SAN)")
     c.add_argument("--server-ip", action="append", default=[], metavar="IP")
-    c.add_argument("--client", action="append", default=[], metavar="NAME",
-                   help="a client certificate with this common name (repeat)")
+    c.add_argument(
+        "--client",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="a client certificate with this common name (repeat)",
+    )
     c.add_argument("--days", type=int, default=825, help="validity in days")
     c.add_argument("--endpoint", default=TEMPLATE_TLS_ENDPOINT, help="the rig's endpoint for clients")
     c.set_defaults(func=cmd_certs)

@@ -126,8 +126,11 @@ class RigConfig:
 
 
 SECTIONS: dict[str, type] = {
-    "rig": RigSettings, "camera": MMCameraSettings, "projector": ProjectorSettings,
-    "stage": ProScanSettings, "field": U2761ASettings,
+    "rig": RigSettings,
+    "camera": MMCameraSettings,
+    "projector": ProjectorSettings,
+    "stage": ProScanSettings,
+    "field": U2761ASettings,
 }
 
 
@@ -189,13 +192,16 @@ def _order_problems(rig: RigSettings | None, stage: ProScanSettings | None) -> l
     """Checks that involve more than one value, or a pattern: the name, orderings."""
     problems = []
     if rig is not None and not RIG_NAME.fullmatch(rig.name):
-        problems.append(f"rig.name = {rig.name[:80]!r} must be 1-64 letters, digits, '_', '.' or '-' "
-                        f"(it is a chunk of the Zenoh key oetdm/{{rig}}), not starting with '.' or '-'")
+        problems.append(
+            f"rig.name = {rig.name[:80]!r} must be 1-64 letters, digits, '_', '.' or '-' "
+            f"(it is a chunk of the Zenoh key oetdm/{{rig}}), not starting with '.' or '-'"
+        )
     if stage is not None:
         x0, y0, x1, y1 = stage.travel_um
         if not (x0 < x1 and y0 < y1):
-            problems.append(f"stage.travel_um = {list(stage.travel_um)} must be [x0, y0, x1, y1] "
-                            f"with x0 < x1 and y0 < y1")
+            problems.append(
+                f"stage.travel_um = {list(stage.travel_um)} must be [x0, y0, x1, y1] with x0 < x1 and y0 < y1"
+            )
     return problems
 
 
@@ -215,11 +221,11 @@ def reference_problems(cfg: RigConfig) -> list[str]:
         problems.append(f"camera.mm_path = {mm!r}: no such folder")
     url = cfg.stage.url
     if url.startswith("sim://"):
-        problems.append(f"stage.url = {url!r} is the simulated stage: use --sim, or name the "
-                        f"ProScan's serial port")
+        problems.append(f"stage.url = {url!r} is the simulated stage: use --sim, or name the ProScan's serial port")
     elif "://" not in url and not Path(url).exists():
-        problems.append(f"stage.url = {url!r}: no such serial port (is the ProScan plugged in? "
-                        f"see deploy/99-oetdm-stage.rules)")
+        problems.append(
+            f"stage.url = {url!r}: no such serial port (is the ProScan plugged in? see deploy/99-oetdm-stage.rules)"
+        )
     return problems
 
 
@@ -300,7 +306,7 @@ def _check_range(v: Any, key: str) -> None:
     rule = RANGES.get(key)
     if rule is None:
         return
-    for x in (v if isinstance(v, tuple) else (v,)):
+    for x in v if isinstance(v, tuple) else (v,):
         if isinstance(rule, Range):
             if not (isinstance(x, (int, float)) and x in rule):
                 raise ValueError(f"{key} = {x!r} is out of range {rule}")
@@ -309,8 +315,9 @@ def _check_range(v: Any, key: str) -> None:
 
 
 def _type_name(v: Any) -> str:
-    return {bool: "boolean", int: "integer", float: "number", str: "string", list: "list",
-            dict: "table"}.get(type(v), type(v).__name__)
+    return {bool: "boolean", int: "integer", float: "number", str: "string", list: "list", dict: "table"}.get(
+        type(v), type(v).__name__
+    )
 
 
 def _resolve_paths(cfg: RigConfig, base: Path) -> RigConfig:
@@ -321,5 +328,14 @@ def _resolve_paths(cfg: RigConfig, base: Path) -> RigConfig:
     return cfg
 
 
-__all__ = ["RigConfig", "RigConfigError", "RigSettings", "check_references", "load_rig_config",
-           "parse_rig_config", "reference_problems", "RIG_NAME", "SIM_STAGE_URL"]
+__all__ = [
+    "RigConfig",
+    "RigConfigError",
+    "RigSettings",
+    "check_references",
+    "load_rig_config",
+    "parse_rig_config",
+    "reference_problems",
+    "RIG_NAME",
+    "SIM_STAGE_URL",
+]

@@ -32,8 +32,7 @@ def frame_file_shape(path: Path) -> tuple[int, ...] | None:
     if suffix == ".npy":
         with open(path, "rb") as f:
             version = np.lib.format.read_magic(f)
-            read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
-                    else np.lib.format.read_array_header_2_0)
+            read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
             shape, _, _ = read(f)
         return tuple(int(n) for n in shape)
     with open(path, "rb") as f:
@@ -72,5 +71,7 @@ def check_frame_file(path: Path, max_pixels: int = MAX_FRAME_PIXELS) -> None:
         return
     pixels = int(np.prod(shape[:2], dtype=np.int64))
     if pixels > max_pixels:
-        raise FrameTooLarge(f"{shape[0]} × {shape[1]} px ({pixels / 1e6:.0f} Mpx) is larger than "
-                            f"the {max_pixels / 1e6:.0f} Mpx a frame may have; not read")
+        raise FrameTooLarge(
+            f"{shape[0]} × {shape[1]} px ({pixels / 1e6:.0f} Mpx) is larger than "
+            f"the {max_pixels / 1e6:.0f} Mpx a frame may have; not read"
+        )

@@ -77,16 +77,17 @@ class HealthTracker:
             if connected is not None:
                 self._connected = connected
 
-    def failure(self, exc: DeviceError,
-                kinds: tuple[tuple[type[DeviceError], str], ...] = ()) -> None:
+    def failure(self, exc: DeviceError, kinds: tuple[tuple[type[DeviceError], str], ...] = ()) -> None:
         """Record a driver error under the counter its kind names: ``kinds`` (the
         driver's own, checked first), then disconnects (link down), timeouts, errors."""
         checks: tuple[tuple[type[DeviceError], str], ...] = (
-            *kinds, (DeviceDisconnected, "disconnects"), (DeviceTimeout, "timeouts"))
+            *kinds,
+            (DeviceDisconnected, "disconnects"),
+            (DeviceTimeout, "timeouts"),
+        )
         for kind, counter in checks:
             if isinstance(exc, kind):
-                self.error(exc, counter=counter,
-                           connected=False if isinstance(exc, DeviceDisconnected) else None)
+                self.error(exc, counter=counter, connected=False if isinstance(exc, DeviceDisconnected) else None)
                 return
         self.error(exc, counter="errors")
 
@@ -101,10 +102,15 @@ class HealthTracker:
     def snapshot(self) -> DeviceHealth:
         with self._lock:
             return DeviceHealth(
-                name=self._name, kind=self._kind, connected=self._connected,
-                simulated=self._simulated, last_error=self._last_error,
-                last_error_t=self._last_error_t, last_ok_t=self._last_ok_t,
-                counters=MappingProxyType(dict(self._counters)), notice=self._notice,
+                name=self._name,
+                kind=self._kind,
+                connected=self._connected,
+                simulated=self._simulated,
+                last_error=self._last_error,
+                last_error_t=self._last_error_t,
+                last_ok_t=self._last_ok_t,
+                counters=MappingProxyType(dict(self._counters)),
+                notice=self._notice,
             )
 
 
@@ -129,4 +135,3 @@ class AsyncDriver:
 
     def health(self) -> DeviceHealth:
         return self._health.snapshot()
-

@@ -101,23 +101,41 @@ def _sim_rig(config: RigConfig, world: World | None) -> Rig:
     _ = world.optics.camera_remap
     lock = threading.RLock()
     s = config.stage
-    stage_twin = ProScanTwin(world, ProScanTwinSettings(
-        full_speed_um_s=s.full_speed_um_s, full_accel_um_s2=s.full_accel_um_s2,
-        speed_percent=s.speed_percent, accel_percent=s.accel_percent,
-        steps_per_um=s.steps_per_um, travel_um=s.travel_um,
-    ), transport=config.rig.stage_transport, world_lock=lock)
+    stage_twin = ProScanTwin(
+        world,
+        ProScanTwinSettings(
+            full_speed_um_s=s.full_speed_um_s,
+            full_accel_um_s2=s.full_accel_um_s2,
+            speed_percent=s.speed_percent,
+            accel_percent=s.accel_percent,
+            steps_per_um=s.steps_per_um,
+            travel_um=s.travel_um,
+        ),
+        transport=config.rig.stage_transport,
+        world_lock=lock,
+    )
     stage_url = stage_twin.start()
-    camera, camera_twin = twin_camera(world, Renderer(world, seed=config.rig.seed),
-                                      dataclasses.replace(config.camera, config_file=None), world_lock=lock)
+    camera, camera_twin = twin_camera(
+        world,
+        Renderer(world, seed=config.rig.seed),
+        dataclasses.replace(config.camera, config_file=None),
+        world_lock=lock,
+    )
     projector = _sim_projector(config, world, lock)
     field_gen = U2761ATwin(config.field) if config.field is not None else None
     twins: dict[str, Any] = {"stage": stage_twin, "camera": camera_twin, "projector": projector}
     if field_gen is not None:
         twins["field"] = field_gen
-    return Rig(config=config, camera=camera, projector=projector,
-               stage=ProScanStage(dataclasses.replace(s, url=stage_url), name="stage", simulated=True),
-               field=field_gen,
-               world=world, world_lock=lock, twins=twins)
+    return Rig(
+        config=config,
+        camera=camera,
+        projector=projector,
+        stage=ProScanStage(dataclasses.replace(s, url=stage_url), name="stage", simulated=True),
+        field=field_gen,
+        world=world,
+        world_lock=lock,
+        twins=twins,
+    )
 
 
 def _sim_projector(config: RigConfig, world: World, lock: threading.RLock) -> Any:

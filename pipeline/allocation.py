@@ -62,8 +62,7 @@ def fits(points: np.ndarray, area_size: tuple[float, float]) -> bool:
     return bool(span[0] <= area_size[0] and span[1] <= area_size[1])
 
 
-def cluster_targets(targets: np.ndarray, capacity: int, area_size: tuple[float, float],
-                    seed: int = 0) -> list[Cluster]:
+def cluster_targets(targets: np.ndarray, capacity: int, area_size: tuple[float, float], seed: int = 0) -> list[Cluster]:
     """K-means clusters of at most ``capacity`` targets whose box fits ``area_size`` (µm)."""
     pts = np.asarray(targets, float).reshape(-1, 2)
     if len(pts) == 0:
@@ -83,8 +82,8 @@ def _kmeans_split(pts: np.ndarray, idx: np.ndarray, k: int, seed: int) -> list[n
     labels = KMeans(n_clusters=k, n_init=3, random_state=seed).fit_predict(pts[idx])
     groups = [idx[labels == c] for c in range(k)]
     groups = [g for g in groups if len(g)]
-    if len(groups) == 1:                      # coincident points: split by position
-        return [idx[: len(idx) // 2], idx[len(idx) // 2:]]
+    if len(groups) == 1:  # coincident points: split by position
+        return [idx[: len(idx) // 2], idx[len(idx) // 2 :]]
     return groups
 
 
@@ -98,8 +97,13 @@ def _split_until_ok(pts, idx, capacity, area_size, seed) -> list[Cluster]:
     return out
 
 
-def solve_cvrp(clusters: list[Cluster], depots: np.ndarray, capacity: int,
-               time_limit_s: float = 1.0, solution_limit: int | None = None) -> tuple[list[Trip], float]:
+def solve_cvrp(
+    clusters: list[Cluster],
+    depots: np.ndarray,
+    capacity: int,
+    time_limit_s: float = 1.0,
+    solution_limit: int | None = None,
+) -> tuple[list[Trip], float]:
     """Order the clusters into trips of load <= ``capacity`` from and to the depots.
 
     OR-Tools routing with one vehicle per possible trip at each depot (unused ones cost
@@ -120,7 +124,7 @@ def solve_cvrp(clusters: list[Cluster], depots: np.ndarray, capacity: int,
     demand = [0] * n_d + [len(c.members) for c in clusters]
     if max(demand) > capacity:
         raise ValueError("a cluster exceeds the vehicle capacity")
-    per_depot = len(clusters)          # enough trips even if every cluster rides alone
+    per_depot = len(clusters)  # enough trips even if every cluster rides alone
     starts = [d for d in range(n_d) for _ in range(per_depot)]
     manager = pywrapcp.RoutingIndexManager(len(nodes), len(starts), starts, starts)
     routing = pywrapcp.RoutingModel(manager)
@@ -167,9 +171,16 @@ def solve_cvrp(clusters: list[Cluster], depots: np.ndarray, capacity: int,
     return trips, total
 
 
-def allocate(targets: np.ndarray, depots: np.ndarray, n_robots: int, area_size: tuple[float, float],
-             capacity_per_robot: int = DEFAULT_CAPACITY, time_limit_s: float = 1.0, seed: int = 0,
-             solution_limit: int | None = None) -> Allocation:
+def allocate(
+    targets: np.ndarray,
+    depots: np.ndarray,
+    n_robots: int,
+    area_size: tuple[float, float],
+    capacity_per_robot: int = DEFAULT_CAPACITY,
+    time_limit_s: float = 1.0,
+    seed: int = 0,
+    solution_limit: int | None = None,
+) -> Allocation:
     """Clusters and CVRP trips for ``n_robots`` acting as one vehicle (µm); k-means seeded
     by ``seed``, the CVRP bounded by ``time_limit_s`` or by ``solution_limit`` solutions."""
     import time
@@ -183,16 +194,20 @@ def allocate(targets: np.ndarray, depots: np.ndarray, n_robots: int, area_size: 
     return Allocation(clusters, trips, dist, time.perf_counter() - t)
 
 
-def assign_in_cluster(robots: np.ndarray, targets: np.ndarray,
-                      capacity_per_robot: int | list[int] = DEFAULT_CAPACITY) -> list[list[int]]:
+def assign_in_cluster(
+    robots: np.ndarray, targets: np.ndarray, capacity_per_robot: int | list[int] = DEFAULT_CAPACITY
+) -> list[list[int]]:
     """Per robot, the ordered targets it collects: in rounds each robot takes its nearest
     remaining target (no two the same; linear assignment on Euclidean distance), moving
     on from there, until targets run out or robots are full. ``capacity_per_robot``: one
     number for all, or each robot's room left (targets already in its chamber count)."""
     pos = np.asarray(robots, float).reshape(-1, 2).copy()
     tg = np.asarray(targets, float).reshape(-1, 2)
-    room = ([int(c) for c in capacity_per_robot] if isinstance(capacity_per_robot, Iterable)
-            else [int(capacity_per_robot)] * len(pos))
+    room = (
+        [int(c) for c in capacity_per_robot]
+        if isinstance(capacity_per_robot, Iterable)
+        else [int(capacity_per_robot)] * len(pos)
+    )
     if len(room) != len(pos):
         raise ValueError(f"{len(room)} capacities for {len(pos)} robots")
     left = list(range(len(tg)))
@@ -213,10 +228,16 @@ def assign_in_cluster(robots: np.ndarray, targets: np.ndarray,
     return plan
 
 
-def poisson_disk_goals(n: int, working_area: tuple[float, float, float, float], radius: float,
-                       blocked: np.ndarray | None = None, resolution_um: float = 1.0,
-                       occupied: np.ndarray | None = None, seed: int = 0,
-                       max_tries: int = 3000) -> np.ndarray:
+def poisson_disk_goals(
+    n: int,
+    working_area: tuple[float, float, float, float],
+    radius: float,
+    blocked: np.ndarray | None = None,
+    resolution_um: float = 1.0,
+    occupied: np.ndarray | None = None,
+    seed: int = 0,
+    max_tries: int = 3000,
+) -> np.ndarray:
     """``n`` robot centres (µm) by Poisson-disk dart throwing: each disk of ``radius``
     inside the working area, clear of the blocked cells, at least ``2 * radius`` from
     the others and from the ``occupied`` centres. Raises RuntimeError when it cannot."""

@@ -64,8 +64,9 @@ class CalibrationPattern:
     image: np.ndarray
 
 
-def calibration_patterns(dmd_shape: tuple[int, int], p: DotPatternParams = DotPatternParams()
-                         ) -> list[CalibrationPattern]:
+def calibration_patterns(
+    dmd_shape: tuple[int, int], p: DotPatternParams = DotPatternParams()
+) -> list[CalibrationPattern]:
     """The whole sequence (uint8 DMD images): dark, all dots, then row and column bits
     alternately, each followed by its complement."""
     xs, ys = dot_grid(dmd_shape, p)
@@ -79,8 +80,10 @@ def calibration_patterns(dmd_shape: tuple[int, int], p: DotPatternParams = DotPa
         return img
 
     every = np.ones(ii.shape, bool)
-    out = [CalibrationPattern("dark", -1, False, np.zeros(dmd_shape, np.uint8)),
-           CalibrationPattern("all", -1, False, draw(every))]
+    out = [
+        CalibrationPattern("dark", -1, False, np.zeros(dmd_shape, np.uint8)),
+        CalibrationPattern("all", -1, False, draw(every)),
+    ]
     for b in range(max(nbx, nby)):
         for kind, idx, nb in (("row", ii, nby), ("col", jj, nbx)):
             if b >= nb:
@@ -134,13 +137,17 @@ def detect_dots(diff: np.ndarray, p: DotDetectionParams = DotDetectionParams()) 
 def _sample(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """Bilinear samples of ``image`` at points ``(n, 2)``."""
     m = xy.astype(np.float32).reshape(-1, 1, 2)
-    return cv2.remap(image, m[..., 0], m[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                     borderValue=0).ravel()
+    return cv2.remap(
+        image, m[..., 0], m[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+    ).ravel()
 
 
-def decode_dots(centroids: np.ndarray, frames: dict[tuple[str, int, bool], np.ndarray],
-                all_frame: np.ndarray, p: DotDetectionParams = DotDetectionParams()
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def decode_dots(
+    centroids: np.ndarray,
+    frames: dict[tuple[str, int, bool], np.ndarray],
+    all_frame: np.ndarray,
+    p: DotDetectionParams = DotDetectionParams(),
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Row and column index of each dot from the bit frames (dark-subtracted) and a
     mask of dots whose every bit was clear."""
     sig = p.smooth_sigma
@@ -166,7 +173,7 @@ def decode_dots(centroids: np.ndarray, frames: dict[tuple[str, int, bool], np.nd
 def poly_terms(uv: np.ndarray, degree: int) -> np.ndarray:
     """Monomials ``u^i v^j`` (i + j <= degree) of normalised points ``(n, 2)``."""
     u, v = uv[:, 0], uv[:, 1]
-    cols = [u**i * v**(d - i) for d in range(degree + 1) for i in range(d + 1)]
+    cols = [u**i * v ** (d - i) for d in range(degree + 1) for i in range(d + 1)]
     return np.stack(cols, axis=1)
 
 
@@ -186,8 +193,7 @@ class PolyMap:
         return (poly_terms(uv, self.degree) @ self.coef).reshape(q.shape)
 
     def to_json(self) -> dict:
-        return {"degree": self.degree, "centre": list(self.centre), "scale": self.scale,
-                "coef": self.coef.tolist()}
+        return {"degree": self.degree, "centre": list(self.centre), "scale": self.scale, "coef": self.coef.tolist()}
 
     @classmethod
     def from_json(cls, d: dict) -> PolyMap:
@@ -245,14 +251,23 @@ class Calibration:
 
     def to_json(self) -> dict:
         return {
-            "format": FORMAT, "version": FORMAT_VERSION, "created": self.created,
-            "dmd_shape": list(self.dmd_shape), "camera_shape": list(self.camera_shape),
+            "format": FORMAT,
+            "version": FORMAT_VERSION,
+            "created": self.created,
+            "dmd_shape": list(self.dmd_shape),
+            "camera_shape": list(self.camera_shape),
             "model": "polynomial",
             "camera_to_dmd": self.camera_to_dmd_map.to_json(),
             "dmd_to_camera": self.dmd_to_camera_map.to_json(),
-            "residuals_dmd_px": {"rms": self.rms_px, "max": self.max_px,
-                                 "holdout_rms": self.holdout_rms_px, "holdout_max": self.holdout_max_px},
-            "n_dots": self.n_dots, "n_rejected": self.n_rejected, "fit_seconds": self.fit_seconds,
+            "residuals_dmd_px": {
+                "rms": self.rms_px,
+                "max": self.max_px,
+                "holdout_rms": self.holdout_rms_px,
+                "holdout_max": self.holdout_max_px,
+            },
+            "n_dots": self.n_dots,
+            "n_rejected": self.n_rejected,
+            "fit_seconds": self.fit_seconds,
             "extras": self.extras,
         }
 
@@ -266,10 +281,21 @@ class Calibration:
         if int(d.get("version", -1)) != FORMAT_VERSION:
             raise ValueError(f"unsupported calibration version {d.get('version')!r} (need {FORMAT_VERSION})")
         r = d["residuals_dmd_px"]
-        return cls(PolyMap.from_json(d["camera_to_dmd"]), PolyMap.from_json(d["dmd_to_camera"]),
-                   tuple(d["dmd_shape"]), tuple(d["camera_shape"]), float(r["rms"]), float(r["max"]),
-                   float(r["holdout_rms"]), float(r["holdout_max"]), int(d["n_dots"]),
-                   int(d["n_rejected"]), float(d["fit_seconds"]), d.get("created", ""), d.get("extras", {}))
+        return cls(
+            PolyMap.from_json(d["camera_to_dmd"]),
+            PolyMap.from_json(d["dmd_to_camera"]),
+            tuple(d["dmd_shape"]),
+            tuple(d["camera_shape"]),
+            float(r["rms"]),
+            float(r["max"]),
+            float(r["holdout_rms"]),
+            float(r["holdout_max"]),
+            int(d["n_dots"]),
+            int(d["n_rejected"]),
+            float(d["fit_seconds"]),
+            d.get("created", ""),
+            d.get("extras", {}),
+        )
 
     @classmethod
     def load(cls, path: str | Path) -> Calibration:
@@ -280,8 +306,13 @@ class Calibration:
         return cls.from_json(data)
 
 
-def fit_calibration(cam: np.ndarray, dmd: np.ndarray, dmd_shape: tuple[int, int],
-                    camera_shape: tuple[int, int], p: FitParams = FitParams()) -> Calibration:
+def fit_calibration(
+    cam: np.ndarray,
+    dmd: np.ndarray,
+    dmd_shape: tuple[int, int],
+    camera_shape: tuple[int, int],
+    p: FitParams = FitParams(),
+) -> Calibration:
     """Fit both directions from paired points ``(n, 2)``, rejecting outliers."""
     t0 = time.perf_counter()
     cam = np.asarray(cam, float)
@@ -317,11 +348,19 @@ def fit_calibration(cam: np.ndarray, dmd: np.ndarray, dmd_shape: tuple[int, int]
     hres = res[held]
     (dr, dc), (cr, cc) = dmd_shape, camera_shape  # plain 2-tuples (a shape read from a file is a list)
     return Calibration(
-        c2d, d2c, (dr, dc), (cr, cc), rms, float(res[fit].max()),
+        c2d,
+        d2c,
+        (dr, dc),
+        (cr, cc),
+        rms,
+        float(res[fit].max()),
         float(np.sqrt(np.mean(hres**2))) if len(hres) else float("nan"),
         float(hres.max()) if len(hres) else float("nan"),
-        int(fit.sum()), int(n - fit.sum() - held.sum()), time.perf_counter() - t0,
-        extras={"n_holdout": int(held.sum())})
+        int(fit.sum()),
+        int(n - fit.sum() - held.sum()),
+        time.perf_counter() - t0,
+        extras={"n_holdout": int(held.sum())},
+    )
 
 
 # ------------------------------------------------------------------ procedure
@@ -335,9 +374,13 @@ class CalibrationParams:
     frames_per_pattern: int = 1
 
 
-def pair_dots(frames: dict[tuple[str, int, bool], np.ndarray], dark: np.ndarray, all_dots: np.ndarray,
-              dmd_shape: tuple[int, int], p: CalibrationParams = CalibrationParams()
-              ) -> tuple[np.ndarray, np.ndarray]:
+def pair_dots(
+    frames: dict[tuple[str, int, bool], np.ndarray],
+    dark: np.ndarray,
+    all_dots: np.ndarray,
+    dmd_shape: tuple[int, int],
+    p: CalibrationParams = CalibrationParams(),
+) -> tuple[np.ndarray, np.ndarray]:
     """Camera centroids and their DMD coordinates from raw frames of the sequence."""
     all_diff = all_dots.astype(np.float32) - dark.astype(np.float32)
     diffs = {k: v.astype(np.float32) - dark.astype(np.float32) for k, v in frames.items()}
@@ -354,8 +397,12 @@ def pair_dots(frames: dict[tuple[str, int, bool], np.ndarray], dark: np.ndarray,
     return cam[single], dmd[single]
 
 
-def run_calibration(show: Callable[[np.ndarray], None], grab: Callable[[], np.ndarray],
-                    dmd_shape: tuple[int, int], p: CalibrationParams = CalibrationParams()) -> Calibration:
+def run_calibration(
+    show: Callable[[np.ndarray], None],
+    grab: Callable[[], np.ndarray],
+    dmd_shape: tuple[int, int],
+    p: CalibrationParams = CalibrationParams(),
+) -> Calibration:
     """Project the sequence with ``show(image)``, capture each with ``grab()``, fit."""
     t0 = time.perf_counter()
     captured: dict = {}
@@ -381,9 +428,14 @@ def run_calibration(show: Callable[[np.ndarray], None], grab: Callable[[], np.nd
     return cal
 
 
-def ground_truth_error(cal: Calibration, true_dmd_to_camera: Callable[[np.ndarray], np.ndarray],
-                       dmd_shape: tuple[int, int], margin: float = 16.0, step: float = 8.0,
-                       camera_shape: tuple[int, int] | None = None) -> tuple[float, float]:
+def ground_truth_error(
+    cal: Calibration,
+    true_dmd_to_camera: Callable[[np.ndarray], np.ndarray],
+    dmd_shape: tuple[int, int],
+    margin: float = 16.0,
+    step: float = 8.0,
+    camera_shape: tuple[int, int] | None = None,
+) -> tuple[float, float]:
     """RMS and max of ``cal.camera_to_dmd`` against a true mapping on a dense grid of
     DMD points (``margin`` in from the DMD edge) seen by the camera, DMD px."""
     h, w = dmd_shape
@@ -398,7 +450,21 @@ def ground_truth_error(cal: Calibration, true_dmd_to_camera: Callable[[np.ndarra
     return float(np.sqrt(np.mean(err**2))), float(err.max())
 
 
-__all__ = ["Calibration", "CalibrationParams", "CalibrationPattern", "DotDetectionParams",
-           "DotPatternParams", "FitParams", "PolyMap", "calibration_patterns", "decode_dots",
-           "detect_dots", "dot_grid", "fit_calibration", "ground_truth_error", "pair_dots",
-           "run_calibration", "asdict"]
+__all__ = [
+    "Calibration",
+    "CalibrationParams",
+    "CalibrationPattern",
+    "DotDetectionParams",
+    "DotPatternParams",
+    "FitParams",
+    "PolyMap",
+    "calibration_patterns",
+    "decode_dots",
+    "detect_dots",
+    "dot_grid",
+    "fit_calibration",
+    "ground_truth_error",
+    "pair_dots",
+    "run_calibration",
+    "asdict",
+]

@@ -72,7 +72,7 @@ def chamber_spheres(frame: np.ndarray, robot: Robot, params: CargoParams = Cargo
     half = int(math.ceil(sh.outer_radius / px)) + 8
     norm, x0, y0 = _normalised(frame, robot.x, robot.y, half)
     g = cv2.GaussianBlur(norm, (0, 0), params.spheres.gauss_sigma)
-    yy, xx = np.mgrid[0:g.shape[0], 0:g.shape[1]]
+    yy, xx = np.mgrid[0 : g.shape[0], 0 : g.shape[1]]
     c, s = math.cos(robot.theta), math.sin(robot.theta)
     du, dv = (xx + x0 - robot.x) * px, (yy + y0 - robot.y) * px
     u, v = c * du + s * dv, -s * du + c * dv
@@ -101,7 +101,7 @@ def chamber_spheres(frame: np.ndarray, robot: Robot, params: CargoParams = Cargo
 def _ring_kernel(radius_px: float) -> np.ndarray:
     """A normalised ring at a sphere's dark rim (0.6-1.05 of its radius, px)."""
     n = int(math.ceil(1.1 * radius_px))
-    yy, xx = np.mgrid[-n:n + 1, -n:n + 1]
+    yy, xx = np.mgrid[-n : n + 1, -n : n + 1]
     rr = np.hypot(xx, yy)
     k = ((rr >= 0.6 * radius_px) & (rr <= 1.05 * radius_px)).astype(np.float32)
     return k / k.sum()

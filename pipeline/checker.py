@@ -58,9 +58,15 @@ class ObstacleMap:
         return (x0, y0, x0 + w * self.resolution_um, y0 + h * self.resolution_um)
 
 
-def check_plan(paths: dict[str, np.ndarray], tasks: list[RobotTask], obstacles: ObstacleMap,
-               speed_um_s: float, working_area: tuple[float, float, float, float] | None = None,
-               tol_um: float = 1e-6, robots_at_rest: list[RobotTask] | None = None) -> list[Violation]:
+def check_plan(
+    paths: dict[str, np.ndarray],
+    tasks: list[RobotTask],
+    obstacles: ObstacleMap,
+    speed_um_s: float,
+    working_area: tuple[float, float, float, float] | None = None,
+    tol_um: float = 1e-6,
+    robots_at_rest: list[RobotTask] | None = None,
+) -> list[Violation]:
     """All violations of the plan ``paths`` (id -> rows ``(t, x, y)``, µm and s).
 
     ``robots_at_rest``: robots without a path that stay at their start forever (e.g.
@@ -115,9 +121,18 @@ def _format_violations(rid: str, pts: np.ndarray) -> list[Violation]:
 def _endpoint_violations(task: RobotTask, pts: np.ndarray, tol: float) -> list[Violation]:
     out = []
     if math.hypot(pts[0, 1] - task.start[0], pts[0, 2] - task.start[1]) > tol:
-        out.append(Violation("start", (task.id,), 0.0, f"path begins at {pts[0, 1:3].tolist()}, start is {list(task.start)}"))
+        out.append(
+            Violation("start", (task.id,), 0.0, f"path begins at {pts[0, 1:3].tolist()}, start is {list(task.start)}")
+        )
     if math.hypot(pts[-1, 1] - task.goal[0], pts[-1, 2] - task.goal[1]) > tol:
-        out.append(Violation("goal", (task.id,), float(pts[-1, 0]), f"path ends at {pts[-1, 1:3].tolist()}, goal is {list(task.goal)}"))
+        out.append(
+            Violation(
+                "goal",
+                (task.id,),
+                float(pts[-1, 0]),
+                f"path ends at {pts[-1, 1:3].tolist()}, goal is {list(task.goal)}",
+            )
+        )
     return out
 
 
@@ -141,7 +156,9 @@ def _area_violations(task: RobotTask, pts: np.ndarray, area, tol: float) -> list
     if bad.size == 0:
         return []
     k = int(bad[0])
-    return [Violation("working_area", (task.id,), float(pts[k, 0]), f"disk at {pts[k, 1:3].tolist()} leaves {list(area)}")]
+    return [
+        Violation("working_area", (task.id,), float(pts[k, 0]), f"disk at {pts[k, 1:3].tolist()} leaves {list(area)}")
+    ]
 
 
 def _boundary_cells(blocked: np.ndarray) -> np.ndarray:
@@ -189,13 +206,20 @@ def _obstacle_violations(task: RobotTask, pts: np.ndarray, obs: ObstacleMap, tol
         d = segment_square_distance(ax, ay, bx, by, sx0, sy0, sx0 + res, sy0 + res)
         k = int(np.argmin(d))
         if d[k] < r - tol:
-            return [Violation("obstacle", (task.id,), float(p[0]),
-                              f"disk comes {d[k]:.6g} µm from blocked cell {cand[k].tolist()} (radius {r:g} µm)")]
+            return [
+                Violation(
+                    "obstacle",
+                    (task.id,),
+                    float(p[0]),
+                    f"disk comes {d[k]:.6g} µm from blocked cell {cand[k].tolist()} (radius {r:g} µm)",
+                )
+            ]
     return []
 
 
-def segment_square_distance(ax: float, ay: float, bx: float, by: float,
-                            x0: np.ndarray, y0: np.ndarray, x1: np.ndarray, y1: np.ndarray) -> np.ndarray:
+def segment_square_distance(
+    ax: float, ay: float, bx: float, by: float, x0: np.ndarray, y0: np.ndarray, x1: np.ndarray, y1: np.ndarray
+) -> np.ndarray:
     """Exact distances from segment a-b to the closed boxes [x0, x1] x [y0, y1]."""
     dx, dy = bx - ax, by - ay
     # slab test: does the segment meet the box?
@@ -257,7 +281,11 @@ def _pair_violation(ia: str, ib: str, pa: np.ndarray, pb: np.ndarray, rr: float,
     rel = da - db
     d0 = float(np.hypot(*rel[0]))
     if len(times) == 1:
-        return None if d0 >= rr - tol else Violation("robot", (ia, ib), float(times[0]), f"centres {d0:.6g} µm apart < {rr:g} µm")
+        return (
+            None
+            if d0 >= rr - tol
+            else Violation("robot", (ia, ib), float(times[0]), f"centres {d0:.6g} µm apart < {rr:g} µm")
+        )
     p, q = rel[:-1], rel[1:]
     e = q - p
     ee = np.einsum("ij,ij->i", e, e)
@@ -273,11 +301,13 @@ def _pair_violation(ia: str, ib: str, pa: np.ndarray, pb: np.ndarray, rr: float,
         closer = np.flatnonzero(shrinks[:first])  # the distance shrinks within that piece
         if closer.size:
             k = int(closer[0])
-            return Violation("robot", (ia, ib), float(times[k]),
-                             f"start in contact ({d0:.6g} µm < {rr:g} µm) and move closer")
+            return Violation(
+                "robot", (ia, ib), float(times[k]), f"start in contact ({d0:.6g} µm < {rr:g} µm) and move closer"
+            )
         if not clear.size:
-            return Violation("robot", (ia, ib), float(times[0]),
-                             f"start in contact ({d0:.6g} µm < {rr:g} µm) and never apart")
+            return Violation(
+                "robot", (ia, ib), float(times[0]), f"start in contact ({d0:.6g} µm < {rr:g} µm) and never apart"
+            )
     bad = first + np.flatnonzero(dmin[first:] < rr - tol)
     if bad.size == 0:
         return None

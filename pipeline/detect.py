@@ -37,8 +37,7 @@ class DetectionParams:
     debris: DebrisDetectionParams = field(default_factory=DebrisDetectionParams)
 
 
-def detect(frame: np.ndarray, params: DetectionParams = DetectionParams(),
-           keep_masks: bool = False) -> Scene:
+def detect(frame: np.ndarray, params: DetectionParams = DetectionParams(), keep_masks: bool = False) -> Scene:
     """Robots, targets and debris in one brightfield frame (camera px).
 
     ``scene.extras`` holds ``seconds`` (wall time) and, with ``keep_masks``, the debris
@@ -62,12 +61,14 @@ def detect(frame: np.ndarray, params: DetectionParams = DetectionParams(),
     extras: dict = {"seconds": time.perf_counter() - t0}
     if keep_masks:
         extras["debris_mask"] = debris_mask
-    return Scene(robots=tuple(robots), targets=tuple(t for t in targets), debris=tuple(debris),
-                 frame="camera", extras=extras)
+    return Scene(
+        robots=tuple(robots), targets=tuple(t for t in targets), debris=tuple(debris), frame="camera", extras=extras
+    )
 
 
-def merge_edge_fits(robots: list[Robot], fits: list[EdgeFit], rp: RobotDetectionParams, ep: EdgeRobotParams,
-                    shape: tuple[int, int]) -> list[Robot]:
+def merge_edge_fits(
+    robots: list[Robot], fits: list[EdgeFit], rp: RobotDetectionParams, ep: EdgeRobotParams, shape: tuple[int, int]
+) -> list[Robot]:
     """The paper's robots plus the contour matches that pass their score and lie on no
     robot already found; a paper robot that a contour match confirms takes the larger
     score and, when the match measured an apparent size more than 8 % off the nominal one

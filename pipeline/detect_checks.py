@@ -38,8 +38,9 @@ def _full_scale(frame: np.ndarray) -> float:
     return float(max(frame.max(), 1e-9))
 
 
-def frame_warnings(frame: np.ndarray, scene: Scene, expected_robots: int | None = None,
-                   p: CheckParams = CheckParams()) -> list[str]:
+def frame_warnings(
+    frame: np.ndarray, scene: Scene, expected_robots: int | None = None, p: CheckParams = CheckParams()
+) -> list[str]:
     """Plain-language warnings about a frame and its detection (empty: nothing odd)."""
     out: list[str] = []
     f = np.asarray(frame)
@@ -62,8 +63,11 @@ def frame_warnings(frame: np.ndarray, scene: Scene, expected_robots: int | None 
     scored = [r.score for r in scene.robots if r.score is not None]
     low = [s for s in scored if s < p.low_robot_score]
     if low:
-        out.append(f"{len(low)} of {n} robot(s) with a low score (below {p.low_robot_score:.2f}: "
-                   + ", ".join(f"{s:.2f}" for s in low) + ")")
+        out.append(
+            f"{len(low)} of {n} robot(s) with a low score (below {p.low_robot_score:.2f}: "
+            + ", ".join(f"{s:.2f}" for s in low)
+            + ")"
+        )
     ts = [t.score for t in scene.targets if t.score is not None]
     if len(ts) >= 5 and float(np.median(ts)) < p.low_target_score:
         out.append(f"sphere scores low across the frame (median {float(np.median(ts)):.2f})")
@@ -84,8 +88,10 @@ def scene_problems(scene: Scene, expected_robots: int, min_score: float = 0.4) -
         out.append(f"found {n} robot(s) but the rig has {expected_robots}: not planning on a partial scene")
     for r in scene.robots:
         if r.score is not None and r.score < min_score:
-            out.append(f"robot {r.id} at ({r.x:.0f}, {r.y:.0f}) px has a low detection score "
-                       f"{r.score:.2f} (< {min_score:.2f}): not planning on a guess")
+            out.append(
+                f"robot {r.id} at ({r.x:.0f}, {r.y:.0f}) px has a low detection score "
+                f"{r.score:.2f} (< {min_score:.2f}): not planning on a guess"
+            )
     return out
 
 

@@ -28,8 +28,16 @@ class DetectionSection:
     expected_robots: int = 0
 
 
-KEYS = ("robot_sources", "pixel_size_um", "robot_min_score", "robot_border_score", "apparent_size_range",
-        "sphere_contrast_scale", "debris_dark_level", "expected_robots")
+KEYS = (
+    "robot_sources",
+    "pixel_size_um",
+    "robot_min_score",
+    "robot_border_score",
+    "apparent_size_range",
+    "sphere_contrast_scale",
+    "debris_dark_level",
+    "expected_robots",
+)
 
 
 class DetectionConfigError(ValueError):
@@ -63,8 +71,12 @@ def parse_detection(table: dict[str, Any], base: DetectionParams = DetectionPara
     dl = _num(table, "debris_dark_level", 0.5, 1.0, problems)
     er = _num(table, "expected_robots", 0, 1000, problems)
     rng = table.get("apparent_size_range")
-    if rng is not None and not (isinstance(rng, list) and len(rng) == 2
-                                and all(isinstance(v, (int, float)) for v in rng) and 0.3 <= rng[0] <= rng[1] <= 3.0):
+    if rng is not None and not (
+        isinstance(rng, list)
+        and len(rng) == 2
+        and all(isinstance(v, (int, float)) for v in rng)
+        and 0.3 <= rng[0] <= rng[1] <= 3.0
+    ):
         problems.append(f"detection.apparent_size_range must be [lo, hi] with 0.3 <= lo <= hi <= 3, got {rng!r}")
         rng = None
     if problems:

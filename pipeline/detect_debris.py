@@ -40,8 +40,9 @@ def structure_mask(low: np.ndarray, smoothed: np.ndarray, p: DebrisDetectionPara
     return fill_holes(m)
 
 
-def subtract_objects(mask: np.ndarray, robots: list[Robot], targets: list[Target],
-                     p: DebrisDetectionParams) -> np.ndarray:
+def subtract_objects(
+    mask: np.ndarray, robots: list[Robot], targets: list[Target], p: DebrisDetectionParams
+) -> np.ndarray:
     """The mask with robot and sphere disks cleared, in place; returned."""
     for r in robots:
         cv2.circle(mask, (int(round(r.x)), int(round(r.y))), int(math.ceil(r.radius + p.robot_margin_px)), 0, -1)
@@ -61,14 +62,26 @@ def debris_from_mask(mask: np.ndarray, p: DebrisDetectionParams) -> list[Debris]
         if k == 0:
             continue
         x, y, w, h, a = stats[k]
-        out.append(Debris(float(cents[k, 0]), float(cents[k, 1]), float(a),
-                          (float(x), float(y), float(x + w), float(y + h)), id=len(out)))
+        out.append(
+            Debris(
+                float(cents[k, 0]),
+                float(cents[k, 1]),
+                float(a),
+                (float(x), float(y), float(x + w), float(y + h)),
+                id=len(out),
+            )
+        )
     return out
 
 
-def detect_debris(low: np.ndarray, smoothed: np.ndarray, robots: list[Robot], targets: list[Target],
-                  params: DebrisDetectionParams = DebrisDetectionParams(),
-                  spread: float = 0.0) -> tuple[list[Debris], np.ndarray]:
+def detect_debris(
+    low: np.ndarray,
+    smoothed: np.ndarray,
+    robots: list[Robot],
+    targets: list[Target],
+    params: DebrisDetectionParams = DebrisDetectionParams(),
+    spread: float = 0.0,
+) -> tuple[list[Debris], np.ndarray]:
     """Debris records and the debris mask (uint8, camera px). ``spread``: the frame's
     robust brightness spread; a noisy or textured frame lowers the dark level below it."""
     if spread > 0:

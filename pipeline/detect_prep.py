@@ -84,8 +84,7 @@ def estimate_background(frame: np.ndarray, params: FlatFieldParams = FlatFieldPa
     return np.maximum(bg, 1e-3 * max(float(bg.max()), 1e-6)).astype(np.float32)
 
 
-def prepare_frame(frame: np.ndarray, scale: int = 4,
-                  params: FlatFieldParams = FlatFieldParams()) -> PreparedFrame:
+def prepare_frame(frame: np.ndarray, scale: int = 4, params: FlatFieldParams = FlatFieldParams()) -> PreparedFrame:
     """Flat-field a validated frame: ``norm = frame / background`` (float32)."""
     h, w = frame.shape
     bg = estimate_background(frame, params)
@@ -114,7 +113,7 @@ def window(image: np.ndarray, x: float, y: float, half: int, fill: float = 1.0) 
     out = np.full((2 * half + 1, 2 * half + 1), fill, image.dtype)
     cx0, cy0, cx1, cy1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
     if cx0 < cx1 and cy0 < cy1:
-        out[cy0 - y0:cy1 - y0, cx0 - x0:cx1 - x0] = image[cy0:cy1, cx0:cx1]
+        out[cy0 - y0 : cy1 - y0, cx0 - x0 : cx1 - x0] = image[cy0:cy1, cx0:cx1]
     return out, x0, y0
 
 

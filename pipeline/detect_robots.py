@@ -212,8 +212,9 @@ def _expected_areas_small(p: RobotDetectionParams, scale: int) -> tuple[float, f
     return body / px**2, chamber / px**2
 
 
-def _keyhole_heading(comp: np.ndarray, cx: float, cy: float, radius: float,
-                     p: RobotDetectionParams, scale: int) -> float:
+def _keyhole_heading(
+    comp: np.ndarray, cx: float, cy: float, radius: float, p: RobotDetectionParams, scale: int
+) -> float:
     """Paper's heading: skeleton of the inverse image inside the enclosing circle, outer
     contour removed; the longest branch from the centre gives the direction (rad)."""
     h, w = comp.shape
@@ -251,8 +252,9 @@ def _components(mask: np.ndarray):
     return n, labels, stats
 
 
-def shape_test_candidates(mask: np.ndarray, small: np.ndarray, mode: str, p: RobotDetectionParams,
-                          scale: int, dilate: bool) -> list[RobotCandidate]:
+def shape_test_candidates(
+    mask: np.ndarray, small: np.ndarray, mode: str, p: RobotDetectionParams, scale: int, dilate: bool
+) -> list[RobotCandidate]:
     """Size filter, fill, (dilate) and the paper's shape tests on each component."""
     body_area, _ = _expected_areas_small(p, scale)
     n, labels, stats = _components(mask)
@@ -272,18 +274,27 @@ def shape_test_candidates(mask: np.ndarray, small: np.ndarray, mode: str, p: Rob
         border = x == 0 or y == 0 or x + bw >= w or y + bh >= h
         pts = cv2.findNonZero(comp)
         (cx, cy), rad = cv2.minEnclosingCircle(pts)
-        ok = (aspect_ratio(comp) < p.max_aspect_ratio
-              and p.min_solidity < solidity(comp) < p.max_solidity
-              and count_branches(comp) >= p.min_branches)
+        ok = (
+            aspect_ratio(comp) < p.max_aspect_ratio
+            and p.min_solidity < solidity(comp) < p.max_solidity
+            and count_branches(comp) >= p.min_branches
+        )
         ic, jc = int(round(cy)), int(round(cx))
-        centre_empty = (0 <= ic < comp.shape[0] and 0 <= jc < comp.shape[1] and comp[ic, jc] == 0
-                        and small[min(y0 + ic, h - 1), min(x0 + jc, w - 1)] > p.body_high)
+        centre_empty = (
+            0 <= ic < comp.shape[0]
+            and 0 <= jc < comp.shape[1]
+            and comp[ic, jc] == 0
+            and small[min(y0 + ic, h - 1), min(x0 + jc, w - 1)] > p.body_high
+        )
         ok = ok and centre_empty
         if not ok and mode != "intensity":
             continue
         theta = _keyhole_heading(comp, cx, cy, rad, p, scale) if ok else 0.0
-        out.append(RobotCandidate((x0 + cx + 0.5) * scale - 0.5, (y0 + cy + 0.5) * scale - 0.5,
-                                  rad * scale, theta, mode, ok, border))
+        out.append(
+            RobotCandidate(
+                (x0 + cx + 0.5) * scale - 0.5, (y0 + cy + 0.5) * scale - 0.5, rad * scale, theta, mode, ok, border
+            )
+        )
     return out
 
 
@@ -299,14 +310,17 @@ def chamber_seed_candidates(small: np.ndarray, p: RobotDetectionParams, scale: i
         lo = p.seed_min_area_ratio * chamber_area * (0.3 if border else 1.0)
         if not lo <= area <= p.seed_max_area_ratio * chamber_area:
             continue
-        comp = (labels[y:y + bh, x:x + bw] == k).astype(np.uint8)
+        comp = (labels[y : y + bh, x : x + bw] == k).astype(np.uint8)
         dist = cv2.distanceTransform(np.pad(comp, 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
         iy, ix = np.unravel_index(int(np.argmax(dist)), dist.shape)  # chamber centre
         m = cv2.moments(comp, binaryImage=True)
         mx, my = m["m10"] / m["m00"], m["m01"] / m["m00"]
         theta = math.atan2(my - iy, mx - ix)  # the slot pulls the centroid outwards
-        out.append(RobotCandidate((x + ix + 0.5) * scale - 0.5, (y + iy + 0.5) * scale - 0.5,
-                                  p.radius_px, theta, "seed", False, border))
+        out.append(
+            RobotCandidate(
+                (x + ix + 0.5) * scale - 0.5, (y + iy + 0.5) * scale - 0.5, p.radius_px, theta, "seed", False, border
+            )
+        )
     return out
 
 
@@ -349,8 +363,11 @@ def border_candidates(small: np.ndarray, p: RobotDetectionParams, scale: int) ->
             v = 0.5 * (rows[0] + rows[-1])
             u = -math.sqrt(max(r_mid**2 - (0.5 * chord) ** 2, 0.0))
             fx, fy = to_frame(u, v)
-            out.append(RobotCandidate((fx + 0.5) * scale - 0.5, (fy + 0.5) * scale - 0.5,
-                                      p.radius_px, 0.0, "border", False, True, inward))
+            out.append(
+                RobotCandidate(
+                    (fx + 0.5) * scale - 0.5, (fy + 0.5) * scale - 0.5, p.radius_px, 0.0, "border", False, True, inward
+                )
+            )
     return out
 
 
@@ -405,17 +422,24 @@ def polar_offsets(radii_key: tuple, n_ang: int) -> tuple[np.ndarray, np.ndarray]
     float32: the sampling grid of a polar profile (cached per radii and angle count)."""
     radii = np.asarray(radii_key)
     a = np.arange(n_ang) * (2 * math.pi / n_ang)
-    return ((radii[:, None] * np.cos(a)[None]).astype(np.float32),
-            (radii[:, None] * np.sin(a)[None]).astype(np.float32))
+    return (
+        (radii[:, None] * np.cos(a)[None]).astype(np.float32),
+        (radii[:, None] * np.sin(a)[None]).astype(np.float32),
+    )
 
 
-def polar_samples(image: np.ndarray, cx: float, cy: float, radii: np.ndarray,
-                  angles: np.ndarray) -> np.ndarray:
+def polar_samples(image: np.ndarray, cx: float, cy: float, radii: np.ndarray, angles: np.ndarray) -> np.ndarray:
     """Bilinear samples ``image(cx + r cos a, cy + r sin a)`` as (radii, angles), float32
     (outside the image: 1.0)."""
     ox, oy = polar_offsets(tuple(float(r) for r in radii), len(angles))
-    return cv2.remap(image, ox + np.float32(cx), oy + np.float32(cy), cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_CONSTANT, borderValue=1.0)
+    return cv2.remap(
+        image,
+        ox + np.float32(cx),
+        oy + np.float32(cy),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=1.0,
+    )
 
 
 def _subpixel_peak(res: np.ndarray, x0: float, y0: float) -> tuple[float, float, float]:
@@ -451,12 +475,14 @@ def rotated_template(tpl: RobotTemplate, theta: float) -> np.ndarray:
     """The template image rotated to heading ``theta`` (y down, so +θ is clockwise)."""
     c = float(tpl.half)
     m = cv2.getRotationMatrix2D((c, c), -math.degrees(theta), 1.0)
-    return cv2.warpAffine(tpl.image, m, tpl.image.shape[::-1], flags=cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=1.0)
+    return cv2.warpAffine(
+        tpl.image, m, tpl.image.shape[::-1], flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=1.0
+    )
 
 
-def refine_centre(norm: np.ndarray, x: float, y: float, theta: float, tpl: RobotTemplate,
-                  search: int) -> tuple[float, float, float]:
+def refine_centre(
+    norm: np.ndarray, x: float, y: float, theta: float, tpl: RobotTemplate, search: int
+) -> tuple[float, float, float]:
     """Centre ``(x, y)`` px and NCC score of the template at heading ``theta`` matched
     within ``±search`` px of ``(x, y)``."""
     t = rotated_template(tpl, theta)
@@ -469,8 +495,9 @@ def _corr(image: np.ndarray, t: np.ndarray) -> np.ndarray:
     return cv2.matchTemplate(image, t, cv2.TM_CCORR)
 
 
-def refine_centre_visible(norm: np.ndarray, x: float, y: float, theta: float, tpl: RobotTemplate,
-                          search: int) -> tuple[float, float, float]:
+def refine_centre_visible(
+    norm: np.ndarray, x: float, y: float, theta: float, tpl: RobotTemplate, search: int
+) -> tuple[float, float, float]:
     """Like :func:`refine_centre`, but the normalised cross-correlation is taken over
     the template pixels that fall inside the image only (a robot cut by the border:
     the padding outside would otherwise bias the peak and dilute the score)."""
@@ -479,7 +506,7 @@ def refine_centre_visible(norm: np.ndarray, x: float, y: float, theta: float, tp
     win, x0, y0 = window(norm, x, y, half, fill=0.0)
     h, w = norm.shape
     m = np.zeros(win.shape, np.float32)
-    m[max(-y0, 0):min(h - y0, win.shape[0]), max(-x0, 0):min(w - x0, win.shape[1])] = 1.0
+    m[max(-y0, 0) : min(h - y0, win.shape[0]), max(-x0, 0) : min(w - x0, win.shape[1])] = 1.0
     win = win.astype(np.float32) * m
     n = _corr(m, np.ones_like(t))
     st = _corr(m, t)
@@ -495,8 +522,15 @@ def refine_centre_visible(norm: np.ndarray, x: float, y: float, theta: float, tp
     return _subpixel_peak(res, x0 + tpl.half, y0 + tpl.half)
 
 
-def refine_pose(norm: np.ndarray, x: float, y: float, theta: float | None, p: RobotDetectionParams,
-                search: int | None = None, iterations: int = 2) -> tuple[float, float, float, float]:
+def refine_pose(
+    norm: np.ndarray,
+    x: float,
+    y: float,
+    theta: float | None,
+    p: RobotDetectionParams,
+    search: int | None = None,
+    iterations: int = 2,
+) -> tuple[float, float, float, float]:
     """Refined ``(x, y, theta, score)`` from a coarse pose (full-resolution frame)."""
     tpl = robot_template(p.shape, p.pixel_size_um, p.angle_step_deg)
     s = p.search_px if search is None else search
@@ -587,8 +621,7 @@ def _refine_candidate(norm: np.ndarray, c: RobotCandidate, p: RobotDetectionPara
     if c.passed_tests or c.mode != "seed" or c.touches_border:
         return refine_pose(norm, c.x, c.y, c.theta if c.passed_tests else None, p)
     step = 0.5 * p.shape.chamber_radius / p.pixel_size_um
-    starts = [(c.x, c.y)] + [(c.x + step * math.cos(a), c.y + step * math.sin(a))
-                             for a in np.arange(6) * (math.pi / 3)]
+    starts = [(c.x, c.y)] + [(c.x + step * math.cos(a), c.y + step * math.sin(a)) for a in np.arange(6) * (math.pi / 3)]
     best = None
     for sx, sy in starts:  # the seed's own point first; the others only if it matches poorly
         pose = refine_pose(norm, sx, sy, None, p)
@@ -609,10 +642,20 @@ def detect_robots(prep: PreparedFrame, params: RobotDetectionParams = RobotDetec
             continue
         if c.mode == "border":
             robot = _border_robot(prep.norm, c, p)
-            if robot is not None and not any(math.hypot(robot.x - f.x, robot.y - f.y)
-                                             < p.merge_distance_ratio * r for f in found):
-                found.append(Robot(robot.x, robot.y, robot.radius, robot.theta, id=len(found),
-                                   cut_by_border=True, score=robot.score))
+            if robot is not None and not any(
+                math.hypot(robot.x - f.x, robot.y - f.y) < p.merge_distance_ratio * r for f in found
+            ):
+                found.append(
+                    Robot(
+                        robot.x,
+                        robot.y,
+                        robot.radius,
+                        robot.theta,
+                        id=len(found),
+                        cut_by_border=True,
+                        score=robot.score,
+                    )
+                )
             continue
         x, y, th, score = _refine_candidate(prep.norm, c, p)
         # The match may move a seed by up to a chamber radius (the seed can sit anywhere in
@@ -629,6 +672,7 @@ def detect_robots(prep: PreparedFrame, params: RobotDetectionParams = RobotDetec
             continue
         if any(math.hypot(x - f.x, y - f.y) < p.merge_distance_ratio * r for f in found):
             continue
-        found.append(Robot(float(x), float(y), float(r), float(th), id=len(found), cut_by_border=cut,
-                           score=float(score)))
+        found.append(
+            Robot(float(x), float(y), float(r), float(th), id=len(found), cut_by_border=cut, score=float(score))
+        )
     return found

@@ -73,13 +73,20 @@ def _fill(shape: tuple[int, int], pts: np.ndarray) -> np.ndarray:
 def polar(image: np.ndarray, cx: float, cy: float, radii: np.ndarray, n_ang: int) -> np.ndarray:
     """Bilinear samples of ``image`` on circles about ``(cx, cy)`` (0 outside)."""
     ox, oy = polar_offsets(tuple(float(r) for r in radii), n_ang)
-    return cv2.remap(image, ox + np.float32(cx), oy + np.float32(cy), cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    return cv2.remap(
+        image,
+        ox + np.float32(cx),
+        oy + np.float32(cy),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0.0,
+    )
 
 
 @lru_cache(maxsize=64)
-def edge_template(shape: CogwheelShape, pixel_size_um: float, size: float, band_sigma: float,
-                  angle_step_deg: float) -> EdgeTemplate:
+def edge_template(
+    shape: CogwheelShape, pixel_size_um: float, size: float, band_sigma: float, angle_step_deg: float
+) -> EdgeTemplate:
     """The contour-band template for apparent ``size`` (1 = nominal pixel size)."""
     os_ = 4
     px = pixel_size_um / size
@@ -91,8 +98,9 @@ def edge_template(shape: CogwheelShape, pixel_size_um: float, size: float, band_
     full = _fill((n, n), shape.outline(1440) * sc + c)
     chamber = _fill((n, n), shape.chamber_outline(360) * sc + c)
     k = np.ones((3, 3), np.uint8)
-    lines = np.maximum(cv2.morphologyEx(full, cv2.MORPH_GRADIENT, k),
-                       cv2.morphologyEx(chamber * full, cv2.MORPH_GRADIENT, k)).astype(np.float32)
+    lines = np.maximum(
+        cv2.morphologyEx(full, cv2.MORPH_GRADIENT, k), cv2.morphologyEx(chamber * full, cv2.MORPH_GRADIENT, k)
+    ).astype(np.float32)
     t: np.ndarray = cv2.resize(lines, (2 * half + 1, 2 * half + 1), interpolation=cv2.INTER_AREA)
     t = cv2.GaussianBlur(t, (0, 0), band_sigma)
     t = t / max(float(t.max()), 1e-6)  # float32 still
@@ -115,8 +123,9 @@ def edge_energy(norm: np.ndarray, sigma: float) -> np.ndarray:
 
 
 @lru_cache(maxsize=16)
-def _ring_template(shape: CogwheelShape, pixel_size_um: float, size: float, scale: int,
-                   band_sigma: float) -> np.ndarray:
+def _ring_template(
+    shape: CogwheelShape, pixel_size_um: float, size: float, scale: int, band_sigma: float
+) -> np.ndarray:
     """Rotation average of the contour template, downsampled ``scale``x."""
     t = edge_template(shape, pixel_size_um, size, band_sigma, 1.0).image
     h = t.shape[0]
@@ -129,8 +138,9 @@ def _ring_template(shape: CogwheelShape, pixel_size_um: float, size: float, scal
     return cv2.resize(acc / 24, (s, s), interpolation=cv2.INTER_AREA)
 
 
-def ring_response(energy_small: np.ndarray, scale: int, shape: CogwheelShape, pixel_size_um: float,
-                  size: float, band_sigma: float) -> np.ndarray:
+def ring_response(
+    energy_small: np.ndarray, scale: int, shape: CogwheelShape, pixel_size_um: float, size: float, band_sigma: float
+) -> np.ndarray:
     """NCC map of the rotation-averaged contour at apparent ``size`` over the downsampled
     edge energy, one value per pixel of ``energy_small`` (robots centred outside the
     frame reach in through a zero border)."""
@@ -138,11 +148,12 @@ def ring_response(energy_small: np.ndarray, scale: int, shape: CogwheelShape, pi
     k = t.shape[0] // 2
     img = cv2.copyMakeBorder(energy_small, k, k, k, k, cv2.BORDER_CONSTANT, value=0.0)
     res = cv2.matchTemplate(img, t, cv2.TM_CCOEFF_NORMED)
-    return np.nan_to_num(res[:energy_small.shape[0], :energy_small.shape[1]], nan=0.0)
+    return np.nan_to_num(res[: energy_small.shape[0], : energy_small.shape[1]], nan=0.0)
 
 
-def response_peaks(res: np.ndarray, scale: int, r_small: float, p: EdgeRobotParams,
-                   limit: int) -> list[tuple[float, float, float]]:
+def response_peaks(
+    res: np.ndarray, scale: int, r_small: float, p: EdgeRobotParams, limit: int
+) -> list[tuple[float, float, float]]:
     """Local maxima ``(x, y, response)`` (camera px) above the map's robust threshold:
     ``max(candidate_min, median + candidate_mads x MAD)``, strongest first."""
     med = float(np.median(res))
@@ -222,8 +233,9 @@ class EdgeRefiner:
             self._half = cv2.resize(self.norm, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
         return self._half
 
-    def _energy(self, img: np.ndarray, x: float, y: float, half: int,
-                sigma: float) -> tuple[np.ndarray, np.ndarray, int, int]:
+    def _energy(
+        self, img: np.ndarray, x: float, y: float, half: int, sigma: float
+    ) -> tuple[np.ndarray, np.ndarray, int, int]:
         """Edge energy and validity mask of a window (0 outside the frame)."""
         m = int(4 * sigma) + 3
         win, x0, y0 = window(img, x, y, half + m, fill=np.nan)
@@ -236,8 +248,9 @@ class EdgeRefiner:
         v = valid[m:-m, m:-m].astype(np.float32)
         return e * v, v, x0 + m, y0 + m
 
-    def _size(self, e: np.ndarray, cx: float, cy: float, size0: float, px: float, band: float,
-              size_window: float) -> float:
+    def _size(
+        self, e: np.ndarray, cx: float, cy: float, size0: float, px: float, band: float, size_window: float
+    ) -> float:
         """Apparent size from the radial edge profile (1-D search within ``size_window``)."""
         lo, hi = self.p.size_range
         lo, hi = max(lo, size0 - size_window), min(hi, size0 + size_window)
@@ -254,8 +267,20 @@ class EdgeRefiner:
                 best, best_s = c, float(s)
         return best_s
 
-    def _level(self, img: np.ndarray, px: float, x: float, y: float, size: float, iterations: int,
-               search: int, estimate_size_at: int, sigma: float, band: float, size_window: float = 0.1) -> tuple[float, float, float, float, float]:
+    def _level(
+        self,
+        img: np.ndarray,
+        px: float,
+        x: float,
+        y: float,
+        size: float,
+        iterations: int,
+        search: int,
+        estimate_size_at: int,
+        sigma: float,
+        band: float,
+        size_window: float = 0.1,
+    ) -> tuple[float, float, float, float, float]:
         """Pose iterations on one resolution level: ``(x, y, theta, size, score)``."""
         p = self.p
         tpl = edge_template(self.shape, px, round(size, 2), band, p.angle_step_deg)
@@ -276,12 +301,16 @@ class EdgeRefiner:
             d = a - 2 * b + c
             dk = 0.0 if abs(d) < 1e-12 else float(np.clip(0.5 * (a - c) / d, -0.5, 0.5))
             theta = float(np.angle(np.exp(1j * (k + dk) * 2 * math.pi / nang)))
-            rot = cv2.warpAffine(tpl.image, cv2.getRotationMatrix2D((tpl.half, tpl.half), -math.degrees(theta), 1.0),
-                                 tpl.image.shape[::-1], flags=cv2.INTER_LINEAR)
+            rot = cv2.warpAffine(
+                tpl.image,
+                cv2.getRotationMatrix2D((tpl.half, tpl.half), -math.degrees(theta), 1.0),
+                tpl.image.shape[::-1],
+                flags=cv2.INTER_LINEAR,
+            )
             ix, iy = int(round(cx)), int(round(cy))
             r0, c0 = max(iy - tpl.half - search, 0), max(ix - tpl.half - search, 0)
-            sub = e[r0:iy + tpl.half + search + 1, c0:ix + tpl.half + search + 1]
-            vs = v[r0:iy + tpl.half + search + 1, c0:ix + tpl.half + search + 1]
+            sub = e[r0 : iy + tpl.half + search + 1, c0 : ix + tpl.half + search + 1]
+            vs = v[r0 : iy + tpl.half + search + 1, c0 : ix + tpl.half + search + 1]
             if sub.shape[0] < rot.shape[0] or sub.shape[1] < rot.shape[1]:
                 break
             res = _masked_ncc(sub, vs, rot) if vs.min() < 1 else cv2.matchTemplate(sub, rot, cv2.TM_CCOEFF_NORMED)
@@ -298,13 +327,24 @@ class EdgeRefiner:
         p = self.p
         h, w = self.norm.shape
         # half resolution: centre, size, heading; a poor match ends here
-        hx, hy, theta, size, score = self._level(self.half_res, 2 * self.pixel_size_um, (x - 0.5) / 2,
-                                                 (y - 0.5) / 2, size, p.iterations, max(p.search_px // 2, 2),
-                                                 1, 0.5 * p.edge_sigma, 0.5 * p.band_sigma, size_window)
+        hx, hy, theta, size, score = self._level(
+            self.half_res,
+            2 * self.pixel_size_um,
+            (x - 0.5) / 2,
+            (y - 0.5) / 2,
+            size,
+            p.iterations,
+            max(p.search_px // 2, 2),
+            1,
+            0.5 * p.edge_sigma,
+            0.5 * p.band_sigma,
+            size_window,
+        )
         x, y = 2 * hx + 0.5, 2 * hy + 0.5
         if score >= p.give_up_score:
-            x, y, theta, size, score = self._level(self.norm, self.pixel_size_um, x, y, size, 2, 3, -1,
-                                                   p.edge_sigma, p.band_sigma)
+            x, y, theta, size, score = self._level(
+                self.norm, self.pixel_size_um, x, y, size, 2, 3, -1, p.edge_sigma, p.band_sigma
+            )
         tpl = edge_template(self.shape, self.pixel_size_um, round(size, 2), p.band_sigma, p.angle_step_deg)
         vis = _visible(x, y, tpl.radii[-1] - 2 * p.band_sigma, (h, w))
         return EdgeFit(float(x), float(y), theta, float(size), float(score), vis)
@@ -319,8 +359,14 @@ def _visible(x: float, y: float, r: float, shape: tuple[int, int]) -> float:
     return float(((px >= -0.5) & (px <= w - 0.5) & (py >= -0.5) & (py <= h - 0.5)).mean())
 
 
-def find_robots_by_edges(norm: np.ndarray, small: np.ndarray, scale: int, shape: CogwheelShape,
-                         pixel_size_um: float, p: EdgeRobotParams = EdgeRobotParams()) -> list[EdgeFit]:
+def find_robots_by_edges(
+    norm: np.ndarray,
+    small: np.ndarray,
+    scale: int,
+    shape: CogwheelShape,
+    pixel_size_um: float,
+    p: EdgeRobotParams = EdgeRobotParams(),
+) -> list[EdgeFit]:
     """Robots in a flat-fielded frame (``norm``, and ``small`` = ``norm`` downsampled
     ``scale``x) from their edges, best score first; every fit is returned with its score
     (the caller applies the thresholds).
@@ -349,13 +395,23 @@ def find_robots_by_edges(norm: np.ndarray, small: np.ndarray, scale: int, shape:
         frame_size = 0.5 * (lo + hi)
     res = ring_response(es, coarse, shape, pixel_size_um, frame_size, p.band_sigma)
     for x, y, _ in response_peaks(res, coarse, r_small * frame_size, p, p.max_candidates):
-        if any(math.hypot(x - f.x, y - f.y) < 0.5 * f.size * shape.outer_radius / pixel_size_um
-               and f.score >= p.min_score for f in fits):
+        if any(
+            math.hypot(x - f.x, y - f.y) < 0.5 * f.size * shape.outer_radius / pixel_size_um and f.score >= p.min_score
+            for f in fits
+        ):
             continue
         fits.append(ref.refine(x, y, frame_size, size_window=0.05))
     fits.sort(key=lambda f: -f.score)
     return fits
 
 
-__all__ = ["EdgeFit", "EdgeRefiner", "EdgeRobotParams", "edge_energy", "edge_template",
-           "find_robots_by_edges", "response_peaks", "ring_response"]
+__all__ = [
+    "EdgeFit",
+    "EdgeRefiner",
+    "EdgeRobotParams",
+    "edge_energy",
+    "edge_template",
+    "find_robots_by_edges",
+    "response_peaks",
+    "ring_response",
+]

@@ -80,10 +80,14 @@ class SphereDetectionParams:
         k = self.contrast_scale
         if k == 1.0:
             return self
-        return replace(self, high_low=self.high_low * k, high_high=self.high_high * k,
-                       min_ring_contrast=self.min_ring_contrast * k,
-                       core_level=1 - (1 - self.core_level) * k - (0.03 if k < 1 else 0.0),
-                       contrast_scale=1.0)
+        return replace(
+            self,
+            high_low=self.high_low * k,
+            high_high=self.high_high * k,
+            min_ring_contrast=self.min_ring_contrast * k,
+            core_level=1 - (1 - self.core_level) * k - (0.03 if k < 1 else 0.0),
+            contrast_scale=1.0,
+        )
 
     @property
     def radius_px(self) -> float:
@@ -148,8 +152,9 @@ def sphere_candidate_points(g: np.ndarray, high: np.ndarray, p: SphereDetectionP
     return out
 
 
-def _ringed_peaks(gw: np.ndarray, comp: np.ndarray, x0: int, y0: int,
-                  p: SphereDetectionParams) -> list[tuple[float, float]]:
+def _ringed_peaks(
+    gw: np.ndarray, comp: np.ndarray, x0: int, y0: int, p: SphereDetectionParams
+) -> list[tuple[float, float]]:
     """Bright cores with a darker ring round them inside a large component (a sphere
     touching debris or a robot), ``(x, y)``."""
     k3 = np.ones((3, 3), np.uint8)
@@ -166,12 +171,13 @@ def _subpixel_centre(win: np.ndarray, ring: np.ndarray, c: int) -> tuple[float, 
     s = float(wts.sum())
     if s <= 0:
         return float(c), float(c)
-    ys, xs = np.mgrid[0:win.shape[0], 0:win.shape[1]]
+    ys, xs = np.mgrid[0 : win.shape[0], 0 : win.shape[1]]
     return float((wts * xs).sum() / s), float((wts * ys).sum() / s)
 
 
-def ring_test(norm: np.ndarray, x: float, y: float, p: SphereDetectionParams,
-              neighbour: tuple[float, float] | None = None) -> tuple[bool, float, float]:
+def ring_test(
+    norm: np.ndarray, x: float, y: float, p: SphereDetectionParams, neighbour: tuple[float, float] | None = None
+) -> tuple[bool, float, float]:
     """The paper's per-candidate ring-shape and contour-intensity tests about ``(x, y)``;
     returns ``(ok, x, y)`` with a sub-pixel centre. With ``neighbour`` (the core of a
     touching sphere), the pixels nearer to that core than to ``(x, y)`` are replaced by
@@ -179,7 +185,7 @@ def ring_test(norm: np.ndarray, x: float, y: float, p: SphereDetectionParams,
     c = p.window_half
     win, x0, y0 = window(norm, x, y, c)
     win = cv2.GaussianBlur(win, (0, 0), 0.5)
-    yy, xx = np.mgrid[-c:c + 1, -c:c + 1]
+    yy, xx = np.mgrid[-c : c + 1, -c : c + 1]
     if neighbour is not None:
         nx, ny = neighbour[0] - (x0 + c), neighbour[1] - (y0 + c)
         cx0, cy0 = x - (x0 + c), y - (y0 + c)
@@ -214,7 +220,7 @@ def ring_test(norm: np.ndarray, x: float, y: float, p: SphereDetectionParams,
     centre = inside & (win >= t2)
     ring = (inside & ~centre).astype(np.uint8)
     outer = ~inside & (rr <= c)
-    if not centre[c - 1:c + 2, c - 1:c + 2].any() or not outer.any():
+    if not centre[c - 1 : c + 2, c - 1 : c + 2].any() or not outer.any():
         return False, x, y
     # ring skeleton: one component, two contours (one hole), no branch end points
     n_r, _ = cv2.connectedComponents(ring, connectivity=8)
@@ -228,8 +234,10 @@ def ring_test(norm: np.ndarray, x: float, y: float, p: SphereDetectionParams,
     if np.count_nonzero((skel == 1) & (nb <= 2)):
         return False, x, y
     ring_mean = float(win[ring > 0].mean())
-    if not (ring_mean + p.min_ring_contrast < float(win[centre].mean())
-            and ring_mean + p.min_ring_contrast < float(win[outer].mean())):
+    if not (
+        ring_mean + p.min_ring_contrast < float(win[centre].mean())
+        and ring_mean + p.min_ring_contrast < float(win[outer].mean())
+    ):
         return False, x, y
     # contour intensity all round: ring minimum darker than the surround in each sector
     ang = np.arctan2(yy, xx)
@@ -247,8 +255,7 @@ def ring_test(norm: np.ndarray, x: float, y: float, p: SphereDetectionParams,
     return True, x0 + cx, y0 + cy
 
 
-def sector_prescreen(norm: np.ndarray, points: np.ndarray, p: SphereDetectionParams,
-                     slack: float = 0.5) -> np.ndarray:
+def sector_prescreen(norm: np.ndarray, points: np.ndarray, p: SphereDetectionParams, slack: float = 0.5) -> np.ndarray:
     """A necessary condition of :func:`ring_test`, for all candidates at once: in at
     least ``min_sectors`` of 8 sectors the ring's darkest pixel is below the sector's
     surround median by ``slack`` x the ring contrast (the slack covers the window-edge
@@ -257,7 +264,7 @@ def sector_prescreen(norm: np.ndarray, points: np.ndarray, p: SphereDetectionPar
     if len(points) == 0:
         return np.zeros(0, bool)
     g = cv2.GaussianBlur(norm, (0, 0), 0.5)
-    yy, xx = np.mgrid[-c:c + 1, -c:c + 1]
+    yy, xx = np.mgrid[-c : c + 1, -c : c + 1]
     rr = np.hypot(xx, yy)
     sector = ((np.arctan2(yy, xx) + math.pi) / (2 * math.pi) * 8).astype(int) % 8
     pad = np.pad(g, c, mode="constant", constant_values=1.0)
@@ -282,7 +289,7 @@ def ring_score(g: np.ndarray, x: float, y: float, p: SphereDetectionParams) -> f
     0.3 (a strong in-focus ring)."""
     c = p.window_half
     win, x0, y0 = window(g, x, y, c)
-    yy, xx = np.mgrid[0:win.shape[0], 0:win.shape[1]]
+    yy, xx = np.mgrid[0 : win.shape[0], 0 : win.shape[1]]
     rr = np.hypot(xx - (x - x0), yy - (y - y0))
     ring = (rr >= 0.5 * p.radius_px) & (rr <= p.radius_px + 1)
     outside = rr > p.radius_px + 1.5
@@ -293,15 +300,16 @@ def ring_score(g: np.ndarray, x: float, y: float, p: SphereDetectionParams) -> f
     return float(np.clip((top - float(win[ring].min())) / 0.3, 0.0, 1.0))
 
 
-def chamber_candidate_points(g: np.ndarray, robots: list[Robot], p: SphereDetectionParams,
-                             chamber_radius_px: float) -> list[tuple[float, float]]:
+def chamber_candidate_points(
+    g: np.ndarray, robots: list[Robot], p: SphereDetectionParams, chamber_radius_px: float
+) -> list[tuple[float, float]]:
     """Bright local maxima inside robots' chambers (spheres being carried), ``(x, y)``."""
     out: list[tuple[float, float]] = []
     k3 = np.ones((3, 3), np.uint8)
     half = int(math.ceil(chamber_radius_px))
     for r in robots:
         win, x0, y0 = window(g, r.x, r.y, half)
-        yy, xx = np.mgrid[0:win.shape[0], 0:win.shape[1]]
+        yy, xx = np.mgrid[0 : win.shape[0], 0 : win.shape[1]]
         inside = np.hypot(xx - (r.x - x0), yy - (r.y - y0)) < chamber_radius_px - p.radius_px
         level = float(np.median(win[inside])) if inside.any() else 1.0
         peaks = (win >= cv2.dilate(win, k3)) & inside & (win > level + 0.04)
@@ -310,9 +318,12 @@ def chamber_candidate_points(g: np.ndarray, robots: list[Robot], p: SphereDetect
     return out
 
 
-def detect_spheres(prep: PreparedFrame, params: SphereDetectionParams = SphereDetectionParams(),
-                   robots: list[Robot] | tuple[Robot, ...] = (), chamber_radius_px: float = 26.0,
-                   ) -> tuple[list[Target], SphereMasks]:
+def detect_spheres(
+    prep: PreparedFrame,
+    params: SphereDetectionParams = SphereDetectionParams(),
+    robots: list[Robot] | tuple[Robot, ...] = (),
+    chamber_radius_px: float = 26.0,
+) -> tuple[list[Target], SphereMasks]:
     """Microspheres (camera px) and the low-threshold structure mask for debris.
     ``robots`` (already detected) are searched for spheres in their chambers."""
     p = params.scaled()
@@ -323,8 +334,12 @@ def detect_spheres(prep: PreparedFrame, params: SphereDetectionParams = SphereDe
     # gradient of the frame (noise and substrate texture of a rig we have not seen)
     sub_mag = mag[::4, ::4]
     floor = float(np.median(sub_mag))
-    high = hysteresis(mag > max(p.high_low, p.noise_factor_high * floor), mag > max(p.high_high, p.noise_factor_high * 1.6 * floor))
-    low = hysteresis(mag > max(p.low_low, p.noise_factor_low * floor), mag > max(p.low_high, p.noise_factor_low * 1.6 * floor))
+    high = hysteresis(
+        mag > max(p.high_low, p.noise_factor_high * floor), mag > max(p.high_high, p.noise_factor_high * 1.6 * floor)
+    )
+    low = hysteresis(
+        mag > max(p.low_low, p.noise_factor_low * floor), mag > max(p.low_high, p.noise_factor_low * 1.6 * floor)
+    )
     sub_g = g[::4, ::4]
     spread = 1.4826 * float(np.median(np.abs(sub_g - np.median(sub_g))))
     targets: list[Target] = []

@@ -137,12 +137,13 @@ def _parabola(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     return np.clip(np.where(d < 0, 0.5 * (a - c) / safe, 0.0), -0.5, 0.5)
 
 
-def symmetry_centres(norm: np.ndarray, xs: np.ndarray, ys: np.ndarray,
-                     radius_px: float) -> tuple[np.ndarray, np.ndarray]:
+def symmetry_centres(
+    norm: np.ndarray, xs: np.ndarray, ys: np.ndarray, radius_px: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Centres of point symmetry near ``(xs, ys)`` (camera px): a patch ``D`` symmetric
     about ``c`` has its self-convolution ``D * D`` peak at ``2 c``, whatever its sign."""
     h = SYM_HALF
-    oy, ox = np.mgrid[-h:h + 1, -h:h + 1]
+    oy, ox = np.mgrid[-h : h + 1, -h : h + 1]
     patches = norm[ys[:, None, None] + oy[None], xs[:, None, None] + ox[None]]
     edge = np.hypot(ox, oy) > h - 1.5
     sur = patches[:, edge].mean(axis=1)
@@ -150,7 +151,7 @@ def symmetry_centres(norm: np.ndarray, xs: np.ndarray, ys: np.ndarray,
     d = (patches - sur[:, None, None].astype(np.float32)) * win
     f = np.fft.rfft2(d, s=(FFT_N, FFT_N))
     q = 2 * SYM_REACH
-    conv = np.fft.irfft2(f * f, s=(FFT_N, FFT_N))[:, 2 * h - q:2 * h + q + 1, 2 * h - q:2 * h + q + 1]
+    conv = np.fft.irfft2(f * f, s=(FFT_N, FFT_N))[:, 2 * h - q : 2 * h + q + 1, 2 * h - q : 2 * h + q + 1]
     n = len(xs)
     py, px = np.divmod(conv.reshape(n, -1).argmax(axis=1), 2 * q + 1)
     py, px = np.clip(py, 1, 2 * q - 1), np.clip(px, 1, 2 * q - 1)
@@ -165,7 +166,7 @@ def _bin_matrices(radius_px: float, half: int) -> tuple[np.ndarray, np.ndarray, 
     """Per sub-pixel class ``(SUBPIXEL², N_BINS, P)`` averaging matrices over the
     ``(2 half + 1)²`` patch, the bin index of each pixel ``(SUBPIXEL², P)`` and the
     pixels per bin ``(SUBPIXEL², N_BINS)``."""
-    yy, xx = np.mgrid[-half:half + 1, -half:half + 1]
+    yy, xx = np.mgrid[-half : half + 1, -half : half + 1]
     edges = np.array(EDGES)
     q = SUBPIXEL
     mats = np.zeros((q * q, N_BINS, yy.size), np.float32)
@@ -192,10 +193,9 @@ def radial_profiles(norm: np.ndarray, x: np.ndarray, y: np.ndarray, radius_px: f
     ok = (ix >= half) & (iy >= half) & (ix < w - half) & (iy < h - half)
     x, y, ix, iy = x[ok], y[ok], ix[ok], iy[ok]
     q = SUBPIXEL
-    cls = (np.clip(((y - iy + 0.5) * q).astype(int), 0, q - 1) * q
-           + np.clip(((x - ix + 0.5) * q).astype(int), 0, q - 1))
+    cls = np.clip(((y - iy + 0.5) * q).astype(int), 0, q - 1) * q + np.clip(((x - ix + 0.5) * q).astype(int), 0, q - 1)
     mats, bins, counts = _bin_matrices(float(radius_px), half)
-    oy, ox = np.mgrid[-half:half + 1, -half:half + 1]
+    oy, ox = np.mgrid[-half : half + 1, -half : half + 1]
     patches = norm[iy[:, None] + oy.ravel()[None], ix[:, None] + ox.ravel()[None]]
     prof = np.einsum("np,nbp->nb", patches, mats[cls], optimize=True)
     inner_bin = int(np.searchsorted(EDGES, 1.8) - 1)
@@ -240,27 +240,29 @@ def sphere_sized(prof: np.ndarray, p: PopulationSphereParams, margin: float = 0.
 def screen(pr: Profiles, noise: float, p: PopulationSphereParams) -> np.ndarray:
     """Compact, radially symmetric, clearly above the noise."""
     amp = pr.amplitude
-    tail = np.abs(pr.prof[:, int(np.searchsorted(EDGES, 2.1)) - 1:]).max(axis=1)
+    tail = np.abs(pr.prof[:, int(np.searchsorted(EDGES, 2.1)) - 1 :]).max(axis=1)
     return (amp >= p.min_snr * noise) & (pr.asym <= p.max_asym * amp + noise) & (tail <= p.max_tail * amp)
 
 
-def _weights(tpl: np.ndarray, counts: np.ndarray, noise: float, radius_px: float,
-             p: PopulationSphereParams) -> np.ndarray:
+def _weights(
+    tpl: np.ndarray, counts: np.ndarray, noise: float, radius_px: float, p: PopulationSphereParams
+) -> np.ndarray:
     """Inverse variance per bin of a profile's difference from templates ``tpl`` (k x
     bins): the pixel noise of two profiles, ``model_error`` of the amplitude, and the
     change of the profile over a centre error of ``centre_error_px``."""
     amp = np.abs(tpl).max(axis=1, keepdims=True)
     slope = np.gradient(tpl, BIN_CENTRES * radius_px, axis=1)  # per px
-    return 1.0 / (2 * noise ** 2 / counts[None] + (p.model_error * amp) ** 2 + (p.centre_error_px * slope) ** 2)
+    return 1.0 / (2 * noise**2 / counts[None] + (p.model_error * amp) ** 2 + (p.centre_error_px * slope) ** 2)
 
 
-def match_scores(prof: np.ndarray, tpl: np.ndarray, counts: np.ndarray, noise: float, radius_px: float,
-                 p: PopulationSphereParams) -> tuple[np.ndarray, np.ndarray]:
+def match_scores(
+    prof: np.ndarray, tpl: np.ndarray, counts: np.ndarray, noise: float, radius_px: float, p: PopulationSphereParams
+) -> tuple[np.ndarray, np.ndarray]:
     """Gain (n x k) of each profile on each template and the mean squared normalised
     residual of ``prof - gain x tpl`` (n x k)."""
     wt = _weights(tpl, counts, noise, radius_px, p)
     gain = prof @ tpl.T / (tpl * tpl).sum(axis=1)[None]
-    chi2 = ((prof ** 2) @ wt.T - 2 * gain * (prof @ (wt * tpl).T) + gain ** 2 * (wt * tpl ** 2).sum(axis=1)[None])
+    chi2 = (prof**2) @ wt.T - 2 * gain * (prof @ (wt * tpl).T) + gain**2 * (wt * tpl**2).sum(axis=1)[None]
     return gain, chi2 / prof.shape[1]
 
 
@@ -280,8 +282,9 @@ def lens_halo(prof: np.ndarray, p: PopulationSphereParams, margin: np.ndarray | 
     return outer.max(axis=1) >= p.halo_min * np.abs(lobe) + margin
 
 
-def population_template(pr: Profiles, noise: float, radius_px: float,
-                        p: PopulationSphereParams) -> tuple[np.ndarray, np.ndarray] | None:
+def population_template(
+    pr: Profiles, noise: float, radius_px: float, p: PopulationSphereParams
+) -> tuple[np.ndarray, np.ndarray] | None:
     """The median profile of the largest sphere-like mode, or None when no such mode
     has ``min_population`` members. Sphere-like: of a sphere's size and either not
     point-like (:func:`sphere_sized`) or with a lens halo (:func:`lens_halo`); a mode
@@ -298,10 +301,10 @@ def population_template(pr: Profiles, noise: float, radius_px: float,
     counts = np.zeros(len(centres), np.int64)
     tight = replace(p, model_error=p.mode_model_error, gain_range=p.mode_gain_range)
     for lo in range(0, len(centres), 256):
-        gain, chi2 = match_scores(pr.prof, pr.prof[centres[lo:lo + 256]], pr.counts, noise, radius_px, tight)
-        counts[lo:lo + 256] = (_alike(gain, chi2, p) & (chi2 <= p.mode_chi2)).sum(axis=0)
+        gain, chi2 = match_scores(pr.prof, pr.prof[centres[lo : lo + 256]], pr.counts, noise, radius_px, tight)
+        counts[lo : lo + 256] = (_alike(gain, chi2, p) & (chi2 <= p.mode_chi2)).sum(axis=0)
     plain = None
-    for k in np.argsort(-counts)[:p.mode_tries]:
+    for k in np.argsort(-counts)[: p.mode_tries]:
         if counts[k] < p.min_population:
             break
         gain, chi2 = match_scores(pr.prof, pr.prof[centres[k]][None], pr.counts, noise, radius_px, p)
@@ -319,8 +322,9 @@ def population_template(pr: Profiles, noise: float, radius_px: float,
     return plain
 
 
-def template_match(pr: Profiles, tpl: np.ndarray, noise: float, radius_px: float,
-                   p: PopulationSphereParams) -> tuple[np.ndarray, np.ndarray]:
+def template_match(
+    pr: Profiles, tpl: np.ndarray, noise: float, radius_px: float, p: PopulationSphereParams
+) -> tuple[np.ndarray, np.ndarray]:
     """Whether each profile is ``gain x tpl`` within the expected noise; returns the
     accept mask and the mean squared normalised residual."""
     gain, chi2 = match_scores(pr.prof, tpl[None], pr.counts, noise, radius_px, p)
@@ -329,7 +333,7 @@ def template_match(pr: Profiles, tpl: np.ndarray, noise: float, radius_px: float
 
 def asym_excess(pr: Profiles, noise: float) -> np.ndarray:
     """Departure from radial symmetry beyond the pixel noise, over the amplitude."""
-    return np.sqrt(np.maximum(pr.asym ** 2 - noise ** 2, 0.0)) / np.maximum(pr.amplitude, 1e-9)
+    return np.sqrt(np.maximum(pr.asym**2 - noise**2, 0.0)) / np.maximum(pr.amplitude, 1e-9)
 
 
 def round_as_population(pr: Profiles, members: np.ndarray, noise: float, p: PopulationSphereParams) -> np.ndarray:
@@ -342,8 +346,9 @@ def round_as_population(pr: Profiles, members: np.ndarray, noise: float, p: Popu
     return ex <= p.asym_factor * float(np.median(ex[members])) + p.asym_slack
 
 
-def alike_as_population(pr: Profiles, tpl: np.ndarray, core: np.ndarray, noise: float, radius_px: float,
-                        p: PopulationSphereParams) -> np.ndarray:
+def alike_as_population(
+    pr: Profiles, tpl: np.ndarray, core: np.ndarray, noise: float, radius_px: float, p: PopulationSphereParams
+) -> np.ndarray:
     """Profiles as close to ``tpl`` as the population's ``core`` is, in residual and gain:
     identical beads at a high signal-to-noise ratio match far better than the noise
     model allows, and a debris speck that passes the noise model does not."""
@@ -378,9 +383,13 @@ def off_annuli(x: np.ndarray, y: np.ndarray, annuli: list[tuple[float, float, fl
     return ok
 
 
-def find_population_spheres(norm: np.ndarray, radius_px: float, p: PopulationSphereParams,
-                            seeds: Sequence[tuple[float, float]] = (),
-                            exclude: Sequence[tuple[float, float, float, float]] = ()) -> list[Target]:
+def find_population_spheres(
+    norm: np.ndarray,
+    radius_px: float,
+    p: PopulationSphereParams,
+    seeds: Sequence[tuple[float, float]] = (),
+    exclude: Sequence[tuple[float, float, float, float]] = (),
+) -> list[Target]:
     """Spheres alike to the frame's sphere population, away from ``seeds`` (spheres found
     already, whose profiles define the population when there are enough) and outside
     the ``exclude`` annuli ``(x, y, r_in, r_out)`` (robot bodies: their features are not
@@ -423,9 +432,18 @@ def find_population_spheres(norm: np.ndarray, radius_px: float, p: PopulationSph
     sel = pr.take(ok)
     chi2 = chi2[ok]
     kept = _apart(sel, chi2, seed_xy, 1.5 * radius_px)
-    return [Target(float(sel.x[i]), float(sel.y[i]), radius_px, score=float(1.0 / (1.0 + chi2[i] / p.max_chi2)))
-            for i in kept]
+    return [
+        Target(float(sel.x[i]), float(sel.y[i]), radius_px, score=float(1.0 / (1.0 + chi2[i] / p.max_chi2)))
+        for i in kept
+    ]
 
 
-__all__ = ["PopulationSphereParams", "find_population_spheres", "pixel_noise", "population_template",
-           "radial_profiles", "symmetry_centres", "template_match"]
+__all__ = [
+    "PopulationSphereParams",
+    "find_population_spheres",
+    "pixel_noise",
+    "population_template",
+    "radial_profiles",
+    "symmetry_centres",
+    "template_match",
+]

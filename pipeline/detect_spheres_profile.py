@@ -59,14 +59,15 @@ class ProfileSphereParams:
     signs: tuple[int, ...] = (1, -1)  # +1: bright core, dark ring; -1: the reverse
 
 
-def _template(radius_px: float, p: ProfileSphereParams, inner: float | None = None,
-              outer: float | None = None) -> np.ndarray:
+def _template(
+    radius_px: float, p: ProfileSphereParams, inner: float | None = None, outer: float | None = None
+) -> np.ndarray:
     """Zero-mean disc-minus-annulus kernel (float32), unit L2 norm: disc to ``inner`` R
     (default ``core_frac``), annulus to ``outer`` R (default ``ring_frac``)."""
     inner = p.core_frac if inner is None else inner
     outer = p.ring_frac if outer is None else outer
     half = int(math.ceil(outer * radius_px))
-    yy, xx = np.mgrid[-half:half + 1, -half:half + 1]
+    yy, xx = np.mgrid[-half : half + 1, -half : half + 1]
     rr = np.hypot(xx, yy)
     core = rr <= inner * radius_px
     ring = (rr > inner * radius_px) & (rr <= outer * radius_px)
@@ -91,12 +92,13 @@ class SectorStats:
     sur: np.ndarray  # n: median of the 8 sector surrounds
 
 
-def sector_stats(norm: np.ndarray, xs: np.ndarray, ys: np.ndarray, radius_px: float,
-                 p: ProfileSphereParams) -> SectorStats:
+def sector_stats(
+    norm: np.ndarray, xs: np.ndarray, ys: np.ndarray, radius_px: float, p: ProfileSphereParams
+) -> SectorStats:
     """The sector statistics about integer centres ``(xs, ys)``, all at once (the window
     is padded with 1.0, clear substrate, beyond the frame)."""
     half = int(math.ceil(p.halo_frac[1] * radius_px)) + 1
-    yy, xx = np.mgrid[-half:half + 1, -half:half + 1]
+    yy, xx = np.mgrid[-half : half + 1, -half : half + 1]
     rr = np.hypot(xx, yy)
     sector = ((np.arctan2(yy, xx) + math.pi) / (2 * math.pi) * 8).astype(int) % 8
     pad = np.pad(norm, half, mode="constant", constant_values=1.0)
@@ -113,13 +115,15 @@ def sector_stats(norm: np.ndarray, xs: np.ndarray, ys: np.ndarray, radius_px: fl
         rings[:, k] = patches[:, in_s & (rr > r_core) & (rr <= r_ring)].mean(axis=1)
         surs[:, k] = np.median(patches[:, in_s & (rr > r_ring + 0.5) & (rr <= r_sur)], axis=1)
     rel = rr / radius_px
-    ranges = np.stack([patches[:, (rel >= lo) & (rel < hi)].mean(axis=1)
-                       for lo, hi in (*DEPTH_RANGES, p.halo_frac)], axis=1)
+    ranges = np.stack(
+        [patches[:, (rel >= lo) & (rel < hi)].mean(axis=1) for lo, hi in (*DEPTH_RANGES, p.halo_frac)], axis=1
+    )
     return SectorStats(cores, rings, surs, ranges, np.median(surs, axis=1))
 
 
-def profile_test(norm: np.ndarray, x: float, y: float, radius_px: float, sign: int,
-                 p: ProfileSphereParams) -> tuple[bool, float]:
+def profile_test(
+    norm: np.ndarray, x: float, y: float, radius_px: float, sign: int, p: ProfileSphereParams
+) -> tuple[bool, float]:
     """Whether ``(x, y)`` (rounded to the pixel) holds a radially symmetric sphere
     profile of ``sign`` (+1: the core brighter than the ring, 0: a donut); returns
     ``(ok, contrast)``."""
@@ -159,8 +163,13 @@ def profile_test_stats(st: SectorStats, i: int, sign: int, p: ProfileSphereParam
         # and a brighter halo round it (the lens sends the light it takes from the
         # centre outwards; an absorbing speck has none)
         d0, shoulder, tail, edge, halo = (sign * (v - sur) for v in st.ranges[i])
-        if d0 <= 0 or shoulder < p.disc_shoulder * d0 or abs(tail) > p.disc_tail * d0 \
-                or edge > 0.5 * d0 or float(np.ptp(cores)) > p.max_core_spread * contrast:
+        if (
+            d0 <= 0
+            or shoulder < p.disc_shoulder * d0
+            or abs(tail) > p.disc_tail * d0
+            or edge > 0.5 * d0
+            or float(np.ptp(cores)) > p.max_core_spread * contrast
+        ):
             return False, contrast
         if halo > -p.disc_halo * d0:
             return False, contrast
@@ -173,25 +182,30 @@ def profile_test_stats(st: SectorStats, i: int, sign: int, p: ProfileSphereParam
     return True, contrast
 
 
-def _annulus_mean(pad: np.ndarray, radius_px: float, lo: float, hi: float,
-                  py: np.ndarray, px: np.ndarray) -> np.ndarray:
+def _annulus_mean(
+    pad: np.ndarray, radius_px: float, lo: float, hi: float, py: np.ndarray, px: np.ndarray
+) -> np.ndarray:
     """Mean over the annulus ``lo R < r <= hi R`` about each ``(px, py)`` of the image
     padded by ``PAD`` px in ``pad``."""
     half = int(math.ceil(hi * radius_px))
-    yy, xx = np.mgrid[-half:half + 1, -half:half + 1]
+    yy, xx = np.mgrid[-half : half + 1, -half : half + 1]
     rr = np.hypot(xx, yy)
     m = ((rr > lo * radius_px) | (lo == 0)) & (rr <= max(hi * radius_px, 1.0))
     out = np.empty(len(py), np.float64)
     ky, kx = np.nonzero(m)
     ky, kx = ky + PAD - half, kx + PAD - half
     for j in range(0, len(py), 4096):
-        yj, xj = py[j:j + 4096, None] + ky[None, :], px[j:j + 4096, None] + kx[None, :]
-        out[j:j + 4096] = pad[yj, xj].mean(axis=1)
+        yj, xj = py[j : j + 4096, None] + ky[None, :], px[j : j + 4096, None] + kx[None, :]
+        out[j : j + 4096] = pad[yj, xj].mean(axis=1)
     return out
 
 
-def find_profile_spheres(norm: np.ndarray, radius_px: float, p: ProfileSphereParams,
-                         known: list[tuple[float, float]] | tuple[tuple[float, float], ...] = ()) -> list[Target]:
+def find_profile_spheres(
+    norm: np.ndarray,
+    radius_px: float,
+    p: ProfileSphereParams,
+    known: list[tuple[float, float]] | tuple[tuple[float, float], ...] = (),
+) -> list[Target]:
     """Spheres found by the matched profile filter, away from ``known`` centres (camera px)."""
     t = _template(radius_px, p)
     resp = cv2.filter2D(norm, cv2.CV_32F, t, borderType=cv2.BORDER_REFLECT)
@@ -217,8 +231,10 @@ def find_profile_spheres(norm: np.ndarray, radius_px: float, p: ProfileSpherePar
     py, px = np.nonzero(peaks)
     pad = np.pad(norm, PAD, mode="reflect")
     # cheap screen at every peak: mean core, ring and surround from annulus filters
-    core_m, ring_m, sur_m = (_annulus_mean(pad, radius_px, lo, hi, py, px) for lo, hi in
-                             ((0.0, p.core_frac), (p.core_frac, p.ring_frac), (p.ring_frac + 0.5 / radius_px, p.surround_frac)))
+    core_m, ring_m, sur_m = (
+        _annulus_mean(pad, radius_px, lo, hi, py, px)
+        for lo, hi in ((0.0, p.core_frac), (p.core_frac, p.ring_frac), (p.ring_frac + 0.5 / radius_px, p.surround_frac))
+    )
     dc, dr = core_m - sur_m, ring_m - sur_m
     ringlike = (dc * dr < 0) & (np.abs(dc - dr) >= p.min_contrast)
     disclike = (dc * dr > 0) & (np.abs(dc) > np.abs(dr)) & (np.abs(dc) >= p.min_contrast)
@@ -230,7 +246,9 @@ def find_profile_spheres(norm: np.ndarray, radius_px: float, p: ProfileSpherePar
     disclike &= (shoulder * d0 > 0) & (np.abs(shoulder) >= 0.9 * p.disc_shoulder * np.abs(d0))
     disclike &= np.abs(tail) <= 1.1 * p.disc_tail * np.abs(d0)
     donutlike = (dc * dr > 0) & (np.abs(dr) >= np.abs(dc)) & (np.abs(dc) >= p.donut_core_min * np.abs(dr))
-    donutlike &= (np.abs(dr) >= p.min_contrast) & (np.abs(tail) <= 1.1 * p.disc_tail * np.abs(dr)) & (p.donut and not ringed)
+    donutlike &= (
+        (np.abs(dr) >= p.min_contrast) & (np.abs(tail) <= 1.1 * p.disc_tail * np.abs(dr)) & (p.donut and not ringed)
+    )
     if ringed:
         # the ring test already found this frame's spheres ringed: one batch, one look
         disclike[:] = False
@@ -281,5 +299,6 @@ def _one_population(found: list[Target], depths: np.ndarray, p: ProfileSpherePar
         return []
     centre = float(np.median(ld[np.abs(ld - ld[best]) <= half]))
     return [t for t, v in zip(found, ld) if abs(v - centre) <= half]
+
 
 __all__ = ["ProfileSphereParams", "find_profile_spheres", "profile_test"]

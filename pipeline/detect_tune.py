@@ -103,10 +103,14 @@ def score_scene(scene: Scene, labels: list[Label], robot_radius_px: float, spher
     """Per-class counts of a scene against point labels. A debris label is hit by a
     detection whose box (grown 3 px) holds it."""
     out = {}
-    out["robot"] = _greedy([(r.x, r.y) for r in scene.robots], [(l.x, l.y) for l in labels if l.cls == "robot"],
-                           0.5 * robot_radius_px)
-    out["sphere"] = _greedy([(t.x, t.y) for t in scene.targets], [(l.x, l.y) for l in labels if l.cls == "sphere"],
-                            max(sphere_radius_px, 2.0))
+    out["robot"] = _greedy(
+        [(r.x, r.y) for r in scene.robots], [(l.x, l.y) for l in labels if l.cls == "robot"], 0.5 * robot_radius_px
+    )
+    out["sphere"] = _greedy(
+        [(t.x, t.y) for t in scene.targets],
+        [(l.x, l.y) for l in labels if l.cls == "sphere"],
+        max(sphere_radius_px, 2.0),
+    )
     deb = [l for l in labels if l.cls == "debris"]
     hit_l, hit_d = set(), set()
     for j, l in enumerate(deb):
@@ -117,8 +121,12 @@ def score_scene(scene: Scene, labels: list[Label], robot_radius_px: float, spher
                 hit_d.add(i)
                 break
     # detections on a robot label are the robot's own (not counted as false debris)
-    free = [i for i, d in enumerate(scene.debris) if i not in hit_d and not any(
-        l.cls == "robot" and math.hypot(d.x - l.x, d.y - l.y) < robot_radius_px + 6 for l in labels)]
+    free = [
+        i
+        for i, d in enumerate(scene.debris)
+        if i not in hit_d
+        and not any(l.cls == "robot" and math.hypot(d.x - l.x, d.y - l.y) < robot_radius_px + 6 for l in labels)
+    ]
     out["debris"] = Score(len(hit_l), len(free), len(deb) - len(hit_l))
     return out
 
@@ -143,8 +151,12 @@ def _total(frames, labels, params: DetectionParams) -> dict[str, Score]:
     return tot
 
 
-def tune(frames: list[np.ndarray], labels: list[list[Label]], base: DetectionParams = DetectionParams(),
-         expected_robots: int = 0) -> TuneResult:
+def tune(
+    frames: list[np.ndarray],
+    labels: list[list[Label]],
+    base: DetectionParams = DetectionParams(),
+    expected_robots: int = 0,
+) -> TuneResult:
     """Fit the detector to labelled frames (see the module docstring)."""
     if len(frames) != len(labels) or not frames:
         raise ValueError(f"need one label list per frame, got {len(frames)} frames and {len(labels)} label lists")
@@ -177,8 +189,7 @@ def tune(frames: list[np.ndarray], labels: list[list[Label]], base: DetectionPar
         px = rp.pixel_size_um / s
         section["pixel_size_um"] = round(px, 4)
         section["apparent_size_range"] = [0.97, 1.03]
-        notes.append(f"apparent robot size {s:.3f} x nominal from {len(sizes)} labelled robots: "
-                     f"pixel size {px:.4f} µm")
+        notes.append(f"apparent robot size {s:.3f} x nominal from {len(sizes)} labelled robots: pixel size {px:.4f} µm")
     else:
         notes.append("no labelled robot matched: pixel size left at the nominal value")
     if true_s:
@@ -194,9 +205,13 @@ def tune(frames: list[np.ndarray], labels: list[list[Label]], base: DetectionPar
     # 3: sphere contrast scale on the robots this fit finds
     robots = []
     for prep in preps:
-        rb = merge_edge_fits([], find_robots_by_edges(prep.norm, prep.small, prep.scale, p.robots.shape,
-                                                       p.robots.pixel_size_um, p.edges), p.robots, p.edges,
-                             prep.norm.shape)
+        rb = merge_edge_fits(
+            [],
+            find_robots_by_edges(prep.norm, prep.small, prep.scale, p.robots.shape, p.robots.pixel_size_um, p.edges),
+            p.robots,
+            p.edges,
+            prep.norm.shape,
+        )
         robots.append(rb)
     chamber = p.robots.shape.chamber_radius / p.robots.pixel_size_um
     best = None
@@ -228,8 +243,11 @@ def tune(frames: list[np.ndarray], labels: list[list[Label]], base: DetectionPar
     # when the fit made a class worse, try each class's keys at their defaults and keep
     # whichever variant scores the best mean F1 (classes interact: robot radii and the
     # sphere size feed the debris mask)
-    keys = {"robot": ("pixel_size_um", "apparent_size_range", "robot_min_score", "robot_border_score"),
-            "sphere": ("sphere_contrast_scale",), "debris": ("debris_dark_level",)}
+    keys = {
+        "robot": ("pixel_size_um", "apparent_size_range", "robot_min_score", "robot_border_score"),
+        "sphere": ("sphere_contrast_scale",),
+        "debris": ("debris_dark_level",),
+    }
 
     def mean_f1(sc):
         return sum(sc[c].f1 for c in CLASSES) / len(CLASSES)

@@ -72,21 +72,16 @@ class CameraModel:
             p = point(np.array([x, y]))
             return float(p[0]), float(p[1])
 
-        robots = tuple(
-            replace(r, x=xy(r.x, r.y)[0], y=xy(r.x, r.y)[1], radius=r.radius * scale)
-            for r in scene.robots
-        )
+        robots = tuple(replace(r, x=xy(r.x, r.y)[0], y=xy(r.x, r.y)[1], radius=r.radius * scale) for r in scene.robots)
         targets = tuple(
-            replace(t, x=xy(t.x, t.y)[0], y=xy(t.x, t.y)[1], radius=t.radius * scale)
-            for t in scene.targets
+            replace(t, x=xy(t.x, t.y)[0], y=xy(t.x, t.y)[1], radius=t.radius * scale) for t in scene.targets
         )
         debris = []
         for d in scene.debris:
             c = xy(d.x, d.y)
             a = xy(d.bbox[0], d.bbox[1])
             b = xy(d.bbox[2], d.bbox[3])
-            debris.append(replace(d, x=c[0], y=c[1], area=d.area * scale * scale,
-                                  bbox=(a[0], a[1], b[0], b[1])))
+            debris.append(replace(d, x=c[0], y=c[1], area=d.area * scale * scale, bbox=(a[0], a[1], b[0], b[1])))
         return replace(scene, robots=robots, targets=targets, debris=tuple(debris), frame=frame)
 
 

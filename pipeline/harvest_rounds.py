@@ -48,9 +48,15 @@ class CargoTrip:
     drop: Point | None = None
 
 
-def harvest_order(targets: list[tuple[float, float]], depots: list[tuple[float, float]],
-                  n_robots: int, area_size_um: tuple[float, float], seed: int = 0, capacity: int = 1,
-                  solution_limit: int | None = None) -> list[HarvestItem]:
+def harvest_order(
+    targets: list[tuple[float, float]],
+    depots: list[tuple[float, float]],
+    n_robots: int,
+    area_size_um: tuple[float, float],
+    seed: int = 0,
+    capacity: int = 1,
+    solution_limit: int | None = None,
+) -> list[HarvestItem]:
     """Every target with its depot and trip, in the order the CVRP trips visit them (the
     robots act as one vehicle of capacity ``n_robots × capacity``; ``capacity=1``: one
     target each per trip). ``solution_limit`` bounds the CVRP's search in solutions
@@ -61,14 +67,30 @@ def harvest_order(targets: list[tuple[float, float]], depots: list[tuple[float, 
         raise ValueError(f"harvest: at least one robot is needed, got {n_robots}")
     if not targets:
         return []
-    alloc = allocate(np.asarray(targets, float), np.asarray(depots, float), n_robots, area_size_um,
-                     capacity_per_robot=int(capacity), seed=seed, solution_limit=solution_limit)
-    return [HarvestItem(int(m), trip.depot, k) for k, trip in enumerate(alloc.trips)
-            for c in trip.clusters for m in alloc.clusters[c].members]
+    alloc = allocate(
+        np.asarray(targets, float),
+        np.asarray(depots, float),
+        n_robots,
+        area_size_um,
+        capacity_per_robot=int(capacity),
+        seed=seed,
+        solution_limit=solution_limit,
+    )
+    return [
+        HarvestItem(int(m), trip.depot, k)
+        for k, trip in enumerate(alloc.trips)
+        for c in trip.clusters
+        for m in alloc.clusters[c].members
+    ]
 
 
-def next_trip(queue: list[HarvestItem], robots: dict[int, Point], targets: dict[int, Point], capacity: int,
-              min_separation_um: float) -> list[CargoTrip]:
+def next_trip(
+    queue: list[HarvestItem],
+    robots: dict[int, Point],
+    targets: dict[int, Point],
+    capacity: int,
+    min_separation_um: float,
+) -> list[CargoTrip]:
     """The robots' next trip: targets of the queue's first trip (same depot), in queue
     order, each robot up to ``capacity``. They are handed out in collect stages: in each,
     :func:`next_round` takes the first waiting targets robots can sit on all at once
@@ -96,8 +118,7 @@ def next_trip(queue: list[HarvestItem], robots: dict[int, Point], targets: dict[
             at[k] = targets[tid]
         chosen = {items[c].target for c in cols}
         waiting = [it for it in waiting if it.target not in chosen]
-    return [CargoTrip(k, tuple(ts), tuple(targets[t] for t in ts), head.depot)
-            for k, ts in sorted(taken.items()) if ts]
+    return [CargoTrip(k, tuple(ts), tuple(targets[t] for t in ts), head.depot) for k, ts in sorted(taken.items()) if ts]
 
 
 def place_drops(trips: list[CargoTrip], slots: list[Point]) -> list[CargoTrip]:
@@ -125,14 +146,16 @@ def trip_stages(trips: list[CargoTrip]) -> list[dict[int, tuple[int | None, Poin
         raise MissionError(f"harvest: robot(s) {missing} have no release point yet")
     stages: list[dict[int, tuple[int | None, Point]]] = [
         {t.robot: (t.targets[k], t.picks[k]) for t in trips if k < len(t.targets)}
-        for k in range(max((len(t.targets) for t in trips), default=0))]
+        for k in range(max((len(t.targets) for t in trips), default=0))
+    ]
     if trips:
         stages.append({t.robot: (None, t.drop) for t in trips if t.drop is not None})  # none is missing
     return stages
 
 
-def next_round(queue: list[HarvestItem], targets: dict[int, tuple[float, float]], n_robots: int,
-               min_separation_um: float) -> list[HarvestItem]:
+def next_round(
+    queue: list[HarvestItem], targets: dict[int, tuple[float, float]], n_robots: int, min_separation_um: float
+) -> list[HarvestItem]:
     """The first items of ``queue`` (in order) that robots can sit on all at once: at most
     ``n_robots``, their targets pairwise at least ``min_separation_um`` apart. The rest
     wait for a later round."""
@@ -146,10 +169,17 @@ def next_round(queue: list[HarvestItem], targets: dict[int, tuple[float, float]]
     return chosen
 
 
-def depot_slots(depot_um: tuple[float, float], n: int, keep_clear: list[tuple[float, float, float]],
-                occupancy: OccupancyGrid, area_um: tuple[float, float, float, float],
-                robot_radius_um: float, min_separation_um: float, spacing_um: float | None = None,
-                max_distance_um: float = 1500.0) -> list[tuple[float, float]]:
+def depot_slots(
+    depot_um: tuple[float, float],
+    n: int,
+    keep_clear: list[tuple[float, float, float]],
+    occupancy: OccupancyGrid,
+    area_um: tuple[float, float, float, float],
+    robot_radius_um: float,
+    min_separation_um: float,
+    spacing_um: float | None = None,
+    max_distance_um: float = 1500.0,
+) -> list[tuple[float, float]]:
     """``n`` release points near a depot, nearest first, on a hexagonal lattice
     (``spacing_um``, default a robot radius and a quarter): a robot centred on one (plus
     a margin) is inside the working area and clear of debris, outside every disk
@@ -162,8 +192,11 @@ def depot_slots(depot_um: tuple[float, float], n: int, keep_clear: list[tuple[fl
     x0, y0, x1, y1 = area_um
     need = robot_radius_um + 5.0
     rings = int(max_distance_um // spacing) + 1
-    lattice = [(depot_um[0] + spacing * (i + 0.5 * (j % 2)), depot_um[1] + spacing * j * math.sqrt(3) / 2)
-               for j in range(-rings, rings + 1) for i in range(-rings, rings + 1)]
+    lattice = [
+        (depot_um[0] + spacing * (i + 0.5 * (j % 2)), depot_um[1] + spacing * j * math.sqrt(3) / 2)
+        for j in range(-rings, rings + 1)
+        for i in range(-rings, rings + 1)
+    ]
     lattice.sort(key=lambda p: math.dist(p, depot_um))
     slots: list[tuple[float, float]] = []
     for p in lattice:
@@ -180,13 +213,16 @@ def depot_slots(depot_um: tuple[float, float], n: int, keep_clear: list[tuple[fl
             continue
         slots.append(p)
     if len(slots) < n:
-        raise MissionError(f"harvest: only {len(slots)} of {n} free release points within "
-                           f"{max_distance_um:.0f} µm of the depot at ({depot_um[0]:.0f}, {depot_um[1]:.0f}) µm")
+        raise MissionError(
+            f"harvest: only {len(slots)} of {n} free release points within "
+            f"{max_distance_um:.0f} µm of the depot at ({depot_um[0]:.0f}, {depot_um[1]:.0f}) µm"
+        )
     return slots
 
 
-def assign_round(robots: dict[int, tuple[float, float]], picks: dict[int, tuple[float, float]],
-                 drops: dict[int, tuple[float, float]]) -> list[SwapTask]:
+def assign_round(
+    robots: dict[int, tuple[float, float]], picks: dict[int, tuple[float, float]], drops: dict[int, tuple[float, float]]
+) -> list[SwapTask]:
     """Robots to this round's targets (``picks``: target id -> point) by least total
     distance, one each; ``drops``: target id -> its release point. Robots left over wait."""
     rids, tids = sorted(robots), sorted(picks)
@@ -197,8 +233,9 @@ def assign_round(robots: dict[int, tuple[float, float]], picks: dict[int, tuple[
     return [SwapTask(rids[r], tids[c], picks[tids[c]], drops[tids[c]]) for r, c in zip(rows, cols)]
 
 
-def follow_targets(known: dict[int, tuple[float, float]], seen: list[tuple[float, float]],
-                   within_um: float = 250.0) -> tuple[dict[int, tuple[float, float]], set[int]]:
+def follow_targets(
+    known: dict[int, tuple[float, float]], seen: list[tuple[float, float]], within_um: float = 250.0
+) -> tuple[dict[int, tuple[float, float]], set[int]]:
     """Known targets matched to the ones seen now, one to one by least total distance
     (a robot passing close by can push a target a robot's width). Returns every known
     target's position (one with no match within ``within_um`` keeps its last: it may be
@@ -217,8 +254,9 @@ def follow_targets(known: dict[int, tuple[float, float]], seen: list[tuple[float
     return out, matched
 
 
-def find_on_the_way(pick: tuple[float, float], drop: tuple[float, float], seen: list[tuple[float, float]],
-                    within_um: float = 250.0) -> tuple[float, float] | None:
+def find_on_the_way(
+    pick: tuple[float, float], drop: tuple[float, float], seen: list[tuple[float, float]], within_um: float = 250.0
+) -> tuple[float, float] | None:
     """A target that slipped out on the way from ``pick`` to ``drop``: the seen point
     nearest the straight line between them, if within ``within_um`` of it (µm)."""
     p, q = np.asarray(pick, float), np.asarray(drop, float)
@@ -233,8 +271,9 @@ def find_on_the_way(pick: tuple[float, float], drop: tuple[float, float], seen: 
     return best
 
 
-def targets_near(targets: dict[int, tuple[float, float]], points: list[tuple[float, float]],
-                 within_um: float = 25.0) -> list[int]:
+def targets_near(
+    targets: dict[int, tuple[float, float]], points: list[tuple[float, float]], within_um: float = 25.0
+) -> list[int]:
     """The id of the target nearest each point (µm), for targets chosen by where they are
     rather than by a detection's ids. Raises :class:`MissionError` naming the point when no
     target lies within ``within_um`` of it, or when two points pick the same target."""
@@ -245,8 +284,10 @@ def targets_near(targets: dict[int, tuple[float, float]], points: list[tuple[flo
         best = min(targets, key=lambda i: math.dist(targets[i], (x, y)))
         gap = math.dist(targets[best], (x, y))
         if gap > within_um:
-            raise MissionError(f"harvest: no target within {within_um:g} µm of ({x:.0f}, {y:.0f}) µm "
-                               f"(the nearest is {gap:.0f} µm away)")
+            raise MissionError(
+                f"harvest: no target within {within_um:g} µm of ({x:.0f}, {y:.0f}) µm "
+                f"(the nearest is {gap:.0f} µm away)"
+            )
         if best in chosen:
             raise MissionError(f"harvest: ({x:.0f}, {y:.0f}) µm picks target {best} a second time")
         chosen.append(best)

@@ -36,8 +36,9 @@ def json_depth(text: str) -> int:
     return deepest
 
 
-def loads_limited(text: str | bytes, max_depth: int = MAX_DEPTH,
-                  parse_constant: Callable[[str], Any] | None = None) -> Any:
+def loads_limited(
+    text: str | bytes, max_depth: int = MAX_DEPTH, parse_constant: Callable[[str], Any] | None = None
+) -> Any:
     """``json.loads`` that raises :class:`JSONDepthError` for nesting beyond ``max_depth``
     (bytes are decoded as UTF-8 first; errors as ``json.loads`` gives them)."""
     if isinstance(text, (bytes, bytearray)):

@@ -159,9 +159,16 @@ def blocked_with_targets(occupancy: OccupancyGrid, targets: list[tuple[float, fl
     return blocked
 
 
-def _plan_stage(name: str, starts: dict[int, tuple[float, float]], goals: dict[int, tuple[float, float]],
-                blocked: np.ndarray, occupancy: OccupancyGrid, radius_um: float,
-                area: tuple[float, float, float, float], s: MissionSettings) -> dict[int, np.ndarray]:
+def _plan_stage(
+    name: str,
+    starts: dict[int, tuple[float, float]],
+    goals: dict[int, tuple[float, float]],
+    blocked: np.ndarray,
+    occupancy: OccupancyGrid,
+    radius_um: float,
+    area: tuple[float, float, float, float],
+    s: MissionSettings,
+) -> dict[int, np.ndarray]:
     """Plan and check one stage. Robots are planned a little larger than they are, so a
     robot lagging its trap by a micrometre does not touch its neighbour; where a start or
     goal sits too near debris for that margin, smaller margins are tried."""
@@ -172,8 +179,10 @@ def _plan_stage(name: str, starts: dict[int, tuple[float, float]], goals: dict[i
     failed: tuple[int, ...] = ()
     for margin in sorted({s.robot_margin_um, s.robot_margin_um / 2, 0.0}, reverse=True):
         r = radius_um + margin
-        robots = tuple(RobotTask(str(k), (starts[k][0] - ox, starts[k][1] - oy),
-                                 (goals[k][0] - ox, goals[k][1] - oy), r) for k in sorted(starts))
+        robots = tuple(
+            RobotTask(str(k), (starts[k][0] - ox, starts[k][1] - oy), (goals[k][0] - ox, goals[k][1] - oy), r)
+            for k in sorted(starts)
+        )
         scenario = Scenario(blocked, occupancy.resolution_um, robots, s.speed_um_s, local_area)
         answer, _ = plan_scenario(scenario, time_limit_s=s.plan_time_limit_s)
         if not answer["failed"]:
@@ -186,13 +195,21 @@ def _plan_stage(name: str, starts: dict[int, tuple[float, float]], goals: dict[i
     raise MissionError(f"{name}: planning failed ({why})", robots=failed)
 
 
-def _check(name: str, paths: dict[int, np.ndarray], robots: list[RobotTask], blocked: np.ndarray,
-           occupancy: OccupancyGrid, speed: float, area) -> None:
+def _check(
+    name: str,
+    paths: dict[int, np.ndarray],
+    robots: list[RobotTask],
+    blocked: np.ndarray,
+    occupancy: OccupancyGrid,
+    speed: float,
+    area,
+) -> None:
     """The independent checker on sample-frame paths, in the grid's own frame."""
     ox, oy = occupancy.origin_um
     local = {str(k): v - [0.0, ox, oy] for k, v in paths.items()}
-    tasks = [RobotTask(t.id, (t.start[0] - ox, t.start[1] - oy), (t.goal[0] - ox, t.goal[1] - oy), t.radius)
-             for t in robots]
+    tasks = [
+        RobotTask(t.id, (t.start[0] - ox, t.start[1] - oy), (t.goal[0] - ox, t.goal[1] - oy), t.radius) for t in robots
+    ]
     local_area = (area[0] - ox, area[1] - oy, area[2] - ox, area[3] - oy)
     violations = check_plan(local, tasks, ObstacleMap(blocked, occupancy.resolution_um), speed, local_area)
     if violations:
@@ -200,11 +217,18 @@ def _check(name: str, paths: dict[int, np.ndarray], robots: list[RobotTask], blo
         raise MissionError(f"{name}: the independent checker refused the plan ({first})")
 
 
-def plan_swap(robots: dict[int, tuple[float, float, float]], tasks: list[SwapTask],
-              other_targets: list[tuple[float, float, float]], occupancy: OccupancyGrid,
-              working_area_um: tuple[float, float, float, float], robot_radius_um: float,
-              target_radius_um: float, settings: MissionSettings | None = None,
-              from_stage: str = "collect", carrying: frozenset[int] | set[int] = frozenset()) -> list[StagePlan]:
+def plan_swap(
+    robots: dict[int, tuple[float, float, float]],
+    tasks: list[SwapTask],
+    other_targets: list[tuple[float, float, float]],
+    occupancy: OccupancyGrid,
+    working_area_um: tuple[float, float, float, float],
+    robot_radius_um: float,
+    target_radius_um: float,
+    settings: MissionSettings | None = None,
+    from_stage: str = "collect",
+    carrying: frozenset[int] | set[int] = frozenset(),
+) -> list[StagePlan]:
     """The checked stages of a swap. ``robots``: id -> (x, y, θ) µm/rad, sample frame;
     ``other_targets``: targets not moved, ``(x, y, r)`` µm, kept clear of.
     ``from_stage="transport"`` re-plans from robots that already carry their targets
@@ -224,21 +248,27 @@ def plan_swap(robots: dict[int, tuple[float, float, float]], tasks: list[SwapTas
     starts = {k: (p[0], p[1]) for k, p in robots.items()}
     picks = {k: by_robot[k].pick for k in robots}
     if from_stage == "transport":
-        return _plan_transport_release(starts, {k: p[2] for k, p in robots.items()}, by_robot,
-                                       clear, occupancy, working_area_um, robot_radius_um, s)
+        return _plan_transport_release(
+            starts,
+            {k: p[2] for k, p in robots.items()},
+            by_robot,
+            clear,
+            occupancy,
+            working_area_um,
+            robot_radius_um,
+            s,
+        )
     held = {k: robots[k] for k in sorted(carrying) if k in robots}
     if len(held) == len(robots):
         raise MissionError("collect: every robot already carries its target")
     collecting = {k: p for k, p in robots.items() if k not in held}
     # Collect: every moved target but the robot's own blocks the way; a robot's own
     # target is cleared from the map so its chamber can close over it.
-    blocked_collect = blocked_with_targets(
-        occupancy, _away_from(clear + moving, starts.values(), robot_radius_um))
+    blocked_collect = blocked_with_targets(occupancy, _away_from(clear + moving, starts.values(), robot_radius_um))
     # Whatever the map shows inside a robot's own disk is the robot itself (a halo, a
     # touching fibre): it may always move off where it stands.
     for x, y, _ in robots.values():
-        _clear_disk(blocked_collect, occupancy, (x, y), robot_radius_um + 2 * occupancy.resolution_um,
-                    to=False)
+        _clear_disk(blocked_collect, occupancy, (x, y), robot_radius_um + 2 * occupancy.resolution_um, to=False)
     # A robot that still carries its target waits where it stands, in the others' way.
     for x, y, _ in held.values():
         _clear_disk(blocked_collect, occupancy, (x, y), robot_radius_um, to=True)
@@ -249,8 +279,16 @@ def plan_swap(robots: dict[int, tuple[float, float, float]], tasks: list[SwapTas
         if t.robot in collecting:
             _clear_disk(blocked_run_in, occupancy, t.pick, target_radius_um + s.target_clearance_um)
     collect_paths, collect_heading = _plan_with_run_in(
-        "collect", {k: starts[k] for k in collecting}, {k: picks[k] for k in collecting},
-        blocked_collect, occupancy, robot_radius_um, working_area_um, s, final_blocked=blocked_run_in)
+        "collect",
+        {k: starts[k] for k in collecting},
+        {k: picks[k] for k in collecting},
+        blocked_collect,
+        occupancy,
+        robot_radius_um,
+        working_area_um,
+        s,
+        final_blocked=blocked_run_in,
+    )
     # Turn in place first, every robot for as long as the slowest turn, so the slot faces
     # the target all along the approach; shifting every path by the same time keeps the
     # plan collision-free.
@@ -259,51 +297,72 @@ def plan_swap(robots: dict[int, tuple[float, float, float]], tasks: list[SwapTas
     for k, (x, y, th) in held.items():
         tracks[k] = PoseTrack(np.array([[0.0, x, y, th]]))
         collect_heading[k] = th
-    collect = StagePlan("collect", dict(sorted(tracks.items())),
-                        hold_until_arrival={k: picks[k] for k in collecting})
+    collect = StagePlan("collect", dict(sorted(tracks.items())), hold_until_arrival={k: picks[k] for k in collecting})
 
-    return [collect] + _plan_transport_release(picks, collect_heading, by_robot, clear, occupancy,
-                                               working_area_um, robot_radius_um, s)
+    return [collect] + _plan_transport_release(
+        picks, collect_heading, by_robot, clear, occupancy, working_area_um, robot_radius_um, s
+    )
 
 
-def _plan_transport_release(starts, headings, by_robot, clear, occupancy, working_area_um,
-                            robot_radius_um: float, s: MissionSettings) -> list[StagePlan]:
+def _plan_transport_release(
+    starts, headings, by_robot, clear, occupancy, working_area_um, robot_radius_um: float, s: MissionSettings
+) -> list[StagePlan]:
     """Transport (the moved targets ride in chambers; the others still block) and release."""
     robots = sorted(starts)
     picks = starts
     collect_heading = headings
     drops = {k: by_robot[k].drop for k in robots}
     blocked_transport = blocked_with_targets(
-        occupancy, _away_from(clear, list(picks.values()) + list(drops.values()), robot_radius_um))
+        occupancy, _away_from(clear, list(picks.values()) + list(drops.values()), robot_radius_um)
+    )
     for x, y in picks.values():  # as in collect: a robot may always leave where it stands
-        _clear_disk(blocked_transport, occupancy, (x, y), robot_radius_um + 2 * occupancy.resolution_um,
-                    to=False)
+        _clear_disk(blocked_transport, occupancy, (x, y), robot_radius_um + 2 * occupancy.resolution_um, to=False)
     # Targets at a drop do not close its run-in, debris does. (In a first swap plan every
     # drop is also a pick and was cleared just above; re-planned from robots caught
     # mid-route, the picks moved, and a target beside a drop refused every run-in.)
     for x, y in drops.values():
         _clear_disk(blocked_transport, occupancy, (x, y), robot_radius_um + 2 * occupancy.resolution_um)
     full, drop_heading = _plan_with_run_in(
-        "transport", picks, drops, blocked_transport, occupancy, robot_radius_um, working_area_um, s)
-    transport = StagePlan("transport", {
-        k: with_headings(full[k], collect_heading[k], drop_heading[k], s.turn_rad_s) for k in robots},
-        sprite_value=s.carry_sprite_value)
+        "transport", picks, drops, blocked_transport, occupancy, robot_radius_um, working_area_um, s
+    )
+    transport = StagePlan(
+        "transport",
+        {k: with_headings(full[k], collect_heading[k], drop_heading[k], s.turn_rad_s) for k in robots},
+        sprite_value=s.carry_sprite_value,
+    )
     # Release backs out along the run-in line, so the target leaves through the slot and
     # the move checks as its mirror did.
     run_in_s = s.run_in_factor * robot_radius_um / s.speed_um_s
     approach = {k: tuple(full[k][-2, 1:]) for k in robots}
     back = {k: np.array([[0.0, *drops[k]], [run_in_s, *approach[k]]]) for k in robots}
-    _check("release", back, [RobotTask(str(k), drops[k], approach[k], robot_radius_um) for k in robots],
-           blocked_transport, occupancy, s.speed_um_s, working_area_um)
-    release = StagePlan("release", {
-        k: PoseTrack(np.column_stack([back[k], np.full(2, drop_heading[k])])) for k in robots},
-        hold_always=[drops[k] for k in sorted(drops)])
+    _check(
+        "release",
+        back,
+        [RobotTask(str(k), drops[k], approach[k], robot_radius_um) for k in robots],
+        blocked_transport,
+        occupancy,
+        s.speed_um_s,
+        working_area_um,
+    )
+    release = StagePlan(
+        "release",
+        {k: PoseTrack(np.column_stack([back[k], np.full(2, drop_heading[k])])) for k in robots},
+        hold_always=[drops[k] for k in sorted(drops)],
+    )
     return [transport, release]
 
 
-def _plan_with_run_in(name: str, starts, ends, blocked: np.ndarray, occupancy: OccupancyGrid,
-                      radius_um: float, area, s: MissionSettings,
-                      final_blocked: np.ndarray | None = None) -> tuple[dict[int, np.ndarray], dict[int, float]]:
+def _plan_with_run_in(
+    name: str,
+    starts,
+    ends,
+    blocked: np.ndarray,
+    occupancy: OccupancyGrid,
+    radius_um: float,
+    area,
+    s: MissionSettings,
+    final_blocked: np.ndarray | None = None,
+) -> tuple[dict[int, np.ndarray], dict[int, float]]:
     """Plan every robot to a point ``run_in_factor`` radii before its end, then (all at
     once, after the last arrives) straight into the end. The straight run-in is what lets
     a target enter, or leave, a chamber through its slot. ``final_blocked``: the map the
@@ -318,23 +377,33 @@ def _plan_with_run_in(name: str, starts, ends, blocked: np.ndarray, occupancy: O
     # Robots that stand pressed together (or are measured so) first step straight apart:
     # the planner cannot start a robot inside another's disk.
     apart = moved_apart(starts, radius_um, 2 * s.robot_margin_um, blocked, occupancy, area)
-    paths = _plan_stage(name, apart, {k: approach[k][0] for k in starts}, blocked, occupancy,
-                        radius_um, area, s)
+    paths = _plan_stage(name, apart, {k: approach[k][0] for k in starts}, blocked, occupancy, radius_um, area, s)
     if apart != starts:
         step_s = max(math.dist(starts[k], apart[k]) for k in starts) / s.speed_um_s
         paths = {k: np.vstack([[[0.0, *starts[k]]], paths[k] + [step_s, 0.0, 0.0]]) for k in starts}
     arrive = max(p[-1, 0] for p in paths.values())
     run_in_s = run_in / s.speed_um_s
-    full = {k: np.vstack([paths[k], [[arrive, *approach[k][0]], [arrive + run_in_s, *ends[k]]]])
-            for k in starts}
-    _check(name, full, [RobotTask(str(k), starts[k], ends[k], radius_um) for k in starts],
-           final_blocked, occupancy, s.speed_um_s, area)
+    full = {k: np.vstack([paths[k], [[arrive, *approach[k][0]], [arrive + run_in_s, *ends[k]]]]) for k in starts}
+    _check(
+        name,
+        full,
+        [RobotTask(str(k), starts[k], ends[k], radius_um) for k in starts],
+        final_blocked,
+        occupancy,
+        s.speed_um_s,
+        area,
+    )
     return full, {k: approach[k][1] for k in starts}
 
 
-def moved_apart(starts: dict[int, tuple[float, float]], radius_um: float, gap_um: float,
-                blocked: np.ndarray, occupancy: OccupancyGrid,
-                area: tuple[float, float, float, float]) -> dict[int, tuple[float, float]]:
+def moved_apart(
+    starts: dict[int, tuple[float, float]],
+    radius_um: float,
+    gap_um: float,
+    blocked: np.ndarray,
+    occupancy: OccupancyGrid,
+    area: tuple[float, float, float, float],
+) -> dict[int, tuple[float, float]]:
     """Where robots standing closer than touching plus half ``gap_um`` (µm) should step to
     first: each such pair pushed apart along the line of their centres until ``gap_um``
     separates their disks, a robot that cannot move (debris within half ``gap_um`` of its
@@ -344,15 +413,15 @@ def moved_apart(starts: dict[int, tuple[float, float]], radius_um: float, gap_um
 
     pos = {k: np.asarray(p, float) for k, p in starts.items()}
     need, near = 2 * radius_um + gap_um, 2 * radius_um + gap_um / 2
-    pressed = [(a, b) for a in sorted(pos) for b in sorted(pos) if a < b
-               and np.hypot(*(pos[a] - pos[b])) < near]
+    pressed = [(a, b) for a in sorted(pos) for b in sorted(pos) if a < b and np.hypot(*(pos[a] - pos[b])) < near]
     if not pressed:
         return dict(starts)
     free = distance_transform_edt(~blocked.astype(bool)) * occupancy.resolution_um
 
     def fits(k: int, p: np.ndarray) -> bool:
-        inside = (area[0] + radius_um <= p[0] <= area[2] - radius_um
-                  and area[1] + radius_um <= p[1] <= area[3] - radius_um)
+        inside = (
+            area[0] + radius_um <= p[0] <= area[2] - radius_um and area[1] + radius_um <= p[1] <= area[3] - radius_um
+        )
         line = [pos[k] + f * (p - pos[k]) for f in np.linspace(0.25, 1.0, 4)]
         return inside and all(_clearance_at(free, occupancy, q) >= radius_um + gap_um / 2 for q in line)
 
@@ -373,16 +442,23 @@ def moved_apart(starts: dict[int, tuple[float, float]], radius_um: float, gap_um
                     pos[a], pos[b], moved = pa, pb, True
                     break
             else:
-                raise MissionError(f"robots {a} and {b} stand {dist - 2 * radius_um:.0f} µm apart "
-                                   f"and cannot step apart (debris or the edge of the working area)")
+                raise MissionError(
+                    f"robots {a} and {b} stand {dist - 2 * radius_um:.0f} µm apart "
+                    f"and cannot step apart (debris or the edge of the working area)"
+                )
         if not moved:
             break
     return {k: (float(p[0]), float(p[1])) for k, p in pos.items()}
 
 
-def spots_aside(start: tuple[float, float], keep_clear: list[tuple[float, float, float]],
-                occupancy: OccupancyGrid, area: tuple[float, float, float, float], radius_um: float,
-                margin_um: float = 10.0) -> list[tuple[float, float]]:
+def spots_aside(
+    start: tuple[float, float],
+    keep_clear: list[tuple[float, float, float]],
+    occupancy: OccupancyGrid,
+    area: tuple[float, float, float, float],
+    radius_um: float,
+    margin_um: float = 10.0,
+) -> list[tuple[float, float]]:
     """Where a robot (``radius_um``) that has nothing left to do could stand out of the
     others' way, nearest ``start`` first (``start`` itself when it is such a point): points
     of a half-radius lattice whose disk, grown
@@ -403,17 +479,26 @@ def spots_aside(start: tuple[float, float], keep_clear: list[tuple[float, float,
     ok = np.ones(gx.shape, bool)
     for x, y, r in keep_clear:
         ok &= np.hypot(gx - x, gy - y) >= r + grow
-    spots = [(float(x), float(y)) for x, y in zip(gx[ok], gy[ok])
-             if _clearance_at(free, occupancy, (x, y)) >= grow + res]
+    spots = [
+        (float(x), float(y)) for x, y in zip(gx[ok], gy[ok]) if _clearance_at(free, occupancy, (x, y)) >= grow + res
+    ]
     return sorted(spots, key=lambda p: math.dist(p, start))  # stable: ties keep lattice order
 
 
-def plan_move_aside(name: str, robot: int, pose: tuple[float, float, float],
-                    standing: dict[int, tuple[float, float, float]], keep_clear: list[tuple[float, float, float]],
-                    obstacles: list[tuple[float, float, float]], occupancy: OccupancyGrid,
-                    area: tuple[float, float, float, float], radius_um: float,
-                    settings: MissionSettings | None = None, sprite_value: int = 255,
-                    tries: int = 4) -> StagePlan | None:
+def plan_move_aside(
+    name: str,
+    robot: int,
+    pose: tuple[float, float, float],
+    standing: dict[int, tuple[float, float, float]],
+    keep_clear: list[tuple[float, float, float]],
+    obstacles: list[tuple[float, float, float]],
+    occupancy: OccupancyGrid,
+    area: tuple[float, float, float, float],
+    radius_um: float,
+    settings: MissionSettings | None = None,
+    sprite_value: int = 255,
+    tries: int = 4,
+) -> StagePlan | None:
     """One stage in which ``robot`` (at ``pose``) moves to the nearest spot out of the
     others' way (:func:`spots_aside` with ``keep_clear``), planned round the ``standing``
     robots and the ``obstacles`` (targets, ``(x, y, r)`` µm), heading along its way; the
@@ -421,8 +506,9 @@ def plan_move_aside(name: str, robot: int, pose: tuple[float, float, float],
     :class:`MissionError` when none of the ``tries`` nearest spots can be reached."""
     s = settings or MissionSettings()
     start = (pose[0], pose[1])
-    blocked = blocked_with_targets(occupancy, _away_from(obstacles, [start], radius_um)
-                                   + [(x, y, radius_um) for x, y, _ in standing.values()])
+    blocked = blocked_with_targets(
+        occupancy, _away_from(obstacles, [start], radius_um) + [(x, y, radius_um) for x, y, _ in standing.values()]
+    )
     _clear_disk(blocked, occupancy, start, radius_um + 2 * occupancy.resolution_um, to=False)
     spots = spots_aside(start, keep_clear, occupancy, area, radius_um, s.robot_margin_um)
     if spots and spots[0] == start:
@@ -430,8 +516,16 @@ def plan_move_aside(name: str, robot: int, pose: tuple[float, float, float],
     why = "no free spot in the working area"
     for spot in spots[:tries]:
         try:
-            path = _plan_stage(name, {robot: start}, {robot: spot}, blocked, occupancy, radius_um,
-                               _including_disks(area, [start], radius_um + s.robot_margin_um), s)[robot]
+            path = _plan_stage(
+                name,
+                {robot: start},
+                {robot: spot},
+                blocked,
+                occupancy,
+                radius_um,
+                _including_disks(area, [start], radius_um + s.robot_margin_um),
+                s,
+            )[robot]
         except MissionError as exc:
             why = str(exc)
             continue
@@ -455,8 +549,7 @@ def _away_from(disks: list[tuple[float, float, float]], points, radius_um: float
     """The disks that do not touch a robot standing at one of ``points``: a target already
     under a robot's footprint cannot be an obstacle to it (the robot pushes it aside)."""
     pts = np.asarray(list(points), float).reshape(-1, 2)
-    return [d for d in disks
-            if not len(pts) or np.min(np.hypot(*(pts - d[:2]).T)) >= radius_um + d[2]]
+    return [d for d in disks if not len(pts) or np.min(np.hypot(*(pts - d[:2]).T)) >= radius_um + d[2]]
 
 
 def _clear_disk(blocked: np.ndarray, occupancy: OccupancyGrid, xy, r: float, to: bool | None = None) -> None:
@@ -471,10 +564,17 @@ def _clear_disk(blocked: np.ndarray, occupancy: OccupancyGrid, xy, r: float, to:
     window[mask] = value[mask]
 
 
-def _approach_points(drops: dict[int, tuple[float, float]], run_in_um: float, blocked: np.ndarray,
-                     occupancy: OccupancyGrid, clearance_um: float,
-                     area: tuple[float, float, float, float], starts=None, directions: int = 24,
-                     stage: str = "transport") -> dict[int, tuple[tuple[float, float], float]]:
+def _approach_points(
+    drops: dict[int, tuple[float, float]],
+    run_in_um: float,
+    blocked: np.ndarray,
+    occupancy: OccupancyGrid,
+    clearance_um: float,
+    area: tuple[float, float, float, float],
+    starts=None,
+    directions: int = 24,
+    stage: str = "transport",
+) -> dict[int, tuple[tuple[float, float], float]]:
     """For each end point, the point ``run_in_um`` before it and the heading of the run-in:
     of the directions whose run-in line is clear of obstacles and whose start keeps the
     robot inside the working area, the one whose start lies farthest from the other
@@ -493,18 +593,18 @@ def _approach_points(drops: dict[int, tuple[float, float]], run_in_um: float, bl
         x, y = drops[k]
         options[k] = []
         for th in angles:
-            line = [(x - f * run_in_um * math.cos(th), y - f * run_in_um * math.sin(th))
-                    for f in np.linspace(0, 1, 9)]
+            line = [(x - f * run_in_um * math.cos(th), y - f * run_in_um * math.sin(th)) for f in np.linspace(0, 1, 9)]
             if any(_clearance_at(free, occupancy, p) < clearance_um + res for p in line):
                 continue
             start = line[-1]
-            if (area[0] + clearance_um <= start[0] <= area[2] - clearance_um
-                    and area[1] + clearance_um <= start[1] <= area[3] - clearance_um):
+            if (
+                area[0] + clearance_um <= start[0] <= area[2] - clearance_um
+                and area[1] + clearance_um <= start[1] <= area[3] - clearance_um
+            ):
                 options[k].append((start, float(th)))
         if not options[k]:
             end = "pick" if stage == "collect" else "drop"
-            raise NoRunIn(f"{stage}: no clear straight run-in to the {end} at ({x:.0f}, {y:.0f}) µm",
-                          robots=(k,))
+            raise NoRunIn(f"{stage}: no clear straight run-in to the {end} at ({x:.0f}, {y:.0f}) µm", robots=(k,))
 
     def score(k: int, start, chosen) -> float:
         others = [drops[j] for j in drops if j != k] + [chosen[j][0] for j in chosen]
@@ -545,8 +645,15 @@ def run_ins_apart(a0, a1, b0, b1, need_um: float) -> bool:
     return float(np.hypot(*(d0 + f * dv))) >= need_um
 
 
-def clear_step(start, end, others, radius_um: float, occupancy: OccupancyGrid,
-               area: tuple[float, float, float, float], gap_um: float = 10.0) -> bool:
+def clear_step(
+    start,
+    end,
+    others,
+    radius_um: float,
+    occupancy: OccupancyGrid,
+    area: tuple[float, float, float, float],
+    gap_um: float = 10.0,
+) -> bool:
     """Whether one robot (``radius_um``) may move straight from ``start`` to ``end`` (µm)
     while the robots at ``others`` stand still: clear of debris, at least ``gap_um``
     from every other robot's disk, and inside ``area`` all the way."""
@@ -556,8 +663,9 @@ def clear_step(start, end, others, radius_um: float, occupancy: OccupancyGrid,
     a, b = np.asarray(start, float), np.asarray(end, float)
     n = max(2, int(math.dist(a, b) / occupancy.resolution_um) + 2)
     for p in (a + f * (b - a) for f in np.linspace(0.0, 1.0, n)):
-        if not (area[0] + radius_um <= p[0] <= area[2] - radius_um
-                and area[1] + radius_um <= p[1] <= area[3] - radius_um):
+        if not (
+            area[0] + radius_um <= p[0] <= area[2] - radius_um and area[1] + radius_um <= p[1] <= area[3] - radius_um
+        ):
             return False
         if _clearance_at(free, occupancy, p) < radius_um + occupancy.resolution_um:
             return False
@@ -573,8 +681,9 @@ def _clearance_at(free: np.ndarray, occupancy: OccupancyGrid, xy) -> float:
     return float(free[i, j])
 
 
-def working_area_from_calibration(dmd_to_camera, dmd_shape: tuple[int, int], camera,
-                                  margin_um: float = 0.0) -> tuple[float, float, float, float]:
+def working_area_from_calibration(
+    dmd_to_camera, dmd_shape: tuple[int, int], camera, margin_um: float = 0.0
+) -> tuple[float, float, float, float]:
     """The sample rectangle the projector reaches and the camera sees (µm), from the
     calibration's DMD -> camera mapping: the inner bound of the DMD's distorted outline."""
     dh, dw = dmd_shape
@@ -593,10 +702,16 @@ def working_area_from_calibration(dmd_to_camera, dmd_shape: tuple[int, int], cam
     return (float(a[0]) + margin_um, float(a[1]) + margin_um, float(b[0]) - margin_um, float(b[1]) - margin_um)
 
 
-def reachable_targets(targets: list[tuple[float, float]], occupancy: OccupancyGrid, robot_radius_um: float,
-                      working_area_um: tuple[float, float, float, float], margin_um: float = 5.0,
-                      target_keepout_um: float = 12.0, run_in_um: float = 0.0,
-                      directions: int = 24) -> list[int]:
+def reachable_targets(
+    targets: list[tuple[float, float]],
+    occupancy: OccupancyGrid,
+    robot_radius_um: float,
+    working_area_um: tuple[float, float, float, float],
+    margin_um: float = 5.0,
+    target_keepout_um: float = 12.0,
+    run_in_um: float = 0.0,
+    directions: int = 24,
+) -> list[int]:
     """Indices of targets a robot can sit centred on: its disk (plus a margin) inside the
     working area, clear of every blocked cell, and clear of the other targets by their
     keep-out radius (the target's radius plus the clearance planning keeps from it). With
@@ -628,16 +743,23 @@ def reachable_targets(targets: list[tuple[float, float]], occupancy: OccupancyGr
         if not clear_at(x, y, others):
             continue
         if run_in_um > 0 and not any(
-                all(clear_at(x + f * run_in_um * math.cos(th), y + f * run_in_um * math.sin(th), others)
-                    for f in np.linspace(0.125, 1.0, 8))  # as densely as the planner checks it
-                for th in angles):
+            all(
+                clear_at(x + f * run_in_um * math.cos(th), y + f * run_in_um * math.sin(th), others)
+                for f in np.linspace(0.125, 1.0, 8)
+            )  # as densely as the planner checks it
+            for th in angles
+        ):
             continue
         keep.append(i)
     return keep
 
 
-def choose_swap(robots: dict[int, tuple[float, float, float]], targets: list[tuple[float, float]],
-                candidates: list[int], min_separation_um: float) -> list[SwapTask]:
+def choose_swap(
+    robots: dict[int, tuple[float, float, float]],
+    targets: list[tuple[float, float]],
+    candidates: list[int],
+    min_separation_um: float,
+) -> list[SwapTask]:
     """The seed paper's demonstration: pair each robot with a target (nearest overall,
     one each, the chosen targets at least ``min_separation_um`` apart so robots can sit on
     all of them at once) and send every target to the next one's place, round the robots
@@ -648,8 +770,10 @@ def choose_swap(robots: dict[int, tuple[float, float, float]], targets: list[tup
     pool = list(candidates)
     while True:
         if len(pool) < len(ids):
-            raise MissionError(f"need {len(ids)} reachable targets {min_separation_um:.0f} µm apart "
-                               f"for {len(ids)} robots, found {len(pool)}")
+            raise MissionError(
+                f"need {len(ids)} reachable targets {min_separation_um:.0f} µm apart "
+                f"for {len(ids)} robots, found {len(pool)}"
+            )
         cost = np.array([[math.dist(robots[k][:2], targets[c]) for c in pool] for k in ids])
         rows, cols = linear_sum_assignment(cost)
         chosen = [(cost[r, c], pool[c], ids[r]) for r, c in zip(rows, cols)]
@@ -659,8 +783,7 @@ def choose_swap(robots: dict[int, tuple[float, float, float]], targets: list[tup
         pool.remove(clash)
     picks = {k: c for _, c, k in chosen}
     centre = np.mean([targets[picks[k]] for k in ids], axis=0)
-    ring = sorted(ids, key=lambda k: math.atan2(targets[picks[k]][1] - centre[1],
-                                               targets[picks[k]][0] - centre[0]))
+    ring = sorted(ids, key=lambda k: math.atan2(targets[picks[k]][1] - centre[1], targets[picks[k]][0] - centre[0]))
     tasks = []
     for n, k in enumerate(ring):
         nxt = ring[(n + 1) % len(ring)]

@@ -11,8 +11,12 @@ from oetdm.pipeline.frames import CameraModel
 from oetdm.pipeline.scene import OccupancyGrid, Target
 
 
-def occupancy_from_mask(mask_px: np.ndarray, camera: CameraModel, resolution_um: float,
-                        extra_disks_px: Iterable[tuple[float, float, float]] = ()) -> OccupancyGrid:
+def occupancy_from_mask(
+    mask_px: np.ndarray,
+    camera: CameraModel,
+    resolution_um: float,
+    extra_disks_px: Iterable[tuple[float, float, float]] = (),
+) -> OccupancyGrid:
     """Cells of ``resolution_um`` over the camera field that hold any masked pixel.
 
     ``mask_px``: obstacle mask in camera px (non-zero = blocked), e.g. the debris mask of
@@ -34,12 +38,17 @@ def occupancy_from_mask(mask_px: np.ndarray, camera: CameraModel, resolution_um:
     ii = cv2.integral(m)
     edges_c = np.clip(np.round(np.arange(cols + 1) * step).astype(int), 0, w)
     edges_r = np.clip(np.round(np.arange(rows + 1) * step).astype(int), 0, h)
-    s = (ii[edges_r[1:, None], edges_c[None, 1:]] - ii[edges_r[:-1, None], edges_c[None, 1:]]
-         - ii[edges_r[1:, None], edges_c[None, :-1]] + ii[edges_r[:-1, None], edges_c[None, :-1]])
+    s = (
+        ii[edges_r[1:, None], edges_c[None, 1:]]
+        - ii[edges_r[:-1, None], edges_c[None, 1:]]
+        - ii[edges_r[1:, None], edges_c[None, :-1]]
+        + ii[edges_r[:-1, None], edges_c[None, :-1]]
+    )
     return OccupancyGrid(s > 0, float(resolution_um), (float(x0), float(y0)))
 
 
-def non_target_disks(targets: Iterable[Target], keep_ids: set[int], margin_px: float = 1.0
-                     ) -> list[tuple[float, float, float]]:
+def non_target_disks(
+    targets: Iterable[Target], keep_ids: set[int], margin_px: float = 1.0
+) -> list[tuple[float, float, float]]:
     """Disks ``(x, y, r)`` px of the spheres that are not targets of the current task."""
     return [(t.x, t.y, t.radius + margin_px) for t in targets if t.id not in keep_ids]

@@ -25,8 +25,16 @@ def _fill(image: np.ndarray, polygons_dmd: list[np.ndarray], value: int) -> None
     cv2.fillPoly(image, pts, int(value), lineType=cv2.LINE_8, shift=_SHIFT)
 
 
-def draw_robot_sprite(image: np.ndarray, shape: CogwheelShape, x_um: float, y_um: float,
-                      theta: float, to_dmd: ToDmd, value: int = 255, vertices: int = 360) -> None:
+def draw_robot_sprite(
+    image: np.ndarray,
+    shape: CogwheelShape,
+    x_um: float,
+    y_um: float,
+    theta: float,
+    to_dmd: ToDmd,
+    value: int = 255,
+    vertices: int = 360,
+) -> None:
     """Light the robot's body at a pose, in place: the outline with the slot cut in and
     the chamber left dark (so a target in the chamber can still be caged by an annulus).
     Light already drawn is kept."""
@@ -53,16 +61,25 @@ def _fill_window(image: np.ndarray, outer: np.ndarray, holes: list[np.ndarray], 
     np.maximum(window, local, out=window)
 
 
-def draw_disk(image: np.ndarray, x_um: float, y_um: float, radius_um: float, to_dmd: ToDmd,
-              value: int = 255, vertices: int = 96) -> None:
+def draw_disk(
+    image: np.ndarray, x_um: float, y_um: float, radius_um: float, to_dmd: ToDmd, value: int = 255, vertices: int = 96
+) -> None:
     """Fill a disk (e.g. a plain trap for a robot of unknown heading), in place."""
     a = np.linspace(0, 2 * math.pi, vertices, endpoint=False)
     circle = np.stack([x_um + radius_um * np.cos(a), y_um + radius_um * np.sin(a)], 1)
     _fill(image, [to_dmd(circle)], value)
 
 
-def draw_annulus(image: np.ndarray, x_um: float, y_um: float, inner_um: float, outer_um: float,
-                 to_dmd: ToDmd, value: int = 255, vertices: int = 64) -> None:
+def draw_annulus(
+    image: np.ndarray,
+    x_um: float,
+    y_um: float,
+    inner_um: float,
+    outer_um: float,
+    to_dmd: ToDmd,
+    value: int = 255,
+    vertices: int = 64,
+) -> None:
     """Draw a light ring (dark centre) around a point, in place, without erasing light
     already drawn inside its hole."""
     if not 0 <= inner_um < outer_um:
@@ -88,8 +105,13 @@ class GridMapping:
     ``f`` itself.
     """
 
-    def __init__(self, f: Callable[[np.ndarray], np.ndarray], x_range: tuple[float, float],
-                 y_range: tuple[float, float], step: float = 8.0):
+    def __init__(
+        self,
+        f: Callable[[np.ndarray], np.ndarray],
+        x_range: tuple[float, float],
+        y_range: tuple[float, float],
+        step: float = 8.0,
+    ):
         self.f = f
         self.origin = (float(x_range[0]), float(y_range[0]))
         self.step = float(step)
@@ -111,8 +133,9 @@ class GridMapping:
         fx = (gx - ixc)[..., None]
         fy = (gy - iyc)[..., None]
         t = self.table
-        out = ((t[iyc, ixc] * (1 - fx) + t[iyc, ixc + 1] * fx) * (1 - fy)
-               + (t[iyc + 1, ixc] * (1 - fx) + t[iyc + 1, ixc + 1] * fx) * fy)
+        out = (t[iyc, ixc] * (1 - fx) + t[iyc, ixc + 1] * fx) * (1 - fy) + (
+            t[iyc + 1, ixc] * (1 - fx) + t[iyc + 1, ixc + 1] * fx
+        ) * fy
         if not np.all(ok):
             out[~ok] = self.f(q[~ok])
         return out
@@ -127,8 +150,14 @@ class PatternPainter:
     stage offset may change between frames (:meth:`set_camera`).
     """
 
-    def __init__(self, dmd_shape: tuple[int, int], camera_to_dmd: Callable[[np.ndarray], np.ndarray],
-                 camera, shape: CogwheelShape, target_radius_um: float = 5.0):
+    def __init__(
+        self,
+        dmd_shape: tuple[int, int],
+        camera_to_dmd: Callable[[np.ndarray], np.ndarray],
+        camera,
+        shape: CogwheelShape,
+        target_radius_um: float = 5.0,
+    ):
         rows, cols = dmd_shape
         self.dmd_shape = (rows, cols)
         h, w = camera.sensor_shape
@@ -150,8 +179,12 @@ class PatternPainter:
         """Sample µm (..., 2) -> DMD px (..., 2) through the calibration."""
         return self._cam_to_dmd(self.camera.sample_to_camera(xy_um))
 
-    def paint(self, poses: list[tuple[float, float, float]],
-              annuli: Sequence[tuple[float, float]] = (), sprite_value: int = 255) -> np.ndarray:
+    def paint(
+        self,
+        poses: list[tuple[float, float, float]],
+        annuli: Sequence[tuple[float, float]] = (),
+        sprite_value: int = 255,
+    ) -> np.ndarray:
         """A fresh frame with a sprite at each pose ``(x µm, y µm, θ rad)`` and an annulus
         round each point ``(x µm, y µm)``; sprites lit at ``sprite_value`` (1-255, annuli
         always full). The returned array is reused by the next call."""

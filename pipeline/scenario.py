@@ -51,7 +51,8 @@ class Scenario:
         s = 1.0 / self.resolution_um
         agents = tuple(
             AgentSpec(r.id, (r.start[0] * s, r.start[1] * s), (r.goal[0] * s, r.goal[1] * s), r.radius * s)
-            for r in self.robots)
+            for r in self.robots
+        )
         wa = tuple(v * s for v in self.working_area)
         return GridProblem(self.blocked, agents, wa)  # type: ignore[arg-type]
 
@@ -108,7 +109,9 @@ def robot_problems(s: Scenario) -> dict[str, list[str]]:
     for r in s.robots:
         for name, (x, y) in (("start", r.start), ("goal", r.goal)):
             if not (x0 + r.radius <= x <= x1 - r.radius and y0 + r.radius <= y <= y1 - r.radius):
-                out.setdefault(r.id, []).append(f"{name} disk {[x, y]} not inside the working area {list(s.working_area)}")
+                out.setdefault(r.id, []).append(
+                    f"{name} disk {[x, y]} not inside the working area {list(s.working_area)}"
+                )
             elif _disk_hits_blocked(s, x, y, r.radius):
                 out.setdefault(r.id, []).append(f"{name} disk {[x, y]} overlaps a blocked cell")
     robots = list(s.robots)
@@ -145,15 +148,21 @@ def _positive(v: object, name: str) -> float:
 
 
 def _point(v: object, name: str) -> tuple[float, float]:
-    if (not isinstance(v, (list, tuple)) or len(v) != 2
-            or not all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in v)):
+    if (
+        not isinstance(v, (list, tuple))
+        or len(v) != 2
+        or not all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in v)
+    ):
         raise ScenarioError(f"{name} must be [x, y] in µm, got {v!r}")
     return (float(v[0]), float(v[1]))
 
 
 def _rect(v: object) -> tuple[float, float, float, float]:
-    if (not isinstance(v, (list, tuple)) or len(v) != 4
-            or not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in v)):
+    if (
+        not isinstance(v, (list, tuple))
+        or len(v) != 4
+        or not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in v)
+    ):
         raise ScenarioError(f"working_area must be [x0, y0, x1, y1] in µm, got {v!r}")
     x0, y0, x1, y1 = (float(c) for c in v)
     if not (x1 > x0 and y1 > y0):
@@ -175,9 +184,14 @@ def _robots(v: object) -> tuple[RobotTask, ...]:
         if rid in seen:
             raise ScenarioError(f"robot id {rid!r} appears twice")
         seen.add(rid)
-        out.append(RobotTask(rid, _point(r.get("start"), f"robot {rid}: start"),
-                             _point(r.get("goal"), f"robot {rid}: goal"),
-                             _positive(r.get("radius"), f"robot {rid}: radius")))
+        out.append(
+            RobotTask(
+                rid,
+                _point(r.get("start"), f"robot {rid}: start"),
+                _point(r.get("goal"), f"robot {rid}: goal"),
+                _positive(r.get("radius"), f"robot {rid}: radius"),
+            )
+        )
     return tuple(out)
 
 
@@ -212,9 +226,12 @@ def _rasterise_disks(blocked: np.ndarray, disks: object, res: float) -> np.ndarr
         raise ScenarioError("map.disks must be a list of [x, y, r]")
     out = blocked.copy()
     for k, d in enumerate(disks):
-        if (not isinstance(d, (list, tuple)) or len(d) != 3
-                or not all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in d)
-                or d[2] <= 0):
+        if (
+            not isinstance(d, (list, tuple))
+            or len(d) != 3
+            or not all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in d)
+            or d[2] <= 0
+        ):
             raise ScenarioError(f"map.disks[{k}] must be [x, y, r] with r > 0, got {d!r}")
         cells = cells_touching_disk(out.shape, res, (0.0, 0.0), *(float(c) for c in d))
         if cells is not None:
@@ -223,7 +240,9 @@ def _rasterise_disks(blocked: np.ndarray, disks: object, res: float) -> np.ndarr
     return out
 
 
-def plan_scenario(s: Scenario, time_limit_s: float = 10.0, options: PlannerOptions | None = None) -> tuple[dict, PlanResult]:
+def plan_scenario(
+    s: Scenario, time_limit_s: float = 10.0, options: PlannerOptions | None = None
+) -> tuple[dict, PlanResult]:
     """Plan a validated scenario; returns the DESIGN §5 answer and the raw result."""
     opts = options or PlannerOptions()
     opts.time_limit_s = time_limit_s
@@ -235,7 +254,7 @@ def plan_scenario(s: Scenario, time_limit_s: float = 10.0, options: PlannerOptio
         pts[:, 0] *= tscale
         pts[:, 1:] *= res
         task = next(r for r in s.robots if r.id == rid)
-        pts[0, 1:] = task.start   # exact endpoints (the planner rounds only through scaling)
+        pts[0, 1:] = task.start  # exact endpoints (the planner rounds only through scaling)
         pts[-1, 1:] = task.goal
         paths[rid] = pts
     answer = {

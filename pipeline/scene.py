@@ -110,8 +110,9 @@ class OccupancyGrid:
         return float(1.0 - self.blocked.mean()) if self.blocked.size else 1.0
 
 
-def cells_touching_disk(shape: tuple[int, int], resolution_um: float, origin_um: tuple[float, float],
-                        x_um: float, y_um: float, r_um: float):
+def cells_touching_disk(
+    shape: tuple[int, int], resolution_um: float, origin_um: tuple[float, float], x_um: float, y_um: float, r_um: float
+):
     """The grid cells whose square a disk reaches (closer than ``r_um`` to its centre):
     ``(rows, cols, mask)`` with ``rows``/``cols`` slices of the grid and ``mask`` the
     cells inside that window, or None when the disk misses the grid."""
@@ -149,16 +150,21 @@ class Scene:
         return {
             "frame": self.frame,
             "robots": [
-                {"x": r.x, "y": r.y, "radius": r.radius, "theta": r.theta,
-                 **({"cut_by_border": True} if r.cut_by_border else {}),
-                 **({"score": r.score} if r.score is not None else {})}
+                {
+                    "x": r.x,
+                    "y": r.y,
+                    "radius": r.radius,
+                    "theta": r.theta,
+                    **({"cut_by_border": True} if r.cut_by_border else {}),
+                    **({"score": r.score} if r.score is not None else {}),
+                }
                 for r in self.robots
             ],
-            "targets": [{"x": t.x, "y": t.y, "radius": t.radius,
-                         **({"score": t.score} if t.score is not None else {})} for t in self.targets],
-            "debris": [
-                {"x": d.x, "y": d.y, "area": d.area, "bbox": list(d.bbox)} for d in self.debris
+            "targets": [
+                {"x": t.x, "y": t.y, "radius": t.radius, **({"score": t.score} if t.score is not None else {})}
+                for t in self.targets
             ],
+            "debris": [{"x": d.x, "y": d.y, "area": d.area, "bbox": list(d.bbox)} for d in self.debris],
         }
 
     @classmethod
@@ -166,19 +172,29 @@ class Scene:
         """Inverse of :meth:`to_json`; ids are the list positions."""
         return cls(
             robots=tuple(
-                Robot(float(r["x"]), float(r["y"]), float(r["radius"]), float(r.get("theta", 0.0)),
-                      id=i, cut_by_border=bool(r.get("cut_by_border", False)),
-                      score=None if r.get("score") is None else float(r["score"]))
+                Robot(
+                    float(r["x"]),
+                    float(r["y"]),
+                    float(r["radius"]),
+                    float(r.get("theta", 0.0)),
+                    id=i,
+                    cut_by_border=bool(r.get("cut_by_border", False)),
+                    score=None if r.get("score") is None else float(r["score"]),
+                )
                 for i, r in enumerate(data.get("robots", []))
             ),
             targets=tuple(
-                Target(float(t["x"]), float(t["y"]), float(t["radius"]), id=i,
-                       score=None if t.get("score") is None else float(t["score"]))
+                Target(
+                    float(t["x"]),
+                    float(t["y"]),
+                    float(t["radius"]),
+                    id=i,
+                    score=None if t.get("score") is None else float(t["score"]),
+                )
                 for i, t in enumerate(data.get("targets", []))
             ),
             debris=tuple(
-                Debris(float(d["x"]), float(d["y"]), float(d["area"]),
-                       tuple(float(v) for v in d["bbox"]), id=i)  # type: ignore[arg-type]
+                Debris(float(d["x"]), float(d["y"]), float(d["area"]), tuple(float(v) for v in d["bbox"]), id=i)  # type: ignore[arg-type]
                 for i, d in enumerate(data.get("debris", []))
             ),
             frame=frame or data.get("frame", "camera"),

@@ -40,8 +40,12 @@ class CogwheelShape:
     def scaled(self, factor: float) -> CogwheelShape:
         """The same shape with every length multiplied by ``factor``."""
         return CogwheelShape(
-            self.outer_radius * factor, self.root_radius * factor, self.teeth,
-            self.tooth_fraction, self.chamber_radius * factor, self.slot_half_width * factor,
+            self.outer_radius * factor,
+            self.root_radius * factor,
+            self.teeth,
+            self.tooth_fraction,
+            self.chamber_radius * factor,
+            self.slot_half_width * factor,
         )
 
     def is_tooth(self, phi: np.ndarray) -> np.ndarray:

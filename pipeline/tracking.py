@@ -48,8 +48,9 @@ def _normalised_window(frame: np.ndarray, x: float, y: float, half: int) -> tupl
     return win, x0, y0
 
 
-def track_robots(frame: np.ndarray, robots: list[Robot] | tuple[Robot, ...],
-                 params: TrackingParams = TrackingParams()) -> TrackResult:
+def track_robots(
+    frame: np.ndarray, robots: list[Robot] | tuple[Robot, ...], params: TrackingParams = TrackingParams()
+) -> TrackResult:
     """New poses of ``robots`` in ``frame`` (camera px), each searched within
     ``params.search_px`` of its last centre."""
     p = params.robots

@@ -39,7 +39,11 @@ class Trajectory:
         if not dt_s > 0:
             raise ValueError("dt_s must be > 0")
         n = int(math.floor(self.duration_s / dt_s + 1e-9)) + 1
-        ts = np.append(np.arange(n) * dt_s, self.duration_s) if n * dt_s - dt_s < self.duration_s else np.arange(n) * dt_s
+        ts = (
+            np.append(np.arange(n) * dt_s, self.duration_s)
+            if n * dt_s - dt_s < self.duration_s
+            else np.arange(n) * dt_s
+        )
         return np.array([(t, *self.pose_at(float(t))) for t in np.unique(ts)])
 
     def sample_at(self, times: np.ndarray) -> np.ndarray:
@@ -64,9 +68,13 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
-def trajectory_from_path(robot_id: str, points: np.ndarray, theta0: float,
-                         max_omega_rad_s: float = math.pi / 2,
-                         face: tuple[float, float] | None = None) -> Trajectory:
+def trajectory_from_path(
+    robot_id: str,
+    points: np.ndarray,
+    theta0: float,
+    max_omega_rad_s: float = math.pi / 2,
+    face: tuple[float, float] | None = None,
+) -> Trajectory:
     """Headings for a planned path ``(t, x, y)`` (s, µm) starting at heading ``theta0``.
 
     ``face``: a point (µm) the chamber opening should face at the end (e.g. the target);
@@ -75,7 +83,7 @@ def trajectory_from_path(robot_id: str, points: np.ndarray, theta0: float,
     pts = np.asarray(points, float)
     keys: list[tuple[float, float]] = [(0.0, float(theta0))]
     theta = float(theta0)
-    free_since = 0.0            # when the robot last stopped (it may turn from then on)
+    free_since = 0.0  # when the robot last stopped (it may turn from then on)
     for k in range(len(pts) - 1):
         t0, x0, y0 = pts[k]
         t1, x1, y1 = pts[k + 1]
@@ -83,7 +91,7 @@ def trajectory_from_path(robot_id: str, points: np.ndarray, theta0: float,
             continue
         target = math.atan2(y1 - y0, x1 - x0)
         turn = abs(_wrap(target - theta)) / max_omega_rad_s
-        start = max(free_since, t0 - turn)          # turn during the wait if there is one
+        start = max(free_since, t0 - turn)  # turn during the wait if there is one
         keys.append((start, theta))
         keys.append((start + turn, theta + _wrap(target - theta)))
         theta = target
@@ -100,12 +108,16 @@ def trajectory_from_path(robot_id: str, points: np.ndarray, theta0: float,
     return Trajectory(robot_id, pts, arr)
 
 
-def trajectories_from_answer(answer: dict, thetas: dict[str, float] | None = None,
-                             max_omega_rad_s: float = math.pi / 2,
-                             faces: dict[str, tuple[float, float]] | None = None) -> dict[str, Trajectory]:
+def trajectories_from_answer(
+    answer: dict,
+    thetas: dict[str, float] | None = None,
+    max_omega_rad_s: float = math.pi / 2,
+    faces: dict[str, tuple[float, float]] | None = None,
+) -> dict[str, Trajectory]:
     """One :class:`Trajectory` per planned robot of an ``oetdm plan`` answer."""
     thetas = thetas or {}
     faces = faces or {}
-    return {rid: trajectory_from_path(rid, np.asarray(p, float), thetas.get(rid, 0.0),
-                                      max_omega_rad_s, faces.get(rid))
-            for rid, p in answer["paths"].items()}
+    return {
+        rid: trajectory_from_path(rid, np.asarray(p, float), thetas.get(rid, 0.0), max_omega_rad_s, faces.get(rid))
+        for rid, p in answer["paths"].items()
+    }

@@ -89,21 +89,43 @@ class Appearance:
     def render_params(self, base: RenderParams | None = None) -> RenderParams:
         """The renderer's parameters for this look (``base`` for the rest)."""
         b = base or RenderParams()
-        robot = replace(b.robot, body_gain=self.body_gain, chamber_gain=self.chamber_gain,
-                        edge_darkness=self.edge_darkness, inner_line_darkness=self.inner_line_darkness,
-                        halo=self.halo)
+        robot = replace(
+            b.robot,
+            body_gain=self.body_gain,
+            chamber_gain=self.chamber_gain,
+            edge_darkness=self.edge_darkness,
+            inner_line_darkness=self.inner_line_darkness,
+            halo=self.halo,
+        )
         ring_sigma = float(np.hypot(b.sphere.ring_sigma_um, self.sphere_defocus_um))
         core_sigma = float(np.hypot(b.sphere.core_sigma_um, self.sphere_defocus_um))
-        sphere = replace(b.sphere, core_gain=self.sphere_core, ring_darkness=self.sphere_ring,
-                         ring_sigma_um=ring_sigma, core_sigma_um=core_sigma)
+        sphere = replace(
+            b.sphere,
+            core_gain=self.sphere_core,
+            ring_darkness=self.sphere_ring,
+            ring_sigma_um=ring_sigma,
+            core_sigma_um=core_sigma,
+        )
         debris = replace(b.debris, absorption=self.debris_absorption, edge_darkness=self.debris_edge)
-        ill = replace(b.illumination, light_contrast=self.light_contrast, vignetting=self.vignetting,
-                      tilt=self.tilt, unevenness=self.unevenness, glow=self.glow,
-                      glow_sigma_px=self.glow_sigma_px)
-        cam = replace(b.camera, background_adu=self.exposure * 65535.0, read_noise_e=self.read_noise_e,
-                      gain_e_per_adu=self.gain_e_per_adu, bit_depth=self.bit_depth)
-        return replace(b, psf_sigma_px=self.psf_sigma_px, robot=robot, sphere=sphere, debris=debris,
-                       illumination=ill, camera=cam)
+        ill = replace(
+            b.illumination,
+            light_contrast=self.light_contrast,
+            vignetting=self.vignetting,
+            tilt=self.tilt,
+            unevenness=self.unevenness,
+            glow=self.glow,
+            glow_sigma_px=self.glow_sigma_px,
+        )
+        cam = replace(
+            b.camera,
+            background_adu=self.exposure * 65535.0,
+            read_noise_e=self.read_noise_e,
+            gain_e_per_adu=self.gain_e_per_adu,
+            bit_depth=self.bit_depth,
+        )
+        return replace(
+            b, psf_sigma_px=self.psf_sigma_px, robot=robot, sphere=sphere, debris=debris, illumination=ill, camera=cam
+        )
 
     def world_params(self, base: WorldParams | None = None) -> WorldParams:
         """World parameters with this look's true pixel size (nominal x ``pixel_scale``)."""
@@ -120,30 +142,84 @@ PAPER = Appearance()
 FAMILIES: dict[str, Appearance] = {
     "paper": PAPER,
     # thick SU-8 / focus below the sample: darker body, still a brighter chamber
-    "dark_body": replace(PAPER, name="dark_body", body_gain=0.86, chamber_gain=1.12, edge_darkness=0.45,
-                         inner_line_darkness=0.1, halo=0.04),
+    "dark_body": replace(
+        PAPER,
+        name="dark_body",
+        body_gain=0.86,
+        chamber_gain=1.12,
+        edge_darkness=0.45,
+        inner_line_darkness=0.1,
+        halo=0.04,
+    ),
     # just above focus: body like the substrate, bright Becke-line outline
-    "bright_outline": replace(PAPER, name="bright_outline", body_gain=0.99, chamber_gain=1.08,
-                              edge_darkness=-0.35, inner_line_darkness=-0.1, halo=-0.05,
-                              sphere_core=0.45, sphere_ring=0.45),
+    "bright_outline": replace(
+        PAPER,
+        name="bright_outline",
+        body_gain=0.99,
+        chamber_gain=1.08,
+        edge_darkness=-0.35,
+        inner_line_darkness=-0.1,
+        halo=-0.05,
+        sphere_core=0.45,
+        sphere_ring=0.45,
+    ),
     # strong projector light through a weak ND filter, spread into a glow
-    "glow": replace(PAPER, name="glow", light_contrast=0.35, glow=0.25, glow_sigma_px=25.0,
-                    body_gain=1.03, chamber_gain=1.15),
+    "glow": replace(
+        PAPER, name="glow", light_contrast=0.35, glow=0.25, glow_sigma_px=25.0, body_gain=1.03, chamber_gain=1.15
+    ),
     # out of focus, 12-bit camera
-    "defocus_12bit": replace(PAPER, name="defocus_12bit", psf_sigma_px=2.4, bit_depth=12,
-                             edge_darkness=0.5, sphere_defocus_um=1.5, sphere_ring=0.5, sphere_core=0.4,
-                             exposure=0.55, gain_e_per_adu=1.0, read_noise_e=2.5),
+    "defocus_12bit": replace(
+        PAPER,
+        name="defocus_12bit",
+        psf_sigma_px=2.4,
+        bit_depth=12,
+        edge_darkness=0.5,
+        sphere_defocus_um=1.5,
+        sphere_ring=0.5,
+        sphere_core=0.4,
+        exposure=0.55,
+        gain_e_per_adu=1.0,
+        read_noise_e=2.5,
+    ),
     # USB camera: 8 bits, short exposure, strong vignetting, dark body
-    "usb_8bit": replace(PAPER, name="usb_8bit", bit_depth=8, exposure=0.45, read_noise_e=6.0,
-                        gain_e_per_adu=0.3, vignetting=0.35, tilt=0.1, body_gain=0.93,
-                        chamber_gain=1.1, edge_darkness=0.55, sphere_core=0.5, debris_absorption=0.4),
+    "usb_8bit": replace(
+        PAPER,
+        name="usb_8bit",
+        bit_depth=8,
+        exposure=0.45,
+        read_noise_e=6.0,
+        gain_e_per_adu=0.3,
+        vignetting=0.35,
+        tilt=0.1,
+        body_gain=0.93,
+        chamber_gain=1.1,
+        edge_darkness=0.55,
+        sphere_core=0.5,
+        debris_absorption=0.4,
+    ),
     # a 10 % longer focal length / smaller camera pixels: objects 15 % larger in px
-    "small_pixels": replace(PAPER, name="small_pixels", pixel_scale=0.87, body_gain=0.95,
-                            chamber_gain=1.18, edge_darkness=0.4, psf_sigma_px=1.2),
+    "small_pixels": replace(
+        PAPER,
+        name="small_pixels",
+        pixel_scale=0.87,
+        body_gain=0.95,
+        chamber_gain=1.18,
+        edge_darkness=0.4,
+        psf_sigma_px=1.2,
+    ),
     # larger pixels, faint debris, weak sphere rings
-    "large_pixels_faint": replace(PAPER, name="large_pixels_faint", pixel_scale=1.15, debris_absorption=0.25,
-                                  debris_edge=0.15, sphere_ring=0.35, sphere_core=0.3, edge_darkness=0.35,
-                                  body_gain=1.02, chamber_gain=1.1),
+    "large_pixels_faint": replace(
+        PAPER,
+        name="large_pixels_faint",
+        pixel_scale=1.15,
+        debris_absorption=0.25,
+        debris_edge=0.15,
+        sphere_ring=0.35,
+        sphere_core=0.3,
+        edge_darkness=0.35,
+        body_gain=1.02,
+        chamber_gain=1.1,
+    ),
 }
 
 #: Families the detector's parameters may be tuned on; the others are held out.

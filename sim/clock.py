@@ -30,8 +30,14 @@ from oetdm.sim.world import World
 class RealTimeWorld:
     """A world stepped in real time on its own thread (``with rtw.lock:`` to touch it)."""
 
-    def __init__(self, world: World, dt_s: float = 0.01, max_lag_s: float = 0.5,
-                 clock=time.monotonic, lock: threading.RLock | None = None):
+    def __init__(
+        self,
+        world: World,
+        dt_s: float = 0.01,
+        max_lag_s: float = 0.5,
+        clock=time.monotonic,
+        lock: threading.RLock | None = None,
+    ):
         self.world = world
         self.dt_s = dt_s
         self.max_lag_s = max_lag_s

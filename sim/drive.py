@@ -162,16 +162,31 @@ class Driver:
     def _record(self, stage: str, poses) -> None:
         w = self.world
         for k, (x, y, _th) in enumerate(poses):
-            self.trace.append({
-                "t_s": round(w.t_s, 4), "stage": stage, "kind": "robot", "id": k,
-                "x_um": float(w.rob_xy[k, 0]), "y_um": float(w.rob_xy[k, 1]),
-                "theta": float(w.rob_theta[k]), "trap_x_um": x, "trap_y_um": y,
-            })
+            self.trace.append(
+                {
+                    "t_s": round(w.t_s, 4),
+                    "stage": stage,
+                    "kind": "robot",
+                    "id": k,
+                    "x_um": float(w.rob_xy[k, 0]),
+                    "y_um": float(w.rob_xy[k, 1]),
+                    "theta": float(w.rob_theta[k]),
+                    "trap_x_um": x,
+                    "trap_y_um": y,
+                }
+            )
         for i, (x, y) in enumerate(w.sph_xy):
-            self.trace.append({
-                "t_s": round(w.t_s, 4), "stage": stage, "kind": "sphere", "id": i,
-                "x_um": float(x), "y_um": float(y), "carried_by": int(w.sph_carrier[i]),
-            })
+            self.trace.append(
+                {
+                    "t_s": round(w.t_s, 4),
+                    "stage": stage,
+                    "kind": "sphere",
+                    "id": i,
+                    "x_um": float(x),
+                    "y_um": float(y),
+                    "carried_by": int(w.sph_carrier[i]),
+                }
+            )
 
 
 def drive(seed: int, speed_um_s: float = 65.0, on_tick=None) -> tuple[DriveResult, Driver]:
@@ -191,11 +206,14 @@ def drive(seed: int, speed_um_s: float = 65.0, on_tick=None) -> tuple[DriveResul
     for e in world.events:
         kinds[e.kind] = kinds.get(e.kind, 0) + 1
     result = DriveResult(
-        seed=seed, speed_um_s=speed_um_s, stage_durations_s=durations,
+        seed=seed,
+        speed_um_s=speed_um_s,
+        stage_durations_s=durations,
         max_lag_um=[round(v, 2) for v in driver.max_lag],
         sphere_error_um=[round(e, 2) for e in errors],
         delivered=[bool(e < 10.0 and world.sph_carrier[i] < 0) for i, e in enumerate(errors)],
-        events=kinds, sim_seconds=round(world.t_s, 3),
+        events=kinds,
+        sim_seconds=round(world.t_s, 3),
         wall_seconds=round(time.perf_counter() - t_wall, 2),
     )
     return result, driver
@@ -205,8 +223,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--speed", type=float, default=65.0, help="trap speed, µm/s (default 65)")
-    p.add_argument("--frame-every", type=float, default=5.0,
-                   help="seconds of simulated time between saved frames (0: none; default 5)")
+    p.add_argument(
+        "--frame-every",
+        type=float,
+        default=5.0,
+        help="seconds of simulated time between saved frames (0: none; default 5)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -267,8 +289,9 @@ def _print_summary(r: DriveResult, out: Path, frames: int) -> None:
     for name, d in r.stage_durations_s.items():
         print(f"  {name:<10} {d:7.2f} s")
     for k, (lag, err, ok) in enumerate(zip(r.max_lag_um, r.sphere_error_um, r.delivered)):
-        print(f"  robot {k}: max lag {lag:6.2f} µm, sphere {k} {'delivered' if ok else 'NOT delivered'}"
-              f" ({err:.1f} µm from its goal)")
+        print(
+            f"  robot {k}: max lag {lag:6.2f} µm, sphere {k} {'delivered' if ok else 'NOT delivered'}"
+            f" ({err:.1f} µm from its goal)"
+        )
     print(f"  events: {r.events}")
-    print(f"  {r.sim_seconds:.1f} s simulated in {r.wall_seconds:.1f} s; "
-          f"{frames} frames, trace in {out / 'trace.csv'}")
+    print(f"  {r.sim_seconds:.1f} s simulated in {r.wall_seconds:.1f} s; {frames} frames, trace in {out / 'trace.csv'}")

@@ -57,13 +57,27 @@ def __getattr__(name: str):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-__all__ = ["FAILURE_GROUPS", "FULL_DILUTIONS", "KINDS", "OUTCOMES", "QUICK", "QUICK_DILUTIONS", "Environment",
-           "Journey", "StudySettings", "Task", "build_environment", "start_slots"]
+__all__ = [
+    "FAILURE_GROUPS",
+    "FULL_DILUTIONS",
+    "KINDS",
+    "OUTCOMES",
+    "QUICK",
+    "QUICK_DILUTIONS",
+    "Environment",
+    "Journey",
+    "StudySettings",
+    "Task",
+    "build_environment",
+    "start_slots",
+]
 
-FAILURE_GROUPS = {"invalid start or goal": ("invalid_start", "invalid_goal"),
-                  "out of the field of view": ("out_of_view",),
-                  "planning failure": ("planning_failure", "check_failed"),
-                  "time limit": ("time_limit",)}
+FAILURE_GROUPS = {
+    "invalid start or goal": ("invalid_start", "invalid_goal"),
+    "out of the field of view": ("out_of_view",),
+    "planning failure": ("planning_failure", "check_failed"),
+    "time limit": ("time_limit",),
+}
 
 
 # -- the sweep -----------------------------------------------------------------------
@@ -71,8 +85,9 @@ def tasks_for(s: StudySettings) -> list[Task]:
     return [Task(d, e, m) for d in s.dilutions for e in range(s.environments) for m in s.robots]
 
 
-def run_sweep(model: TissueModel, s: StudySettings, workers: int = 2, dask_address: str | None = None,
-              progress: bool = True) -> list[Journey]:
+def run_sweep(
+    model: TissueModel, s: StudySettings, workers: int = 2, dask_address: str | None = None, progress: bool = True
+) -> list[Journey]:
     """Every task of the study, on a local process pool (``workers``; 0 = in this
     process) or on a Dask cluster at ``dask_address``; journeys sorted by task."""
     import json
@@ -131,7 +146,7 @@ class SummaryRow:
 
     dilution: float
     n_robots: int
-    free_space: float        # mean over the environments
+    free_space: float  # mean over the environments
     journeys: int
     successes: int
     counts: dict
@@ -153,8 +168,9 @@ def summarize(rows: list[dict]) -> list[SummaryRow]:
     out = []
     for (d, m), g in sorted(groups.items(), key=lambda kv: (-kv[0][0], kv[0][1])):
         c = Counter(r["outcome"] for r in g)
-        out.append(SummaryRow(d, m, float(np.mean(list(free[d].values()))), len(g), c["success"],
-                              {o: c[o] for o in OUTCOMES}))
+        out.append(
+            SummaryRow(d, m, float(np.mean(list(free[d].values()))), len(g), c["success"], {o: c[o] for o in OUTCOMES})
+        )
     return out
 
 
@@ -163,8 +179,17 @@ def write_summary(path: Path, summary: list[SummaryRow]) -> None:
         w = csv.writer(fh)
         w.writerow(["dilution", "n_robots", "free_space", "journeys", "successes", "success_rate", *OUTCOMES])
         for r in summary:
-            w.writerow([r.dilution, r.n_robots, round(r.free_space, 5), r.journeys, r.successes,
-                        round(r.success_rate, 4), *(r.counts[o] for o in OUTCOMES)])
+            w.writerow(
+                [
+                    r.dilution,
+                    r.n_robots,
+                    round(r.free_space, 5),
+                    r.journeys,
+                    r.successes,
+                    round(r.success_rate, 4),
+                    *(r.counts[o] for o in OUTCOMES),
+                ]
+            )
 
 
 def failure_shares(summary: list[SummaryRow], n_robots: int) -> dict[str, float]:
@@ -200,8 +225,13 @@ def plot_study(summary: list[SummaryRow], path: Path | None = None):
     robots = sorted({r.n_robots for r in summary})
     for m in robots:
         rows = sorted((r for r in summary if r.n_robots == m), key=lambda r: r.free_space)
-        ax.plot([100 * r.free_space for r in rows], [100 * r.success_rate for r in rows], "o-",
-                label=f"{m} robot{'s' if m > 1 else ''}", gid=f"robots-{m}")
+        ax.plot(
+            [100 * r.free_space for r in rows],
+            [100 * r.success_rate for r in rows],
+            "o-",
+            label=f"{m} robot{'s' if m > 1 else ''}",
+            gid=f"robots-{m}",
+        )
     ax.set_xlabel("free space (%)")
     ax.set_ylabel("successful journeys (%)")
     ax.set_ylim(-3, 103)
@@ -209,8 +239,12 @@ def plot_study(summary: list[SummaryRow], path: Path | None = None):
     ax.legend(fontsize=8)
     ax.set_title("journey success vs free space")
     bottom = np.zeros(len(robots))
-    colours = {"invalid start or goal": "tab:red", "out of the field of view": "tab:purple",
-               "planning failure": "tab:orange", "time limit": "tab:gray"}
+    colours = {
+        "invalid start or goal": "tab:red",
+        "out of the field of view": "tab:purple",
+        "planning failure": "tab:orange",
+        "time limit": "tab:gray",
+    }
     for g in FAILURE_GROUPS:
         vals = np.array([100 * failure_shares(summary, m)[g] for m in robots])
         bx.bar([str(m) for m in robots], vals, bottom=bottom, label=g, color=colours[g], gid=f"fail-{g}")
@@ -234,11 +268,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dilutions", type=float, nargs="+", default=None, help="dilution factors of 1 cell/µL")
     p.add_argument("--robots", type=int, nargs="+", default=None, help="robot counts (default 1..5)")
     p.add_argument("--environments", type=int, default=None, help="environments per dilution")
-    p.add_argument("--time-limit", type=float, default=None,
-                   help="planner's guard per round, s (wall clock; the only budget not counted in work)")
+    p.add_argument(
+        "--time-limit",
+        type=float,
+        default=None,
+        help="planner's guard per round, s (wall clock; the only budget not counted in work)",
+    )
     p.add_argument("--capacity", type=int, default=None, help="targets per robot per trip (default 8)")
-    p.add_argument("--cvrp-solutions", type=int, default=None,
-                   help="CVRP local-search budget in solutions (default 200; deterministic)")
+    p.add_argument(
+        "--cvrp-solutions",
+        type=int,
+        default=None,
+        help="CVRP local-search budget in solutions (default 200; deterministic)",
+    )
     p.add_argument("--workers", type=int, default=2, help="local processes (0: in this process)")
     p.add_argument("--dask", metavar="SCHEDULER_ADDRESS", default=None, help="run on this Dask cluster instead")
     p.add_argument("--seed", type=int, default=0)
@@ -289,8 +331,10 @@ def run(args: argparse.Namespace) -> int:
         try:
             import dask.distributed  # noqa: F401
         except ImportError:
-            print("oetdm sim harvest: error: --dask needs dask[distributed] (pip install 'oetdm[cluster]')",
-                  file=sys.stderr)
+            print(
+                "oetdm sim harvest: error: --dask needs dask[distributed] (pip install 'oetdm[cluster]')",
+                file=sys.stderr,
+            )
             return 2
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -300,21 +344,29 @@ def run(args: argparse.Namespace) -> int:
     summary = summarize(read_journeys(args.out / "journeys.csv"))
     write_summary(args.out / "summary.csv", summary)
     plot_study(summary, args.out / "harvest.png")
-    print(f"{len(journeys)} journeys in {wall:.1f} s ({wall / max(len(journeys), 1) * 1000:.0f} ms each) "
-          f"-> {args.out}")
+    print(f"{len(journeys)} journeys in {wall:.1f} s ({wall / max(len(journeys), 1) * 1000:.0f} ms each) -> {args.out}")
     for r in summary:
-        print(f"  dilution {r.dilution:<5g} free {100 * r.free_space:5.1f} %  robots {r.n_robots}  "
-              f"{r.successes:3d}/{r.journeys:<3d} success {100 * r.success_rate:5.1f} %")
+        print(
+            f"  dilution {r.dilution:<5g} free {100 * r.free_space:5.1f} %  robots {r.n_robots}  "
+            f"{r.successes:3d}/{r.journeys:<3d} success {100 * r.success_rate:5.1f} %"
+        )
     timed = sum(j.outcome == "time_limit" for j in journeys)
-    print(f"  {timed} journeys reached the planner's wall-clock guard ({s.plan_time_limit_s:g} s); "
-          + ("every other budget is counted in work, so these numbers repeat on any machine" if timed == 0 else
-             "those rows may differ on a machine with another load"))
+    print(
+        f"  {timed} journeys reached the planner's wall-clock guard ({s.plan_time_limit_s:g} s); "
+        + (
+            "every other budget is counted in work, so these numbers repeat on any machine"
+            if timed == 0
+            else "those rows may differ on a machine with another load"
+        )
+    )
     for m in s.robots:
         sh = failure_shares(summary, m)
         print(f"  failures with {m} robot(s): " + ", ".join(f"{g} {100 * v:.0f} %" for g, v in sh.items()))
     kinds = by_kind(journeys)
     for (m, kind), c in sorted(kinds.items()):
         n = sum(c.values())
-        print(f"  {m} robot(s), {kind:<7} legs: {c['success']:4d}/{n:<4d} success; "
-              + ", ".join(f"{o} {c[o]}" for o in OUTCOMES[1:] if c[o]))
+        print(
+            f"  {m} robot(s), {kind:<7} legs: {c['success']:4d}/{n:<4d} success; "
+            + ", ".join(f"{o} {c[o]}" for o in OUTCOMES[1:] if c[o])
+        )
     return 0

@@ -14,8 +14,7 @@ from oetdm.sim.tissue.model import TissueModel
 from oetdm.sim.tissue.synth import SynthImage, free_space_fraction, place_region, synthesize
 from scipy import ndimage as ndi
 
-OUTCOMES = ("success", "invalid_start", "invalid_goal", "out_of_view", "planning_failure", "time_limit",
-            "check_failed")
+OUTCOMES = ("success", "invalid_start", "invalid_goal", "out_of_view", "planning_failure", "time_limit", "check_failed")
 KINDS = ("target", "idle", "transit", "return")
 FULL_DILUTIONS = (1.0, 0.6, 0.35, 0.2, 0.12, 0.07, 0.04, 0.02, 0.01)
 QUICK_DILUTIONS = (1.0, 0.3, 0.1, 0.03, 0.01)
@@ -33,21 +32,21 @@ class StudySettings:
     start_square_um: float = 1_000.0
     robot_radius_um: float = 100.0
     speed_um_s: float = 65.0
-    field_of_view_um: float = 3_300.0     # the group's working area A_w (4x objective), a square
-    fov_edge_um: float = 10.0             # a robot is in view when its disk is this far inside the edge
-    capacity: int = 8                     # targets per robot per trip (the paper's Q)
-    concentration: float = 1.0            # cells/µL of the undiluted suspension
+    field_of_view_um: float = 3_300.0  # the group's working area A_w (4x objective), a square
+    fov_edge_um: float = 10.0  # a robot is in view when its disk is this far inside the edge
+    capacity: int = 8  # targets per robot per trip (the paper's Q)
+    concentration: float = 1.0  # cells/µL of the undiluted suspension
     dilutions: tuple[float, ...] = FULL_DILUTIONS
     robots: tuple[int, ...] = (1, 2, 3, 4, 5)
-    environments: int = 3                 # per dilution
+    environments: int = 3  # per dilution
     min_targets: int = 40
     max_targets: int = 60
-    plan_time_limit_s: float = 10.0       # the planner's only budget (wall clock): a guard
-    plan_attempts: int | None = None      # AA-SIPP(m) re-planning rounds (default m²)
-    cvrp_solutions: int = 200             # OR-Tools guided local search: solutions, not seconds
-    cvrp_time_limit_s: float = 60.0       # guard only, with cvrp_solutions
-    transit_search_um: float = 600.0      # a transit goal may sit this far from the group's formation
-    max_hops: int = 12                    # transit hops towards one round's goals
+    plan_time_limit_s: float = 10.0  # the planner's only budget (wall clock): a guard
+    plan_attempts: int | None = None  # AA-SIPP(m) re-planning rounds (default m²)
+    cvrp_solutions: int = 200  # OR-Tools guided local search: solutions, not seconds
+    cvrp_time_limit_s: float = 60.0  # guard only, with cvrp_solutions
+    transit_search_um: float = 600.0  # a transit goal may sit this far from the group's formation
+    max_hops: int = 12  # transit hops towards one round's goals
     check_plans: bool = True
     seed: int = 0
 
@@ -59,8 +58,9 @@ class StudySettings:
 
 
 QUICK: dict[str, Any]  # StudySettings fields for a quick study
-QUICK = dict(dilutions=QUICK_DILUTIONS, environments=1, min_targets=30, max_targets=30, plan_time_limit_s=5.0,
-             cvrp_solutions=100)
+QUICK = dict(
+    dilutions=QUICK_DILUTIONS, environments=1, min_targets=30, max_targets=30, plan_time_limit_s=5.0, cvrp_solutions=100
+)
 
 
 @dataclass(frozen=True)
@@ -93,9 +93,9 @@ class Journey:
     start_y: float
     goal_x: float
     goal_y: float
-    distance_um: float        # straight-line start-goal
-    path_um: float            # planned path length (0 unless success)
-    load: int                 # targets in the robot's chamber at the start of the leg
+    distance_um: float  # straight-line start-goal
+    path_um: float  # planned path length (0 unless success)
+    load: int  # targets in the robot's chamber at the start of the leg
     fov_x: float
     fov_y: float
     expansions: int
@@ -108,10 +108,10 @@ class Environment:
 
     labels: np.ndarray
     blocked: np.ndarray
-    targets: np.ndarray       # (n, 2) µm
-    target_ids: np.ndarray    # region id of each target
+    targets: np.ndarray  # (n, 2) µm
+    target_ids: np.ndarray  # region id of each target
     free_space: float
-    slices: list = field(default_factory=list)   # bounding slices of region ids 1..n
+    slices: list = field(default_factory=list)  # bounding slices of region ids 1..n
 
 
 def start_square_px(s: StudySettings) -> tuple[int, int, int, int]:
@@ -138,8 +138,9 @@ def _add_cells(img: SynthImage, model: TissueModel, n: int, keep_clear, rng: np.
     classes = list(img.classes)
     h, w = img.labels.shape
     for values in model.sample_shapes(0, n, rng):
-        if place_region(img.labels, guard, grow_region(values, img.pixel_size_um, rng), (0, 0, h, w), rng,
-                        len(classes), 50):
+        if place_region(
+            img.labels, guard, grow_region(values, img.pixel_size_um, rng), (0, 0, h, w), rng, len(classes), 50
+        ):
             classes.append(0)
     return replace(img, classes=np.asarray(classes, np.int64))
 
@@ -149,8 +150,7 @@ def build_environment(model: TissueModel, s: StudySettings, dilution: float, env
     n = int(round(s.device_um / s.resolution_um))
     seed = s.seed * 100_003 + env * 1009 + int(round(dilution * 1e6))
     clear = start_square_px(s)
-    img = synthesize(model, s.concentration, (n, n), s.resolution_um, seed=seed, dilution=dilution,
-                     keep_clear=clear)
+    img = synthesize(model, s.concentration, (n, n), s.resolution_um, seed=seed, dilution=dilution, keep_clear=clear)
     rng = np.random.default_rng(seed + 1)
     have = int(np.sum(img.classes[1:] == 0))
     if have < s.min_targets:
@@ -162,8 +162,14 @@ def build_environment(model: TissueModel, s: StudySettings, dilution: float, env
     cents = ndi.center_of_mass(np.ones_like(img.labels), img.labels, cell_ids) if len(cell_ids) else []
     targets = np.array([((x + 0.5) * s.resolution_um, (y + 0.5) * s.resolution_um) for y, x in cents]).reshape(-1, 2)
     blocked = img.labels > 0
-    return Environment(img.labels, blocked, targets, cell_ids,
-                       free_space_fraction(blocked, s.resolution_um, s.robot_radius_um), ndi.find_objects(img.labels))
+    return Environment(
+        img.labels,
+        blocked,
+        targets,
+        cell_ids,
+        free_space_fraction(blocked, s.resolution_um, s.robot_radius_um),
+        ndi.find_objects(img.labels),
+    )
 
 
 @lru_cache(maxsize=2)

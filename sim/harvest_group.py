@@ -66,8 +66,16 @@ class GroupRun:
         if len(env.targets) == 0:
             return self.journeys
         inner = s.fov_inner_um
-        alloc = allocate(env.targets, np.array([[s.device_um / 2, s.device_um / 2]]), self.m, (inner, inner),
-                         s.capacity, s.cvrp_time_limit_s, seed=self.task.env, solution_limit=s.cvrp_solutions)
+        alloc = allocate(
+            env.targets,
+            np.array([[s.device_um / 2, s.device_um / 2]]),
+            self.m,
+            (inner, inner),
+            s.capacity,
+            s.cvrp_time_limit_s,
+            seed=self.task.env,
+            solution_limit=s.cvrp_solutions,
+        )
         for t_no, trip in enumerate(alloc.trips):
             self.trip = t_no
             for c in trip.clusters:
@@ -158,7 +166,7 @@ class GroupRun:
         res, n = self.s.resolution_um, self.view_cells
         i0 = int(np.clip(round(centre[1] / res - n / 2), 0, self.n_cells - n))
         j0 = int(np.clip(round(centre[0] / res - n / 2), 0, self.n_cells - n))
-        return i0, j0, self.blocked[i0:i0 + n, j0:j0 + n].copy()
+        return i0, j0, self.blocked[i0 : i0 + n, j0 : j0 + n].copy()
 
     def _in_view(self, p: Point, i0: int, j0: int) -> bool:
         s = self.s
@@ -176,7 +184,7 @@ class GroupRun:
         n = crop.shape[0]
         pad = int(math.ceil((s.robot_radius_um + s.fov_edge_um) / res))
         ok = clear >= s.robot_radius_um + 1.5 * res
-        ok[:pad], ok[n - pad:], ok[:, :pad], ok[:, n - pad:] = False, False, False, False
+        ok[:pad], ok[n - pad :], ok[:, :pad], ok[:, n - pad :] = False, False, False, False
         goals: dict[int, Point] = {}
         refused: dict[int, str] = {}
         w = int(math.ceil(s.transit_search_um / res))
@@ -198,8 +206,15 @@ class GroupRun:
             refused[r] = f"no free spot for the group within {s.transit_search_um:.0f} µm of {um(wanted[r])}"
         return goals, refused
 
-    def _round(self, goals: dict[int, Point], kind: str, picks: dict[int, int], centre: Point | None = None,
-               refused: dict[int, str] | None = None, members: list[int] | None = None) -> None:
+    def _round(
+        self,
+        goals: dict[int, Point],
+        kind: str,
+        picks: dict[int, int],
+        centre: Point | None = None,
+        refused: dict[int, str] | None = None,
+        members: list[int] | None = None,
+    ) -> None:
         """Place the view, give idle robots goals, plan every member in view, record a
         journey for each member (the other robots stand still as obstacles)."""
         s, env = self.s, self.env
@@ -210,9 +225,14 @@ class GroupRun:
         if centre is None:
             everyone = [self.pos[r] for r in members] + list(goals.values())
             must = list(goals.values()) + [self.pos[r] for r in goals]
-            centre = _box_centre(everyone if fits(np.array(everyone), inner) else
-                                 must if fits(np.array(must), inner) else list(goals.values()))
-        for k in picks.values():                      # a cell being collected is not an obstacle
+            centre = _box_centre(
+                everyone
+                if fits(np.array(everyone), inner)
+                else must
+                if fits(np.array(must), inner)
+                else list(goals.values())
+            )
+        for k in picks.values():  # a cell being collected is not an obstacle
             self._set_region(env.target_ids[k], False)
         i0, j0, crop = self._view(centre)
         ox, oy = j0 * res, i0 * res
@@ -220,18 +240,29 @@ class GroupRun:
         outcome: dict[int, tuple[str, str, float]] = {}
         for r in members:
             if not self._in_view(self.pos[r], i0, j0):
-                outcome[r] = ("out_of_view", f"start {um(self.pos[r])} outside the field of view centred at "
-                                             f"{um(fov)}", 0.0)
+                outcome[r] = (
+                    "out_of_view",
+                    f"start {um(self.pos[r])} outside the field of view centred at {um(fov)}",
+                    0.0,
+                )
         staying = [r for r in range(self.m) if r in outcome or r in refused or r not in members]
         goals = {r: g for r, g in goals.items() if r not in outcome}
         idle = [r for r in members if r not in outcome and r not in goals and r not in refused]
         if idle and kind == "target":
-            taken = [(x - ox, y - oy) for x, y in goals.values()] + [(self.pos[r][0] - ox, self.pos[r][1] - oy)
-                                                                      for r in staying]
+            taken = [(x - ox, y - oy) for x, y in goals.values()] + [
+                (self.pos[r][0] - ox, self.pos[r][1] - oy) for r in staying
+            ]
             try:
-                pts = poisson_disk_goals(len(idle), (0.0, 0.0, s.field_of_view_um, s.field_of_view_um),
-                                         s.robot_radius_um + s.fov_edge_um, crop, res,
-                                         np.array(taken, float).reshape(-1, 2), self._seed(), max_tries=500)
+                pts = poisson_disk_goals(
+                    len(idle),
+                    (0.0, 0.0, s.field_of_view_um, s.field_of_view_um),
+                    s.robot_radius_um + s.fov_edge_um,
+                    crop,
+                    res,
+                    np.array(taken, float).reshape(-1, 2),
+                    self._seed(),
+                    max_tries=500,
+                )
                 for r, p in zip(idle, pts):
                     goals[r] = (float(p[0] + ox), float(p[1] + oy))
             except RuntimeError:
@@ -246,16 +277,36 @@ class GroupRun:
         outcome.update(planned)
         for r, k in picks.items():
             if outcome.get(r, ("",))[0] != "success":
-                self._set_region(env.target_ids[k], True)         # not collected: still there
+                self._set_region(env.target_ids[k], True)  # not collected: still there
         shown = {r: goals.get(r, self.pos[r]) for r in range(self.m)}
         for r in members:
             o, detail, length = outcome.get(r, ("out_of_view", "", 0.0))
             st, gl = self.pos[r], shown[r]
-            self.journeys.append(Journey(
-                self.task.dilution, self.task.env, round(env.free_space, 5), self.m, self.trip, self.round_no, r,
-                kinds[r], o, detail[:200], round(st[0], 1), round(st[1], 1), round(gl[0], 1), round(gl[1], 1),
-                round(math.dist(st, gl), 1), round(length, 1), self.load[r], round(fov[0], 1), round(fov[1], 1),
-                work, round(secs, 4)))
+            self.journeys.append(
+                Journey(
+                    self.task.dilution,
+                    self.task.env,
+                    round(env.free_space, 5),
+                    self.m,
+                    self.trip,
+                    self.round_no,
+                    r,
+                    kinds[r],
+                    o,
+                    detail[:200],
+                    round(st[0], 1),
+                    round(st[1], 1),
+                    round(gl[0], 1),
+                    round(gl[1], 1),
+                    round(math.dist(st, gl), 1),
+                    round(length, 1),
+                    self.load[r],
+                    round(fov[0], 1),
+                    round(fov[1], 1),
+                    work,
+                    round(secs, 4),
+                )
+            )
         for r, (o, _, _) in outcome.items():
             if o == "success":
                 self.pos[r] = movers[r]
@@ -264,7 +315,7 @@ class GroupRun:
         self.round_no += 1
 
     def _seed(self) -> int:
-        return (self.s.seed * 7919 + self.task.env * 1_000_003 + self.m * 101 + self.round_no) % (2 ** 32)
+        return (self.s.seed * 7919 + self.task.env * 1_000_003 + self.m * 101 + self.round_no) % (2**32)
 
     def _plan(self, crop: np.ndarray, ox: float, oy: float, goals: dict[int, Point], still: list[int]):
         """AA-SIPP(m) for the robots with goals in the view, the ``still`` ones stamped as
@@ -275,16 +326,21 @@ class GroupRun:
         grid = crop.copy()
         for r in still:
             _stamp_disk(grid, (self.pos[r][0] - ox, self.pos[r][1] - oy), s.robot_radius_um, res)
-        tasks = [RobotTask(str(r), (self.pos[r][0] - ox, self.pos[r][1] - oy), (g[0] - ox, g[1] - oy),
-                           s.robot_radius_um) for r, g in goals.items()]
+        tasks = [
+            RobotTask(str(r), (self.pos[r][0] - ox, self.pos[r][1] - oy), (g[0] - ox, g[1] - oy), s.robot_radius_um)
+            for r, g in goals.items()
+        ]
         out: dict[int, tuple[str, str, float]] = {}
         if not tasks:
             return out, 0.0, 0
         for rid, msgs in robot_problems(Scenario(grid, res, tuple(tasks), s.speed_um_s, area)).items():
             r = int(rid)
             bad_start = any(m.startswith("start") for m in msgs)
-            out[r] = ("invalid_start" if bad_start else "invalid_goal",
-                      "; ".join(_plain(m, self.pos[r], goals[r]) for m in msgs), 0.0)
+            out[r] = (
+                "invalid_start" if bad_start else "invalid_goal",
+                "; ".join(_plain(m, self.pos[r], goals[r]) for m in msgs),
+                0.0,
+            )
         for t in tasks:
             if int(t.id) in out:
                 _stamp_disk(grid, t.start, s.robot_radius_um, res)

@@ -61,8 +61,9 @@ def default_stage_offset_um(params: WorldParams) -> tuple[float, float]:
     return ((w - fw) / 2, (h - fh) / 2)
 
 
-def working_area_for(seed: int, params: WorldParams,
-                     stage_offset_um: tuple[float, float]) -> tuple[float, float, float, float]:
+def working_area_for(
+    seed: int, params: WorldParams, stage_offset_um: tuple[float, float]
+) -> tuple[float, float, float, float]:
     """Working area ``(x0, y0, x1, y1)`` µm of the world built with this seed and params."""
     return World(Layout(stage_offset_um=stage_offset_um), params, seed).working_area_um()
 
@@ -76,8 +77,9 @@ def debris_density_per_mm2(debris: str | float) -> float:
         try:
             value = float(key)
         except ValueError:
-            raise ValueError(f"debris level must be one of {sorted(DEBRIS_LEVELS)} or a number "
-                             f"(objects per mm²), got {debris!r}") from None
+            raise ValueError(
+                f"debris level must be one of {sorted(DEBRIS_LEVELS)} or a number (objects per mm²), got {debris!r}"
+            ) from None
     else:
         value = float(debris)
     if not (value >= 0 and math.isfinite(value)):
@@ -86,8 +88,9 @@ def debris_density_per_mm2(debris: str | float) -> float:
 
 
 # ------------------------------------------------------------------ shapes
-def blob_polygon(rng: np.random.Generator, centre: tuple[float, float], diameter_um: float,
-                 vertices: int = 28) -> np.ndarray:
+def blob_polygon(
+    rng: np.random.Generator, centre: tuple[float, float], diameter_um: float, vertices: int = 28
+) -> np.ndarray:
     """A star-shaped irregular polygon ``(n, 2)`` µm of about ``diameter_um`` across."""
     phi = np.linspace(0, 2 * math.pi, vertices, endpoint=False)
     r = np.ones(vertices)
@@ -99,17 +102,21 @@ def blob_polygon(rng: np.random.Generator, centre: tuple[float, float], diameter
     return np.stack([centre[0] + r * np.cos(phi), centre[1] + r * np.sin(phi)], 1)
 
 
-def fibre_polygon(rng: np.random.Generator, start: tuple[float, float], heading: float,
-                  length_um: float, width_um: float, step_um: float = 3.0) -> np.ndarray:
+def fibre_polygon(
+    rng: np.random.Generator,
+    start: tuple[float, float],
+    heading: float,
+    length_um: float,
+    width_um: float,
+    step_um: float = 3.0,
+) -> np.ndarray:
     """A smooth random curve ``length_um`` long and ``width_um`` wide as a closed polygon."""
     n = max(int(length_um / step_um), 4)
     # Curvature (1/µm): a constant bend plus smooth wiggles; radii mostly > 150 µm.
-    wiggle = cv2.GaussianBlur(rng.normal(0, 0.03, n).reshape(1, -1), (0, 0), 8,
-                              borderType=cv2.BORDER_REFLECT).ravel()
+    wiggle = cv2.GaussianBlur(rng.normal(0, 0.03, n).reshape(1, -1), (0, 0), 8, borderType=cv2.BORDER_REFLECT).ravel()
     curvature = rng.uniform(-1 / 300, 1 / 300) + wiggle
     ang = heading + np.cumsum(curvature * step_um)
-    pts = np.asarray(start, float) + np.cumsum(
-        np.stack([np.cos(ang), np.sin(ang)], 1) * step_um, axis=0)
+    pts = np.asarray(start, float) + np.cumsum(np.stack([np.cos(ang), np.sin(ang)], 1) * step_um, axis=0)
     normal = np.stack([-np.sin(ang), np.cos(ang)], 1)
     taper = np.clip(np.minimum(np.arange(n), np.arange(n)[::-1]) / 3.0, 0.3, 1.0)
     half = 0.5 * width_um * (1 + 0.15 * np.sin(np.linspace(0, rng.uniform(2, 8), n))) * taper
@@ -126,8 +133,7 @@ def random_blob_diameter(rng: np.random.Generator) -> float:
 # ----------------------------------------------------------------- checks
 def _distance_to_polygon(poly: np.ndarray, xy: tuple[float, float]) -> float:
     """Signed distance µm from a point to a polygon's edge (positive inside)."""
-    return cv2.pointPolygonTest(poly.astype(np.float32).reshape(-1, 1, 2),
-                                (float(xy[0]), float(xy[1])), True)
+    return cv2.pointPolygonTest(poly.astype(np.float32).reshape(-1, 1, 2), (float(xy[0]), float(xy[1])), True)
 
 
 def _polygon_clear_of(poly: np.ndarray, points: np.ndarray, clearance: np.ndarray) -> bool:
@@ -137,15 +143,20 @@ def _polygon_clear_of(poly: np.ndarray, points: np.ndarray, clearance: np.ndarra
     c = poly.mean(axis=0)
     reach = float(np.max(np.hypot(*(poly - c).T)))
     near = np.hypot(*(points - c).T) < reach + clearance
-    return all(_distance_to_polygon(poly, tuple(p)) < -cl
-               for p, cl in zip(points[near], clearance[near]))
+    return all(_distance_to_polygon(poly, tuple(p)) < -cl for p, cl in zip(points[near], clearance[near]))
 
 
 class _Builder:
     """Accumulates a layout while checking every placement against what is already there."""
 
-    def __init__(self, rng: np.random.Generator, params: WorldParams, options: LayoutOptions,
-                 working: tuple[float, float, float, float], field: tuple[float, float, float, float]):
+    def __init__(
+        self,
+        rng: np.random.Generator,
+        params: WorldParams,
+        options: LayoutOptions,
+        working: tuple[float, float, float, float],
+        field: tuple[float, float, float, float],
+    ):
         self.rng = rng
         self.params = params
         self.opt = options
@@ -177,8 +188,7 @@ class _Builder:
                     self.robots.append((x, y, float(self.rng.uniform(-math.pi, math.pi))))
                     break
             else:
-                raise ValueError(f"could not place {n} robots without overlap in the working area "
-                                 f"(placed {i})")
+                raise ValueError(f"could not place {n} robots without overlap in the working area (placed {i})")
 
     def add_robot_cut_by_border(self) -> None:
         fx0, fy0, fx1, fy1 = self.field
@@ -259,8 +269,7 @@ class _Builder:
         raise ValueError(f"could not fit {n} spheres in a chamber")
 
     # debris
-    def debris_ok(self, poly: np.ndarray, touch_robots: bool = False,
-                  allow_robot_body: bool = False) -> bool:
+    def debris_ok(self, poly: np.ndarray, touch_robots: bool = False, allow_robot_body: bool = False) -> bool:
         sph = np.asarray(self.spheres, float).reshape(-1, 2)
         if not _polygon_clear_of(poly, sph, np.full(len(sph), self.a + 2.0)):
             return False
@@ -281,8 +290,9 @@ class _Builder:
 
     def random_debris(self, xy: tuple[float, float]) -> DebrisShape:
         if self.rng.random() < self.opt.fibre_fraction:
-            poly = fibre_polygon(self.rng, xy, self.rng.uniform(0, 2 * math.pi),
-                                 self.rng.uniform(50, 400), self.rng.uniform(2, 6))
+            poly = fibre_polygon(
+                self.rng, xy, self.rng.uniform(0, 2 * math.pi), self.rng.uniform(50, 400), self.rng.uniform(2, 6)
+            )
             return DebrisShape(poly, "fibre", float(self.rng.uniform(0.4, 0.9)))
         poly = blob_polygon(self.rng, xy, random_blob_diameter(self.rng))
         return DebrisShape(poly, "blob", float(self.rng.uniform(0.3, 0.95)))
@@ -331,10 +341,16 @@ class _Builder:
         raise ValueError("could not lay a fibre across a robot")
 
 
-def random_layout(seed: int, n_robots: int = 3, n_spheres: int = 20,
-                  debris: str | float = "low", params: WorldParams | None = None,
-                  stage_offset_um: tuple[float, float] | None = None,
-                  options: LayoutOptions | None = None, **option_overrides) -> Layout:
+def random_layout(
+    seed: int,
+    n_robots: int = 3,
+    n_spheres: int = 20,
+    debris: str | float = "low",
+    params: WorldParams | None = None,
+    stage_offset_um: tuple[float, float] | None = None,
+    options: LayoutOptions | None = None,
+    **option_overrides,
+) -> Layout:
     """A seeded random layout for ``World(layout, params, seed)``.
 
     ``debris``: ``"none" | "low" | "medium" | "high"`` or objects per mm². Extra keyword
@@ -376,5 +392,13 @@ def random_layout(seed: int, n_robots: int = 3, n_spheres: int = 20,
     return Layout(robots=b.robots, spheres=b.spheres, debris=b.debris, stage_offset_um=offset)
 
 
-__all__ = ["DEBRIS_LEVELS", "LayoutOptions", "blob_polygon", "debris_density_per_mm2",
-           "default_stage_offset_um", "fibre_polygon", "random_layout", "working_area_for"]
+__all__ = [
+    "DEBRIS_LEVELS",
+    "LayoutOptions",
+    "blob_polygon",
+    "debris_density_per_mm2",
+    "default_stage_offset_um",
+    "fibre_polygon",
+    "random_layout",
+    "working_area_for",
+]

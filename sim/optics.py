@@ -36,8 +36,7 @@ class OpticalMapping:
     camera_shape: tuple[int, int]
 
     @classmethod
-    def random(cls, optics: ProjectorOptics, camera_shape: tuple[int, int],
-               rng: np.random.Generator) -> OpticalMapping:
+    def random(cls, optics: ProjectorOptics, camera_shape: tuple[int, int], rng: np.random.Generator) -> OpticalMapping:
         """A seeded, plausible mapping that centres the DMD footprint in the camera."""
         s = optics.camera_px_per_dmd_px * (1 + rng.uniform(-0.01, 0.01))
         a = rng.uniform(-optics.rotation_rad_max, optics.rotation_rad_max)
@@ -50,8 +49,15 @@ class OpticalMapping:
         t = cam_centre + shift - lin @ dmd_centre
         k1 = float(rng.uniform(*optics.radial_k1_range)) * float(rng.choice([-1.0, 1.0]))
         k2 = float(rng.uniform(-optics.radial_k2_max, optics.radial_k2_max))
-        return cls(np.hstack([lin, t[:, None]]), k1, k2, (float(cam_centre[0]), float(cam_centre[1])),
-                   float(max(ch, cw) / 2), optics.dmd_shape, camera_shape)
+        return cls(
+            np.hstack([lin, t[:, None]]),
+            k1,
+            k2,
+            (float(cam_centre[0]), float(cam_centre[1])),
+            float(max(ch, cw) / 2),
+            optics.dmd_shape,
+            camera_shape,
+        )
 
     def _radial(self, r2: np.ndarray) -> np.ndarray:
         return 1 + self.k1 * r2 + self.k2 * r2 * r2
@@ -83,7 +89,7 @@ class OpticalMapping:
         """Camera -> DMD on a grid every ``_LUT_STEP`` px (with a margin round the sensor)."""
         h, w = self.camera_shape
         m = _LUT_MARGIN
-        ys, xs = np.mgrid[-m:h + m + _LUT_STEP:_LUT_STEP, -m:w + m + _LUT_STEP:_LUT_STEP].astype(float)
+        ys, xs = np.mgrid[-m : h + m + _LUT_STEP : _LUT_STEP, -m : w + m + _LUT_STEP : _LUT_STEP].astype(float)
         return self.camera_to_dmd(np.stack([xs, ys], axis=-1)), float(-m), float(-m)
 
     def camera_to_dmd_fast(self, xy_cam: np.ndarray) -> np.ndarray:
@@ -100,8 +106,9 @@ class OpticalMapping:
         iyc = np.clip(iy, 0, rows - 2)
         fx = (gx - ixc)[..., None]
         fy = (gy - iyc)[..., None]
-        out = ((lut[iyc, ixc] * (1 - fx) + lut[iyc, ixc + 1] * fx) * (1 - fy)
-               + (lut[iyc + 1, ixc] * (1 - fx) + lut[iyc + 1, ixc + 1] * fx) * fy)
+        out = (lut[iyc, ixc] * (1 - fx) + lut[iyc, ixc + 1] * fx) * (1 - fy) + (
+            lut[iyc + 1, ixc] * (1 - fx) + lut[iyc + 1, ixc + 1] * fx
+        ) * fy
         if not ok.all():
             out[~ok] = self.camera_to_dmd(q[~ok])
         return out

@@ -159,12 +159,13 @@ def multiply_window(canvas: np.ndarray, patch: np.ndarray, x0: int, y0: int) -> 
     if cx0 >= cx1 or cy0 >= cy1:
         return
     window = canvas[cy0:cy1, cx0:cx1]
-    np.multiply(window, patch[cy0 - y0:cy1 - y0, cx0 - x0:cx1 - x0], out=window)
+    np.multiply(window, patch[cy0 - y0 : cy1 - y0, cx0 - x0 : cx1 - x0], out=window)
 
 
 # ------------------------------------------------------------------ sprites
-def robot_sprite(shape: CogwheelShape, look: RobotLook, pixel_um: float, oversample: int,
-                 rng: np.random.Generator) -> tuple[np.ndarray, float]:
+def robot_sprite(
+    shape: CogwheelShape, look: RobotLook, pixel_um: float, oversample: int, rng: np.random.Generator
+) -> tuple[np.ndarray, float]:
     """The cogwheel's transmission at ``oversample``× resolution, heading along +x
     (columns), centred; returns the sprite and its centre index (sub-pixels)."""
     step = pixel_um / oversample
@@ -198,8 +199,7 @@ def robot_sprite(shape: CogwheelShape, look: RobotLook, pixel_um: float, oversam
     return np.clip(blurred, 0.05, None).astype(np.float32), c
 
 
-def sphere_sprites(look: SphereLook, pixel_um: float, shifts: int,
-                   sub: int = 8) -> tuple[np.ndarray, int]:
+def sphere_sprites(look: SphereLook, pixel_um: float, shifts: int, sub: int = 8) -> tuple[np.ndarray, int]:
     """Bank ``[ky, kx, h, w]`` of sphere transmission patches, centre at patch index
     ``(c + ky/shifts, c + kx/shifts)``; returns the bank and ``c``."""
     reach_um = look.halo_radius_um + 3 * look.halo_sigma_um
@@ -213,15 +213,19 @@ def sphere_sprites(look: SphereLook, pixel_um: float, shifts: int,
             dy = (grid - c - ky / shifts) * pixel_um
             dx = (grid - c - kx / shifts) * pixel_um
             r = np.hypot(dx[None, :], dy[:, None])
-            t = (1 + look.core_gain * _gauss(r, 0, look.core_sigma_um)
-                 - look.ring_darkness * _gauss(r, look.ring_radius_um, look.ring_sigma_um)
-                 + look.halo * _gauss(r, look.halo_radius_um, look.halo_sigma_um))
+            t = (
+                1
+                + look.core_gain * _gauss(r, 0, look.core_sigma_um)
+                - look.ring_darkness * _gauss(r, look.ring_radius_um, look.ring_sigma_um)
+                + look.halo * _gauss(r, look.halo_radius_um, look.halo_sigma_um)
+            )
             bank[ky, kx] = t.reshape(n, sub, n, sub).mean(axis=(1, 3))
     return np.clip(bank, 0.05, None), c
 
 
-def debris_sprite(debris: DebrisShape, look: DebrisLook, pixel_um: float, oversample: int,
-                  rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def debris_sprite(
+    debris: DebrisShape, look: DebrisLook, pixel_um: float, oversample: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """A debris object's transmission in camera pixels; returns the patch and the sample
     position µm of its pixel (0, 0)."""
     pad_um = 6.0
@@ -262,8 +266,7 @@ class Renderer:
     illumination, the object textures and the noise sequence.
     """
 
-    def __init__(self, world_or_params: World | WorldParams, seed: int = 0,
-                 params: RenderParams | None = None):
+    def __init__(self, world_or_params: World | WorldParams, seed: int = 0, params: RenderParams | None = None):
         wp = world_or_params.params if isinstance(world_or_params, World) else world_or_params
         self.world_params: WorldParams = wp
         self.params = params or RenderParams()
@@ -273,8 +276,9 @@ class Renderer:
         self.frame_index = 0
         self._noise_rng = np.random.default_rng([seed, 11])
         p = self.params
-        self._robot, self._robot_c = robot_sprite(wp.robot.shape, p.robot, self.pixel_um,
-                                                  p.oversample, np.random.default_rng([seed, 12]))
+        self._robot, self._robot_c = robot_sprite(
+            wp.robot.shape, p.robot, self.pixel_um, p.oversample, np.random.default_rng([seed, 12])
+        )
         self._robot_half = int(math.ceil((wp.robot.shape.outer_radius + 14.0) / self.pixel_um)) + 1
         self._spheres, self._sphere_c = sphere_sprites(p.sphere, self.pixel_um, p.sphere_shifts)
         self._background = self._make_background(np.random.default_rng([seed, 13]))
@@ -339,8 +343,14 @@ class Renderer:
             lum = None
         else:
             mx, my = world.optics.camera_remap
-            lum = cv2.remap(light.intensity.astype(np.float32), mx, my, cv2.INTER_LINEAR,
-                            borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            lum = cv2.remap(
+                light.intensity.astype(np.float32),
+                mx,
+                my,
+                cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=0,
+            )
         if lum is None:
             illum = self._background
         else:
@@ -357,15 +367,20 @@ class Renderer:
     def light_in_camera(self, world: World) -> np.ndarray:
         """The projected light intensity (0..1) at every camera pixel (ground truth)."""
         mx, my = world.optics.camera_remap
-        return cv2.remap(world.light.intensity.astype(np.float32), mx, my, cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        return cv2.remap(
+            world.light.intensity.astype(np.float32),
+            mx,
+            my,
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
+        )
 
     def _debris_entry(self, i: int, d: DebrisShape) -> tuple[np.ndarray, np.ndarray]:
         entry = self._debris_sprites.get(i)
         if entry is None or entry[0] is not d:
             rng = np.random.default_rng([self.seed, 15, i])
-            patch, origin = debris_sprite(d, self.params.debris, self.pixel_um,
-                                          self.params.oversample, rng)
+            patch, origin = debris_sprite(d, self.params.debris, self.pixel_um, self.params.oversample, rng)
             entry = (d, patch, origin)
             self._debris_sprites[i] = entry
         return entry[1], entry[2]
@@ -389,8 +404,9 @@ class Renderer:
             fx, fy = q[0] - ix, q[1] - iy
             ph, pw = patch.shape
             m = np.array([[1, 0, fx], [0, 1, fy]], np.float32)
-            shifted = cv2.warpAffine(patch, m, (pw + 1, ph + 1), flags=cv2.INTER_LINEAR,
-                                     borderMode=cv2.BORDER_CONSTANT, borderValue=1.0)
+            shifted = cv2.warpAffine(
+                patch, m, (pw + 1, ph + 1), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=1.0
+            )
             multiply_window(layer, shifted, ix, iy)
         self._debris_layer = layer
         self._debris_key = key
@@ -409,8 +425,14 @@ class Renderer:
         t = self._robot_c - lin @ dst_centre
         m = np.hstack([lin, t[:, None]]).astype(np.float32)
         size = 2 * k + 1
-        patch = cv2.warpAffine(self._robot, m, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                               borderMode=cv2.BORDER_CONSTANT, borderValue=1.0)
+        patch = cv2.warpAffine(
+            self._robot,
+            m,
+            (size, size),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=1.0,
+        )
         multiply_window(canvas, patch, ix - k, iy - k)
 
     def _stamp_sphere(self, canvas: np.ndarray, x: float, y: float) -> None:
@@ -450,9 +472,12 @@ class Renderer:
         """A view of ``shape`` standard normals from the bank (random offset and flip)."""
         m = self.params.noise_bank_margin_px
         h, w = self.shape
-        dy, dx, flip = self._noise_rng.integers(0, m + 1), self._noise_rng.integers(0, m + 1), \
-            self._noise_rng.integers(0, 4)
-        n = self._noise_bank[dy:dy + h, dx:dx + w]
+        dy, dx, flip = (
+            self._noise_rng.integers(0, m + 1),
+            self._noise_rng.integers(0, m + 1),
+            self._noise_rng.integers(0, 4),
+        )
+        n = self._noise_bank[dy : dy + h, dx : dx + w]
         if flip & 1:
             n = n[::-1]
         if flip & 2:
@@ -511,18 +536,19 @@ def truth_dict(world: World) -> dict:
         rec["id"] = d.id
         rec["kind"] = world.debris[d.id].kind
     cam = world.camera
-    out.update({
-        "time_s": scene.time_s,
-        "world_seed": world.seed,
-        "pixel_size_um": cam.pixel_size_um,
-        "stage_offset_um": list(cam.stage_offset_um),
-        "sensor_shape": list(cam.sensor_shape),
-    })
+    out.update(
+        {
+            "time_s": scene.time_s,
+            "world_seed": world.seed,
+            "pixel_size_um": cam.pixel_size_um,
+            "stage_offset_um": list(cam.stage_offset_um),
+            "sensor_shape": list(cam.sensor_shape),
+        }
+    )
     return out
 
 
-def preview_image(frame: np.ndarray, size: int = 1024, low_pct: float = 0.5,
-                  high_pct: float = 99.8) -> np.ndarray:
+def preview_image(frame: np.ndarray, size: int = 1024, low_pct: float = 0.5, high_pct: float = 99.8) -> np.ndarray:
     """An 8-bit downscaled, contrast-stretched copy of a frame for viewing."""
     small = cv2.resize(frame.astype(np.float32), (size, size), interpolation=cv2.INTER_AREA)
     lo, hi = np.percentile(small, [low_pct, high_pct])
@@ -530,5 +556,15 @@ def preview_image(frame: np.ndarray, size: int = 1024, low_pct: float = 0.5,
     return out.astype(np.uint8)
 
 
-__all__ = ["CameraNoise", "DebrisLook", "Illumination", "RenderParams", "Renderer", "RobotLook",
-           "SphereLook", "multiply_window", "preview_image", "truth_dict"]
+__all__ = [
+    "CameraNoise",
+    "DebrisLook",
+    "Illumination",
+    "RenderParams",
+    "Renderer",
+    "RobotLook",
+    "SphereLook",
+    "multiply_window",
+    "preview_image",
+    "truth_dict",
+]

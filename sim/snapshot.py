@@ -34,6 +34,7 @@ def _count(limit: int):
         if not 0 <= value <= limit:
             raise argparse.ArgumentTypeError(f"must be between 0 and {limit}, got {value}")
         return value
+
     return parse
 
 
@@ -61,22 +62,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="output directory")
     parser.add_argument("--robots", type=_count(12), default=3, help="number of robots (0-12)")
     parser.add_argument("--spheres", type=_count(500), default=20, help="number of microspheres")
-    parser.add_argument("--debris", type=_debris_level, default="low",
-                        help=f"{'|'.join(DEBRIS_LEVELS)} or objects per mm²")
-    parser.add_argument("--light", choices=LIGHT_CHOICES, default="traps",
-                        help="projected pattern: none, trap sprites under the robots (and "
-                             "annuli round the first spheres), or a calibration dot grid")
-    parser.add_argument("--light-contrast", type=_contrast, default=None,
-                        help="brightening by full projected light, relative (default 0.04)")
+    parser.add_argument(
+        "--debris", type=_debris_level, default="low", help=f"{'|'.join(DEBRIS_LEVELS)} or objects per mm²"
+    )
+    parser.add_argument(
+        "--light",
+        choices=LIGHT_CHOICES,
+        default="traps",
+        help="projected pattern: none, trap sprites under the robots (and "
+        "annuli round the first spheres), or a calibration dot grid",
+    )
+    parser.add_argument(
+        "--light-contrast",
+        type=_contrast,
+        default=None,
+        help="brightening by full projected light, relative (default 0.04)",
+    )
     parser.add_argument("--sphere-pairs", type=_count(20), default=0, help="touching sphere pairs")
-    parser.add_argument("--chamber-spheres", type=_count(8), default=0,
-                        help="spheres in robot 0's chamber")
-    parser.add_argument("--fibre-across-robot", action="store_true",
-                        help="lay a fibre across robot 0")
-    parser.add_argument("--cut-robot", action="store_true",
-                        help="add a robot cut by the left image border")
-    parser.add_argument("--debris-on-robots", type=_count(20), default=0,
-                        help="debris blobs touching robots' rims")
+    parser.add_argument("--chamber-spheres", type=_count(8), default=0, help="spheres in robot 0's chamber")
+    parser.add_argument("--fibre-across-robot", action="store_true", help="lay a fibre across robot 0")
+    parser.add_argument("--cut-robot", action="store_true", help="add a robot cut by the left image border")
+    parser.add_argument("--debris-on-robots", type=_count(20), default=0, help="debris blobs touching robots' rims")
     parser.add_argument("--preview", action="store_true", help="also write a PNG preview")
 
 
@@ -104,12 +110,14 @@ def trap_pattern(world: World, n_annuli: int = 4) -> np.ndarray:
 
 
 def build_world(args: argparse.Namespace, params: WorldParams) -> World:
-    options = LayoutOptions(sphere_pairs=args.sphere_pairs, chamber_spheres=args.chamber_spheres,
-                            fibre_across_robot=args.fibre_across_robot,
-                            robot_cut_by_border=args.cut_robot,
-                            debris_touching_robots=args.debris_on_robots)
-    layout = random_layout(args.seed, args.robots, args.spheres, args.debris, params,
-                           options=options)
+    options = LayoutOptions(
+        sphere_pairs=args.sphere_pairs,
+        chamber_spheres=args.chamber_spheres,
+        fibre_across_robot=args.fibre_across_robot,
+        robot_cut_by_border=args.cut_robot,
+        debris_touching_robots=args.debris_on_robots,
+    )
+    layout = random_layout(args.seed, args.robots, args.spheres, args.debris, params, options=options)
     world = World(layout, params, args.seed)
     if args.light == "traps":
         world.show(trap_pattern(world))
@@ -144,6 +152,8 @@ def run(args: argparse.Namespace) -> int:
     if args.preview:
         cv2.imwrite(str(out / f"preview_{args.seed}.png"), preview_image(frame))
         written.append(f"preview_{args.seed}.png")
-    print(f"wrote {', '.join(written)} to {out}: {len(truth['robots'])} robots, "
-          f"{len(truth['targets'])} spheres, {len(truth['debris'])} debris in view")
+    print(
+        f"wrote {', '.join(written)} to {out}: {len(truth['robots'])} robots, "
+        f"{len(truth['targets'])} spheres, {len(truth['debris'])} debris in view"
+    )
     return 0

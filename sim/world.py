@@ -269,7 +269,8 @@ class World:
         return tuple(
             RobotState(i, float(x), float(y), float(t), float(v[0]), float(v[1]), float(w), float(lit))
             for i, ((x, y), t, v, w, lit) in enumerate(
-                zip(self.rob_xy, self.rob_theta, self.rob_v, self.rob_omega, self.rob_lit))
+                zip(self.rob_xy, self.rob_theta, self.rob_v, self.rob_omega, self.rob_lit)
+            )
         )
 
     @property
@@ -283,12 +284,14 @@ class World:
         """Sample rectangle ``(x0, y0, x1, y1)`` that the DMD reaches and the camera sees,
         at the current stage position (inner bound of the distorted footprint)."""
         dh, dw = self.params.optics.dmd_shape
-        edge = np.concatenate([
-            np.stack([np.linspace(0, dw - 1, 64), np.zeros(64)], 1),
-            np.stack([np.linspace(0, dw - 1, 64), np.full(64, dh - 1)], 1),
-            np.stack([np.zeros(64), np.linspace(0, dh - 1, 64)], 1),
-            np.stack([np.full(64, dw - 1), np.linspace(0, dh - 1, 64)], 1),
-        ])
+        edge = np.concatenate(
+            [
+                np.stack([np.linspace(0, dw - 1, 64), np.zeros(64)], 1),
+                np.stack([np.linspace(0, dw - 1, 64), np.full(64, dh - 1)], 1),
+                np.stack([np.zeros(64), np.linspace(0, dh - 1, 64)], 1),
+                np.stack([np.full(64, dw - 1), np.linspace(0, dh - 1, 64)], 1),
+            ]
+        )
         cam = self.optics.dmd_to_camera(edge)
         top, bottom, left, right = np.split(cam, 4)
         ch, cw = self.params.sensor_shape
@@ -378,8 +381,9 @@ class World:
         thread that cannot keep real time starves every other thread of the rig."""
         h = 0.5 * self.params.robot.shape.outer_radius
         centres = self.rob_xy
-        probes = np.concatenate([centres, centres + (h, 0.0), centres - (h, 0.0),
-                                 centres + (0.0, h), centres - (0.0, h)])
+        probes = np.concatenate(
+            [centres, centres + (h, 0.0), centres - (h, 0.0), centres + (0.0, h), centres - (0.0, h)]
+        )
         d = self.sample_to_dmd(probes).reshape(5, len(centres), 2)
         jac = np.stack([(d[1] - d[2]) / (2 * h), (d[3] - d[4]) / (2 * h)], axis=-1)  # (n, 2, 2)
         body_to_dmd = jac @ rot  # robot frame µm -> DMD px
@@ -541,10 +545,13 @@ class World:
         are marked ``cut_by_border``.
         """
         r = self.params.robot.shape.outer_radius
-        robots = [Robot(float(x), float(y), r, float(t), id=i)
-                  for i, ((x, y), t) in enumerate(zip(self.rob_xy, self.rob_theta))]
-        targets = [Target(float(x), float(y), self.params.sphere.radius_um, id=i)
-                   for i, (x, y) in enumerate(self.sph_xy)]
+        robots = [
+            Robot(float(x), float(y), r, float(t), id=i)
+            for i, ((x, y), t) in enumerate(zip(self.rob_xy, self.rob_theta))
+        ]
+        targets = [
+            Target(float(x), float(y), self.params.sphere.radius_um, id=i) for i, (x, y) in enumerate(self.sph_xy)
+        ]
         debris = []
         for i, d in enumerate(self.debris):
             x0, y0 = d.polygon_um.min(axis=0)
@@ -564,8 +571,11 @@ class World:
 
         seen_robots = tuple(
             Robot(b.x, b.y, b.radius, b.theta, b.id, cut_by_border=not inside(b.x, b.y, -rp))
-            for b in scene.robots if inside(b.x, b.y, rp))
+            for b in scene.robots
+            if inside(b.x, b.y, rp)
+        )
         seen_targets = tuple(t for t in scene.targets if inside(t.x, t.y, -t.radius))
-        seen_debris = tuple(d for d in scene.debris
-                            if d.bbox[2] >= 0 and d.bbox[3] >= 0 and d.bbox[0] <= w - 1 and d.bbox[1] <= h - 1)
+        seen_debris = tuple(
+            d for d in scene.debris if d.bbox[2] >= 0 and d.bbox[3] >= 0 and d.bbox[0] <= w - 1 and d.bbox[1] <= h - 1
+        )
         return scene.with_(robots=seen_robots, targets=seen_targets, debris=seen_debris)

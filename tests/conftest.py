@@ -58,9 +58,13 @@ def pytest_unconfigure(config):
 
     def watchdog() -> None:
         threading.Event().wait(EXIT_GRACE_S)
-        print(f"\nconftest: the interpreter did not exit within {EXIT_GRACE_S:.0f} s of the session's end; "
-              "threads still alive:", ", ".join(t.name for t in threading.enumerate()),
-              file=sys.__stderr__, flush=True)
+        print(
+            f"\nconftest: the interpreter did not exit within {EXIT_GRACE_S:.0f} s of the session's end; "
+            "threads still alive:",
+            ", ".join(t.name for t in threading.enumerate()),
+            file=sys.__stderr__,
+            flush=True,
+        )
         faulthandler.dump_traceback(file=sys.__stderr__, all_threads=True)
         os._exit(status)
 

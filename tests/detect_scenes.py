@@ -41,8 +41,9 @@ def hard_scene(seed: int = 3) -> tuple[np.ndarray, dict, World]:
     spheres += [um(x, y) for x, y in [(1500, 300), (1700, 900), (300, 900), (1800, 1800), (900, 1700)]]
     debris = [
         DebrisShape(fibre_polygon(rng, um(1000 - 110, 500 - 90), math.radians(40), 330.0, 4.0), "fibre", 0.8),
-        DebrisShape(blob_polygon(rng, chamber_point(r3, 108.0, 0.0) if False else um(500 + 72, 1200 - 30), 30.0),
-                    "blob", 0.8),
+        DebrisShape(
+            blob_polygon(rng, chamber_point(r3, 108.0, 0.0) if False else um(500 + 72, 1200 - 30), 30.0), "blob", 0.8
+        ),
         DebrisShape(blob_polygon(rng, um(1300, 1300), 40.0), "blob", 0.7),
         DebrisShape(blob_polygon(rng, um(1600, 600), 25.0), "blob", 0.6),
         DebrisShape(fibre_polygon(rng, um(200, 200), 0.3, 200.0, 4.0), "fibre", 0.7),

@@ -34,11 +34,16 @@ def gl_headless():
         return
     xvfb = shutil.which("Xvfb")
     if xvfb is None:
-        pytest.fail("no GL here: neither EGL headless works nor is Xvfb installed (.ci/run installs "
-                    "xvfb libegl1 libgl1 libgl1-mesa-dri libegl-mesa0)")
+        pytest.fail(
+            "no GL here: neither EGL headless works nor is Xvfb installed (.ci/run installs "
+            "xvfb libegl1 libgl1 libgl1-mesa-dri libegl-mesa0)"
+        )
     display = ":87"
-    proc = subprocess.Popen([xvfb, display, "-screen", "0", "1920x1080x24", "-nolisten", "tcp"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [xvfb, display, "-screen", "0", "1920x1080x24", "-nolisten", "tcp"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     old = os.environ.get("DISPLAY")
     os.environ["DISPLAY"] = display
     time.sleep(1.0)

@@ -21,6 +21,7 @@ async def main(port: int, max_message: int | None, users: str | None) -> None:
     if users:
         kw["users_file"] = Path(users)
     async with Bus(BusConfig.on_port(port, rig="probe", **kw), state=StateMachine()) as bus:
+
         async def status(_req):
             return {"daemon": "probe"}
 

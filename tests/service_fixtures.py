@@ -39,8 +39,18 @@ def calibration_file_for(world: World) -> Path:
     """Where this session keeps the calibration of ``world``'s optics (DMD <-> camera,
     which the layout and the stage do not change)."""
     o = world.optics
-    key = repr((np.round(o.affine, 12).tolist(), o.k1, o.k2, o.centre_px, o.norm_px, o.dmd_shape,
-                o.camera_shape, world.params.optics))
+    key = repr(
+        (
+            np.round(o.affine, 12).tolist(),
+            o.k1,
+            o.k2,
+            o.centre_px,
+            o.norm_px,
+            o.dmd_shape,
+            o.camera_shape,
+            world.params.optics,
+        )
+    )
     return _CALIBRATIONS / f"{hashlib.sha256(key.encode()).hexdigest()[:16]}.json"
 
 
@@ -52,14 +62,26 @@ def free_port() -> int:
 
 def client_argv(port: int, rig: str, *args: str, timeout: float = 5.0) -> list[str]:
     """The command line of a ``python -m oetdm client`` talking to ``rig`` on ``port``."""
-    return [sys.executable, "-m", "oetdm", "client", "--connect", f"tcp/127.0.0.1:{port}",
-            "--rig", rig, "--timeout", str(timeout), *args]
+    return [
+        sys.executable,
+        "-m",
+        "oetdm",
+        "client",
+        "--connect",
+        f"tcp/127.0.0.1:{port}",
+        "--rig",
+        rig,
+        "--timeout",
+        str(timeout),
+        *args,
+    ]
 
 
 def run_client(port: int, rig: str, *args: str, timeout: float = 5.0) -> tuple[int, dict | str]:
     """Run a client to the end: its exit code and its last line as JSON (or its output)."""
-    proc = subprocess.run(client_argv(port, rig, *args, timeout=timeout),
-                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+    proc = subprocess.run(
+        client_argv(port, rig, *args, timeout=timeout), capture_output=True, text=True, timeout=60, cwd=ROOT
+    )
     out = proc.stdout.strip()
     try:
         return proc.returncode, json.loads(out.splitlines()[-1])
@@ -74,8 +96,17 @@ class ServiceThread:
     ``run`` replaces the run settings; ``options`` overrides other ``ServiceOptions``.
     """
 
-    def __init__(self, tmp_path: Path, seed: int = 1, *, world: World | None = None,
-                 run: RunSettings | None = None, rig: str = "e2e", calibrated: bool = True, **options):
+    def __init__(
+        self,
+        tmp_path: Path,
+        seed: int = 1,
+        *,
+        world: World | None = None,
+        run: RunSettings | None = None,
+        rig: str = "e2e",
+        calibrated: bool = True,
+        **options,
+    ):
         self.port = free_port()
         self.rig_name = rig
         config = load_rig_config(SIM_CONFIG, sim=True)
@@ -85,8 +116,7 @@ class ServiceThread:
         self.keep_calibration = calibration_file_for(world) if calibrated else None
         if self.keep_calibration is not None and "calibration_file" not in options:
             options["calibration_file"] = self.keep_calibration  # loaded at start when it is there
-        opts = ServiceOptions(record_dir=tmp_path, bus=BusConfig.on_port(self.port, rig=rig),
-                              handle_signals=False)
+        opts = ServiceOptions(record_dir=tmp_path, bus=BusConfig.on_port(self.port, rig=rig), handle_signals=False)
         if run is not None:
             opts = dataclasses.replace(opts, run=run)
         if options:
@@ -150,7 +180,12 @@ def wait_for_run_clock_to_pass(scheduler, frozen_s: float, timeout_s: float = 60
 def free_point(world: World, margin_um: float = 250.0) -> tuple[float, float]:
     """The point of the working area farthest from every sphere and robot."""
     x0, y0, x1, y1 = world.working_area_um(40)
-    grid = [(float(x), float(y)) for x in np.linspace(x0 + margin_um, x1 - margin_um, 15)
-            for y in np.linspace(y0 + margin_um, y1 - margin_um, 15)]
-    return max(grid, key=lambda p: min([math.dist(p, q) for q in world.sph_xy]
-                                       + [math.dist(p, q) - 200.0 for q in world.rob_xy]))
+    grid = [
+        (float(x), float(y))
+        for x in np.linspace(x0 + margin_um, x1 - margin_um, 15)
+        for y in np.linspace(y0 + margin_um, y1 - margin_um, 15)
+    ]
+    return max(
+        grid,
+        key=lambda p: min([math.dist(p, q) for q in world.sph_xy] + [math.dist(p, q) - 200.0 for q in world.rob_xy]),
+    )

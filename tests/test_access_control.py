@@ -63,19 +63,22 @@ def free_port() -> int:
 
 def stranger(endpoint: str, *args: str) -> list[str]:
     """Plain ``oetdm client`` with no credentials at all."""
-    return [sys.executable, "-m", "oetdm", "client", "--connect", endpoint,
-            "--timeout", str(TIMEOUT_S), *args]
+    return [sys.executable, "-m", "oetdm", "client", "--connect", endpoint, "--timeout", str(TIMEOUT_S), *args]
 
 
 def with_config(config: Path, *args: str) -> list[str]:
     """``oetdm client`` whose session comes from ``config`` (a client json5)."""
-    return [sys.executable, "-c", WITH_CONFIG, str(config), "client", "--timeout", str(TIMEOUT_S),
-            *args]
+    return [sys.executable, "-c", WITH_CONFIG, str(config), "client", "--timeout", str(TIMEOUT_S), *args]
 
 
 def make_credentials(*args: str) -> None:
-    subprocess.run([sys.executable, str(DEPLOY / "make_credentials.py"), *args], check=True,
-                   capture_output=True, text=True, timeout=60)
+    subprocess.run(
+        [sys.executable, str(DEPLOY / "make_credentials.py"), *args],
+        check=True,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
 
 
 def fill_template(name: str, dest: Path, replacements: dict[str, str]) -> Path:
@@ -135,8 +138,7 @@ def serve_and_run(rig_config: Path, clients: dict[str, list[str]]) -> Outcome:
                     await tg.start(bus.serve)
                     for label, argv in clients.items():
                         with anyio.fail_after(30):
-                            out.results[label] = await anyio.run_process(
-                                argv, env=ENV, check=False, cwd=ROOT)
+                            out.results[label] = await anyio.run_process(argv, env=ENV, check=False, cwd=ROOT)
                         out.results[label].stdout = out.results[label].stdout.decode()
                         out.results[label].stderr = out.results[label].stderr.decode()
                     tg.cancel_scope.cancel()
@@ -153,11 +155,14 @@ def usrpwd(tmp_path: Path) -> tuple[Path, Path, str]:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     creds = tmp_path / "zenoh"
-    make_credentials("users", "--out", str(creds), "--viewer", "viewer", "--operator", "operator",
-                     "--endpoint", endpoint)
-    rig = fill_template("rig-auth.json5", tmp_path / "rig.json5", {
-        "/etc/oetdm/zenoh/users.txt": str(creds / "users.txt"),
-        "tcp/0.0.0.0:7447": endpoint})
+    make_credentials(
+        "users", "--out", str(creds), "--viewer", "viewer", "--operator", "operator", "--endpoint", endpoint
+    )
+    rig = fill_template(
+        "rig-auth.json5",
+        tmp_path / "rig.json5",
+        {"/etc/oetdm/zenoh/users.txt": str(creds / "users.txt"), "tcp/0.0.0.0:7447": endpoint},
+    )
     wrong = creds / "clients" / "operator-wrong.json5"
     text = (creds / "clients" / "operator.json5").read_text()
     wrong.write_text(text.replace('password: "', 'password: "x'))
@@ -167,24 +172,26 @@ def usrpwd(tmp_path: Path) -> tuple[Path, Path, str]:
 def test_password_acl_viewer_watches_operator_commands_strangers_refused(usrpwd) -> None:
     rig, clients, endpoint = usrpwd
     viewer, operator = clients / "viewer.json5", clients / "operator.json5"
-    out = serve_and_run(rig, {
-        "stranger swap": stranger(endpoint, "swap", '{"robots": 2}'),
-        "stranger status": stranger(endpoint, "status"),
-        "wrong password swap": with_config(clients / "operator-wrong.json5", "swap", "{}"),
-        "viewer status": with_config(viewer, "status"),
-        "viewer state": with_config(viewer, "state"),
-        "viewer watch": with_config(viewer, "watch", "--count", "1", "--duration", "5"),
-        "viewer swap": with_config(viewer, "swap", '{"robots": 2}'),
-        "viewer abort": with_config(viewer, "abort", "{}"),
-        "viewer spoof": [sys.executable, "-c", SPOOF, str(viewer)],
-        "operator spoof": [sys.executable, "-c", SPOOF, str(operator)],
-        "operator status": with_config(operator, "status"),
-        "operator swap": with_config(operator, "swap", '{"robots": 2}'),
-    })
-    for label in ("stranger swap", "stranger status", "wrong password swap", "viewer swap",
-                  "viewer abort"):
+    out = serve_and_run(
+        rig,
+        {
+            "stranger swap": stranger(endpoint, "swap", '{"robots": 2}'),
+            "stranger status": stranger(endpoint, "status"),
+            "wrong password swap": with_config(clients / "operator-wrong.json5", "swap", "{}"),
+            "viewer status": with_config(viewer, "status"),
+            "viewer state": with_config(viewer, "state"),
+            "viewer watch": with_config(viewer, "watch", "--count", "1", "--duration", "5"),
+            "viewer swap": with_config(viewer, "swap", '{"robots": 2}'),
+            "viewer abort": with_config(viewer, "abort", "{}"),
+            "viewer spoof": [sys.executable, "-c", SPOOF, str(viewer)],
+            "operator spoof": [sys.executable, "-c", SPOOF, str(operator)],
+            "operator status": with_config(operator, "status"),
+            "operator swap": with_config(operator, "swap", '{"robots": 2}'),
+        },
+    )
+    for label in ("stranger swap", "stranger status", "wrong password swap", "viewer swap", "viewer abort"):
         out.assert_no_reply(label)
-    assert "cannot connect" in out.results["stranger swap"].stderr   # no session at all
+    assert "cannot connect" in out.results["stranger swap"].stderr  # no session at all
     assert out.reply("viewer status") == {"ok": True, "error": None, "state": "idle"}
     assert out.reply("viewer state")["state"] == "idle"
     assert out.results["viewer watch"].returncode == 0
@@ -204,33 +211,60 @@ def mtls(tmp_path: Path) -> tuple[Path, Path, Path, str]:
     port = free_port()
     endpoint = f"tls/127.0.0.1:{port}"
     tls, other = tmp_path / "tls", tmp_path / "other-ca"
-    make_credentials("certs", "--out", str(tls), "--server-name", "localhost", "--client", "viewer",
-                     "--client", "operator", "--client", "mallory", "--endpoint", endpoint)
-    make_credentials("certs", "--out", str(other), "--server-name", "localhost",
-                     "--client", "operator", "--endpoint", endpoint)
-    rig = fill_template("rig-mtls.json5", tmp_path / "rig.json5", {
-        "/etc/oetdm/zenoh/tls": str(tls), "tls/0.0.0.0:7447": endpoint})
+    make_credentials(
+        "certs",
+        "--out",
+        str(tls),
+        "--server-name",
+        "localhost",
+        "--client",
+        "viewer",
+        "--client",
+        "operator",
+        "--client",
+        "mallory",
+        "--endpoint",
+        endpoint,
+    )
+    make_credentials(
+        "certs", "--out", str(other), "--server-name", "localhost", "--client", "operator", "--endpoint", endpoint
+    )
+    rig = fill_template(
+        "rig-mtls.json5", tmp_path / "rig.json5", {"/etc/oetdm/zenoh/tls": str(tls), "tls/0.0.0.0:7447": endpoint}
+    )
     no_cert = tls / "clients" / "no-cert.json5"
     text = (tls / "clients" / "viewer.json5").read_text()
-    no_cert.write_text("\n".join(line for line in text.splitlines()
-                                 if "connect_certificate" not in line
-                                 and "connect_private_key" not in line))
+    no_cert.write_text(
+        "\n".join(
+            line
+            for line in text.splitlines()
+            if "connect_certificate" not in line and "connect_private_key" not in line
+        )
+    )
     return rig, tls / "clients", other / "clients", endpoint
 
 
 def test_mtls_acl_by_certificate_common_name(mtls) -> None:
     rig, clients, other_ca, endpoint = mtls
-    out = serve_and_run(rig, {
-        "stranger status": stranger(endpoint, "status"),
-        "no certificate status": with_config(clients / "no-cert.json5", "status"),
-        "other CA operator swap": with_config(other_ca / "operator.json5", "swap", "{}"),
-        "unlisted CN status": with_config(clients / "mallory.json5", "status"),
-        "viewer status": with_config(clients / "viewer.json5", "status"),
-        "viewer swap": with_config(clients / "viewer.json5", "swap", '{"robots": 2}'),
-        "operator swap": with_config(clients / "operator.json5", "swap", '{"robots": 2}'),
-    })
-    for label in ("stranger status", "no certificate status", "other CA operator swap",
-                  "unlisted CN status", "viewer swap"):
+    out = serve_and_run(
+        rig,
+        {
+            "stranger status": stranger(endpoint, "status"),
+            "no certificate status": with_config(clients / "no-cert.json5", "status"),
+            "other CA operator swap": with_config(other_ca / "operator.json5", "swap", "{}"),
+            "unlisted CN status": with_config(clients / "mallory.json5", "status"),
+            "viewer status": with_config(clients / "viewer.json5", "status"),
+            "viewer swap": with_config(clients / "viewer.json5", "swap", '{"robots": 2}'),
+            "operator swap": with_config(clients / "operator.json5", "swap", '{"robots": 2}'),
+        },
+    )
+    for label in (
+        "stranger status",
+        "no certificate status",
+        "other CA operator swap",
+        "unlisted CN status",
+        "viewer swap",
+    ):
         out.assert_no_reply(label)
     assert "cannot connect" in out.results["other CA operator swap"].stderr
     assert "cannot connect" not in out.results["unlisted CN status"].stderr  # connected, denied

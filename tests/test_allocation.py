@@ -16,13 +16,13 @@ def test_clusters_respect_capacity_and_area(seed):
     rng = np.random.default_rng(seed)
     n = int(rng.integers(5, 300))
     pts = rng.uniform(0, 10_000, (n, 2))
-    if seed % 3 == 0:                                     # dense blobs
+    if seed % 3 == 0:  # dense blobs
         pts = np.vstack([rng.normal(c, 300, (40, 2)) for c in rng.uniform(0, 10_000, (4, 2))])
     cap = int(rng.integers(3, 41))
     area = (float(rng.uniform(500, 3300)), float(rng.uniform(500, 3300)))
     clusters = cluster_targets(pts, cap, area, seed)
     members = sorted(i for c in clusters for i in c.members)
-    assert members == list(range(len(pts)))               # every target exactly once
+    assert members == list(range(len(pts)))  # every target exactly once
     for c in clusters:
         assert 1 <= len(c.members) <= cap
         assert fits(pts[list(c.members)], area)
@@ -62,7 +62,7 @@ def test_allocation_with_a_solution_budget_repeats_exactly():
 def test_each_robot_takes_no_more_than_its_room():
     robots = np.array([[0.0, 0.0], [1000.0, 0.0]])
     targets = np.array([[10.0, 0.0], [20.0, 0.0], [30.0, 0.0], [990.0, 0.0]])
-    plan = assign_in_cluster(robots, targets, [1, 3])        # robot 0 already carries Q - 1
+    plan = assign_in_cluster(robots, targets, [1, 3])  # robot 0 already carries Q - 1
     assert plan[0] == [0] and sorted(plan[1]) == [1, 2, 3]
     with pytest.raises(ValueError, match="2 capacities for 3 robots"):
         assign_in_cluster(np.zeros((3, 2)), targets, [1, 1])
@@ -87,7 +87,7 @@ def test_poisson_goals_are_free_apart_and_inside():
     for k, g in enumerate(goals):
         assert area[0] + 60 <= g[0] <= area[2] - 60 and area[1] + 60 <= g[1] <= area[3] - 60
         assert math.dist(g, occupied[0]) >= 120
-        assert all(math.dist(g, h) >= 120 for h in goals[k + 1:])
+        assert all(math.dist(g, h) >= 120 for h in goals[k + 1 :])
         dx = max(400 - g[0], 0, g[0] - 600)
         dy = max(400 - g[1], 0, g[1] - 600)
         assert math.hypot(dx, dy) >= 60
@@ -99,7 +99,7 @@ def test_trajectory_turns_to_face_travel_and_target():
     pts = np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [12.0, 100.0, 0.0], [22.0, 100.0, 100.0]])
     tr = trajectory_from_path("a", pts, theta0=math.pi, max_omega_rad_s=2.0, face=(0.0, 100.0))
     assert tr.pose_at(1.0)[:2] == (0.0, 0.0)
-    assert tr.pose_at(2.0)[2] == pytest.approx(0.0, abs=1e-9)          # turned during the wait
+    assert tr.pose_at(2.0)[2] == pytest.approx(0.0, abs=1e-9)  # turned during the wait
     assert tr.pose_at(7.0) == pytest.approx((50.0, 0.0, 0.0))
     assert tr.pose_at(20.0)[2] == pytest.approx(math.pi / 2, abs=1e-9)
     assert tr.pose_at(tr.duration_s)[2] == pytest.approx(math.pi, abs=1e-9)

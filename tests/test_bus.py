@@ -64,14 +64,16 @@ async def run_querier(port: int, jobs: list[dict]) -> list[dict]:
     """Run the querier in another process; one result per job."""
     stdin = "".join(json.dumps(j) + "\n" for j in jobs).encode()
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = await anyio.run_process([sys.executable, "-c", QUERIER, f"tcp/127.0.0.1:{port}"],
-                                   input=stdin, check=False, env=env)
+    proc = await anyio.run_process(
+        [sys.executable, "-c", QUERIER, f"tcp/127.0.0.1:{port}"], input=stdin, check=False, env=env
+    )
     assert proc.returncode == 0, proc.stderr.decode()[-2000:]
     return [json.loads(line) for line in proc.stdout.decode().splitlines()]
 
 
-def serve_and_query(jobs: list[dict], *, state: StateMachine | None = None,
-                    config: dict | None = None, handlers: dict | None = None):
+def serve_and_query(
+    jobs: list[dict], *, state: StateMachine | None = None, config: dict | None = None, handlers: dict | None = None
+):
     """Open a bus with handlers, run the querier subprocess against it, return results."""
     port = free_port()
     seen: list = []
@@ -131,8 +133,8 @@ def test_commands_cross_process_and_hostile_payloads_get_clear_errors():
         job(f"{p}/alive", liveliness=True),
     ]
     results, seen, counters = serve_and_query(
-        jobs, state=sm, config={"handler_timeout_s": 0.3},
-        handlers={"detect": boom, "calibrate": slow})
+        jobs, state=sm, config={"handler_timeout_s": 0.3}, handlers={"detect": boom, "calibrate": slow}
+    )
     r = {i: res for i, res in enumerate(results)}
     assert len(results) == len(jobs)
     assert only_reply(r[0]) == {"ok": True, "error": None, "accepted": "swap"}
@@ -179,11 +181,15 @@ def test_state_changes_are_published_and_the_latest_state_is_served():
             # a second real session (client mode) subscribes in this process
             import zenoh
             from oetdm.daemon.bus import client_config
+
             session = await anyio.to_thread.run_sync(zenoh.open, client_config(f"tcp/127.0.0.1:{port}"))
             try:
-                subs = [session.declare_subscriber(
-                    f"{p}/{k}", lambda s, k=k: got[k].append(json.loads(s.payload.to_bytes())))
-                    for k in ("state", "events")]
+                subs = [
+                    session.declare_subscriber(
+                        f"{p}/{k}", lambda s, k=k: got[k].append(json.loads(s.payload.to_bytes()))
+                    )
+                    for k in ("state", "events")
+                ]
                 await anyio.sleep(0.5)  # let the subscription reach the daemon
                 sm.transition("detecting", "go", run_id="r1")
                 sm.update_progress(found=3)
@@ -192,8 +198,7 @@ def test_state_changes_are_published_and_the_latest_state_is_served():
                     if len(got["state"]) >= 3 and len(got["events"]) >= 2:
                         break
                     await anyio.sleep(0.02)
-                latest = [json.loads(r.ok.payload.to_bytes()) for r in
-                          session.get(f"{p}/state", timeout=2.0) if r.ok]
+                latest = [json.loads(r.ok.payload.to_bytes()) for r in session.get(f"{p}/state", timeout=2.0) if r.ok]
                 for s in subs:
                     s.undeclare()
             finally:
@@ -203,8 +208,7 @@ def test_state_changes_are_published_and_the_latest_state_is_served():
     latest = anyio.run(main)
     assert [s["seq"] for s in got["state"]] == [1, 2, 3]
     assert got["state"][1]["progress"] == {"found": 3} and got["state"][1]["run_id"] == "r1"
-    assert [(e["from"], e["to"]) for e in got["events"]] == [("idle", "detecting"),
-                                                               ("detecting", "idle")]
+    assert [(e["from"], e["to"]) for e in got["events"]] == [("idle", "detecting"), ("detecting", "idle")]
     assert latest[0]["seq"] == 3 and latest[0]["state"] == "idle"
 
 
@@ -221,15 +225,17 @@ def test_busy_when_the_buffer_is_full_and_handlers_run_in_order():
     async def main():
         import zenoh
         from oetdm.daemon.bus import client_config
+
         async with Bus(BusConfig.on_port(port, query_buffer=1)) as bus:
             bus.on("swap", slow_swap)
             async with anyio.create_task_group() as tg:
                 await tg.start(bus.serve)
-                session = await anyio.to_thread.run_sync(
-                    zenoh.open, client_config(f"tcp/127.0.0.1:{port}"))
+                session = await anyio.to_thread.run_sync(zenoh.open, client_config(f"tcp/127.0.0.1:{port}"))
                 try:
-                    handlers = [session.get(f"{p}/cmd/swap", payload=json.dumps({"seed": i}).encode(),
-                                            timeout=3.0) for i in range(4)]
+                    handlers = [
+                        session.get(f"{p}/cmd/swap", payload=json.dumps({"seed": i}).encode(), timeout=3.0)
+                        for i in range(4)
+                    ]
 
                     def collect():
                         return [json.loads(next(iter(h)).ok.payload.to_bytes()) for h in handlers]
@@ -257,6 +263,7 @@ def test_bad_rig_names_and_port_in_use_are_clear_errors():
     blocker.bind(("127.0.0.1", port))
     blocker.listen()
     try:
+
         async def main():
             async with Bus(BusConfig.on_port(port)):
                 pass
@@ -278,5 +285,4 @@ def test_dispatch_without_a_session_uses_the_limits():
     bad = anyio.run(bus.dispatch, "swap", b'{"robots": 3}')
     assert good == {"ok": True, "error": None, "robots": 2}
     assert bad == {"ok": False, "error": "robots: expected an integer in [1, 2], got 3"}
-    assert anyio.run(bus.dispatch, "harvest", b'{"depots": [[0, 0]]}')["error"] == \
-        "harvest: not served by this daemon"
+    assert anyio.run(bus.dispatch, "harvest", b'{"depots": [[0, 0]]}')["error"] == "harvest: not served by this daemon"

@@ -40,8 +40,7 @@ def test_distortion_is_real(rig):
 def test_accuracy_against_ground_truth(rig, calibration):
     world, _ = rig
     dmd = world.params.optics.dmd_shape
-    rms, mx = ground_truth_error(calibration, world.optics.dmd_to_camera, dmd,
-                                 camera_shape=world.params.sensor_shape)
+    rms, mx = ground_truth_error(calibration, world.optics.dmd_to_camera, dmd, camera_shape=world.params.sensor_shape)
     assert rms <= 0.5 and mx < 1.5
     assert calibration.rms_px < 0.5 and calibration.holdout_rms_px < 0.6
     assert calibration.n_dots > 700
@@ -64,7 +63,7 @@ def test_missing_dots_and_stray_spots(rig):
         f[300:520, 900:1200] = np.median(f)  # a region where no dot is seen (missing dots)
         for _ in range(6):  # stray bright spots that change from frame to frame
             x, y = rng.integers(50, 1990, 2)
-            f[y - 3:y + 4, x - 3:x + 4] += 3000
+            f[y - 3 : y + 4, x - 3 : x + 4] += 3000
         return f
 
     cal = run_calibration(world.show, grab, dmd)
@@ -96,8 +95,7 @@ def test_patterns_code_each_dot_uniquely():
         assert p.image.dtype == np.uint8 and p.image.shape == (800, 1280)
     blank = np.zeros((200, 200), np.float32)
     blank[50:55, 60:65] = 100
-    assert np.allclose(detect_dots(blank + np.random.default_rng(0).normal(0, 1, blank.shape)),
-                       [[62, 52]], atol=0.3)
+    assert np.allclose(detect_dots(blank + np.random.default_rng(0).normal(0, 1, blank.shape)), [[62, 52]], atol=0.3)
 
 
 def test_save_load_round_trip(calibration, tmp_path):

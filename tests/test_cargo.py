@@ -23,8 +23,7 @@ def _frame_with_cargo(seed: int, placements: dict[int, tuple[float, float]], lit
     if lit:
         img = np.zeros(world.params.optics.dmd_shape, np.uint8)
         for k in range(3):
-            draw_robot_sprite(img, world.params.robot.shape, *world.rob_xy[k], world.rob_theta[k],
-                              world.sample_to_dmd)
+            draw_robot_sprite(img, world.params.robot.shape, *world.rob_xy[k], world.rob_theta[k], world.sample_to_dmd)
         world.show(img)
     for i, (k, (u, v)) in enumerate(placements.items()):
         c, s = math.cos(world.rob_theta[k]), math.sin(world.rob_theta[k])
@@ -42,7 +41,7 @@ def test_held_mouth_and_gone_on_rendered_frames(seed):
     frame, robots = _frame_with_cargo(seed, {0: (-10.0, 8.0), 1: (40.0, 0.0)})
     held = chamber_spheres(frame, robots[0])
     assert held.state == "held", held
-    (u, v), = held.local_um
+    ((u, v),) = held.local_um
     assert math.dist((u, v), (-10.0, 8.0)) < 2.0  # found where it is, in the robot's frame
     mouth = chamber_spheres(frame, robots[1])
     assert mouth.state == "mouth", mouth

@@ -12,7 +12,7 @@ SPEED = 10.0
 
 def _map(h: int = 50, w: int = 50) -> ObstacleMap:
     blocked = np.zeros((h, w), bool)
-    blocked[20:30, 20:30] = True          # square 40..60 µm
+    blocked[20:30, 20:30] = True  # square 40..60 µm
     return ObstacleMap(blocked, RES)
 
 
@@ -53,7 +53,7 @@ def test_speed_violation_including_jumps():
 def test_working_area_violation_counts_the_whole_disk():
     task = RobotTask("a", (10.0, 10.0), (90.0, 10.0), 5.0)
     path = np.array([[0.0, 10.0, 10.0], [8.0, 90.0, 10.0]])
-    area = (0.0, 0.0, 94.0, 100.0)      # centre inside, disk pokes out at x = 95
+    area = (0.0, 0.0, 94.0, 100.0)  # centre inside, disk pokes out at x = 95
     v = check_plan({"a": path}, [task], _map(), SPEED, working_area=area)
     assert _kinds(v) == {"working_area"}
     v = check_plan({"a": path}, [task], _map(), SPEED, working_area=(0.0, 0.0, 95.0, 100.0))
@@ -73,7 +73,7 @@ def test_obstacle_violation_near_a_corner_is_exact():
 def test_obstacle_violation_deep_inside_and_at_rest():
     inside = RobotTask("a", (50.0, 50.0), (50.0, 50.0), 2.0)
     assert _kinds(check_plan({"a": np.array([[0.0, 50.0, 50.0]])}, [inside], _map(), SPEED)) == {"obstacle"}
-    edge = RobotTask("b", (36.0, 50.0), (36.0, 50.0), 5.0)   # 4 µm from the square's side
+    edge = RobotTask("b", (36.0, 50.0), (36.0, 50.0), 5.0)  # 4 µm from the square's side
     assert _kinds(check_plan({"b": np.array([[0.0, 36.0, 50.0]])}, [edge], _map(), SPEED)) == {"obstacle"}
 
 
@@ -96,7 +96,7 @@ def test_robot_collision_between_breakpoints():
 def test_robot_collision_after_arrival_and_with_resting_robot():
     a = RobotTask("a", (10.0, 80.0), (50.0, 80.0), 5.0)
     b = RobotTask("b", (50.0, 95.0), (50.0, 65.0), 5.0)
-    pa = np.array([[0.0, 10.0, 80.0], [4.0, 50.0, 80.0]])      # parks at (50, 80)
+    pa = np.array([[0.0, 10.0, 80.0], [4.0, 50.0, 80.0]])  # parks at (50, 80)
     pb = np.array([[0.0, 50.0, 95.0], [5.0, 50.0, 95.0], [8.0, 50.0, 65.0]])  # passes later
     v = check_plan({"a": pa, "b": pb}, [a, b], _map(), SPEED)
     assert _kinds(v) == {"robot"} and v[0].time_s > 4.0
@@ -123,8 +123,10 @@ def test_segment_square_distance_matches_sampling():
 def test_robots_starting_in_contact_may_only_move_apart():
     a = RobotTask("a", (30.0, 80.0), (24.0, 80.0), 5.0)
     b = RobotTask("b", (39.0, 80.0), (45.0, 80.0), 5.0)  # centres 9 µm apart, radii 5 + 5
-    apart = {"a": np.array([[0.0, 30.0, 80.0], [0.8, 24.0, 80.0]]),
-             "b": np.array([[0.0, 39.0, 80.0], [0.8, 45.0, 80.0]])}
+    apart = {
+        "a": np.array([[0.0, 30.0, 80.0], [0.8, 24.0, 80.0]]),
+        "b": np.array([[0.0, 39.0, 80.0], [0.8, 45.0, 80.0]]),
+    }
     assert check_plan(apart, [a, b], _map(), SPEED) == []
     # moving apart, then back into contact later, is a collision like any other
     back = {"a": np.vstack([apart["a"], [[3.0, 40.0, 80.0]]]), "b": apart["b"]}
@@ -138,8 +140,9 @@ def test_robots_starting_in_contact_may_only_move_apart():
     v = check_plan(closer, [a_in], _map(), SPEED, robots_at_rest=[b_rest])
     assert _kinds(v) == {"robot"} and "move closer" in v[0].detail
     a_stay = RobotTask("a", (30.0, 80.0), (30.0, 80.0), 5.0)
-    v = check_plan({"a": np.array([[0.0, 30.0, 80.0], [1.0, 30.0, 80.0]])}, [a_stay], _map(), SPEED,
-                   robots_at_rest=[b_rest])
+    v = check_plan(
+        {"a": np.array([[0.0, 30.0, 80.0], [1.0, 30.0, 80.0]])}, [a_stay], _map(), SPEED, robots_at_rest=[b_rest]
+    )
     assert _kinds(v) == {"robot"} and "never apart" in v[0].detail
     a_off = RobotTask("a", (30.0, 80.0), (30.0, 60.0), 5.0)
     sideways = {"a": np.array([[0.0, 30.0, 80.0], [0.4, 30.0, 79.0], [3.0, 30.0, 60.0]])}
@@ -147,12 +150,13 @@ def test_robots_starting_in_contact_may_only_move_apart():
     assert _kinds(check_plan({}, [], _map(), SPEED, robots_at_rest=[a, b_rest])) == {"robot"}
 
 
-@pytest.mark.parametrize("eps, ok", [(0.0, True), (-1e-3, True), (1e-3, False)],
-                         ids=["width 2r", "width 2r+eps", "width 2r-eps"])
+@pytest.mark.parametrize(
+    "eps, ok", [(0.0, True), (-1e-3, True), (1e-3, False)], ids=["width 2r", "width 2r+eps", "width 2r-eps"]
+)
 def test_touching_is_allowed_so_a_corridor_of_exactly_2r_passes(eps, ok):
     """The contract the planner's exact clearance follows: distance = radius passes."""
     blocked = np.ones((31, 100), bool)
-    blocked[10:21, 2:98] = False                      # 11 cells = 22 µm wide, centre y = 31 µm
+    blocked[10:21, 2:98] = False  # 11 cells = 22 µm wide, centre y = 31 µm
     r = 11.0 + eps
     task = RobotTask("a", (20.0, 31.0), (180.0, 31.0), r)
     path = np.array([[0.0, 20.0, 31.0], [16.0, 180.0, 31.0]])

@@ -26,14 +26,24 @@ def free_port() -> int:
 
 
 def client_argv(port: int, *args: str, timeout: float = 2.0) -> list[str]:
-    return [sys.executable, "-m", "oetdm", "client", "--connect", f"tcp/127.0.0.1:{port}",
-            "--timeout", str(timeout), *args]
+    return [
+        sys.executable,
+        "-m",
+        "oetdm",
+        "client",
+        "--connect",
+        f"tcp/127.0.0.1:{port}",
+        "--timeout",
+        str(timeout),
+        *args,
+    ]
 
 
 def test_no_daemon_at_all_reports_no_reply_within_the_timeout():
     t0 = time.monotonic()
-    proc = subprocess.run(client_argv(free_port(), "status", timeout=1.0), capture_output=True,
-                          text=True, env=ENV, timeout=20)
+    proc = subprocess.run(
+        client_argv(free_port(), "status", timeout=1.0), capture_output=True, text=True, env=ENV, timeout=20
+    )
     elapsed = time.monotonic() - t0
     assert proc.returncode == 3, proc.stderr
     assert "no reply: daemon absent or access denied" in proc.stderr
@@ -48,8 +58,9 @@ def test_a_peer_without_the_daemon_gets_no_reply_within_the_timeout():
     session = zenoh.open(cfg)
     try:
         t0 = time.monotonic()
-        proc = subprocess.run(client_argv(port, "swap", "{}", timeout=1.0), capture_output=True,
-                              text=True, env=ENV, timeout=20)
+        proc = subprocess.run(
+            client_argv(port, "swap", "{}", timeout=1.0), capture_output=True, text=True, env=ENV, timeout=20
+        )
         elapsed = time.monotonic() - t0
     finally:
         session.close()
@@ -73,19 +84,21 @@ def test_commands_state_and_watch_against_a_running_bus():
                 await tg.start(bus.serve)
                 state0 = await anyio.run_process(client_argv(port, "state"), env=ENV, check=False)
                 events = await anyio.open_process(
-                    client_argv(port, "events", "--count", "2", "--duration", "60"), env=ENV)
-                async with events, await anyio.open_process(
-                        client_argv(port, "watch", "--count", "3", "--duration", "60"),
-                        env=ENV) as watcher:
+                    client_argv(port, "events", "--count", "2", "--duration", "60"), env=ENV
+                )
+                async with (
+                    events,
+                    await anyio.open_process(
+                        client_argv(port, "watch", "--count", "3", "--duration", "60"), env=ENV
+                    ) as watcher,
+                ):
                     lines = []
                     async for chunk in watcher.stdout:  # the initial state line
                         lines.append(chunk.decode())
                         break
                     await anyio.sleep(0.3)  # subscription reaches the daemon
-                    swapped = await anyio.run_process(
-                        client_argv(port, "swap", '{"robots": 2}'), env=ENV, check=False)
-                    refused = await anyio.run_process(
-                        client_argv(port, "pause", "{}"), env=ENV, check=False)
+                    swapped = await anyio.run_process(client_argv(port, "swap", '{"robots": 2}'), env=ENV, check=False)
+                    refused = await anyio.run_process(client_argv(port, "pause", "{}"), env=ENV, check=False)
                     sm.transition("planning", "planned")
                     with anyio.fail_after(60):  # --count ends it; the bound is for a hang
                         async for chunk in watcher.stdout:
@@ -103,11 +116,11 @@ def test_commands_state_and_watch_against_a_running_bus():
     assert swapped.returncode == 0, swapped.stderr
     assert json.loads(swapped.stdout) == {"ok": True, "error": None, "run_id": "r42"}
     assert refused.returncode == 1
-    assert json.loads(refused.stdout)["error"] == \
-        "pause is not allowed while detecting (allowed in: running)"
+    assert json.loads(refused.stdout)["error"] == "pause is not allowed while detecting (allowed in: running)"
     assert watch_rc == 0
-    assert watched.splitlines() == ["seq 0: idle", "seq 1: detecting run r42",
-                                    "seq 2: planning run r42"]
+    assert watched.splitlines() == ["seq 0: idle", "seq 1: detecting run r42", "seq 2: planning run r42"]
     events = [json.loads(line) for line in event_lines.splitlines()]
     assert [(e["from"], e["to"], e["reason"]) for e in events] == [
-        ("idle", "detecting", "swap"), ("detecting", "planning", "planned")]
+        ("idle", "detecting", "swap"),
+        ("detecting", "planning", "planned"),
+    ]

@@ -51,8 +51,7 @@ def test_full_run_increments_seq_and_notifies_every_change():
     kinds = [ev.kind for ev, _ in seen]
     assert kinds == ["transition"] * 4 + ["progress", "stage", "stage", "transition"]
     first, _ = seen[0]
-    assert (first.from_state, first.to_state, first.reason) == (State.IDLE, State.CALIBRATING,
-                                                                "calibrate")
+    assert (first.from_state, first.to_state, first.reason) == (State.IDLE, State.CALIBRATING, "calibrate")
     assert seen[4][1].progress == {"done": 1, "total": 4} and seen[4][1].run_id == "r7"
     # back in idle: the run is over
     final = sm.snapshot
@@ -68,8 +67,9 @@ def test_every_transition_not_in_the_table_raises_and_changes_nothing(src):
         if dst in TRANSITIONS[src]:
             continue
         sm = StateMachine()
-        sm._snap = sm.snapshot.__class__(state=src, stage=Stage.COLLECT if src in
-                                         (State.RUNNING, State.PAUSED, State.HOLDING) else None)
+        sm._snap = sm.snapshot.__class__(
+            state=src, stage=Stage.COLLECT if src in (State.RUNNING, State.PAUSED, State.HOLDING) else None
+        )
         before = sm.snapshot
         calls = []
         sm.add_listener(lambda *a, calls=calls: calls.append(a))
@@ -135,8 +135,7 @@ def test_snapshot_to_json_round_trips_through_json():
     assert data["state"] == "holding" and data["stage"] == "collect" and data["run_id"] == "r9"
     assert data["seq"] == sm.seq and data["progress"] == {"spheres_done": 2}
     assert data["last_fault"]["reason"] == "stage stalled"
-    assert set(data) == {"state", "stage", "run_id", "seq", "time_s", "wall_time", "last_fault",
-                         "progress"}
+    assert set(data) == {"state", "stage", "run_id", "seq", "time_s", "wall_time", "last_fault", "progress"}
     ev = json.loads(json.dumps(sm.transition("aborting").to_json()))
     assert ev["from"] == "holding" and ev["to"] == "aborting" and ev["kind"] == "transition"
 

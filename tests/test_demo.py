@@ -16,7 +16,10 @@ def run_demo(tmp_path, *args: str) -> dict:
     record = tmp_path / "demo.rrd"
     proc = subprocess.run(
         [sys.executable, "-m", "oetdm", "demo", "--json", "--record", str(record), *args],
-        capture_output=True, text=True, timeout=600)
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.stdout.strip(), proc.stderr[-2000:]
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
     summary["returncode"] = proc.returncode
@@ -50,8 +53,16 @@ def test_demo_swaps_three_spheres_in_closed_loop_and_the_recording_reads_back(tm
     rec = read_recording(summary["recording"])
     assert rec.complete
     entities = set(rec.rows)
-    for prefix in ("camera/", "detections/", "plan/collect/", "plan/transport/", "plan/release/",
-                   "projector/", "robots/", "timing/"):
+    for prefix in (
+        "camera/",
+        "detections/",
+        "plan/collect/",
+        "plan/transport/",
+        "plan/release/",
+        "projector/",
+        "robots/",
+        "timing/",
+    ):
         assert any(e.startswith(prefix) for e in entities), (prefix, sorted(entities))
     assert rec.rows["state"] >= 6  # calibrating, detecting, planning, 3 stages, ...
     assert rec.rows.get("events", 0) >= 6
@@ -73,15 +84,17 @@ def test_demo_by_default_runs_closed_then_open_loop_and_compares(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("args", [("--seed", "2", "--mode", "closed"), ("--seed", "3", "--mode", "closed"),
-                                  ("--seed", "4", "--open-loop")])
+@pytest.mark.parametrize(
+    "args", [("--seed", "2", "--mode", "closed"), ("--seed", "3", "--mode", "closed"), ("--seed", "4", "--open-loop")]
+)
 def test_demo_on_more_seeds_and_open_loop(tmp_path, args):
     check_swap(run_demo(tmp_path, *args))
 
 
 def test_demo_refuses_bad_arguments():
-    proc = subprocess.run([sys.executable, "-m", "oetdm", "demo", "--robots", "0"],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "oetdm", "demo", "--robots", "0"], capture_output=True, text=True, timeout=60
+    )
     assert proc.returncode == 2
     assert "--robots must be 1 to 6" in proc.stderr
 

@@ -48,14 +48,20 @@ def test_unit_has_the_keys_the_service_relies_on() -> None:
     assert s("ExecStart").startswith(f"{EXEC} run --config /etc/oetdm/rig.toml")
     assert (s("User"), s("Group")) == ("oetdm", "oetdm")
     assert set(s("SupplementaryGroups").split()) >= {"dialout", "video", "render"}
-    for key, value in {"ProtectSystem": "strict", "ReadWritePaths": "/var/lib/oetdm",
-                       "StateDirectory": "oetdm", "PrivateTmp": "yes", "NoNewPrivileges": "yes",
-                       "ProtectHome": "yes", "DevicePolicy": "closed"}.items():
+    for key, value in {
+        "ProtectSystem": "strict",
+        "ReadWritePaths": "/var/lib/oetdm",
+        "StateDirectory": "oetdm",
+        "PrivateTmp": "yes",
+        "NoNewPrivileges": "yes",
+        "ProtectHome": "yes",
+        "DevicePolicy": "closed",
+    }.items():
         assert s(key) == value, key
     allowed = u[("Service", "DeviceAllow")]
     assert {"char-ttyUSB rw", "char-ttyACM rw", "char-usb_device rw", "char-drm rw"} <= set(allowed)
     assert "DISPLAY=:0" in u[("Service", "Environment")]
-    assert ("Service", "PrivateDevices") not in u          # would hide the serial port
+    assert ("Service", "PrivateDevices") not in u  # would hide the serial port
     assert ("Service", "MemoryDenyWriteExecute") not in u  # numba / Mesa JIT
     assert one[("Install", "WantedBy")] == "graphical.target"
 
@@ -72,24 +78,27 @@ def _stub_unit(tmp_path: Path) -> Path:
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
 def test_systemd_analyze_verify_passes(tmp_path: Path) -> None:
-    proc = subprocess.run(["systemd-analyze", "verify", str(_stub_unit(tmp_path))],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        ["systemd-analyze", "verify", str(_stub_unit(tmp_path))], capture_output=True, text=True, timeout=60
+    )
     assert proc.returncode == 0 and proc.stdout + proc.stderr == "", proc.stdout + proc.stderr
     # The shipped file itself: the only complaint allowed is the release not installed here.
-    proc = subprocess.run(["systemd-analyze", "verify", str(UNIT)], capture_output=True, text=True,
-                          timeout=60)
+    proc = subprocess.run(["systemd-analyze", "verify", str(UNIT)], capture_output=True, text=True, timeout=60)
     complaints = [ln for ln in (proc.stdout + proc.stderr).splitlines() if ln.strip()]
     if Path(EXEC).exists():
         assert proc.returncode == 0 and not complaints
     else:
-        assert complaints == [f"oetdm.service: Command {EXEC} is not executable: "
-                              "No such file or directory"]
+        assert complaints == [f"oetdm.service: Command {EXEC} is not executable: No such file or directory"]
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
 def test_systemd_security_exposure_is_low(tmp_path: Path) -> None:
-    proc = subprocess.run(["systemd-analyze", "security", "--offline=true", "--no-pager",
-                           str(_stub_unit(tmp_path))], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        ["systemd-analyze", "security", "--offline=true", "--no-pager", str(_stub_unit(tmp_path))],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     m = re.search(r"Overall exposure level for oetdm\.service: (\d+\.\d)", proc.stdout)
     assert m, proc.stdout[-500:] + proc.stderr
     assert float(m.group(1)) <= 2.5
@@ -97,8 +106,21 @@ def test_systemd_security_exposure_is_low(tmp_path: Path) -> None:
 
 # ------------------------------------------------------------------ udev rule
 RULE_TOKEN = re.compile(r'\s*([A-Z_]+(?:\{[^}]*\})?)\s*(==|!=|\+=|-=|:=|=)\s*"([^"]*)"\s*(,|$)')
-RULE_KEYS = {"SUBSYSTEM", "SUBSYSTEMS", "KERNEL", "ACTION", "ENV", "ATTRS", "ATTR", "SYMLINK",
-             "GROUP", "MODE", "OWNER", "TAG", "DRIVERS"}
+RULE_KEYS = {
+    "SUBSYSTEM",
+    "SUBSYSTEMS",
+    "KERNEL",
+    "ACTION",
+    "ENV",
+    "ATTRS",
+    "ATTR",
+    "SYMLINK",
+    "GROUP",
+    "MODE",
+    "OWNER",
+    "TAG",
+    "DRIVERS",
+}
 
 
 def rule_lines(text: str) -> list[list[tuple[str, str, str]]]:
@@ -127,8 +149,10 @@ def test_udev_rule_gives_the_stage_a_stable_name() -> None:
         rule_lines('SUBSYSTEM="tty" GROUP=="x\n')
 
 
-@pytest.mark.skipif(shutil.which("udevadm") is None or os.geteuid() != 0,
-                    reason="needs udevadm and root (rules are read from /run/udev/rules.d)")
+@pytest.mark.skipif(
+    shutil.which("udevadm") is None or os.geteuid() != 0,
+    reason="needs udevadm and root (rules are read from /run/udev/rules.d)",
+)
 def test_udevadm_parses_the_rule() -> None:
     """udev 252 has no `udevadm verify`: load the rule as a runtime rule for one `udevadm test`
     and collect what it says about the file (removed again at once)."""
@@ -136,19 +160,28 @@ def test_udevadm_parses_the_rule() -> None:
     target.parent.mkdir(parents=True, exist_ok=True)
     shutil.copy(RULES, target)
     try:
-        out = subprocess.run(["udevadm", "test", "--action=add", "/sys/class/tty/console"],
-                             capture_output=True, text=True, timeout=60, cwd="/")
+        out = subprocess.run(
+            ["udevadm", "test", "--action=add", "/sys/class/tty/console"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            cwd="/",
+        )
     finally:
         target.unlink()
     said = [ln for ln in (out.stdout + out.stderr).splitlines() if target.name in ln]
     assert any("Reading rules file" in ln for ln in said), said
-    problems = [ln for ln in said if "Reading rules file" not in ln
-                and not ("Unknown group 'oetdm'" in ln and _no_group("oetdm"))]
+    problems = [
+        ln
+        for ln in said
+        if "Reading rules file" not in ln and not ("Unknown group 'oetdm'" in ln and _no_group("oetdm"))
+    ]
     assert problems == []
 
 
 def _no_group(name: str) -> bool:
     import grp
+
     try:
         grp.getgrnam(name)
     except KeyError:
@@ -168,21 +201,26 @@ def test_install_script_is_valid_bash() -> None:
 
 # ------------------------------------------------------------------ credentials tool
 def make_credentials(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(DEPLOY / "make_credentials.py"), *args],
-                          capture_output=True, text=True, timeout=60)
+    return subprocess.run(
+        [sys.executable, str(DEPLOY / "make_credentials.py"), *args], capture_output=True, text=True, timeout=60
+    )
 
 
 def test_users_dictionary_and_client_configs(tmp_path: Path) -> None:
     out = tmp_path / "zenoh"
-    first = make_credentials("users", "--out", str(out), "--viewer", "ana", "--operator", "ben",
-                             "--endpoint", "tcp/192.168.1.20:7447")
+    first = make_credentials(
+        "users", "--out", str(out), "--viewer", "ana", "--operator", "ben", "--endpoint", "tcp/192.168.1.20:7447"
+    )
     assert first.returncode == 0, first.stderr
     users = dict(line.split(":", 1) for line in (out / "users.txt").read_text().splitlines())
     assert set(users) == {"ana", "ben"} and all(len(p) >= 24 for p in users.values())
     assert (out / "users.txt").stat().st_mode & 0o777 == 0o600
     cfg = zenoh.Config.from_file(str(out / "clients" / "ben.json5"))
     assert json.loads(cfg.get_json("transport/auth/usrpwd")) == {
-        "user": "ben", "password": users["ben"], "dictionary_file": None}
+        "user": "ben",
+        "password": users["ben"],
+        "dictionary_file": None,
+    }
     assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/192.168.1.20:7447"]
     again = make_credentials("users", "--out", str(out), "--viewer", "ana", "--viewer", "cy")
     assert again.returncode == 0 and "kept ana" in again.stdout
@@ -212,18 +250,28 @@ def test_the_local_operator_credential(tmp_path: Path) -> None:
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl not installed")
 def test_certificates_chain_to_the_ca(tmp_path: Path) -> None:
     out = tmp_path / "tls"
-    done = make_credentials("certs", "--out", str(out), "--server-name", "rig-pc",
-                            "--server-ip", "192.168.1.20", "--client", "ana")
+    done = make_credentials(
+        "certs", "--out", str(out), "--server-name", "rig-pc", "--server-ip", "192.168.1.20", "--client", "ana"
+    )
     assert done.returncode == 0, done.stderr
     for name in ("server", "ana"):
-        check = subprocess.run(["openssl", "verify", "-CAfile", str(out / "ca.pem"),
-                                str(out / f"{name}.pem")], capture_output=True, text=True)
+        check = subprocess.run(
+            ["openssl", "verify", "-CAfile", str(out / "ca.pem"), str(out / f"{name}.pem")],
+            capture_output=True,
+            text=True,
+        )
         assert check.returncode == 0, check.stdout + check.stderr
-    text = subprocess.run(["openssl", "x509", "-in", str(out / "ana.pem"), "-noout", "-subject",
-                           "-ext", "extendedKeyUsage"], capture_output=True, text=True).stdout
+    text = subprocess.run(
+        ["openssl", "x509", "-in", str(out / "ana.pem"), "-noout", "-subject", "-ext", "extendedKeyUsage"],
+        capture_output=True,
+        text=True,
+    ).stdout
     assert "CN = ana" in text and "Client Authentication" in text
-    san = subprocess.run(["openssl", "x509", "-in", str(out / "server.pem"), "-noout", "-ext",
-                          "subjectAltName"], capture_output=True, text=True).stdout
+    san = subprocess.run(
+        ["openssl", "x509", "-in", str(out / "server.pem"), "-noout", "-ext", "subjectAltName"],
+        capture_output=True,
+        text=True,
+    ).stdout
     assert "DNS:rig-pc" in san and "IP Address:192.168.1.20" in san
     assert (out / "ana-key.pem").stat().st_mode & 0o777 == 0o600
     cfg = zenoh.Config.from_file(str(out / "clients" / "ana.json5"))

@@ -53,8 +53,10 @@ def _check_robots(scene, truth, min_score: float = 0.4) -> None:
     assert any(r.cut_by_border for r in scene.robots)
 
 
-@pytest.mark.parametrize("name,light", [("dark_body", False), ("glow", True), ("defocus_12bit", False),
-                                        ("usb_8bit", False), ("bright_outline", False)])
+@pytest.mark.parametrize(
+    "name,light",
+    [("dark_body", False), ("glow", True), ("defocus_12bit", False), ("usb_8bit", False), ("bright_outline", False)],
+)
 def test_robots_in_every_look(scene_world, name, light):
     world, truth = scene_world
     frame = _render(world, FAMILIES[name], light)
@@ -112,7 +114,13 @@ def test_defocused_spheres_without_a_ring_are_found(scene_world):
     assert tp >= 0.65 * (tp + fn), (tp, fp, fn)
     assert fp <= 1, (tp, fp, fn)
     # without the profile and population searches the ring test alone sees (almost) none of them
-    off = replace(params, spheres=replace(params.spheres, profile=replace(params.spheres.profile, enabled=False),
-                                          population=replace(params.spheres.population, enabled=False)))
+    off = replace(
+        params,
+        spheres=replace(
+            params.spheres,
+            profile=replace(params.spheres.profile, enabled=False),
+            population=replace(params.spheres.population, enabled=False),
+        ),
+    )
     tp0, _, fn0 = sphere_hits(detect(frame, off), truth)
     assert tp0 < 0.3 * (tp0 + fn0), (tp0, fn0)

@@ -59,8 +59,16 @@ def test_frame_warnings_name_what_is_odd():
 
 
 def test_detection_section_applied_and_validated(tmp_path):
-    sec = parse_detection({"pixel_size_um": 1.8, "robot_min_score": 0.5, "sphere_contrast_scale": 0.4,
-                           "apparent_size_range": [0.95, 1.05], "expected_robots": 3, "robot_sources": "edges"})
+    sec = parse_detection(
+        {
+            "pixel_size_um": 1.8,
+            "robot_min_score": 0.5,
+            "sphere_contrast_scale": 0.4,
+            "apparent_size_range": [0.95, 1.05],
+            "expected_robots": 3,
+            "robot_sources": "edges",
+        }
+    )
     p = sec.params
     assert p.robots.pixel_size_um == 1.8 and p.spheres.pixel_size_um == 1.8
     assert p.edges.min_score == 0.5 and p.edges.size_range == (0.95, 1.05)
@@ -112,8 +120,10 @@ def test_detect_tune_writes_a_section_the_detector_reads(tmp_path, capsys):
     f1, c1, _ = _small_frame(31, look, tmp_path)
     f2, c2, truth = _small_frame(32, look, tmp_path)
     out = tmp_path / "detection.toml"
-    assert main(["detect", "tune", str(f1), str(f2), "--labels", str(c1), str(c2), "--out", str(out),
-                 "--robots", "2"]) == 0
+    assert (
+        main(["detect", "tune", str(f1), str(f2), "--labels", str(c1), str(c2), "--out", str(out), "--robots", "2"])
+        == 0
+    )
     text = capsys.readouterr().out
     rows = {line.split("|")[1].strip(): line for line in text.splitlines() if line.startswith("| ")}
     f1s = {c: tuple(float(v) for v in rows[c].split("|")[2:4]) for c in ("robot", "sphere", "debris")}

@@ -95,4 +95,3 @@ def test_robots_with_centre_outside_the_image_are_found_and_debris_is_not():
         assert math.hypot(r.x - t["x"], r.y - t["y"]) < (2.0 if t["cut_by_border"] else 1.5)
     assert sum(r.cut_by_border for r in det.robots) == 2
     assert min(r.x for r in det.robots) < 0 and min(r.y for r in det.robots) < 0
-

@@ -33,8 +33,11 @@ def test_free_spheres_found_precisely(scene):
 
 def test_spheres_in_chambers_found(scene):
     _, truth, det, _ = scene
-    carried = [t for t in truth["targets"] if min(math.hypot(t["x"] - a, t["y"] - b)
-                                                  for a, b in [(500, 500), (500, 1200)]) < 30]
+    carried = [
+        t
+        for t in truth["targets"]
+        if min(math.hypot(t["x"] - a, t["y"] - b) for a, b in [(500, 500), (500, 1200)]) < 30
+    ]
     assert len(carried) == 2
     for t in carried:
         assert _found(det.targets, t["x"], t["y"])
@@ -82,14 +85,17 @@ def test_occupancy_grid_blocks_debris_cells(scene):
     assert not grid.blocked[grid.cell_of(xu, yu)]
 
 
-@pytest.mark.parametrize("bad, message", [
-    (np.zeros((100, 100), np.int32), "dtype"),
-    (np.zeros((100, 100, 3), np.uint16), "2-D"),
-    (np.full((100, 100), 7, np.uint16), "empty"),
-    (np.zeros((10, 10), np.uint16) + np.eye(10, dtype=np.uint16), "too small"),
-    (np.where(np.eye(100) > 0, np.nan, 1.0), "NaN"),
-    ([[1, 2], [3, 4]], "numpy array"),
-])
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        (np.zeros((100, 100), np.int32), "dtype"),
+        (np.zeros((100, 100, 3), np.uint16), "2-D"),
+        (np.full((100, 100), 7, np.uint16), "empty"),
+        (np.zeros((10, 10), np.uint16) + np.eye(10, dtype=np.uint16), "too small"),
+        (np.where(np.eye(100) > 0, np.nan, 1.0), "NaN"),
+        ([[1, 2], [3, 4]], "numpy array"),
+    ],
+)
 def test_validate_frame_rejects_bad_input(bad, message):
     with pytest.raises(FrameError, match=message):
         validate_frame(bad)

@@ -23,11 +23,28 @@ from oetdm.sim.render import Renderer  # noqa: E402
 
 LOOKS = {
     # core darker than the substrate but brighter than the ring, 8-bit (draw 8000)
-    "donut_8bit": replace(PAPER, name="donut_8bit", sphere_core=0.5, sphere_ring=0.79, sphere_defocus_um=0.13,
-                          psf_sigma_px=1.33, bit_depth=8, exposure=0.62, read_noise_e=2.8),
+    "donut_8bit": replace(
+        PAPER,
+        name="donut_8bit",
+        sphere_core=0.5,
+        sphere_ring=0.79,
+        sphere_defocus_um=0.13,
+        psf_sigma_px=1.33,
+        bit_depth=8,
+        exposure=0.62,
+        read_noise_e=2.8,
+    ),
     # weak core and ring blurred into one shallow disc, 16-bit (draw 8010)
-    "faint_disc": replace(PAPER, name="faint_disc", sphere_core=0.36, sphere_ring=0.36, sphere_defocus_um=0.08,
-                          psf_sigma_px=1.96, exposure=0.67, read_noise_e=5.9),
+    "faint_disc": replace(
+        PAPER,
+        name="faint_disc",
+        sphere_core=0.36,
+        sphere_ring=0.36,
+        sphere_defocus_um=0.08,
+        psf_sigma_px=1.96,
+        exposure=0.67,
+        read_noise_e=5.9,
+    ),
 }
 
 
@@ -59,8 +76,12 @@ def test_a_blurred_speck_is_point_like_and_a_sphere_is_not():
     """Radial profiles (bins 0-0.25, ... R): a speck darkest at its centre, a bright
     glint, a ringed sphere and a defocused sphere with a flat core."""
     p = PopulationSphereParams()
-    prof = np.array([[-0.31, -0.29, -0.24, -0.18, -0.12, -0.08, -0.05, -0.03, -0.02, -0.01],
-                     [0.16, 0.15, 0.12, 0.09, 0.06, 0.04, 0.02, 0.01, 0.0, 0.0],
-                     [0.20, 0.0, -0.26, -0.36, -0.24, -0.09, 0.01, 0.02, 0.01, 0.0],
-                     [-0.24, -0.24, -0.24, -0.23, -0.21, -0.17, -0.12, -0.07, -0.03, -0.01]])
+    prof = np.array(
+        [
+            [-0.31, -0.29, -0.24, -0.18, -0.12, -0.08, -0.05, -0.03, -0.02, -0.01],
+            [0.16, 0.15, 0.12, 0.09, 0.06, 0.04, 0.02, 0.01, 0.0, 0.0],
+            [0.20, 0.0, -0.26, -0.36, -0.24, -0.09, 0.01, 0.02, 0.01, 0.0],
+            [-0.24, -0.24, -0.24, -0.23, -0.21, -0.17, -0.12, -0.07, -0.03, -0.01],
+        ]
+    )
     assert point_like(prof, p).tolist() == [True, True, False, False]

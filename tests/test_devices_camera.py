@@ -24,8 +24,14 @@ SIM_CFG = Path(devices.__file__).parent / "data" / "sim_camera.cfg"
 @pytest.fixture
 def scene() -> World:
     """A robot and two spheres in the field of view, and a trap lit under the robot."""
-    w = World(Layout(robots=[(2200.0, 3100.0, 0.4)], spheres=[(2600.0, 3000.0), (1800.0, 3500.0)],
-                     stage_offset_um=(1000.0, 2000.0)), seed=7)
+    w = World(
+        Layout(
+            robots=[(2200.0, 3100.0, 0.4)],
+            spheres=[(2600.0, 3000.0), (1800.0, 3500.0)],
+            stage_offset_um=(1000.0, 2000.0),
+        ),
+        seed=7,
+    )
     img = np.zeros(w.params.optics.dmd_shape, np.uint8)
     img[300:360, 500:560] = 255
     w.show(img)

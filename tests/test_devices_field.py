@@ -52,8 +52,7 @@ async def test_unplug_is_a_disconnect_and_the_driver_reopens():
 
 @pytest.mark.filterwarnings("ignore:read string doesn't end")
 async def test_a_missing_instrument_gives_a_clear_error():
-    fg = U2761A(U2761ASettings(resource="USB0::0x0957::0x3C18::NOPE::0::INSTR",
-                               visa_library=f"{SIM_YAML}@sim"))
+    fg = U2761A(U2761ASettings(resource="USB0::0x0957::0x3C18::NOPE::0::INSTR", visa_library=f"{SIM_YAML}@sim"))
     with pytest.raises(DeviceError, match="not a U2761A|cannot open U2761A"):
         await fg.open()
     assert not fg.health().connected

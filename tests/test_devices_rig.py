@@ -26,18 +26,21 @@ def test_the_example_config_is_valid_and_names_real_drivers():
     assert rig.twins == {} and rig.world is None
 
 
-@pytest.mark.parametrize("table, message", [
-    ({"stage": {"url": "/dev/x", "sped": 3}}, "unknown key stage.sped"),
-    ({"stage": {"url": "/dev/x", "baud": "9600"}}, "stage.baud must be an integer, got string"),
-    ({"stage": {"url": "/dev/x", "speed_percent": 150}}, r"stage.speed_percent = 150 is out of range \[1, 100\]"),
-    ({"stage": {"url": "/dev/x", "travel_um": [0, 1, 2]}}, "stage.travel_um must have 4 elements"),
-    ({"camera": {"exposure_ms": 0}}, r"camera.exposure_ms = 0.0 is out of range \(0, 10000\]"),
-    ({"projector": {"fullscreen": 1}}, "projector.fullscreen must be a boolean"),
-    ({"field": {"amplitude_vpp": 45.0}}, r"\[field\] amplitude_vpp must be in \(0, 30.0\]"),
-    ({"rig": {"gl": "vulkan"}}, "rig.gl = 'vulkan' is not one of"),
-    ({"cameras": {}}, r"unknown section \[cameras\]"),
-    ({}, "stage.url is required"),
-])
+@pytest.mark.parametrize(
+    "table, message",
+    [
+        ({"stage": {"url": "/dev/x", "sped": 3}}, "unknown key stage.sped"),
+        ({"stage": {"url": "/dev/x", "baud": "9600"}}, "stage.baud must be an integer, got string"),
+        ({"stage": {"url": "/dev/x", "speed_percent": 150}}, r"stage.speed_percent = 150 is out of range \[1, 100\]"),
+        ({"stage": {"url": "/dev/x", "travel_um": [0, 1, 2]}}, "stage.travel_um must have 4 elements"),
+        ({"camera": {"exposure_ms": 0}}, r"camera.exposure_ms = 0.0 is out of range \(0, 10000\]"),
+        ({"projector": {"fullscreen": 1}}, "projector.fullscreen must be a boolean"),
+        ({"field": {"amplitude_vpp": 45.0}}, r"\[field\] amplitude_vpp must be in \(0, 30.0\]"),
+        ({"rig": {"gl": "vulkan"}}, "rig.gl = 'vulkan' is not one of"),
+        ({"cameras": {}}, r"unknown section \[cameras\]"),
+        ({}, "stage.url is required"),
+    ],
+)
 def test_bad_configs_are_refused_with_the_key_named(table, message):
     data = {"camera": {"config_file": "a.cfg"}, **table}
     if "stage" not in data and table:
@@ -48,7 +51,7 @@ def test_bad_configs_are_refused_with_the_key_named(table, message):
 
 def test_every_problem_is_reported_at_once(tmp_path):
     p = tmp_path / "bad.toml"
-    p.write_text('[stage]\nbaud = 1\nfoo = 2\n[camera]\nbinning = 0\n')
+    p.write_text("[stage]\nbaud = 1\nfoo = 2\n[camera]\nbinning = 0\n")
     with pytest.raises(RigConfigError) as info:
         load_rig_config(p)
     text = str(info.value)

@@ -18,8 +18,13 @@ TWIN = ProScanTwinSettings(full_speed_um_s=10_000.0, full_accel_um_s2=100_000.0)
 
 
 def driver_for(twin: ProScanTwin, **kw) -> ProScanStage:
-    s = ProScanSettings(url=twin.url, full_speed_um_s=TWIN.full_speed_um_s,
-                        full_accel_um_s2=TWIN.full_accel_um_s2, reply_timeout_s=0.3, **kw)
+    s = ProScanSettings(
+        url=twin.url,
+        full_speed_um_s=TWIN.full_speed_um_s,
+        full_accel_um_s2=TWIN.full_accel_um_s2,
+        reply_timeout_s=0.3,
+        **kw,
+    )
     return ProScanStage(s, simulated=True)
 
 
@@ -156,9 +161,11 @@ async def test_silence_during_a_move_times_out_by_the_move_size(pty_twin, world)
         x, y = world.stage_offset_um
         limit = stage.move_timeout_s(2000.0)
         async with anyio.create_task_group() as tg:
+
             async def go_quiet():
                 await anyio.sleep(0.1)
                 pty_twin.faults.inject("silence")
+
             tg.start_soon(go_quiet)
             t0 = time.monotonic()
             with pytest.raises(DeviceTimeout):
@@ -173,9 +180,11 @@ async def test_garbage_instead_of_the_end_of_move(pty_twin, world):
         x, y = world.stage_offset_um
         await stage.position_um()
         async with anyio.create_task_group() as tg:
+
             async def spoil():
                 await anyio.sleep(0.05)
                 pty_twin.faults.inject("garbage", times=1)
+
             tg.start_soon(spoil)
             with pytest.raises(DeviceProtocolError):
                 await stage.move_to((x + 1000.0, y))
@@ -186,9 +195,11 @@ async def test_unplug_mid_move_is_a_disconnect_not_a_hang(twin, world):
     async with driver_for(twin, speed_percent=20) as stage:
         x, y = world.stage_offset_um
         async with anyio.create_task_group() as tg:
+
             async def pull():
                 await anyio.sleep(0.1)
                 twin.faults.inject("unplug")
+
             tg.start_soon(pull)
             t0 = time.monotonic()
             with pytest.raises(DeviceDisconnected):
@@ -215,10 +226,12 @@ async def test_stop_mid_move_brakes_and_reports(pty_twin, world):
     async with driver_for(pty_twin, speed_percent=10) as stage:
         x, y = world.stage_offset_um
         async with anyio.create_task_group() as tg:
+
             async def brake():
                 await anyio.sleep(0.2)
                 pty_twin.faults.clear()
                 pty_twin._stop_motion(True)  # the hand-held joystick's stop button, on the controller
+
             tg.start_soon(brake)
             reached = await stage.move_to((x + 3000.0, y))  # the move's "R" comes after braking
         assert x + 100 < reached[0] < x + 500

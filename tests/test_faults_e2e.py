@@ -56,8 +56,13 @@ for r in replies:
 
 
 def _ready_client(svc: ServiceThread) -> subprocess.Popen:
-    p = subprocess.Popen([sys.executable, "-c", CLIENT, f"tcp/127.0.0.1:{svc.port}", f"oetdm/{svc.rig_name}"],
-                         cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [sys.executable, "-c", CLIENT, f"tcp/127.0.0.1:{svc.port}", f"oetdm/{svc.rig_name}"],
+        cwd=ROOT,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     assert p.stdout.readline().strip() == "ready"
     return p
 
@@ -103,8 +108,10 @@ def test_a_client_killed_mid_command_leaves_the_daemon_serving(tmp_path):
         finally:
             _kill(a)
             _kill(b)
-        print(f"\nclients killed {t_killed * 1e3:.0f} ms after detect arrived; swap still queued "
-              f"then: {b_queued}; detect still running: {a_pending}")
+        print(
+            f"\nclients killed {t_killed * 1e3:.0f} ms after detect arrived; swap still queued "
+            f"then: {b_queued}; detect still running: {a_pending}"
+        )
         assert b_queued
 
         # The daemon answers both into the void; the swap from the vanished client runs.
@@ -118,8 +125,9 @@ def test_a_client_killed_mid_command_leaves_the_daemon_serving(tmp_path):
         # More clients vanish at random moments while the run goes on.
         rng = np.random.default_rng(8)
         for _ in range(4):
-            p = subprocess.Popen(svc.client_argv("status"), cwd=ROOT,
-                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            p = subprocess.Popen(
+                svc.client_argv("status"), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+            )
             try:
                 time.sleep(float(rng.uniform(0.2, 1.5)))
             finally:
@@ -151,9 +159,23 @@ def _daemon(port: int, record_dir: Path) -> subprocess.Popen:
         text = SIM_CONFIG.read_text().replace("[camera]\n", "[camera]\ncall_timeout_s = 10.0\n", 1)
         config.write_text(text)
     return subprocess.Popen(
-        [sys.executable, "-m", "oetdm", "run", "--sim", "--config", str(config),
-         "--port", str(port), "--record-dir", str(record_dir)],
-        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        [
+            sys.executable,
+            "-m",
+            "oetdm",
+            "run",
+            "--sim",
+            "--config",
+            str(config),
+            "--port",
+            str(port),
+            "--record-dir",
+            str(record_dir),
+        ],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
 
 
 def _wait_serving(port: int, rig: str, proc: subprocess.Popen, timeout_s: float = 90) -> dict:
@@ -218,17 +240,28 @@ def test_the_daemon_sigkilled_mid_run_leaves_a_readable_recording_and_an_interru
 
 
 # ------------------------------------------------------------ planner failure
-def _fence(cx: float, cy: float, half_um: float = 260.0, thick_um: float = 12.0,
-           gap_um: float = 40.0) -> list[DebrisShape]:
+def _fence(
+    cx: float, cy: float, half_um: float = 260.0, thick_um: float = 12.0, gap_um: float = 40.0
+) -> list[DebrisShape]:
     """Bars of debris around (cx, cy), a square with a ``gap_um`` slit in one side (so the
     detector sees bars, not one filled blob): a robot fits inside, and a straight run-in to
     the sphere is clear, but no robot can get in."""
     h, t, g = half_um, thick_um, gap_um / 2
-    bars = [(-h - t, -h - t, h + t, -h), (-h - t, h, h + t, h + t),
-            (-h - t, -h, -h, h), (h, -h, h + t, -g), (h, g, h + t, h)]
-    return [DebrisShape(np.array([[cx + x0, cy + y0], [cx + x1, cy + y0], [cx + x1, cy + y1],
-                                  [cx + x0, cy + y1]], float), kind="fibre", density=0.8)
-            for x0, y0, x1, y1 in bars]
+    bars = [
+        (-h - t, -h - t, h + t, -h),
+        (-h - t, h, h + t, h + t),
+        (-h - t, -h, -h, h),
+        (h, -h, h + t, -g),
+        (h, g, h + t, h),
+    ]
+    return [
+        DebrisShape(
+            np.array([[cx + x0, cy + y0], [cx + x1, cy + y0], [cx + x1, cy + y1], [cx + x0, cy + y1]], float),
+            kind="fibre",
+            density=0.8,
+        )
+        for x0, y0, x1, y1 in bars
+    ]
 
 
 def fenced_world(seed: int = 1) -> World:
@@ -239,8 +272,10 @@ def fenced_world(seed: int = 1) -> World:
     spheres = [(cx, 4400.0), (cx, 5000.0), (cx, 5600.0)]
     debris = [d for s in spheres for d in _fence(*s)]
     assert all(math.dist(r[:2], s) > 400 for r in base.robots for s in spheres)
-    return World(Layout(robots=list(base.robots), spheres=spheres, debris=debris,
-                        stage_offset_um=base.stage_offset_um), seed=seed)
+    return World(
+        Layout(robots=list(base.robots), spheres=spheres, debris=debris, stage_offset_um=base.stage_offset_um),
+        seed=seed,
+    )
 
 
 def test_the_planner_failing_inside_a_run_holds_the_rig_with_its_reason(tmp_path):
@@ -286,8 +321,10 @@ def test_a_stage_unplugged_during_a_run_is_reported_and_the_daemon_keeps_serving
         during = svc.service.rig.health()["stage"]
         rc, reply = svc.client("status")
         assert rc == 0 and reply["ok"], reply
-        print(f"\nstage unplugged: health during the moves {during}; end state {held}; "
-              f"health after {reply['health']['stage']}")
+        print(
+            f"\nstage unplugged: health during the moves {during}; end state {held}; "
+            f"health after {reply['health']['stage']}"
+        )
         assert held["state"] == "holding", held
         assert "ProScan" in held["last_fault"]["reason"], held
         assert reply["health"]["stage"]["connected"] is False
@@ -330,8 +367,13 @@ def test_a_stage_moved_by_hand_during_a_run_holds_the_rig_until_it_is_back(tmp_p
     assert svc.error is None
 
 
-@pytest.mark.parametrize("tick_thread", [  # one fault path serves both; the second is slow
-    pytest.param(False, id="ticks-on-loop"), pytest.param(True, id="ticks-on-thread", marks=pytest.mark.slow)])
+@pytest.mark.parametrize(
+    "tick_thread",
+    [  # one fault path serves both; the second is slow
+        pytest.param(False, id="ticks-on-loop"),
+        pytest.param(True, id="ticks-on-thread", marks=pytest.mark.slow),
+    ],
+)
 def test_the_projector_window_lost_mid_run_holds_and_the_run_goes_on_after_resume(tmp_path, tick_thread):
     """The display goes away mid-transport: every trap is frozen, the rig holds with the
     projector named, resume is refused while it is gone; once the window is back the

@@ -13,25 +13,31 @@ from oetdm.daemon.requests import VERBS
 from oetdm.daemon.state import State, StateMachine
 
 json_values = st.recursive(
-    st.none() | st.booleans() | st.integers(-10**12, 10**12) | st.floats(allow_nan=False)
-    | st.text(max_size=40),
+    st.none() | st.booleans() | st.integers(-(10**12), 10**12) | st.floats(allow_nan=False) | st.text(max_size=40),
     lambda inner: st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=12), inner, max_size=5),
-    max_leaves=20)
-field_names = st.sampled_from(["robots", "seed", "speed_um_s", "depots", "targets", "near", "reason", "set",
-                               "x", "", "robots ", "SPEED"]) | st.text(max_size=12)
+    max_leaves=20,
+)
+field_names = st.sampled_from(
+    ["robots", "seed", "speed_um_s", "depots", "targets", "near", "reason", "set", "x", "", "robots ", "SPEED"]
+) | st.text(max_size=12)
 payload_objects = st.dictionaries(field_names, json_values, max_size=6)
-raw_payloads = (payload_objects.map(lambda d: json.dumps(d).encode())
-                | json_values.map(lambda v: json.dumps(v).encode())
-                | st.binary(max_size=200))
+raw_payloads = (
+    payload_objects.map(lambda d: json.dumps(d).encode())
+    | json_values.map(lambda v: json.dumps(v).encode())
+    | st.binary(max_size=200)
+)
 verbs = st.sampled_from(VERBS) | st.text(max_size=15)
 states = st.sampled_from([State.IDLE, State.RUNNING, State.PAUSED, State.HOLDING])
 
 
 def machine_in(state: State) -> StateMachine:
     sm = StateMachine()
-    path = {State.IDLE: [], State.RUNNING: [State.DETECTING, State.PLANNING, State.RUNNING],
-            State.PAUSED: [State.DETECTING, State.PLANNING, State.RUNNING, State.PAUSED],
-            State.HOLDING: [State.HOLDING]}[state]
+    path = {
+        State.IDLE: [],
+        State.RUNNING: [State.DETECTING, State.PLANNING, State.RUNNING],
+        State.PAUSED: [State.DETECTING, State.PLANNING, State.RUNNING, State.PAUSED],
+        State.HOLDING: [State.HOLDING],
+    }[state]
     for n, s in enumerate(path):
         kw = {"run_id": "r1"} if n == 0 and s is not State.HOLDING else {}
         if s is State.RUNNING:

@@ -21,8 +21,17 @@ from oetdm.sim.harvest import (
 )
 from oetdm.sim.tissue.model import load_default_model
 
-TINY = StudySettings(device_um=4000.0, resolution_um=10.0, dilutions=(1.0, 0.02), robots=(1, 3), environments=1,
-                     min_targets=6, max_targets=6, plan_time_limit_s=1.0, cvrp_time_limit_s=0.1)
+TINY = StudySettings(
+    device_um=4000.0,
+    resolution_um=10.0,
+    dilutions=(1.0, 0.02),
+    robots=(1, 3),
+    environments=1,
+    min_targets=6,
+    max_targets=6,
+    plan_time_limit_s=1.0,
+    cvrp_time_limit_s=0.1,
+)
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +46,7 @@ def test_environment_has_clear_start_square_and_targets():
     env = build_environment(load_default_model(), TINY, 1.0, 0)
     n = env.blocked.shape[0]
     half = int(TINY.start_square_um / TINY.resolution_um / 2)
-    assert not env.blocked[n // 2 - half:n // 2 + half, n // 2 - half:n // 2 + half].any()
+    assert not env.blocked[n // 2 - half : n // 2 + half, n // 2 - half : n // 2 + half].any()
     assert len(env.targets) == 6
     dense, sparse = env.free_space, build_environment(load_default_model(), TINY, 0.02, 0).free_space
     assert dense < 0.1 < 0.8 < sparse
@@ -56,7 +65,7 @@ def test_journeys_have_known_outcomes_and_success_falls_with_density(study):
 
 def test_plot_shows_the_rates_of_the_csv(study):
     _, path = study
-    with path.open() as fh:                                   # recompute independently from the CSV
+    with path.open() as fh:  # recompute independently from the CSV
         rows = list(csv.DictReader(fh))
     n, ok, free = Counter(), Counter(), {}
     fails = defaultdict(Counter)
@@ -87,7 +96,7 @@ def test_process_pool_gives_the_same_journeys(study):
     small = replace(TINY, dilutions=(0.02,))
     pooled = run_sweep(load_default_model(), small, workers=2, progress=False)
 
-    def numbers(js):                                     # everything but the wall time
+    def numbers(js):  # everything but the wall time
         return [{k: v for k, v in asdict(j).items() if k != "plan_s"} for j in js]
 
     assert numbers(pooled) == numbers([j for j in journeys if j.dilution == 0.02])
@@ -112,4 +121,4 @@ def test_cli_bad_inputs_exit_2(tmp_path, capsys):
     assert "--capacity must be at least 1" in capsys.readouterr().err
     assert main(["sim", "harvest", "--out", str(tmp_path), "--cvrp-solutions", "0"]) == 2
     assert "--cvrp-solutions" in capsys.readouterr().err
-    assert not any(tmp_path.iterdir())                   # bad input writes nothing
+    assert not any(tmp_path.iterdir())  # bad input writes nothing

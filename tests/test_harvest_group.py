@@ -22,13 +22,14 @@ def _environment(s, targets, walls=()):
     labels = np.zeros((n, n), np.int32)
     for k, (x, y) in enumerate(targets, start=1):
         i, j = int(y / s.resolution_um), int(x / s.resolution_um)
-        labels[i - 1:i + 1, j - 1:j + 1] = k
+        labels[i - 1 : i + 1, j - 1 : j + 1] = k
     blocked = labels > 0
     res = s.resolution_um
     for x0, y0, x1, y1 in walls:
-        blocked[int(y0 / res):int(y1 / res), int(x0 / res):int(x1 / res)] = True
-    return Environment(labels, blocked, np.array(targets, float), np.arange(1, len(targets) + 1), 1.0,
-                       ndi.find_objects(labels))
+        blocked[int(y0 / res) : int(y1 / res), int(x0 / res) : int(x1 / res)] = True
+    return Environment(
+        labels, blocked, np.array(targets, float), np.arange(1, len(targets) + 1), 1.0, ndi.find_objects(labels)
+    )
 
 
 def _by_round(journeys):
@@ -42,8 +43,17 @@ def _by_round(journeys):
 def open_run():
     """Three robots, nine targets spread over more than one view, Q = 2."""
     s = replace(S, capacity=2)
-    targets = [(1200.0, 1200.0), (1500.0, 900.0), (900.0, 1600.0), (4800.0, 4700.0), (5100.0, 5000.0),
-               (4600.0, 5200.0), (5200.0, 1000.0), (4900.0, 800.0), (3000.0, 3600.0)]
+    targets = [
+        (1200.0, 1200.0),
+        (1500.0, 900.0),
+        (900.0, 1600.0),
+        (4800.0, 4700.0),
+        (5100.0, 5000.0),
+        (4600.0, 5200.0),
+        (5200.0, 1000.0),
+        (4900.0, 800.0),
+        (3000.0, 3600.0),
+    ]
     run = GroupRun(s, _environment(s, targets), Task(1.0, 0, 3))
     return s, run, run.run()
 
@@ -52,9 +62,9 @@ def test_every_round_plans_the_whole_group_in_one_view(open_run):
     s, run, journeys = open_run
     half = s.field_of_view_um / 2
     for _rnd, js in _by_round(journeys).items():
-        assert len({(j.fov_x, j.fov_y) for j in js}) == 1               # one view per round
+        assert len({(j.fov_x, j.fov_y) for j in js}) == 1  # one view per round
         if js[0].kind != "return":
-            assert sorted(j.robot for j in js) == [0, 1, 2]              # every robot counted
+            assert sorted(j.robot for j in js) == [0, 1, 2]  # every robot counted
         for j in js:
             if j.outcome == "success":
                 for x, y in ((j.start_x, j.start_y), (j.goal_x, j.goal_y)):
@@ -80,10 +90,10 @@ def test_robots_start_where_the_last_round_left_them(open_run):
 def test_trips_carry_several_targets_up_to_the_capacity(open_run):
     s, run, journeys = open_run
     loads = [j.load for j in journeys]
-    assert max(loads) == s.capacity                  # some robot carried two at once
+    assert max(loads) == s.capacity  # some robot carried two at once
     assert all(0 <= k <= s.capacity for k in loads)
     collected = sum(j.kind == "target" and j.outcome == "success" for j in journeys)
-    assert run.delivered == collected                # everything collected was brought back
+    assert run.delivered == collected  # everything collected was brought back
 
 
 def test_a_robot_that_cannot_follow_is_out_of_view_and_the_others_go_on():
@@ -92,13 +102,17 @@ def test_a_robot_that_cannot_follow_is_out_of_view_and_the_others_go_on():
     c = s.device_um / 2
     d = 3 * s.robot_radius_um
     box = (c + d - 150, c - 150, c + d + 150, c + 150)
-    walls = [(box[0], box[1], box[2], box[1] + 20), (box[0], box[3] - 20, box[2], box[3]),
-             (box[0], box[1], box[0] + 20, box[3]), (box[2] - 20, box[1], box[2], box[3])]
+    walls = [
+        (box[0], box[1], box[2], box[1] + 20),
+        (box[0], box[3] - 20, box[2], box[3]),
+        (box[0], box[1], box[0] + 20, box[3]),
+        (box[2] - 20, box[1], box[2], box[3]),
+    ]
     targets = [(7300.0, 7300.0), (7100.0, 7500.0)]
     run = GroupRun(s, _environment(s, targets, walls), Task(1.0, 0, 2))
     journeys = run.run()
     mine = [j for j in journeys if j.robot == 1]
-    assert {j.outcome for j in mine} - {"success"}                    # it never got out
+    assert {j.outcome for j in mine} - {"success"}  # it never got out
     assert any(j.outcome == "out_of_view" for j in mine)
     away = [j for j in mine if j.outcome == "out_of_view"][0]
     assert "outside the field of view" in away.detail and "µm" in away.detail
@@ -118,8 +132,9 @@ def test_invalid_goals_are_told_in_device_micrometres():
 
 
 def test_the_same_row_gives_the_same_numbers_twice():
-    s = StudySettings(device_um=4000.0, resolution_um=10.0, min_targets=8, max_targets=8, plan_time_limit_s=30.0,
-                      cvrp_solutions=20)
+    s = StudySettings(
+        device_um=4000.0, resolution_um=10.0, min_targets=8, max_targets=8, plan_time_limit_s=30.0, cvrp_solutions=20
+    )
     import json
 
     model_json = json.dumps(load_default_model().to_json())

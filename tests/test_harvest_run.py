@@ -112,7 +112,7 @@ def test_harvest_over_zenoh_brings_every_reachable_target_to_the_depot_in_rounds
         assert math.dist(final, task.drop) < 15.0, (task, report.tasks)
         assert math.dist(task.drop, depot) < 600.0
     drops = [t.drop for t in report.tasks]
-    assert min(math.dist(a, b) for i, a in enumerate(drops) for b in drops[i + 1:]) > 150.0
+    assert min(math.dist(a, b) for i, a in enumerate(drops) for b in drops[i + 1 :]) > 150.0
     assert seen.count(("running", "collect")) == report.rounds, seen
     # Never debris or the device's edge. Robots may brush each other near a crowded depot
     # when one lags its trap (seen once in four runs; an open item of the harvest).
@@ -177,11 +177,10 @@ def test_depot_slots_keep_clear_of_what_is_there_and_of_each_other():
     for p in slots:
         assert math.dist(p, (1000.0, 1000.0)) >= 165.0
         i, j = occ.cell_of(*p)
-        assert not occ.blocked[max(i - 21, 0):i + 22, max(j - 21, 0):j + 22].any()
-    assert min(math.dist(a, b) for i, a in enumerate(slots) for b in slots[i + 1:]) >= 230.0
+        assert not occ.blocked[max(i - 21, 0) : i + 22, max(j - 21, 0) : j + 22].any()
+    assert min(math.dist(a, b) for i, a in enumerate(slots) for b in slots[i + 1 :]) >= 230.0
     with pytest.raises(MissionError, match="free release points"):
-        depot_slots((1000.0, 1000.0), 3, there, occ, (0.0, 0.0, 2000.0, 2000.0), 100.0, 230.0,
-                    max_distance_um=200.0)
+        depot_slots((1000.0, 1000.0), 3, there, occ, (0.0, 0.0, 2000.0, 2000.0), 100.0, 230.0, max_distance_um=200.0)
 
 
 def test_a_round_takes_targets_robots_can_sit_on_at_once():

@@ -21,8 +21,10 @@ def rss_mib() -> float:
     raise RuntimeError("no VmRSS")
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux") or not ctypes.util.find_library("c"),
-                    reason="glibc's malloc_trim is Linux only")
+@pytest.mark.skipif(
+    not sys.platform.startswith("linux") or not ctypes.util.find_library("c"),
+    reason="glibc's malloc_trim is Linux only",
+)
 def test_freed_frames_kept_by_the_heap_are_handed_back():
     frame = (2048, 2048)  # uint16: 8 MiB, as the camera's
     first = np.ones(frame, np.uint16)  # mmapped; freeing it raises glibc's mmap threshold

@@ -17,8 +17,7 @@ A = PARAMS.sphere.radius_um
 
 
 def _signed_dist(poly: np.ndarray, xy) -> float:
-    return cv2.pointPolygonTest(poly.astype(np.float32).reshape(-1, 1, 2),
-                                (float(xy[0]), float(xy[1])), True)
+    return cv2.pointPolygonTest(poly.astype(np.float32).reshape(-1, 1, 2), (float(xy[0]), float(xy[1])), True)
 
 
 @pytest.fixture(scope="module")
@@ -84,8 +83,17 @@ def test_debris_spread_beyond_the_field(busy):
 
 def test_test_case_options():
     shape = PARAMS.robot.shape
-    lay = random_layout(4, 3, 10, "none", sphere_pairs=1, chamber_spheres=2,
-                        fibre_across_robot=True, robot_cut_by_border=True, debris_touching_robots=2)
+    lay = random_layout(
+        4,
+        3,
+        10,
+        "none",
+        sphere_pairs=1,
+        chamber_spheres=2,
+        fibre_across_robot=True,
+        robot_cut_by_border=True,
+        debris_touching_robots=2,
+    )
     assert len(lay.robots) == 4 and len(lay.spheres) == 10
     rx, ry, th = lay.robots[0]
     c, s = math.cos(th), math.sin(th)

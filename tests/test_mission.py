@@ -55,16 +55,18 @@ def swap_in_world(seed: int):
 
 def execute(world: World, stages, robots, stop_after: str | None = None) -> None:
     """Carry the stages out tick by tick at 60 Hz through the ground-truth optics."""
-    p = PatternPainter(world.params.optics.dmd_shape, world.optics.camera_to_dmd, world.camera,
-                       world.params.robot.shape)
+    p = PatternPainter(
+        world.params.optics.dmd_shape, world.optics.camera_to_dmd, world.camera, world.params.robot.shape
+    )
     world.show(p.paint([robots[k] for k in sorted(robots)]))
     world.advance(0.5)
     for st in stages:
         tau = 0.0
         while tau < st.duration_s + st.settle_s:
             poses = [st.tracks[k].pose_at(tau) for k in sorted(st.tracks)]
-            annuli = list(st.hold_always) + [pt for k, pt in st.hold_until_arrival.items()
-                                              if tau < st.tracks[k].duration_s]
+            annuli = list(st.hold_always) + [
+                pt for k, pt in st.hold_until_arrival.items() if tau < st.tracks[k].duration_s
+            ]
             world.show(p.paint(poses, annuli))
             world.advance(1 / 60, 0.01)
             tau += 1 / 60
@@ -95,7 +97,7 @@ def test_stages_hold_speed_and_the_approach_faces_the_target():
         assert v.max() <= 65.0 * 1.001
         # The heading is constant once the robot moves, and points along the last leg.
         moving = np.flatnonzero(v > 1e-6)
-        assert np.ptp(rows[moving[0]:, 3]) < 1e-9
+        assert np.ptp(rows[moving[0] :, 3]) < 1e-9
         x, y, th = track.pose_at(track.duration_s - 1.0)
         towards = math.atan2(t.pick[1] - y, t.pick[0] - x)
         assert abs((towards - th + math.pi) % (2 * math.pi) - math.pi) < 1e-6
@@ -106,7 +108,7 @@ def test_chosen_targets_are_far_enough_apart_for_robots_to_sit_on_all():
     targets = [(1050.0, 1000.0), (1100.0, 1000.0), (1650.0, 1300.0), (2250.0, 1300.0), (1300.0, 1500.0)]
     tasks = choose_swap(robots, targets, list(range(len(targets))), 230.0)
     picks = [t.pick for t in tasks]
-    assert all(math.dist(a, b) >= 230.0 for i, a in enumerate(picks) for b in picks[i + 1:])
+    assert all(math.dist(a, b) >= 230.0 for i, a in enumerate(picks) for b in picks[i + 1 :])
     assert sorted(t.drop for t in tasks) == sorted(picks)  # a permutation: a swap
     assert all(t.drop != t.pick for t in tasks)
     with pytest.raises(MissionError, match="reachable targets"):
@@ -125,8 +127,9 @@ def test_targets_next_to_debris_or_the_edge_are_not_reachable():
 def test_a_target_deep_in_a_pile_has_no_run_in_and_is_not_reachable():
     occ = OccupancyGrid(np.zeros((400, 400), bool), 5.0)
     centre = (1000.0, 1000.0)
-    ring = [(centre[0] + 150 * math.cos(a), centre[1] + 150 * math.sin(a))
-            for a in np.arange(6) * math.pi / 3]  # a depot's hexagonal pile, 150 µm apart
+    ring = [
+        (centre[0] + 150 * math.cos(a), centre[1] + 150 * math.sin(a)) for a in np.arange(6) * math.pi / 3
+    ]  # a depot's hexagonal pile, 150 µm apart
     targets = [centre] + ring
     area = (0.0, 0.0, 2000.0, 2000.0)
     assert 0 in reachable_targets(targets, occ, 100.0, area)  # a robot fits on it...
@@ -184,8 +187,7 @@ def pressed_pair(gap_um: float, blocked: np.ndarray | None = None):
     r = 100.0
     occ = OccupancyGrid(np.zeros((600, 600), bool) if blocked is None else blocked, RES)
     robots = {0: (1000.0, 1000.0, 0.0), 1: (1000.0 + 2 * r + gap_um, 1000.0, 0.0)}
-    tasks = [SwapTask(0, 0, (600.0, 1500.0), (600.0, 2200.0)),
-             SwapTask(1, 1, (1900.0, 1500.0), (1900.0, 2200.0))]
+    tasks = [SwapTask(0, 0, (600.0, 1500.0), (600.0, 2200.0)), SwapTask(1, 1, (1900.0, 1500.0), (1900.0, 2200.0))]
     return robots, tasks, occ, (0.0, 0.0, 3000.0, 3000.0), r
 
 
@@ -200,7 +202,7 @@ def test_robots_pressed_together_first_step_straight_apart():
     gaps = [centre_gap(collect, t, r) for t in np.linspace(0.0, collect.duration_s, 400)]
     assert gaps[0] == pytest.approx(-1.0)
     first_clear = next(i for i, g in enumerate(gaps) if g >= 0.0)
-    assert all(b >= a - 1e-9 for a, b in zip(gaps[:first_clear], gaps[1:first_clear + 1]))
+    assert all(b >= a - 1e-9 for a, b in zip(gaps[:first_clear], gaps[1 : first_clear + 1]))
     assert min(gaps[first_clear:]) >= 0.0
     apart = moved_apart({k: p[:2] for k, p in robots.items()}, r, 20.0, occ.blocked, occ, area)
     assert math.dist(apart[0], apart[1]) == pytest.approx(2 * r + 20.0)
@@ -263,8 +265,15 @@ def test_run_ins_together_never_bring_two_robots_closer_than_touching():
     # in the open, three robots near each other: every pair of run-ins keeps them apart
     occ = OccupancyGrid(np.zeros((400, 400), bool), RES)
     ends = {0: (1000.0, 1000.0), 1: (1240.0, 1000.0), 2: (1120.0, 1220.0)}
-    chosen = _approach_points(ends, 130.0, occ.blocked, occ, 100.0, (0, 0, 2000, 2000),
-                              starts={0: (1400.0, 1000.0), 1: (800.0, 1000.0), 2: (1120.0, 700.0)})
+    chosen = _approach_points(
+        ends,
+        130.0,
+        occ.blocked,
+        occ,
+        100.0,
+        (0, 0, 2000, 2000),
+        starts={0: (1400.0, 1000.0), 1: (800.0, 1000.0), 2: (1120.0, 700.0)},
+    )
     for i in ends:
         for j in ends:
             if i < j:
@@ -278,10 +287,11 @@ def test_a_collect_again_leaves_the_robots_that_still_carry_standing_in_the_way(
     r = 100.0
     occ = OccupancyGrid(np.zeros((600, 600), bool), RES)
     robots = {0: (1500.0, 1500.0, 0.3), 1: (1500.0, 1250.0, 0.0)}
-    tasks = [SwapTask(0, 0, (1500.0, 1500.0), (600.0, 2200.0)),   # robot 0's pick: where it stands
-             SwapTask(1, 1, (1500.0, 1800.0), (2400.0, 2200.0))]  # robot 1's target: beyond robot 0
-    collect, transport, release = plan_swap(robots, tasks, [], occ, (0.0, 0.0, 3000.0, 3000.0), r, 5.0,
-                                            carrying={0})
+    tasks = [
+        SwapTask(0, 0, (1500.0, 1500.0), (600.0, 2200.0)),  # robot 0's pick: where it stands
+        SwapTask(1, 1, (1500.0, 1800.0), (2400.0, 2200.0)),
+    ]  # robot 1's target: beyond robot 0
+    collect, transport, release = plan_swap(robots, tasks, [], occ, (0.0, 0.0, 3000.0, 3000.0), r, 5.0, carrying={0})
     assert set(collect.tracks) == {0, 1} and set(collect.hold_until_arrival) == {1}
     for t in np.linspace(0.0, collect.duration_s, 200):
         assert collect.tracks[0].pose_at(t) == pytest.approx(robots[0])

@@ -44,8 +44,7 @@ def test_messages_reach_an_abstract_socket(abstract_socket):
     assert n.stopping()
     assert n.watchdog()
     n.close()
-    assert received(rx) == ["READY=1\nSTATUS=detecting robots", "STATUS=run r1: collect",
-                            "STOPPING=1", "WATCHDOG=1"]
+    assert received(rx) == ["READY=1\nSTATUS=detecting robots", "STATUS=run r1: collect", "STOPPING=1", "WATCHDOG=1"]
 
 
 def test_messages_reach_a_path_socket(tmp_path):
@@ -69,8 +68,12 @@ def test_without_notify_socket_everything_is_a_no_op(tmp_path):
 
 def test_watchdog_interval_is_half_of_watchdog_usec_and_honours_watchdog_pid():
     assert Notifier({"NOTIFY_SOCKET": "@x", "WATCHDOG_USEC": "4000000"}).watchdog_interval_s == 2.0
-    assert Notifier({"NOTIFY_SOCKET": "@x", "WATCHDOG_USEC": "1000000",
-                     "WATCHDOG_PID": str(os.getpid())}).watchdog_interval_s == 0.5
+    assert (
+        Notifier(
+            {"NOTIFY_SOCKET": "@x", "WATCHDOG_USEC": "1000000", "WATCHDOG_PID": str(os.getpid())}
+        ).watchdog_interval_s
+        == 0.5
+    )
     assert Notifier({"WATCHDOG_USEC": "1000000", "WATCHDOG_PID": "1"}).watchdog_interval_s is None
     assert Notifier({"WATCHDOG_USEC": "soon"}).watchdog_interval_s is None
 

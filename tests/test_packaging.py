@@ -56,8 +56,12 @@ def test_no_module_imports_a_room_by_its_bare_name():
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("wheel")
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(out), str(ROOT)],
-                   check=True, capture_output=True, timeout=300)
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(out), str(ROOT)],
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
     (path,) = out.glob("oetdm-*.whl")
     return path
 
@@ -75,8 +79,14 @@ def test_wheel_runs_beside_python_daemon_and_local_packages(wheel, tmp_path):
     env_dir = tmp_path / "venv"
     venv.create(env_dir, with_pip=False)
     python = env_dir / "bin" / "python"
-    site = Path(subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"],
-                               check=True, capture_output=True, text=True).stdout.strip())
+    site = Path(
+        subprocess.run(
+            [str(python), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"],
+            check=True,
+            capture_output=True,
+            text=True,
+        ).stdout.strip()
+    )
     lent = {sysconfig.get_path("purelib"), sysconfig.get_path("platlib")}
     (site / "lent_from_the_test_environment.pth").write_text("\n".join(sorted(lent)) + "\n")
     pip = [sys.executable, "-m", "pip", "--python", str(python), "install", "-q", "--no-warn-script-location"]
@@ -93,18 +103,27 @@ def test_wheel_runs_beside_python_daemon_and_local_packages(wheel, tmp_path):
         (work / name).mkdir(parents=True)
         (work / name / "__init__.py").write_text("raise ImportError('the local folder, not oetdm')\n")
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    help_ = subprocess.run([str(env_dir / "bin" / "oetdm"), "--help"], cwd=work, env=env,
-                           capture_output=True, text=True, timeout=120)
+    help_ = subprocess.run(
+        [str(env_dir / "bin" / "oetdm"), "--help"], cwd=work, env=env, capture_output=True, text=True, timeout=120
+    )
     assert help_.returncode == 0, help_.stderr
     assert "demo" in help_.stdout and "run" in help_.stdout
-    probe = ("import oetdm.daemon.cli, oetdm.devices.rig, oetdm.pipeline.detect, oetdm.sim.world;"
-             "print(*[m.__file__ for m in (oetdm.daemon.cli, oetdm.devices.rig, oetdm.pipeline.detect, oetdm.sim.world)])")
+    probe = (
+        "import oetdm.daemon.cli, oetdm.devices.rig, oetdm.pipeline.detect, oetdm.sim.world;"
+        "print(*[m.__file__ for m in (oetdm.daemon.cli, oetdm.devices.rig, oetdm.pipeline.detect, oetdm.sim.world)])"
+    )
     # -c puts the working folder first on sys.path: its own `pipeline` and `daemon` must not shadow oetdm's.
     done = subprocess.run([str(python), "-c", probe], cwd=work, env=env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert all(path.startswith(str(site / "oetdm")) for path in done.stdout.split())
     # python-daemon's `daemon` is intact beside it.
-    theirs = subprocess.run([str(python), "-c", "import daemon; print(daemon.DaemonContext.__module__, daemon.__file__)"],
-                            cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
+    theirs = subprocess.run(
+        [str(python), "-c", "import daemon; print(daemon.DaemonContext.__module__, daemon.__file__)"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert theirs.returncode == 0, theirs.stderr
     assert theirs.stdout.split()[1].startswith(str(site / "daemon"))

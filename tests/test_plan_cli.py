@@ -73,21 +73,24 @@ def test_missing_file_is_refused(tmp_path, capsys):
 
 
 def test_malformed_json_is_refused(scenario_dir, capsys):
-    (scenario_dir / "s.json").write_text("{\"map\": ")
+    (scenario_dir / "s.json").write_text('{"map": ')
     _refused(capsys, scenario_dir, "not valid JSON")
 
 
-@pytest.mark.parametrize("change, needle", [
-    (lambda d: d["map"].update(occupancy="missing.npy"), "occupancy file not found"),
-    (lambda d: d["map"].update(resolution_um=-1), "resolution_um"),
-    (lambda d: d.update(speed_um_s=0), "speed_um_s"),
-    (lambda d: d["robots"][0].update(start=[1, 2, 3]), "start must be [x, y]"),
-    (lambda d: d["robots"][1].update(id="r0"), "appears twice"),
-    (lambda d: d["robots"][0].pop("radius"), "radius"),
-    (lambda d: d.update(robots=[]), "non-empty"),
-    (lambda d: d["map"].update(disks=[[1, 2]]), "disks[0]"),
-    (lambda d: d.update(working_area=[10, 10, 5, 50]), "working_area"),
-])
+@pytest.mark.parametrize(
+    "change, needle",
+    [
+        (lambda d: d["map"].update(occupancy="missing.npy"), "occupancy file not found"),
+        (lambda d: d["map"].update(resolution_um=-1), "resolution_um"),
+        (lambda d: d.update(speed_um_s=0), "speed_um_s"),
+        (lambda d: d["robots"][0].update(start=[1, 2, 3]), "start must be [x, y]"),
+        (lambda d: d["robots"][1].update(id="r0"), "appears twice"),
+        (lambda d: d["robots"][0].pop("radius"), "radius"),
+        (lambda d: d.update(robots=[]), "non-empty"),
+        (lambda d: d["map"].update(disks=[[1, 2]]), "disks[0]"),
+        (lambda d: d.update(working_area=[10, 10, 5, 50]), "working_area"),
+    ],
+)
 def test_malformed_fields_are_refused(scenario_dir, capsys, change, needle):
     _edit(scenario_dir / "s.json", change)
     _refused(capsys, scenario_dir, needle)
@@ -95,8 +98,9 @@ def test_malformed_fields_are_refused(scenario_dir, capsys, change, needle):
 
 def test_colliding_start_and_goal_are_refused_per_robot(scenario_dir, capsys):
     def change(d):
-        d["robots"][0]["start"] = [500.0, 100.0]     # inside the wall
-        d["robots"][2]["goal"] = [250.0, 160.0]      # on the disk obstacle
+        d["robots"][0]["start"] = [500.0, 100.0]  # inside the wall
+        d["robots"][2]["goal"] = [250.0, 160.0]  # on the disk obstacle
+
     _edit(scenario_dir / "s.json", change)
     _refused(capsys, scenario_dir, "robot r0: start", "robot r2: goal", "blocked cell")
 
@@ -113,7 +117,7 @@ def test_disk_leaving_working_area_is_refused(scenario_dir, capsys):
 
 def test_unsolvable_scenario_ends_in_time_with_failed(scenario_dir, capsys):
     occ = np.load(scenario_dir / "plan_example_occupancy.npy")
-    occ[50:70, 98:102] = 1                            # close the door
+    occ[50:70, 98:102] = 1  # close the door
     np.save(scenario_dir / "plan_example_occupancy.npy", occ)
     out = scenario_dir / "plan.json"
     assert main(["plan", str(scenario_dir / "s.json"), "--out", str(out), "--time-limit", "2"]) == EXIT_PARTIAL
@@ -137,8 +141,8 @@ def test_one_unplanned_robot_gives_the_partial_exit_code(scenario_dir, capsys):
     i0, i1 = int((gy - 3 * rad) / res), int((gy + 3 * rad) / res)
     j0, j1 = int((gx - 3 * rad) / res), int((gx + 3 * rad) / res)
     ring = np.zeros_like(occ)
-    ring[max(i0, 0):i1, max(j0, 0):j1] = 1
-    ring[max(i0, 0) + 2:i1 - 2, max(j0, 0) + 2:j1 - 2] = 0     # a closed box round r2's goal
+    ring[max(i0, 0) : i1, max(j0, 0) : j1] = 1
+    ring[max(i0, 0) + 2 : i1 - 2, max(j0, 0) + 2 : j1 - 2] = 0  # a closed box round r2's goal
     np.save(scenario_dir / "plan_example_occupancy.npy", np.maximum(occ, ring))
     out = scenario_dir / "plan.json"
     code = main(["plan", str(scenario_dir / "s.json"), "--out", str(out)])

@@ -21,11 +21,13 @@ def violations(problem: GridProblem, result) -> list:
     moving = [t for t in tasks if t.id in result.paths]
     resting = [t for t in tasks if t.id in result.failed]
     paths = {k: p.points for k, p in result.paths.items()}
-    return check_plan(paths, moving, ObstacleMap(problem.blocked, 1.0), 1.0,
-                      working_area=problem.area, robots_at_rest=resting)
+    return check_plan(
+        paths, moving, ObstacleMap(problem.blocked, 1.0), 1.0, working_area=problem.area, robots_at_rest=resting
+    )
 
 
 # --- geometry kernels ---------------------------------------------------------------
+
 
 def _brute_clearance(blocked: np.ndarray) -> np.ndarray:
     h, w = blocked.shape
@@ -97,8 +99,8 @@ def test_departure_intervals_match_brute_force_including_holds():
         found, lo, hi = departure_blocked_interval(px, py, qx, qy, math.hypot(qx - px, qy - py), *seg)
         truth = _brute_departures(px, py, qx, qy, seg, tds)
         pred = (tds >= lo) & (tds <= hi) if found else np.zeros_like(truth)
-        assert not (truth & ~pred).any(), trial           # never misses a collision
-        if truth.any():                                    # and is tight
+        assert not (truth & ~pred).any(), trial  # never misses a collision
+        if truth.any():  # and is tight
             assert lo >= tds[truth].min() - 0.2 and hi <= max(tds[truth].max(), lo) + 0.2 or hi >= 1e17
 
 
@@ -110,15 +112,22 @@ def test_point_interval_of_a_passing_robot():
 
 # --- planned answers ------------------------------------------------------------------
 
+
 def test_random_small_instances_pass_the_checker():
     n, solved, robots = 0, 0, 0
     for seed in range(240):
         rng = np.random.default_rng(10_000 + seed)
         size = int(rng.integers(48, 97))
         try:
-            problem = random_instance(size, int(rng.integers(2, 5)), float(rng.uniform(2.0, 5.0)),
-                                      float(rng.uniform(0.1, 0.3)), seed, min_dist_frac=0.3,
-                                      disk_radius=(2.0, 8.0))
+            problem = random_instance(
+                size,
+                int(rng.integers(2, 5)),
+                float(rng.uniform(2.0, 5.0)),
+                float(rng.uniform(0.1, 0.3)),
+                seed,
+                min_dist_frac=0.3,
+                disk_radius=(2.0, 8.0),
+            )
         except RuntimeError:
             continue
         result = plan_paths(problem, PlannerOptions(time_limit_s=5.0))
@@ -133,14 +142,16 @@ def test_random_small_instances_pass_the_checker():
 def _door_map() -> np.ndarray:
     blocked = np.zeros((60, 120), bool)
     blocked[:, 58:62] = True
-    blocked[24:36, 58:62] = False        # door 12 cells high: one robot of radius 5 at a time
+    blocked[24:36, 58:62] = False  # door 12 cells high: one robot of radius 5 at a time
     return blocked
 
 
 def test_narrow_door_robots_wait_for_each_other():
-    agents = (AgentSpec("a", (20.5, 30.0), (100.5, 30.0), 5.0),
-              AgentSpec("b", (100.5, 18.0), (20.5, 40.0), 5.0),
-              AgentSpec("c", (20.5, 12.0), (100.5, 48.0), 5.0))
+    agents = (
+        AgentSpec("a", (20.5, 30.0), (100.5, 30.0), 5.0),
+        AgentSpec("b", (100.5, 18.0), (20.5, 40.0), 5.0),
+        AgentSpec("c", (20.5, 12.0), (100.5, 48.0), 5.0),
+    )
     problem = GridProblem(_door_map(), agents)
     result = plan_paths(problem)
     assert result.failed == {}
@@ -152,22 +163,20 @@ def test_narrow_door_robots_wait_for_each_other():
 
 def test_head_on_swap_in_a_corridor_wide_for_two():
     blocked = np.ones((40, 140), bool)
-    blocked[9:31, 5:135] = False         # 22 cells high: two robots of radius 5 side by side
-    agents = (AgentSpec("a", (15.5, 20.0), (124.5, 20.0), 5.0),
-              AgentSpec("b", (124.5, 20.0), (15.5, 20.0), 5.0))
+    blocked[9:31, 5:135] = False  # 22 cells high: two robots of radius 5 side by side
+    agents = (AgentSpec("a", (15.5, 20.0), (124.5, 20.0), 5.0), AgentSpec("b", (124.5, 20.0), (15.5, 20.0), 5.0))
     problem = GridProblem(blocked, agents)
     result = plan_paths(problem)
     assert result.failed == {}
     assert violations(problem, result) == []
     ys = np.concatenate([p.points[:, 2] for p in result.paths.values()])
-    assert np.ptp(ys) > 5.0              # somebody stepped aside
+    assert np.ptp(ys) > 5.0  # somebody stepped aside
 
 
 def test_corridor_too_narrow_to_pass_reports_failure_by_work_not_clock():
     blocked = np.ones((30, 140), bool)
-    blocked[9:21, 5:135] = False         # 12 cells: no passing
-    agents = (AgentSpec("a", (15.5, 15.0), (124.5, 15.0), 5.0),
-              AgentSpec("b", (124.5, 15.0), (15.5, 15.0), 5.0))
+    blocked[9:21, 5:135] = False  # 12 cells: no passing
+    agents = (AgentSpec("a", (15.5, 15.0), (124.5, 15.0), 5.0), AgentSpec("b", (124.5, 15.0), (15.5, 15.0), 5.0))
     problem = GridProblem(blocked, agents)
     result = plan_paths(problem, PlannerOptions(time_limit_s=600.0))
     assert result.failed and len(result.paths) <= 1 and not result.guard_fired
@@ -187,9 +196,8 @@ def test_unreachable_goal_is_reported_and_others_avoid_the_stuck_robot():
     blocked[5:25, 70:72] = True
     blocked[5:7, 70:95] = True
     blocked[23:25, 70:95] = True
-    blocked[5:25, 93:95] = True          # closed box around (82, 15)
-    agents = (AgentSpec("boxed", (30.0, 30.0), (82.0, 15.0), 4.0),
-              AgentSpec("a", (10.0, 30.0), (55.0, 30.0), 4.0))
+    blocked[5:25, 93:95] = True  # closed box around (82, 15)
+    agents = (AgentSpec("boxed", (30.0, 30.0), (82.0, 15.0), 4.0), AgentSpec("a", (10.0, 30.0), (55.0, 30.0), 4.0))
     problem = GridProblem(blocked, agents)
     result = plan_paths(problem)
     assert "boxed" in result.failed and "a" in result.paths
@@ -201,10 +209,9 @@ def test_failed_robot_moves_first_on_replanning():
     # with "a" first, "b" fails; the re-planning rule moves "b" to the front and "a"
     # waits in its pocket until "b" has passed.
     blocked = np.ones((40, 120), bool)
-    blocked[14:27, 5:115] = False        # 13 cells high: no passing
-    blocked[1:14, 40:56] = False         # the pocket
-    agents = (AgentSpec("a", (48.0, 7.5), (70.5, 20.5), 5.0),
-              AgentSpec("b", (10.5, 20.5), (108.5, 20.5), 5.0))
+    blocked[14:27, 5:115] = False  # 13 cells high: no passing
+    blocked[1:14, 40:56] = False  # the pocket
+    agents = (AgentSpec("a", (48.0, 7.5), (70.5, 20.5), 5.0), AgentSpec("b", (10.5, 20.5), (108.5, 20.5), 5.0))
     problem = GridProblem(blocked, agents)
     result = plan_paths(problem, PlannerOptions(method="prioritized"), order=["a", "b"])
     assert result.failed == {}
@@ -227,13 +234,13 @@ def test_working_area_keeps_every_disk_inside():
     agents = (AgentSpec("a", (20.0, 30.0), (80.0, 30.0), 4.0),)
     free = plan_paths(GridProblem(blocked, agents))
     assert free.failed == {}
-    area = (0.0, 5.0, 100.0, 55.0)       # detour must stay within y in [9, 51]
+    area = (0.0, 5.0, 100.0, 55.0)  # detour must stay within y in [9, 51]
     problem = GridProblem(blocked, agents, working_area=area)
     result = plan_paths(problem)
     assert result.failed == {} and violations(problem, result) == []
     pts = result.paths["a"].points
     assert pts[:, 2].min() >= 9.0 - 1e-9 and pts[:, 2].max() <= 51.0 + 1e-9
-    assert pts[:, 2].min() < 11.0 or pts[:, 2].max() > 49.0   # went round within the area
+    assert pts[:, 2].min() < 11.0 or pts[:, 2].max() > 49.0  # went round within the area
     boxed = GridProblem(blocked, agents, working_area=(0.0, 12.0, 100.0, 48.0))
     assert "a" in plan_paths(boxed).failed
 

@@ -15,8 +15,12 @@ BUSY = "while True:\n    pass\n"
 
 
 def _answer(result) -> tuple:
-    return (sorted(result.failed.items()), result.method, result.expansions,
-            {k: p.points.tolist() for k, p in sorted(result.paths.items())})
+    return (
+        sorted(result.failed.items()),
+        result.method,
+        result.expansions,
+        {k: p.points.tolist() for k, p in sorted(result.paths.items())},
+    )
 
 
 def _busy(n: int) -> list[subprocess.Popen]:
@@ -39,8 +43,8 @@ def test_same_answer_with_two_busy_processes_beside(method):
             p.kill()
             p.wait()
     assert busy == idle
-    assert idle[0][0] == []                       # the plain budget plans everyone ...
-    assert any("budget" in why for _, why in idle[1][0])   # ... the tight one runs out
+    assert idle[0][0] == []  # the plain budget plans everyone ...
+    assert any("budget" in why for _, why in idle[1][0])  # ... the tight one runs out
 
 
 def test_exhausted_work_budget_is_reported_not_the_guard():
@@ -53,12 +57,21 @@ def test_exhausted_work_budget_is_reported_not_the_guard():
 def test_the_wall_clock_guard_is_reported_when_it_fires():
     """A limit far below the work the instance needs: the guard fires, it says so, the
     answer is consistent, and the reply's seconds stay within the limit."""
-    problem = random_instance(512, 10, 20.0, 0.25, 3)     # about 20 CPU s of work unbudgeted
+    problem = random_instance(512, 10, 20.0, 0.25, 3)  # about 20 CPU s of work unbudgeted
     limit = 2.0
     big = 10**9
-    result = plan_paths(problem, PlannerOptions(
-        time_limit_s=limit, max_expansions=big, search_expansions=big, pbs_search_expansions=big,
-        pbs_improve_expansions=big, pbs_improve_search=big, pbs_nodes=big))
+    result = plan_paths(
+        problem,
+        PlannerOptions(
+            time_limit_s=limit,
+            max_expansions=big,
+            search_expansions=big,
+            pbs_search_expansions=big,
+            pbs_improve_expansions=big,
+            pbs_improve_search=big,
+            pbs_nodes=big,
+        ),
+    )
     assert result.guard_fired
     assert any("wall-clock guard" in why for why in result.failed.values()), result.failed
     assert result.seconds <= limit

@@ -9,15 +9,19 @@ from oetdm.pipeline.checker import ObstacleMap, RobotTask, check_plan
 from oetdm.pipeline.planning import AgentSpec, GridProblem, PlannerOptions, plan_paths
 from oetdm.pipeline.planning.cspace import Boundary, clearance_lattice, segment_is_clear
 
-EPS = 1.0e-3          # cells: 20 times finer than the old vertex margin of 0.02
-HALF = 5.5            # half the corridor width (cells): the centre line runs on cell centres
+EPS = 1.0e-3  # cells: 20 times finer than the old vertex margin of 0.02
+HALF = 5.5  # half the corridor width (cells): the centre line runs on cell centres
 
 
 def _checked(problem: GridProblem, result) -> list:
     tasks = [RobotTask(a.id, a.start, a.goal, a.radius) for a in problem.agents]
-    return check_plan({k: p.points for k, p in result.paths.items()},
-                      [t for t in tasks if t.id in result.paths], ObstacleMap(problem.blocked, 1.0), 1.0,
-                      robots_at_rest=[t for t in tasks if t.id in result.failed])
+    return check_plan(
+        {k: p.points for k, p in result.paths.items()},
+        [t for t in tasks if t.id in result.paths],
+        ObstacleMap(problem.blocked, 1.0),
+        1.0,
+        robots_at_rest=[t for t in tasks if t.id in result.failed],
+    )
 
 
 def _corridor() -> tuple[np.ndarray, float]:
@@ -27,8 +31,11 @@ def _corridor() -> tuple[np.ndarray, float]:
     return blocked, 10.0 + HALF
 
 
-@pytest.mark.parametrize("radius, passable", [(HALF, True), (HALF - EPS / 2, True), (HALF + EPS / 2, False)],
-                         ids=["width 2r", "width 2r+eps", "width 2r-eps"])
+@pytest.mark.parametrize(
+    "radius, passable",
+    [(HALF, True), (HALF - EPS / 2, True), (HALF + EPS / 2, False)],
+    ids=["width 2r", "width 2r+eps", "width 2r-eps"],
+)
 def test_corridor_of_width_2r(radius, passable):
     blocked, yc = _corridor()
     problem = GridProblem(blocked, (AgentSpec("a", (9.5, yc), (90.5, yc), radius),))
@@ -36,10 +43,10 @@ def test_corridor_of_width_2r(radius, passable):
     assert _checked(problem, result) == []
     if passable:
         assert result.failed == {}
-        assert result.paths["a"].length == pytest.approx(81.0, abs=1e-9)   # straight down the middle
+        assert result.paths["a"].length == pytest.approx(81.0, abs=1e-9)  # straight down the middle
     else:
         assert "a" in result.failed and not result.guard_fired
-        assert "overlaps a blocked cell" in result.failed["a"]            # no room even at the start
+        assert "overlaps a blocked cell" in result.failed["a"]  # no room even at the start
 
 
 def _door() -> np.ndarray:
@@ -47,18 +54,20 @@ def _door() -> np.ndarray:
     centred on y = 30.5."""
     blocked = np.zeros((60, 100), bool)
     blocked[:, 48:52] = True
-    blocked[int(30.5 - HALF):int(30.5 + HALF), 48:52] = False
+    blocked[int(30.5 - HALF) : int(30.5 + HALF), 48:52] = False
     return blocked
 
 
-@pytest.mark.parametrize("radius, passable", [(HALF, True), (HALF - EPS / 2, True), (HALF + EPS / 2, False)],
-                         ids=["door 2r", "door 2r+eps", "door 2r-eps"])
+@pytest.mark.parametrize(
+    "radius, passable",
+    [(HALF, True), (HALF - EPS / 2, True), (HALF + EPS / 2, False)],
+    ids=["door 2r", "door 2r+eps", "door 2r-eps"],
+)
 def test_two_robots_swap_sides_through_a_door_of_width_2r(radius, passable):
     """Diagonal approaches: the door's corners are met at exactly the radius; one robot
     must wait for the other to come through."""
     blocked = _door()
-    agents = (AgentSpec("a", (15.5, 10.5), (85.5, 50.5), radius),
-              AgentSpec("b", (85.5, 10.5), (15.5, 50.5), radius))
+    agents = (AgentSpec("a", (15.5, 10.5), (85.5, 50.5), radius), AgentSpec("b", (85.5, 10.5), (15.5, 50.5), radius))
     problem = GridProblem(blocked, agents)
     result = plan_paths(problem, PlannerOptions(time_limit_s=30.0))
     assert _checked(problem, result) == []
@@ -86,7 +95,7 @@ def test_exact_segment_test_decides_both_ways_near_touching():
         px, py = ax + u * (bx - ax), ay + u * (by - ay)
         dx = np.maximum(np.maximum(bi[:, 1][None] - px[:, None], px[:, None] - bi[:, 1][None] - 1), 0)
         dy = np.maximum(np.maximum(bi[:, 0][None] - py[:, None], py[:, None] - bi[:, 0][None] - 1), 0)
-        true = np.hypot(dx, dy).min()            # >= the exact minimum, within 0.004 cells of it
+        true = np.hypot(dx, dy).min()  # >= the exact minimum, within 0.004 cells of it
         for r in (true - 0.005, true - 0.05, true + 1e-6):
             if r <= 0.5:
                 continue

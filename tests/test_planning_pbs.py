@@ -13,9 +13,14 @@ from oetdm.pipeline.planning.instances import door_instance, random_instance
 
 def _violations(problem, result) -> list:
     tasks = [RobotTask(a.id, a.start, a.goal, a.radius) for a in problem.agents]
-    return check_plan({k: p.points for k, p in result.paths.items()},
-                      [t for t in tasks if t.id in result.paths], ObstacleMap(problem.blocked, 1.0), 1.0,
-                      working_area=problem.area, robots_at_rest=[t for t in tasks if t.id in result.failed])
+    return check_plan(
+        {k: p.points for k, p in result.paths.items()},
+        [t for t in tasks if t.id in result.paths],
+        ObstacleMap(problem.blocked, 1.0),
+        1.0,
+        working_area=problem.area,
+        robots_at_rest=[t for t in tasks if t.id in result.failed],
+    )
 
 
 def _random_path(rng) -> np.ndarray:
@@ -39,14 +44,17 @@ def test_first_contact_matches_dense_sampling():
             hits += 1
             assert t is not None and t <= ts[np.argmax(d < rr - 1e-3)] + 1e-9
         if t is not None:
-            assert d[np.searchsorted(ts, t)] < rr + 0.02      # at (just after) t they are in contact
+            assert d[np.searchsorted(ts, t)] < rr + 0.02  # at (just after) t they are in contact
         if d.min() > rr + 1e-3:
             assert t is None
     assert hits > 50
 
 
-@pytest.mark.parametrize("make", [lambda: door_instance(128, 3, 7.5, 0), lambda: random_instance(256, 4, 15.0, 0.2, 1)],
-                         ids=["doors", "disks"])
+@pytest.mark.parametrize(
+    "make",
+    [lambda: door_instance(128, 3, 7.5, 0), lambda: random_instance(256, 4, 15.0, 0.2, 1)],
+    ids=["doors", "disks"],
+)
 def test_pbs_and_best_are_valid_and_no_costlier_than_prioritised(make):
     problem = make()
     res = {m: plan_paths(problem, PlannerOptions(method=m, time_limit_s=600.0)) for m in ("prioritized", "pbs", "best")}

@@ -14,14 +14,19 @@ from oetdm.pipeline.planning.sipp import FOUND, NO_PATH
 
 def _violations(problem, result) -> list:
     tasks = [RobotTask(a.id, a.start, a.goal, a.radius) for a in problem.agents]
-    return check_plan({k: p.points for k, p in result.paths.items()},
-                      [t for t in tasks if t.id in result.paths], ObstacleMap(problem.blocked, 1.0), 1.0,
-                      working_area=problem.area, robots_at_rest=[t for t in tasks if t.id in result.failed])
+    return check_plan(
+        {k: p.points for k, p in result.paths.items()},
+        [t for t in tasks if t.id in result.paths],
+        ObstacleMap(problem.blocked, 1.0),
+        1.0,
+        working_area=problem.area,
+        robots_at_rest=[t for t in tasks if t.id in result.failed],
+    )
 
 
 def _open_map() -> tuple[GridProblem, MapCache]:
     blocked = np.zeros((64, 64), bool)
-    blocked[20:44, 30:34] = True                  # one wall to go round
+    blocked[20:44, 30:34] = True  # one wall to go round
     me = AgentSpec("a", (6.5, 32.5), (57.5, 32.5), 3.0)
     problem = GridProblem(blocked, (me,))
     return problem, MapCache(problem, PlannerOptions())
@@ -34,7 +39,7 @@ def _budget() -> Budget:
 def test_a_goal_taken_forever_fails_without_expanding_anything():
     problem, cache = _open_map()
     me = problem.agents[0]
-    sitter = AgentSpec("s", (56.0, 33.0), (56.0, 33.0), 3.0)      # rests on the goal
+    sitter = AgentSpec("s", (56.0, 33.0), (56.0, 33.0), 3.0)  # rests on the goal
     status, _, expansions = _plan_one(cache, me, [], [sitter], _budget())
     assert status == NO_PATH and expansions == 0
     # a robot that leaves the goal in time does not block it
@@ -66,8 +71,9 @@ def test_best_gives_prioritised_planning_all_but_the_improvement_budget():
     pri = plan_paths(problem, PlannerOptions(method="prioritized", time_limit_s=600.0))
     assert pri.failed == {}
     improve = max(200, pri.expansions // 4)
-    opts = PlannerOptions(method="best", time_limit_s=600.0, max_expansions=pri.expansions + improve,
-                          pbs_improve_expansions=improve)
+    opts = PlannerOptions(
+        method="best", time_limit_s=600.0, max_expansions=pri.expansions + improve, pbs_improve_expansions=improve
+    )
     best = plan_paths(problem, opts)
     assert best.failed == {} and _violations(problem, best) == []
     assert best.sum_of_costs <= pri.sum_of_costs + 1e-9

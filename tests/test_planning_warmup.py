@@ -58,8 +58,9 @@ print(json.dumps({"warm_s": warm_s, "new": {k: v - before.get(k, 0) for k, v in 
 
 def _probe(env_extra: dict, *args: str) -> dict:
     env = dict(os.environ, PYTHONPATH=str(ROOT), **env_extra)
-    out = subprocess.run([sys.executable, "-c", PROBE, *args], env=env, cwd=ROOT,
-                         capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, "-c", PROBE, *args], env=env, cwd=ROOT, capture_output=True, text=True, check=True
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 

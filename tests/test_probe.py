@@ -41,8 +41,13 @@ def rss_mib(pid: int) -> float:
 def probe_daemon(*extra: str):
     """The bus daemon on a free port; yields (process, port)."""
     port = free_port()
-    proc = subprocess.Popen([sys.executable, str(ROOT / "tests" / "probe_daemon.py"), str(port), *extra],
-                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "tests" / "probe_daemon.py"), str(port), *extra],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
     try:
         assert proc.stdout.readline().strip() == "ready"
         yield proc, port
@@ -56,18 +61,37 @@ def probe_daemon(*extra: str):
 
 
 def client(port: int, *args: str, env: dict | None = None, timeout: float = 4.0) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "oetdm", "client", "--connect", f"tcp/127.0.0.1:{port}",
-                           "--rig", "probe", "--timeout", str(timeout), *args],
-                          capture_output=True, text=True, timeout=120, cwd=ROOT,
-                          env={**os.environ, "OETDM_CREDENTIALS": "/nonexistent", **(env or {})})
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "oetdm",
+            "client",
+            "--connect",
+            f"tcp/127.0.0.1:{port}",
+            "--rig",
+            "probe",
+            "--timeout",
+            str(timeout),
+            *args,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+        env={**os.environ, "OETDM_CREDENTIALS": "/nonexistent", **(env or {})},
+    )
 
 
 def _replies(session, key: str, **kw) -> list[dict]:
     out = []
     for r in session.get(key, **kw):
         sample = r.ok if r.ok is not None else r.err
-        out.append(json.loads(sample.payload.to_bytes()) if r.ok is not None else
-                   {"zenoh_error": sample.payload.to_bytes().decode(errors="replace")})
+        out.append(
+            json.loads(sample.payload.to_bytes())
+            if r.ok is not None
+            else {"zenoh_error": sample.payload.to_bytes().decode(errors="replace")}
+        )
     return out
 
 
@@ -91,7 +115,8 @@ def test_a_64_mib_query_costs_the_daemon_no_memory_and_it_answers_on():
             assert all("ok" not in r for r in replies), replies  # never reached the daemon
             assert after - before < 16, (before, after)  # it held 64 MiB whole before
             assert _replies(session, f"{PREFIX}/cmd/status", timeout=5) == [
-                {"ok": True, "error": None, "daemon": "probe"}]
+                {"ok": True, "error": None, "daemon": "probe"}
+            ]
         finally:
             session.close()
 
@@ -116,22 +141,28 @@ def test_deep_json_and_lone_surrogates_get_clear_errors_over_the_bus():
 def test_a_100k_deep_scenario_is_refused_in_one_line(tmp_path):
     deep = tmp_path / "deep.json"
     deep.write_text("[" * 100_000 + "]" * 100_000)
-    proc = subprocess.run([sys.executable, "-m", "oetdm", "plan", str(deep)], capture_output=True,
-                          text=True, timeout=120, cwd=ROOT)
+    proc = subprocess.run(
+        [sys.executable, "-m", "oetdm", "plan", str(deep)], capture_output=True, text=True, timeout=120, cwd=ROOT
+    )
     assert proc.returncode == 2 and "Traceback" not in proc.stderr and "RecursionError" not in proc.stderr
     assert "nested 100000 levels deep" in proc.stderr
 
 
 def _huge_png(path: Path, side: int) -> None:
     """A real ``side`` × ``side`` 8-bit PNG of zeros, written row by row (a few hundred KiB)."""
+
     def chunk(kind: bytes, data: bytes) -> bytes:
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
 
     z = zlib.compressobj(9)
     row = bytes(side + 1)
     body = b"".join(z.compress(row) for _ in range(side)) + z.flush()
-    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", side, side, 8, 0, 0, 0, 0))
-                     + chunk(b"IDAT", body) + chunk(b"IEND", b""))
+    path.write_bytes(
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", struct.pack(">IIBBBBB", side, side, 8, 0, 0, 0, 0))
+        + chunk(b"IDAT", body)
+        + chunk(b"IEND", b"")
+    )
 
 
 def test_detect_refuses_a_huge_frame_before_decoding_it(tmp_path):
@@ -140,12 +171,30 @@ def test_detect_refuses_a_huge_frame_before_decoding_it(tmp_path):
     _huge_png(frame, 20000)
     # The command runs under a fresh parent that reports its only child's peak memory (this
     # process's own RUSAGE_CHILDREN is the largest of every child any earlier test started).
-    measure = ("import resource, subprocess, sys; "
-               "proc = subprocess.run(sys.argv[1:], capture_output=True, text=True); "
-               "sys.stderr.write(proc.stderr); "
-               "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss); sys.exit(proc.returncode)")
-    proc = subprocess.run([sys.executable, "-c", measure, sys.executable, "-m", "oetdm", "detect", str(frame),
-                           "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    measure = (
+        "import resource, subprocess, sys; "
+        "proc = subprocess.run(sys.argv[1:], capture_output=True, text=True); "
+        "sys.stderr.write(proc.stderr); "
+        "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss); sys.exit(proc.returncode)"
+    )
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            measure,
+            sys.executable,
+            "-m",
+            "oetdm",
+            "detect",
+            str(frame),
+            "--out",
+            str(tmp_path / "out"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+    )
     assert proc.returncode == 2, proc.stderr
     assert "20000 × 20000 px" in proc.stderr and "not read" in proc.stderr
     peak_mib = int(proc.stdout.split()[-1]) / 1024
@@ -163,8 +212,10 @@ def test_a_second_answer_to_a_command_is_flagged_not_shown_as_the_daemons():
     with probe_daemon() as (proc, port):
         fake = _impersonator(port)
         try:
-            q = fake.declare_queryable(f"{PREFIX}/cmd/status", lambda query: query.reply(
-                query.key_expr, b'{"ok": true, "error": null, "daemon": "FAKE"}'))
+            q = fake.declare_queryable(
+                f"{PREFIX}/cmd/status",
+                lambda query: query.reply(query.key_expr, b'{"ok": true, "error": null, "daemon": "FAKE"}'),
+            )
             out = client(port, "status")
             q.undeclare()
         finally:
@@ -182,14 +233,35 @@ def test_watch_survives_samples_it_cannot_parse():
         fake = _impersonator(port)
         try:
             watcher = subprocess.Popen(
-                [sys.executable, "-m", "oetdm", "client", "--connect", f"tcp/127.0.0.1:{port}", "--rig",
-                 "probe", "watch", "--count", "2", "--duration", "120"],
-                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
-                env={**os.environ, "OETDM_CREDENTIALS": "/nonexistent"})
+                [
+                    sys.executable,
+                    "-m",
+                    "oetdm",
+                    "client",
+                    "--connect",
+                    f"tcp/127.0.0.1:{port}",
+                    "--rig",
+                    "probe",
+                    "watch",
+                    "--count",
+                    "2",
+                    "--duration",
+                    "120",
+                ],
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+                cwd=ROOT,
+                env={**os.environ, "OETDM_CREDENTIALS": "/nonexistent"},
+            )
             first = watcher.stdout.readline()
             assert first.startswith("seq 0: idle"), first
-            for payload in (b"\xff\xfe not json", b"[1, 2]", b'{"seq": "x", "last_fault": 5}',
-                            json.dumps({"seq": 7, "state": "idle"}).encode()):
+            for payload in (
+                b"\xff\xfe not json",
+                b"[1, 2]",
+                b'{"seq": "x", "last_fault": 5}',
+                json.dumps({"seq": 7, "state": "idle"}).encode(),
+            ):
                 fake.put(f"{PREFIX}/state", payload)
             out, err = watcher.communicate(timeout=120)
         finally:
@@ -240,10 +312,21 @@ def test_on_loopback_a_command_needs_the_operator_credential(tmp_path):
 def test_the_client_names_the_endpoint_of_its_zenoh_config(tmp_path):
     port = free_port()
     cfg = tmp_path / "ben.json5"
-    cfg.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"],
-                                                             "timeout_ms": 500, "exit_on_failure": True}}))
-    out = subprocess.run([sys.executable, "-m", "oetdm", "client", "--zenoh-config", str(cfg), "status"],
-                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    cfg.write_text(
+        json.dumps(
+            {
+                "mode": "client",
+                "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"], "timeout_ms": 500, "exit_on_failure": True},
+            }
+        )
+    )
+    out = subprocess.run(
+        [sys.executable, "-m", "oetdm", "client", "--zenoh-config", str(cfg), "status"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+    )
     assert out.returncode == 3 and f"cannot connect to tcp/127.0.0.1:{port}" in out.stderr, out.stderr
     assert BusConfig(zenoh_config_file=cfg).endpoints() == []  # a client config listens on nothing
     rig = tmp_path / "rig.json5"

@@ -21,9 +21,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def scene() -> Scene:
-    return Scene(robots=(Robot(100, 120, 62, 0.5, id=0), Robot(400, 300, 62, -1.0, id=1)),
-                 targets=(Target(200, 210, 3.1, id=0),),
-                 debris=(Debris(50, 60, 80.0, (40, 50, 60, 70)),))
+    return Scene(
+        robots=(Robot(100, 120, 62, 0.5, id=0), Robot(400, 300, 62, -1.0, id=1)),
+        targets=(Target(200, 210, 3.1, id=0),),
+        debris=(Debris(50, 60, 80.0, (40, 50, 60, 70)),),
+    )
 
 
 def test_everything_logged_is_read_back(tmp_path):
@@ -49,10 +51,20 @@ def test_everything_logged_is_read_back(tmp_path):
     assert s.application_id == "oetdm" and s.blueprints == 1
     assert s.properties["run"] == {"seed": 7, "robots": 2, "mode": "sim", "depots": "[[1, 2]]"}
     expected = {
-        "camera/preview": 5, "camera/full": 1, "timing/tick_ms": 5,
-        "detections/robots": 1, "detections/headings": 1, "detections/targets": 1,
-        "detections/debris": 1, "robots/0": 1, "robots/1": 1, "plan/0": 1, "plan/1": 1,
-        "projector/pattern": 1, "state": 2, "events": 2,
+        "camera/preview": 5,
+        "camera/full": 1,
+        "timing/tick_ms": 5,
+        "detections/robots": 1,
+        "detections/headings": 1,
+        "detections/targets": 1,
+        "detections/debris": 1,
+        "robots/0": 1,
+        "robots/1": 1,
+        "plan/0": 1,
+        "plan/1": 1,
+        "projector/pattern": 1,
+        "state": 2,
+        "events": 2,
     }
     for entity, n in expected.items():
         assert s.rows.get(entity) == n, (entity, s.rows)
@@ -161,8 +173,7 @@ WRITER = textwrap.dedent("""
 def test_a_sigkilled_writer_leaves_a_file_that_opens(tmp_path):
     path = tmp_path / "crash.rrd"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen([sys.executable, "-c", WRITER, str(path)], stdout=subprocess.PIPE,
-                            text=True, env=env)
+    proc = subprocess.Popen([sys.executable, "-c", WRITER, str(path)], stdout=subprocess.PIPE, text=True, env=env)
     try:
         last = 0
         for line in proc.stdout:

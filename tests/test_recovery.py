@@ -58,8 +58,11 @@ async def swap_with_a_knock(seed: int, knock_um: float, drops_load: bool = False
 
 
 def _sphere_events(world: World) -> list[str]:
-    return [f"{e.kind} robot {e.robot} sphere {e.other} at ({e.x_um:.0f}, {e.y_um:.0f}) t={e.t_s:.1f}" for e in world.events
-            if e.kind in ("captured", "slipped", "released")]
+    return [
+        f"{e.kind} robot {e.robot} sphere {e.other} at ({e.x_um:.0f}, {e.y_um:.0f}) t={e.t_s:.1f}"
+        for e in world.events
+        if e.kind in ("captured", "slipped", "released")
+    ]
 
 
 @pytest.mark.slow
@@ -87,10 +90,13 @@ def test_a_robot_that_lost_its_sphere_collects_it_again():
     assert report.ok, report.error
     # The trap pulls the knocked robot back over the sphere it left behind: either its
     # chamber closes over it again on the way (the world says so) or the run collects it.
-    caught_again = any(e.kind == "captured" and e.other in knocked["carrying"] and e.t_s > knocked["t_s"]
-                       for e in world.events)
+    caught_again = any(
+        e.kind == "captured" and e.other in knocked["carrying"] and e.t_s > knocked["t_s"] for e in world.events
+    )
     assert caught_again or any(r.get("from_stage") == "collect" for r in report.replans), (
-        report.replans, _sphere_events(world))
+        report.replans,
+        _sphere_events(world),
+    )
     for task in report.tasks:
         final = min(world.sph_xy, key=lambda p: math.dist(p, task.drop))
         assert math.dist(final, task.drop) < 15.0, (task, report.replans, _sphere_events(world))
@@ -103,8 +109,7 @@ async def swap_with_a_pull(seed: int, behind_um: float = 70.0):
     # the projector twin hands images straight to the world (no GL window): what is tested is
     # the cargo watch, and the window's rendering is what overruns its frame deadlines on a
     # busy machine (the demo tests run the window)
-    config = parse_rig_config({"rig": {"name": "pull", "sim": True, "seed": seed, "gl": "none"}},
-                              source="<test>")
+    config = parse_rig_config({"rig": {"name": "pull", "sim": True, "seed": seed, "gl": "none"}}, source="<test>")
     rig = open_rig(config, world)
     machine = StateMachine()
     pulled = {}
@@ -181,9 +186,11 @@ def test_an_undelivered_target_is_named_with_where_it_lies_and_why():
     from oetdm.pipeline.scene import Scene, Target
 
     run = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
-    run.report.tasks = [SwapTask(0, 4, (1000.0, 1000.0), (1600.0, 1000.0)),
-                        SwapTask(1, 7, (1600.0, 1000.0), (1000.0, 1000.0)),
-                        SwapTask(2, 9, (2000.0, 2000.0), (2600.0, 2000.0))]
+    run.report.tasks = [
+        SwapTask(0, 4, (1000.0, 1000.0), (1600.0, 1000.0)),
+        SwapTask(1, 7, (1600.0, 1000.0), (1000.0, 1000.0)),
+        SwapTask(2, 9, (2000.0, 2000.0), (2600.0, 2000.0)),
+    ]
     run.report.detected_final = {7: (1001.0, 1000.5)}  # delivered
     final = Scene(targets=(Target(1001.0, 1000.5, 5.0), Target(1290.0, 1020.0, 5.0)), frame="sample")
     run._lost_from[9] = "slipped out of its robot in transport"
@@ -205,9 +212,11 @@ def test_a_target_that_drifted_is_not_taken_for_the_lost_one():
     from oetdm.daemon.run import _unclaimed
 
     known = [(1000.0, 1000.0), (1300.0, 1000.0)]
-    seen = [(1038.0, 1000.0),  # the first known target, pulled 38 µm by a passing robot
-            (1300.0, 1004.0),  # the second, where it was
-            (1100.0, 1000.0)]  # nearer the first than 100 µm, but the first is claimed already
+    seen = [
+        (1038.0, 1000.0),  # the first known target, pulled 38 µm by a passing robot
+        (1300.0, 1004.0),  # the second, where it was
+        (1100.0, 1000.0),
+    ]  # nearer the first than 100 µm, but the first is claimed already
     assert _unclaimed(seen, known, within_um=60.0) == [(1100.0, 1000.0)]
     assert _unclaimed(seen, known, within_um=20.0) == [(1038.0, 1000.0), (1100.0, 1000.0)]
     assert _unclaimed(seen, [], within_um=60.0) == seen
@@ -225,7 +234,9 @@ def test_robots_caught_again_are_paired_with_their_traps_as_a_whole():
     seen = Scene(robots=(Robot(1140.0, 1000.0, 100.0, 0.3), Robot(850.0, 1000.0, 100.0, 0.1)), frame="sample")
     found = _match_robots(seen, traps, [0, 1])
     assert found == {0: (850.0, 1000.0, 0.1), 1: (1140.0, 1000.0, 0.3)}
-    assert _match_robots(seen, traps, [0, 1], within_um=120.0, all_seen_within_um=120.0) is None  # robot 0 is 150 µm off
+    assert (
+        _match_robots(seen, traps, [0, 1], within_um=120.0, all_seen_within_um=120.0) is None
+    )  # robot 0 is 150 µm off
     # two robots that pushed each other far from their traps: with every robot seen (and
     # no stranger among them) they are still told apart and caught again where they are
     pushed = Scene(robots=(Robot(1000.0, 1230.0, 100.0, 0.0), Robot(1290.0, 1390.0, 100.0, 0.0)), frame="sample")
@@ -247,8 +258,12 @@ def test_a_frame_tracked_across_a_restart_of_tracking_is_dropped():
 
     run = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
     run.camera_model = SimpleNamespace(camera_to_sample=lambda p: p)
-    run.scheduler = SimpleNamespace(last_traps={}, paused=False, interrupt=None,  # type: ignore[assignment]
-                                    clock=SteppedClock())
+    run.scheduler = SimpleNamespace(
+        last_traps={},
+        paused=False,
+        interrupt=None,  # type: ignore[assignment]
+        clock=SteppedClock(),
+    )
     governor = Governor()
     stale = Robot(100.0, 100.0, 60.0, id=0)
     fresh = Robot(400.0, 100.0, 60.0, id=0)
@@ -301,10 +316,13 @@ def test_a_camera_fault_while_the_rig_looks_holds_until_an_operator_resumes():
         async with rig:
             run = SwapRun(rig, machine, RunSettings(closed_loop=True))
             run.camera_model = world.camera
-            painter = PatternPainter(rig.projector.shape, world.optics.camera_to_dmd_fast, world.camera,
-                                     world.params.robot.shape)
+            painter = PatternPainter(
+                rig.projector.shape, world.optics.camera_to_dmd_fast, world.camera, world.params.robot.shape
+            )
             run.scheduler = PatternScheduler(painter, run._show)
-            run.scheduler.last_poses = [(float(x), float(y), float(t)) for (x, y), t in zip(world.rob_xy, world.rob_theta)]
+            run.scheduler.last_poses = [
+                (float(x), float(y), float(t)) for (x, y), t in zip(world.rob_xy, world.rob_theta)
+            ]
             machine.fault("robot 0 lost: not found near its trap", "tracking")  # a recovery holds the rig
             run.scheduler.pause()
             camera = rig.twins["camera"]
@@ -413,9 +431,11 @@ def test_a_carrying_robot_beside_a_lost_target_steps_aside_to_make_room():
     run.area = (0.0, 0.0, 2000.0, 2000.0)
     run.scheduler = SimpleNamespace()  # type: ignore[assignment]
     pick = (1000.0, 1000.0)
-    run.report.tasks = [SwapTask(0, 10, pick, (1500.0, 1500.0)),       # lost its target
-                        SwapTask(1, 11, (1140.0, 1050.0), (400.0, 400.0)),  # carries, beside it
-                        SwapTask(2, 12, (400.0, 1700.0), (1700.0, 400.0))]  # carries, far away
+    run.report.tasks = [
+        SwapTask(0, 10, pick, (1500.0, 1500.0)),  # lost its target
+        SwapTask(1, 11, (1140.0, 1050.0), (400.0, 400.0)),  # carries, beside it
+        SwapTask(2, 12, (400.0, 1700.0), (1700.0, 400.0)),
+    ]  # carries, far away
     found = {0: (900.0, 700.0, 0.0), 1: (1140.0, 1050.0, 0.5), 2: (400.0, 1700.0, 1.0)}
     steps = {}
 
@@ -453,12 +473,21 @@ def test_a_robot_boxed_in_by_targets_is_left_out_and_the_others_swap():
     run.calibration = SimpleNamespace(dmd_to_camera=lambda p: np.asarray(p, float) * 1.5 + 40.0)  # type: ignore[assignment]
     painter = SimpleNamespace(dmd_shape=(800, 1280))
     boxed = (1500.0, 1000.0)
-    ring = [Target(boxed[0] + 135.0 * math.cos(a), boxed[1] + 135.0 * math.sin(a), 5.0)
-            for a in np.arange(16) * (2 * math.pi / 16)]
-    free = [Target(500.0, 500.0, 5.0), Target(700.0, 1500.0, 5.0), Target(2500.0, 600.0, 5.0),
-            Target(2600.0, 1500.0, 5.0)]
-    robots = (Robot(*boxed, 100.0, 0.0, id=0), Robot(600.0, 900.0, 100.0, 0.0, id=1),
-              Robot(2400.0, 1100.0, 100.0, 0.0, id=2))
+    ring = [
+        Target(boxed[0] + 135.0 * math.cos(a), boxed[1] + 135.0 * math.sin(a), 5.0)
+        for a in np.arange(16) * (2 * math.pi / 16)
+    ]
+    free = [
+        Target(500.0, 500.0, 5.0),
+        Target(700.0, 1500.0, 5.0),
+        Target(2500.0, 600.0, 5.0),
+        Target(2600.0, 1500.0, 5.0),
+    ]
+    robots = (
+        Robot(*boxed, 100.0, 0.0, id=0),
+        Robot(600.0, 900.0, 100.0, 0.0, id=1),
+        Robot(2400.0, 1100.0, 100.0, 0.0, id=2),
+    )
     sample = Scene(robots=robots, targets=tuple(free + ring), frame="sample")
     occ = OccupancyGrid(np.zeros((440, 640), bool), 5.0)
     stages = run.plan(sample, occ, painter)  # type: ignore[arg-type]
@@ -492,9 +521,11 @@ def test_a_lost_target_with_no_way_back_to_it_is_left_and_the_others_deliver():
     def a_run() -> SwapRun:
         run = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
         run.occupancy, run.area, run.others = occ, (0.0, 0.0, 3200.0, 2200.0), []
-        run.report.tasks = [SwapTask(0, 10, lost_at, (1500.0, 1800.0)),
-                            SwapTask(1, 11, (600.0, 900.0), (600.0, 1700.0)),
-                            SwapTask(2, 12, (2400.0, 1100.0), (2400.0, 400.0))]
+        run.report.tasks = [
+            SwapTask(0, 10, lost_at, (1500.0, 1800.0)),
+            SwapTask(1, 11, (600.0, 900.0), (600.0, 1700.0)),
+            SwapTask(2, 12, (2400.0, 1100.0), (2400.0, 400.0)),
+        ]
         return run
 
     found = {0: (1500.0, 1400.0, 0.0), 1: (600.0, 900.0, 1.5), 2: (2400.0, 1100.0, -1.5)}
@@ -521,8 +552,9 @@ def test_a_lost_target_with_no_way_back_to_it_is_left_and_the_others_deliver():
         alone._plan_after_loss({0: found[0]}, occ, "transport", [0])
 
 
-@pytest.mark.parametrize("unattended, source, goes_on", [
-    (True, "camera", True), (False, "camera", False), (True, "stage", False)])
+@pytest.mark.parametrize(
+    "unattended, source, goes_on", [(True, "camera", True), (False, "camera", False), (True, "stage", False)]
+)
 def test_an_unattended_run_goes_on_by_itself_once_the_camera_is_back(unattended, source, goes_on):
     """The demo and the benchmarks have no operator to resume a camera hold: a snap that
     timed out on a busy machine held them for good. With ``resume_when_camera_back`` a
@@ -558,15 +590,18 @@ def test_a_carrying_robot_whose_drop_cannot_be_reached_after_a_recovery_stands_w
     occ = OccupancyGrid(blocked, 5.0)
     run = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
     run.occupancy, run.area, run.others = occ, (0.0, 0.0, 3200.0, 2200.0), []
-    run.report.tasks = [SwapTask(0, 10, (1500.0, 1000.0), walled),
-                        SwapTask(1, 11, (600.0, 900.0), (600.0, 1700.0)),
-                        SwapTask(2, 12, (2400.0, 1100.0), (2400.0, 400.0))]
+    run.report.tasks = [
+        SwapTask(0, 10, (1500.0, 1000.0), walled),
+        SwapTask(1, 11, (600.0, 900.0), (600.0, 1700.0)),
+        SwapTask(2, 12, (2400.0, 1100.0), (2400.0, 400.0)),
+    ]
     found = {0: (1500.0, 1300.0, 1.5), 1: (600.0, 900.0, 1.5), 2: (2400.0, 1100.0, -1.5)}
     stages, collecting = run._plan_after_loss(found, occ, "transport", [])
     assert collecting == [] and {t.robot for t in run.report.tasks} == {1, 2}
     assert run.report.undelivered == [10] and "in its chamber" in run.report.skipped[0]["why"]
-    assert run.others == [] and all(not st.hold_always or all(math.dist(p, (1500.0, 1000.0)) > 1 for p in st.hold_always)
-                                    for st in stages)
+    assert run.others == [] and all(
+        not st.hold_always or all(math.dist(p, (1500.0, 1000.0)) > 1 for p in st.hold_always) for st in stages
+    )
     for st in stages:
         assert math.dist(st.tracks[0].pose_at(st.duration_s)[:2], found[0][:2]) < 1e-6
 
@@ -591,9 +626,11 @@ def test_a_robot_left_out_moves_out_of_the_way_of_the_others_drops():
     occ = OccupancyGrid(blocked, 5.0)
     run = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
     run.occupancy, run.area, run.others = occ, (0.0, 0.0, 3200.0, 2200.0), []
-    run.report.tasks = [SwapTask(0, 10, lost_at, (300.0, 300.0)),
-                        SwapTask(1, 11, (600.0, 900.0), drop),
-                        SwapTask(2, 12, (2400.0, 1100.0), (2400.0, 400.0))]
+    run.report.tasks = [
+        SwapTask(0, 10, lost_at, (300.0, 300.0)),
+        SwapTask(1, 11, (600.0, 900.0), drop),
+        SwapTask(2, 12, (2400.0, 1100.0), (2400.0, 400.0)),
+    ]
     found = {0: (1500.0, 1240.0, 1.5), 1: (600.0, 900.0, 0.0), 2: (2400.0, 1100.0, -1.5)}
     stages, collecting = run._plan_after_loss(found, occ, "transport", [0])
     assert collecting == [] and [k["robot"] for k in run.report.skipped] == [0]
@@ -634,8 +671,11 @@ def test_an_empty_chamber_at_the_drop_is_a_lost_target_not_a_release(slipped_um)
         snaps.append(1)
         return SimpleNamespace(image=frame)
 
-    run = SwapRun(rig=SimpleNamespace(camera=SimpleNamespace(snap=snap)), machine=StateMachine(),  # type: ignore[arg-type]
-                  settings=RunSettings(closed_loop=True))
+    run = SwapRun(
+        rig=SimpleNamespace(camera=SimpleNamespace(snap=snap)),
+        machine=StateMachine(),  # type: ignore[arg-type]
+        settings=RunSettings(closed_loop=True),
+    )
     run.report.tasks = [SwapTask(k, 10 + k, (0.0, 0.0), (1.0, 1.0)) for k in range(3)]
     run._robots_px = tuple(robots)
     transport = StagePlan("transport", {k: PoseTrack(np.array([[0.0, 0.0, 0.0, 0.0]])) for k in range(3)})
@@ -667,10 +707,19 @@ def test_a_robot_whose_target_cannot_be_planned_for_gets_another_before_it_is_le
     run.camera_model = CameraModel(1.61, (0.0, 0.0), (2048, 2048))
     run.calibration = SimpleNamespace(dmd_to_camera=lambda p: np.asarray(p, float) * 1.5 + 40.0)  # type: ignore[assignment]
     painter = SimpleNamespace(dmd_shape=(800, 1280))
-    targets = [Target(500.0, 500.0, 5.0), Target(2500.0, 600.0, 5.0), Target(1500.0, 1650.0, 5.0),
-               Target(2600.0, 1500.0, 5.0), Target(1500.0, 1000.0, 5.0), Target(700.0, 1700.0, 5.0)]
-    robots = (Robot(600.0, 900.0, 100.0, 0.0, id=0), Robot(1500.0, 1250.0, 100.0, 0.0, id=1),
-              Robot(2400.0, 1100.0, 100.0, 0.0, id=2))
+    targets = [
+        Target(500.0, 500.0, 5.0),
+        Target(2500.0, 600.0, 5.0),
+        Target(1500.0, 1650.0, 5.0),
+        Target(2600.0, 1500.0, 5.0),
+        Target(1500.0, 1000.0, 5.0),
+        Target(700.0, 1700.0, 5.0),
+    ]
+    robots = (
+        Robot(600.0, 900.0, 100.0, 0.0, id=0),
+        Robot(1500.0, 1250.0, 100.0, 0.0, id=1),
+        Robot(2400.0, 1100.0, 100.0, 0.0, id=2),
+    )
     sample = Scene(robots=robots, targets=tuple(targets), frame="sample")
     occ = OccupancyGrid(np.zeros((440, 640), bool), 5.0)
     plan_from = run._plan_from

@@ -24,8 +24,7 @@ R_PX = SHAPE.outer_radius / PX
 
 @pytest.fixture(scope="module")
 def world() -> World:
-    lay = random_layout(21, n_robots=4, n_spheres=30, debris="low", chamber_spheres=1,
-                        sphere_pairs=1)
+    lay = random_layout(21, n_robots=4, n_spheres=30, debris="low", chamber_spheres=1, sphere_pairs=1)
     return World(lay, PARAMS, 21)
 
 
@@ -69,7 +68,7 @@ def test_robot_centre_is_centre_of_its_dark_outline(clean_world):
         cv2.circle(t, (int(round(s.x)), int(round(s.y))), 7, 1.0, -1)
     for rob in truth.robots:
         x0, y0 = int(rob.x) - 80, int(rob.y) - 80
-        win = t[y0:y0 + 161, x0:x0 + 161]
+        win = t[y0 : y0 + 161, x0 : x0 + 161]
         ys, xs = np.nonzero(win < 0.8)  # the dark refractive edges
         pts = np.stack([xs + x0, ys + y0], 1).astype(np.float32)
         (cx, cy), rad = cv2.minEnclosingCircle(pts)
@@ -110,7 +109,7 @@ def test_spheres_are_dark_rings_round_bright_cores(clean_world):
         ix, iy = int(round(s.x)), int(round(s.y))
         if not (20 < ix < 2028 and 20 < iy < 2028):
             continue
-        win = frame[iy - 9:iy + 10, ix - 9:ix + 10]
+        win = frame[iy - 9 : iy + 10, ix - 9 : ix + 10]
         d = np.hypot(xs + ix - s.x, ys + iy - s.y)
         core = win[d < 1.0].mean()
         ring = win[(d > 2.2) & (d < 3.4)].mean()
@@ -124,12 +123,11 @@ def test_debris_darkens_where_truth_says(world):
     r = Renderer(world, 4, _noise_free())
     t = r.transmission(world).copy()
     truth = world.truth()
-    inside = [d for d in truth.debris
-              if d.bbox[0] > 5 and d.bbox[1] > 5 and d.bbox[2] < 2040 and d.bbox[3] < 2040]
+    inside = [d for d in truth.debris if d.bbox[0] > 5 and d.bbox[1] > 5 and d.bbox[2] < 2040 and d.bbox[3] < 2040]
     assert len(inside) > 10
     for d in inside:
         x0, y0, x1, y1 = (int(math.floor(v)) for v in d.bbox)
-        assert t[y0:y1 + 2, x0:x1 + 2].min() < 0.85, d
+        assert t[y0 : y1 + 2, x0 : x1 + 2].min() < 0.85, d
     # far from every object the substrate is clear
     assert np.median(t) == pytest.approx(1.0, abs=1e-3)
 
@@ -149,7 +147,7 @@ def test_projected_light_shows_where_the_optics_say():
     for x, y in spots:
         cx, cy = world.optics.dmd_to_camera(np.array([x, y], float))
         ix, iy = int(round(cx)), int(round(cy))
-        win = gain[iy - 15:iy + 16, ix - 15:ix + 16]
+        win = gain[iy - 15 : iy + 16, ix - 15 : ix + 16]
         assert 0.5 * c < win.max() < 1.2 * c
         m = cv2.moments(np.clip(win - 0.1 * c, 0, None))
         mx, my = m["m10"] / m["m00"] + ix - 15, m["m01"] / m["m00"] + iy - 15
@@ -172,8 +170,25 @@ def test_render_with_truth_serialises_world_truth(world):
 def test_snapshot_cli_writes_frame_truth_preview(tmp_path):
     from oetdm.daemon.cli import main
 
-    code = main(["sim", "snapshot", "--seed", "3", "--out", str(tmp_path), "--robots", "2",
-                 "--spheres", "8", "--debris", "low", "--light", "none", "--preview"])
+    code = main(
+        [
+            "sim",
+            "snapshot",
+            "--seed",
+            "3",
+            "--out",
+            str(tmp_path),
+            "--robots",
+            "2",
+            "--spheres",
+            "8",
+            "--debris",
+            "low",
+            "--light",
+            "none",
+            "--preview",
+        ]
+    )
     assert code == 0
     frame = tifffile.imread(tmp_path / "frame_3.tif")
     assert frame.dtype == np.uint16 and frame.shape == (2048, 2048)
@@ -183,8 +198,9 @@ def test_snapshot_cli_writes_frame_truth_preview(tmp_path):
     assert (tmp_path / "preview_3.png").stat().st_size > 1000
 
 
-@pytest.mark.parametrize("argv", [["--robots", "-1"], ["--debris", "lots"], ["--robots", "x"],
-                                  ["--light-contrast", "2"]])
+@pytest.mark.parametrize(
+    "argv", [["--robots", "-1"], ["--debris", "lots"], ["--robots", "x"], ["--light-contrast", "2"]]
+)
 def test_snapshot_bad_arguments_exit_2(tmp_path, argv, capsys):
     from oetdm.daemon.cli import main
 
@@ -239,12 +255,15 @@ def test_families_change_the_look_not_the_geometry(clean_world):
     th = float(w.rob_theta[0])
 
     def body_level(look):
-        f = Renderer(w, 1, replace(look.render_params(), camera=replace(look.render_params().camera,
-                                                                       enabled=False))).render(w).astype(float)
+        f = (
+            Renderer(w, 1, replace(look.render_params(), camera=replace(look.render_params().camera, enabled=False)))
+            .render(w)
+            .astype(float)
+        )
         # on the body, opposite the opening, between chamber and root radius
         r = 0.5 * (SHAPE.chamber_radius + SHAPE.root_radius) / PX
         px, py = int(round(x - r * math.cos(th))), int(round(y - r * math.sin(th)))
-        return f[py - 2:py + 3, px - 2:px + 3].mean() / np.median(f)
+        return f[py - 2 : py + 3, px - 2 : px + 3].mean() / np.median(f)
 
     assert body_level(FAMILIES["paper"]) > 1.0 > body_level(FAMILIES["dark_body"])
     f8 = Renderer(w, 1, FAMILIES["usb_8bit"].render_params()).render(w)

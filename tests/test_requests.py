@@ -21,8 +21,9 @@ from oetdm.daemon.requests import (
 def test_good_payloads_parse_to_dataclasses():
     assert parse_command("swap", b"") == SwapRequest()
     assert parse_command("swap", None) == SwapRequest()
-    assert parse_command("swap", '{"robots": 4, "seed": 7, "speed_um_s": 65}') == \
-        SwapRequest(robots=4, seed=7, speed_um_s=65.0)
+    assert parse_command("swap", '{"robots": 4, "seed": 7, "speed_um_s": 65}') == SwapRequest(
+        robots=4, seed=7, speed_um_s=65.0
+    )
     h = parse_command("harvest", json.dumps({"depots": [[100, 200.5]], "targets": [3, 1]}))
     assert h == HarvestRequest(depots=((100.0, 200.5),), targets=(3, 1))
     h = parse_command("harvest", json.dumps({"depots": [[100, 200.5]], "near": [[10, 20], [30.5, 40]]}))
@@ -30,50 +31,52 @@ def test_good_payloads_parse_to_dataclasses():
     c = parse_command("config", b'{"set": {"speed_um_s": 40, "closed_loop": true}}')
     assert c == ConfigRequest(set={"speed_um_s": 40.0, "closed_loop": True}) and c.mutating
     assert not parse_command("config", b"{}").mutating
-    assert not parse_command("status", b"{}").mutating and isinstance(
-        parse_command("status", b""), StatusRequest)
+    assert not parse_command("status", b"{}").mutating and isinstance(parse_command("status", b""), StatusRequest)
     for verb in VERBS:
         if verb != "harvest":
             assert parse_command(verb, b"{}").verb == verb
 
 
-@pytest.mark.parametrize("verb, payload, message", [
-    ("fly", b"{}", r"verb: unknown command 'fly' \(expected: swap, harvest"),
-    ("swap", b"not json", "payload: expected a JSON object, got invalid JSON"),
-    ("swap", b"[1, 2]", "payload: expected a JSON object, got array"),
-    ("swap", b'"swap"', "payload: expected a JSON object, got string"),
-    ("swap", b"42", "payload: expected a JSON object, got int"),
-    ("swap", b"\xff\xfe\x00", "payload: expected a JSON object, got invalid JSON"),
-    ("swap", b'{"robots": "3"}', r"robots: expected an integer in \[1, 16\], got string '3'"),
-    ("swap", b'{"robots": true}', "robots: expected an integer .* got boolean True"),
-    ("swap", b'{"robots": 2.5}', "robots: expected an integer .* got float 2.5"),
-    ("swap", b'{"robots": 99}', r"robots: expected an integer in \[1, 16\], got 99"),
-    ("swap", b'{"robots": 0}', r"robots: expected an integer in \[1, 16\], got 0"),
-    ("swap", b'{"seed": -1}', "seed: expected an integer"),
-    ("swap", b'{"speed_um_s": 1000}', r"speed_um_s: expected a number in \[0.0, 100.0\], got 1000"),
-    ("swap", b'{"speed_um_s": 0}', r"speed_um_s: expected a number in \(0, 100.0\], got 0"),
-    ("swap", b'{"speed_um_s": NaN}', "NaN is not valid JSON"),
-    ("swap", b'{"speed_um_s": Infinity}', "Infinity is not valid JSON"),
-    ("swap", b'{"speed_um_s": 1e400}', "speed_um_s: expected a finite number"),
-    ("swap", b'{"robot": 3}', r"swap: unknown field 'robot' \(expected: robots, seed, speed_um_s\)"),
-    ("pause", b'{"now": true}', r"pause: unknown field 'now' \(expected: no fields\)"),
-    ("harvest", b"{}", "depots: expected a non-empty array of \\[x, y\\] µm, got null"),
-    ("harvest", b'{"depots": []}', "depots: .* got array \\(empty\\)"),
-    ("harvest", b'{"depots": [[1, 2], [3]]}', r"depots\[1\]: expected \[x, y\] in µm, got array \[3\]"),
-    ("harvest", b'{"depots": [[1, "y"]]}', r"depots\[0\]\[1\]: expected a number, got string 'y'"),
-    ("harvest", b'{"depots": {"a": 1}}', "depots: expected a non-empty array .* got object"),
-    ("harvest", b'{"depots": [[1, 2]], "targets": 3}', "targets: expected an array of target ids, got int"),
-    ("harvest", b'{"depots": [[1, 2]], "targets": [1, -2]}', r"targets\[1\]: expected an integer"),
-    ("harvest", b'{"depots": [[1, 2]], "targets": [1, 1]}', "targets: expected distinct ids"),
-    ("harvest", b'{"depots": [[1, 2]], "near": []}', r"near: expected a non-empty array .* \(empty\)"),
-    ("harvest", b'{"depots": [[1, 2]], "near": [[1]]}', r"near\[0\]: expected \[x, y\] in µm"),
-    ("harvest", b'{"depots": [[1, 2]], "near": [[1, 2]], "targets": [0]}', "targets and near: give one"),
-    ("config", b'{"set": 5}', "set: expected an object of key: value, got int"),
-    ("config", b'{"set": {"max_speed": 5}}', r"set: unknown key 'max_speed' \(expected: "),
-    ("config", b'{"set": {"speed_um_s": 500}}', r"set.speed_um_s: expected a number in \[1.0, 100.0\], got 500"),
-    ("config", b'{"set": {"closed_loop": 1}}', "set.closed_loop: expected a boolean, got int"),
-    ("abort", b'{"reason": 5}', "reason: expected a string"),
-])
+@pytest.mark.parametrize(
+    "verb, payload, message",
+    [
+        ("fly", b"{}", r"verb: unknown command 'fly' \(expected: swap, harvest"),
+        ("swap", b"not json", "payload: expected a JSON object, got invalid JSON"),
+        ("swap", b"[1, 2]", "payload: expected a JSON object, got array"),
+        ("swap", b'"swap"', "payload: expected a JSON object, got string"),
+        ("swap", b"42", "payload: expected a JSON object, got int"),
+        ("swap", b"\xff\xfe\x00", "payload: expected a JSON object, got invalid JSON"),
+        ("swap", b'{"robots": "3"}', r"robots: expected an integer in \[1, 16\], got string '3'"),
+        ("swap", b'{"robots": true}', "robots: expected an integer .* got boolean True"),
+        ("swap", b'{"robots": 2.5}', "robots: expected an integer .* got float 2.5"),
+        ("swap", b'{"robots": 99}', r"robots: expected an integer in \[1, 16\], got 99"),
+        ("swap", b'{"robots": 0}', r"robots: expected an integer in \[1, 16\], got 0"),
+        ("swap", b'{"seed": -1}', "seed: expected an integer"),
+        ("swap", b'{"speed_um_s": 1000}', r"speed_um_s: expected a number in \[0.0, 100.0\], got 1000"),
+        ("swap", b'{"speed_um_s": 0}', r"speed_um_s: expected a number in \(0, 100.0\], got 0"),
+        ("swap", b'{"speed_um_s": NaN}', "NaN is not valid JSON"),
+        ("swap", b'{"speed_um_s": Infinity}', "Infinity is not valid JSON"),
+        ("swap", b'{"speed_um_s": 1e400}', "speed_um_s: expected a finite number"),
+        ("swap", b'{"robot": 3}', r"swap: unknown field 'robot' \(expected: robots, seed, speed_um_s\)"),
+        ("pause", b'{"now": true}', r"pause: unknown field 'now' \(expected: no fields\)"),
+        ("harvest", b"{}", "depots: expected a non-empty array of \\[x, y\\] µm, got null"),
+        ("harvest", b'{"depots": []}', "depots: .* got array \\(empty\\)"),
+        ("harvest", b'{"depots": [[1, 2], [3]]}', r"depots\[1\]: expected \[x, y\] in µm, got array \[3\]"),
+        ("harvest", b'{"depots": [[1, "y"]]}', r"depots\[0\]\[1\]: expected a number, got string 'y'"),
+        ("harvest", b'{"depots": {"a": 1}}', "depots: expected a non-empty array .* got object"),
+        ("harvest", b'{"depots": [[1, 2]], "targets": 3}', "targets: expected an array of target ids, got int"),
+        ("harvest", b'{"depots": [[1, 2]], "targets": [1, -2]}', r"targets\[1\]: expected an integer"),
+        ("harvest", b'{"depots": [[1, 2]], "targets": [1, 1]}', "targets: expected distinct ids"),
+        ("harvest", b'{"depots": [[1, 2]], "near": []}', r"near: expected a non-empty array .* \(empty\)"),
+        ("harvest", b'{"depots": [[1, 2]], "near": [[1]]}', r"near\[0\]: expected \[x, y\] in µm"),
+        ("harvest", b'{"depots": [[1, 2]], "near": [[1, 2]], "targets": [0]}', "targets and near: give one"),
+        ("config", b'{"set": 5}', "set: expected an object of key: value, got int"),
+        ("config", b'{"set": {"max_speed": 5}}', r"set: unknown key 'max_speed' \(expected: "),
+        ("config", b'{"set": {"speed_um_s": 500}}', r"set.speed_um_s: expected a number in \[1.0, 100.0\], got 500"),
+        ("config", b'{"set": {"closed_loop": 1}}', "set.closed_loop: expected a boolean, got int"),
+        ("abort", b'{"reason": 5}', "reason: expected a string"),
+    ],
+)
 def test_bad_payloads_say_what_is_wrong(verb, payload, message):
     with pytest.raises(RequestError, match=message):
         parse_command(verb, payload)

@@ -17,8 +17,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_begin_then_finish_records_the_run(tmp_path: Path) -> None:
     with RunIndex(tmp_path / "runs.sqlite") as index:
-        rec = index.begin("r1", {"config_digest": "sha256:ab", "seed": 3,
-                                 "recording": tmp_path / "r1.rrd", "robots": 4})
+        rec = index.begin(
+            "r1", {"config_digest": "sha256:ab", "seed": 3, "recording": tmp_path / "r1.rrd", "robots": 4}
+        )
         assert rec.outcome == "running" and not rec.finished and rec.pid == os.getpid()
         assert rec.extra == {"robots": 4} and rec.recording == str(tmp_path / "r1.rrd")
         done = index.finish("r1", "ok", spheres_done=8)
@@ -38,7 +39,7 @@ def test_index_survives_reopening_and_lists_oldest_first(tmp_path: Path) -> None
         assert [r.run_id for r in index.runs()] == ["b", "a"]
         assert [r.run_id for r in index.runs(outcome="running")] == ["a"]
         assert index.get("b").extra == {"reason": "operator"}
-        assert index.recover() == []        # "a" belongs to this live process
+        assert index.recover() == []  # "a" belongs to this live process
 
 
 def test_bad_calls_are_refused_and_change_nothing(tmp_path: Path) -> None:
@@ -74,11 +75,10 @@ WRITER = textwrap.dedent("""
 
 def test_sigkilled_writer_run_shows_as_interrupted(tmp_path: Path) -> None:
     path = tmp_path / "runs.sqlite"
-    proc = subprocess.Popen([sys.executable, "-c", WRITER, str(path)], cwd=ROOT,
-                            stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen([sys.executable, "-c", WRITER, str(path)], cwd=ROOT, stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().strip() == "begun"
-        with RunIndex(path) as index:       # while it runs: not interrupted
+        with RunIndex(path) as index:  # while it runs: not interrupted
             assert index.recover() == []
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=10)
@@ -87,14 +87,14 @@ def test_sigkilled_writer_run_shows_as_interrupted(tmp_path: Path) -> None:
             proc.kill()
             proc.wait()
         proc.stdout.close()
-    with RunIndex(path) as index:           # "the next start"
+    with RunIndex(path) as index:  # "the next start"
         marked = index.recover()
         assert [r.run_id for r in marked] == ["crashed"]
         crashed = index.get("crashed")
         assert crashed.outcome == "interrupted" and crashed.seed == 7
         assert "recovered_at" in crashed.extra and str(proc.pid) in crashed.extra["detail"]
         assert index.get("clean").outcome == "ok"
-        assert index.recover() == []        # idempotent
+        assert index.recover() == []  # idempotent
         with pytest.raises(RunIndexError, match="already finished"):
             index.finish("crashed", "ok")
 

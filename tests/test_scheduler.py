@@ -84,6 +84,7 @@ def run(scheduler, stages, during=None):
             out = [await scheduler.run_stage(s) for s in stages]
             tg.cancel_scope.cancel()
             return out
+
     return anyio.run(main)
 
 
@@ -106,10 +107,12 @@ class Recorder:
 def ticker(request):
     """Make a scheduler ticking on the event loop in simulated time (a stepped clock: the
     same ticks at any load), or on its ticker thread on the wall clock."""
+
     def make(show, **kw):
         if request.param == "thread":
             return PatternScheduler(painter(), show, submit=show.submit, **kw)
         return PatternScheduler(painter(), show, clock=SteppedClock(), **kw)
+
     make.simulated = request.param == "loop"
     return make
 
@@ -134,8 +137,11 @@ def test_stage_moves_the_trap_at_the_set_speed_and_ends_after_settling(ticker):
 def test_pause_freezes_every_trap_and_resume_continues(ticker):
     show = Recorder()
     s = ticker(show, rate_hz=60.0)
-    stage = StagePlan("transport", {0: Line((1000.0, 1200.0), (1130.0, 1200.0), 65.0),
-                                    1: Line((1000.0, 1700.0), (1130.0, 1700.0), 65.0)}, settle_s=0.0)
+    stage = StagePlan(
+        "transport",
+        {0: Line((1000.0, 1200.0), (1130.0, 1200.0), 65.0), 1: Line((1000.0, 1700.0), (1130.0, 1700.0), 65.0)},
+        settle_s=0.0,
+    )
 
     async def pause_then_resume():
         await s.clock.sleep(0.5)
@@ -163,8 +169,11 @@ def test_stages_are_barriers_the_next_starts_after_the_slowest_robot(ticker):
     short = Line((1000.0, 1200.0), (1013.0, 1200.0), 65.0)  # 0.2 s
     long = Line((1000.0, 1700.0), (1065.0, 1700.0), 65.0)  # 1 s
     first = StagePlan("collect", {0: short, 1: long}, settle_s=0.0)
-    second = StagePlan("transport", {0: Line((1013.0, 1200.0), (1013.0, 1250.0), 65.0),
-                                     1: Line((1065.0, 1700.0), (1065.0, 1750.0), 65.0)}, settle_s=0.0)
+    second = StagePlan(
+        "transport",
+        {0: Line((1013.0, 1200.0), (1013.0, 1250.0), 65.0), 1: Line((1065.0, 1700.0), (1065.0, 1750.0), 65.0)},
+        settle_s=0.0,
+    )
     taus = run(s, [first, second])
     assert taus[0] == pytest.approx(1.0)
 
@@ -185,8 +194,12 @@ def test_collect_annulus_goes_off_when_its_robot_arrives():
         counts.append(int(np.count_nonzero(image)))
 
     s = PatternScheduler(painter(), show)
-    stage = StagePlan("collect", {0: Line((1000.0, 1200.0), (1013.0, 1200.0), 65.0)},
-                      hold_until_arrival={0: (1500.0, 1500.0)}, settle_s=0.2)
+    stage = StagePlan(
+        "collect",
+        {0: Line((1000.0, 1200.0), (1013.0, 1200.0), 65.0)},
+        hold_until_arrival={0: (1500.0, 1500.0)},
+        settle_s=0.2,
+    )
     run(s, [stage])
     assert counts[0] > counts[-1]  # sprite + annulus, then the sprite alone
 
@@ -315,6 +328,7 @@ def test_tune_interpreter_lowers_the_switch_interval_and_never_raises_it():
 def test_loop_ticks_in_simulated_time_are_the_same_beside_a_busy_thread():
     """On a stepped clock the ticks do not depend on how busy the machine is: a paced run
     beside a thread that keeps the interpreter busy shows the same images as one without."""
+
     def one_run(busy: bool) -> tuple[np.ndarray, float]:
         show = Recorder()
         g = Governor(follow_um=5.0, wait_um=20.0, lost_um=50.0)
@@ -356,6 +370,7 @@ def test_a_projector_that_falls_behind_slows_the_traps_instead_of_making_them_ju
     by what it presented with a lead of one image, the traps move at most one tick's step
     between images on screen and the stage takes three times as long; with a lead of two,
     two steps and half as long again; unpaced they jump three ticks' worth."""
+
     def one_run(paced: bool, lead: int = 1) -> tuple[np.ndarray, float, int]:
         clock = SteppedClock()
         on_screen: list[np.ndarray] = []
@@ -378,8 +393,7 @@ def test_a_projector_that_falls_behind_slows_the_traps_instead_of_making_them_ju
             draw()
             return state["shown"]
 
-        s = PatternScheduler(painter(), show, clock=clock,
-                             presented=presented if paced else None, max_lead_ticks=lead)
+        s = PatternScheduler(painter(), show, clock=clock, presented=presented if paced else None, max_lead_ticks=lead)
         stage = StagePlan("transport", {0: Line((1000.0, 1200.0), (1065.0, 1200.0), 65.0)}, settle_s=0.0)
         run(s, [stage])
         return np.array(on_screen), clock.now(), s.stats.waited

@@ -37,18 +37,23 @@ def test_refuses_all_interfaces_without_auth() -> None:
     assert "rig-auth.json5" in msg and "--allow-insecure-network" in msg
 
 
-@pytest.mark.parametrize("endpoint", ["tcp/[::]:7447", "tcp/192.168.1.20:7447", "udp/10.0.0.2:7447",
-                                      "tls/0.0.0.0:7447", "ws/0.0.0.0:8000", "tcp/:7447"])
+@pytest.mark.parametrize(
+    "endpoint",
+    ["tcp/[::]:7447", "tcp/192.168.1.20:7447", "udp/10.0.0.2:7447", "tls/0.0.0.0:7447", "ws/0.0.0.0:8000", "tcp/:7447"],
+)
 def test_non_loopback_listeners_are_refused(endpoint: str) -> None:
     with pytest.raises(InsecureNetworkError, match="without authentication"):
         check_endpoint_security(BusConfig(listen=(endpoint,)))
 
 
 def test_accepts_loopback_and_local_links() -> None:
-    check_endpoint_security(BusConfig())                     # the default: tcp/127.0.0.1:7447
-    check_endpoint_security(BusConfig(listen=("tcp/[::1]:7447", "tcp/localhost:7448",
-                                              "tcp/127.0.0.2:7449", "unixsock-stream/tmp/oetdm.sock"),
-                                      connect=("tcp/127.0.0.1:7450",)))
+    check_endpoint_security(BusConfig())  # the default: tcp/127.0.0.1:7447
+    check_endpoint_security(
+        BusConfig(
+            listen=("tcp/[::1]:7447", "tcp/localhost:7448", "tcp/127.0.0.2:7449", "unixsock-stream/tmp/oetdm.sock"),
+            connect=("tcp/127.0.0.1:7450",),
+        )
+    )
 
 
 def test_zenoh_defaults_are_exposed() -> None:
@@ -80,7 +85,7 @@ def _with_users(template: str, tmp_path: Path, users: str = "ana:secret\n") -> P
 @pytest.mark.parametrize("template", ["rig-auth.json5", "rig-mtls.json5"])
 def test_accepts_the_shipped_authenticated_templates(template: str, tmp_path: Path) -> None:
     path = _with_users(template, tmp_path)
-    assert network_exposures(path)                            # they do listen on 0.0.0.0
+    assert network_exposures(path)  # they do listen on 0.0.0.0
     check_endpoint_security(path)
     check_endpoint_security(BusConfig(zenoh_config_file=path))
 
@@ -101,12 +106,16 @@ def test_an_empty_or_missing_users_dictionary_is_no_authentication(users, tmp_pa
 
 def test_password_auth_without_acl_is_refused(tmp_path: Path) -> None:
     (tmp_path / "users.txt").write_text("ben:pw\n")
-    cfg = config(mode="peer", listen__endpoints=["tcp/0.0.0.0:7447"],
-                 scouting__multicast__enabled=False,
-                 transport__auth__usrpwd__dictionary_file=str(tmp_path / "users.txt"))
+    cfg = config(
+        mode="peer",
+        listen__endpoints=["tcp/0.0.0.0:7447"],
+        scouting__multicast__enabled=False,
+        transport__auth__usrpwd__dictionary_file=str(tmp_path / "users.txt"),
+    )
     assert security_problems(cfg) == [
-        'listen/endpoints tcp/0.0.0.0:7447 (all interfaces) is reachable but access_control '
-        'is not enabled with default_permission "deny"']
+        "listen/endpoints tcp/0.0.0.0:7447 (all interfaces) is reachable but access_control "
+        'is not enabled with default_permission "deny"'
+    ]
     cfg.insert_json5("access_control/enabled", "true")
     check_endpoint_security(cfg)
     assert any("do not encrypt" in w for w in security_warnings(cfg))
@@ -116,7 +125,8 @@ def test_mtls_protects_tls_endpoints_only() -> None:
     cfg = zenoh.Config.from_file(str(TEMPLATES / "rig-mtls.json5"))
     cfg.insert_json5("listen/endpoints", json.dumps(["tls/0.0.0.0:7447", "tcp/0.0.0.0:7448"]))
     assert security_problems(cfg) == [
-        "listen/endpoints tcp/0.0.0.0:7448 (all interfaces) accepts connections without authentication"]
+        "listen/endpoints tcp/0.0.0.0:7448 (all interfaces) accepts connections without authentication"
+    ]
 
 
 def test_override_turns_the_refusal_into_a_warning() -> None:

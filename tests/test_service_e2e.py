@@ -61,8 +61,9 @@ def test_swap_pause_resume_hostile_payloads_and_a_camera_fault(tmp_path):
         # then meets the unplugged camera and holds for it the same way.)
         camera = svc.service.rig.twins["camera"]
         camera.faults.inject("unplug")
-        svc.wait_for(lambda s: s["state"] == "holding" and "camera" in json.dumps(s["last_fault"]), 60,
-                     "a hold for the camera")
+        svc.wait_for(
+            lambda s: s["state"] == "holding" and "camera" in json.dumps(s["last_fault"]), 60, "a hold for the camera"
+        )
         frozen = sched.run_time_s
         time.sleep(1.0)
         assert sched.run_time_s == frozen

@@ -56,8 +56,9 @@ def threads() -> int:
     return len(os.listdir("/proc/self/task"))
 
 
-def _one_run(svc: ServiceThread, rng: np.random.Generator, figures: dict, command: str,
-             payload: dict) -> tuple[dict, bool]:
+def _one_run(
+    svc: ServiceThread, rng: np.random.Generator, figures: dict, command: str, payload: dict
+) -> tuple[dict, bool]:
     """One task with a random pause/resume and a camera unplug during the moves; the final
     status and whether the run reached the moves."""
     rc, reply = svc.client(command, json.dumps(payload))
@@ -80,8 +81,13 @@ def _one_run(svc: ServiceThread, rng: np.random.Generator, figures: dict, comman
             camera = svc.service.rig.twins["camera"]
             camera.faults.inject("unplug")
             try:
-                held = svc.wait_for(lambda s: s["state"] == "idle" or (
-                    s["state"] == "holding" and "camera" in json.dumps(s["last_fault"])), 60, "a hold for the camera")
+                held = svc.wait_for(
+                    lambda s: (
+                        s["state"] == "idle" or (s["state"] == "holding" and "camera" in json.dumps(s["last_fault"]))
+                    ),
+                    60,
+                    "a hold for the camera",
+                )
             finally:
                 camera.faults.clear()
             if held["state"] == "holding":
@@ -136,8 +142,7 @@ def live_objects() -> dict[str, int]:
         for k in kinds:
             if isinstance(obj, k):
                 counts[k.__name__] += 1
-    names = collections.Counter(t.name.split("-")[0].rstrip("_0123456789 ") or t.name
-                                for t in threading.enumerate())
+    names = collections.Counter(t.name.split("-")[0].rstrip("_0123456789 ") or t.name for t in threading.enumerate())
     return {**counts, "python_threads": dict(names)}
 
 
@@ -161,15 +166,26 @@ def rss_after_trim_mib() -> float:
 @pytest.mark.timeout(int(MINUTES * 60) + 900)
 def test_soak_swaps_and_harvests_with_pauses_and_camera_unplugs(tmp_path):
     rng = np.random.default_rng(2026)
-    figures: dict = {"runs": 0, "ok": 0, "harvests": 0, "delivered": 0, "pauses": 0,
-                     "faults_survived": 0, "ticks": 0, "ticks_on": "thread" if TICKS_ON_THREAD
-                     else "loop", "missed_ticks": [], "held": [], "warm_after_run": None,
-                     "per_run": []}
+    figures: dict = {
+        "runs": 0,
+        "ok": 0,
+        "harvests": 0,
+        "delivered": 0,
+        "pauses": 0,
+        "faults_survived": 0,
+        "ticks": 0,
+        "ticks_on": "thread" if TICKS_ON_THREAD else "loop",
+        "missed_ticks": [],
+        "held": [],
+        "warm_after_run": None,
+        "per_run": [],
+    }
     t0 = time.monotonic()
     svc = ServiceThread(tmp_path, run=RunSettings(tick_thread=TICKS_ON_THREAD))
     config = svc.service.config
     svc.service.config = dataclasses.replace(
-        config, projector=dataclasses.replace(config.projector, realtime_priority=10))
+        config, projector=dataclasses.replace(config.projector, realtime_priority=10)
+    )
     load_at_start = [round(x, 1) for x in os.getloadavg()]
     with svc:
         depot = free_point(svc.service.rig.world)
@@ -177,11 +193,9 @@ def test_soak_swaps_and_harvests_with_pauses_and_camera_unplugs(tmp_path):
         start, warm = sample(), None
         try:
             deadline = t0 + MINUTES * 60
-            while warm is None or figures["runs"] <= figures["warm_after_run"] \
-                    or time.monotonic() < deadline:
+            while warm is None or figures["runs"] <= figures["warm_after_run"] or time.monotonic() < deadline:
                 if figures["runs"] % 3 == 2:
-                    status, moved = _one_run(svc, rng, figures, "harvest",
-                                             {"depots": [list(depot)]})
+                    status, moved = _one_run(svc, rng, figures, "harvest", {"depots": [list(depot)]})
                     figures["harvests"] += 1
                     last = status["last_run"] or {}
                     figures["delivered"] += int(last.get("delivered") or 0)
@@ -189,13 +203,23 @@ def test_soak_swaps_and_harvests_with_pauses_and_camera_unplugs(tmp_path):
                 else:
                     status, moved = _one_run(svc, rng, figures, "swap", {})
                 figures["runs"] += 1
-                ok = bool(status["last_run"] and status["last_run"]["ok"]
-                          and status["last_run"]["run_id"] == status["runs"][-1]["run_id"])
+                ok = bool(
+                    status["last_run"]
+                    and status["last_run"]["ok"]
+                    and status["last_run"]["run_id"] == status["runs"][-1]["run_id"]
+                )
                 figures["ok"] += ok
                 now = sample(objects=True)
-                figures["per_run"].append([(status["last_run"] or {}).get("kind"), ok,
-                                           now["rss_mib"], now["rss_after_trim_mib"],
-                                           now["threads"], now["alive"]])
+                figures["per_run"].append(
+                    [
+                        (status["last_run"] or {}).get("kind"),
+                        ok,
+                        now["rss_mib"],
+                        now["rss_after_trim_mib"],
+                        now["threads"],
+                        now["alive"],
+                    ]
+                )
                 if warm is None and (moved or figures["runs"] >= 3):
                     warm, figures["warm_after_run"] = sample(), figures["runs"]
         finally:  # the figures so far, also when a run hangs or fails
@@ -207,15 +231,25 @@ def test_soak_swaps_and_harvests_with_pauses_and_camera_unplugs(tmp_path):
             report = {
                 "minutes": round((time.monotonic() - t0) / 60, 1),
                 **{k: v for k, v in figures.items() if k not in ("missed_ticks", "ticks")},
-                "start": start, "warm": warm, "end": end,
-                "ticks": figures["ticks"], "missed_ticks_per_run": figures["missed_ticks"],
-                "bus": {"queries": bus.queries, "replied_ok": bus.replied_ok,
-                        "replied_error": bus.replied_error, "busy": bus.busy},
+                "start": start,
+                "warm": warm,
+                "end": end,
+                "ticks": figures["ticks"],
+                "missed_ticks_per_run": figures["missed_ticks"],
+                "bus": {
+                    "queries": bus.queries,
+                    "replied_ok": bus.replied_ok,
+                    "replied_error": bus.replied_error,
+                    "busy": bus.busy,
+                },
                 "ticker_priority": run.scheduler.priority if run and run.scheduler else None,
-                "projector": {"priority": projector.priority, "submitted": shown.submitted,
-                              "presented": shown.presented, "replaced": shown.replaced},
-                "load_average": {"start": load_at_start,
-                                 "end": [round(x, 1) for x in os.getloadavg()]},
+                "projector": {
+                    "priority": projector.priority,
+                    "submitted": shown.submitted,
+                    "presented": shown.presented,
+                    "replaced": shown.replaced,
+                },
+                "load_average": {"start": load_at_start, "end": [round(x, 1) for x in os.getloadavg()]},
             }
             print("\nsoak figures: " + json.dumps(report))
     assert svc.error is None

@@ -23,8 +23,10 @@ def _real_config(tmp_path: Path, **stage) -> str:
     cfg.write_text("# Micro-Manager config\n")
     url = stage.get("url", "/dev/null")
     travel = stage.get("travel", "[-100.0, -100.0, 100.0, 100.0]")
-    return (f'[rig]\nname = "rig0"\n[camera]\nconfig_file = "{cfg}"\n'
-            f'[projector]\n[stage]\nurl = "{url}"\ntravel_um = {travel}\n')
+    return (
+        f'[rig]\nname = "rig0"\n[camera]\nconfig_file = "{cfg}"\n'
+        f'[projector]\n[stage]\nurl = "{url}"\ntravel_um = {travel}\n'
+    )
 
 
 CASES = {
@@ -90,8 +92,13 @@ def test_the_example_config_names_what_this_machine_lacks():
 def test_the_refusal_is_one_line_and_exit_2_as_a_process(tmp_path):
     """As systemd sees it: exit 2 (the unit does not restart on it), one line, no traceback."""
     config, extra = _materialise("serial port missing", tmp_path)
-    proc = subprocess.run([sys.executable, "-m", "oetdm", "run", "--config", str(config), *extra],
-                          capture_output=True, text=True, timeout=120, cwd=ROOT)
+    proc = subprocess.run(
+        [sys.executable, "-m", "oetdm", "run", "--config", str(config), *extra],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+    )
     assert proc.returncode == 2, proc.stderr
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr

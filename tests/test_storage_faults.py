@@ -23,8 +23,9 @@ from oetdm.daemon.run_index import RunIndex, RunIndexFull
 
 def _mount_tmpfs(where: Path, size_mb: int) -> None:
     where.mkdir(parents=True, exist_ok=True)
-    proc = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_mb}m", "tmpfs", str(where)],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size_mb}m", "tmpfs", str(where)], capture_output=True, text=True
+    )
     if proc.returncode != 0:
         pytest.skip(f"cannot mount a small tmpfs to fill (needs root): {proc.stderr.strip()}")
 
@@ -66,8 +67,7 @@ def test_a_recording_on_a_disk_that_fills_stops_once_and_says_why(small_disk):
     rng = np.random.default_rng(0)
     frame = rng.integers(0, 65535, (1024, 1024), dtype=np.uint16)  # 2 MiB, barely compressible
     with structlog.testing.capture_logs() as logs:
-        rec = Recorder(small_disk / "run.rrd", run_id="full", preview_hz=1e6, flush_every_s=0.05,
-                       on_fault=on_fault)
+        rec = Recorder(small_disk / "run.rrd", run_id="full", preview_hz=1e6, flush_every_s=0.05, on_fault=on_fault)
         for _ in range(200):
             if stopped.wait(0.02):
                 break
@@ -99,8 +99,7 @@ def test_a_slow_flush_is_not_a_fault_and_a_full_disk_still_stops_the_recording(s
         stopped.set()
 
     frame = np.random.default_rng(1).integers(0, 65535, (1024, 1024), dtype=np.uint16)
-    rec = Recorder(small_disk / "run.rrd", run_id="slow", preview_hz=1e6, flush_every_s=0.01,
-                   on_fault=on_fault)
+    rec = Recorder(small_disk / "run.rrd", run_id="slow", preview_hz=1e6, flush_every_s=0.01, on_fault=on_fault)
     rec.flush_timeout_s = 0.001
     rec.max_slow_flushes = 10**6
     for _ in range(400):
@@ -161,16 +160,16 @@ def test_a_disk_that_fills_during_a_run_holds_the_rig_and_the_run_is_indexed_as_
         with structlog.testing.capture_logs() as logs:
             svc = ServiceThread(tmp_path, record_dir=disk, min_free_mb=0.0)
             cfg = svc.service.config  # the twin renders on the CPU: slow snaps on a loaded machine
-            svc.service.config = dataclasses.replace(
-                cfg, camera=dataclasses.replace(cfg.camera, call_timeout_s=10.0))
+            svc.service.config = dataclasses.replace(cfg, camera=dataclasses.replace(cfg.camera, call_timeout_s=10.0))
             with svc:
                 rc, reply = svc.client("swap", "{}", timeout=30)
                 assert reply["ok"], reply
                 run_id = reply["run_id"]
                 svc.wait_for(lambda s: s["state"] == "running", 240, "the moves")
                 fill(disk)
-                held = svc.wait_for(lambda s: s["state"] == "holding" and s["last_fault"]["source"] == "storage",
-                                    90, "a storage hold")  # (a robot lost under load holds first, at times)
+                held = svc.wait_for(
+                    lambda s: s["state"] == "holding" and s["last_fault"]["source"] == "storage", 90, "a storage hold"
+                )  # (a robot lost under load holds first, at times)
                 assert "recording stopped" in held["last_fault"]["reason"], held
                 rc, status = svc.client("status", timeout=30)
                 assert status["state"]["last_fault"]["reason"] == held["last_fault"]["reason"]
@@ -182,8 +181,11 @@ def test_a_disk_that_fills_during_a_run_holds_the_rig_and_the_run_is_indexed_as_
                 # too; on a heavily loaded machine the run can hold for good -- a robot not found
                 # again, no clear run-in to a drop -- and then the operator aborts: the index
                 # must say so, whichever way the run ended.)
-                end = svc.wait_for(lambda s: s["state"] == "idle" or (
-                    s["state"] == "holding" and s["last_fault"]["source"] == "run"), 600, "the end of the run")
+                end = svc.wait_for(
+                    lambda s: s["state"] == "idle" or (s["state"] == "holding" and s["last_fault"]["source"] == "run"),
+                    600,
+                    "the end of the run",
+                )
                 assert svc.service.run.scheduler.run_time_s > frozen
                 if end["state"] == "holding":
                     rc, reply = svc.client("abort", timeout=30)
@@ -193,13 +195,17 @@ def test_a_disk_that_fills_during_a_run_holds_the_rig_and_the_run_is_indexed_as_
                 record = svc.service.index.get(run_id)
                 report = svc.service.reports[-1]  # the run's own account of how it ended
                 print(f"full-disk run {run_id}: report {report}; indexed {record.outcome}, extra {record.extra}")
-                expected = ("ok" if report["ok"] else "aborted" if end["state"] == "holding" else "failed")
+                expected = "ok" if report["ok"] else "aborted" if end["state"] == "holding" else "failed"
                 assert record.outcome == expected, record  # at idle: "ok", every sphere delivered
                 assert record.extra["delivered"] == report["delivered"]
                 assert record.extra["recording_complete"] is False
                 assert "recording stopped" in record.extra["recording_error"]
-        ours = [e for e in logs if e["event"] in ("recording stopped", "recorder flush failed",
-                                                  "recorder failed to write", "run index write failed")]
+        ours = [
+            e
+            for e in logs
+            if e["event"]
+            in ("recording stopped", "recorder flush failed", "recorder failed to write", "run index write failed")
+        ]
         assert [e["event"] for e in ours] == ["recording stopped"], ours
         with ServiceThread(tmp_path, record_dir=disk, min_free_mb=0.0) as again:  # a restart
             assert again.service.index.get(run_id).outcome == expected
@@ -223,8 +229,11 @@ def test_the_free_space_floor_refuses_a_run_and_is_watched_during_one(tmp_path):
         assert reply["ok"], reply
         svc.wait_for(lambda s: s["state"] == "calibrating", 60, "calibrating")
         svc.service.options.min_free_mb = 1e12
-        held = svc.wait_for(lambda s: s["state"] == "holding" and (s["last_fault"] or {}).get("source") == "storage",
-                            300, "a storage hold")
+        held = svc.wait_for(
+            lambda s: s["state"] == "holding" and (s["last_fault"] or {}).get("source") == "storage",
+            300,
+            "a storage hold",
+        )
         assert "below the floor" in held["last_fault"]["reason"], held
         rc, reply = svc.client("abort")
         assert reply["ok"], reply

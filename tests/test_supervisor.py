@@ -19,8 +19,9 @@ from oetdm.daemon.logs import configure_logging
 from oetdm.daemon.supervisor import RestartPolicy, Supervisor, SupervisorGaveUp
 
 ROOT = Path(__file__).resolve().parents[1]
-FAST = RestartPolicy(initial_backoff_s=0.05, max_backoff_s=0.4, factor=2.0, stable_after_s=0.3,
-                     max_failures=10, window_s=10.0)
+FAST = RestartPolicy(
+    initial_backoff_s=0.05, max_backoff_s=0.4, factor=2.0, stable_after_s=0.3, max_failures=10, window_s=10.0
+)
 
 
 @pytest.fixture(autouse=True)
@@ -41,8 +42,7 @@ def test_failing_task_is_restarted_with_exponential_backoff_until_it_succeeds():
         if len(starts) <= 3:
             raise RuntimeError(f"fail {len(starts)}")
 
-    sup = Supervisor(FAST, handle_signals=False,
-                     on_failure=lambda name, exc: failures_seen.append(f"{name}: {exc}"))
+    sup = Supervisor(FAST, handle_signals=False, on_failure=lambda name, exc: failures_seen.append(f"{name}: {exc}"))
     sup.add("flaky", flaky)
     anyio.run(sup.run)
     gaps = [b - a for a, b in zip(starts, starts[1:])]
@@ -90,8 +90,7 @@ def test_too_many_failures_end_the_supervisor_with_an_error_and_still_clean_up(q
         finally:
             other_cancelled.append(True)
 
-    sup = Supervisor(RestartPolicy(initial_backoff_s=0.01, max_failures=4, window_s=5.0),
-                     handle_signals=False)
+    sup = Supervisor(RestartPolicy(initial_backoff_s=0.01, max_failures=4, window_s=5.0), handle_signals=False)
     sup.add("broken", broken)
     sup.add("steady", steady)
     sup.add_cleanup(lambda: cleaned.append("sync"))
@@ -173,8 +172,9 @@ def test_sigterm_stops_cancels_and_cleans_up_within_the_deadline(tmp_path):
     rx.bind(sock_path)
     rx.settimeout(10)
     env = {**os.environ, "PYTHONPATH": str(ROOT), "NOTIFY_SOCKET": sock_path}
-    proc = subprocess.Popen([sys.executable, "-c", SERVICE, "1.0"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", SERVICE, "1.0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
+    )
     try:
         ready = rx.recv(4096).decode()
         assert ready.startswith("READY=1")

@@ -17,7 +17,7 @@ def _disk(r: int) -> np.ndarray:
 
 def test_disk_features():
     f = dict(zip(FEATURES, region_features(_disk(20), pixel_size_um=2.0)))
-    assert f["area"] == pytest.approx(math.pi * 40 ** 2, rel=0.03)
+    assert f["area"] == pytest.approx(math.pi * 40**2, rel=0.03)
     assert f["major_axis"] == pytest.approx(80, rel=0.03)
     assert f["minor_axis"] == pytest.approx(80, rel=0.03)
     assert f["solidity"] > 0.95
@@ -57,6 +57,6 @@ def test_grown_region_matches_sampled_area():
         mask = grow_region(values, 1.0, rng)
         assert mask.sum() == pytest.approx(area, abs=1)
         n, _ = cv2.connectedComponents(mask, connectivity=8)
-        assert n == 2                                  # one region
+        assert n == 2  # one region
     assert fit_to_area(_disk(10), 50).sum() == 50
     assert fit_to_area(np.pad(_disk(3), 10), 200).sum() == 200

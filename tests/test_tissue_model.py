@@ -52,9 +52,9 @@ def test_refit_recovers_counts_and_cubic(fitted_pair):
     for k, c in enumerate(a.concentrations):
         ta, tb = sum(a.count_mean[k]), sum(b.count_mean[k])
         assert tb == pytest.approx(ta, rel=0.15, abs=6), c
-        assert b.count_mean[k][0] == pytest.approx(a.count_mean[k][0], rel=0.25, abs=1.5)   # cells
+        assert b.count_mean[k][0] == pytest.approx(a.count_mean[k][0], rel=0.25, abs=1.5)  # cells
         assert b.labels_per_image(c) == pytest.approx(a.labels_per_image(c), rel=0.15, abs=6)
-    assert len(a.label_poly) == 4                     # cubic
+    assert len(a.label_poly) == 4  # cubic
 
 
 def test_uniform_counts_follow_density_factor():
@@ -68,8 +68,10 @@ def test_uniform_counts_follow_density_factor():
 
 def test_higher_concentration_has_less_free_space():
     m = load_default_model()
-    free = [free_space_fraction(synthesize(m, c, (1024, 1024), seed=3).occupancy, m.pixel_size_um, 30.0)
-            for c in (1.0, 50.0, 400.0)]
+    free = [
+        free_space_fraction(synthesize(m, c, (1024, 1024), seed=3).occupancy, m.pixel_size_um, 30.0)
+        for c in (1.0, 50.0, 400.0)
+    ]
     assert free[0] > free[1] > free[2]
 
 

@@ -25,8 +25,7 @@ def sprite_image(world: World, poses, annuli=()) -> np.ndarray:
     return img
 
 
-def move_trap(world: World, start, end, speed_um_s: float, dt_s: float = 0.005, settle_s: float = 0.3,
-              robot: int = 0):
+def move_trap(world: World, start, end, speed_um_s: float, dt_s: float = 0.005, settle_s: float = 0.3, robot: int = 0):
     """Slide robot ``robot``'s trap from ``start`` to ``end`` at ``speed_um_s``; returns the
     largest distance between trap and robot, and the trap's final point."""
     length = math.dist(start, end)
@@ -44,8 +43,7 @@ def move_trap(world: World, start, end, speed_um_s: float, dt_s: float = 0.005, 
 
 
 def one_robot(x=1000.0, y=Y, theta=0.0, spheres=(), debris=(), seed=0, params=None) -> World:
-    return World(Layout(robots=[(x, y, theta)], spheres=list(spheres), debris=list(debris)),
-                 params=params, seed=seed)
+    return World(Layout(robots=[(x, y, theta)], spheres=list(spheres), debris=list(debris)), params=params, seed=seed)
 
 
 def test_slow_trap_carries_robot_along_a_millimetre():
@@ -126,8 +124,9 @@ def test_slip_rate_grows_with_speed():
 
 
 def test_robot_stops_at_debris_and_records_the_contact():
-    blob = np.array([[1400.0 + 30 * math.cos(a), Y + 30 * math.sin(a)]
-                     for a in np.linspace(0, 2 * math.pi, 16, endpoint=False)])
+    blob = np.array(
+        [[1400.0 + 30 * math.cos(a), Y + 30 * math.sin(a)] for a in np.linspace(0, 2 * math.pi, 16, endpoint=False)]
+    )
     w = one_robot(debris=[DebrisShape(blob)])
     move_trap(w, (1000.0, Y), (1800.0, Y), 65.0)
     radius = w.params.robot.shape.outer_radius

@@ -38,8 +38,10 @@ def run(args: argparse.Namespace) -> int:
     from oetdm.pipeline.calibration import ground_truth_error, run_calibration
 
     if not args.sim:
-        raise CommandError("only --sim is available from the command line; the service "
-                           "calibrates its devices through pipeline.calibration.run_calibration")
+        raise CommandError(
+            "only --sim is available from the command line; the service "
+            "calibrates its devices through pipeline.calibration.run_calibration"
+        )
     try:
         world, renderer = simulated_rig(args.seed, args.debris)
     except ValueError as exc:
@@ -49,8 +51,9 @@ def run(args: argparse.Namespace) -> int:
         cal = run_calibration(world.show, lambda: renderer.render(world), dmd_shape)
     except ValueError as exc:
         raise CommandError(f"calibration failed: {exc}") from None
-    gt_rms, gt_max = ground_truth_error(cal, world.optics.dmd_to_camera, dmd_shape,
-                                        camera_shape=tuple(world.params.sensor_shape))
+    gt_rms, gt_max = ground_truth_error(
+        cal, world.optics.dmd_to_camera, dmd_shape, camera_shape=tuple(world.params.sensor_shape)
+    )
     cal.extras["ground_truth_rms_dmd_px"] = gt_rms
     cal.extras["ground_truth_max_dmd_px"] = gt_max
     if args.out is not None:
@@ -58,20 +61,33 @@ def run(args: argparse.Namespace) -> int:
             cal.save(args.out)
         except OSError as exc:
             raise CommandError(f"cannot write {args.out}: {exc}") from None
-    summary = {"ok": gt_rms <= 0.5, "seed": args.seed, "dots": cal.n_dots, "rejected": cal.n_rejected,
-               "fit_rms_dmd_px": cal.rms_px, "fit_max_dmd_px": cal.max_px,
-               "holdout_rms_dmd_px": cal.holdout_rms_px, "holdout_max_dmd_px": cal.holdout_max_px,
-               "truth_rms_dmd_px": gt_rms, "truth_max_dmd_px": gt_max,
-               "fit_seconds": cal.fit_seconds, "procedure_seconds": cal.extras.get("procedure_seconds"),
-               "out": str(args.out) if args.out else None}
+    summary = {
+        "ok": gt_rms <= 0.5,
+        "seed": args.seed,
+        "dots": cal.n_dots,
+        "rejected": cal.n_rejected,
+        "fit_rms_dmd_px": cal.rms_px,
+        "fit_max_dmd_px": cal.max_px,
+        "holdout_rms_dmd_px": cal.holdout_rms_px,
+        "holdout_max_dmd_px": cal.holdout_max_px,
+        "truth_rms_dmd_px": gt_rms,
+        "truth_max_dmd_px": gt_max,
+        "fit_seconds": cal.fit_seconds,
+        "procedure_seconds": cal.extras.get("procedure_seconds"),
+        "out": str(args.out) if args.out else None,
+    }
     if args.json:
         print(json.dumps(summary))
     else:
-        print(f"calibration (sim seed {args.seed}): {cal.n_dots} dots fitted, {cal.n_rejected} rejected, "
-              f"{cal.extras.get('n_holdout', 0)} held out")
+        print(
+            f"calibration (sim seed {args.seed}): {cal.n_dots} dots fitted, {cal.n_rejected} rejected, "
+            f"{cal.extras.get('n_holdout', 0)} held out"
+        )
         print(f"  fit residual      rms {cal.rms_px:.3f}  max {cal.max_px:.3f} DMD px")
         print(f"  held-out residual rms {cal.holdout_rms_px:.3f}  max {cal.holdout_max_px:.3f} DMD px")
         print(f"  vs ground truth   rms {gt_rms:.3f}  max {gt_max:.3f} DMD px (dense grid)")
-        print(f"  fit {cal.fit_seconds * 1e3:.1f} ms, procedure {summary['procedure_seconds']:.1f} s"
-              + (f"; wrote {args.out}" if args.out else ""))
+        print(
+            f"  fit {cal.fit_seconds * 1e3:.1f} ms, procedure {summary['procedure_seconds']:.1f} s"
+            + (f"; wrote {args.out}" if args.out else "")
+        )
     return 0 if summary["ok"] else 1

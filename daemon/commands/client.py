@@ -41,13 +41,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("client", help="query or command a running daemon over Zenoh")
     p.add_argument("--connect", default="tcp/127.0.0.1:7447", help="Zenoh endpoint of the daemon")
     p.add_argument("--rig", default="rig0", help="rig name (key prefix oetdm/RIG)")
-    p.add_argument("--zenoh-config", default=None,
-                   help="client session config (json5, e.g. with credentials); replaces --connect")
-    p.add_argument("--credentials", type=Path, default=None,
-                   help="users dictionary to log in from (default $OETDM_CREDENTIALS, "
-                        "/var/lib/oetdm/local-users.txt, or ~/.local/state/oetdm/local-users.txt)")
-    p.add_argument("--timeout", type=float, default=3.0,
-                   help="seconds to wait for the connection and for a reply")
+    p.add_argument(
+        "--zenoh-config", default=None, help="client session config (json5, e.g. with credentials); replaces --connect"
+    )
+    p.add_argument(
+        "--credentials",
+        type=Path,
+        default=None,
+        help="users dictionary to log in from (default $OETDM_CREDENTIALS, "
+        "/var/lib/oetdm/local-users.txt, or ~/.local/state/oetdm/local-users.txt)",
+    )
+    p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for the connection and for a reply")
     p.add_argument("--count", type=int, default=0, help="watch/events: stop after N messages")
     p.add_argument("--duration", type=float, default=0.0, help="watch/events: stop after S seconds")
     p.add_argument("--json", action="store_true", help="watch: print raw JSON lines")
@@ -143,8 +147,7 @@ def _replier(reply: Any) -> str:
         return "?"
 
 
-def query(session: Any, key: str, payload: str | bytes | None, timeout_s: float
-          ) -> dict | ManyReplies | None:
+def query(session: Any, key: str, payload: str | bytes | None, timeout_s: float) -> dict | ManyReplies | None:
     """The one reply to a ``get`` as a dict (error replies too), None within ``timeout_s``
     when nobody answers, or :class:`ManyReplies` when more than one session answered (no
     consolidation: each answer is kept, none is taken for the daemon's)."""
@@ -166,8 +169,11 @@ def _print_reply(reply: dict | ManyReplies | None) -> int:
         print(NO_REPLY, file=sys.stderr)
         return EXIT_NO_REPLY
     if isinstance(reply, ManyReplies):
-        print(f"{len(reply)} answers, from {len({r for r, _ in reply})} sessions: something besides the "
-              f"daemon answers on this key; none is shown as the daemon's", file=sys.stderr)
+        print(
+            f"{len(reply)} answers, from {len({r for r, _ in reply})} sessions: something besides the "
+            f"daemon answers on this key; none is shown as the daemon's",
+            file=sys.stderr,
+        )
         for replier, body in reply:
             print(f"  from {replier}: {json.dumps(body)[:400]}", file=sys.stderr)
         return EXIT_MANY_REPLIES
@@ -216,7 +222,7 @@ def _follow(session: Any, prefix: str, args: argparse.Namespace) -> int:
         except queue.Full:
             pass
 
-    show: Callable[[dict], str] = (format_state if watch and not args.json else json.dumps)
+    show: Callable[[dict], str] = format_state if watch and not args.json else json.dumps
     sub = session.declare_subscriber(key, on_sample)
     try:
         current = query(session, f"{prefix}/state", None, args.timeout)

@@ -8,19 +8,30 @@ from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="the whole autonomous swap on the simulated rig",
-                       description="Calibrate, detect, plan and swap microspheres with robots on the "
-                                   "simulated rig; record to Rerun; serve Zenoh on loopback.")
+    p = sub.add_parser(
+        "demo",
+        help="the whole autonomous swap on the simulated rig",
+        description="Calibrate, detect, plan and swap microspheres with robots on the "
+        "simulated rig; record to Rerun; serve Zenoh on loopback.",
+    )
     p.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
     p.add_argument("--robots", type=int, default=3, help="robots, 1-6 (default 3)")
     p.add_argument("--record", type=Path, default=None, help="Rerun file (default runs/demo_SEED.rrd)")
-    p.add_argument("--mode", choices=["both", "closed", "open"], default="both",
-                   help="closed loop (visual feedback), open loop (the seed paper's mode), or both "
-                        "one after the other on the same seed, compared (default)")
+    p.add_argument(
+        "--mode",
+        choices=["both", "closed", "open"],
+        default="both",
+        help="closed loop (visual feedback), open loop (the seed paper's mode), or both "
+        "one after the other on the same seed, compared (default)",
+    )
     p.add_argument("--open-loop", action="store_true", help="the same as --mode open")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
-    p.add_argument("--gl", choices=["auto", "egl", "display", "none"], default="auto",
-                   help="projector twin: headless EGL, $DISPLAY, or none (direct hand-over)")
+    p.add_argument(
+        "--gl",
+        choices=["auto", "egl", "display", "none"],
+        default="auto",
+        help="projector twin: headless EGL, $DISPLAY, or none (direct hand-over)",
+    )
     p.set_defaults(func=run)
 
 
@@ -35,8 +46,7 @@ def run(args: argparse.Namespace) -> int:
 
     configure_logging(level="warning")
     mode = "open" if args.open_loop else args.mode
-    opts = DemoOptions(seed=args.seed, robots=args.robots, record=args.record,
-                       open_loop=mode == "open", gl=args.gl)
+    opts = DemoOptions(seed=args.seed, robots=args.robots, record=args.record, open_loop=mode == "open", gl=args.gl)
     from oetdm.daemon.scheduler import tune_interpreter_for_ticks
 
     tune_interpreter_for_ticks()  # before any thread starts

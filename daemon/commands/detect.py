@@ -29,11 +29,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("frames", nargs="+", type=Path, metavar="FRAME", help="TIFF, PNG or .npy frames")
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.add_argument("--overlay", action="store_true", help="also write a PNG with detections drawn")
-    p.add_argument("--config", type=Path, default=None,
-                   help="TOML with a [detection] section (a rig config or `detect tune` output)")
+    p.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="TOML with a [detection] section (a rig config or `detect tune` output)",
+    )
     p.add_argument("--robots", type=int, default=None, help="how many robots the rig has (warn when fewer)")
-    p.add_argument("--labels", type=Path, nargs="+", default=None,
-                   help="tune only: CSV of class,x,y[,theta][,frame]; one per frame, or one with a frame column")
+    p.add_argument(
+        "--labels",
+        type=Path,
+        nargs="+",
+        default=None,
+        help="tune only: CSV of class,x,y[,theta][,frame]; one per frame, or one with a frame column",
+    )
     p.set_defaults(func=run)
 
 
@@ -145,8 +154,10 @@ def run_tune(args: argparse.Namespace) -> int:
                 merged.setdefault(k, []).extend(v)
         for p in paths:
             if p.stem not in merged:
-                raise CommandError(f"no labels for frame {p} (label files: {len(tables)}, frames: {len(paths)};"
-                                   f" a single label file needs a 'frame' column with the frame's stem)")
+                raise CommandError(
+                    f"no labels for frame {p} (label files: {len(tables)}, frames: {len(paths)};"
+                    f" a single label file needs a 'frame' column with the frame's stem)"
+                )
             labels.append(merged[p.stem])
     try:
         frames = [read_frame(p) for p in paths]
@@ -161,9 +172,12 @@ def run_tune(args: argparse.Namespace) -> int:
     for c in CLASSES:
         b, a = result.before[c], result.after[c]
         print(f"| {c} | {b.f1:.3f} | {a.f1:.3f} | {a.tp}/{a.fp}/{a.fn} |")
-    comment = (f"fitted by `oetdm detect tune` on {len(paths)} frame(s): "
-               + ", ".join(p.name for p in paths) + "\n"
-               + "; ".join(f"{c} F1 {result.before[c].f1:.3f} -> {result.after[c].f1:.3f}" for c in CLASSES))
+    comment = (
+        f"fitted by `oetdm detect tune` on {len(paths)} frame(s): "
+        + ", ".join(p.name for p in paths)
+        + "\n"
+        + "; ".join(f"{c} F1 {result.before[c].f1:.3f} -> {result.after[c].f1:.3f}" for c in CLASSES)
+    )
     try:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(to_toml(result.section, comment))
@@ -196,8 +210,10 @@ def run(args: argparse.Namespace) -> int:
             print(f"oetdm detect: error: {path}: {exc}", file=sys.stderr)
             continue
         data = json.loads(target.read_text())
-        print(f"{path}: {len(data['robots'])} robots, {len(data['targets'])} targets, "
-              f"{len(data['debris'])} debris in {data['seconds']:.3f} s -> {target}")
+        print(
+            f"{path}: {len(data['robots'])} robots, {len(data['targets'])} targets, "
+            f"{len(data['debris'])} debris in {data['seconds']:.3f} s -> {target}"
+        )
         for w in data["warnings"]:
             print(f"oetdm detect: warning: {path}: {w}", file=sys.stderr)
     if failed:

@@ -23,18 +23,27 @@ EXIT_PARTIAL = 3
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
-        "plan", help="plan collision-free paths for the robots of a scenario",
+        "plan",
+        help="plan collision-free paths for the robots of a scenario",
         description="Plan collision-free paths (PBS and AA-SIPP(m)) for the robots of "
-                    "SCENARIO.json and print or write the answer: paths, failed robots, seconds, "
-                    "sum_of_costs, makespan (µm, s). Exit 0 when every robot is planned, "
-                    f"{EXIT_PARTIAL} when any is not (unless --allow-partial), 2 for a scenario "
-                    "it cannot read, 1 if the plan failed the independent check.")
+        "SCENARIO.json and print or write the answer: paths, failed robots, seconds, "
+        "sum_of_costs, makespan (µm, s). Exit 0 when every robot is planned, "
+        f"{EXIT_PARTIAL} when any is not (unless --allow-partial), 2 for a scenario "
+        "it cannot read, 1 if the plan failed the independent check.",
+    )
     p.add_argument("scenario", type=Path, help="scenario JSON (DESIGN §5)")
     p.add_argument("--out", type=Path, default=None, help="write the answer here instead of stdout")
-    p.add_argument("--time-limit", type=float, default=10.0,
-                   help="wall-clock guard on planning, s (default 10; compilation not counted)")
-    p.add_argument("--allow-partial", action="store_true",
-                   help=f"exit 0 even when some robots are unplanned (else exit {EXIT_PARTIAL})")
+    p.add_argument(
+        "--time-limit",
+        type=float,
+        default=10.0,
+        help="wall-clock guard on planning, s (default 10; compilation not counted)",
+    )
+    p.add_argument(
+        "--allow-partial",
+        action="store_true",
+        help=f"exit 0 even when some robots are unplanned (else exit {EXIT_PARTIAL})",
+    )
     p.set_defaults(func=run_plan)
 
 
@@ -62,10 +71,15 @@ def run_plan(args: argparse.Namespace) -> int:
         n_ok, n_failed = len(answer["paths"]), len(answer["failed"])
         print(f"planned {n_ok} robot(s), {n_failed} failed, {answer['seconds']:.3f} s -> {args.out}", file=sys.stderr)
     if result.guard_fired:
-        print(f"oetdm plan: the {args.time_limit:g} s wall-clock guard fired before the work budget was spent",
-              file=sys.stderr)
+        print(
+            f"oetdm plan: the {args.time_limit:g} s wall-clock guard fired before the work budget was spent",
+            file=sys.stderr,
+        )
     if answer["failed"] and not args.allow_partial:
-        print(f"oetdm plan: {len(answer['failed'])} robot(s) unplanned: "
-              + "; ".join(f"{k}: {v}" for k, v in answer["failed"].items()), file=sys.stderr)
+        print(
+            f"oetdm plan: {len(answer['failed'])} robot(s) unplanned: "
+            + "; ".join(f"{k}: {v}" for k, v in answer["failed"].items()),
+            file=sys.stderr,
+        )
         return EXIT_PARTIAL
     return 0

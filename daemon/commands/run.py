@@ -30,34 +30,62 @@ def config_path(args: argparse.Namespace) -> Path:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("run", help="run the rig service (Zenoh commands, supervised tasks)",
-                       description="Serve the rig named by a config: commands over Zenoh, state, "
-                                   "events and previews published; --sim swaps every device for its twin.")
-    p.add_argument("--config", type=Path, default=None,
-                   help=f"rig config (TOML; default {SYSTEM_CONFIG}, or with --sim the packaged simulated rig)")
+    p = sub.add_parser(
+        "run",
+        help="run the rig service (Zenoh commands, supervised tasks)",
+        description="Serve the rig named by a config: commands over Zenoh, state, "
+        "events and previews published; --sim swaps every device for its twin.",
+    )
+    p.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help=f"rig config (TOML; default {SYSTEM_CONFIG}, or with --sim the packaged simulated rig)",
+    )
     p.add_argument("--sim", action="store_true", help="every device is its simulated twin")
     p.add_argument("--zenoh-config", type=Path, default=None, help="Zenoh session config (json5)")
     p.add_argument("--port", type=int, default=7447, help="loopback port when no --zenoh-config (7447)")
     p.add_argument("--rig", default=None, help="rig name in the key space (default: the config's)")
     p.add_argument("--record-dir", type=Path, default=Path("runs"), help="where recordings go")
-    p.add_argument("--run-index", type=Path, default=None,
-                   help="the run index (SQLite; default RECORD_DIR/runs.sqlite): put it on another "
-                        "file system than the recordings so a full disk cannot take it down")
-    p.add_argument("--min-free-mb", type=float, default=256.0,
-                   help="free space a run needs in RECORD_DIR to start; less while it runs holds the rig (MiB)")
+    p.add_argument(
+        "--run-index",
+        type=Path,
+        default=None,
+        help="the run index (SQLite; default RECORD_DIR/runs.sqlite): put it on another "
+        "file system than the recordings so a full disk cannot take it down",
+    )
+    p.add_argument(
+        "--min-free-mb",
+        type=float,
+        default=256.0,
+        help="free space a run needs in RECORD_DIR to start; less while it runs holds the rig (MiB)",
+    )
     p.add_argument("--calibration", type=Path, default=None, help="calibration file to load and save")
     p.add_argument("--json-logs", action="store_true", help="JSON log lines (default under systemd)")
     ticks = p.add_mutually_exclusive_group()
-    ticks.add_argument("--tick-thread", dest="tick_thread", action="store_true", default=True,
-                       help="pattern ticks on their own thread at real-time priority (SCHED_FIFO 10, "
-                            "best effort; under systemd the shipped drop-in allows it): the default")
-    ticks.add_argument("--no-tick-thread", dest="tick_thread", action="store_false",
-                       help="pattern ticks on the event loop instead")
-    p.add_argument("--credentials", type=Path, default=None,
-                   help="users dictionary every client must log in from (default $OETDM_CREDENTIALS or "
-                        "STATE_DIRECTORY/local-users.txt, made at the first start; see daemon/credentials.py)")
-    p.add_argument("--allow-insecure-network", action="store_true",
-                   help="allow a non-loopback Zenoh endpoint without authentication")
+    ticks.add_argument(
+        "--tick-thread",
+        dest="tick_thread",
+        action="store_true",
+        default=True,
+        help="pattern ticks on their own thread at real-time priority (SCHED_FIFO 10, "
+        "best effort; under systemd the shipped drop-in allows it): the default",
+    )
+    ticks.add_argument(
+        "--no-tick-thread", dest="tick_thread", action="store_false", help="pattern ticks on the event loop instead"
+    )
+    p.add_argument(
+        "--credentials",
+        type=Path,
+        default=None,
+        help="users dictionary every client must log in from (default $OETDM_CREDENTIALS or "
+        "STATE_DIRECTORY/local-users.txt, made at the first start; see daemon/credentials.py)",
+    )
+    p.add_argument(
+        "--allow-insecure-network",
+        action="store_true",
+        help="allow a non-loopback Zenoh endpoint without authentication",
+    )
     p.set_defaults(func=run)
 
 
@@ -75,10 +103,14 @@ def run(args: argparse.Namespace) -> int:
         from oetdm.sim.layout import random_layout
         from oetdm.sim.world import World
 
-        world = World(random_layout(config.rig.seed, n_robots=3, n_spheres=14, debris="low"),
-                      seed=config.rig.seed)
-    options = ServiceOptions(record_dir=args.record_dir, bus=bus, calibration_file=args.calibration,
-                             run_index=args.run_index, min_free_mb=args.min_free_mb)
+        world = World(random_layout(config.rig.seed, n_robots=3, n_spheres=14, debris="low"), seed=config.rig.seed)
+    options = ServiceOptions(
+        record_dir=args.record_dir,
+        bus=bus,
+        calibration_file=args.calibration,
+        run_index=args.run_index,
+        min_free_mb=args.min_free_mb,
+    )
     if args.tick_thread != options.run.tick_thread:
         options = dataclasses.replace(options, run=dataclasses.replace(options.run, tick_thread=args.tick_thread))
     service = RigService(config, options, world=world)
@@ -110,8 +142,9 @@ def validate(args: argparse.Namespace) -> tuple[Any, Any]:
     except BusError as exc:
         raise CommandError(f"--rig: {exc}") from None
     if not RIG_NAME.fullmatch(rig):
-        raise CommandError(f"--rig: {rig[:80]!r} must be 1-64 letters, digits, '_', '.' or '-', "
-                           f"not starting with '.' or '-'")
+        raise CommandError(
+            f"--rig: {rig[:80]!r} must be 1-64 letters, digits, '_', '.' or '-', not starting with '.' or '-'"
+        )
     if not 1 <= args.port <= 65535:
         raise CommandError(f"--port: expected a TCP port in [1, 65535], got {args.port}")
     if not args.min_free_mb >= 0:

@@ -80,8 +80,13 @@ class MMCamera(AsyncDriver):
 
     kind = "camera"
 
-    def __init__(self, settings: MMCameraSettings | None = None, name: str = "camera",
-                 simulated: bool = False, py_devices: Mapping[str, Device] | None = None):
+    def __init__(
+        self,
+        settings: MMCameraSettings | None = None,
+        name: str = "camera",
+        simulated: bool = False,
+        py_devices: Mapping[str, Device] | None = None,
+    ):
         self.settings = settings or MMCameraSettings()
         if self.settings.config_file is None and not py_devices:
             raise ValueError("MMCamera needs a Micro-Manager config_file or a Python camera device")
@@ -173,8 +178,9 @@ class MMCamera(AsyncDriver):
         t = timeout_s if timeout_s is not None else self.settings.frame_timeout_s
         cancel = threading.Event()
         try:
-            return await self._call(lambda: self._next_frame_blocking(time.monotonic() + t, cancel),
-                                    "next frame", t + 0.5)
+            return await self._call(
+                lambda: self._next_frame_blocking(time.monotonic() + t, cancel), "next frame", t + 0.5
+            )
         finally:
             cancel.set()
 
@@ -183,6 +189,7 @@ class MMCamera(AsyncDriver):
             core = self._core()
             if core.isSequenceRunning():
                 core.stopSequenceAcquisition()
+
         self._streaming = False
         await self._call(stop, "stop stream", reconnect=False)
 
@@ -202,7 +209,8 @@ class MMCamera(AsyncDriver):
         if rows * cols > limit:
             raise DeviceFrameTooLarge(
                 f"camera frame {rows} × {cols} px ({rows * cols / 1e6:.1f} Mpx) is larger than the "
-                f"{limit / 1e6:.1f} Mpx allowed (camera.max_frame_pixels); not taken")
+                f"{limit / 1e6:.1f} Mpx allowed (camera.max_frame_pixels); not taken"
+            )
 
     def _next_frame_blocking(self, deadline: float, cancel: threading.Event) -> CameraFrame:
         core = self._core()
@@ -232,8 +240,14 @@ class MMCamera(AsyncDriver):
         t = self._stream_t0 + elapsed / 1000.0 if elapsed is not None else time.monotonic()
         self._frames += 1
         self._health.ok("frames")
-        return CameraFrame(image=image, index=self._frames, t_s=t, exposure_ms=self._exposure_ms,
-                           device_index=device_index, metadata=tags)
+        return CameraFrame(
+            image=image,
+            index=self._frames,
+            t_s=t,
+            exposure_ms=self._exposure_ms,
+            device_index=device_index,
+            metadata=tags,
+        )
 
     def _count_gap(self, counter: str, last: int | None, now: int | None) -> None:
         if last is not None and now is not None and now > last + 1:
@@ -274,8 +288,7 @@ class MMCamera(AsyncDriver):
         self._health.ok("loads")
 
     # ------------------------------------------------------- async -> thread
-    async def _call(self, fn: Callable[[], T], what: str, timeout_s: float | None = None,
-                    reconnect: bool = True) -> T:
+    async def _call(self, fn: Callable[[], T], what: str, timeout_s: float | None = None, reconnect: bool = True) -> T:
         t = self.settings.call_timeout_s if timeout_s is None else timeout_s
 
         def guarded() -> T:

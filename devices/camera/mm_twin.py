@@ -36,8 +36,13 @@ BINNINGS = (1, 2, 4)
 class WorldCamera(SimpleCameraDevice):
     """A camera that photographs a :class:`sim.world.World` through :class:`sim.render.Renderer`."""
 
-    def __init__(self, world: World | None = None, renderer: Any = None,
-                 world_lock: threading.Lock | threading.RLock | None = None, seed: int = 0):
+    def __init__(
+        self,
+        world: World | None = None,
+        renderer: Any = None,
+        world_lock: threading.Lock | threading.RLock | None = None,
+        seed: int = 0,
+    ):
         super().__init__()
         self.faults = FaultSwitch(FAULT_KINDS)
         self._world = world
@@ -52,8 +57,9 @@ class WorldCamera(SimpleCameraDevice):
         self.set_property_allowed_values("Binning", list(BINNINGS))
 
     # --------------------------------------------------------------- world
-    def attach(self, world: World, renderer: Any = None,
-               world_lock: threading.Lock | threading.RLock | None = None) -> None:
+    def attach(
+        self, world: World, renderer: Any = None, world_lock: threading.Lock | threading.RLock | None = None
+    ) -> None:
         """Photograph ``world`` (with ``renderer``, default ``sim.render.Renderer(world, seed)``)."""
         self._world, self._renderer = world, renderer
         if world_lock is not None:
@@ -114,11 +120,15 @@ class WorldCamera(SimpleCameraDevice):
         frame, world_t = self._expose(t0)
         buffer[...] = frame
         self.frame_counter += 1
-        return {FRAME_INDEX_KEY: str(self.frame_counter), "WorldTime-s": f"{world_t:.6f}",
-                "Exposure-ms": f"{self._exposure_ms:.3f}"}
+        return {
+            FRAME_INDEX_KEY: str(self.frame_counter),
+            "WorldTime-s": f"{world_t:.6f}",
+            "Exposure-ms": f"{self._exposure_ms:.3f}",
+        }
 
-    def start_sequence(self, n: int | None,
-                       get_buffer: Callable[[Sequence[int], Any], np.ndarray]) -> Iterator[Mapping]:
+    def start_sequence(
+        self, n: int | None, get_buffer: Callable[[Sequence[int], Any], np.ndarray]
+    ) -> Iterator[Mapping]:
         """As the base class, but in a sequence (``n != 1``; a snap is ``n == 1``) a device
         failure ends it quietly, kept in ``sequence_error``, instead of dying with a
         traceback on the core's acquisition thread."""

@@ -20,8 +20,9 @@ SIM_RESOURCE = "USB0::0x0957::0x3C18::MY00000001::0::INSTR"
 class U2761ATwin(U2761A):
     def __init__(self, settings: U2761ASettings | None = None, name: str = "field"):
         base = settings or U2761ASettings()
-        super().__init__(replace(base, resource=SIM_RESOURCE, visa_library=f"{SIM_YAML}@sim"),
-                         name=name, simulated=True)
+        super().__init__(
+            replace(base, resource=SIM_RESOURCE, visa_library=f"{SIM_YAML}@sim"), name=name, simulated=True
+        )
         self.faults = FaultSwitch(("unplug",))
 
     def unplug(self) -> None:

@@ -40,8 +40,7 @@ class U2761ASettings:
         check_field(self.frequency_hz, self.amplitude_vpp, self.max_frequency_hz, self.max_amplitude_vpp)
 
 
-def check_field(frequency_hz: float, amplitude_vpp: float, max_frequency_hz: float,
-                max_amplitude_vpp: float) -> None:
+def check_field(frequency_hz: float, amplitude_vpp: float, max_frequency_hz: float, max_amplitude_vpp: float) -> None:
     if not (math.isfinite(frequency_hz) and 0 < frequency_hz <= max_frequency_hz):
         raise ValueError(f"frequency_hz must be in (0, {max_frequency_hz}], got {frequency_hz}")
     if not (math.isfinite(amplitude_vpp) and 0 < amplitude_vpp <= max_amplitude_vpp):
@@ -53,8 +52,7 @@ class U2761A(AsyncDriver):
 
     kind = "field"
 
-    def __init__(self, settings: U2761ASettings | None = None, name: str = "field",
-                 simulated: bool = False):
+    def __init__(self, settings: U2761ASettings | None = None, name: str = "field", simulated: bool = False):
         self.settings = settings or U2761ASettings()
         self.name = name
         self._health = HealthTracker(name, self.kind, simulated)
@@ -71,6 +69,7 @@ class U2761A(AsyncDriver):
         def shut() -> None:
             with self._lock:
                 self._close_session()
+
         await anyio.to_thread.run_sync(shut)
         self._health.set_connected(False)
 
@@ -90,13 +89,20 @@ class U2761A(AsyncDriver):
             self._check_errors("OUTP")
             if self._output_is_on() != bool(on):
                 raise DeviceError(f"U2761A output did not switch {'on' if on else 'off'}")
+
         await self._call(switch)
 
     async def state(self) -> Mapping[str, Any]:
         """What the instrument reports: function, frequency_hz, amplitude_vpp, output."""
+
         def read() -> dict[str, Any]:
-            return {"function": self._query("FUNC?"), "frequency_hz": float(self._query("FREQ?")),
-                    "amplitude_vpp": float(self._query("VOLT?")), "output": self._output_is_on()}
+            return {
+                "function": self._query("FUNC?"),
+                "frequency_hz": float(self._query("FREQ?")),
+                "amplitude_vpp": float(self._query("VOLT?")),
+                "output": self._output_is_on(),
+            }
+
         return await self._call(read)
 
     # ------------------------------------------------------------- blocking

@@ -6,5 +6,12 @@ from oetdm.devices.projector.gl_backend import choose_headless, configure_pyglet
 from oetdm.devices.projector.twin import ProjectorTwin
 from oetdm.devices.projector.window import ProjectorSettings, WindowProjector
 
-__all__ = ["DirectProjector", "ProjectorSettings", "ProjectorTwin", "WindowProjector",
-           "choose_headless", "configure_pyglet", "headless_gl_works"]
+__all__ = [
+    "DirectProjector",
+    "ProjectorSettings",
+    "ProjectorTwin",
+    "WindowProjector",
+    "choose_headless",
+    "configure_pyglet",
+    "headless_gl_works",
+]

@@ -27,9 +27,14 @@ NOTICE = "no GL: patterns are handed to the world directly; the projector window
 class DirectProjector(AsyncDriver):
     kind = "projector"
 
-    def __init__(self, world: World | None, name: str = "projector", reason: str | None = None,
-                 world_lock: threading.Lock | threading.RLock | None = None,
-                 shape: tuple[int, int] = (800, 1280)):
+    def __init__(
+        self,
+        world: World | None,
+        name: str = "projector",
+        reason: str | None = None,
+        world_lock: threading.Lock | threading.RLock | None = None,
+        shape: tuple[int, int] = (800, 1280),
+    ):
         self.world = world
         self.name = name
         rows, cols = world.params.optics.dmd_shape if world is not None else shape
@@ -56,8 +61,7 @@ class DirectProjector(AsyncDriver):
     def submit(self, image: np.ndarray) -> int:
         pattern = checked_pattern(image, self.shape)
         if self.faults.active("window_lost"):
-            self._health.error("projector output lost (fault 'window_lost')", counter="windows_lost",
-                               connected=False)
+            self._health.error("projector output lost (fault 'window_lost')", counter="windows_lost", connected=False)
             raise DeviceDisconnected("projector output is lost (fault 'window_lost')")
         seq = self._clock.submitted_one(replaced=False)
         if self.world is not None:

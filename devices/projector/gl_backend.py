@@ -26,7 +26,8 @@ def configure_pyglet(headless: bool) -> None:
             if _chosen != headless:
                 raise RuntimeError(
                     f"pyglet is already set up {'headless' if _chosen else 'on a display'} in this "
-                    "process; one process cannot mix headless and on-screen projector windows")
+                    "process; one process cannot mix headless and on-screen projector windows"
+                )
             return
         import pyglet
 

@@ -59,7 +59,9 @@ class PresentClock:
         with self._cond:
             iv = tuple(self._intervals)
             return ProjectorTiming(
-                presented=self.presented, submitted=self.submitted, replaced=self.replaced,
+                presented=self.presented,
+                submitted=self.submitted,
+                replaced=self.replaced,
                 last_present_t=self.last_t,
                 mean_interval_s=(sum(iv) / len(iv)) if iv else None,
                 max_interval_s=max(iv) if iv else None,

@@ -29,16 +29,23 @@ FAULT_KINDS = ("window_lost",)
 
 
 class ProjectorTwin(WindowProjector):
-    def __init__(self, world: World | None, settings: ProjectorSettings | None = None,
-                 name: str = "projector", world_lock: threading.Lock | threading.RLock | None = None,
-                 readback_every_frame: bool = False, headless: bool = True):
+    def __init__(
+        self,
+        world: World | None,
+        settings: ProjectorSettings | None = None,
+        name: str = "projector",
+        world_lock: threading.Lock | threading.RLock | None = None,
+        readback_every_frame: bool = False,
+        headless: bool = True,
+    ):
         base = settings or ProjectorSettings()
         if world is not None:
             rows, cols = world.params.optics.dmd_shape
             base = replace(base, pattern_shape=(rows, cols))
         rows, cols = base.pattern_shape
-        super().__init__(replace(base, headless=headless, fullscreen=False, window_size=(cols, rows)),
-                         name=name, simulated=True)
+        super().__init__(
+            replace(base, headless=headless, fullscreen=False, window_size=(cols, rows)), name=name, simulated=True
+        )
         self.world = world
         self._world_lock = world_lock or threading.RLock()
         self.faults = FaultSwitch(FAULT_KINDS)

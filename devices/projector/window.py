@@ -55,8 +55,7 @@ class WindowProjector(AsyncDriver):
     kind = "projector"
     _sprite: Any  # the pyglet sprite drawn each frame, set with the GL (None once the window is closed)
 
-    def __init__(self, settings: ProjectorSettings | None = None, name: str = "projector",
-                 simulated: bool = False):
+    def __init__(self, settings: ProjectorSettings | None = None, name: str = "projector", simulated: bool = False):
         self.settings = settings or ProjectorSettings()
         self.name = name
         rows, cols = self.settings.pattern_shape
@@ -148,8 +147,7 @@ class WindowProjector(AsyncDriver):
             self._setup_gl()
         except Exception as e:  # noqa: BLE001 - any failure to open is a lost display
             self._close_window()
-            self._health.error(f"projector window could not be opened: {e}", counter="open_failures",
-                               connected=False)
+            self._health.error(f"projector window could not be opened: {e}", counter="open_failures", connected=False)
             self._opened.set()
             return False
         self._lost = False
@@ -171,8 +169,7 @@ class WindowProjector(AsyncDriver):
             raise DeviceDisconnected(f"screen {s.screen} does not exist ({len(screens)} screens)")
         screen = screens[s.screen]
         config = self._gl_config(gl, screen)
-        kwargs: dict[str, Any] = dict(screen=screen, config=config, caption=self.name,
-                                      vsync=not s.headless)
+        kwargs: dict[str, Any] = dict(screen=screen, config=config, caption=self.name, vsync=not s.headless)
         if s.fullscreen:
             win = pyglet.window.Window(fullscreen=True, **kwargs)
             win.set_mouse_visible(False)
@@ -185,9 +182,11 @@ class WindowProjector(AsyncDriver):
     @staticmethod
     def _gl_config(gl: Any, screen: Any) -> Any:
         """8 bits per channel (the headless default can be RGB565, which would quantise the pattern)."""
-        for attrs in (dict(red_size=8, green_size=8, blue_size=8, alpha_size=8, double_buffer=True),
-                      dict(red_size=8, green_size=8, blue_size=8, double_buffer=True),
-                      dict(red_size=8, green_size=8, blue_size=8)):
+        for attrs in (
+            dict(red_size=8, green_size=8, blue_size=8, alpha_size=8, double_buffer=True),
+            dict(red_size=8, green_size=8, blue_size=8, double_buffer=True),
+            dict(red_size=8, green_size=8, blue_size=8),
+        ):
             try:
                 return screen.get_best_config(gl.Config(**attrs))
             except Exception:  # noqa: BLE001 - pyglet raises NoSuchConfigException variants
@@ -206,8 +205,9 @@ class WindowProjector(AsyncDriver):
         rows, cols = self.shape
         win = self._window
         win.switch_to()
-        tex = pyglet.image.Texture.create(cols, rows, internalformat=gl.GL_R8, fmt=gl.GL_RED,
-                                          min_filter=gl.GL_NEAREST, mag_filter=gl.GL_NEAREST)
+        tex = pyglet.image.Texture.create(
+            cols, rows, internalformat=gl.GL_R8, fmt=gl.GL_RED, min_filter=gl.GL_NEAREST, mag_filter=gl.GL_NEAREST
+        )
         gl.glBindTexture(tex.target, tex.id)
         swizzle = (gl.GLint * 4)(gl.GL_RED, gl.GL_RED, gl.GL_RED, gl.GL_ONE)
         gl.glTexParameteriv(tex.target, gl.GL_TEXTURE_SWIZZLE_RGBA, swizzle)
@@ -226,8 +226,9 @@ class WindowProjector(AsyncDriver):
         gl.glBindTexture(tex.target, tex.id)
         gl.glPixelStorei(gl.GL_UNPACK_ALIGNMENT, 1)
         gl.glPixelStorei(gl.GL_UNPACK_ROW_LENGTH, 0)
-        gl.glTexSubImage2D(tex.target, 0, 0, 0, cols, rows, gl.GL_RED, gl.GL_UNSIGNED_BYTE,
-                           pattern.ctypes.data_as(ctypes.c_void_p))
+        gl.glTexSubImage2D(
+            tex.target, 0, 0, 0, cols, rows, gl.GL_RED, gl.GL_UNSIGNED_BYTE, pattern.ctypes.data_as(ctypes.c_void_p)
+        )
 
     def _frame(self) -> None:
         win = self._window
@@ -287,8 +288,9 @@ class WindowProjector(AsyncDriver):
 
     def _window_lost(self) -> None:
         self._close_window()
-        self._health.error("projector window lost (closed by the system or display gone)",
-                           counter="windows_lost", connected=False)
+        self._health.error(
+            "projector window lost (closed by the system or display gone)", counter="windows_lost", connected=False
+        )
 
     def _close_window(self) -> None:
         win, self._window = self._window, None

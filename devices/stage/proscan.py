@@ -148,8 +148,7 @@ class ProScanStage(AsyncDriver):
         abort = threading.Event()
         async with self._lock:
             try:
-                return await self._guarded(
-                    lambda: anyio.to_thread.run_sync(lambda: fn(abort), abandon_on_cancel=True))
+                return await self._guarded(lambda: anyio.to_thread.run_sync(lambda: fn(abort), abandon_on_cancel=True))
             except anyio.get_cancelled_exc_class():
                 abort.set()
                 with anyio.CancelScope(shield=True), anyio.move_on_after(2.0):

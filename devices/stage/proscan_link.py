@@ -38,8 +38,13 @@ class ProScanLink:
             self.close()
             try:
                 self._port = serial.serial_for_url(
-                    self.url, baudrate=self.baud, bytesize=8, parity="N", stopbits=1,
-                    timeout=POLL_S, write_timeout=1.0,
+                    self.url,
+                    baudrate=self.baud,
+                    bytesize=8,
+                    parity="N",
+                    stopbits=1,
+                    timeout=POLL_S,
+                    write_timeout=1.0,
                 )
             except (*PORT_ERRORS, ValueError) as e:
                 raise DeviceDisconnected(f"cannot open ProScan port {self.url}: {e}") from e

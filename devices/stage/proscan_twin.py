@@ -395,13 +395,22 @@ class ProScanTwin:
 
     def _handlers(self) -> dict[str, Callable[[list[str]], str | None]]:
         return {
-            "COMP": self._cmd_comp, "G": self._cmd_goto, "GR": self._cmd_goto_relative,
-            "P": self._cmd_position, "PX": lambda a: str(self._reported()[0]),
-            "PY": lambda a: str(self._reported()[1]), "PS": self._cmd_set_position,
-            "$": self._cmd_busy, "SMS": self._cmd_speed, "SAS": self._cmd_accel,
-            "SCS": lambda a: "0", "I": lambda a: self._stop_motion(True),
-            "K": lambda a: self._stop_motion(False), "SIS": self._cmd_home,
-            "VERSION": lambda a: self.settings.version, "?": self._cmd_info,
+            "COMP": self._cmd_comp,
+            "G": self._cmd_goto,
+            "GR": self._cmd_goto_relative,
+            "P": self._cmd_position,
+            "PX": lambda a: str(self._reported()[0]),
+            "PY": lambda a: str(self._reported()[1]),
+            "PS": self._cmd_set_position,
+            "$": self._cmd_busy,
+            "SMS": self._cmd_speed,
+            "SAS": self._cmd_accel,
+            "SCS": lambda a: "0",
+            "I": lambda a: self._stop_motion(True),
+            "K": lambda a: self._stop_motion(False),
+            "SIS": self._cmd_home,
+            "VERSION": lambda a: self.settings.version,
+            "?": self._cmd_info,
         }
 
     def _cmd_comp(self, args: list[str]) -> str:
@@ -455,7 +464,12 @@ class ProScanTwin:
         return self._percent_setting(args, "accel_percent")
 
     def _cmd_info(self, args: list[str]) -> str:
-        return "\r".join([
-            "PROSCAN INFORMATION", "DSP_1 IS 4 AXIS STEPPER VERSION 1.00",
-            "STAGE = H117 (SIMULATED)", "FOCUS = NONE", "END",
-        ])
+        return "\r".join(
+            [
+                "PROSCAN INFORMATION",
+                "DSP_1 IS 4 AXIS STEPPER VERSION 1.00",
+                "STAGE = H117 (SIMULATED)",
+                "FOCUS = NONE",
+                "END",
+            ]
+        )

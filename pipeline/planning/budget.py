@@ -57,8 +57,7 @@ class Budget:
         """A budget for a sub-search of at most ``expansions`` from this one (same guard,
         optionally a smaller cap per search); charge the parent with :meth:`settle`."""
         cap = self.per_search if per_search is None else min(self.per_search, int(per_search))
-        return Budget(min(int(expansions), self.expansions), cap, self.deadline,
-                      guard_fired=self.guard_fired)
+        return Budget(min(int(expansions), self.expansions), cap, self.deadline, guard_fired=self.guard_fired)
 
     def settle(self, child: Budget) -> None:
         self.charge(child.spent)

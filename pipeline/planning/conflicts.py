@@ -40,6 +40,6 @@ def first_contact(pa: np.ndarray, pb: np.ndarray, rr: float) -> float | None:
         if cc >= 0.0 and a > 0.0:
             s = max(0.0, (-b - np.sqrt(max(b * b - 4 * a * cc, 0.0))) / (2 * a))
         return float(times[k] + s * (times[k + 1] - times[k]))
-    if np.hypot(*rel[-1]) < rr:                 # both holding their goals
+    if np.hypot(*rel[-1]) < rr:  # both holding their goals
         return float(times[-1])
     return None

@@ -81,7 +81,7 @@ class Boundary:
         b = np.asarray(blocked, bool)
         pad = np.pad(b, 1, constant_values=True)
         free_nb = (~pad[:-2, 1:-1]) | (~pad[2:, 1:-1]) | (~pad[1:-1, :-2]) | (~pad[1:-1, 2:])
-        ii, jj = np.nonzero(b & free_nb)          # row-major: rows sorted, columns sorted
+        ii, jj = np.nonzero(b & free_nb)  # row-major: rows sorted, columns sorted
         self.row_start = np.zeros(b.shape[0] + 1, np.int64)
         np.add.at(self.row_start, ii + 1, 1)
         self.row_start = np.cumsum(self.row_start)
@@ -103,8 +103,9 @@ def free_cells(clearance: np.ndarray, radius: float, area: tuple[float, float, f
     return np.ascontiguousarray((clearance >= radius + 1e-3) & inside, dtype=np.uint8)
 
 
-def exact_free_cells(clearance: np.ndarray, boundary: Boundary, radius: float,
-                     area: tuple[float, float, float, float]) -> np.ndarray:
+def exact_free_cells(
+    clearance: np.ndarray, boundary: Boundary, radius: float, area: tuple[float, float, float, float]
+) -> np.ndarray:
     """:func:`free_cells` plus the centres whose float32 clearance is within rounding of
     the radius, decided in float64 by :func:`exact_point_clearance` (uint8 mask)."""
     free = free_cells(clearance, radius, area)
@@ -113,8 +114,11 @@ def exact_free_cells(clearance: np.ndarray, boundary: Boundary, radius: float,
     ii, jj = np.nonzero((clearance >= radius - 1e-3) & (clearance < radius + 1e-3))
     for i, j in zip(ii.tolist(), jj.tolist()):
         x, y = j + 0.5, i + 0.5
-        if cx0 <= x <= cx1 and cy0 <= y <= cy1 and exact_point_clearance(
-                boundary.row_start, boundary.cols, x, y, radius + 1.0) >= radius - TOUCH_TOL:
+        if (
+            cx0 <= x <= cx1
+            and cy0 <= y <= cy1
+            and exact_point_clearance(boundary.row_start, boundary.cols, x, y, radius + 1.0) >= radius - TOUCH_TOL
+        ):
             free[i, j] = 1
     return free
 
@@ -184,7 +188,7 @@ def exact_segment_clearance(row_start, cols, ax, ay, bx, by, limit):
     best = limit
     cx = 0.5 * (ax + bx)
     cy = 0.5 * (ay + by)
-    reach = limit + 0.5 * math.hypot(bx - ax, by - ay) + 1.5   # squares farther are not needed
+    reach = limit + 0.5 * math.hypot(bx - ax, by - ay) + 1.5  # squares farther are not needed
     for i in range(i0, i1 + 1):
         a = row_start[i]
         b = row_start[i + 1]
@@ -244,8 +248,7 @@ def segment_is_clear(lattice, row_start, cols, ax, ay, bx, by, radius, exact):
             if not exact or lattice[m, n] + math.hypot(px - 0.5 * n, py - 0.5 * m) < radius - 1e-3:
                 return False
             e = min(s + EXACT_PIECE, length)
-            d = exact_segment_clearance(row_start, cols, px, py, ax + ux * e, ay + uy * e,
-                                        radius + 1.0)
+            d = exact_segment_clearance(row_start, cols, px, py, ax + ux * e, ay + uy * e, radius + 1.0)
             if d < radius - TOUCH_TOL:
                 return False
             if e >= length:

@@ -17,8 +17,9 @@ from oetdm.pipeline.planning.records import AgentSpec, GridProblem
 from scipy import ndimage
 
 
-def disk_obstacles(size: int, coverage: float, rng: np.random.Generator,
-                   radius_range: tuple[float, float]) -> np.ndarray:
+def disk_obstacles(
+    size: int, coverage: float, rng: np.random.Generator, radius_range: tuple[float, float]
+) -> np.ndarray:
     """A ``size`` x ``size`` grid with random blocked disks covering about ``coverage``."""
     blocked = np.zeros((size, size), bool)
     if coverage <= 0:
@@ -34,9 +35,17 @@ def disk_obstacles(size: int, coverage: float, rng: np.random.Generator,
     return blocked
 
 
-def random_instance(size: int, n_robots: int, radius: float, coverage: float, seed: int,
-                    min_dist_frac: float = 0.3, disk_radius: tuple[float, float] | None = None,
-                    require_connected: bool = True, max_tries: int = 20000) -> GridProblem:
+def random_instance(
+    size: int,
+    n_robots: int,
+    radius: float,
+    coverage: float,
+    seed: int,
+    min_dist_frac: float = 0.3,
+    disk_radius: tuple[float, float] | None = None,
+    require_connected: bool = True,
+    max_tries: int = 20000,
+) -> GridProblem:
     """A random :class:`GridProblem`; raises RuntimeError if robots cannot be placed."""
     rng = np.random.default_rng(seed)
     if disk_radius is None:
@@ -75,8 +84,9 @@ def random_instance(size: int, n_robots: int, radius: float, coverage: float, se
     return GridProblem(blocked, agents)
 
 
-def door_instance(size: int, n_robots: int, radius: float, seed: int, door_cells: int | None = None,
-                  doors: int = 2) -> GridProblem:
+def door_instance(
+    size: int, n_robots: int, radius: float, seed: int, door_cells: int | None = None, doors: int = 2
+) -> GridProblem:
     """Tight passages: two walls (4 cells thick, at a third and two thirds of the side),
     each with ``doors`` doors ``door_cells`` cells high (odd, so the centre line runs on cell
     centres; default: the odd integer nearest 2r). Robots of ``radius`` start in the left
@@ -90,9 +100,9 @@ def door_instance(size: int, n_robots: int, radius: float, seed: int, door_cells
     blocked = np.zeros((size, size), bool)
     half = door_cells // 2
     for wx in (size // 3, 2 * size // 3):
-        blocked[:, wx - 2:wx + 2] = True
+        blocked[:, wx - 2 : wx + 2] = True
         for c in rng.choice(np.arange(half + 2, size - half - 2), doors, replace=False):
-            blocked[c - half:c + half + 1, wx - 2:wx + 2] = False
+            blocked[c - half : c + half + 1, wx - 2 : wx + 2] = False
     starts: list[tuple[float, float]] = []
     goals: list[tuple[float, float]] = []
     lo_x, hi_x = radius + 1.0, size // 3 - 2 - radius - 1.0

@@ -35,7 +35,7 @@ from oetdm.pipeline.planning.sipp import FOUND
 
 @dataclass
 class _Node:
-    above: frozenset[tuple[str, str]]     # (higher, lower) pairs
+    above: frozenset[tuple[str, str]]  # (higher, lower) pairs
     paths: dict[str, np.ndarray]
     cost: float
 
@@ -69,8 +69,9 @@ def _collides(a: AgentSpec, pa: np.ndarray, b: AgentSpec, pb: np.ndarray) -> flo
     return first_contact(pa, pb, a.radius + b.radius + 0.5 * PAIR_MARGIN)
 
 
-def _earliest_collision(agents: dict[str, AgentSpec], paths: dict[str, np.ndarray],
-                        rank: dict[str, int]) -> tuple[str, str] | None:
+def _earliest_collision(
+    agents: dict[str, AgentSpec], paths: dict[str, np.ndarray], rank: dict[str, int]
+) -> tuple[str, str] | None:
     best: tuple[float, int, int, str, str] | None = None
     ids = sorted(paths, key=rank.__getitem__)
     for x in range(len(ids)):
@@ -84,9 +85,16 @@ def _earliest_collision(agents: dict[str, AgentSpec], paths: dict[str, np.ndarra
     return None if best is None else (best[3], best[4])
 
 
-def _update(cache: MapCache, agents: dict[str, AgentSpec], paths: dict[str, np.ndarray],
-            above: frozenset[tuple[str, str]], moved: str, static: list[AgentSpec],
-            budget: Budget, bound: float = INF) -> dict[str, np.ndarray] | None:
+def _update(
+    cache: MapCache,
+    agents: dict[str, AgentSpec],
+    paths: dict[str, np.ndarray],
+    above: frozenset[tuple[str, str]],
+    moved: str,
+    static: list[AgentSpec],
+    budget: Budget,
+    bound: float = INF,
+) -> dict[str, np.ndarray] | None:
     """Re-plan ``moved`` and the robots below it that collide with a robot above them.
 
     ``bound``: only a node cheaper than this sum of costs is wanted; as re-planning never
@@ -96,11 +104,10 @@ def _update(cache: MapCache, agents: dict[str, AgentSpec], paths: dict[str, np.n
     ids = list(paths)
     higher = _higher(above, ids)
     below = [k for k in ids if k == moved or moved in higher[k]]
-    below.sort(key=lambda k: (len(higher[k]), k))          # topological: fewer above first
+    below.sort(key=lambda k: (len(higher[k]), k))  # topological: fewer above first
     new = dict(paths)
     for k in below:
-        if k != moved and not any(_collides(agents[k], new[k], agents[j], new[j]) is not None
-                                  for j in higher[k]):
+        if k != moved and not any(_collides(agents[k], new[k], agents[j], new[j]) is not None for j in higher[k]):
             continue
         planned = [(agents[j], new[j]) for j in sorted(higher[k])]
         cap = bound - (_cost(new) - float(new[k][-1, 0])) - 1e-9
@@ -115,8 +122,9 @@ def _cost(paths: dict[str, np.ndarray]) -> float:
     return float(sum(p[-1, 0] for p in paths.values()))
 
 
-def plan_pbs(cache: MapCache, budget: Budget, failed: dict[str, str],
-             stats: PBSStats | None = None, bound: float = float("inf")) -> dict[str, np.ndarray] | None:
+def plan_pbs(
+    cache: MapCache, budget: Budget, failed: dict[str, str], stats: PBSStats | None = None, bound: float = float("inf")
+) -> dict[str, np.ndarray] | None:
     """Collision-free paths for every robot not in ``failed`` (they rest at their starts),
     or None when PBS runs out of nodes or budget, cannot plan a robot at the root, or finds
     nothing cheaper than ``bound`` (sum of costs of an answer already known: nodes at
@@ -144,14 +152,14 @@ def plan_pbs(cache: MapCache, budget: Budget, failed: dict[str, str],
     best: _Node | None = None
     best_cost = bound
     work = budget
-    if bound < float("inf"):                 # an answer is known: only improve it, on a small budget
+    if bound < float("inf"):  # an answer is known: only improve it, on a small budget
         work = budget.sub(opts.pbs_improve_expansions, opts.pbs_improve_search)
     while stack and not work.stop():
         entry = stack.pop()
         if isinstance(entry, tuple):
             parent, hi, lo = entry
             if stats.nodes >= opts.pbs_nodes or parent.cost >= best_cost - 1e-9:
-                continue                     # children cost at least their parent
+                continue  # children cost at least their parent
             stats.nodes += 1
             above = parent.above | {(hi, lo)}
             paths = _update(cache, agents, parent.paths, above, lo, static, work, best_cost)
@@ -164,13 +172,13 @@ def plan_pbs(cache: MapCache, budget: Budget, failed: dict[str, str],
         if pair is None:
             stats.solved = True
             best, best_cost = entry, entry.cost
-            if work is budget:               # the first solution: improve it, as above
+            if work is budget:  # the first solution: improve it, as above
                 work = budget.sub(opts.pbs_improve_expansions, opts.pbs_improve_search)
             continue
         a, b = pair if preferred[pair[0]] <= preferred[pair[1]] else pair[::-1]
         higher = _higher(entry.above, list(agents))
-        for hi, lo in ((b, a), (a, b)):          # the preferred child is generated first
-            if lo not in higher[hi]:             # else the order would make a cycle
+        for hi, lo in ((b, a), (a, b)):  # the preferred child is generated first
+            if lo not in higher[hi]:  # else the order would make a cycle
                 stack.append((entry, hi, lo))
     if work is not budget:
         budget.settle(work)

@@ -31,8 +31,9 @@ GUARD_FRACTION = 0.95
 PREP_RESERVE = 3.0
 
 
-def plan_paths(problem: GridProblem, options: PlannerOptions | None = None,
-               order: list[str] | None = None) -> PlanResult:
+def plan_paths(
+    problem: GridProblem, options: PlannerOptions | None = None, order: list[str] | None = None
+) -> PlanResult:
     """Plan all robots of ``problem`` (grid units).
 
     ``order``: initial priorities for prioritised planning (ids, highest first).
@@ -54,8 +55,9 @@ def _plan(problem: GridProblem, opts: PlannerOptions, order: list[str] | None) -
     # what follows the guard (the last search's poll, withdrawing paths) runs as slowly as
     # this preparation did: keep PREP_RESERVE times it in hand so the reply stays in time
     prep = time.perf_counter() - t_begin
-    budget.deadline = t_begin + max(0.0, min(GUARD_FRACTION * opts.time_limit_s,
-                                             opts.time_limit_s - PREP_RESERVE * prep))
+    budget.deadline = t_begin + max(
+        0.0, min(GUARD_FRACTION * opts.time_limit_s, opts.time_limit_s - PREP_RESERVE * prep)
+    )
     answers: list[tuple[str, dict[str, np.ndarray], dict[str, str], list[str], int]] = []
     stats = PBSStats()
     pbs_expansions = int(opts.max_expansions * opts.pbs_share)
@@ -78,12 +80,19 @@ def _plan(problem: GridProblem, opts: PlannerOptions, order: list[str] | None) -
     if opts.method == "prioritized" or not answers:
         paths, failed, final_order, attempts = plan_prioritized(cache, budget, failed0, order)
         answers.append(("prioritized", paths, failed, final_order, attempts))
-    method, paths, failed, final_order, attempts = min(
-        answers, key=lambda a: (-len(a[1]), _soc(a[1]), a[0] != "pbs"))
+    method, paths, failed, final_order, attempts = min(answers, key=lambda a: (-len(a[1]), _soc(a[1]), a[0] != "pbs"))
     result = {k: AgentPath(k, v) for k, v in paths.items()}
-    return PlanResult(result, failed, time.perf_counter() - t_begin, final_order, attempts,
-                      budget.spent, method=method, guard_fired=budget.guard_fired,
-                      pbs_nodes=stats.nodes)
+    return PlanResult(
+        result,
+        failed,
+        time.perf_counter() - t_begin,
+        final_order,
+        attempts,
+        budget.spent,
+        method=method,
+        guard_fired=budget.guard_fired,
+        pbs_nodes=stats.nodes,
+    )
 
 
 def _soc(paths: dict[str, np.ndarray]) -> float:

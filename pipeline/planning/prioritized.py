@@ -66,16 +66,16 @@ class PlannerOptions:
     """
 
     time_limit_s: float = 10.0
-    max_ancestors: int = 4          # 1 = the paper's parent-only any-angle shortcut
-    heuristic_weight: float = 1.0   # times the 8-connected cost-to-go
+    max_ancestors: int = 4  # 1 = the paper's parent-only any-angle shortcut
+    heuristic_weight: float = 1.0  # times the 8-connected cost-to-go
     bucket_size: float = 64.0
     max_attempts: int | None = None  # re-planning rounds; default: number of robots squared
-    corridor_halfwidth: int = 2     # cells around the static path searched first; < 0: off
+    corridor_halfwidth: int = 2  # cells around the static path searched first; < 0: off
     method: str = "best"
     max_expansions: int = 1_200_000
     search_expansions: int = 400_000
     pbs_nodes: int = 48
-    pbs_share: float = 0.5          # fraction of max_expansions PBS may use
+    pbs_share: float = 0.5  # fraction of max_expansions PBS may use
     pbs_search_expansions: int = 100_000
     pbs_improve_expansions: int = 100_000  # branch and bound after PBS's first solution
     pbs_improve_search: int = 15_000
@@ -115,8 +115,19 @@ class MapCache:
 
     def clear(self, ax: float, ay: float, bx: float, by: float, radius: float) -> bool:
         """Exact line of sight of a disk of ``radius`` from a to b (cells; for short moves)."""
-        return bool(segment_is_clear(self.lattice, self.boundary.row_start, self.boundary.cols,
-                                     float(ax), float(ay), float(bx), float(by), float(radius), True))
+        return bool(
+            segment_is_clear(
+                self.lattice,
+                self.boundary.row_start,
+                self.boundary.cols,
+                float(ax),
+                float(ay),
+                float(bx),
+                float(by),
+                float(radius),
+                True,
+            )
+        )
 
     def static_path(self, agent: AgentSpec, budget: Budget) -> np.ndarray | None:
         """The agent's any-angle path ignoring the other robots (None if there is none)."""
@@ -124,7 +135,7 @@ class MapCache:
             empty = build_table([], self.problem.blocked.shape, self.options.bucket_size)
             status, pts, _ = _search(self, agent, self.free(agent.radius), empty, budget)
             if status in (TIMEOUT, BUDGET):
-                return None                      # not cached: a later call may finish it
+                return None  # not cached: a later call may finish it
             self._static_path[agent.id] = pts if status == FOUND else None
         return self._static_path[agent.id]
 
@@ -132,8 +143,12 @@ class MapCache:
         """Free cells within ``corridor_halfwidth`` of the agent's static path."""
         if agent.id not in self._corridor:
             pts = self.static_path(agent, budget)
-            self._corridor[agent.id] = None if pts is None else self.free(agent.radius) & _path_band(
-                pts, self.problem.blocked.shape, self.options.corridor_halfwidth)
+            self._corridor[agent.id] = (
+                None
+                if pts is None
+                else self.free(agent.radius)
+                & _path_band(pts, self.problem.blocked.shape, self.options.corridor_halfwidth)
+            )
         return self._corridor[agent.id]
 
     def _goal_field(self, agent: AgentSpec) -> np.ndarray:
@@ -171,7 +186,8 @@ def _start_connected(cache: MapCache, agent: AgentSpec, h: np.ndarray) -> bool:
     hh, ww = free.shape
     si, sj = int(math.floor(sy)), int(math.floor(sx))
     if math.hypot(agent.goal[0] - sx, agent.goal[1] - sy) <= 1.5 and cache.clear(
-            sx, sy, agent.goal[0], agent.goal[1], agent.radius):
+        sx, sy, agent.goal[0], agent.goal[1], agent.radius
+    ):
         return True
     for i in range(si - 1, si + 2):
         for j in range(sj - 1, sj + 2):
@@ -181,8 +197,9 @@ def _start_connected(cache: MapCache, agent: AgentSpec, h: np.ndarray) -> bool:
     return False
 
 
-def _reservations(agent: AgentSpec, planned: list[tuple[AgentSpec, np.ndarray]],
-                  static: list[AgentSpec], shape, bucket: float) -> ReservationTable:
+def _reservations(
+    agent: AgentSpec, planned: list[tuple[AgentSpec, np.ndarray]], static: list[AgentSpec], shape, bucket: float
+) -> ReservationTable:
     rows: list[tuple[float, ...]] = []
     for other, pts in planned:
         rows += path_segments(pts, agent.radius + other.radius + PAIR_MARGIN)
@@ -204,8 +221,9 @@ def _path_band(pts: np.ndarray, shape: tuple[int, int], halfwidth: int) -> np.nd
     return cv2.dilate(band, np.ones((k, k), np.uint8))
 
 
-def _plan_one(cache: MapCache, agent: AgentSpec, planned, static, budget: Budget,
-              cache_key: bool = True, max_arrival: float = INF) -> tuple[int, np.ndarray, int]:
+def _plan_one(
+    cache: MapCache, agent: AgentSpec, planned, static, budget: Budget, cache_key: bool = True, max_arrival: float = INF
+) -> tuple[int, np.ndarray, int]:
     """Corridor around the static path first, then the whole free space.
 
     ``cache_key=False`` for ad-hoc legs whose start or goal differ from the robot's own
@@ -227,8 +245,14 @@ def _plan_one(cache: MapCache, agent: AgentSpec, planned, static, budget: Budget
     return status, pts, total + exp
 
 
-def _search(cache: MapCache, agent: AgentSpec, free: np.ndarray, table: ReservationTable,
-            budget: Budget, max_arrival: float = INF) -> tuple[int, np.ndarray, int]:
+def _search(
+    cache: MapCache,
+    agent: AgentSpec,
+    free: np.ndarray,
+    table: ReservationTable,
+    budget: Budget,
+    max_arrival: float = INF,
+) -> tuple[int, np.ndarray, int]:
     """One SIPP search within the budget (charged with its expansions)."""
     opts = cache.options
     limit = budget.search_limit()
@@ -238,12 +262,30 @@ def _search(cache: MapCache, agent: AgentSpec, free: np.ndarray, table: Reservat
         return TIMEOUT, np.zeros((0, 3)), 0
     s_lo, s_hi = agent.start_interval if agent.start_interval is not None else (0.0, math.inf)
     status, pts, expansions = sipp_search(
-        cache.lattice, cache.boundary.row_start, cache.boundary.cols, free, float(agent.radius),
-        float(agent.start[0]), float(agent.start[1]), float(agent.goal[0]), float(agent.goal[1]),
-        float(s_lo), float(min(s_hi, 1e18)), cache.hfield(agent),
-        table.segments, table.bucket_start, table.bucket_items, float(table.bucket_size),
-        int(table.n_bx), int(table.n_by), int(opts.max_ancestors), int(limit), float(budget.deadline),
-        float(min(max_arrival, INF)), H_LOWER / float(opts.heuristic_weight))
+        cache.lattice,
+        cache.boundary.row_start,
+        cache.boundary.cols,
+        free,
+        float(agent.radius),
+        float(agent.start[0]),
+        float(agent.start[1]),
+        float(agent.goal[0]),
+        float(agent.goal[1]),
+        float(s_lo),
+        float(min(s_hi, 1e18)),
+        cache.hfield(agent),
+        table.segments,
+        table.bucket_start,
+        table.bucket_items,
+        float(table.bucket_size),
+        int(table.n_bx),
+        int(table.n_by),
+        int(opts.max_ancestors),
+        int(limit),
+        float(budget.deadline),
+        float(min(max_arrival, INF)),
+        H_LOWER / float(opts.heuristic_weight),
+    )
     budget.charge(int(expansions))
     if status == TIMEOUT:
         budget.guard_fired = True
@@ -254,8 +296,7 @@ def _crosses_static(agent: AgentSpec, pts: np.ndarray, other: AgentSpec) -> bool
     """Does the path of ``agent`` ever overlap ``other`` resting at its start?"""
     rr = agent.radius + other.radius + PAIR_MARGIN
     for t0, t1, ax, ay, wx, wy, _ in path_segments(pts, rr):
-        found, _, _ = point_blocked_interval(float(other.start[0]), float(other.start[1]), t0, t1,
-                                             ax, ay, wx, wy, rr)
+        found, _, _ = point_blocked_interval(float(other.start[0]), float(other.start[1]), t0, t1, ax, ay, wx, wy, rr)
         if found:
             return True
     return False
@@ -271,8 +312,9 @@ def endpoint_failures(cache: MapCache) -> dict[str, str]:
     return failed
 
 
-def plan_prioritized(cache: MapCache, budget: Budget, failed: dict[str, str],
-                     order: list[str] | None = None) -> tuple[dict[str, np.ndarray], dict[str, str], list[str], int]:
+def plan_prioritized(
+    cache: MapCache, budget: Budget, failed: dict[str, str], order: list[str] | None = None
+) -> tuple[dict[str, np.ndarray], dict[str, str], list[str], int]:
     """AA-SIPP(m) over the robots not in ``failed`` (endpoint failures).
 
     ``order``: initial priorities (ids, highest first); default :func:`conflict_order`.
@@ -325,8 +367,9 @@ def plan_prioritized(cache: MapCache, budget: Budget, failed: dict[str, str],
             if parked is not None:
                 paths = parked
                 break
-            failed[aid] = _REASONS[status] if order[0] != aid else (
-                "no collision-free path even with the highest priority")
+            failed[aid] = (
+                _REASONS[status] if order[0] != aid else ("no collision-free path even with the highest priority")
+            )
             order = [k for k in order if k != aid]
         else:
             order = new_order
@@ -338,8 +381,15 @@ def plan_prioritized(cache: MapCache, budget: Budget, failed: dict[str, str],
     return paths, failed, order, attempts
 
 
-def _plan_with_parking(cache: MapCache, agents: dict[str, AgentSpec], aid: str, others: list[str],
-                       failed: dict[str, str], budget: Budget, n_spots: int = 6) -> dict[str, np.ndarray] | None:
+def _plan_with_parking(
+    cache: MapCache,
+    agents: dict[str, AgentSpec],
+    aid: str,
+    others: list[str],
+    failed: dict[str, str],
+    budget: Budget,
+    n_spots: int = 6,
+) -> dict[str, np.ndarray] | None:
     """Rule for robots that fail in every order: first move ``aid`` to a nearby parking
     spot off the others' static paths (highest priority), plan the others around it, then
     plan ``aid`` from the spot to its goal (lowest priority). Returns all paths or None."""
@@ -364,16 +414,16 @@ def _plan_with_parking(cache: MapCache, agents: dict[str, AgentSpec], aid: str, 
         if not ok:
             continue
         leg2 = AgentSpec(aid, spot, me.goal, me.radius, (float(p1[-1, 0]), math.inf))
-        status, p2, _ = _plan_one(cache, leg2, [(agents[i], paths[i]) for i in paths], static,
-                                  budget, cache_key=False)
+        status, p2, _ = _plan_one(cache, leg2, [(agents[i], paths[i]) for i in paths], static, budget, cache_key=False)
         if status == FOUND:
             paths[aid] = np.vstack([p1, p2[1:]])
             return paths
     return None
 
 
-def _parking_spots(cache: MapCache, me: AgentSpec, others: list[AgentSpec], budget: Budget,
-                   n_spots: int) -> list[tuple[float, float]]:
+def _parking_spots(
+    cache: MapCache, me: AgentSpec, others: list[AgentSpec], budget: Budget, n_spots: int
+) -> list[tuple[float, float]]:
     """Free cell centres near ``me``'s start, clear of the others' starts and goals,
     preferring those farthest from the others' static paths."""
     free = cache.free(me.radius)
@@ -428,7 +478,7 @@ def conflict_order(cache: MapCache, agents: list[AgentSpec], budget: Budget) -> 
     fewest unmet precedences, ties by the longest journey first.
     """
     paths = {a.id: cache.static_path(a, budget) for a in agents}
-    before: dict[str, set[str]] = {a.id: set() for a in agents}   # ids that must precede
+    before: dict[str, set[str]] = {a.id: set() for a in agents}  # ids that must precede
     for a in agents:
         for b in agents:
             pb = paths[b.id]
@@ -439,8 +489,10 @@ def conflict_order(cache: MapCache, agents: list[AgentSpec], budget: Budget) -> 
                 before[a.id].add(b.id)
             if _near_polyline(a.start, pb, rr):
                 before[b.id].add(a.id)
-    remaining = sorted((a.id for a in agents), key=lambda i: -math.dist(
-        next(x for x in agents if x.id == i).start, next(x for x in agents if x.id == i).goal))
+    remaining = sorted(
+        (a.id for a in agents),
+        key=lambda i: -math.dist(next(x for x in agents if x.id == i).start, next(x for x in agents if x.id == i).goal),
+    )
     order: list[str] = []
     while remaining:
         pick = min(remaining, key=lambda i: len(before[i] - set(order)))
@@ -458,8 +510,9 @@ def _near_polyline(p: tuple[float, float], pts: np.ndarray, rr: float) -> bool:
     return bool(len(pts) > 1 and (np.hypot(c[:, 0] - p[0], c[:, 1] - p[1]) < rr).any())
 
 
-def _withdraw_crossing(paths: dict[str, np.ndarray], agents: dict[str, AgentSpec],
-                       failed: dict[str, str]) -> dict[str, np.ndarray]:
+def _withdraw_crossing(
+    paths: dict[str, np.ndarray], agents: dict[str, AgentSpec], failed: dict[str, str]
+) -> dict[str, np.ndarray]:
     """Drop paths that cross a robot left at its start, until none does."""
     changed = True
     while changed:

@@ -77,9 +77,9 @@ class PlanResult:
     order: list[str] = field(default_factory=list)
     attempts: int = 1
     expansions: int = 0
-    method: str = "prioritized"     # which method gave the answer ("pbs" or "prioritized")
-    guard_fired: bool = False       # the wall-clock outer guard stopped the work
-    pbs_nodes: int = 0              # high-level PBS nodes generated
+    method: str = "prioritized"  # which method gave the answer ("pbs" or "prioritized")
+    guard_fired: bool = False  # the wall-clock outer guard stopped the work
+    pbs_nodes: int = 0  # high-level PBS nodes generated
 
     @property
     def sum_of_costs(self) -> float:

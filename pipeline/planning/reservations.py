@@ -23,12 +23,12 @@ PAIR_MARGIN = 1.0e-3
 class ReservationTable:
     """Segments ``(t0, t1, ax, ay, wx, wy, R)`` and their bucket index (cells, time units)."""
 
-    segments: np.ndarray          # (M, 7) float64
+    segments: np.ndarray  # (M, 7) float64
     bucket_size: float
     n_bx: int
     n_by: int
-    bucket_start: np.ndarray      # (n_bx * n_by + 1,) int64
-    bucket_items: np.ndarray      # int64 segment ids
+    bucket_start: np.ndarray  # (n_bx * n_by + 1,) int64
+    bucket_items: np.ndarray  # int64 segment ids
 
     @property
     def count(self) -> int:
@@ -55,8 +55,9 @@ def static_segment(x: float, y: float, rr: float) -> tuple[float, ...]:
     return (0.0, INF, x, y, 0.0, 0.0, rr)
 
 
-def build_table(rows: list[tuple[float, ...]], grid_shape: tuple[int, int],
-                bucket_size: float = 64.0) -> ReservationTable:
+def build_table(
+    rows: list[tuple[float, ...]], grid_shape: tuple[int, int], bucket_size: float = 64.0
+) -> ReservationTable:
     """Bucket the rows over a grid of ``grid_shape`` (rows, cols) cells."""
     h, w = grid_shape
     n_bx = max(1, math.ceil(w / bucket_size))
@@ -79,8 +80,7 @@ def build_table(rows: list[tuple[float, ...]], grid_shape: tuple[int, int],
     return ReservationTable(segs, float(bucket_size), n_bx, n_by, start, items)
 
 
-def _distance_to_segment(px: np.ndarray, py: np.ndarray, ax: float, ay: float,
-                         bx: float, by: float) -> np.ndarray:
+def _distance_to_segment(px: np.ndarray, py: np.ndarray, ax: float, ay: float, bx: float, by: float) -> np.ndarray:
     dx, dy = bx - ax, by - ay
     den = dx * dx + dy * dy
     if den <= 0.0:

@@ -75,8 +75,9 @@ def _vertex_intervals(x, y, seg, b_start, b_items, bsize, nbx, nby, buf_lo, buf_
     n = 0
     for k in range(b_start[b], b_start[b + 1]):
         s = b_items[k]
-        found, a, z = point_blocked_interval(x, y, seg[s, 0], seg[s, 1], seg[s, 2], seg[s, 3],
-                                             seg[s, 4], seg[s, 5], seg[s, 6])
+        found, a, z = point_blocked_interval(
+            x, y, seg[s, 0], seg[s, 1], seg[s, 2], seg[s, 3], seg[s, 4], seg[s, 5], seg[s, 6]
+        )
         if found:
             buf_lo[n] = a
             buf_hi[n] = z
@@ -93,8 +94,9 @@ def _bucket_load(x, y, b_start, bsize, nbx, nby):
 
 
 @nb.njit(cache=True)
-def _earliest_departure(px, py, qx, qy, tau, dep_lo, dep_hi, seg, b_start, b_items,
-                        bsize, nbx, nby, stamp, tag, buf_lo, buf_hi):
+def _earliest_departure(
+    px, py, qx, qy, tau, dep_lo, dep_hi, seg, b_start, b_items, bsize, nbx, nby, stamp, tag, buf_lo, buf_hi
+):
     """Earliest departure in [dep_lo, dep_hi] of the move p -> q clear of all segments.
 
     Returns -1 when none.
@@ -135,8 +137,8 @@ def _earliest_departure(px, py, qx, qy, tau, dep_lo, dep_hi, seg, b_start, b_ite
                 if min(ya, yb) - rr > my1 or max(ya, yb) + rr < my0:
                     continue
                 found, a, z = departure_blocked_interval(
-                    px, py, qx, qy, tau, seg[s, 0], seg[s, 1], seg[s, 2], seg[s, 3],
-                    seg[s, 4], seg[s, 5], seg[s, 6])
+                    px, py, qx, qy, tau, seg[s, 0], seg[s, 1], seg[s, 2], seg[s, 3], seg[s, 4], seg[s, 5], seg[s, 6]
+                )
                 if found:
                     buf_lo[n] = a
                     buf_hi[n] = z
@@ -148,9 +150,31 @@ def _earliest_departure(px, py, qx, qy, tau, dep_lo, dep_hi, seg, b_start, b_ite
 
 
 @nb.njit(cache=True, nogil=True)  # other threads (the pattern ticks) run meanwhile
-def sipp_search(lattice, brow, bcol, free, radius, sx, sy, gx, gy, start_lo, start_hi, hfield,
-                seg, b_start, b_items, bsize, nbx, nby, max_ancestors, max_expansions, deadline,
-                max_arrival, h_scale):
+def sipp_search(
+    lattice,
+    brow,
+    bcol,
+    free,
+    radius,
+    sx,
+    sy,
+    gx,
+    gy,
+    start_lo,
+    start_hi,
+    hfield,
+    seg,
+    b_start,
+    b_items,
+    bsize,
+    nbx,
+    nby,
+    max_ancestors,
+    max_expansions,
+    deadline,
+    max_arrival,
+    h_scale,
+):
     """Plan one robot. Returns ``(status, path (K, 3) of t, x, y, expansions)``.
 
     ``max_arrival`` (time units; ``INF``: none): states that cannot reach the goal by then
@@ -287,14 +311,15 @@ def sipp_search(lattice, brow, bcol, free, radius, sx, sy, gx, gy, start_lo, sta
                     pool_lo = _grow_f(pool_lo)
                     pool_hi = _grow_f(pool_hi)
                     pool_node = _grow_i(pool_node)
-                n_iv = _vertex_intervals(qx, qy, seg, b_start, b_items, bsize, nbx, nby,
-                                         buf_lo, buf_hi, pool_lo, pool_hi, n_pool)
+                n_iv = _vertex_intervals(
+                    qx, qy, seg, b_start, b_items, bsize, nbx, nby, buf_lo, buf_hi, pool_lo, pool_hi, n_pool
+                )
                 iv_first[q] = n_pool
                 iv_count[q] = n_iv
                 for k in range(n_pool, n_pool + n_iv):
                     pool_node[k] = -1
                 n_pool += n_iv
-            n_vis = -1                       # ancestors in line of sight of q: found once
+            n_vis = -1  # ancestors in line of sight of q: found once
             for k in range(iv_first[q], iv_first[q] + iv_count[q]):
                 ivlo = pool_lo[k]
                 ivhi = pool_hi[k]
@@ -318,7 +343,7 @@ def sipp_search(lattice, brow, bcol, free, radius, sx, sy, gx, gy, start_lo, sta
                             ay = ai + 0.5
                         if n_vis == 0:
                             seen = segment_is_clear(lattice, brow, bcol, ax, ay, qx, qy, radius, True)
-                        else:                # the shortcuts repeat across siblings: cached
+                        else:  # the shortcuts repeat across siblings: cached
                             key = av * nv + q
                             slot = ((av * 2654435761) ^ (q * 40503)) & los_mask
                             if los_key[slot] == key:
@@ -348,8 +373,25 @@ def sipp_search(lattice, brow, bcol, free, radius, sx, sy, gx, gy, start_lo, sta
                         continue
                     dep_hi = min(pool_hi[node_iv[a]], ivhi - dist)
                     tag += 1
-                    td = _earliest_departure(ax, ay, qx, qy, dist, dep_lo, dep_hi, seg, b_start,
-                                             b_items, bsize, nbx, nby, stamp, tag, buf_lo, buf_hi)
+                    td = _earliest_departure(
+                        ax,
+                        ay,
+                        qx,
+                        qy,
+                        dist,
+                        dep_lo,
+                        dep_hi,
+                        seg,
+                        b_start,
+                        b_items,
+                        bsize,
+                        nbx,
+                        nby,
+                        stamp,
+                        tag,
+                        buf_lo,
+                        buf_hi,
+                    )
                     if td >= 0.0 and td + dist < best_t - 1e-9:
                         best_t = td + dist
                         best_par = a

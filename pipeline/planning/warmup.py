@@ -45,12 +45,14 @@ def warm_up_problem():
     blocked = np.zeros((24, 64), bool)
     blocked[:, 23:25] = True
     blocked[9:15, 23:25] = False
-    blocked[2:22, 50:52] = True                 # a closed box round (57, 12)
+    blocked[2:22, 50:52] = True  # a closed box round (57, 12)
     blocked[2:22, 62:64] = True
     blocked[2:4, 50:64] = True
     blocked[20:22, 50:64] = True
-    agents = (AgentSpec("a", (4.5, 12.0), (43.5, 12.0), 2.5),
-              AgentSpec("b", (43.5, 11.5), (4.5, 12.5), 2.5),
-              AgentSpec("c", (10.0, 3.5), (10.0, 3.5), 2.5),
-              AgentSpec("d", (33.0, 12.0), (57.0, 12.0), 2.5))
+    agents = (
+        AgentSpec("a", (4.5, 12.0), (43.5, 12.0), 2.5),
+        AgentSpec("b", (43.5, 11.5), (4.5, 12.5), 2.5),
+        AgentSpec("c", (10.0, 3.5), (10.0, 3.5), 2.5),
+        AgentSpec("d", (33.0, 12.0), (57.0, 12.0), 2.5),
+    )
     return GridProblem(blocked, agents)

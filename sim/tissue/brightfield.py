@@ -31,7 +31,7 @@ class TissueLook:
     level_adu: float = 20000.0
     tilt: float = 0.06
     vignetting: float = 0.12
-    noise: float = 0.006   # relative rms
+    noise: float = 0.006  # relative rms
 
 
 def transmission(img: SynthImage, look: TissueLook = TissueLook(), seed: int = 0) -> np.ndarray:
@@ -44,8 +44,9 @@ def transmission(img: SynthImage, look: TissueLook = TissueLook(), seed: int = 0
     is_debris = (img.labels > 0) & ~is_cell
     tex = cv2.GaussianBlur(rng.standard_normal(img.labels.shape).astype(np.float32), (0, 0), 2.0) * 2.0
     t[is_cell] = np.where(inside[is_cell] <= look.cell_rim_px, look.cell_rim, look.cell_core)
-    deb = np.where(inside[is_debris] <= look.debris_rim_px, look.debris_rim,
-                   look.debris_inside + look.texture * tex[is_debris])
+    deb = np.where(
+        inside[is_debris] <= look.debris_rim_px, look.debris_rim, look.debris_inside + look.texture * tex[is_debris]
+    )
     t[is_debris] = deb
     return t
 

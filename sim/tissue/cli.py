@@ -56,14 +56,28 @@ def read_frame(path: Path) -> np.ndarray:
 
 def add_fit_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("images", nargs="*", type=Path, help="brightfield frames (TIFF/PNG)")
-    p.add_argument("--labels", nargs="+", type=Path, default=None,
-                   help="ground-truth cells per frame, same order: points CSV (x,y)/JSON or a mask image")
-    p.add_argument("--concentration", nargs="+", type=float, default=None,
-                   help="cells/µL: one for all frames or one per frame (default: c<N> in the file name)")
+    p.add_argument(
+        "--labels",
+        nargs="+",
+        type=Path,
+        default=None,
+        help="ground-truth cells per frame, same order: points CSV (x,y)/JSON or a mask image",
+    )
+    p.add_argument(
+        "--concentration",
+        nargs="+",
+        type=float,
+        default=None,
+        help="cells/µL: one for all frames or one per frame (default: c<N> in the file name)",
+    )
     p.add_argument("--pixel-size-um", type=float, default=1.61)
     p.add_argument("--debris-classes", type=int, default=6)
-    p.add_argument("--free-space-at-min", type=float, default=None,
-                   help="set density_scale so the lowest concentration leaves this free-space fraction")
+    p.add_argument(
+        "--free-space-at-min",
+        type=float,
+        default=None,
+        help="set density_scale so the lowest concentration leaves this free-space fraction",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True, help="model JSON to write")
 
@@ -78,8 +92,11 @@ def _concentrations(args: argparse.Namespace) -> list[float]:
         vals = [concentration_from_name(p) for p in args.images]
         missing = [str(p) for p, c in zip(args.images, vals) if c is None]
         if missing:
-            raise ValueError("no concentration for " + ", ".join(missing[:3])
-                             + " (name it c<N>, e.g. tissue_c50_000.tif, or pass --concentration)")
+            raise ValueError(
+                "no concentration for "
+                + ", ".join(missing[:3])
+                + " (name it c<N>, e.g. tissue_c50_000.tif, or pass --concentration)"
+            )
     if any(not (c > 0) for c in vals):
         raise ValueError("concentrations must be positive (cells/µL)")
     return vals
@@ -98,13 +115,17 @@ def run_fit(args: argparse.Namespace) -> int:
             ann = read_annotation(args.labels[k]) if args.labels else None
             seg = segment_image(read_frame(path), annotation=ann)
             samples.append(LabelledImage(seg.cell_labels, seg.debris_labels, conc[k], args.pixel_size_um))
-        model = fit_tissue_model(samples, args.debris_classes, args.seed,
-                                 description=f"fitted by oetdm sim tissue fit on {len(samples)} images")
+        model = fit_tissue_model(
+            samples,
+            args.debris_classes,
+            args.seed,
+            description=f"fitted by oetdm sim tissue fit on {len(samples)} images",
+        )
         if args.free_space_at_min is not None:
             from oetdm.sim.tissue.default import calibrate_density_scale
 
             model = calibrate_density_scale(model, args.free_space_at_min)
-    except (OSError, ValueError) as exc:   # TissueModelError, AnnotationError, FrameError are ValueErrors
+    except (OSError, ValueError) as exc:  # TissueModelError, AnnotationError, FrameError are ValueErrors
         return _fail(str(exc))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     model.save(args.out)
@@ -137,10 +158,14 @@ def write_synthetic(out: Path, stem: str, img, render: bool, seed: int) -> dict:
         from oetdm.sim.tissue.brightfield import render_brightfield
 
         tifffile.imwrite(out / f"tissue_{stem}.tif", render_brightfield(img, seed=seed))
-    info = {"concentration": img.concentration, "pixel_size_um": img.pixel_size_um,
-            "classes": img.classes[1:].tolist(), "class_counts": img.class_counts().tolist(),
-            "dropped": img.dropped,
-            "free_space_200um_robot": free_space_fraction(img.occupancy, img.pixel_size_um, 100.0)}
+    info = {
+        "concentration": img.concentration,
+        "pixel_size_um": img.pixel_size_um,
+        "classes": img.classes[1:].tolist(),
+        "class_counts": img.class_counts().tolist(),
+        "dropped": img.dropped,
+        "free_space_200um_robot": free_space_fraction(img.occupancy, img.pixel_size_um, 100.0),
+    }
     (out / f"regions_{stem}.json").write_text(json.dumps(info))
     return info
 

@@ -31,12 +31,13 @@ from oetdm.sim.tissue.seed import seed_model
 from oetdm.sim.tissue.segment import Annotation, segment_image
 from oetdm.sim.tissue.synth import free_space_fraction, synthesize
 
-PAPER_FREE_SPACE_AT_1 = 0.011   # seed paper III.B: 1 cell/µL leaves 1.1 % free space
+PAPER_FREE_SPACE_AT_1 = 0.011  # seed paper III.B: 1 cell/µL leaves 1.1 % free space
 ROBOT_RADIUS_UM = 100.0
 
 
-def training_images(model: TissueModel, per_concentration: int, seed: int = 0,
-                    concentrations=DEFAULT_CONCENTRATIONS) -> list[LabelledImage]:
+def training_images(
+    model: TissueModel, per_concentration: int, seed: int = 0, concentrations=DEFAULT_CONCENTRATIONS
+) -> list[LabelledImage]:
     """Synthetic, rendered and re-segmented training images (variable-density mode)."""
     out = []
     for c in concentrations:
@@ -48,26 +49,39 @@ def training_images(model: TissueModel, per_concentration: int, seed: int = 0,
     return out
 
 
-def mean_free_space(model: TissueModel, concentration: float, shape: tuple[int, int], seeds: int = 2,
-                    robot_radius_um: float = ROBOT_RADIUS_UM, pixel_size_um: float | None = None) -> float:
+def mean_free_space(
+    model: TissueModel,
+    concentration: float,
+    shape: tuple[int, int],
+    seeds: int = 2,
+    robot_radius_um: float = ROBOT_RADIUS_UM,
+    pixel_size_um: float | None = None,
+) -> float:
     """Mean free-space fraction of uniform-mode images at ``concentration``."""
     px = pixel_size_um or model.pixel_size_um
-    vals = [free_space_fraction(synthesize(model, concentration, shape, px, seed=10_000 + s).occupancy, px,
-                                robot_radius_um) for s in range(seeds)]
+    vals = [
+        free_space_fraction(synthesize(model, concentration, shape, px, seed=10_000 + s).occupancy, px, robot_radius_um)
+        for s in range(seeds)
+    ]
     return float(np.mean(vals))
 
 
-def calibrate_density_scale(model: TissueModel, free_space: float = PAPER_FREE_SPACE_AT_1,
-                            concentration: float | None = None, iterations: int = 9,
-                            robot_radius_um: float = ROBOT_RADIUS_UM) -> TissueModel:
+def calibrate_density_scale(
+    model: TissueModel,
+    free_space: float = PAPER_FREE_SPACE_AT_1,
+    concentration: float | None = None,
+    iterations: int = 9,
+    robot_radius_um: float = ROBOT_RADIUS_UM,
+) -> TissueModel:
     """The model with ``density_scale`` set so that uniform images at ``concentration``
     (default: the lowest fitted) leave ``free_space`` for a robot of that radius."""
     c = model.concentration_range[0] if concentration is None else concentration
     lo, hi = math.log(0.05), math.log(50.0)
     for _ in range(iterations):
         mid = 0.5 * (lo + hi)
-        f = mean_free_space(replace(model, density_scale=math.exp(mid)), c, model.image_shape,
-                            robot_radius_um=robot_radius_um)
+        f = mean_free_space(
+            replace(model, density_scale=math.exp(mid)), c, model.image_shape, robot_radius_um=robot_radius_um
+        )
         lo, hi = (mid, hi) if f > free_space else (lo, mid)
     return replace(model, density_scale=round(math.exp(0.5 * (lo + hi)), 4))
 
@@ -83,7 +97,8 @@ def build_default_model(per_concentration: int = 3, seed: int = 0) -> TissueMode
         "hand-set seed model sim/tissue/seed.py, rendered by sim/tissue/brightfield.py and segmented by "
         "sim/tissue/segment.py with the true cell centres as annotation. NOT fitted on real tissue images. "
         f"density_scale {model.density_scale:g} set so that 1 cell/uL leaves {100 * free:.2f} % free space "
-        f"for a 200 um robot (paper: 1.1 %).")
+        f"for a 200 um robot (paper: 1.1 %)."
+    )
     model.extras = {"free_space_at_1": free, "robot_radius_um": ROBOT_RADIUS_UM, "seed": seed}
     return model
 

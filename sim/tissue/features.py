@@ -54,15 +54,17 @@ def region_features(mask: np.ndarray, pixel_size_um: float) -> np.ndarray:
     dist = ndi.distance_transform_edt(m)
     skel = skeletonize(m)
     px = pixel_size_um
-    return np.array([
-        props.area * px * px,
-        props.axis_major_length * px,
-        props.axis_minor_length * px,
-        props.solidity,
-        2.0 * float(dist.max()) * px,
-        skeleton_length_px(skel) * px,
-        float(skeleton_branches(skel)),
-    ])
+    return np.array(
+        [
+            props.area * px * px,
+            props.axis_major_length * px,
+            props.axis_minor_length * px,
+            props.solidity,
+            2.0 * float(dist.max()) * px,
+            skeleton_length_px(skel) * px,
+            float(skeleton_branches(skel)),
+        ]
+    )
 
 
 def label_features(labels: np.ndarray, pixel_size_um: float) -> tuple[np.ndarray, np.ndarray]:

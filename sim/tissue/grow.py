@@ -21,8 +21,13 @@ from scipy.interpolate import splev, splprep
 _I = {name: k for k, name in enumerate(FEATURES)}
 
 
-def random_spline(rng: np.random.Generator, length_px: float, solidity: float,
-                  start: tuple[float, float] = (0.0, 0.0), heading: float | None = None) -> np.ndarray:
+def random_spline(
+    rng: np.random.Generator,
+    length_px: float,
+    solidity: float,
+    start: tuple[float, float] = (0.0, 0.0),
+    heading: float | None = None,
+) -> np.ndarray:
     """Points (x, y) along a random smooth curve of about ``length_px``, spaced ≤ 1 px;
     the heading turns by a normal angle of std ``2.5 (1 - solidity)`` rad per knot."""
     n_knots = int(np.clip(round(length_px / 12.0), 3, 9))
@@ -40,7 +45,7 @@ def random_spline(rng: np.random.Generator, length_px: float, solidity: float,
     curve = np.stack([x, y], axis=1)
     seg = np.hypot(*np.diff(curve, axis=0).T)
     total = float(seg.sum())
-    if total > 0:                                      # rescale to the asked length
+    if total > 0:  # rescale to the asked length
         curve = curve[0] + (curve - curve[0]) * (length_px / total)
     return curve
 
@@ -82,13 +87,13 @@ def _draw(curves: list[np.ndarray], thickness_px: float, pad: int) -> tuple[np.n
 def grow_region(shape_values: np.ndarray, pixel_size_um: float, rng: np.random.Generator) -> np.ndarray:
     """A binary region (tight crop, uint8) grown from one raw feature vector (µm units)."""
     px = pixel_size_um
-    area = max(float(shape_values[_I["area"]]) / px ** 2, 1.0)
+    area = max(float(shape_values[_I["area"]]) / px**2, 1.0)
     thick = max(float(shape_values[_I["thickness"]]) / px, 1.0)
     length = max(float(shape_values[_I["fibre_length"]]) / px, 1.0)
     solidity = float(shape_values[_I["solidity"]])
     branches = int(shape_values[_I["branches"]])
-    thick = min(thick, 2.0 * math.sqrt(area / math.pi))          # no thicker than a disk of that area
-    drawn = length - 0.25 * thick         # a tube's skeleton runs on into its rounded ends
+    thick = min(thick, 2.0 * math.sqrt(area / math.pi))  # no thicker than a disk of that area
+    drawn = length - 0.25 * thick  # a tube's skeleton runs on into its rounded ends
     curves = skeleton_curves(rng, drawn, solidity, branches) if drawn > 2 else [np.zeros((1, 2))]
     pad = int(math.ceil(thick + math.sqrt(area) + 2))
     for _ in range(4):
@@ -99,7 +104,7 @@ def grow_region(shape_values: np.ndarray, pixel_size_um: float, rng: np.random.G
         thick = max(1.0, thick * math.sqrt(area / got))
     mask = fit_to_area(mask, area)
     ys, xs = np.nonzero(mask)
-    return mask[ys.min():ys.max() + 1, xs.min():xs.max() + 1]
+    return mask[ys.min() : ys.max() + 1, xs.min() : xs.max() + 1]
 
 
 def fit_to_area(mask: np.ndarray, area_px: float) -> np.ndarray:
@@ -117,7 +122,11 @@ def fit_to_area(mask: np.ndarray, area_px: float) -> np.ndarray:
         key = np.where(m, ndi.distance_transform_edt(m) - towards, -np.inf)
     else:
         key = np.where(m, np.inf, -ndi.distance_transform_edt(~m) - towards)
-    flat = np.argpartition(key.ravel(), key.size - target)[key.size - target:] if target < key.size else np.arange(key.size)
+    flat = (
+        np.argpartition(key.ravel(), key.size - target)[key.size - target :]
+        if target < key.size
+        else np.arange(key.size)
+    )
     out: np.ndarray = np.zeros(m.size, np.uint8)
     out[flat] = 1
     out = out.reshape(m.shape)

@@ -67,7 +67,8 @@ class LabelledImage:
     def __post_init__(self) -> None:
         if self.cell_labels.shape != self.debris_labels.shape:
             raise TissueModelError(
-                f"cell and debris labels differ in shape: {self.cell_labels.shape} vs {self.debris_labels.shape}")
+                f"cell and debris labels differ in shape: {self.cell_labels.shape} vs {self.debris_labels.shape}"
+            )
 
 
 @dataclass
@@ -109,14 +110,13 @@ class TissueModel:
 
     @property
     def image_area_um2(self) -> float:
-        return self.image_shape[0] * self.image_shape[1] * self.pixel_size_um ** 2
+        return self.image_shape[0] * self.image_shape[1] * self.pixel_size_um**2
 
     def check_concentration(self, c: float) -> None:
         """Raise :class:`TissueModelError` unless ``c`` lies in the fitted range."""
         lo, hi = self.concentration_range
         if not (isinstance(c, (int, float)) and math.isfinite(c) and lo <= c <= hi):
-            raise TissueModelError(
-                f"concentration {c!r} cells/µL is outside the fitted range [{lo:g}, {hi:g}]")
+            raise TissueModelError(f"concentration {c!r} cells/µL is outside the fitted range [{lo:g}, {hi:g}]")
 
     def labels_per_image(self, c: float) -> float:
         """The fitted polynomial f(c): labels per training-size image at ``c`` cells/µL."""
@@ -150,7 +150,8 @@ class TissueModel:
             raise TissueModelError("a tissue model must be a JSON object")
         if d.get("format_version") != FORMAT_VERSION:
             raise TissueModelError(
-                f"tissue model format_version {d.get('format_version')!r} is not supported (need {FORMAT_VERSION})")
+                f"tissue model format_version {d.get('format_version')!r} is not supported (need {FORMAT_VERSION})"
+            )
         if tuple(d.get("features", ())) != FEATURES:
             raise TissueModelError(f"tissue model features must be {list(FEATURES)}")
         try:
@@ -158,9 +159,12 @@ class TissueModel:
         except (TypeError, KeyError) as exc:
             raise TissueModelError(f"tissue model is missing or has unknown fields: {exc}") from None
         k = len(m.concentrations)
-        if not (np.shape(m.count_mean) == (k, m.n_classes) and np.shape(m.count_cov) == (k, m.n_classes, m.n_classes)
-                and np.shape(m.cell_cov) == (N_FEATURES, N_FEATURES)
-                and np.shape(m.debris_means) == (m.n_classes - 1, N_FEATURES)):
+        if not (
+            np.shape(m.count_mean) == (k, m.n_classes)
+            and np.shape(m.count_cov) == (k, m.n_classes, m.n_classes)
+            and np.shape(m.cell_cov) == (N_FEATURES, N_FEATURES)
+            and np.shape(m.debris_means) == (m.n_classes - 1, N_FEATURES)
+        ):
             raise TissueModelError("tissue model arrays have inconsistent shapes")
         return m
 
@@ -188,8 +192,9 @@ def load_default_model() -> TissueModel:
 def _gaussian_fit(y: np.ndarray, k: int, seed: int):
     from sklearn.mixture import GaussianMixture
 
-    g = GaussianMixture(n_components=k, covariance_type="full", reg_covar=1e-4, n_init=2 if k > 1 else 1,
-                        random_state=seed)
+    g = GaussianMixture(
+        n_components=k, covariance_type="full", reg_covar=1e-4, n_init=2 if k > 1 else 1, random_state=seed
+    )
     return g.fit(y)
 
 
@@ -201,8 +206,9 @@ def _count_normal(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return mean, cov
 
 
-def fit_tissue_model(images: Sequence[LabelledImage], n_debris_classes: int = N_DEBRIS_CLASSES,
-                     seed: int = 0, description: str = "") -> TissueModel:
+def fit_tissue_model(
+    images: Sequence[LabelledImage], n_debris_classes: int = N_DEBRIS_CLASSES, seed: int = 0, description: str = ""
+) -> TissueModel:
     """Fit the shape, distribution and label-density models on labelled images."""
     if not images:
         raise TissueModelError("no images to fit")
@@ -223,7 +229,7 @@ def fit_tissue_model(images: Sequence[LabelledImage], n_debris_classes: int = N_
         raise TissueModelError(f"need at least {10 * n_debris_classes} debris regions to fit, found {len(xd)}")
     g_cell = _gaussian_fit(to_model_space(xc), 1, seed)
     g_deb = _gaussian_fit(to_model_space(xd), n_debris_classes, seed)
-    order = np.argsort(g_deb.means_[:, 0])              # debris classes by mean log-area
+    order = np.argsort(g_deb.means_[:, 0])  # debris classes by mean log-area
     rank = np.empty_like(order)
     rank[order] = np.arange(len(order))
     cls = rank[g_deb.predict(to_model_space(xd))] + 1
@@ -236,9 +242,17 @@ def fit_tissue_model(images: Sequence[LabelledImage], n_debris_classes: int = N_
     degree = min(3, len(levels) - 1)
     poly = np.polyfit(conc, counts.sum(axis=1), degree) if degree > 0 else np.array([counts.sum(axis=1).mean()])
     return TissueModel(
-        pixel_size_um=float(px), image_shape=(int(shape[0]), int(shape[1])),
-        cell_mean=g_cell.means_[0].tolist(), cell_cov=g_cell.covariances_[0].tolist(),
-        debris_weights=g_deb.weights_[order].tolist(), debris_means=g_deb.means_[order].tolist(),
-        debris_covs=g_deb.covariances_[order].tolist(), concentrations=[float(c) for c in levels],
-        count_mean=[m.tolist() for m in means], count_cov=[c.tolist() for c in covs],
-        label_poly=np.atleast_1d(poly).tolist(), n_images=len(images), description=description)
+        pixel_size_um=float(px),
+        image_shape=(int(shape[0]), int(shape[1])),
+        cell_mean=g_cell.means_[0].tolist(),
+        cell_cov=g_cell.covariances_[0].tolist(),
+        debris_weights=g_deb.weights_[order].tolist(),
+        debris_means=g_deb.means_[order].tolist(),
+        debris_covs=g_deb.covariances_[order].tolist(),
+        concentrations=[float(c) for c in levels],
+        count_mean=[m.tolist() for m in means],
+        count_cov=[c.tolist() for c in covs],
+        label_poly=np.atleast_1d(poly).tolist(),
+        n_images=len(images),
+        description=description,
+    )

@@ -22,9 +22,9 @@ _DEBRIS = (  # small particles, blobs, large blobs, fibres, branched fibres, clu
     (3500.0, 40.0, 70.0, 0.70, 3),
 )
 _SHARE = np.array([0.40, 0.26, 0.08, 0.14, 0.08, 0.04])  # of the debris count
-_DEBRIS_AT_1 = 300.0          # debris regions per 2048² frame at 1 cell/µL
-_DEBRIS_PER_CELL = 3.0        # more debris per cell/µL
-_CELLS_PER_UNIT = 1.09        # cells per frame per cell/µL (3.3 mm × 3.3 mm × 100 µm ≈ 1.09 µL)
+_DEBRIS_AT_1 = 300.0  # debris regions per 2048² frame at 1 cell/µL
+_DEBRIS_PER_CELL = 3.0  # more debris per cell/µL
+_CELLS_PER_UNIT = 1.09  # cells per frame per cell/µL (3.3 mm × 3.3 mm × 100 µm ≈ 1.09 µL)
 
 
 def _raw(area: float, thick: float, length: float, solidity: float, branches: int) -> np.ndarray:
@@ -34,11 +34,11 @@ def _raw(area: float, thick: float, length: float, solidity: float, branches: in
 
 
 def _cov(spread: float) -> list[list[float]]:
-    c = np.eye(N_FEATURES) * spread ** 2
-    c[3, 3] = 0.15 ** 2          # logit solidity
-    c[6, 6] = 0.1 ** 2           # log branches
-    for a, b in ((0, 1), (0, 2), (0, 4), (0, 5), (1, 5), (2, 4)):   # sizes grow together
-        c[a, b] = c[b, a] = 0.6 * spread ** 2
+    c = np.eye(N_FEATURES) * spread**2
+    c[3, 3] = 0.15**2  # logit solidity
+    c[6, 6] = 0.1**2  # log branches
+    for a, b in ((0, 1), (0, 2), (0, 4), (0, 5), (1, 5), (2, 4)):  # sizes grow together
+        c[a, b] = c[b, a] = 0.6 * spread**2
     return c.tolist()
 
 
@@ -53,12 +53,19 @@ def seed_model() -> TissueModel:
     means = [class_means(c) for c in conc]
     totals = [float(m.sum()) for m in means]
     return TissueModel(
-        pixel_size_um=1.61, image_shape=(2048, 2048),
-        cell_mean=to_model_space(_raw(*_CELL))[0].tolist(), cell_cov=_cov(0.12),
+        pixel_size_um=1.61,
+        image_shape=(2048, 2048),
+        cell_mean=to_model_space(_raw(*_CELL))[0].tolist(),
+        cell_cov=_cov(0.12),
         debris_weights=(_SHARE / _SHARE.sum()).tolist(),
         debris_means=[to_model_space(_raw(*d))[0].tolist() for d in _DEBRIS],
         debris_covs=[_cov(0.3) for _ in _DEBRIS],
-        concentrations=conc, count_mean=[m.tolist() for m in means],
-        count_cov=[np.diag(np.maximum(m, 0.25)).tolist() for m in means],   # Poisson-like
-        label_poly=np.polyfit(conc, totals, 3).tolist(), n_images=0, density_scale=1.0,
-        description="hand-set seed model (not fitted)", format_version=FORMAT_VERSION)
+        concentrations=conc,
+        count_mean=[m.tolist() for m in means],
+        count_cov=[np.diag(np.maximum(m, 0.25)).tolist() for m in means],  # Poisson-like
+        label_poly=np.polyfit(conc, totals, 3).tolist(),
+        n_images=0,
+        density_scale=1.0,
+        description="hand-set seed model (not fitted)",
+        format_version=FORMAT_VERSION,
+    )

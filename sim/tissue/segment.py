@@ -34,16 +34,16 @@ class AnnotationError(ValueError):
 class SegmentParams:
     """Segmentation settings (gradient thresholds in relative transmission per px)."""
 
-    target_mean: float = 0.85         # mean of every gamma-corrected image (0..1 scale)
-    gamma_bounds: tuple[float, float] = (0.6, 2.0)   # γ is clamped: dense frames keep their contrast
+    target_mean: float = 0.85  # mean of every gamma-corrected image (0..1 scale)
+    gamma_bounds: tuple[float, float] = (0.6, 2.0)  # γ is clamped: dense frames keep their contrast
     sphere: SphereDetectionParams = field(default_factory=lambda: SphereDetectionParams(min_ring_contrast=0.05))
     debris: DebrisDetectionParams = field(default_factory=lambda: DebrisDetectionParams(dark_level=0.9))
     debris_open_radius: int = 1
     debris_min_area: int = 3
     cell_min_area: int = 6
     cell_max_area: int = 120
-    cell_radius_px: float = 3.0       # disk for an annotated cell with no segmented region
-    min_deviation: float = 0.12       # |T - 1| a region pixel must show (trims the gradient halo)
+    cell_radius_px: float = 3.0  # disk for an annotated cell with no segmented region
+    min_deviation: float = 0.12  # |T - 1| a region pixel must show (trims the gradient halo)
 
 
 @dataclass
@@ -55,8 +55,9 @@ class Segmentation:
     gamma: float
 
 
-def gamma_to_mean(image01: np.ndarray, target: float,
-                  bounds: tuple[float, float] = (0.05, 20.0)) -> tuple[np.ndarray, float]:
+def gamma_to_mean(
+    image01: np.ndarray, target: float, bounds: tuple[float, float] = (0.05, 20.0)
+) -> tuple[np.ndarray, float]:
     """``image01 ** γ`` with γ (bisection in log space, within ``bounds``) such that its
     mean is ``target``."""
     x = np.clip(image01.astype(np.float32), 1e-4, 1.0)
@@ -69,11 +70,12 @@ def gamma_to_mean(image01: np.ndarray, target: float,
         else:
             hi = mid
     g = math.exp(0.5 * (lo + hi))
-    return x ** g, g
+    return x**g, g
 
 
-def corrected_frame(frame: np.ndarray, target_mean: float,
-                    bounds: tuple[float, float] = (0.05, 20.0)) -> tuple[np.ndarray, float]:
+def corrected_frame(
+    frame: np.ndarray, target_mean: float, bounds: tuple[float, float] = (0.05, 20.0)
+) -> tuple[np.ndarray, float]:
     """Exposure correction (scaled to the 99.9th percentile, gamma to a common mean),
     then the pipeline's flat field: relative transmission (float32) and γ."""
     f = validate_frame(frame).astype(np.float32)
@@ -101,15 +103,15 @@ def cell_candidates(norm: np.ndarray, high: np.ndarray, p: SegmentParams) -> np.
         x, y, w, h, area = stats[k]
         if not p.cell_min_area <= area <= p.cell_max_area:
             continue
-        comp = labels[y:y + h, x:x + w] == k
+        comp = labels[y : y + h, x : x + w] == k
         if np.count_nonzero(skeletonize(comp)) > p.sphere.max_skeleton_px:
             continue
-        win = np.where(comp, norm[y:y + h, x:x + w], -np.inf)
+        win = np.where(comp, norm[y : y + h, x : x + w], -np.inf)
         cy, cx = np.unravel_index(int(np.argmax(win)), win.shape)
         ok, _, _ = ring_test(norm, float(x + cx), float(y + cy), p.sphere)
         if ok:
             k_out += 1
-            out[y:y + h, x:x + w][comp] = k_out
+            out[y : y + h, x : x + w][comp] = k_out
     return out
 
 
@@ -138,8 +140,9 @@ def _relabel_by_size(mask: np.ndarray, min_area: int) -> np.ndarray:
     return keep[labels]
 
 
-def cells_from_points(points: np.ndarray, candidates: np.ndarray, structures: np.ndarray,
-                      p: SegmentParams) -> np.ndarray:
+def cells_from_points(
+    points: np.ndarray, candidates: np.ndarray, structures: np.ndarray, p: SegmentParams
+) -> np.ndarray:
     """Ground-truth cell labels: for each annotated point (x, y px) the candidate under
     it, else the structure component under it if cell-sized, else a disk."""
     h, w = candidates.shape
@@ -161,8 +164,9 @@ def cells_from_points(points: np.ndarray, candidates: np.ndarray, structures: np
     return out
 
 
-def segment_image(frame: np.ndarray, params: SegmentParams = SegmentParams(),
-                  annotation: Annotation | None = None) -> Segmentation:
+def segment_image(
+    frame: np.ndarray, params: SegmentParams = SegmentParams(), annotation: Annotation | None = None
+) -> Segmentation:
     """Cell and debris labels of one brightfield frame (camera px)."""
     p = params
     norm, g = corrected_frame(frame, p.target_mean, p.gamma_bounds)

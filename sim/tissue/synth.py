@@ -37,7 +37,7 @@ class SynthImage:
     concentration: float
     dilution: float = 1.0
     asked: np.ndarray = field(default_factory=lambda: np.zeros(0, int))  # regions asked per class
-    dropped: int = 0                                                      # could not be placed
+    dropped: int = 0  # could not be placed
 
     @property
     def occupancy(self) -> np.ndarray:
@@ -79,8 +79,15 @@ def density_factor(model: TissueModel, concentration: float) -> float:
     return model.labels_per_image(concentration) / total if total > 0 else 0.0
 
 
-def class_counts(model: TissueModel, concentration: float, area_um2: float, rng: np.random.Generator,
-                 mode: Mode = "uniform", dilution: float = 1.0, tiles: int = 1) -> np.ndarray:
+def class_counts(
+    model: TissueModel,
+    concentration: float,
+    area_um2: float,
+    rng: np.random.Generator,
+    mode: Mode = "uniform",
+    dilution: float = 1.0,
+    tiles: int = 1,
+) -> np.ndarray:
     """Regions to draw per shape class for one image (uniform) or per tile (variable:
     ``tiles`` draws from the distribution model, each for ``area_um2 / tiles``);
     shape ``(tiles, n_classes)``."""
@@ -95,8 +102,15 @@ def class_counts(model: TissueModel, concentration: float, area_um2: float, rng:
     return stochastic_round(np.maximum(draws, 0) * scale * (area_um2 / tiles) / model.image_area_um2, rng)
 
 
-def place_region(labels: np.ndarray, guard: np.ndarray, mask: np.ndarray, box: tuple[int, int, int, int],
-           rng: np.random.Generator, region_id: int, tries: int) -> bool:
+def place_region(
+    labels: np.ndarray,
+    guard: np.ndarray,
+    mask: np.ndarray,
+    box: tuple[int, int, int, int],
+    rng: np.random.Generator,
+    region_id: int,
+    tries: int,
+) -> bool:
     """Drop ``mask`` at a uniform random position inside ``box`` (y0, x0, y1, x1) where
     it meets no ``guard`` pixel; write it into ``labels`` and ``guard`` (dilated)."""
     h, w = mask.shape
@@ -108,20 +122,29 @@ def place_region(labels: np.ndarray, guard: np.ndarray, mask: np.ndarray, box: t
     for _ in range(tries):
         y = int(rng.integers(y0, y1 - h + 1))
         x = int(rng.integers(x0, x1 - w + 1))
-        if guard[y:y + h, x:x + w][m].any():
+        if guard[y : y + h, x : x + w][m].any():
             continue
-        labels[y:y + h, x:x + w][m] = region_id
+        labels[y : y + h, x : x + w][m] = region_id
         gy0, gx0 = max(y - 1, 0), max(x - 1, 0)
         gy1, gx1 = min(y + h + 1, guard.shape[0]), min(x + w + 1, guard.shape[1])
-        guard[gy0:gy1, gx0:gx1] |= grown[gy0 - (y - 1):gy1 - (y - 1), gx0 - (x - 1):gx1 - (x - 1)]
+        guard[gy0:gy1, gx0:gx1] |= grown[gy0 - (y - 1) : gy1 - (y - 1), gx0 - (x - 1) : gx1 - (x - 1)]
         return True
     return False
 
 
-def synthesize(model: TissueModel, concentration: float, shape: tuple[int, int] = (2048, 2048),
-               pixel_size_um: float | None = None, mode: Mode = "uniform", seed: int = 0,
-               dilution: float = 1.0, tile_grid: int = 4, tries: int = 30,
-               keep_clear: tuple[int, int, int, int] | None = None, check_range: bool = True) -> SynthImage:
+def synthesize(
+    model: TissueModel,
+    concentration: float,
+    shape: tuple[int, int] = (2048, 2048),
+    pixel_size_um: float | None = None,
+    mode: Mode = "uniform",
+    seed: int = 0,
+    dilution: float = 1.0,
+    tile_grid: int = 4,
+    tries: int = 30,
+    keep_clear: tuple[int, int, int, int] | None = None,
+    check_range: bool = True,
+) -> SynthImage:
     """One synthetic image of ``shape`` px at ``concentration`` cells/µL (µm/px defaults to
     the model's). ``keep_clear`` (y0, x0, y1, x1 px) stays empty (e.g. the robots' start
     square). Raises :class:`~sim.tissue.model.TissueModelError` outside the fitted range."""
@@ -136,7 +159,7 @@ def synthesize(model: TissueModel, concentration: float, shape: tuple[int, int] 
     guard = np.zeros(shape, bool)
     if keep_clear is not None:
         cy0, cx0, cy1, cx1 = keep_clear
-        guard[max(cy0, 0):cy1, max(cx0, 0):cx1] = True
+        guard[max(cy0, 0) : cy1, max(cx0, 0) : cx1] = True
     n_tiles = 1 if mode == "uniform" else tile_grid * tile_grid
     counts = class_counts(model, concentration, h * w * px * px, rng, mode, dilution, n_tiles)
     if mode == "uniform":
@@ -144,7 +167,7 @@ def synthesize(model: TissueModel, concentration: float, shape: tuple[int, int] 
     else:
         ys, xs = np.linspace(0, h, tile_grid + 1).astype(int), np.linspace(0, w, tile_grid + 1).astype(int)
         boxes = [(ys[i], xs[j], ys[i + 1], xs[j + 1]) for i in range(tile_grid) for j in range(tile_grid)]
-    jobs: list[tuple[float, int, int, np.ndarray]] = []          # (-area, tile, class, shape values)
+    jobs: list[tuple[float, int, int, np.ndarray]] = []  # (-area, tile, class, shape values)
     for t, row in enumerate(counts):
         for cls, n in enumerate(row):
             if n:
@@ -162,8 +185,9 @@ def synthesize(model: TissueModel, concentration: float, shape: tuple[int, int] 
             classes.append(cls)
         else:
             dropped += 1
-    return SynthImage(labels, np.asarray(classes, np.int64), px, float(concentration), dilution,
-                      counts.sum(axis=0), dropped)
+    return SynthImage(
+        labels, np.asarray(classes, np.int64), px, float(concentration), dilution, counts.sum(axis=0), dropped
+    )
 
 
 def free_space_fraction(occupancy: np.ndarray, pixel_size_um: float, robot_radius_um: float = 100.0) -> float:

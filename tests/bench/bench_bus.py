@@ -73,9 +73,16 @@ def machine() -> dict:
     except OSError:
         pass
     from importlib.metadata import version
-    return {"cpu": cpu, "cores": os.cpu_count(), "usable cores": len(os.sched_getaffinity(0)),
-            "python": platform.python_version(), "eclipse-zenoh": version("eclipse-zenoh"),
-            "rerun-sdk": version("rerun-sdk"), "load average": os.getloadavg()[0]}
+
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "usable cores": len(os.sched_getaffinity(0)),
+        "python": platform.python_version(),
+        "eclipse-zenoh": version("eclipse-zenoh"),
+        "rerun-sdk": version("rerun-sdk"),
+        "load average": os.getloadavg()[0],
+    }
 
 
 def free_port() -> int:
@@ -101,11 +108,12 @@ async def bench_zenoh(n_queries: int, n_states: int) -> dict:
         async with anyio.create_task_group() as tg:
             await tg.start(bus.serve)
             proc = await anyio.run_process(
-                [sys.executable, "-c", PEER, "query", f"tcp/127.0.0.1:{port}", str(n_queries)],
-                env=env)
+                [sys.executable, "-c", PEER, "query", f"tcp/127.0.0.1:{port}", str(n_queries)], env=env
+            )
             lat = json.loads(proc.stdout)
             async with await anyio.open_process(
-                    [sys.executable, "-c", PEER, "sub", f"tcp/127.0.0.1:{port}", "4"], env=env) as sub:
+                [sys.executable, "-c", PEER, "sub", f"tcp/127.0.0.1:{port}", "4"], env=env
+            ) as sub:
                 text = b""
                 async for chunk in sub.stdout:
                     text += chunk
@@ -121,9 +129,14 @@ async def bench_zenoh(n_queries: int, n_states: int) -> dict:
                 await sub.wait()
                 received = int(text.decode().split()[-1])
             tg.cancel_scope.cancel()
-    return {"rtt_median_ms": statistics.median(lat), "rtt_p99_ms": pct(lat, 99),
-            "n_queries": len(lat), "state_rate_hz": n_states / publish_s,
-            "states_sent": n_states, "states_received": received}
+    return {
+        "rtt_median_ms": statistics.median(lat),
+        "rtt_p99_ms": pct(lat, 99),
+        "n_queries": len(lat),
+        "state_rate_hz": n_states / publish_s,
+        "states_sent": n_states,
+        "states_received": received,
+    }
 
 
 def bench_recorder(n_frames: int) -> dict:
@@ -133,8 +146,7 @@ def bench_recorder(n_frames: int) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         for kind, full in (("preview", False), ("full", True)):
             calls = []
-            rec = Recorder(Path(tmp) / f"{kind}.rrd", run_id=kind, preview_hz=1e9,
-                           queue_size=n_frames + 1)
+            rec = Recorder(Path(tmp) / f"{kind}.rrd", run_id=kind, preview_hz=1e9, queue_size=n_frames + 1)
             t0 = time.perf_counter()
             for i in range(n_frames):
                 c0 = time.perf_counter()
@@ -143,9 +155,14 @@ def bench_recorder(n_frames: int) -> dict:
             rec.close(timeout_s=300)
             total = time.perf_counter() - t0
             size = (Path(tmp) / f"{kind}.rrd").stat().st_size
-            out[kind] = {"call_median_us": statistics.median(calls), "call_p99_us": pct(calls, 99),
-                         "worker_fps": rec.stats.written / total, "written": rec.stats.written,
-                         "dropped": rec.stats.dropped, "mib_per_frame": size / n_frames / 2**20}
+            out[kind] = {
+                "call_median_us": statistics.median(calls),
+                "call_p99_us": pct(calls, 99),
+                "worker_fps": rec.stats.written / total,
+                "written": rec.stats.written,
+                "dropped": rec.stats.dropped,
+                "mib_per_frame": size / n_frames / 2**20,
+            }
     return out
 
 
@@ -164,18 +181,25 @@ def main() -> None:
         print(f"| {k} | {v} |")
     print()
     print("| what | figure |\n|---|---|")
-    print(f"| command round trip, 2 processes, loopback ({z['n_queries']} queries) | "
-          f"median {z['rtt_median_ms']:.3f} ms, p99 {z['rtt_p99_ms']:.3f} ms |")
-    print(f"| state publish (state machine -> listener -> put) | {z['state_rate_hz']:,.0f} /s; "
-          f"subscriber in another process got {z['states_received']}/{z['states_sent']} |")
+    print(
+        f"| command round trip, 2 processes, loopback ({z['n_queries']} queries) | "
+        f"median {z['rtt_median_ms']:.3f} ms, p99 {z['rtt_p99_ms']:.3f} ms |"
+    )
+    print(
+        f"| state publish (state machine -> listener -> put) | {z['state_rate_hz']:,.0f} /s; "
+        f"subscriber in another process got {z['states_received']}/{z['states_sent']} |"
+    )
     for kind in ("preview", "full"):
         x = r[kind]
-        label = ("binned 8-bit preview (512x512)" if kind == "preview"
-                 else "full 16-bit frame + preview")
-        print(f"| recorder, 2048x2048 u16 -> {label}: log_frame call | median "
-              f"{x['call_median_us']:.1f} µs, p99 {x['call_p99_us']:.1f} µs |")
-        print(f"| recorder worker, {label} | {x['worker_fps']:.1f} frames/s "
-              f"({x['mib_per_frame']:.2f} MiB/frame on disk, {x['dropped']} dropped) |")
+        label = "binned 8-bit preview (512x512)" if kind == "preview" else "full 16-bit frame + preview"
+        print(
+            f"| recorder, 2048x2048 u16 -> {label}: log_frame call | median "
+            f"{x['call_median_us']:.1f} µs, p99 {x['call_p99_us']:.1f} µs |"
+        )
+        print(
+            f"| recorder worker, {label} | {x['worker_fps']:.1f} frames/s "
+            f"({x['mib_per_frame']:.2f} MiB/frame on disk, {x['dropped']} dropped) |"
+        )
 
 
 if __name__ == "__main__":

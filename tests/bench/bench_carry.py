@@ -22,8 +22,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import describe  # noqa: E402
 
 
-def follow(seed: int, speed_um_s: float, value: int, chunk_s: float, distance_um: float = 250.0,
-           jitter: float = 0.5) -> dict:
+def follow(
+    seed: int, speed_um_s: float, value: int, chunk_s: float, distance_um: float = 250.0, jitter: float = 0.5
+) -> dict:
     """One robot after a trap moving ``distance_um`` at ``speed_um_s``; the world sees the
     light every ``chunk_s`` (± ``jitter`` of it) and is stepped in 10 ms steps between."""
     from oetdm.pipeline.patterns import draw_robot_sprite
@@ -64,9 +65,14 @@ def follow(seed: int, speed_um_s: float, value: int, chunk_s: float, distance_um
         lags.append(math.dist((tx, ty), w.rob_xy[k]))
         t += dt
     v = np.array(speeds)
-    return {"slips_per_mm": hazard / distance_um * 1000, "v50": float(np.median(v)),
-            "v99": float(np.percentile(v, 99)), "vmax": float(v.max()), "lag50": float(np.median(lags)),
-            "lagmax": float(max(lags))}
+    return {
+        "slips_per_mm": hazard / distance_um * 1000,
+        "v50": float(np.median(v)),
+        "v99": float(np.percentile(v, 99)),
+        "vmax": float(v.max()),
+        "lag50": float(np.median(lags)),
+        "lagmax": float(max(lags)),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -75,16 +81,20 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     print(describe())
     print(f"seed {a.seed}; world slip rate 0.35/s × (v / 500 µm/s)^4")
-    print("| light seen every | sprite light | trap speed µm/s | robot speed median / p99 / max µm/s "
-          "| lag median / max µm | expected slips per mm |")
+    print(
+        "| light seen every | sprite light | trap speed µm/s | robot speed median / p99 / max µm/s "
+        "| lag median / max µm | expected slips per mm |"
+    )
     print("|---|---|---|---|---|---|")
     for chunk in (1 / 60, 0.05, 0.1):
         for value in (255, 160):
             for speed in (65.0, 40.0):
                 r = follow(a.seed, speed, value, chunk)
-                print(f"| {chunk * 1e3:.0f} ms | {value} | {speed:.0f} | {r['v50']:.0f} / {r['v99']:.0f} / "
-                      f"{r['vmax']:.0f} | {r['lag50']:.1f} / {r['lagmax']:.1f} | {r['slips_per_mm']:.4f} |",
-                      flush=True)
+                print(
+                    f"| {chunk * 1e3:.0f} ms | {value} | {speed:.0f} | {r['v50']:.0f} / {r['v99']:.0f} / "
+                    f"{r['vmax']:.0f} | {r['lag50']:.1f} / {r['lagmax']:.1f} | {r['slips_per_mm']:.4f} |",
+                    flush=True,
+                )
     return 0
 
 

@@ -82,8 +82,10 @@ def main() -> int:
     t = timed(lambda: fit_calibration(c, d, (800, 1280), (2048, 2048)), args.repeats)
     rows.append((f"fit_calibration(), {len(d)} dots, degree 5 both ways", t, None))
 
-    print(f"machine: {cpu_name()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
-          f"numpy {np.__version__}, load {os.getloadavg()[0]:.1f}")
+    print(
+        f"machine: {cpu_name()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
+        f"numpy {np.__version__}, load {os.getloadavg()[0]:.1f}"
+    )
     print("| what | median | p90 | min | target |")
     print("|---|---|---|---|---|")
     for name, ts, target in rows:

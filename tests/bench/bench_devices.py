@@ -26,8 +26,9 @@ from oetdm.sim.world import Layout, World  # noqa: E402
 
 
 def scene() -> World:
-    return World(Layout(robots=[(2200.0, 3100.0, 0.4)], spheres=[(2600.0, 3000.0)],
-                        stage_offset_um=(1000.0, 2000.0)), seed=1)
+    return World(
+        Layout(robots=[(2200.0, 3100.0, 0.4)], spheres=[(2600.0, 3000.0)], stage_offset_um=(1000.0, 2000.0)), seed=1
+    )
 
 
 async def camera_fps(seconds: float = 3.0) -> tuple[float, float, int]:

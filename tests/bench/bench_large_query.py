@@ -38,8 +38,13 @@ def memory(pid: int) -> dict[str, float]:
 
 def one(max_message: int, mib: int) -> dict[str, float]:
     port = free_port()
-    proc = subprocess.Popen([sys.executable, str(ROOT / "tests" / "probe_daemon.py"), str(port), str(max_message)],
-                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "tests" / "probe_daemon.py"), str(port), str(max_message)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
     try:
         assert proc.stdout.readline().strip() == "ready"
         cfg = client_config(f"tcp/127.0.0.1:{port}", 5.0)
@@ -51,8 +56,7 @@ def one(max_message: int, mib: int) -> dict[str, float]:
         after = memory(proc.pid)
         answered = any(r.ok is not None for r in replies)
         session.close()
-        return {"before": before["VmRSS"], "peak": after["VmHWM"], "after": after["VmRSS"],
-                "answered": float(answered)}
+        return {"before": before["VmRSS"], "peak": after["VmHWM"], "after": after["VmRSS"], "answered": float(answered)}
     finally:
         proc.stdin.close()
         proc.wait(15)
@@ -67,12 +71,16 @@ def main() -> None:
     print(f"\none status query of {args.mib} MiB; daemon RSS in MiB, median of {args.repeat}\n")
     print("| max message size | before | peak | after | kept | daemon saw it |")
     print("|---|---|---|---|---|---|")
-    for label, bound in (("Zenoh default, 1 GiB (before)", ZENOH_DEFAULT_MAX_MESSAGE),
-                         ("shipped, 1 MiB", MAX_MESSAGE_BYTES)):
+    for label, bound in (
+        ("Zenoh default, 1 GiB (before)", ZENOH_DEFAULT_MAX_MESSAGE),
+        ("shipped, 1 MiB", MAX_MESSAGE_BYTES),
+    ):
         runs = [one(bound, args.mib) for _ in range(args.repeat)]
         med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
-        print(f"| {label} | {med['before']:.0f} | {med['peak']:.0f} | {med['after']:.0f} | "
-              f"{med['after'] - med['before']:+.0f} | {'yes (64 KiB error)' if med['answered'] else 'no (dropped)'} |")
+        print(
+            f"| {label} | {med['before']:.0f} | {med['peak']:.0f} | {med['after']:.0f} | "
+            f"{med['after'] - med['before']:+.0f} | {'yes (64 KiB error)' if med['answered'] else 'no (dropped)'} |"
+        )
 
 
 if __name__ == "__main__":

@@ -144,13 +144,23 @@ class Probe:
         if frame_t is not None and self._loop is not None:
             self.tracked += 1
             poses = [[r.id, r.x, r.y, r.theta] for r in result.robots]
-            self._loop.call_soon_threadsafe(self._publish, self.tracked, frame_t, start, done, poses,
-                                            list(result.lost))
+            self._loop.call_soon_threadsafe(self._publish, self.tracked, frame_t, start, done, poses, list(result.lost))
         return result
 
     def _publish(self, n: int, frame_t: float, start: float, done: float, poses: list, lost: list) -> None:
-        self.publisher.put(dumps({"n": n, "frame_t": frame_t, "track_start_t": start, "tracked_t": done,
-                                  "published_t": time.monotonic(), "robots": poses, "lost": lost}))
+        self.publisher.put(
+            dumps(
+                {
+                    "n": n,
+                    "frame_t": frame_t,
+                    "track_start_t": start,
+                    "tracked_t": done,
+                    "published_t": time.monotonic(),
+                    "robots": poses,
+                    "lost": lost,
+                }
+            )
+        )
 
 
 def stats_ms(values) -> tuple[int, float, float, float]:
@@ -172,12 +182,16 @@ def first_of_each_seq(states: list, since: float) -> list[float]:
 
 
 def run(runs: int, seed: int, idle_s: float) -> dict:
-    with tempfile.TemporaryDirectory() as tmp, \
-            ServiceThread(Path(tmp), seed=seed, preview_period_s=0.25) as svc:
+    with tempfile.TemporaryDirectory() as tmp, ServiceThread(Path(tmp), seed=seed, preview_period_s=0.25) as svc:
         prefix = svc.service.bus.prefix
-        sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, f"tcp/127.0.0.1:{svc.port}", prefix],
-                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=ROOT,
-                               env={**os.environ, "PYTHONPATH": str(ROOT)})
+        sub = subprocess.Popen(
+            [sys.executable, "-c", SUBSCRIBER, f"tcp/127.0.0.1:{svc.port}", prefix],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            cwd=ROOT,
+            env={**os.environ, "PYTHONPATH": str(ROOT)},
+        )
         probe = Probe(svc)
         try:
             assert sub.stdout is not None and sub.stdout.readline().strip() == "ready"
@@ -197,8 +211,14 @@ def run(runs: int, seed: int, idle_s: float) -> dict:
             if sub.poll() is None:
                 sub.kill()
         got = json.loads(out.strip().splitlines()[-1])
-    return {"got": got, "snaps": probe.snaps, "detections": probe.detections, "reports": reports,
-            "tracked": probe.tracked, "ready_t": ready_t}
+    return {
+        "got": got,
+        "snaps": probe.snaps,
+        "detections": probe.detections,
+        "reports": reports,
+        "tracked": probe.tracked,
+        "ready_t": ready_t,
+    }
 
 
 def main() -> None:
@@ -222,13 +242,17 @@ def main() -> None:
         ("**frame -> tracked poses received**, end to end", [x[5] - x[1] for x in tr]),
         ("full-frame detection, frame -> detections", r["detections"]),
         ("service `state` change: committed -> received", first_of_each_seq(r["got"]["state"], r["ready_t"])),
-        ("service `frame` preview 512² u8: published -> received", [
-            x[1] - x[0] for x in r["got"]["frame"] if x[0] is not None]),
+        (
+            "service `frame` preview 512² u8: published -> received",
+            [x[1] - x[0] for x in r["got"]["frame"] if x[0] is not None],
+        ),
     ]
     ok = sum(1 for rep in r["reports"] if rep and rep.get("ok"))
-    print(f"# frame -> tracking -> Zenoh subscriber, rig service on the simulated rig, "
-          f"{args.runs} swap run(s) ({ok} ok), seed {args.seed}; switch interval "
-          f"{sys.getswitchinterval() * 1e3:g} ms; {len(tr)}/{r['tracked']} tracked frames received")
+    print(
+        f"# frame -> tracking -> Zenoh subscriber, rig service on the simulated rig, "
+        f"{args.runs} swap run(s) ({ok} ok), seed {args.seed}; switch interval "
+        f"{sys.getswitchinterval() * 1e3:g} ms; {len(tr)}/{r['tracked']} tracked frames received"
+    )
     print(f"# {describe()}")
     print("| stage | n | median ms | p90 ms | p99 ms |\n|---|---|---|---|---|")
     for name, values in rows:
@@ -237,9 +261,11 @@ def main() -> None:
     for i, rep in enumerate(r["reports"]):
         sch = rep["scheduler"] or {}
         if sch:
-            print(f"# run {i}: pattern ticks {sch['ticks']}, missed {sch['missed']}, render median "
-                  f"{sch['render_ms_median']:.2f} ms, lateness median / p99 {sch['jitter_ms_median']:.2f} / "
-                  f"{sch['jitter_ms_p99']:.2f} ms")
+            print(
+                f"# run {i}: pattern ticks {sch['ticks']}, missed {sch['missed']}, render median "
+                f"{sch['render_ms_median']:.2f} ms, lateness median / p99 {sch['jitter_ms_median']:.2f} / "
+                f"{sch['jitter_ms_p99']:.2f} ms"
+            )
 
 
 if __name__ == "__main__":

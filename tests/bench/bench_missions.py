@@ -36,11 +36,20 @@ def _swap(seed: int, robots: int, record: Path, gl: str = "none") -> dict:
     t = time.perf_counter()
     s = anyio.run(run_demo, DemoOptions(seed=seed, robots=robots, record=record, gl=gl))
     errors = [sp["error_um"] for sp in s["spheres"]]
-    return {"task": f"swap, {robots} robots", "seed": seed, "ok": s["ok"], "spheres": len(errors),
-            "delivered": sum(e <= 15.0 for e in errors), "errors_um": errors,
-            "recollects": len(s["recollects"]), "replans": len(s["replans"]), "robots_lost": s["robots_lost"],
-            "max_lag_um": max(s["max_lag_um"].values(), default=None),
-            "wall_s": time.perf_counter() - t, "cause": None if s["ok"] else _cause(s)}
+    return {
+        "task": f"swap, {robots} robots",
+        "seed": seed,
+        "ok": s["ok"],
+        "spheres": len(errors),
+        "delivered": sum(e <= 15.0 for e in errors),
+        "errors_um": errors,
+        "recollects": len(s["recollects"]),
+        "replans": len(s["replans"]),
+        "robots_lost": s["robots_lost"],
+        "max_lag_um": max(s["max_lag_um"].values(), default=None),
+        "wall_s": time.perf_counter() - t,
+        "cause": None if s["ok"] else _cause(s),
+    }
 
 
 def _cause(s: dict) -> str:
@@ -65,8 +74,7 @@ async def _harvest_run(seed: int, robots: int, gl: str = "none") -> dict:
     world = World(random_layout(seed, n_robots=robots, n_spheres=3 * robots, debris="low"), seed=seed)
     x0, y0, x1, y1 = world.working_area_um()
     depot = _free_point(world, (x0, y0, x1, y1))
-    config = parse_rig_config({"rig": {"name": "bench", "sim": True, "seed": seed, "gl": gl}},
-                              source="<bench>")
+    config = parse_rig_config({"rig": {"name": "bench", "sim": True, "seed": seed, "gl": gl}}, source="<bench>")
     rig = open_rig(config, world)
     start = world.sph_xy.copy()
     async with rig:
@@ -80,13 +88,18 @@ async def _harvest_run(seed: int, robots: int, gl: str = "none") -> dict:
     for task in report.tasks:  # delivered ones: the world's sphere nearest each release point
         errors.append(float(np.min(np.hypot(*(world.sph_xy - task.drop).T))))
     wanted = len(report.tasks) + len(report.undelivered)
-    return {"ok": report.ok and all(e <= 15.0 for e in errors), "spheres": wanted,
-            "delivered": sum(e <= 15.0 for e in errors), "errors_um": errors,
-            "recollects": len(report.recollects), "replans": len(report.replans),
-            "robots_lost": sum(" lost:" in str(r.get("why", "")) for r in report.replans),
-            "max_lag_um": max(report.max_lag_um.values(), default=None),
-            "cause": None if report.ok else (report.error or "unknown"), "moved": int(np.sum(
-                np.hypot(*(world.sph_xy - start).T) > 20.0))}
+    return {
+        "ok": report.ok and all(e <= 15.0 for e in errors),
+        "spheres": wanted,
+        "delivered": sum(e <= 15.0 for e in errors),
+        "errors_um": errors,
+        "recollects": len(report.recollects),
+        "replans": len(report.replans),
+        "robots_lost": sum(" lost:" in str(r.get("why", "")) for r in report.replans),
+        "max_lag_um": max(report.max_lag_um.values(), default=None),
+        "cause": None if report.ok else (report.error or "unknown"),
+        "moved": int(np.sum(np.hypot(*(world.sph_xy - start).T) > 20.0)),
+    }
 
 
 def _free_point(world, area) -> tuple[float, float]:
@@ -97,9 +110,11 @@ def _free_point(world, area) -> tuple[float, float]:
     for fx in np.linspace(0.3, 0.7, 9):
         for fy in np.linspace(0.3, 0.7, 9):
             p = np.array([x0 + fx * (x1 - x0), y0 + fy * (y1 - y0)])
-            clear = min([float(np.min(np.hypot(*(world.sph_xy - p).T)))]
-                        + [float(np.min(np.hypot(*(world.rob_xy - p).T))) - r]
-                        + [float(np.min(np.hypot(*(d.polygon_um - p).T))) for d in world.debris])
+            clear = min(
+                [float(np.min(np.hypot(*(world.sph_xy - p).T)))]
+                + [float(np.min(np.hypot(*(world.rob_xy - p).T))) - r]
+                + [float(np.min(np.hypot(*(d.polygon_um - p).T))) for d in world.debris]
+            )
             if best is None or clear > best[0]:
                 best = (clear, (float(p[0]), float(p[1])))
     return best[1]
@@ -113,9 +128,11 @@ def _harvest(seed: int, robots: int, gl: str = "none") -> dict:
 
 
 def _table(rows: list[dict]) -> str:
-    lines = ["| task | runs ok | spheres delivered | median error µm | worst error µm (ok runs) | re-collects "
-             "| re-plans | robots lost | largest lag µm (median of runs) | wall s (median) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| task | runs ok | spheres delivered | median error µm | worst error µm (ok runs) | re-collects "
+        "| re-plans | robots lost | largest lag µm (median of runs) | wall s (median) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for task in dict.fromkeys(r["task"] for r in rows):
         rs = [r for r in rows if r["task"] == task]
         errs = [e for r in rs for e in r["errors_um"]]
@@ -126,7 +143,8 @@ def _table(rows: list[dict]) -> str:
             f"| {statistics.median(errs):.1f} | {max(ok_errs, default=math.nan):.1f} "
             f"| {sum(r['recollects'] for r in rs)} | {sum(r['replans'] for r in rs)} "
             f"| {sum(r['robots_lost'] for r in rs)} | {_median_lag(rs)} "
-            f"| {statistics.median(r['wall_s'] for r in rs):.0f} |")
+            f"| {statistics.median(r['wall_s'] for r in rs):.0f} |"
+        )
     failed = [r for r in rows if not r["ok"]]
     if failed:
         lines.append("")
@@ -149,14 +167,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--harvests", type=int, default=None, help="harvest seeds (default: as --seeds)")
     ap.add_argument("--busy", type=int, default=0, help="busy processes to run beside (python -c 'while True: pass')")
     ap.add_argument("--json", type=Path, default=None, help="also write every run's row here")
-    ap.add_argument("--gl", default="none",
-                    help="projector twin: none (the direct hand-over, default), egl or auto (the window, as the demo)")
+    ap.add_argument(
+        "--gl",
+        default="none",
+        help="projector twin: none (the direct hand-over, default), egl or auto (the window, as the demo)",
+    )
     ap.add_argument("--record-dir", type=Path, default=Path("runs/bench"))
     a = ap.parse_args(argv)
-    seeds = [s for s in range(a.first, a.first + a.seeds + len(TEST_SEEDS)) if s not in TEST_SEEDS][:a.seeds]
+    seeds = [s for s in range(a.first, a.first + a.seeds + len(TEST_SEEDS)) if s not in TEST_SEEDS][: a.seeds]
     n_harvest = a.seeds if a.harvests is None else a.harvests
-    harvest_seeds = [s for s in range(a.first + 1000, a.first + 1000 + n_harvest + len(TEST_SEEDS))
-                     if s not in TEST_SEEDS][:n_harvest]
+    harvest_seeds = [
+        s for s in range(a.first + 1000, a.first + 1000 + n_harvest + len(TEST_SEEDS)) if s not in TEST_SEEDS
+    ][:n_harvest]
     from oetdm.daemon.logs import configure_logging
     from oetdm.daemon.scheduler import tune_interpreter_for_ticks
 
@@ -183,8 +205,11 @@ def main(argv: list[str] | None = None) -> int:
     if a.json is not None:
         a.json.write_text(json.dumps(rows, indent=1))
     print()
-    print(describe(), f"; {a.busy} busy process(es) beside; gl={a.gl}; load average during the runs "
-          f"{min(loads):.1f}-{max(loads):.1f} (median {statistics.median(loads):.1f})")
+    print(
+        describe(),
+        f"; {a.busy} busy process(es) beside; gl={a.gl}; load average during the runs "
+        f"{min(loads):.1f}-{max(loads):.1f} (median {statistics.median(loads):.1f})",
+    )
     print(_table(rows))
     return 0
 

@@ -76,9 +76,14 @@ def cold_start() -> dict:
 
 def valid(problem, res) -> bool:
     tasks = [RobotTask(a.id, a.start, a.goal, a.radius) for a in problem.agents]
-    v = check_plan({k: p.points for k, p in res.paths.items()}, [t for t in tasks if t.id in res.paths],
-                   ObstacleMap(problem.blocked, 1.0), 1.0, working_area=problem.area,
-                   robots_at_rest=[t for t in tasks if t.id in res.failed])
+    v = check_plan(
+        {k: p.points for k, p in res.paths.items()},
+        [t for t in tasks if t.id in res.paths],
+        ObstacleMap(problem.blocked, 1.0),
+        1.0,
+        working_area=problem.area,
+        robots_at_rest=[t for t in tasks if t.id in res.failed],
+    )
     return not v
 
 
@@ -89,7 +94,7 @@ def run_set(problems: list, time_limit: float = 10.0) -> dict[str, dict]:
         for m in METHODS:
             c0 = time.thread_time()
             res = plan_paths(problem, PlannerOptions(method=m, time_limit_s=time_limit))
-            res.cpu = time.thread_time() - c0          # this thread's CPU: less load-dependent
+            res.cpu = time.thread_time() - c0  # this thread's CPU: less load-dependent
             runs[m].append((problem, res, valid(problem, res)))
     out = {}
     n = len(problems)
@@ -112,12 +117,15 @@ def run_set(problems: list, time_limit: float = 10.0) -> dict[str, dict]:
         cpu = [r.cpu for _, r, _ in rows]
         out[m] = {
             "robots": sum(len(r.paths) for _, r, _ in rows) / max(robots, 1),
-            "instances": sum(not r.failed for _, r, _ in rows), "n": n,
-            "median": statistics.median(secs), "worst": max(secs),
+            "instances": sum(not r.failed for _, r, _ in rows),
+            "n": n,
+            "median": statistics.median(secs),
+            "worst": max(secs),
             "cpu": (statistics.median(cpu), max(cpu)),
             "lb": statistics.mean(lb_ratio) if lb_ratio else float("nan"),
             "vs_pri": (statistics.median(vs_pri), max(vs_pri)) if vs_pri else (float("nan"),) * 2,
-            "near_best": near_best, "guard": sum(r.guard_fired for _, r, _ in rows),
+            "near_best": near_best,
+            "guard": sum(r.guard_fired for _, r, _ in rows),
             "valid": all(v for _, _, v in rows),
         }
     return out
@@ -179,10 +187,12 @@ def print_rows(name: str, seeds: list[int], problems: list, time_limit: float = 
     for m in METHODS:
         s = summary[m]
         vp = s["vs_pri"]
-        print(f"| {name} | {label} | {m} | {100 * s['robots']:.0f} % | {s['instances']}/{s['n']} | "
-              f"{s['median']:.3f} | {s['worst']:.3f} | {s['cpu'][0]:.3f} / {s['cpu'][1]:.3f} | {s['lb']:.3f} | {vp[0]:.3f} / {vp[1]:.3f} | "
-              f"{s['near_best']}/{s['n']} | {s['guard']} | {'all valid' if s['valid'] else 'VIOLATIONS'} | {pause} |",
-              flush=True)
+        print(
+            f"| {name} | {label} | {m} | {100 * s['robots']:.0f} % | {s['instances']}/{s['n']} | "
+            f"{s['median']:.3f} | {s['worst']:.3f} | {s['cpu'][0]:.3f} / {s['cpu'][1]:.3f} | {s['lb']:.3f} | {vp[0]:.3f} / {vp[1]:.3f} | "
+            f"{s['near_best']}/{s['n']} | {s['guard']} | {'all valid' if s['valid'] else 'VIOLATIONS'} | {pause} |",
+            flush=True,
+        )
 
 
 def main() -> int:
@@ -190,28 +200,41 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="fewer seeds")
     ap.add_argument("--no-cold", action="store_true", help="skip the cold-start row")
     ap.add_argument("--seeds", type=int, default=12, help="seeds per set (the mixed set: twice)")
-    ap.add_argument("--only", choices=("issue", "doors", "mixed", "alloc"), action="append",
-                    help="run only these sets (repeatable)")
-    ap.add_argument("--sizes", type=int, nargs="+", default=[128, 256, 512, 1024],
-                    help="grid sizes of the issue's worlds")
-    ap.add_argument("--limit", type=float, default=10.0,
-                    help="time_limit_s, the wall-clock guard (s); a large one shows the work-limited answers")
+    ap.add_argument(
+        "--only", choices=("issue", "doors", "mixed", "alloc"), action="append", help="run only these sets (repeatable)"
+    )
+    ap.add_argument(
+        "--sizes", type=int, nargs="+", default=[128, 256, 512, 1024], help="grid sizes of the issue's worlds"
+    )
+    ap.add_argument(
+        "--limit",
+        type=float,
+        default=10.0,
+        help="time_limit_s, the wall-clock guard (s); a large one shows the work-limited answers",
+    )
     args = ap.parse_args()
     n_seeds = max(1, args.seeds // 3) if args.quick else args.seeds
     only = set(args.only or ("issue", "doors", "mixed", "alloc"))
     print(f"Machine: {machine()}\n")
     if not args.no_cold:
         c = cold_start()
-        print("| cold start (empty numba cache), 1024², 4 robots, seed 2 | warm-up (compile) s | plan s "
-              "| limit s | robots planned | guard fired |")
+        print(
+            "| cold start (empty numba cache), 1024², 4 robots, seed 2 | warm-up (compile) s | plan s "
+            "| limit s | robots planned | guard fired |"
+        )
         print("|---|---|---|---|---|---|")
-        print(f"| fresh interpreter | {c['warm_s']:.1f} | {c['seconds']:.3f} | 10 | {c['planned']}/{c['robots']} "
-              f"| {c['guard']} |\n", flush=True)
+        print(
+            f"| fresh interpreter | {c['warm_s']:.1f} | {c['seconds']:.3f} | 10 | {c['planned']}/{c['robots']} "
+            f"| {c['guard']} |\n",
+            flush=True,
+        )
     warm_up()
-    print("| set | seeds | method | robots solved | instances solved | median s | worst s "
-          "| CPU s, median / worst | SoC / LB "
-          "| SoC / prioritised, median / worst | within 5 % of best | guard fired | checker "
-          "| another thread's longest pause (whole set), p99 / max ms |")
+    print(
+        "| set | seeds | method | robots solved | instances solved | median s | worst s "
+        "| CPU s, median / worst | SoC / LB "
+        "| SoC / prioritised, median / worst | within 5 % of best | guard fired | checker "
+        "| another thread's longest pause (whole set), p99 / max ms |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for size in args.sizes if "issue" in only else ():
         problems, used = issue_worlds(size, range(5000 + size, 5000 + size + n_seeds))
@@ -225,12 +248,20 @@ def main() -> int:
         print_rows("1024², 10-30 %, 3-5 robots, r = 60", used, problems, args.limit)
     if "alloc" not in only:
         return 0
-    print("\n| allocation + CVRP, 500 targets, 5 robots (Q_s = 40), 10 mm device, 3.3 mm working area | seconds | clusters | trips |")
+    print(
+        "\n| allocation + CVRP, 500 targets, 5 robots (Q_s = 40), 10 mm device, 3.3 mm working area | seconds | clusters | trips |"
+    )
     print("|---|---|---|---|")
     for seed in range(4000, 4000 + (1 if args.quick else 3)):  # noqa: B007
         rng = np.random.default_rng(seed)
-        a = allocate(rng.uniform(0, 10_000, (500, 2)), np.array([[5000.0, 5000.0]]), 5, (3300.0, 3300.0),
-                     time_limit_s=1.0, seed=seed)
+        a = allocate(
+            rng.uniform(0, 10_000, (500, 2)),
+            np.array([[5000.0, 5000.0]]),
+            5,
+            (3300.0, 3300.0),
+            time_limit_s=1.0,
+            seed=seed,
+        )
         print(f"| seed {seed} | {a.seconds:.2f} | {len(a.clusters)} | {len(a.trips)} |")
     return 0
 

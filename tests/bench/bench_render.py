@@ -28,8 +28,9 @@ def stats_ms(seconds: list[float]) -> tuple[float, float]:
     return float(np.median(a)), float(np.percentile(a, 90))
 
 
-def bench_render(level: str, robots: int, spheres: int, frames: int, move_stage: bool,
-                 seed: int = 1) -> tuple[float, float, int]:
+def bench_render(
+    level: str, robots: int, spheres: int, frames: int, move_stage: bool, seed: int = 1
+) -> tuple[float, float, int]:
     params = WorldParams()
     world = World(random_layout(seed, robots, spheres, level, params), params, seed)
     world.show(trap_pattern(world))
@@ -59,8 +60,7 @@ def bench_world_step(robots: int, frames: int, seed: int = 2) -> tuple[float, fl
         img = np.zeros(params.optics.dmd_shape, np.uint8)
         for x, y, th in poses:
             d = speed * (i + 1) / 60
-            draw_robot_sprite(img, shape, x + d * math.cos(th), y + d * math.sin(th), th,
-                              world.sample_to_dmd)
+            draw_robot_sprite(img, shape, x + d * math.cos(th), y + d * math.sin(th), th, world.sample_to_dmd)
         t1 = time.perf_counter()
         world.show(img)
         world.advance(1 / 60)
@@ -77,15 +77,15 @@ def main() -> None:
     print(f"machine: {machine()}")
     print()
     print("render, 2048x2048 uint16 (ms per frame)")
-    print(f"{'debris':<8} {'robots':>6} {'spheres':>7} {'in view':>7} | {'still med':>9} {'p90':>6} | "
-          f"{'moving med':>10} {'p90':>6}")
+    print(
+        f"{'debris':<8} {'robots':>6} {'spheres':>7} {'in view':>7} | {'still med':>9} {'p90':>6} | "
+        f"{'moving med':>10} {'p90':>6}"
+    )
     for level in ("low", "medium", "high"):
         for robots, spheres in ((3, 20), (6, 60)):
             med, p90, n = bench_render(level, robots, spheres, args.frames, move_stage=False)
-            mmed, mp90, _ = bench_render(level, robots, spheres, max(args.frames // 2, 5),
-                                         move_stage=True)
-            print(f"{level:<8} {robots:>6} {spheres:>7} {n:>7} | {med:>9.1f} {p90:>6.1f} | "
-                  f"{mmed:>10.1f} {mp90:>6.1f}")
+            mmed, mp90, _ = bench_render(level, robots, spheres, max(args.frames // 2, 5), move_stage=True)
+            print(f"{level:<8} {robots:>6} {spheres:>7} {n:>7} | {med:>9.1f} {p90:>6.1f} | {mmed:>10.1f} {mp90:>6.1f}")
     print()
     print("world step per 60 Hz frame (ms): trap sprites drawn, then show + advance(1/60)")
     print(f"{'robots':>6} | {'draw med':>8} {'p90':>6} | {'step med':>8} {'p90':>6}")

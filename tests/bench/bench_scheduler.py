@@ -73,8 +73,9 @@ def stage_for(world: World, duration_s: float) -> StagePlan:
     tracks = {}
     for k, ((x, y), _th) in enumerate(zip(world.rob_xy, world.rob_theta)):
         phase = float(k)
-        tracks[k] = circle_track(x - 150.0 * math.cos(phase), y - 150.0 * math.sin(phase),
-                                 150.0, 65.0, duration_s, phase)
+        tracks[k] = circle_track(
+            x - 150.0 * math.cos(phase), y - 150.0 * math.sin(phase), 150.0, 65.0, duration_s, phase
+        )
     annuli = [(x0 + 100 + 70 * (i % 20), y0 + 120 + 1000 * (i // 20)) for i in range(40)]
     return StagePlan("transport", tracks, hold_always=annuli, settle_s=0.0)
 
@@ -107,16 +108,28 @@ class YieldingClock(WallClock):
             time.sleep(0)
 
 
-async def run(minutes: float, beside: str, gl: str, seed: int, ticker: str, rt_priority: int | None,
-              spin_ms: float | None, gl_priority: int | None = None, freeze: bool = True) -> dict:
+async def run(
+    minutes: float,
+    beside: str,
+    gl: str,
+    seed: int,
+    ticker: str,
+    rt_priority: int | None,
+    spin_ms: float | None,
+    gl_priority: int | None = None,
+    freeze: bool = True,
+) -> dict:
     world = World(random_layout(seed, n_robots=5, n_spheres=20, debris="low"), seed=seed)
     config = load_rig_config(SIM_CONFIG, sim=True)
-    config = dataclasses.replace(config, rig=dataclasses.replace(config.rig, gl=gl),
-                                 projector=dataclasses.replace(config.projector,
-                                                               realtime_priority=gl_priority or None))
+    config = dataclasses.replace(
+        config,
+        rig=dataclasses.replace(config.rig, gl=gl),
+        projector=dataclasses.replace(config.projector, realtime_priority=gl_priority or None),
+    )
     rig = open_rig(config, world)
-    painter = PatternPainter(tuple(rig.projector.shape), world.optics.camera_to_dmd, world.camera,
-                             world.params.robot.shape)
+    painter = PatternPainter(
+        tuple(rig.projector.shape), world.optics.camera_to_dmd, world.camera, world.params.robot.shape
+    )
     duration = minutes * 60.0
     stage = stage_for(world, duration)
     counts = {"frames": 0, "camera_errors": 0}
@@ -151,9 +164,15 @@ async def run(minutes: float, beside: str, gl: str, seed: int, ticker: str, rt_p
         clock = YieldingClock() if ticker == "loop-yield" else WallClock()
         if spin_ms is not None:
             clock.spin_s = spin_ms / 1e3
-        sched = PatternScheduler(painter, show, rate_hz=RATE_HZ, on_tick=on_tick, clock=clock,
-                                 submit=submit if ticker == "thread" else None,
-                                 realtime_priority=rt_priority or None)
+        sched = PatternScheduler(
+            painter,
+            show,
+            rate_hz=RATE_HZ,
+            on_tick=on_tick,
+            clock=clock,
+            submit=submit if ticker == "thread" else None,
+            realtime_priority=rt_priority or None,
+        )
         if freeze:
             freeze_startup_objects()  # as RigService.serve does once it is up
         cpu0 = time.process_time()
@@ -175,13 +194,22 @@ async def run(minutes: float, beside: str, gl: str, seed: int, ticker: str, rt_p
     tmp.cleanup()
     late = np.asarray(sched.stats.lateness_s) * 1e3
     out = sched.stats.summary()
-    out.update(wall_s=wall, expected_ticks=int(round(duration * RATE_HZ)), presented=timing.presented,
-               projector=type(rig.projector).__name__, tracking_hz=counts["frames"] / wall,
-               camera_errors=counts["camera_errors"],
-               jitter_ms_p999=float(np.percentile(late, 99.9)), jitter_ms_max=float(late.max()),
-               late_over_2ms=int(np.sum(late > 2.0)), cpu_cores=cpu / wall, priority=sched.priority,
-               spin_ms=clock.spin_s * 1e3, gl_priority=getattr(rig.projector, "priority", "—"),
-               physics_lost_s=physics.time_lost_s if physics is not None else 0.0)
+    out.update(
+        wall_s=wall,
+        expected_ticks=int(round(duration * RATE_HZ)),
+        presented=timing.presented,
+        projector=type(rig.projector).__name__,
+        tracking_hz=counts["frames"] / wall,
+        camera_errors=counts["camera_errors"],
+        jitter_ms_p999=float(np.percentile(late, 99.9)),
+        jitter_ms_max=float(late.max()),
+        late_over_2ms=int(np.sum(late > 2.0)),
+        cpu_cores=cpu / wall,
+        priority=sched.priority,
+        spin_ms=clock.spin_s * 1e3,
+        gl_priority=getattr(rig.projector, "priority", "—"),
+        physics_lost_s=physics.time_lost_s if physics is not None else 0.0,
+    )
     return out
 
 
@@ -189,18 +217,34 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=2.0)
     ap.add_argument("--beside", choices=["none", "physics", "daemon"], default="daemon")
-    ap.add_argument("--gl", choices=["auto", "egl", "none"], default="auto",
-                    help="the sim rig's projector: auto/egl = the GL window twin, none = direct hand-over")
+    ap.add_argument(
+        "--gl",
+        choices=["auto", "egl", "none"],
+        default="auto",
+        help="the sim rig's projector: auto/egl = the GL window twin, none = direct hand-over",
+    )
     ap.add_argument("--no-tune", action="store_true", help="leave the switch interval at its default")
-    ap.add_argument("--ticker", choices=["loop", "thread", "loop-yield"], default="thread",
-                    help="ticks on the event loop, on a ticker thread (submit), or on the loop "
-                         "with the spin giving the GIL away (the scheduler before these remedies)")
-    ap.add_argument("--rt-priority", type=int, default=10,
-                    help="SCHED_FIFO priority of the ticker thread (0: normal scheduling)")
-    ap.add_argument("--gl-priority", type=int, default=0,
-                    help="SCHED_FIFO priority of the projector window's thread (0: normal scheduling)")
-    ap.add_argument("--no-freeze", action="store_true",
-                    help="leave the start-up objects to the garbage collector (as before daemon/heap.py)")
+    ap.add_argument(
+        "--ticker",
+        choices=["loop", "thread", "loop-yield"],
+        default="thread",
+        help="ticks on the event loop, on a ticker thread (submit), or on the loop "
+        "with the spin giving the GIL away (the scheduler before these remedies)",
+    )
+    ap.add_argument(
+        "--rt-priority", type=int, default=10, help="SCHED_FIFO priority of the ticker thread (0: normal scheduling)"
+    )
+    ap.add_argument(
+        "--gl-priority",
+        type=int,
+        default=0,
+        help="SCHED_FIFO priority of the projector window's thread (0: normal scheduling)",
+    )
+    ap.add_argument(
+        "--no-freeze",
+        action="store_true",
+        help="leave the start-up objects to the garbage collector (as before daemon/heap.py)",
+    )
     ap.add_argument("--spin-ms", type=float, default=None, help="the scheduler's spin window (default 2 ms)")
     ap.add_argument("--switch-ms", type=float, default=None, help="switch interval to tune to (ms)")
     ap.add_argument("--seed", type=int, default=1)
@@ -213,27 +257,44 @@ def main() -> None:
         else:
             tune_interpreter_for_ticks(args.switch_ms / 1e3)
     switch_ms = sys.getswitchinterval() * 1e3
-    r = anyio.run(run, args.minutes, args.beside, args.gl, args.seed, args.ticker, args.rt_priority,
-                  args.spin_ms, args.gl_priority, not args.no_freeze)
+    r = anyio.run(
+        run,
+        args.minutes,
+        args.beside,
+        args.gl,
+        args.seed,
+        args.ticker,
+        args.rt_priority,
+        args.spin_ms,
+        args.gl_priority,
+        not args.no_freeze,
+    )
     r.update(switch_interval_ms=switch_ms, minutes=args.minutes, beside=args.beside, ticker=args.ticker)
-    print(f"# pattern scheduler, 60 Hz, 5 robots + 40 annuli, {args.minutes:g} min, "
-          f"beside: {args.beside}, projector {r['projector']}")
-    print(f"# ticks on the {args.ticker}, priority {r['priority']}, switch interval {switch_ms:g} ms, "
-          f"spin {r['spin_ms']:g} ms; projector window thread: {r['gl_priority']}; "
-          f"start-up objects {'left to the collector' if args.no_freeze else 'frozen'}")
+    print(
+        f"# pattern scheduler, 60 Hz, 5 robots + 40 annuli, {args.minutes:g} min, "
+        f"beside: {args.beside}, projector {r['projector']}"
+    )
+    print(
+        f"# ticks on the {args.ticker}, priority {r['priority']}, switch interval {switch_ms:g} ms, "
+        f"spin {r['spin_ms']:g} ms; projector window thread: {r['gl_priority']}; "
+        f"start-up objects {'left to the collector' if args.no_freeze else 'frozen'}"
+    )
     print(f"# {describe()}")
     print("| figure | value | goal |\n|---|---|---|")
     print(f"| render, median / p99 | {r['render_ms_median']:.2f} / {r['render_ms_p99']:.2f} ms | ≤ 3 ms |")
-    print(f"| tick lateness (jitter), median / p99 | {r['jitter_ms_median']:.2f} / "
-          f"{r['jitter_ms_p99']:.2f} ms | p99 ≤ 2 ms |")
+    print(
+        f"| tick lateness (jitter), median / p99 | {r['jitter_ms_median']:.2f} / "
+        f"{r['jitter_ms_p99']:.2f} ms | p99 ≤ 2 ms |"
+    )
     print(f"| tick lateness, p99.9 / max | {r['jitter_ms_p999']:.2f} / {r['jitter_ms_max']:.2f} ms | |")
     print(f"| ticks later than 2 ms | {r['late_over_2ms']} | |")
     print(f"| ticks / expected | {r['ticks']} / {r['expected_ticks']} | |")
     print(f"| missed ticks | {r['missed']} | 0 |")
     print(f"| patterns presented by the projector | {r['presented']} | |")
     if args.beside == "daemon":
-        print(f"| tracking beside, frames/s (camera timeouts) | {r['tracking_hz']:.1f} "
-              f"({r['camera_errors']}) | 8 (0) |")
+        print(
+            f"| tracking beside, frames/s (camera timeouts) | {r['tracking_hz']:.1f} ({r['camera_errors']}) | 8 (0) |"
+        )
     print(f"| process CPU | {r['cpu_cores']:.2f} cores | |")
     if args.beside != "none":
         print(f"| physics time lost | {r['physics_lost_s']:.2f} s | |")

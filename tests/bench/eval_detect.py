@@ -91,11 +91,13 @@ def make_frame(seed: int, look: Appearance | None = None) -> tuple[np.ndarray, d
     n_rob = int(rng.integers(1, 7))
     n_sph = int(rng.integers(5, 61))
     level = DEBRIS_LEVELS[int(rng.integers(0, 3))]
-    opts = dict(sphere_pairs=int(rng.integers(0, 3)),
-                chamber_spheres=int(rng.integers(0, 3)),
-                fibre_across_robot=bool(rng.random() < 0.3),
-                robot_cut_by_border=bool(rng.random() < 0.3),
-                debris_touching_robots=int(rng.integers(0, 3)))
+    opts = dict(
+        sphere_pairs=int(rng.integers(0, 3)),
+        chamber_spheres=int(rng.integers(0, 3)),
+        fibre_across_robot=bool(rng.random() < 0.3),
+        robot_cut_by_border=bool(rng.random() < 0.3),
+        debris_touching_robots=int(rng.integers(0, 3)),
+    )
     opts["chamber_spheres"] = min(opts["chamber_spheres"], max(n_sph - 2 * opts["sphere_pairs"], 0))
     wp = look.world_params() if look is not None else None
     layout = random_layout(seed, n_rob, n_sph, level, params=wp, **opts)
@@ -119,8 +121,9 @@ def match(det: np.ndarray, tru: np.ndarray, gate: float) -> list[tuple[int, int]
     return [(int(i), int(j)) for i, j in zip(rows, cols) if cost[i, j] < 1e6]
 
 
-def eval_robots(scene, truth, centre_inside: bool = False,
-                cut: list | None = None) -> tuple[Counts, list[float], list[float]]:
+def eval_robots(
+    scene, truth, centre_inside: bool = False, cut: list | None = None
+) -> tuple[Counts, list[float], list[float]]:
     """Counts, centre and heading errors of robots not cut by the border; the centre
     errors of cut robots are appended to ``cut``."""
     h, w = truth["sensor_shape"]
@@ -171,8 +174,9 @@ def eval_debris(scene, truth, min_area: float) -> Counts:
         for j, t in enumerate(tr):
             x0, y0, x1, y1 = t["bbox"]
             a0, b0, a1, b1 = d.bbox
-            inside = (x0 - 3 <= d.x <= x1 + 3 and y0 - 3 <= d.y <= y1 + 3) or \
-                     (a0 - 3 <= t["x"] <= a1 + 3 and b0 - 3 <= t["y"] <= b1 + 3)
+            inside = (x0 - 3 <= d.x <= x1 + 3 and y0 - 3 <= d.y <= y1 + 3) or (
+                a0 - 3 <= t["x"] <= a1 + 3 and b0 - 3 <= t["y"] <= b1 + 3
+            )
             if inside:
                 cost[i, j] = math.hypot(d.x - t["x"], d.y - t["y"])
     rows, cols = linear_sum_assignment(cost)
@@ -213,16 +217,20 @@ def family_row(fam: str, seeds: list[int], params: DetectionParams, min_area: fl
 def print_family_table(rows: list[dict], tuning: bool = False) -> None:
     """The per-family markdown table; with ``tuning`` every row is a tuning draw and no
     held-out total is printed."""
-    print("| family | set | frames | robots F1 (tp/fp/fn) | centre err median px | heading err median ° "
-          "| spheres F1 (tp/fp/fn) | debris F1 | s/frame median |")
+    print(
+        "| family | set | frames | robots F1 (tp/fp/fn) | centre err median px | heading err median ° "
+        "| spheres F1 (tp/fp/fn) | debris F1 | s/frame median |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         tag = "tuning draw" if tuning else "tuned on" if r["fam"] in TUNING_FAMILIES else "held out"
-        med = (lambda v: f"{np.median(v):.2f}" if v else "–")
+        med = lambda v: f"{np.median(v):.2f}" if v else "–"
         rb = r["rob"]
-        print(f"| {r['fam']} | {tag} | {len(r['secs'])} | {rb.f1:.3f} ({rb.tp}/{rb.fp}/{rb.fn}) | {med(r['cerr'])} | "
-              f"{med(r['herr'])} | {r['sph'].f1:.3f} ({r['sph'].tp}/{r['sph'].fp}/{r['sph'].fn}) | {r['deb'].f1:.3f} | "
-              f"{np.median(r['secs']):.2f} |")
+        print(
+            f"| {r['fam']} | {tag} | {len(r['secs'])} | {rb.f1:.3f} ({rb.tp}/{rb.fp}/{rb.fn}) | {med(r['cerr'])} | "
+            f"{med(r['herr'])} | {r['sph'].f1:.3f} ({r['sph'].tp}/{r['sph'].fp}/{r['sph'].fn}) | {r['deb'].f1:.3f} | "
+            f"{np.median(r['secs']):.2f} |"
+        )
     held = [r for r in rows if r["fam"] not in TUNING_FAMILIES]
     if held and not tuning:
         rob, sph, deb = Counts(), Counts(), Counts()
@@ -232,18 +240,25 @@ def print_family_table(rows: list[dict], tuning: bool = False) -> None:
             cerr += r["cerr"]
             herr += r["herr"]
             secs += r["secs"]
-        print(f"| **all held out** | | {len(secs)} | **{rob.f1:.3f}** ({rob.tp}/{rob.fp}/{rob.fn}) | "
-              f"{np.median(cerr):.2f} | {np.median(herr):.2f} | **{sph.f1:.3f}** ({sph.tp}/{sph.fp}/{sph.fn}) | "
-              f"**{deb.f1:.3f}** | "
-              f"{np.median(secs):.2f} |")
+        print(
+            f"| **all held out** | | {len(secs)} | **{rob.f1:.3f}** ({rob.tp}/{rob.fp}/{rob.fn}) | "
+            f"{np.median(cerr):.2f} | {np.median(herr):.2f} | **{sph.f1:.3f}** ({sph.tp}/{sph.fp}/{sph.fn}) | "
+            f"**{deb.f1:.3f}** | "
+            f"{np.median(secs):.2f} |"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--families", nargs="*", default=None,
-                    help="per appearance family (no names: every family and 'random')")
-    ap.add_argument("--first-seed", type=int, default=None,
-                    help="first frame seed of the family runs (default 6000, held out; 8000 with --set tuning)")
+    ap.add_argument(
+        "--families", nargs="*", default=None, help="per appearance family (no names: every family and 'random')"
+    )
+    ap.add_argument(
+        "--first-seed",
+        type=int,
+        default=None,
+        help="first frame seed of the family runs (default 6000, held out; 8000 with --set tuning)",
+    )
     ap.add_argument("--config", type=Path, default=None, help="a TOML with a [detection] section (detect tune)")
     ap.add_argument("--set", choices=["heldout", "tuning"], default="heldout")
     ap.add_argument("--n", type=int, default=None, help="number of seeds (default: all)")
@@ -255,11 +270,17 @@ def main(argv: list[str] | None = None) -> int:
         fams = args.families or [*TUNING_FAMILIES, *HELDOUT_FAMILIES, "random"]
         n = args.n or 6
         tuning = args.set == "tuning"
-        first = args.first_seed if args.first_seed is not None else (
-            FAMILY_TUNING_FIRST_SEED if tuning else FAMILY_HELDOUT_FIRST_SEED)
+        first = (
+            args.first_seed
+            if args.first_seed is not None
+            else (FAMILY_TUNING_FIRST_SEED if tuning else FAMILY_HELDOUT_FIRST_SEED)
+        )
         seeds = list(range(first, first + n))
-        random_seeds = RANDOM_TUNING_SEEDS[:args.n] if tuning and args.first_seed is None and args.n else (
-            RANDOM_TUNING_SEEDS if tuning and args.first_seed is None else list(range(first, first + 2 * n)))
+        random_seeds = (
+            RANDOM_TUNING_SEEDS[: args.n]
+            if tuning and args.first_seed is None and args.n
+            else (RANDOM_TUNING_SEEDS if tuning and args.first_seed is None else list(range(first, first + 2 * n)))
+        )
         params = DetectionParams()
         if args.config is not None:
             from oetdm.pipeline.detect_config import load_detection
@@ -270,17 +291,21 @@ def main(argv: list[str] | None = None) -> int:
         for fam in fams:
             rows.append(family_row(fam, seeds if fam != "random" else random_seeds, params, args.min_debris_area))
             print(f"{fam}: done", file=sys.stderr, flush=True)
-        print(f"{'TUNING draws' if tuning else 'held-out frames'}: seeds {seeds[0]}–{seeds[-1]} per family "
-              f"(random: {random_seeds[0]}–{random_seeds[-1]}); {machine_line()}")
+        print(
+            f"{'TUNING draws' if tuning else 'held-out frames'}: seeds {seeds[0]}–{seeds[-1]} per family "
+            f"(random: {random_seeds[0]}–{random_seeds[-1]}); {machine_line()}"
+        )
         print_family_table(rows, tuning)
         return 0
     seeds = HELDOUT_SEEDS if args.set == "heldout" else TUNING_SEEDS
     if args.n:
-        seeds = seeds[:args.n]
+        seeds = seeds[: args.n]
     params = DetectionParams()
     rob, rob_in, sph, deb = Counts(), Counts(), Counts(), Counts()
     cerr, herr, serr, secs, cuterr = [], [], [], [], []
-    print(f"{'seed':>5} {'rob':>4} {'sph':>4} {'debris':>6} {'light':>5} | robots tp/fp/fn | spheres tp/fp/fn | debris tp/fp/fn | s")
+    print(
+        f"{'seed':>5} {'rob':>4} {'sph':>4} {'debris':>6} {'light':>5} | robots tp/fp/fn | spheres tp/fp/fn | debris tp/fp/fn | s"
+    )
     for seed in seeds:
         frame, truth, desc = make_frame(seed)
         scene = detect(frame, params)
@@ -293,22 +318,32 @@ def main(argv: list[str] | None = None) -> int:
         cerr += e
         herr += he
         serr += se
-        print(f"{seed:>5} {desc['robots']:>4} {desc['spheres']:>4} {desc['debris']:>6} {str(desc['light']):>5} | "
-              f"{rc.tp:>3}/{rc.fp}/{rc.fn:<6}   | {sc.tp:>4}/{sc.fp}/{sc.fn:<6}   | {dc.tp:>4}/{dc.fp}/{dc.fn:<6}  | {secs[-1]:.3f}")
+        print(
+            f"{seed:>5} {desc['robots']:>4} {desc['spheres']:>4} {desc['debris']:>6} {str(desc['light']):>5} | "
+            f"{rc.tp:>3}/{rc.fp}/{rc.fn:<6}   | {sc.tp:>4}/{sc.fp}/{sc.fn:<6}   | {dc.tp:>4}/{dc.fp}/{dc.fn:<6}  | {secs[-1]:.3f}"
+        )
     print()
     print(f"set: {args.set} ({len(seeds)} frames, seeds {seeds[0]}–{seeds[-1]})")
     print("| object | precision | recall | F1 | target | other |")
     print("|---|---|---|---|---|---|")
-    print(f"| robots | {rob.precision:.3f} | {rob.recall:.3f} | {rob.f1:.3f} | F1 ≥ 0.98 | centre error median "
-          f"{np.median(cerr):.2f} px, max {np.max(cerr):.2f} px (≤ 1.5); heading error median {np.median(herr):.2f}°, "
-          f"p95 {np.percentile(herr, 95):.2f}°, max {np.max(herr):.2f}° (≤ 3° median) |")
-    print(f"| robots, centre inside the image | {rob_in.precision:.3f} | {rob_in.recall:.3f} | {rob_in.f1:.3f} | "
-          f"F1 ≥ 0.98 | |")
+    print(
+        f"| robots | {rob.precision:.3f} | {rob.recall:.3f} | {rob.f1:.3f} | F1 ≥ 0.98 | centre error median "
+        f"{np.median(cerr):.2f} px, max {np.max(cerr):.2f} px (≤ 1.5); heading error median {np.median(herr):.2f}°, "
+        f"p95 {np.percentile(herr, 95):.2f}°, max {np.max(herr):.2f}° (≤ 3° median) |"
+    )
+    print(
+        f"| robots, centre inside the image | {rob_in.precision:.3f} | {rob_in.recall:.3f} | {rob_in.f1:.3f} | "
+        f"F1 ≥ 0.98 | |"
+    )
     if cuterr:
-        print(f"| robots cut by the border ({len(cuterr)} found) | | | | | centre error median "
-              f"{np.median(cuterr):.2f} px, max {np.max(cuterr):.2f} px |")
-    print(f"| spheres | {sph.precision:.3f} | {sph.recall:.3f} | {sph.f1:.3f} | F1 ≥ 0.95 | centre error median "
-          f"{np.median(serr):.2f} px |")
+        print(
+            f"| robots cut by the border ({len(cuterr)} found) | | | | | centre error median "
+            f"{np.median(cuterr):.2f} px, max {np.max(cuterr):.2f} px |"
+        )
+    print(
+        f"| spheres | {sph.precision:.3f} | {sph.recall:.3f} | {sph.f1:.3f} | F1 ≥ 0.95 | centre error median "
+        f"{np.median(serr):.2f} px |"
+    )
     print(f"| debris | {deb.precision:.3f} | {deb.recall:.3f} | {deb.f1:.3f} | F1 ≥ 0.85 | |")
     print(f"detect() wall time per frame: median {np.median(secs):.3f} s (single process, includes validation)")
     if args.real:
@@ -326,9 +361,10 @@ def real_image_report() -> None:
     prep = prepare_frame(img, 4)
     t0 = time.perf_counter()
     targets, _ = detect_spheres(prep)
-    print(f"real image skimage.data.cell() {img.shape} {img.dtype}: {len(targets)} sphere-like rings "
-          f"in {time.perf_counter() - t0:.3f} s; first: "
-          + ", ".join(f"({t.x:.0f}, {t.y:.0f})" for t in targets[:8]))
+    print(
+        f"real image skimage.data.cell() {img.shape} {img.dtype}: {len(targets)} sphere-like rings "
+        f"in {time.perf_counter() - t0:.3f} s; first: " + ", ".join(f"({t.x:.0f}, {t.y:.0f})" for t in targets[:8])
+    )
 
 
 if __name__ == "__main__":

@@ -49,8 +49,10 @@ def main(argv: list[str] | None = None) -> int:
         scene = detect(img, params)
         dt = time.perf_counter() - t0
         warns = frame_warnings(img, scene)
-        print(f"| {name} | {img.shape[1]}x{img.shape[0]} {img.dtype} | {note} | {len(scene.robots)} | "
-              f"{len(scene.targets)} | {len(scene.debris)} | {'; '.join(warns) or '–'} | {dt:.2f} |")
+        print(
+            f"| {name} | {img.shape[1]}x{img.shape[0]} {img.dtype} | {note} | {len(scene.robots)} | "
+            f"{len(scene.targets)} | {len(scene.debris)} | {'; '.join(warns) or '–'} | {dt:.2f} |"
+        )
         over = draw_overlay(img, scene)
         cv2.imwrite(str(args.out / f"real_{name}_overlay.png"), over)
     return 0
