@@ -21,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import socket
 from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,6 +49,14 @@ _FORBIDDEN_IN_RIG = set("/*$?#")
 
 class BusError(RuntimeError):
     """The bus could not be opened or used."""
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port on ``host`` that the system had free a moment ago (another process may
+    take it before it is used: bind it and retry on failure where that matters)."""
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
 
 
 def key_prefix(rig: str) -> str:

@@ -13,7 +13,6 @@ truth is used only to score the result.
 from __future__ import annotations
 
 import math
-import socket
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,7 +20,7 @@ from typing import Any
 
 import anyio
 import numpy as np
-from oetdm.daemon.bus import Bus, BusConfig, BusError
+from oetdm.daemon.bus import Bus, BusConfig, BusError, free_port
 from oetdm.daemon.recorder import Recorder, machine_to_recording
 from oetdm.daemon.run import RunReport, RunSettings, SwapRun
 from oetdm.daemon.state import State, StateMachine
@@ -42,13 +41,6 @@ class DemoOptions:
     gl: str = "auto"
 
 
-def _free_port() -> int:
-    """A port the system had free a moment ago (another process may take it before us)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 async def _open_bus(port: int | None, machine: StateMachine) -> tuple[Bus, int]:
     """The demo's bus, open, and its port: ``port`` if given, else 7447 or, when another
     process listens there (a second demo, a service), a free port. Trying the bind itself
@@ -56,7 +48,7 @@ async def _open_bus(port: int | None, machine: StateMachine) -> tuple[Bus, int]:
     if port:
         return await Bus(BusConfig.on_port(port, rig="rig0"), state=machine).open(), port
     error: BusError | None = None
-    for candidate in (7447, _free_port(), _free_port()):
+    for candidate in (7447, free_port(), free_port()):
         try:
             return await Bus(BusConfig.on_port(candidate, rig="rig0"), state=machine).open(), candidate
         except BusError as exc:

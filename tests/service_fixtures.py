@@ -13,7 +13,6 @@ import gc
 import hashlib
 import json
 import math
-import socket
 import subprocess
 import sys
 import tempfile
@@ -23,7 +22,7 @@ from pathlib import Path
 
 import anyio
 import numpy as np
-from oetdm.daemon.bus import BusConfig
+from oetdm.daemon.bus import BusConfig, free_port
 from oetdm.daemon.run import RunSettings
 from oetdm.daemon.service import RigService, ServiceOptions
 from oetdm.devices.config import load_rig_config
@@ -52,12 +51,6 @@ def calibration_file_for(world: World) -> Path:
         )
     )
     return _CALIBRATIONS / f"{hashlib.sha256(key.encode()).hexdigest()[:16]}.json"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def client_argv(port: int, rig: str, *args: str, timeout: float = 5.0) -> list[str]:

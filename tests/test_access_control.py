@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 from dataclasses import dataclass, field
@@ -24,7 +23,7 @@ from pathlib import Path
 import anyio
 import pytest
 import zenoh
-from oetdm.daemon.bus import Bus, BusConfig
+from oetdm.daemon.bus import Bus, BusConfig, free_port
 from oetdm.daemon.state import StateMachine
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -53,12 +52,6 @@ finally:
     session.close()
 print("sent")
 """
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def stranger(endpoint: str, *args: str) -> list[str]:

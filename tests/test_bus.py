@@ -15,7 +15,7 @@ from pathlib import Path
 
 import anyio
 import pytest
-from oetdm.daemon.bus import Bus, BusConfig, BusError, key_prefix
+from oetdm.daemon.bus import Bus, BusConfig, BusError, free_port, key_prefix
 from oetdm.daemon.requests import Limits, StatusRequest, SwapRequest
 from oetdm.daemon.state import StateMachine
 
@@ -46,12 +46,6 @@ QUERIER = textwrap.dedent("""
     finally:
         session.close()
 """)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def job(key: str, payload: bytes | str | None = None, **kw) -> dict:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -12,17 +11,11 @@ from pathlib import Path
 
 import anyio
 import zenoh
-from oetdm.daemon.bus import Bus, BusConfig
+from oetdm.daemon.bus import Bus, BusConfig, free_port
 from oetdm.daemon.state import StateMachine
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def client_argv(port: int, *args: str, timeout: float = 2.0) -> list[str]:
