@@ -32,7 +32,7 @@ from oetdm.daemon.state import CommandRefused, State, StateMachine
 from oetdm.daemon.supervisor import RestartPolicy, Supervisor, TaskHandle
 from oetdm.devices.config import RigConfig
 from oetdm.devices.errors import DeviceError
-from oetdm.devices.rig import Rig, open_rig
+from oetdm.devices.rig import Rig, open_rig, start_world
 from oetdm.pipeline.calibration import Calibration
 
 if TYPE_CHECKING:
@@ -103,9 +103,7 @@ class RigService:
         self.rig = rig
         physics = None
         if rig.world is not None:
-            from oetdm.sim.clock import RealTimeWorld
-
-            physics = RealTimeWorld(rig.world, lock=rig.world_lock).start()
+            physics = start_world(rig.world, rig.world_lock)
         try:
             async with rig, Bus(self.options.bus, state=self.machine) as bus:
                 self.bus = bus

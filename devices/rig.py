@@ -22,9 +22,11 @@ from oetdm.devices.field import U2761A, U2761ATwin
 from oetdm.devices.health import DeviceHealth
 from oetdm.devices.projector import DirectProjector, ProjectorTwin, WindowProjector, choose_headless
 from oetdm.devices.protocols import Camera, FieldGenerator, Projector, Stage
+from oetdm.devices.realtime import request_fifo_priority
 from oetdm.devices.stage import ProScanStage, ProScanTwin, ProScanTwinSettings
 
 if TYPE_CHECKING:
+    from oetdm.sim.clock import RealTimeWorld
     from oetdm.sim.world import World
 
 
@@ -76,6 +78,22 @@ class Rig:
 
     async def __aexit__(self, *exc: object) -> None:
         await self.close()
+
+
+#: SCHED_FIFO priority of the simulated world's physics thread: above every ordinary thread
+#: of the machine, below the pattern ticks (10). A sample's physics does not wait for a CPU;
+#: a physics thread that did fell seconds behind on a busy machine and the world lost that
+#: time, which the robots felt as trap jumps (cargo slipped out, robots left their traps).
+PHYSICS_PRIORITY = 5
+
+
+def start_world(world: World, lock: threading.RLock) -> RealTimeWorld:
+    """The simulated rig's world stepped in real time on a thread of its own at
+    :data:`PHYSICS_PRIORITY` (best effort: without the right to it, an ordinary thread;
+    ``thread_set_up_as`` says which). Stop it with ``.stop()``."""
+    from oetdm.sim.clock import RealTimeWorld
+
+    return RealTimeWorld(world, lock=lock, thread_setup=lambda: request_fifo_priority(PHYSICS_PRIORITY)).start()
 
 
 def open_rig(config: RigConfig, world: World | None = None) -> Rig:

@@ -1,13 +1,17 @@
 """Run a :class:`~sim.world.World` against the wall clock, as a rig would.
 
-The devices' twins (camera, projector, stage) act on the world from other threads while
-a physics thread advances it by the time that has passed. Everything touching the world
+The devices' twins (camera, projector, stage) act on the world from other threads while a
+physics thread advances it by the time that has passed. Everything touching the world
 holds :attr:`RealTimeWorld.lock`. If a step falls behind (the machine is busy) the world
-catches up by the time that passed, up to ``max_lag_s`` at once (0.5 s); beyond that
-simulated time slows down, and :attr:`RealTimeWorld.time_lost_s` says by how much. Lost
-time is a trap jump as the sample sees it (the patterns of the lost time never act):
-with 0.1 s, a busy 2-core machine lost 9 % of a run's time and the carrying robots
-lurched at 300-600 µm/s where a sphere slips out within a second or two.
+catches up by the time that passed, up to ``max_lag_s`` at once (2 s), in steps of
+``dt_s`` (10 ms) that also end at each image's time; beyond that simulated time slows
+down, and :attr:`RealTimeWorld.time_lost_s` says by how much. Lost time is a trap jump as
+the sample sees it (the patterns of the lost time never act): with 0.1 s, a busy 2-core
+machine lost 9 % of a run's time and the carrying robots lurched at 300-600 µm/s where a
+sphere slips out within a second or two; with 0.5 s and 10 ms catch-up steps, a 5-robot
+demo beside four other busy processes (niced) lost 62 s of its 170 s, and its spheres
+slipped out of its robots. A world that cannot keep up loses time whatever the bound: only
+a world that sets the daemon's clock (lockstep) avoids it.
 
 While it runs, the world reads the time of each projector image from it
 (:attr:`World.time_source <sim.world.World.time_source>`): an image shown while the
@@ -23,6 +27,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 
 from oetdm.sim.world import World
 
@@ -34,12 +39,16 @@ class RealTimeWorld:
         self,
         world: World,
         dt_s: float = 0.01,
-        max_lag_s: float = 0.5,
+        max_lag_s: float = 2.0,
         clock=time.monotonic,
         lock: threading.RLock | None = None,
+        thread_setup: Callable[[], str] | None = None,
     ):
         self.world = world
         self.dt_s = dt_s
+        #: called first on the physics thread (a real-time priority, say); what it returned
+        self.thread_setup = thread_setup
+        self.thread_set_up_as: str | None = None
         self.max_lag_s = max_lag_s
         self.clock = clock
         self.lock = lock if lock is not None else threading.RLock()
@@ -98,10 +107,14 @@ class RealTimeWorld:
                 behind = self.max_lag_s
             self._anchor = (now, self.world.t_s + max(behind, 0.0))
             if behind > 0:
+                # never in longer steps: the robots' response is explicit in the light of a
+                # step's start, and with 40 ms steps a held robot shook at 800 µm/s
                 self.world.advance(behind, self.dt_s)
                 self.steps += 1
 
     def _loop(self) -> None:
+        if self.thread_setup is not None:
+            self.thread_set_up_as = self.thread_setup()
         while not self._stop.is_set():
             started = self.clock()
             self.catch_up()

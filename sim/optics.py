@@ -149,24 +149,30 @@ class LightField:
         self.is_dark = not bool(img.any())
 
     def sample(self, xy_dmd: np.ndarray) -> np.ndarray:
-        """Intensity at DMD positions (..., 2), bilinear, 0 outside."""
-        im = self.intensity
-        h, w = im.shape
-        x = xy_dmd[..., 0]
-        y = xy_dmd[..., 1]
-        x0 = np.floor(x).astype(np.int64)
-        y0 = np.floor(y).astype(np.int64)
-        fx = (x - x0).astype(np.float32)
-        fy = (y - y0).astype(np.float32)
-        inside = (x0 >= 0) & (y0 >= 0) & (x0 < w - 1) & (y0 < h - 1)
-        x0c = np.clip(x0, 0, w - 2)
-        y0c = np.clip(y0, 0, h - 2)
-        a = im[y0c, x0c]
-        b = im[y0c, x0c + 1]
-        c = im[y0c + 1, x0c]
-        d = im[y0c + 1, x0c + 1]
-        val = (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
-        return np.where(inside, val, 0.0)
+        """Intensity at DMD positions (..., 2), bilinear, 0 outside (``cv2.remap``: the
+        physics samples some 30 000 points a step, and the numpy gather took half of it)."""
+        xy = np.asarray(xy_dmd, np.float32)
+        flat = xy.reshape(-1, 2)
+        n = len(flat)
+        if n == 0:
+            return np.zeros(xy.shape[:-1], np.float32)
+        cols = min(n, _REMAP_COLS)
+        rows = -(-n // cols)
+        padded = np.full((rows * cols, 2), -2.0, np.float32)  # padding: outside, read as 0
+        padded[:n] = flat
+        val = cv2.remap(
+            self.intensity,
+            padded.reshape(rows, cols, 2),
+            None,
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
+        )
+        return val.reshape(-1)[:n].reshape(xy.shape[:-1])
+
+
+#: Width of the point grid handed to ``cv2.remap`` (its maps may not exceed 32767 a side).
+_REMAP_COLS = 4096
 
 
 def projector_gain(optics: ProjectorOptics) -> np.ndarray:

@@ -26,6 +26,7 @@ of images and steps give the same world.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections import deque
 from collections.abc import Callable
@@ -259,6 +260,20 @@ class World:
         except IndexError:  # none pending (or the physics took the last one just now)
             return self._light
 
+    def frozen(self) -> World:
+        """The world as it is now, for reading outside its lock (a camera renders from
+        this): the moving parts copied, the rest (parameters, optics, debris shapes, the
+        light fields, which are never changed in place) shared. Not to be stepped."""
+        view = copy.copy(self)
+        view.rob_xy = self.rob_xy.copy()
+        view.rob_theta = self.rob_theta.copy()
+        view.sph_xy = self.sph_xy.copy()
+        view.debris = list(self.debris)
+        view._light = self.light
+        view._pending_light = deque()
+        view.events = []
+        return view
+
     def settle_light(self) -> None:
         """Put the light shown last in force now (a time source is going away)."""
         while self._pending_light:
@@ -334,10 +349,19 @@ class World:
 
     # ------------------------------------------------------------------ steps
     def advance(self, duration_s: float, dt_s: float = 0.005) -> None:
-        """Step for ``duration_s`` seconds with steps of at most ``dt_s``."""
-        n = max(1, int(math.ceil(duration_s / dt_s - 1e-9)))
-        for _ in range(n):
-            self.step(duration_s / n)
+        """Step for ``duration_s`` seconds with steps of at most ``dt_s``; a step also ends
+        where a pending image's time falls, so each image acts from its own time however
+        long the steps (a busy machine's catch-up takes long ones)."""
+        end = self.t_s + duration_s
+        while end - self.t_s > 1e-9:
+            left = end - self.t_s
+            n = max(1, int(math.ceil(left / dt_s - 1e-9)))
+            step = left / n
+            if self._pending_light:
+                nxt = self._pending_light[0][0] - self.t_s
+                if 1e-9 < nxt < step:
+                    step = nxt
+            self.step(step)
 
     def step(self, dt_s: float) -> None:
         """Advance the world by ``dt_s`` seconds under the current light."""
@@ -367,7 +391,7 @@ class World:
         lit = light @ q.w_lit
         self.rob_lit[:] = lit
         gain = _smoothstep(lit, *rp.capture_lit_fraction)
-        f = np.einsum("nij,nj->ni", rot, f_body) * (self._force_scale * gain)[:, None]
+        f = (rot @ f_body[:, :, None])[:, :, 0] * (self._force_scale * gain)[:, None]
         speed = np.hypot(f[:, 0], f[:, 1])
         f *= np.minimum(1.0, rp.max_speed_um_s / np.maximum(speed, 1e-12))[:, None]
         omega = np.clip(torque * self._turn_scale * gain, -rp.max_turn_rad_s, rp.max_turn_rad_s)

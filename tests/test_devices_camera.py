@@ -208,3 +208,38 @@ async def test_a_rig_config_file_loads_the_simulated_camera():
         assert frame.image.shape == (2048, 2048) and math.isfinite(float(frame.image.mean()))
     with pytest.raises(ValueError, match="config_file"):
         MMCamera(MMCameraSettings())
+
+
+def test_the_simulated_camera_renders_without_holding_the_worlds_lock():
+    """A frame is rendered from a copy of the world taken under its lock, not under the
+    lock: a 2048² render takes a good part of a second on a busy machine, and the physics
+    thread, waiting on the lock, fell behind until the world lost time. Here the renderer
+    stops until the test has taken the lock itself (the old code held it: the wait below
+    timed out), and the frame shows the world as it was when the snap began."""
+    import threading
+
+    from oetdm.devices.camera.mm_twin import WorldCamera
+
+    world = World(Layout(), seed=0)
+    lock = threading.RLock()
+    rendering, go_on = threading.Event(), threading.Event()
+
+    class Paused(Renderer):
+        def render(self, w):
+            rendering.set()
+            assert go_on.wait(30), "the test never let the render go on"
+            return np.full(w.params.sensor_shape, 7, np.uint16)
+
+    cam = WorldCamera(world, Paused(world, seed=0), world_lock=lock)
+    buffer = np.zeros(world.params.sensor_shape, np.uint16)
+    snap = threading.Thread(target=cam.snap, args=(buffer,))
+    snap.start()
+    try:
+        assert rendering.wait(30)
+        took = lock.acquire(timeout=5.0)  # the physics thread, stepping the world meanwhile
+        assert took, "the camera held the world's lock while it rendered"
+        lock.release()
+    finally:
+        go_on.set()
+        snap.join(30)
+    assert (buffer == 7).all()

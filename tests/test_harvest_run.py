@@ -18,7 +18,7 @@ from oetdm.daemon.run import RunSettings, _to_segment
 from oetdm.daemon.run_index import RunIndex
 from oetdm.daemon.state import StateMachine
 from oetdm.devices.config import parse_rig_config
-from oetdm.devices.rig import open_rig
+from oetdm.devices.rig import open_rig, start_world
 from oetdm.pipeline.harvest_rounds import (
     HarvestItem,
     depot_slots,
@@ -29,7 +29,6 @@ from oetdm.pipeline.harvest_rounds import (
 )
 from oetdm.pipeline.mission import MissionError
 from oetdm.pipeline.scene import OccupancyGrid
-from oetdm.sim.clock import RealTimeWorld
 from oetdm.sim.layout import random_layout
 from oetdm.sim.world import World
 from service_fixtures import ServiceThread, free_point
@@ -44,7 +43,7 @@ async def harvest(seed: int, n_robots: int, n_spheres: int, speed: float, depots
     machine.add_listener(lambda ev, snap: states.append((snap.state.value, snap.stage.value if snap.stage else None)))
     depots = depots if depots is not None else [free_point(world)]
     async with rig:
-        physics = RealTimeWorld(world, lock=rig.world_lock).start()
+        physics = start_world(world, rig.world_lock)
         try:
             run = HarvestRun(rig, machine, depots, target_ids, settings=RunSettings(speed_um_s=speed))
             report = await run.run()

@@ -247,6 +247,27 @@ def test_an_image_shown_ahead_of_the_world_acts_from_its_own_time():
     assert np.array_equal(w.light.intensity, shown)
 
 
+def test_an_image_acts_from_its_own_time_inside_a_long_step():
+    """A catch-up in long steps still switches the light at each image's time: the step
+    ends there. Before, a step took the light of its start for its whole length, and an
+    image shown 15 ms into a 40 ms step had not acted at all by the step's end."""
+    w = one_robot()
+    w.show(sprite_image(w, [(1000.0, Y, 0.0)]))
+    w.advance(0.3)
+    start = w.rob_xy[0].copy()
+    w.show(sprite_image(w, [(1030.0, Y, 0.0)]), at_s=w.t_s + 0.015)
+    fine = one_robot()  # the same, stepped finely
+    fine.show(sprite_image(fine, [(1000.0, Y, 0.0)]))
+    fine.advance(0.3)
+    fine.show(sprite_image(fine, [(1030.0, Y, 0.0)]), at_s=fine.t_s + 0.015)
+    w.advance(0.04, dt_s=0.04)
+    fine.advance(0.04, dt_s=0.0025)
+    moved = w.rob_xy[0][0] - start[0]
+    assert moved > 0.5, moved  # the new trap pulled it for the last 25 ms
+    assert moved == pytest.approx(fine.rob_xy[0][0] - start[0], rel=0.25)
+    assert w.t_s == pytest.approx(fine.t_s)
+
+
 def test_a_real_time_world_takes_images_without_its_lock_and_in_time_order():
     """While the physics holds the world's lock, a projector hands images over at once
     (it used to wait for the chunk and miss frames); each is stamped with the world time

@@ -161,8 +161,11 @@ class WorldCamera(SimpleCameraDevice):
         with self._world_lock:
             if world.catch_up is not None:  # run in real time: the world as it is now
                 world.catch_up()
-            frame = renderer.render(world)
+            seen = world.frozen()
             world_t = float(world.t_s)
+        # rendered outside the lock: a 2048² frame takes a good part of a second on a busy
+        # machine, and the physics thread waited on the lock all that time (the world lost it)
+        frame = renderer.render(seen)
         b = self._binning
         if b > 1:
             h, w = frame.shape

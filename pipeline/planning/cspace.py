@@ -123,7 +123,7 @@ def exact_free_cells(
     return free
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def point_clearance_bound(lattice, x, y):
     """Lower bound of the clearance (cells) at point (x, y) from the nearest lattice
     point (at most 0.36 cells off); -1 outside the grid."""
@@ -135,7 +135,7 @@ def point_clearance_bound(lattice, x, y):
     return lattice[m, n] - math.hypot(x - 0.5 * n, y - 0.5 * m)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _segment_box_distance(ax, ay, bx, by, x0, y0, x1, y1):
     """Exact distance from segment a-b to the closed box [x0, x1] x [y0, y1]."""
     dx = bx - ax
@@ -176,7 +176,7 @@ def _segment_box_distance(ax, ay, bx, by, x0, y0, x1, y1):
     return best
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def exact_segment_clearance(row_start, cols, ax, ay, bx, by, limit):
     """Exact distance (cells, float64) from segment a-b to the boundary blocked squares,
     capped at ``limit`` (squares farther than that are not visited)."""
@@ -210,13 +210,13 @@ def exact_segment_clearance(row_start, cols, ax, ay, bx, by, limit):
     return best
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def exact_point_clearance(row_start, cols, x, y, limit):
     """Exact distance (cells) from point (x, y) to the boundary blocked squares, capped."""
     return exact_segment_clearance(row_start, cols, x, y, x, y, limit)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def segment_is_clear(lattice, row_start, cols, ax, ay, bx, by, radius, exact):
     """True when every point of segment a-b is certified at clearance >= radius.
 

@@ -11,12 +11,12 @@ import numba as nb
 import numpy as np
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, nogil=True, inline="always")
 def _less(k1, k2, i, j):
     return k1[i] < k1[j] or (k1[i] == k1[j] and k2[i] < k2[j])
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def heap_push(k1, k2, val, size, a, b, v):
     """Insert (a, b) -> v; returns the new size (arrays must have room)."""
     i = size
@@ -35,7 +35,7 @@ def heap_push(k1, k2, val, size, a, b, v):
     return size + 1
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def heap_pop(k1, k2, val, size):
     """Remove the smallest entry; returns (payload, new size). Size must be > 0."""
     top = val[0]
@@ -62,7 +62,7 @@ def heap_pop(k1, k2, val, size):
     return top, size
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def grow_heap(k1, k2, val):
     """Copies of the three arrays with twice the capacity."""
     n = k1.shape[0]

@@ -31,7 +31,7 @@ NEVER = 0.5 * INF
 _TINY = 1.0e-12
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _roots(a, b, c):
     """Real roots of a t^2 + b t + c (a > 0): (count, r1, r2) with r1 <= r2."""
     disc = b * b - 4.0 * a * c
@@ -49,7 +49,7 @@ def _roots(a, b, c):
     return 2, r1, r2
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def point_blocked_interval(qx, qy, t0, t1, ax, ay, wx, wy, rr):
     """Closed time interval when a disk resting at q overlaps a reservation segment.
 
@@ -74,7 +74,7 @@ def point_blocked_interval(qx, qy, t0, t1, ax, ay, wx, wy, rr):
     return True, lo, hi
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def departure_blocked_interval(px, py, qx, qy, tau, t0, t1, ax, ay, wx, wy, rr):
     """Departure times for which the move p -> q (duration tau) overlaps a segment.
 
@@ -150,7 +150,7 @@ def departure_blocked_interval(px, py, qx, qy, tau, t0, t1, ax, ay, wx, wy, rr):
     return True, fmin, fmax
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def sort_intervals(lo, hi, count):
     """Sort the first ``count`` intervals by start, in place (insertion sort: counts are small)."""
     for k in range(1, count):
@@ -165,7 +165,7 @@ def sort_intervals(lo, hi, count):
         hi[m + 1] = b
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def complement_into(lo, hi, count, horizon, out_lo, out_hi, at):
     """Write the safe intervals (complement in ``[0, horizon]`` of ``count`` closed blocked
     intervals, sorted in place) to ``out_*[at:]``; returns how many were written."""
@@ -188,7 +188,7 @@ def complement_into(lo, hi, count, horizon, out_lo, out_hi, at):
     return n
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def complement_intervals(lo, hi, count, horizon):
     """Safe intervals as new arrays (see :func:`complement_into`)."""
     out_lo = np.empty(count + 1, np.float64)
@@ -197,7 +197,7 @@ def complement_intervals(lo, hi, count, horizon):
     return out_lo[:n], out_hi[:n]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def earliest_clear_time(lo, hi, count, t_from):
     """Smallest t >= t_from outside every closed blocked interval (may be their end)."""
     t = t_from

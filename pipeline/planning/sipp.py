@@ -42,28 +42,28 @@ BUDGET = 4
 LOS_CACHE_BITS = 16
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _now():
     with nb.objmode(t="float64"):
         t = time.perf_counter()
     return t
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _grow_f(a):
     b = np.empty(2 * a.shape[0], a.dtype)
     b[: a.shape[0]] = a
     return b
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _grow_i(a):
     b = np.full(2 * a.shape[0], -1, a.dtype)
     b[: a.shape[0]] = a
     return b
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _vertex_intervals(x, y, seg, b_start, b_items, bsize, nbx, nby, buf_lo, buf_hi, out_lo, out_hi, at):
     """Safe intervals of a robot resting at (x, y), written to ``out_*[at:]``; returns count.
 
@@ -85,7 +85,7 @@ def _vertex_intervals(x, y, seg, b_start, b_items, bsize, nbx, nby, buf_lo, buf_
     return complement_into(buf_lo, buf_hi, n, INF, out_lo, out_hi, at)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _bucket_load(x, y, b_start, bsize, nbx, nby):
     bx = min(max(int(x / bsize), 0), nbx - 1)
     by = min(max(int(y / bsize), 0), nby - 1)
@@ -93,7 +93,7 @@ def _bucket_load(x, y, b_start, bsize, nbx, nby):
     return b_start[b + 1] - b_start[b]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _earliest_departure(
     px, py, qx, qy, tau, dep_lo, dep_hi, seg, b_start, b_items, bsize, nbx, nby, stamp, tag, buf_lo, buf_hi
 ):
@@ -423,7 +423,7 @@ def sipp_search(
     return FOUND, _reconstruct(goal_node, node_v, node_g, node_par, w, n_cells, sx, sy, gx, gy), expansions
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _reconstruct(goal_node, node_v, node_g, node_par, w, n_cells, sx, sy, gx, gy):
     """Rows (t, x, y) from the start to the goal, waits as repeated points."""
     chain = []
