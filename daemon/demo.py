@@ -25,8 +25,7 @@ from oetdm.daemon.recorder import Recorder, machine_to_recording
 from oetdm.daemon.run import RunReport, RunSettings, SwapRun
 from oetdm.daemon.state import State, StateMachine
 from oetdm.devices.config import parse_rig_config
-from oetdm.devices.rig import open_rig
-from oetdm.sim.clock import RealTimeWorld
+from oetdm.devices.rig import open_rig, start_world
 from oetdm.sim.layout import random_layout
 from oetdm.sim.world import World
 
@@ -86,7 +85,7 @@ async def run_demo(opts: DemoOptions) -> dict:
         )
         machine_to_recording(machine, recorder)
         async with rig:
-            physics = RealTimeWorld(world, lock=rig.world_lock).start()
+            physics = start_world(world, rig.world_lock)
             try:
                 bus, port = await _open_bus(opts.zenoh_port, machine)
                 async with bus:
@@ -100,9 +99,12 @@ async def run_demo(opts: DemoOptions) -> dict:
                 physics.stop()
     finally:
         recorder.close()
-    return summarise(
+    summary = summarise(
         report, world, start_truth, opts, record, time.perf_counter() - t_wall, port, rig.projector.__class__.__name__
     )
+    summary["physics_time_lost_s"] = round(physics.time_lost_s, 3)  # world time the busy machine dropped
+    summary["physics_thread"] = physics.thread_set_up_as
+    return summary
 
 
 def _serve_commands(bus: Bus, run: SwapRun, machine: StateMachine) -> None:
@@ -183,6 +185,7 @@ def summarise(
         "zenoh": f"tcp/127.0.0.1:{port}",
         "projector": projector,
         "contacts": sum(e.kind.startswith("contact") for e in world.events),
+        "slips": sum(e.kind == "slipped" for e in world.events),  # ground truth: spheres that slipped out
     }
 
 

@@ -72,7 +72,10 @@ class RunSettings:
     #: the run clock waits for the projector to show each moving image (a projector that
     #: falls behind slows the traps rather than making them jump)
     pace_by_projector: bool = True
-    max_recollects: int = 4  # targets collected again in one run before it gives up
+    #: times one target is collected again; lost once more, it is given up (caged where it
+    #: lies, its robot left out) and the others go on
+    max_recollects: int = 3
+    max_refinds: int = 3  # times one robot is caught again after it was lost before the run gives up
     tick_thread: bool = True  # ticks on a dedicated thread (tests/bench/bench_scheduler.py)
     tick_priority: int | None = 10  # SCHED_FIFO for that thread, best effort (Linux)
     #: an unattended run (the demo, a benchmark) goes on by itself once the camera answers
@@ -468,9 +471,7 @@ class SwapRun:
             log.warning("a carried target left its chamber, holding", **event)
             if self.recorder is not None:
                 self.recorder.log_event(event)
-            if len(self.report.recollects) >= self.settings.max_recollects:
-                raise MissionError(f"{lost}; given up after {len(self.report.recollects)} re-collects") from lost
-        elif stage.name == "release" or len(self.report.replans) - len(self.report.recollects) >= 3:
+        elif stage.name == "release" or self._refinds(lost.robot) >= self.settings.max_refinds:
             raise MissionError(f"{lost}; not re-planned in the {stage.name} stage") from lost
         scene, sample, occ = await self.detect_again()
         found = _match_robots(sample, self.scheduler.last_poses, sorted(stage.tracks))
@@ -516,17 +517,45 @@ class SwapRun:
         # debris does not move: the first detection's map stands (a detection mid-run can
         # take a robot's halo or a cluster of targets for debris, and close a drop's run-in)
         plan_occ = occ if self.occupancy is None else self.occupancy
-        stages, dropped = await anyio.to_thread.run_sync(self._plan_after_loss, found, plan_occ, stage.name, dropped)
+        worn = self._give_up_worn(dropped)
+        dropped = [k for k in dropped if k not in worn]
+        if not self.report.tasks:
+            raise MissionError(f"{lost}; every target left given up") from lost
+        stages, dropped = await anyio.to_thread.run_sync(
+            self._plan_after_loss, found, plan_occ, stage.name, dropped, worn
+        )
         from_stage = "collect" if dropped else stage.name  # a robot left out collects nothing
         self._track_from(scene, found)
         why = f"{lost}; collecting it again" if cargo and dropped else str(lost)
-        self.report.replans.append({"why": why, "stage": stage.name, "from_stage": from_stage})
+        self.report.replans.append({"why": why, "stage": stage.name, "from_stage": from_stage, "robot": lost.robot})
         if isinstance(lost, CargoLost):
             self.report.recollects.append(
                 {"robot": lost.robot, "target": lost.target, "state": lost.state, "collected_again": bool(dropped)}
             )
         await self._end_recovery(own_fault)
         return stages
+
+    def _refinds(self, robot: int) -> int:
+        """How often ``robot`` was caught again after it was lost (cargo losses aside)."""
+        lost = f"robot {robot} lost:"
+        return sum(r.get("robot") == robot and str(r["why"]).startswith(lost) for r in self.report.replans)
+
+    def _give_up_worn(self, dropped: list[int]) -> list[int]:
+        """Give up the targets of the ``dropped`` robots that were already collected again
+        ``max_recollects`` times (a sphere that keeps slipping out: rough, sticky, or a
+        chamber that does not hold it): each stays caged where it now lies, reported
+        undelivered, and its robot is left out so the others still deliver. Returns those
+        robots."""
+        worn = []
+        for k in dropped:
+            task = next(t for t in self.report.tasks if t.robot == k)
+            times = sum(r["target"] == task.target for r in self.report.recollects)
+            if times >= self.settings.max_recollects:
+                self._give_up(k, f"given up after {times} re-collect{'s' * (times != 1)}, caged where it lies")
+                worn.append(k)
+        if worn:
+            log.warning("targets given up after slipping out again and again", robots=worn)
+        return worn
 
     async def _end_recovery(self, own_fault: Fault | None) -> None:
         """Let the traps go after a recovery's re-plan. A fault that came while the rig
@@ -541,7 +570,12 @@ class SwapRun:
         self.scheduler.resume()
 
     def _plan_after_loss(
-        self, found: dict[int, tuple[float, float, float]], occ: OccupancyGrid, stage: str, dropped: list[int]
+        self,
+        found: dict[int, tuple[float, float, float]],
+        occ: OccupancyGrid,
+        stage: str,
+        dropped: list[int],
+        left_out: list[int] | tuple[int, ...] = (),
     ) -> tuple[list[StagePlan], list[int]]:
         """The stages left after a recovery, from where the robots were caught again; the
         ``dropped`` ones collect their targets again first while the others wait with theirs.
@@ -551,10 +585,20 @@ class SwapRun:
         of the others' way (:meth:`_aside_stage`; standing where it was caught, next to
         where another robot drops, it closed that run-in too, and one robot after another
         was left out), else it stands there as an obstacle. Returns the stages and the
-        robots still collecting again."""
+        robots still collecting again. The ``left_out`` robots (already given up) move
+        aside first."""
         dropped = list(dropped)
         found = dict(found)  # where each robot will be when the re-planned stages start
         aside: list[StagePlan] = []
+
+        def move_aside(k: int) -> None:
+            step = self._aside_stage(k, found, occ, "collect" if dropped else stage, dropped)
+            if step is not None:
+                aside.append(step)
+                found[k] = step.tracks[k].pose_at(step.duration_s)
+
+        for k in left_out:
+            move_aside(k)
         while True:
             # the robots that still carry theirs wait where they are while the others collect
             carrying = frozenset(t.robot for t in self.report.tasks if t.robot not in dropped)
@@ -576,10 +620,7 @@ class SwapRun:
                         self._give_up(k, f"left standing with its target in its chamber: {exc}", caged_at_pick=False)
                 log.warning("robots left out of the rest of the run: no way on for them", robots=stuck, error=str(exc))
                 for k in stuck:
-                    step = self._aside_stage(k, found, occ, "collect" if dropped else stage, dropped)
-                    if step is not None:
-                        aside.append(step)
-                        found[k] = step.tracks[k].pose_at(step.duration_s)
+                    move_aside(k)
 
     def _aside_stage(
         self,

@@ -14,8 +14,7 @@ from oetdm.daemon.clock import SteppedClock
 from oetdm.daemon.run import RunSettings, SwapRun
 from oetdm.daemon.state import Stage, State, StateMachine
 from oetdm.devices.config import parse_rig_config
-from oetdm.devices.rig import open_rig
-from oetdm.sim.clock import RealTimeWorld
+from oetdm.devices.rig import open_rig, start_world
 from oetdm.sim.layout import random_layout
 from oetdm.sim.world import World
 
@@ -29,7 +28,7 @@ async def swap_with_a_knock(seed: int, knock_um: float, drops_load: bool = False
     machine.add_listener(lambda ev, snap: states.append(snap.state.value))
     knocked = {}
     async with rig:
-        physics = RealTimeWorld(world, lock=rig.world_lock).start()
+        physics = start_world(world, rig.world_lock)
         try:
             run = SwapRun(rig, machine, RunSettings(closed_loop=True))
 
@@ -102,7 +101,7 @@ def test_a_robot_that_lost_its_sphere_collects_it_again():
         assert math.dist(final, task.drop) < 15.0, (task, report.replans, _sphere_events(world))
 
 
-async def swap_with_a_pull(seed: int, behind_um: float = 70.0):
+async def swap_with_a_pull(seed: int, behind_um: float = 70.0, settings: RunSettings | None = None):
     """A swap where, a few seconds into transport, one robot's sphere is pulled out of its
     chamber and left ``behind_um`` behind the robot (the robot itself untouched)."""
     world = World(random_layout(seed, n_robots=3, n_spheres=14, debris="low"), seed=seed)
@@ -114,9 +113,9 @@ async def swap_with_a_pull(seed: int, behind_um: float = 70.0):
     machine = StateMachine()
     pulled = {}
     async with rig:
-        physics = RealTimeWorld(world, lock=rig.world_lock).start()
+        physics = start_world(world, rig.world_lock)
         try:
-            run = SwapRun(rig, machine, RunSettings(closed_loop=True))
+            run = SwapRun(rig, machine, settings or RunSettings(closed_loop=True))
 
             async def pull():
                 while not (machine.state is State.RUNNING and machine.snapshot.stage is Stage.TRANSPORT):
@@ -176,6 +175,30 @@ def test_a_sphere_pulled_out_of_a_carrying_robot_is_collected_again_and_delivere
     for task in report.tasks:
         i = int(np.argmin([math.dist(p, task.drop) for p in world.sph_xy]))
         assert moved[i] < 3.0, (task, moved[i], f"over {AFTER_RUN_S} s after the run")
+
+
+@pytest.mark.timeout(900)
+def test_a_target_that_keeps_slipping_out_is_given_up_and_the_others_still_delivered():
+    """With no re-collect left (``max_recollects=0``: as a target that slipped out three
+    times before), the pulled target is given up where it lies, caged and reported, its
+    robot left out; before, the run stopped there, holding, with none of the others
+    delivered (5 robots, seeds 431 and 432 on a busy machine: 0 of 5 each)."""
+    settings = RunSettings(closed_loop=True, max_recollects=0)
+    report, world, pulled = anyio.run(swap_with_a_pull, 1, 70.0, settings)
+    assert pulled, "nothing was carried to pull out"
+    assert not report.ok  # a target was not delivered: never a success
+    (given_up,) = report.given_up
+    (detail,) = report.undelivered_detail  # the run's error says so, and nothing else
+    assert detail["target"] == given_up.target and "given up after 0 re-collects" in detail["why"], detail
+    assert math.dist(detail["seen_at"], pulled["at"]) < 40.0, (detail, pulled)  # the pulled one
+    assert report.error is not None and f"target {given_up.target} " in report.error, report.error
+    # the others were delivered
+    assert len(report.tasks) == 2
+    for task in report.tasks:
+        final = min(world.sph_xy, key=lambda p: math.dist(p, task.drop))
+        assert math.dist(final, task.drop) < 15.0, (task, report.replans, _sphere_events(world))
+    # the given-up sphere stayed caged near where it was pulled to (not dragged on, not drifted)
+    assert math.dist(world.sph_xy[pulled["sphere"]], pulled["at"]) < 40.0, _sphere_events(world)
 
 
 def test_an_undelivered_target_is_named_with_where_it_lies_and_why():

@@ -48,6 +48,8 @@ def _swap(seed: int, robots: int, record: Path, gl: str = "none") -> dict:
         "robots_lost": s["robots_lost"],
         "max_lag_um": max(s["max_lag_um"].values(), default=None),
         "wall_s": time.perf_counter() - t,
+        "slips": s["slips"],
+        "physics_lost_s": s["physics_time_lost_s"],
         "cause": None if s["ok"] else _cause(s),
     }
 
@@ -66,8 +68,7 @@ async def _harvest_run(seed: int, robots: int, gl: str = "none") -> dict:
     from oetdm.daemon.run import RunSettings
     from oetdm.daemon.state import StateMachine
     from oetdm.devices.config import parse_rig_config
-    from oetdm.devices.rig import open_rig
-    from oetdm.sim.clock import RealTimeWorld
+    from oetdm.devices.rig import open_rig, start_world
     from oetdm.sim.layout import random_layout
     from oetdm.sim.world import World
 
@@ -78,7 +79,7 @@ async def _harvest_run(seed: int, robots: int, gl: str = "none") -> dict:
     rig = open_rig(config, world)
     start = world.sph_xy.copy()
     async with rig:
-        physics = RealTimeWorld(world, lock=rig.world_lock).start()
+        physics = start_world(world, rig.world_lock)
         try:
             run = HarvestRun(rig, StateMachine(), [depot], settings=RunSettings(resume_when_camera_back=True))
             report = await run.run()
