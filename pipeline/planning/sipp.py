@@ -85,6 +85,17 @@ def _vertex_intervals(x, y, seg, b_start, b_items, bsize, nbx, nby, buf_lo, buf_
     return complement_into(buf_lo, buf_hi, n, INF, out_lo, out_hi, at)
 
 
+@nb.njit(cache=True, inline="always")
+def _vertex_xy(v, w, n_cells, sx, sy, gx, gy):
+    """Position (cells) of vertex ``v``: a cell centre, the start (``N``) or the goal (``N + 1``)."""
+    if v == n_cells:
+        return sx, sy
+    if v == n_cells + 1:
+        return gx, gy
+    i = v // w
+    return v - i * w + 0.5, i + 0.5
+
+
 @nb.njit(cache=True)
 def _bucket_load(x, y, b_start, bsize, nbx, nby):
     bx = min(max(int(x / bsize), 0), nbx - 1)
@@ -299,13 +310,8 @@ def sipp_search(
             n_succ += 1
         for m in range(n_succ):
             q = succ[m]
-            if q == V_GOAL:
-                qx, qy, hq = gx, gy, 0.0
-            else:
-                qi = q // w
-                qx = q - qi * w + 0.5
-                qy = qi + 0.5
-                hq = hfield[q]
+            qx, qy = _vertex_xy(q, w, n_cells, sx, sy, gx, gy)
+            hq = 0.0 if q == V_GOAL else hfield[q]
             if iv_first[q] < 0:
                 while n_pool + _bucket_load(qx, qy, b_start, bsize, nbx, nby) + 1 > pool_lo.shape[0]:
                     pool_lo = _grow_f(pool_lo)
@@ -333,14 +339,7 @@ def sipp_search(
                     a = nd
                     while a >= 0 and n_vis <= max_ancestors:
                         av = node_v[a]
-                        if av == V_START:
-                            ax, ay = sx, sy
-                        elif av == V_GOAL:
-                            ax, ay = gx, gy
-                        else:
-                            ai = av // w
-                            ax = av - ai * w + 0.5
-                            ay = ai + 0.5
+                        ax, ay = _vertex_xy(av, w, n_cells, sx, sy, gx, gy)
                         if n_vis == 0:
                             seen = segment_is_clear(lattice, brow, bcol, ax, ay, qx, qy, radius, True)
                         else:  # the shortcuts repeat across siblings: cached
@@ -438,15 +437,7 @@ def _reconstruct(goal_node, node_v, node_g, node_par, w, n_cells, sx, sy, gx, gy
     py = 0.0
     for idx in range(n - 1, -1, -1):
         a = chain[idx]
-        v = node_v[a]
-        if v == n_cells:
-            x, y = sx, sy
-        elif v == n_cells + 1:
-            x, y = gx, gy
-        else:
-            i = v // w
-            x = v - i * w + 0.5
-            y = i + 0.5
+        x, y = _vertex_xy(node_v[a], w, n_cells, sx, sy, gx, gy)
         t = node_g[a]
         if k > 0:
             dep = t - math.hypot(x - px, y - py)
