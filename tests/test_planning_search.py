@@ -78,3 +78,32 @@ def test_best_gives_prioritised_planning_all_but_the_improvement_budget():
     assert best.failed == {} and _violations(problem, best) == []
     assert best.sum_of_costs <= pri.sum_of_costs + 1e-9
     assert best.expansions <= opts.max_expansions + opts.pbs_improve_search
+
+
+def _head_on_swap() -> GridProblem:
+    """Two robots swap ends of a corridor just wide for two: only prioritised planning's
+    parking rule solves it (PBS never moves the higher robot aside)."""
+    blocked = np.ones((40, 140), bool)
+    blocked[9:31, 5:135] = False
+    agents = (AgentSpec("a", (15.5, 20.0), (124.5, 20.0), 5.0), AgentSpec("b", (124.5, 20.0), (15.5, 20.0), 5.0))
+    return GridProblem(blocked, agents)
+
+
+def test_best_takes_prioritised_planning_alone_as_its_floor():
+    """With every call budget from just enough for prioritised planning down to a tenth of
+    it, ``best`` plans at least the robots prioritised planning alone plans, at no higher
+    sum of costs (before, ``best`` held PBS's improvement budget back from prioritised
+    planning: with the budget prioritised planning needs, it planned 0 of 2 here)."""
+    problem = _head_on_swap()
+    need = plan_paths(problem, PlannerOptions(method="prioritized", time_limit_s=600.0))
+    assert need.failed == {}
+    for cut in (1.0, 0.75, 0.5, 0.1):
+        budget = {"max_expansions": max(1, int(cut * need.expansions)), "time_limit_s": 600.0}
+        pri = plan_paths(problem, PlannerOptions(method="prioritized", **budget))
+        best = plan_paths(problem, PlannerOptions(method="best", **budget))
+        assert _violations(problem, best) == [], cut
+        assert len(best.paths) >= len(pri.paths), cut
+        if len(best.paths) == len(pri.paths):
+            assert best.sum_of_costs <= pri.sum_of_costs + 1e-9, cut
+        if cut == 1.0:
+            assert best.failed == {}

@@ -5,8 +5,9 @@ clock: ``PlanResult.seconds`` and the time limit count planning only), checks th
 robots' endpoints, then runs the methods of ``PlannerOptions.method`` within one
 :class:`.budget.Budget` and returns the answer that plans the most robots, then the one
 with the lower sum of costs (ties: PBS). With ``"best"`` prioritised planning runs first
-and, when it plans everyone, its sum of costs bounds PBS (PBS then only looks for
-something cheaper). The wall-clock guard fires at
+with the whole ``max_expansions``, exactly as ``"prioritized"`` alone does, so its answer
+is the floor; PBS then gets its own share on top: when prioritised planning planned
+everyone, its sum of costs bounds PBS (which only looks for something cheaper). The wall-clock guard fires at
 ``GUARD_FRACTION`` of the time limit so that the consistent partial answer is returned
 within the limit (unless the operating system starves the process for longer than that
 reserve: ``seconds`` is always the honest wall time).
@@ -49,7 +50,10 @@ def plan_paths(
 
 def _plan(problem: GridProblem, opts: PlannerOptions, order: list[str] | None) -> PlanResult:
     t_begin = time.perf_counter()
-    budget = Budget.start(opts.max_expansions, opts.search_expansions, GUARD_FRACTION * opts.time_limit_s)
+    pbs_expansions = int(opts.max_expansions * opts.pbs_share)
+    # "best": prioritised planning's whole budget, and PBS's share on top of it
+    total = opts.max_expansions + (pbs_expansions if opts.method == "best" else 0)
+    budget = Budget.start(total, opts.search_expansions, GUARD_FRACTION * opts.time_limit_s)
     cache = MapCache(problem, opts)
     failed0 = endpoint_failures(cache)
     # what follows the guard (the last search's poll, withdrawing paths) runs as slowly as
@@ -60,16 +64,13 @@ def _plan(problem: GridProblem, opts: PlannerOptions, order: list[str] | None) -
     )
     answers: list[tuple[str, dict[str, np.ndarray], dict[str, str], list[str], int]] = []
     stats = PBSStats()
-    pbs_expansions = int(opts.max_expansions * opts.pbs_share)
     if opts.method == "best":
-        # prioritised first, keeping PBS's improvement budget (at most its share) in hand: when it plans
-        # everyone, its cost bounds PBS from the start; when not, PBS gets what is left
-        reserve = min(opts.pbs_improve_expansions, pbs_expansions)
-        sub = budget.sub(opts.max_expansions - reserve)
+        # prioritised first with the budget it has alone (the same answer: the floor); when it
+        # plans everyone, its cost bounds PBS from the start; when not, PBS tries to plan everyone
+        sub = budget.sub(opts.max_expansions)
         paths, failed, final_order, attempts = plan_prioritized(cache, sub, failed0, order)
         budget.settle(sub)
         answers.append(("prioritized", paths, failed, final_order, attempts))
-        pbs_expansions = budget.expansions
     if opts.method in ("best", "pbs"):
         bound = _soc(answers[0][1]) if answers and len(answers[0][2]) == len(failed0) else float("inf")
         sub = budget.sub(pbs_expansions, opts.pbs_search_expansions)

@@ -61,7 +61,8 @@ class PlannerOptions:
     ``"prioritized"`` (AA-SIPP(m) alone). Work budgets: ``max_expansions`` for the whole
     call, ``search_expansions`` for one single-robot search, ``max_attempts`` re-planning
     rounds, ``pbs_nodes`` high-level PBS nodes, ``pbs_search_expansions`` one search inside
-    PBS; ``time_limit_s`` is the outer wall-clock
+    PBS. ``"best"`` gives prioritised planning the whole ``max_expansions`` (its answer
+    is the floor) and PBS up to ``pbs_share`` of it on top. ``time_limit_s`` is the outer wall-clock
     guard. ``seed`` breaks ties in PBS (answers depend only on instance and options).
     """
 
@@ -75,7 +76,7 @@ class PlannerOptions:
     max_expansions: int = 1_200_000
     search_expansions: int = 400_000
     pbs_nodes: int = 48
-    pbs_share: float = 0.5  # fraction of max_expansions PBS may use
+    pbs_share: float = 0.5  # PBS's budget as a fraction of max_expansions ("best": on top of it)
     pbs_search_expansions: int = 100_000
     pbs_improve_expansions: int = 100_000  # branch and bound after PBS's first solution
     pbs_improve_search: int = 15_000
