@@ -9,6 +9,7 @@ from oetdm.pipeline.planning import AgentSpec, GridProblem, PlannerOptions, plan
 from oetdm.pipeline.planning.budget import Budget
 from oetdm.pipeline.planning.instances import door_instance
 from oetdm.pipeline.planning.prioritized import MapCache, _plan_one
+from oetdm.pipeline.planning.reservations import PAIR_MARGIN
 from oetdm.pipeline.planning.sipp import FOUND, NO_PATH
 
 
@@ -107,3 +108,23 @@ def test_best_takes_prioritised_planning_alone_as_its_floor():
             assert best.sum_of_costs <= pri.sum_of_costs + 1e-9, cut
         if cut == 1.0:
             assert best.failed == {}
+
+
+def test_a_robot_that_must_wait_for_its_goal_goes_there_without_searching_the_map():
+    """The goal is taken until another robot leaves it at t = 400: no arrival can be
+    earlier than the goal's last safe interval, so every state is ranked by at least
+    that; the search heads for the goal and waits near it, and arrives at the first
+    moment the goal is free (92 expansions; before, 14 244: every state whose g + h was
+    below that moment, the whole map)."""
+    blocked = np.zeros((128, 128), bool)
+    blocked[40:88, 60:64] = True
+    me = AgentSpec("a", (10.5, 64.5), (100.5, 64.5), 3.0)
+    problem = GridProblem(blocked, (me,))
+    cache = MapCache(problem, PlannerOptions(corridor_halfwidth=-1))  # the whole map at once
+    sitter = AgentSpec("s", (100.5, 64.5), (120.5, 64.5), 3.0)  # leaves away from the robot
+    leaves = np.array([[0.0, 100.5, 64.5], [400.0, 100.5, 64.5], [420.0, 120.5, 64.5]])
+    status, path, expansions = _plan_one(cache, me, [(sitter, leaves)], [], _budget())
+    assert status == FOUND
+    free_at = 400.0 + 2 * me.radius + PAIR_MARGIN  # the sitter is one diameter (and the margin) away
+    assert abs(path[-1, 0] - free_at) < 1e-6
+    assert expansions < 1_000

@@ -96,6 +96,14 @@ def _vertex_xy(v, w, n_cells, sx, sy, gx, gy):
     return v - i * w + 0.5, i + 0.5
 
 
+@nb.njit(cache=True, inline="always")
+def _rank(f, t_goal):
+    """Heap key of a state with ``f = g + h``: no arrival is earlier than ``t_goal``, the
+    opening of the goal's last safe interval, so ``f`` is raised to it (within 1e-6, so that
+    states that can arrive just then tie with the rest and are taken by smaller ``h``)."""
+    return t_goal if f < t_goal + 1e-6 else f
+
+
 @nb.njit(cache=True)
 def _bucket_load(x, y, b_start, bsize, nbx, nby):
     bx = min(max(int(x / bsize), 0), nbx - 1)
@@ -231,6 +239,10 @@ def sipp_search(
     n_iv = _vertex_intervals(gx, gy, seg, b_start, b_items, bsize, nbx, nby, buf_lo, buf_hi, lo, hi, 0)
     if n_iv == 0 or hi[n_iv - 1] < INF:
         return NO_PATH, empty, 0
+    # no arrival before the goal's last safe interval opens: a lower bound of every f
+    t_goal = lo[n_iv - 1]
+    if t_goal > max_arrival:
+        return NO_PATH, empty, 0
     # the start vertex and its interval
     n_iv = _vertex_intervals(sx, sy, seg, b_start, b_items, bsize, nbx, nby, buf_lo, buf_hi, lo, hi, 0)
     k_start = -1
@@ -257,7 +269,7 @@ def sipp_search(
     h_start = hfield[sci * w + scj] if 0 <= sci < h and 0 <= scj < w else 0.0
     if not h_start < np.inf:
         h_start = math.hypot(gx - sx, gy - sy)
-    hsize = heap_push(hk1, hk2, hval, hsize, start_lo + h_start, -start_lo, 0)
+    hsize = heap_push(hk1, hk2, hval, hsize, _rank(start_lo + h_start, t_goal), h_start, 0)
 
     succ = np.empty(10, np.int64)
     vis_node = np.empty(max_ancestors + 1, np.int64)
@@ -416,7 +428,7 @@ def sipp_search(
                 node_par[qn] = best_par
                 if hsize == hk1.shape[0]:
                     hk1, hk2, hval = grow_heap(hk1, hk2, hval)
-                hsize = heap_push(hk1, hk2, hval, hsize, best_t + hq, -best_t, qn)
+                hsize = heap_push(hk1, hk2, hval, hsize, _rank(best_t + hq, t_goal), hq, qn)
     if goal_node < 0:
         return NO_PATH, empty, expansions
     return FOUND, _reconstruct(goal_node, node_v, node_g, node_par, w, n_cells, sx, sy, gx, gy), expansions
