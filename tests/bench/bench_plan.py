@@ -18,7 +18,8 @@ back to it, ``best`` = both, the better answer; the default): robots solved, ins
 fully solved, median / worst planning seconds, sum of costs over the Euclidean lower bound
 (sum of straight-line distances of the solved robots), and over the prioritised planner's
 on the instances both solve in full (median, worst), and how many instances are within 5 %
-of the best method. Tuning used seeds 0-9 of ``random_instance`` (1024², 4 robots) and
+of the best method, and the sum of costs over the lowest any method found (per instance
+solved in full; median, worst). Tuning used seeds 0-9 of ``random_instance`` (1024², 4 robots) and
 seeds 0-1 of ``door_instance`` (``TUNING_SEEDS``); the reported seeds are held out. The reference C++ planner
 is not available here: the comparison is between our own methods and the lower bound.
 """
@@ -101,7 +102,7 @@ def run_set(problems: list, time_limit: float = 10.0) -> dict[str, dict]:
     for m in METHODS:
         rows = runs[m]
         robots = sum(len(p.agents) for p in problems)
-        lb_ratio, vs_pri, near_best = [], [], 0
+        lb_ratio, vs_pri, vs_best, near_best = [], [], [], 0
         for k, (p, res, _) in enumerate(rows):
             lb = sum(math.dist(a.start, a.goal) for a in p.agents if a.id in res.paths)
             if lb > 0:
@@ -113,6 +114,7 @@ def run_set(problems: list, time_limit: float = 10.0) -> dict[str, dict]:
             if not res.failed and done:
                 best = min(runs[mm][k][1].sum_of_costs for mm in done)
                 near_best += res.sum_of_costs <= 1.05 * best + 1e-9
+                vs_best.append(res.sum_of_costs / best)
         secs = [r.seconds for _, r, _ in rows]
         cpu = [r.cpu for _, r, _ in rows]
         out[m] = {
@@ -124,6 +126,7 @@ def run_set(problems: list, time_limit: float = 10.0) -> dict[str, dict]:
             "cpu": (statistics.median(cpu), max(cpu)),
             "lb": statistics.mean(lb_ratio) if lb_ratio else float("nan"),
             "vs_pri": (statistics.median(vs_pri), max(vs_pri)) if vs_pri else (float("nan"),) * 2,
+            "vs_best": (statistics.median(vs_best), max(vs_best)) if vs_best else (float("nan"),) * 2,
             "near_best": near_best,
             "guard": sum(r.guard_fired for _, r, _ in rows),
             "valid": all(v for _, _, v in rows),
@@ -186,10 +189,11 @@ def print_rows(name: str, seeds: list[int], problems: list, time_limit: float = 
     label = f"{seeds[0]}-{seeds[-1]} ({len(seeds)})" if seeds else "-"
     for m in METHODS:
         s = summary[m]
-        vp = s["vs_pri"]
+        vp, vb = s["vs_pri"], s["vs_best"]
         print(
             f"| {name} | {label} | {m} | {100 * s['robots']:.0f} % | {s['instances']}/{s['n']} | "
             f"{s['median']:.3f} | {s['worst']:.3f} | {s['cpu'][0]:.3f} / {s['cpu'][1]:.3f} | {s['lb']:.3f} | {vp[0]:.3f} / {vp[1]:.3f} | "
+            f"{vb[0]:.3f} / {vb[1]:.3f} | "
             f"{s['near_best']}/{s['n']} | {s['guard']} | {'all valid' if s['valid'] else 'VIOLATIONS'} | {pause} |",
             flush=True,
         )
@@ -212,6 +216,9 @@ def main() -> int:
         default=10.0,
         help="time_limit_s, the wall-clock guard (s); a large one shows the work-limited answers",
     )
+    ap.add_argument(
+        "--issue-seed", type=int, default=None, help="first seed of the issue's worlds (default 5000 + grid size)"
+    )
     args = ap.parse_args()
     n_seeds = max(1, args.seeds // 3) if args.quick else args.seeds
     only = set(args.only or ("issue", "doors", "mixed", "alloc"))
@@ -232,12 +239,14 @@ def main() -> int:
     print(
         "| set | seeds | method | robots solved | instances solved | median s | worst s "
         "| CPU s, median / worst | SoC / LB "
-        "| SoC / prioritised, median / worst | within 5 % of best | guard fired | checker "
+        "| SoC / prioritised, median / worst | SoC / best of the methods, median / worst "
+        "| within 5 % of best | guard fired | checker "
         "| another thread's longest pause (whole set), p99 / max ms |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for size in args.sizes if "issue" in only else ():
-        problems, used = issue_worlds(size, range(5000 + size, 5000 + size + n_seeds))
+        first = 5000 + size if args.issue_seed is None else args.issue_seed
+        problems, used = issue_worlds(size, range(first, first + n_seeds))
         print_rows(f"{size}², 20 %, 5 robots, r = {60 * size / 1024:g}", used, problems, args.limit)
     for r, label in ((15.5, "2r"), (15.495, "2r + 0.01"), (15.505, "2r - 0.01")) if "doors" in only else ():
         seeds = list(range(6000, 6000 + n_seeds))
