@@ -9,6 +9,7 @@ from oetdm.pipeline.planning import AgentSpec, GridProblem, PlannerOptions, plan
 from oetdm.pipeline.planning.budget import Budget
 from oetdm.pipeline.planning.instances import door_instance
 from oetdm.pipeline.planning.prioritized import MapCache, _plan_one
+from oetdm.pipeline.planning.reservations import PAIR_MARGIN
 from oetdm.pipeline.planning.sipp import FOUND, NO_PATH
 
 
@@ -78,3 +79,52 @@ def test_best_gives_prioritised_planning_all_but_the_improvement_budget():
     assert best.failed == {} and _violations(problem, best) == []
     assert best.sum_of_costs <= pri.sum_of_costs + 1e-9
     assert best.expansions <= opts.max_expansions + opts.pbs_improve_search
+
+
+def _head_on_swap() -> GridProblem:
+    """Two robots swap ends of a corridor just wide for two: only prioritised planning's
+    parking rule solves it (PBS never moves the higher robot aside)."""
+    blocked = np.ones((40, 140), bool)
+    blocked[9:31, 5:135] = False
+    agents = (AgentSpec("a", (15.5, 20.0), (124.5, 20.0), 5.0), AgentSpec("b", (124.5, 20.0), (15.5, 20.0), 5.0))
+    return GridProblem(blocked, agents)
+
+
+def test_best_takes_prioritised_planning_alone_as_its_floor():
+    """With every call budget from just enough for prioritised planning down to a tenth of
+    it, ``best`` plans at least the robots prioritised planning alone plans, at no higher
+    sum of costs (before, ``best`` held PBS's improvement budget back from prioritised
+    planning: with the budget prioritised planning needs, it planned 0 of 2 here)."""
+    problem = _head_on_swap()
+    need = plan_paths(problem, PlannerOptions(method="prioritized", time_limit_s=600.0))
+    assert need.failed == {}
+    for cut in (1.0, 0.75, 0.5, 0.1):
+        budget = {"max_expansions": max(1, int(cut * need.expansions)), "time_limit_s": 600.0}
+        pri = plan_paths(problem, PlannerOptions(method="prioritized", **budget))
+        best = plan_paths(problem, PlannerOptions(method="best", **budget))
+        assert _violations(problem, best) == [], cut
+        assert len(best.paths) >= len(pri.paths), cut
+        if len(best.paths) == len(pri.paths):
+            assert best.sum_of_costs <= pri.sum_of_costs + 1e-9, cut
+        if cut == 1.0:
+            assert best.failed == {}
+
+
+def test_a_robot_that_must_wait_for_its_goal_goes_there_without_searching_the_map():
+    """The goal is taken until another robot leaves it at t = 400: no arrival can be
+    earlier than the goal's last safe interval, so every state is ranked by at least
+    that; the search heads for the goal and waits near it, and arrives at the first
+    moment the goal is free (92 expansions; before, 14 244: every state whose g + h was
+    below that moment, the whole map)."""
+    blocked = np.zeros((128, 128), bool)
+    blocked[40:88, 60:64] = True
+    me = AgentSpec("a", (10.5, 64.5), (100.5, 64.5), 3.0)
+    problem = GridProblem(blocked, (me,))
+    cache = MapCache(problem, PlannerOptions(corridor_halfwidth=-1))  # the whole map at once
+    sitter = AgentSpec("s", (100.5, 64.5), (120.5, 64.5), 3.0)  # leaves away from the robot
+    leaves = np.array([[0.0, 100.5, 64.5], [400.0, 100.5, 64.5], [420.0, 120.5, 64.5]])
+    status, path, expansions = _plan_one(cache, me, [(sitter, leaves)], [], _budget())
+    assert status == FOUND
+    free_at = 400.0 + 2 * me.radius + PAIR_MARGIN  # the sitter is one diameter (and the margin) away
+    assert abs(path[-1, 0] - free_at) < 1e-6
+    assert expansions < 1_000
