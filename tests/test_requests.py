@@ -52,7 +52,7 @@ def test_good_payloads_parse_to_dataclasses():
         ("swap", b'{"robots": 99}', r"robots: expected an integer in \[1, 16\], got 99"),
         ("swap", b'{"robots": 0}', r"robots: expected an integer in \[1, 16\], got 0"),
         ("swap", b'{"seed": -1}', "seed: expected an integer"),
-        ("swap", b'{"speed_um_s": 1000}', r"speed_um_s: expected a number in \[0.0, 100.0\], got 1000"),
+        ("swap", b'{"speed_um_s": 1000}', r"speed_um_s: expected a number in \(0, 100.0\], got 1000"),
         ("swap", b'{"speed_um_s": 0}', r"speed_um_s: expected a number in \(0, 100.0\], got 0"),
         ("swap", b'{"speed_um_s": NaN}', "NaN is not valid JSON"),
         ("swap", b'{"speed_um_s": Infinity}', "Infinity is not valid JSON"),
