@@ -2,35 +2,37 @@
 
 Sections ``[rig]``, ``[camera]``, ``[projector]``, ``[stage]`` and (optional) ``[field]``;
 each key is a field of the driver's settings dataclass (:class:`MMCameraSettings`,
-:class:`ProjectorSettings`, :class:`ProScanSettings`, :class:`U2761ASettings`). Unknown
-keys, wrong types and out-of-range values are all reported at once, each naming its
-``section.key``. ``[rig] sim = true`` (or ``load_rig_config(path, sim=True)``, the
-``--sim`` flag) swaps every device for its simulated twin.
+:class:`ProjectorSettings`, :class:`ProScanSettings`, :class:`U2761ASettings`). The file's
+shape is the pydantic model :class:`RigFile` (strict types, unknown keys refused, bounds
+in ``Field``; its JSON Schema is ``oetdm schema config``): unknown keys, wrong types and
+out-of-range values are all reported at once, each naming its ``section.key``.
+``[rig] sim = true`` (or ``load_rig_config(path, sim=True)``, the ``--sim`` flag) swaps
+every device for its simulated twin.
 
 Checked as well: the rig name (one Zenoh key chunk: letters, digits, ``_ . -``), the seed
-range, orderings (``stage.travel_um`` as x0 < x1, y0 < y1). :func:`reference_problems`
-checks what the config names on this machine (the camera's ``.cfg``, the Micro-Manager
-folder, the stage's serial port) without opening anything; ``oetdm run`` calls it before
-any device is opened.
+range, orderings (``stage.travel_um`` as x0 < x1, y0 < y1), the field generator's limits.
+:func:`reference_problems` checks what the config names on this machine (the camera's
+``.cfg``, the Micro-Manager folder, the stage's serial port) without opening anything;
+``oetdm run`` calls it before any device is opened.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 import re
 import tomllib
-import types
-import typing
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 from oetdm.devices.camera.mm_camera import MMCameraSettings
-from oetdm.devices.field.u2761a import U2761ASettings
+from oetdm.devices.field.u2761a import U2761ASettings, check_field
 from oetdm.devices.projector.window import ProjectorSettings
 from oetdm.devices.stage.proscan import ProScanSettings
+from oetdm.pipeline.schema_paths import interval, loc_path, schema_at
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic_core import ErrorDetails, PydanticCustomError
 
 SIM_STAGE_URL = "sim://proscan"
 #: Seconds a simulated camera call may take (the twin renders on the CPU), unless set.
@@ -47,55 +49,137 @@ class RigConfigError(ValueError):
         super().__init__(f"{source}: " + "; ".join(problems))
 
 
-@dataclass(frozen=True)
-class Range:
-    lo: float
-    hi: float
-    lo_open: bool = False
-
-    def __contains__(self, v: float) -> bool:
-        return (self.lo < v if self.lo_open else self.lo <= v) and v <= self.hi
-
-    def __str__(self) -> str:
-        return f"{'(' if self.lo_open else '['}{self.lo:.10g}, {self.hi:.10g}]"
+# ------------------------------------------------------------------ the file's shape
+def _default(cls: type, name: str) -> Any:
+    """The settings dataclass's default for ``name`` (the models document it, the dataclass applies it)."""
+    f = next(f for f in dataclasses.fields(cls) if f.name == name)
+    return f.default
 
 
-POSITIVE = Range(0, math.inf, lo_open=True)
+class Section(BaseModel):
+    """Base of the sections: TOML types as written (no ``"9600"`` for 9600), no unknown keys."""
 
-#: Allowed values, by ``section.key`` (tuples apply to every element).
-RANGES: dict[str, Range | tuple[Any, ...]] = {
-    "rig.gl": ("auto", "egl", "display", "none"),
-    "rig.stage_transport": ("pty", "tcp"),
-    "rig.seed": Range(0, 2**32 - 1),
-    "camera.exposure_ms": Range(0, 10_000, lo_open=True),
-    "camera.binning": Range(1, 16),
-    "camera.call_timeout_s": Range(0, 60, lo_open=True),
-    "camera.frame_timeout_s": Range(0, 60, lo_open=True),
-    "camera.buffer_mb": Range(16, 65_536),
-    "camera.max_frame_pixels": Range(1, 2**31 - 1),
-    "projector.pattern_shape": Range(1, 8192),
-    "projector.window_size": Range(1, 16_384),
-    "projector.screen": Range(0, 16),
-    "projector.rate_hz": Range(0, 1000),
-    "projector.reopen_interval_s": Range(0, 60, lo_open=True),
-    "projector.open_timeout_s": Range(0, 120, lo_open=True),
-    "projector.realtime_priority": Range(0, 99),
-    "stage.baud": (9600, 19200, 38400, 57600, 115200),
-    "stage.steps_per_um": Range(0, 1000, lo_open=True),
-    "stage.full_speed_um_s": Range(0, 1e6, lo_open=True),
-    "stage.full_accel_um_s2": Range(0, 1e8, lo_open=True),
-    "stage.speed_percent": Range(1, 100),
-    "stage.accel_percent": Range(1, 100),
-    "stage.travel_um": Range(-1e6, 1e6),
-    "stage.reply_timeout_s": Range(0, 60, lo_open=True),
-    "stage.move_timeout_factor": Range(1, 10),
-    "stage.move_timeout_margin_s": Range(0, 60),
-    "field.timeout_ms": Range(1, 60_000),
-    "field.frequency_hz": Range(0, 20e6, lo_open=True),
-    "field.amplitude_vpp": Range(0, 100, lo_open=True),
-    "field.max_amplitude_vpp": Range(0, 100, lo_open=True),
-    "field.max_frequency_hz": Range(0, 20e6, lo_open=True),
-}
+    model_config = ConfigDict(strict=True, extra="forbid", allow_inf_nan=False)
+
+
+class RigSection(Section):
+    """``[rig]``: the rig's name, sim mode, the simulated world's seed, the GL choice for the
+    simulated projector (``auto``: EGL if it works, else ``$DISPLAY``, else direct hand-over)
+    and the simulated stage's link."""
+
+    name: str = Field(
+        default="rig0", pattern=f"^{RIG_NAME.pattern}$", description="a chunk of the Zenoh key oetdm/{rig}"
+    )
+    sim: bool = Field(default=False, description="every device is its simulated twin")
+    seed: int = Field(default=0, ge=0, le=2**32 - 1, description="seed of the simulated world")
+    gl: Literal["auto", "egl", "display", "none"] = "auto"
+    stage_transport: Literal["pty", "tcp"] = "pty"
+
+
+class CameraSection(Section):
+    """``[camera]``: :class:`MMCameraSettings` (times in s, exposure in ms)."""
+
+    config_file: str | None = Field(default=None, description="the rig's Micro-Manager .cfg (required unless sim)")
+    camera_label: str | None = None
+    mm_path: str | None = Field(default=None, description="the Micro-Manager folder with the device adapters")
+    exposure_ms: float = Field(default=_default(MMCameraSettings, "exposure_ms"), gt=0, le=10_000)
+    binning: int = Field(default=_default(MMCameraSettings, "binning"), ge=1, le=16)
+    call_timeout_s: float = Field(default=_default(MMCameraSettings, "call_timeout_s"), gt=0, le=60)
+    frame_timeout_s: float = Field(default=_default(MMCameraSettings, "frame_timeout_s"), gt=0, le=60)
+    buffer_mb: int = Field(default=_default(MMCameraSettings, "buffer_mb"), ge=16, le=65_536)
+    max_frame_pixels: int = Field(default=_default(MMCameraSettings, "max_frame_pixels"), ge=1, le=2**31 - 1)
+
+
+PatternSide = Annotated[int, Field(ge=1, le=8192)]
+WindowSide = Annotated[int, Field(ge=1, le=16_384)]
+
+
+class ProjectorSection(Section):
+    """``[projector]``: :class:`ProjectorSettings` (pixels, Hz, s)."""
+
+    pattern_shape: list[PatternSide] = Field(
+        default=list(_default(ProjectorSettings, "pattern_shape")),
+        min_length=2,
+        max_length=2,
+        description="[rows, cols]",
+    )
+    screen: int = Field(default=_default(ProjectorSettings, "screen"), ge=0, le=16)
+    fullscreen: bool = _default(ProjectorSettings, "fullscreen")
+    window_size: list[WindowSide] | None = Field(
+        default=None, min_length=2, max_length=2, description="[width, height] when not fullscreen"
+    )
+    headless: bool = _default(ProjectorSettings, "headless")
+    rate_hz: float = Field(default=_default(ProjectorSettings, "rate_hz"), ge=0, le=1000, description="0: unpaced")
+    reopen_interval_s: float = Field(default=_default(ProjectorSettings, "reopen_interval_s"), gt=0, le=60)
+    open_timeout_s: float = Field(default=_default(ProjectorSettings, "open_timeout_s"), gt=0, le=120)
+    realtime_priority: int | None = Field(default=None, ge=0, le=99, description="SCHED_FIFO priority (Linux)")
+
+
+TravelBound = Annotated[float, Field(ge=-1e6, le=1e6)]
+
+
+class StageSection(Section):
+    """``[stage]``: :class:`ProScanSettings` (µm, µm/s, µm/s², s)."""
+
+    url: str | None = Field(default=None, description="the ProScan's serial port (required unless sim)")
+    baud: Literal[9600, 19200, 38400, 57600, 115200] = _default(ProScanSettings, "baud")
+    steps_per_um: float = Field(default=_default(ProScanSettings, "steps_per_um"), gt=0, le=1000)
+    full_speed_um_s: float = Field(default=_default(ProScanSettings, "full_speed_um_s"), gt=0, le=1e6)
+    full_accel_um_s2: float = Field(default=_default(ProScanSettings, "full_accel_um_s2"), gt=0, le=1e8)
+    speed_percent: int = Field(default=_default(ProScanSettings, "speed_percent"), ge=1, le=100)
+    accel_percent: int = Field(default=_default(ProScanSettings, "accel_percent"), ge=1, le=100)
+    travel_um: list[TravelBound] = Field(
+        default=list(_default(ProScanSettings, "travel_um")), min_length=4, max_length=4, description="[x0, y0, x1, y1]"
+    )
+    reply_timeout_s: float = Field(default=_default(ProScanSettings, "reply_timeout_s"), gt=0, le=60)
+    move_timeout_factor: float = Field(default=_default(ProScanSettings, "move_timeout_factor"), ge=1, le=10)
+    move_timeout_margin_s: float = Field(default=_default(ProScanSettings, "move_timeout_margin_s"), ge=0, le=60)
+
+    @field_validator("travel_um")
+    @classmethod
+    def _ordered(cls, v: list[float]) -> list[float]:
+        if not (v[0] < v[2] and v[1] < v[3]):
+            raise PydanticCustomError("travel_order", "must be [x0, y0, x1, y1] with x0 < x1 and y0 < y1")
+        return v
+
+
+class FieldSection(Section):
+    """``[field]``: :class:`U2761ASettings` (Hz, V peak-to-peak, ms); ``enabled = false``
+    keeps the section but opens no generator."""
+
+    enabled: bool = True
+    resource: str = _default(U2761ASettings, "resource")
+    visa_library: str = _default(U2761ASettings, "visa_library")
+    timeout_ms: int = Field(default=_default(U2761ASettings, "timeout_ms"), ge=1, le=60_000)
+    frequency_hz: float = Field(default=_default(U2761ASettings, "frequency_hz"), gt=0, le=20e6)
+    amplitude_vpp: float = Field(default=_default(U2761ASettings, "amplitude_vpp"), gt=0, le=100)
+    max_amplitude_vpp: float = Field(default=_default(U2761ASettings, "max_amplitude_vpp"), gt=0, le=100)
+    max_frequency_hz: float = Field(default=_default(U2761ASettings, "max_frequency_hz"), gt=0, le=20e6)
+
+    @model_validator(mode="after")
+    def _within_the_rigs_limits(self) -> FieldSection:
+        try:
+            check_field(self.frequency_hz, self.amplitude_vpp, self.max_frequency_hz, self.max_amplitude_vpp)
+        except ValueError as exc:
+            raise PydanticCustomError("field_limits", str(exc)) from None
+        return self
+
+
+class RigFile(Section):
+    """An oetdm rig configuration (TOML): the devices and their settings."""
+
+    model_config = ConfigDict(title="oetdm rig config")
+
+    rig: RigSection = Field(default_factory=RigSection)
+    camera: CameraSection = Field(default_factory=CameraSection)
+    projector: ProjectorSection = Field(default_factory=ProjectorSection)
+    stage: StageSection = Field(default_factory=StageSection)
+    field: FieldSection | None = None
+
+
+def rig_config_schema() -> dict[str, Any]:
+    """The JSON Schema (draft 2020-12) of a rig config file."""
+    return RigFile.model_json_schema()
 
 
 @dataclass(frozen=True)
@@ -148,61 +232,52 @@ def load_rig_config(path: str | Path, sim: bool | None = None) -> RigConfig:
 
 
 def parse_rig_config(data: dict[str, Any], source: str = "<config>", sim: bool | None = None) -> RigConfig:
+    """Validate a decoded rig config; raises :class:`RigConfigError` listing every problem."""
     problems: list[str] = []
-    for name in data:
-        if name not in SECTIONS:
-            problems.append(f"unknown section [{name}] (known: {', '.join(SECTIONS)})")
-    rig_table = dict(data.get("rig", {})) if isinstance(data.get("rig", {}), dict) else data["rig"]
+    data = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
+    rig_table = data.setdefault("rig", {})
     if sim is not None and isinstance(rig_table, dict):
         rig_table["sim"] = sim
-    rig = _build(RigSettings, "rig", rig_table, problems)
     # sim as written, even when another [rig] key is wrong (no false "required" errors)
     is_sim = isinstance(rig_table, dict) and rig_table.get("sim") is True
-    stage_table = dict(data.get("stage", {}))
-    if "url" not in stage_table:
-        if is_sim:
-            stage_table["url"] = SIM_STAGE_URL
-        else:
+    stage_table, camera_table = data.setdefault("stage", {}), data.setdefault("camera", {})
+    if isinstance(stage_table, dict) and "url" not in stage_table:
+        if not is_sim:
             problems.append("stage.url is required (the ProScan's serial port, e.g. /dev/ttyUSB0)")
-            stage_table["url"] = SIM_STAGE_URL
-    camera_table = dict(data.get("camera", {}))
-    if not is_sim and "config_file" not in camera_table:
-        problems.append("camera.config_file is required (the rig's Micro-Manager .cfg)")
-    if is_sim:
-        # the twin renders each 2048² frame on the CPU it shares with the daemon: on a busy
-        # 2-core machine a snap took over 2 s, and a slow frame is not an unplugged camera
-        camera_table.setdefault("call_timeout_s", SIM_CAMERA_CALL_TIMEOUT_S)
-    field_table = dict(data.get("field", {}))
-    field_enabled = field_table.pop("enabled", "field" in data)
-    if not isinstance(field_enabled, bool):
-        problems.append(f"field.enabled must be a boolean, got {type(field_enabled).__name__}")
-    built = {
-        "camera": _build(MMCameraSettings, "camera", camera_table, problems),
-        "projector": _build(ProjectorSettings, "projector", dict(data.get("projector", {})), problems),
-        "stage": _build(ProScanSettings, "stage", stage_table, problems),
-        "field": _build(U2761ASettings, "field", field_table, problems) if field_enabled is True else None,
-    }
-    problems += _order_problems(rig, built["stage"])
+        stage_table["url"] = SIM_STAGE_URL
+    if isinstance(camera_table, dict):
+        if not is_sim and "config_file" not in camera_table:
+            problems.append("camera.config_file is required (the rig's Micro-Manager .cfg)")
+        if is_sim:
+            # the twin renders each 2048² frame on the CPU it shares with the daemon: on a busy
+            # 2-core machine a snap took over 2 s, and a slow frame is not an unplugged camera
+            camera_table.setdefault("call_timeout_s", SIM_CAMERA_CALL_TIMEOUT_S)
+    try:
+        model = RigFile.model_validate(data)
+    except ValidationError as exc:
+        schema = rig_config_schema()
+        raise RigConfigError(source, [_message(schema, e) for e in exc.errors()] + problems) from None
     if problems:
         raise RigConfigError(source, problems)
-    return RigConfig(rig=rig, source=source, **built)
+    built = {name: _build(cls, name, getattr(model, name), problems) for name, cls in SECTIONS.items()}
+    if problems:
+        raise RigConfigError(source, problems)
+    return RigConfig(source=source, **built)
 
 
-def _order_problems(rig: RigSettings | None, stage: ProScanSettings | None) -> list[str]:
-    """Checks that involve more than one value, or a pattern: the name, orderings."""
-    problems = []
-    if rig is not None and not RIG_NAME.fullmatch(rig.name):
-        problems.append(
-            f"rig.name = {rig.name[:80]!r} must be 1-64 letters, digits, '_', '.' or '-' "
-            f"(it is a chunk of the Zenoh key oetdm/{{rig}}), not starting with '.' or '-'"
-        )
-    if stage is not None:
-        x0, y0, x1, y1 = stage.travel_um
-        if not (x0 < x1 and y0 < y1):
-            problems.append(
-                f"stage.travel_um = {list(stage.travel_um)} must be [x0, y0, x1, y1] with x0 < x1 and y0 < y1"
-            )
-    return problems
+def _build(cls: type, name: str, section: Section | None, problems: list[str]) -> Any:
+    """The settings dataclass from a validated section (keys not written keep its defaults)."""
+    if section is None:
+        return None
+    values = section.model_dump(exclude_unset=True)
+    if name == "field" and not values.pop("enabled", True):
+        return None
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+    try:
+        return cls(**values)
+    except (TypeError, ValueError) as e:
+        problems.append(f"[{name}] {e}")
+        return None
 
 
 def reference_problems(cfg: RigConfig) -> list[str]:
@@ -237,87 +312,61 @@ def check_references(cfg: RigConfig) -> RigConfig:
     return cfg
 
 
-# ------------------------------------------------------------------ checking
-def _build(cls: type, section: str, table: Any, problems: list[str]) -> Any:
-    if not isinstance(table, dict):
-        problems.append(f"[{section}] must be a table")
-        return None
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    hints = typing.get_type_hints(cls)
-    values: dict[str, Any] = {}
-    n_before = len(problems)
-    for key, raw in table.items():
-        if key not in fields:
-            problems.append(f"unknown key {section}.{key} (known: {', '.join(fields)})")
-            continue
-        try:
-            values[key] = _coerce(raw, hints[key], f"{section}.{key}")
-            _check_range(values[key], f"{section}.{key}")
-        except ValueError as e:
-            problems.append(str(e))
-    if len(problems) > n_before:
-        return None
-    try:
-        return cls(**values)
-    except (TypeError, ValueError) as e:
-        problems.append(f"[{section}] {e}")
-        return None
-
-
-def _coerce(v: Any, hint: Any, key: str) -> Any:
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if origin in (typing.Union, types.UnionType):
-        options = [a for a in args if a is not type(None)]
-        errors = []
-        for a in options:
-            try:
-                return _coerce(v, a, key)
-            except ValueError as e:
-                errors.append(str(e))
-        raise ValueError(errors[0])
-    if origin is tuple:
-        if not isinstance(v, list):
-            raise ValueError(f"{key} must be a list, got {_type_name(v)}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_coerce(x, args[0], key) for x in v)
-        if len(v) != len(args):
-            raise ValueError(f"{key} must have {len(args)} elements, got {len(v)}")
-        return tuple(_coerce(x, a, key) for x, a in zip(v, args))
-    if hint is bool:
-        if not isinstance(v, bool):
-            raise ValueError(f"{key} must be a boolean (true/false), got {_type_name(v)}")
-        return v
-    if hint is int:
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise ValueError(f"{key} must be an integer, got {_type_name(v)}")
-        return v
-    if hint is float:
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise ValueError(f"{key} must be a number, got {_type_name(v)}")
-        return float(v)
-    if hint is str:
-        if not isinstance(v, str):
-            raise ValueError(f"{key} must be a string, got {_type_name(v)}")
-        return v
-    raise ValueError(f"{key}: unsupported setting type {hint}")
-
-
-def _check_range(v: Any, key: str) -> None:
-    rule = RANGES.get(key)
-    if rule is None:
-        return
-    for x in v if isinstance(v, tuple) else (v,):
-        if isinstance(rule, Range):
-            if not (isinstance(x, (int, float)) and x in rule):
-                raise ValueError(f"{key} = {x!r} is out of range {rule}")
-        elif x not in rule:
-            raise ValueError(f"{key} = {x!r} is not one of {', '.join(map(repr, rule))}")
-
-
+# ------------------------------------------------------------------ messages
 def _type_name(v: Any) -> str:
     return {bool: "boolean", int: "integer", float: "number", str: "string", list: "list", dict: "table"}.get(
         type(v), type(v).__name__
     )
+
+
+_MUST_BE = {
+    "int_type": "an integer",
+    "float_type": "a number",
+    "bool_type": "a boolean (true/false)",
+    "string_type": "a string",
+    "list_type": "a list",
+}
+
+
+def _message(schema: dict[str, Any], err: ErrorDetails) -> str:
+    """One problem in this module's words: ``section.key`` and what is wrong."""
+    loc = tuple(err["loc"])
+    kind, value = err["type"], err.get("input")
+    key = loc_path(loc)
+    node = schema_at(schema, loc)
+    if kind == "extra_forbidden":
+        known = ", ".join(schema_at(schema, loc[:-1]).get("properties", {}))
+        if len(loc) == 1:
+            return f"unknown section [{loc[0]}] (known: {known})"
+        return f"unknown key {key} (known: {known})"
+    if len(loc) == 1 and kind in ("model_type", "model_attributes_type", "dict_type"):
+        return f"[{loc[0]}] must be a table"
+    if kind in _MUST_BE:
+        return f"{key} must be {_MUST_BE[kind]}, got {_type_name(value)}"
+    if kind == "literal_error":
+        options = node.get("enum", [node.get("const")])
+        if all(isinstance(o, int) for o in options) and (isinstance(value, bool) or not isinstance(value, int)):
+            return f"{key} must be an integer, got {_type_name(value)}"
+        return f"{key} = {value!r} is not one of {', '.join(map(repr, options))}"
+    if kind in ("greater_than", "greater_than_equal", "less_than", "less_than_equal"):
+        shown = float(value) if node.get("type") == "number" else value
+        return f"{key} = {shown!r} is out of range {interval(node, lambda b: f'{b:.10g}')}"
+    if kind == "finite_number":
+        return f"{key} must be a finite number, got {value!r}"
+    if kind in ("too_short", "too_long") and isinstance(value, list):
+        lo, hi = node.get("minItems"), node.get("maxItems")
+        n = f"{lo}" if lo == hi else (f"at least {lo}" if kind == "too_short" else f"at most {hi}")
+        return f"{key} must have {n} elements, got {len(value)}"
+    if kind == "string_pattern_mismatch" and loc == ("rig", "name"):
+        return (
+            f"rig.name = {str(value)[:80]!r} must be 1-64 letters, digits, '_', '.' or '-' "
+            f"(it is a chunk of the Zenoh key oetdm/{{rig}}), not starting with '.' or '-'"
+        )
+    if len(loc) == 1:
+        return f"[{loc[0]}] {err['msg']}"
+    if kind in ("travel_order",):
+        return f"{key} = {value} {err['msg']}"
+    return f"{key}: {err['msg']}"
 
 
 def _resolve_paths(cfg: RigConfig, base: Path) -> RigConfig:

@@ -10,7 +10,7 @@ read the documents (``daemon.requests``, ``devices.config``, ``daemon.scenario_f
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 Loc = Sequence[str | int]
@@ -58,18 +58,19 @@ def schema_at(schema: Mapping[str, Any], loc: Loc) -> Mapping[str, Any]:
     return node
 
 
-def interval(node: Mapping[str, Any]) -> str | None:
-    """The allowed range of a number node as ``[lo, hi]``, ``(lo, hi]``..., or None when unbounded."""
+def interval(node: Mapping[str, Any], show: Callable[[Any], str] = str) -> str | None:
+    """The allowed range of a number node as ``[lo, hi]``, ``(lo, hi]``..., or None when
+    unbounded; ``show`` writes each bound."""
     if "minimum" in node:
-        lo = f"[{node['minimum']}"
+        lo = f"[{show(node['minimum'])}"
     elif "exclusiveMinimum" in node:
-        lo = f"({node['exclusiveMinimum']}"
+        lo = f"({show(node['exclusiveMinimum'])}"
     else:
         lo = None
     if "maximum" in node:
-        hi = f"{node['maximum']}]"
+        hi = f"{show(node['maximum'])}]"
     elif "exclusiveMaximum" in node:
-        hi = f"{node['exclusiveMaximum']})"
+        hi = f"{show(node['exclusiveMaximum'])})"
     else:
         hi = None
     if lo is None and hi is None:
