@@ -447,5 +447,5 @@ def parse_command(
         values = model.model_validate(data)
     except ValidationError as exc:
         schema = model.model_json_schema()
-        raise RequestError([_message(verb, schema, e) for e in exc.errors()]) from None
+        raise RequestError(list(dict.fromkeys(_message(verb, schema, e) for e in exc.errors()))) from None
     return _request(verb, {name: getattr(values, name) for name in type(values).model_fields})

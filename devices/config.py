@@ -256,7 +256,8 @@ def parse_rig_config(data: dict[str, Any], source: str = "<config>", sim: bool |
         model = RigFile.model_validate(data)
     except ValidationError as exc:
         schema = rig_config_schema()
-        raise RigConfigError(source, [_message(schema, e) for e in exc.errors()] + problems) from None
+        found = list(dict.fromkeys(_message(schema, e) for e in exc.errors()))
+        raise RigConfigError(source, found + problems) from None
     if problems:
         raise RigConfigError(source, problems)
     built = {name: _build(cls, name, getattr(model, name), problems) for name, cls in SECTIONS.items()}

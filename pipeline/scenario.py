@@ -1,20 +1,17 @@
-"""The ``oetdm plan`` scenario (DESIGN §5): load, validate, plan, answer.
+"""The ``oetdm plan`` planning problem (DESIGN §5): build, check, plan, answer.
 
-Scenario JSON (sample frame, µm, s)::
-
-    {"map": {"resolution_um": 5.0, "occupancy": "grid.npy" | "grid.png", "disks": [[x, y, r], ...]},
-     "robots": [{"id": "r0", "start": [x, y], "goal": [x, y], "radius": 100.0}, ...],
-     "speed_um_s": 65.0, "working_area": [x0, y0, x1, y1]}
-
-``occupancy`` is relative to the scenario file, row = y, non-zero = blocked; cell
-``(i, j)`` is the square ``[j, j+1) x [i, i+1)`` times the resolution; ``disks`` are
-rasterised into it (a cell is blocked when its square meets the disk). Every problem
-found while loading is collected and raised in one :class:`ScenarioError`, per robot.
+A :class:`Scenario` is the problem in the sample frame (µm, s). The scenario file's JSON
+shape is validated in :mod:`daemon.scenario_file` (a pydantic model: the pipeline imports
+no validation library); this module builds the problem from its values
+(:func:`build_scenario`): it reads the occupancy (``.npy`` or ``.png``, row = y, non-zero
+= blocked; cell ``(i, j)`` is the square ``[j, j+1) x [i, i+1)`` times the resolution),
+rasterises ``disks`` into it (a cell is blocked when its square meets the disk), clips the
+working area to the map and checks every robot's start and goal, all problems in one
+:class:`ScenarioError`, per robot.
 """
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +19,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 from oetdm.pipeline.checker import ObstacleMap, RobotTask, check_plan, segment_square_distance
-from oetdm.pipeline.jsonlimits import JSONDepthError, loads_limited
 from oetdm.pipeline.planning import AgentSpec, GridProblem, PlanResult, plan_paths
 from oetdm.pipeline.planning.prioritized import PlannerOptions
 from oetdm.pipeline.scene import cells_touching_disk
@@ -57,44 +53,29 @@ class Scenario:
         return GridProblem(self.blocked, agents, wa)  # type: ignore[arg-type]
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario file; raises :class:`ScenarioError`."""
-    path = Path(path)
-    try:
-        data = loads_limited(path.read_text())
-    except JSONDepthError as exc:
-        raise ScenarioError(f"scenario {path} is not a usable JSON document: {exc}") from None
-    except FileNotFoundError:
-        raise ScenarioError(f"scenario file not found: {path}") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ScenarioError(f"cannot read scenario {path}: {exc}") from None
-    except json.JSONDecodeError as exc:
-        raise ScenarioError(f"scenario {path} is not valid JSON: {exc}") from None
-    return parse_scenario(data, path.parent)
-
-
-def parse_scenario(data: object, base_dir: Path) -> Scenario:
-    """Validate a decoded scenario whose files are relative to ``base_dir``."""
-    if not isinstance(data, dict):
-        raise ScenarioError("scenario must be a JSON object")
-    m = data.get("map")
-    if not isinstance(m, dict):
-        raise ScenarioError("'map' must be an object with 'resolution_um' and 'occupancy'")
-    res = _positive(m.get("resolution_um"), "map.resolution_um")
-    blocked = _read_occupancy(m.get("occupancy"), base_dir)
-    if "disks" in m:
-        blocked = _rasterise_disks(blocked, m["disks"], res)
-    speed = _positive(data.get("speed_um_s"), "speed_um_s")
+def build_scenario(
+    occupancy: Path,
+    resolution_um: float,
+    robots: tuple[RobotTask, ...],
+    speed_um_s: float,
+    disks: tuple[tuple[float, float, float], ...] = (),
+    working_area: tuple[float, float, float, float] | None = None,
+) -> Scenario:
+    """The problem from validated values (µm, µm/s; ``disks`` as ``(x, y, r)``); raises
+    :class:`ScenarioError` for an unreadable occupancy, a working area off the map, or
+    robots whose start or goal cannot be used."""
+    blocked = read_occupancy(occupancy)
+    if disks:
+        blocked = rasterise_disks(blocked, disks, resolution_um)
     h, w = blocked.shape
-    extent = (0.0, 0.0, w * res, h * res)
+    extent = (0.0, 0.0, w * resolution_um, h * resolution_um)
     area = extent
-    if data.get("working_area") is not None:
-        area = _rect(data["working_area"])
-        area = (max(area[0], 0.0), max(area[1], 0.0), min(area[2], extent[2]), min(area[3], extent[3]))
+    if working_area is not None:
+        x0, y0, x1, y1 = working_area
+        area = (max(x0, 0.0), max(y0, 0.0), min(x1, extent[2]), min(y1, extent[3]))
         if area[2] <= area[0] or area[3] <= area[1]:
             raise ScenarioError("working_area does not overlap the map")
-    robots = _robots(data.get("robots"))
-    scenario = Scenario(blocked, res, robots, speed, area)
+    scenario = Scenario(blocked, resolution_um, robots, speed_um_s, area)
     problems = robot_problems(scenario)
     if problems:
         lines = [f"robot {rid}: {'; '.join(msgs)}" for rid, msgs in problems.items()]
@@ -141,64 +122,8 @@ def _disk_hits_blocked(s: Scenario, x: float, y: float, r: float) -> bool:
     return bool((d < r).any())
 
 
-def _positive(v: object, name: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-        raise ScenarioError(f"{name} must be a positive number, got {v!r}")
-    return float(v)
-
-
-def _point(v: object, name: str) -> tuple[float, float]:
-    if (
-        not isinstance(v, (list, tuple))
-        or len(v) != 2
-        or not all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in v)
-    ):
-        raise ScenarioError(f"{name} must be [x, y] in µm, got {v!r}")
-    return (float(v[0]), float(v[1]))
-
-
-def _rect(v: object) -> tuple[float, float, float, float]:
-    if (
-        not isinstance(v, (list, tuple))
-        or len(v) != 4
-        or not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in v)
-    ):
-        raise ScenarioError(f"working_area must be [x0, y0, x1, y1] in µm, got {v!r}")
-    x0, y0, x1, y1 = (float(c) for c in v)
-    if not (x1 > x0 and y1 > y0):
-        raise ScenarioError(f"working_area must have x1 > x0 and y1 > y0, got {v!r}")
-    return (x0, y0, x1, y1)
-
-
-def _robots(v: object) -> tuple[RobotTask, ...]:
-    if not isinstance(v, list) or not v:
-        raise ScenarioError("'robots' must be a non-empty list")
-    out, seen = [], set()
-    for k, r in enumerate(v):
-        if not isinstance(r, dict):
-            raise ScenarioError(f"robots[{k}] must be an object")
-        rid = r.get("id", k)
-        if not isinstance(rid, (str, int)) or isinstance(rid, bool):
-            raise ScenarioError(f"robots[{k}].id must be a string or integer")
-        rid = str(rid)
-        if rid in seen:
-            raise ScenarioError(f"robot id {rid!r} appears twice")
-        seen.add(rid)
-        out.append(
-            RobotTask(
-                rid,
-                _point(r.get("start"), f"robot {rid}: start"),
-                _point(r.get("goal"), f"robot {rid}: goal"),
-                _positive(r.get("radius"), f"robot {rid}: radius"),
-            )
-        )
-    return tuple(out)
-
-
-def _read_occupancy(name: object, base_dir: Path) -> np.ndarray:
-    if not isinstance(name, str) or not name:
-        raise ScenarioError("map.occupancy must be a file name (.npy or .png)")
-    path = base_dir / name
+def read_occupancy(path: Path) -> np.ndarray:
+    """The blocked cells of an occupancy file (``.npy`` or ``.png``, non-zero = blocked)."""
     if not path.is_file():
         raise ScenarioError(f"occupancy file not found: {path}")
     suffix = path.suffix.lower()
@@ -220,20 +145,11 @@ def _read_occupancy(name: object, base_dir: Path) -> np.ndarray:
     return np.ascontiguousarray(arr != 0)
 
 
-def _rasterise_disks(blocked: np.ndarray, disks: object, res: float) -> np.ndarray:
-    """Block every cell whose square meets one of the disks (µm)."""
-    if not isinstance(disks, list):
-        raise ScenarioError("map.disks must be a list of [x, y, r]")
+def rasterise_disks(blocked: np.ndarray, disks: tuple[tuple[float, float, float], ...], res: float) -> np.ndarray:
+    """Block every cell whose square meets one of the disks ``(x, y, r)`` (µm, r > 0)."""
     out = blocked.copy()
-    for k, d in enumerate(disks):
-        if (
-            not isinstance(d, (list, tuple))
-            or len(d) != 3
-            or not all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in d)
-            or d[2] <= 0
-        ):
-            raise ScenarioError(f"map.disks[{k}] must be [x, y, r] with r > 0, got {d!r}")
-        cells = cells_touching_disk(out.shape, res, (0.0, 0.0), *(float(c) for c in d))
+    for x, y, r in disks:
+        cells = cells_touching_disk(out.shape, res, (0.0, 0.0), x, y, r)
         if cells is not None:
             rows, cols, mask = cells
             out[rows, cols] |= mask

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 from oetdm.daemon.cli import main
 from oetdm.daemon.commands.plan import EXIT_PARTIAL
-from oetdm.pipeline.scenario import check_answer, load_scenario
+from oetdm.daemon.scenario_file import load_scenario
+from oetdm.pipeline.scenario import check_answer
 
 DATA = Path(__file__).parent / "data"
 

@@ -16,7 +16,8 @@ import sys
 from pathlib import Path
 
 from oetdm.daemon.cli import CommandError
-from oetdm.pipeline.scenario import ScenarioError, check_answer, load_scenario, plan_scenario
+from oetdm.daemon.scenario_file import load_scenario
+from oetdm.pipeline.scenario import ScenarioError, check_answer, plan_scenario
 
 EXIT_PARTIAL = 3
 
