@@ -83,7 +83,7 @@ def _distinct_ids(robots: list[RobotSpec]) -> list[RobotSpec]:
 
 
 class ScenarioFile(_Strict):
-    """An ``oetdm plan`` scenario: the map, the robots, their speed (sample frame, µm, s)."""
+    """An oetdm plan scenario: the map, the robots, their speed (sample frame, µm, s)."""
 
     model_config = ConfigDict(title="oetdm plan scenario")
 

@@ -57,13 +57,13 @@ def _default(cls: type, name: str) -> Any:
 
 
 class Section(BaseModel):
-    """Base of the sections: TOML types as written (no ``"9600"`` for 9600), no unknown keys."""
+    """Base of the sections: TOML types as written (no "9600" for 9600), no unknown keys."""
 
     model_config = ConfigDict(strict=True, extra="forbid", allow_inf_nan=False)
 
 
 class RigSection(Section):
-    """``[rig]``: the rig's name, sim mode, the simulated world's seed, the GL choice for the
+    """[rig]: the rig's name, sim mode, the simulated world's seed, the GL choice for the
     simulated projector (``auto``: EGL if it works, else ``$DISPLAY``, else direct hand-over)
     and the simulated stage's link."""
 
@@ -77,7 +77,7 @@ class RigSection(Section):
 
 
 class CameraSection(Section):
-    """``[camera]``: :class:`MMCameraSettings` (times in s, exposure in ms)."""
+    """[camera]: the Micro-Manager camera (times in s, exposure in ms)."""
 
     config_file: str | None = Field(default=None, description="the rig's Micro-Manager .cfg (required unless sim)")
     camera_label: str | None = None
@@ -95,7 +95,7 @@ WindowSide = Annotated[int, Field(ge=1, le=16_384)]
 
 
 class ProjectorSection(Section):
-    """``[projector]``: :class:`ProjectorSettings` (pixels, Hz, s)."""
+    """[projector]: the DMD projector driven as a display (pixels, Hz, s)."""
 
     pattern_shape: list[PatternSide] = Field(
         default=list(_default(ProjectorSettings, "pattern_shape")),
@@ -119,7 +119,7 @@ TravelBound = Annotated[float, Field(ge=-1e6, le=1e6)]
 
 
 class StageSection(Section):
-    """``[stage]``: :class:`ProScanSettings` (µm, µm/s, µm/s², s)."""
+    """[stage]: the Prior ProScan stage controller (µm, µm/s, µm/s², s)."""
 
     url: str | None = Field(default=None, description="the ProScan's serial port (required unless sim)")
     baud: Literal[9600, 19200, 38400, 57600, 115200] = _default(ProScanSettings, "baud")
@@ -144,7 +144,7 @@ class StageSection(Section):
 
 
 class FieldSection(Section):
-    """``[field]``: :class:`U2761ASettings` (Hz, V peak-to-peak, ms); ``enabled = false``
+    """[field]: the Agilent U2761A field generator (Hz, V peak-to-peak, ms); enabled = false
     keeps the section but opens no generator."""
 
     enabled: bool = True
