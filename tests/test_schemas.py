@@ -322,3 +322,29 @@ def test_extra_config_and_scenario_fields_are_refused():
     doc["map"]["origin"] = [0, 0]
     with pytest.raises(ScenarioError, match=re.escape("map: unknown field 'origin'")):
         parse_scenario(doc, DATA)
+
+
+def test_the_config_models_document_the_settings_dataclasses():
+    """The published defaults are the ones applied: every section model has the settings
+    dataclass's fields (plus ``[field] enabled``) with the same defaults."""
+    import dataclasses
+
+    from oetdm.devices import config
+
+    models = {
+        "rig": config.RigSection,
+        "camera": config.CameraSection,
+        "projector": config.ProjectorSection,
+        "stage": config.StageSection,
+        "field": config.FieldSection,
+    }
+    for name, cls in config.SECTIONS.items():
+        model = models[name]
+        fields = {f.name: f.default for f in dataclasses.fields(cls)}
+        assert set(model.model_fields) - {"enabled"} == set(fields), name
+        for key, default in fields.items():
+            documented = model.model_fields[key].default
+            if default is dataclasses.MISSING:  # stage.url: required unless sim
+                assert documented is None, (name, key)
+            else:
+                assert (list(default) if isinstance(default, tuple) else default) == documented, (name, key)
