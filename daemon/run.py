@@ -29,7 +29,6 @@ from oetdm.pipeline.frames import CameraModel
 from oetdm.pipeline.mission import (
     MissionError,
     MissionSettings,
-    PoseTrack,
     StagePlan,
     SwapTask,
     blocked_with_targets,
@@ -46,6 +45,7 @@ from oetdm.pipeline.planning import warm_up
 from oetdm.pipeline.scene import OccupancyGrid, Scene
 from oetdm.pipeline.shapes import CogwheelShape
 from oetdm.pipeline.tracking import TrackingParams, track_robots
+from oetdm.pipeline.trajectory import PoseTrack
 
 log = structlog.get_logger(__name__)
 

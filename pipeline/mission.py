@@ -18,6 +18,7 @@ import numpy as np
 from oetdm.pipeline.checker import ObstacleMap, RobotTask, check_plan
 from oetdm.pipeline.scenario import Scenario, plan_scenario
 from oetdm.pipeline.scene import OccupancyGrid, cells_touching_disk
+from oetdm.pipeline.trajectory import PoseTrack
 
 
 class MissionError(RuntimeError):
@@ -32,37 +33,6 @@ class MissionError(RuntimeError):
 class NoRunIn(MissionError):
     """No clear straight run-in reaches an end point (a pick or a drop), or none keeps the
     robots that run in together apart."""
-
-
-@dataclass(frozen=True)
-class PoseTrack:
-    """A robot's planned motion: rows ``(t s, x µm, y µm, θ rad)``, piecewise linear,
-    held at the last row afterwards. Headings are interpolated along the shortest arc."""
-
-    rows: np.ndarray
-
-    @property
-    def duration_s(self) -> float:
-        return float(self.rows[-1, 0])
-
-    def pose_at(self, t_s: float) -> tuple[float, float, float]:
-        r = self.rows
-        if t_s <= r[0, 0]:
-            return float(r[0, 1]), float(r[0, 2]), float(r[0, 3])
-        if t_s >= r[-1, 0]:
-            return float(r[-1, 1]), float(r[-1, 2]), float(r[-1, 3])
-        k = int(np.searchsorted(r[:, 0], t_s, side="right")) - 1
-        t0, t1 = r[k, 0], r[k + 1, 0]
-        f = 0.0 if t1 <= t0 else (t_s - t0) / (t1 - t0)
-        x = r[k, 1] + f * (r[k + 1, 1] - r[k, 1])
-        y = r[k, 2] + f * (r[k + 1, 2] - r[k, 2])
-        dth = (r[k + 1, 3] - r[k, 3] + math.pi) % (2 * math.pi) - math.pi
-        return float(x), float(y), float(r[k, 3] + f * dth)
-
-    @property
-    def path(self) -> np.ndarray:
-        """Rows ``(t, x, y)`` for the checker."""
-        return self.rows[:, :3]
 
 
 def with_headings(path: np.ndarray, theta0: float, theta1: float, turn_rad_s: float) -> PoseTrack:

@@ -1,11 +1,14 @@
-"""Planner paths as timed robot poses for a pattern scheduler (sample frame: µm, s, rad).
+"""The one trajectory model: a robot's timed poses (sample frame: µm, s, rad).
 
-A :class:`Trajectory` is piecewise linear in position (the plan's rows, unchanged, so the
-checker's verdict holds) with a heading that turns the chamber opening towards the
-direction of travel: the robot turns while it waits before a move when it can, otherwise
-during the first part of the move, never faster than ``max_omega_rad_s``. Turning in
-place does not change the disk a robot covers, so headings never affect collisions. After
-the last move the heading can be turned to face a target (e.g. the sphere to collect).
+A :class:`PoseTrack` holds rows ``(t, x, y, θ)``, piecewise linear, held at the last row
+afterwards; the mission planner builds them and the pattern scheduler steps along them.
+:func:`trajectory_from_path` gives a planner path ``(t, x, y)`` its headings: positions
+stay the plan's (every row of the path is a row of the track, so the checker's verdict
+holds), and the heading turns the chamber opening towards the direction of travel: the
+robot turns while it waits before a move when it can, otherwise during the first part of
+the move, never faster than ``max_omega_rad_s``. Turning in place does not change the disk
+a robot covers, so headings never affect collisions. After the last move the heading can
+be turned to face a target (e.g. the sphere to collect).
 """
 
 from __future__ import annotations
@@ -17,38 +20,44 @@ import numpy as np
 
 
 @dataclass(frozen=True)
-class Trajectory:
-    """Rows ``(t, x, y)`` (s, µm) and heading keyframes ``(t, theta)`` (s, rad)."""
+class PoseTrack:
+    """A robot's planned motion: rows ``(t s, x µm, y µm, θ rad)``, piecewise linear,
+    held at the last row afterwards. Headings are interpolated along the shortest arc."""
 
-    robot_id: str
-    points: np.ndarray
-    headings: np.ndarray
+    rows: np.ndarray
 
     @property
     def duration_s(self) -> float:
-        return float(max(self.points[-1, 0], self.headings[-1, 0]))
+        return float(self.rows[-1, 0])
 
-    def pose_at(self, t: float) -> tuple[float, float, float]:
-        """(x, y, theta) at time t (held before 0 and after the end)."""
-        x = float(np.interp(t, self.points[:, 0], self.points[:, 1]))
-        y = float(np.interp(t, self.points[:, 0], self.points[:, 2]))
-        return x, y, _angle_at(self.headings, t)
+    def pose_at(self, t_s: float) -> tuple[float, float, float]:
+        """(x, y, θ) at time ``t_s`` (held before the first row and after the last)."""
+        r = self.rows
+        if t_s <= r[0, 0]:
+            return float(r[0, 1]), float(r[0, 2]), float(r[0, 3])
+        if t_s >= r[-1, 0]:
+            return float(r[-1, 1]), float(r[-1, 2]), float(r[-1, 3])
+        k = int(np.searchsorted(r[:, 0], t_s, side="right")) - 1
+        t0, t1 = r[k, 0], r[k + 1, 0]
+        f = 0.0 if t1 <= t0 else (t_s - t0) / (t1 - t0)
+        x = r[k, 1] + f * (r[k + 1, 1] - r[k, 1])
+        y = r[k, 2] + f * (r[k + 1, 2] - r[k, 2])
+        return float(x), float(y), float(r[k, 3] + f * _wrap(r[k + 1, 3] - r[k, 3]))
+
+    @property
+    def path(self) -> np.ndarray:
+        """Rows ``(t, x, y)`` for the checker."""
+        return self.rows[:, :3]
 
     def sample(self, dt_s: float) -> np.ndarray:
-        """Rows ``(t, x, y, theta)`` every ``dt_s`` from 0 to the end (inclusive)."""
+        """Rows ``(t, x, y, θ)`` every ``dt_s`` from 0 to the end (inclusive)."""
         if not dt_s > 0:
             raise ValueError("dt_s must be > 0")
         n = int(math.floor(self.duration_s / dt_s + 1e-9)) + 1
-        ts = (
-            np.append(np.arange(n) * dt_s, self.duration_s)
-            if n * dt_s - dt_s < self.duration_s
-            else np.arange(n) * dt_s
-        )
-        return np.array([(t, *self.pose_at(float(t))) for t in np.unique(ts)])
-
-    def sample_at(self, times: np.ndarray) -> np.ndarray:
-        """Rows ``(t, x, y, theta)`` at the given times (s)."""
-        return np.array([(float(t), *self.pose_at(float(t))) for t in np.asarray(times, float)])
+        ts = np.arange(n) * dt_s
+        if ts[-1] < self.duration_s:
+            ts = np.append(ts, self.duration_s)
+        return np.array([(float(t), *self.pose_at(float(t))) for t in ts])
 
 
 def _angle_at(keys: np.ndarray, t: float) -> float:
@@ -69,12 +78,11 @@ def _wrap(a: float) -> float:
 
 
 def trajectory_from_path(
-    robot_id: str,
     points: np.ndarray,
     theta0: float,
     max_omega_rad_s: float = math.pi / 2,
     face: tuple[float, float] | None = None,
-) -> Trajectory:
+) -> PoseTrack:
     """Headings for a planned path ``(t, x, y)`` (s, µm) starting at heading ``theta0``.
 
     ``face``: a point (µm) the chamber opening should face at the end (e.g. the target);
@@ -105,7 +113,11 @@ def trajectory_from_path(
             keys.append((t_end + abs(_wrap(target - theta)) / max_omega_rad_s, theta + _wrap(target - theta)))
     arr = np.array(keys, float)
     arr[:, 0] = np.maximum.accumulate(arr[:, 0])
-    return Trajectory(robot_id, pts, arr)
+    times = np.union1d(pts[:, 0], arr[:, 0])
+    xs = np.interp(times, pts[:, 0], pts[:, 1])
+    ys = np.interp(times, pts[:, 0], pts[:, 2])
+    thetas = [_angle_at(arr, float(t)) for t in times]
+    return PoseTrack(np.column_stack([times, xs, ys, thetas]))
 
 
 def trajectories_from_answer(
@@ -113,11 +125,11 @@ def trajectories_from_answer(
     thetas: dict[str, float] | None = None,
     max_omega_rad_s: float = math.pi / 2,
     faces: dict[str, tuple[float, float]] | None = None,
-) -> dict[str, Trajectory]:
-    """One :class:`Trajectory` per planned robot of an ``oetdm plan`` answer."""
+) -> dict[str, PoseTrack]:
+    """One :class:`PoseTrack` per planned robot of an ``oetdm plan`` answer."""
     thetas = thetas or {}
     faces = faces or {}
     return {
-        rid: trajectory_from_path(rid, np.asarray(p, float), thetas.get(rid, 0.0), max_omega_rad_s, faces.get(rid))
+        rid: trajectory_from_path(np.asarray(p, float), thetas.get(rid, 0.0), max_omega_rad_s, faces.get(rid))
         for rid, p in answer["paths"].items()
     }

@@ -97,7 +97,7 @@ def test_poisson_goals_are_free_apart_and_inside():
 
 def test_trajectory_turns_to_face_travel_and_target():
     pts = np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [12.0, 100.0, 0.0], [22.0, 100.0, 100.0]])
-    tr = trajectory_from_path("a", pts, theta0=math.pi, max_omega_rad_s=2.0, face=(0.0, 100.0))
+    tr = trajectory_from_path(pts, theta0=math.pi, max_omega_rad_s=2.0, face=(0.0, 100.0))
     assert tr.pose_at(1.0)[:2] == (0.0, 0.0)
     assert tr.pose_at(2.0)[2] == pytest.approx(0.0, abs=1e-9)  # turned during the wait
     assert tr.pose_at(7.0) == pytest.approx((50.0, 0.0, 0.0))
@@ -107,3 +107,16 @@ def test_trajectory_turns_to_face_travel_and_target():
     assert samples[0, 0] == 0 and samples[-1, 0] == pytest.approx(tr.duration_s)
     omega = np.abs(np.diff(np.unwrap(samples[:, 3]))) / np.diff(samples[:, 0])
     assert omega.max() <= 2.0 + 1e-6
+
+
+def test_a_trajectory_is_a_pose_track_holding_the_planned_rows():
+    """One trajectory model: the headed path is a PoseTrack (what the mission planner and the
+    scheduler use), and every row of the plan is one of its rows, unchanged."""
+    from oetdm.pipeline.trajectory import PoseTrack
+
+    pts = np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [12.0, 100.0, 0.0], [22.0, 100.0, 100.0]])
+    tr = trajectory_from_path(pts, theta0=math.pi, max_omega_rad_s=2.0)
+    assert isinstance(tr, PoseTrack) and np.all(np.diff(tr.rows[:, 0]) >= 0)
+    for row in pts:
+        assert any(np.array_equal(row, r) for r in tr.path), row
+    assert len(tr.rows) > len(pts)  # the turns add rows of their own

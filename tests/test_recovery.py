@@ -658,7 +658,8 @@ def test_an_empty_chamber_at_the_drop_is_a_lost_target_not_a_release(slipped_um)
     from types import SimpleNamespace
 
     from oetdm.daemon.scheduler import CargoLost
-    from oetdm.pipeline.mission import PoseTrack, StagePlan, SwapTask
+    from oetdm.pipeline.mission import StagePlan, SwapTask
+    from oetdm.pipeline.trajectory import PoseTrack
     from test_cargo import _frame_with_cargo
 
     placements = {0: (-8.0, 5.0), 1: (-6.0, -4.0), 2: (5.0, 6.0)}

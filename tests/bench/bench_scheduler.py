@@ -48,9 +48,10 @@ from oetdm.daemon.logs import configure_logging  # noqa: E402
 from oetdm.daemon.scheduler import PatternScheduler, tune_interpreter_for_ticks  # noqa: E402
 from oetdm.devices.config import load_rig_config  # noqa: E402
 from oetdm.devices.rig import open_rig  # noqa: E402
-from oetdm.pipeline.mission import PoseTrack, StagePlan  # noqa: E402
+from oetdm.pipeline.mission import StagePlan  # noqa: E402
 from oetdm.pipeline.patterns import PatternPainter  # noqa: E402
 from oetdm.pipeline.tracking import TrackingParams, track_robots  # noqa: E402
+from oetdm.pipeline.trajectory import PoseTrack  # noqa: E402
 from oetdm.sim.clock import RealTimeWorld  # noqa: E402
 from oetdm.sim.layout import random_layout  # noqa: E402
 from oetdm.sim.world import World  # noqa: E402
