@@ -231,7 +231,9 @@ def _payload_models(limits: Limits, keys: Mapping[str, ConfigKey]) -> dict[str, 
         list[float], Field(min_length=2, max_length=2), AfterValidator(functools.partial(_inside, limits.area_um))
     ]
     where = f" inside {list(limits.area_um)}" if limits.area_um is not None else ""
-    speed = Field(None, gt=0, le=limits.max_speed_um_s, description="pattern speed, µm/s (default: the rig's)")
+
+    def speed() -> Any:
+        return Field(None, gt=0, le=limits.max_speed_um_s, description="pattern speed, µm/s (default: the rig's)")
 
     settable = _set_model(keys)
 
@@ -245,7 +247,7 @@ def _payload_models(limits: Limits, keys: Mapping[str, ConfigKey]) -> dict[str, 
             __doc__="Start the microsphere swap demo run.",
             robots=(int | None, Field(None, ge=1, le=limits.max_robots, description="robots to use")),
             seed=(int | None, Field(None, ge=0, le=MAX_SEED, description="seed of the simulated layout")),
-            speed_um_s=(float | None, speed),
+            speed_um_s=(float | None, speed()),
         ),
         "harvest": create_model(
             "Harvest",
@@ -273,7 +275,7 @@ def _payload_models(limits: Limits, keys: Mapping[str, ConfigKey]) -> dict[str, 
                     description=f"points [[x, y], ...] µm{where}: the target nearest each is harvested",
                 ),
             ),
-            speed_um_s=(float | None, speed),
+            speed_um_s=(float | None, speed()),
         ),
         "detect": plain("detect", "Detect robots, targets and debris in the current frame."),
         "calibrate": plain("calibrate", "Calibrate the camera to projector mapping."),

@@ -381,11 +381,13 @@ def _resolve_paths(cfg: RigConfig, base: Path) -> RigConfig:
 __all__ = [
     "RigConfig",
     "RigConfigError",
+    "RigFile",
     "RigSettings",
     "check_references",
     "load_rig_config",
     "parse_rig_config",
     "reference_problems",
+    "rig_config_schema",
     "RIG_NAME",
     "SIM_STAGE_URL",
 ]
