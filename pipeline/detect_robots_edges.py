@@ -49,6 +49,9 @@ class EdgeRobotParams:
     search_px: int = 6
     iterations: int = 4
     give_up_score: float = 0.32  # a candidate this poor after two steps is dropped early
+    # ... and one this poor after its first half-resolution step (tuning draws: robots
+    # >= 0.25 there, nine in ten non-robots below 0.21, half below 0.13)
+    first_step_score: float = 0.17
     angle_step_deg: float = 1.0
 
 
@@ -280,8 +283,10 @@ class EdgeRefiner:
         sigma: float,
         band: float,
         size_window: float = 0.1,
+        first_score: float = -1.0,
     ) -> tuple[float, float, float, float, float]:
-        """Pose iterations on one resolution level: ``(x, y, theta, size, score)``."""
+        """Pose iterations on one resolution level: ``(x, y, theta, size, score)``; a
+        first step scoring below ``first_score`` ends them."""
         p = self.p
         tpl = edge_template(self.shape, px, round(size, 2), band, p.angle_step_deg)
         theta, score = 0.0, -1.0
@@ -320,6 +325,8 @@ class EdgeRefiner:
             x, y = nx, ny
             if it >= estimate_size_at and (moved < 0.3 or score < p.give_up_score):
                 break
+            if it == 0 and score < first_score:
+                break
         return x, y, theta, size, score
 
     def refine(self, x: float, y: float, size: float, size_window: float = 0.1) -> EdgeFit:
@@ -339,6 +346,7 @@ class EdgeRefiner:
             0.5 * p.edge_sigma,
             0.5 * p.band_sigma,
             size_window,
+            p.first_step_score,
         )
         x, y = 2 * hx + 0.5, 2 * hy + 0.5
         if score >= p.give_up_score:
