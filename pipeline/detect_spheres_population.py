@@ -7,7 +7,7 @@ of sphere size are irregular and vary in size and contrast. So instead of assumi
 
 1. candidates: local maxima of the magnitude of two zero-mean difference-of-Gaussian
    responses at the sphere's apparent radius R (core against ring, ring against
-   surround; the widest Gaussian at half resolution), above the frame's own robust
+   surround; at half resolution, the widest at quarter), above the frame's own robust
    level (median + ``k_mad`` x 1.48 MAD); robot bodies excluded;
 2. each candidate's centre of point symmetry within 4 px (peak of the self-convolution
    of its windowed patch: the same for bright and dark, ring and disc), then its radial
@@ -77,6 +77,8 @@ class PopulationSphereParams:
     asym_factor: float = 2.0  # departure from radial symmetry at most this x the population's median
     asym_slack: float = 0.01  # ... plus this (x amplitude)
     max_centre_shift: float = 3.5  # px: symmetry centre at most this far from the peak
+    pair_range: tuple[float, float] = (1.6, 2.6)  # R: peaks of a touching pair this far apart
+    pair_elongation: float = 2.0  # axis ratio of variances of one peak taken for a pair
     halo_min: float = 0.1  # a lens halo: beyond 1.8 R, this x the main lobe on the other side
     point_peak: float = 1.15  # centre / inner-annulus depth above which a dark template is a speck
 
@@ -110,24 +112,32 @@ def pixel_noise(norm: np.ndarray) -> float:
 
 
 def candidate_peaks(norm: np.ndarray, radius_px: float, p: PopulationSphereParams) -> tuple[np.ndarray, np.ndarray]:
-    """Integer ``(x, y)`` of local maxima of the centre-surround response energy (the
-    widest Gaussian, 1.8 R, taken at half resolution: it is smooth there)."""
+    """Integer ``(x, y)`` (camera px) of local maxima of the centre-surround response
+    energy, computed at half resolution (the Gaussians are 0.45-1.8 R wide, smooth there;
+    the symmetry centre refines each to sub-pixel at full resolution)."""
     h, w = norm.shape
-    b1 = cv2.GaussianBlur(norm, (0, 0), 0.45 * radius_px)
-    b2 = cv2.GaussianBlur(norm, (0, 0), 0.9 * radius_px)
     half = cv2.resize(norm, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
-    b3 = cv2.resize(cv2.GaussianBlur(half, (0, 0), 0.9 * radius_px), (w, h), interpolation=cv2.INTER_LINEAR)
+    quarter = cv2.resize(half, (w // 4, h // 4), interpolation=cv2.INTER_AREA)
+
+    def blur(img: np.ndarray, sigma_full: float, factor: int) -> np.ndarray:
+        # the area average of ``factor`` px already blurs by about (factor² - 1) / 12 px²
+        s = math.sqrt(max(sigma_full**2 - (factor**2 - 1) / 12, 0.25)) / factor
+        return cv2.GaussianBlur(img, (0, 0), s)
+
+    b1 = blur(half, 0.45 * radius_px, 2)
+    b2 = blur(half, 0.9 * radius_px, 2)
+    b3 = cv2.resize(blur(quarter, 1.8 * radius_px, 4), (w // 2, h // 2), interpolation=cv2.INTER_LINEAR)
     energy = cv2.magnitude(b1 - b2, b2 - b3)
-    sub = energy[::4, ::4]
+    sub = energy[::2, ::2]
     med = float(np.median(sub))
     level = med + p.k_mad * 1.4826 * float(np.median(np.abs(sub - med)))
-    k = np.ones((2 * int(radius_px) + 1,) * 2, np.uint8)
+    k = np.ones((2 * round(0.5 * radius_px) + 1,) * 2, np.uint8)
     peaks = ((energy >= cv2.dilate(energy, k)) & (energy > level)).astype(np.uint8)
     pts = cv2.findNonZero(peaks)
     if pts is None:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     pts = pts.reshape(-1, 2).astype(np.int64)
-    return pts[:, 0], pts[:, 1]
+    return np.minimum(2 * pts[:, 0], w - 1), np.minimum(2 * pts[:, 1], h - 1)
 
 
 def _parabola(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -192,12 +202,21 @@ def radial_profiles(norm: np.ndarray, x: np.ndarray, y: np.ndarray, radius_px: f
     ix, iy = np.round(x).astype(np.int64), np.round(y).astype(np.int64)
     ok = (ix >= half) & (iy >= half) & (ix < w - half) & (iy < h - half)
     x, y, ix, iy = x[ok], y[ok], ix[ok], iy[ok]
+    oy, ox = np.mgrid[-half : half + 1, -half : half + 1]
+    patches = norm[iy[:, None] + oy.ravel()[None], ix[:, None] + ox.ravel()[None]]
+    return _patch_profiles(patches, x, y, radius_px, half)
+
+
+def _patch_profiles(patches: np.ndarray, x: np.ndarray, y: np.ndarray, radius_px: float, half: int) -> Profiles:
+    """Profiles of ``(2 half + 1)²`` patches (n x P) centred on the pixels nearest ``(x, y)``."""
+    ix, iy = np.round(x).astype(np.int64), np.round(y).astype(np.int64)
     q = SUBPIXEL
     cls = np.clip(((y - iy + 0.5) * q).astype(int), 0, q - 1) * q + np.clip(((x - ix + 0.5) * q).astype(int), 0, q - 1)
     mats, bins, counts = _bin_matrices(float(radius_px), half)
-    oy, ox = np.mgrid[-half : half + 1, -half : half + 1]
-    patches = norm[iy[:, None] + oy.ravel()[None], ix[:, None] + ox.ravel()[None]]
-    prof = np.einsum("np,nbp->nb", patches, mats[cls], optimize=True)
+    prof = np.empty((len(x), N_BINS), np.float32)
+    for k in np.unique(cls):  # one matrix product per sub-pixel class
+        sel = cls == k
+        prof[sel] = patches[sel] @ mats[k].T
     inner_bin = int(np.searchsorted(EDGES, 1.8) - 1)
     b = bins[cls]
     model = np.take_along_axis(np.pad(prof, ((0, 0), (0, 1))), b, axis=1)
@@ -205,6 +224,87 @@ def radial_profiles(norm: np.ndarray, x: np.ndarray, y: np.ndarray, radius_px: f
     asym = np.sqrt(((patches - model) ** 2 * inner).sum(axis=1) / np.maximum(inner.sum(axis=1), 1))
     prof = prof - prof[:, -1:]
     return Profiles(x, y, prof[:, :-1], asym, counts.mean(axis=0)[:-1])
+
+
+def neighbour_free_profiles(
+    norm: np.ndarray, x: np.ndarray, y: np.ndarray, nx: np.ndarray, ny: np.ndarray, tpl: np.ndarray, radius_px: float
+) -> Profiles:
+    """Radial profiles about ``(x, y)`` of spheres touching a neighbour at ``(nx, ny)``
+    (px): the neighbour's image — the population template ``tpl`` about its centre — is
+    subtracted from the patch first, so its ring does not enter the profile."""
+    half = int(math.ceil(EDGES[-1] * radius_px))
+    h, w = norm.shape
+    ix, iy = np.round(x).astype(np.int64), np.round(y).astype(np.int64)
+    ok = (ix >= half) & (iy >= half) & (ix < w - half) & (iy < h - half)
+    x, y, ix, iy, nx, ny = x[ok], y[ok], ix[ok], iy[ok], nx[ok], ny[ok]
+    oy, ox = np.mgrid[-half : half + 1, -half : half + 1]
+    px = ix[:, None] + ox.ravel()[None]
+    py = iy[:, None] + oy.ravel()[None]
+    r = np.hypot(px - nx[:, None], py - ny[:, None]) / radius_px
+    neighbour = np.interp(r, BIN_CENTRES, tpl, right=0.0).astype(np.float32)
+    return _patch_profiles(norm[py, px] - neighbour, x, y, radius_px, half)
+
+
+def touching_pairs(
+    norm: np.ndarray,
+    xs: np.ndarray,
+    ys: np.ndarray,
+    sx: np.ndarray,
+    sy: np.ndarray,
+    radius_px: float,
+    p: PopulationSphereParams,
+) -> tuple[np.ndarray, ...]:
+    """Sphere centres of touching pairs among candidate peaks ``(xs, ys)`` with symmetry
+    centres ``(sx, sy)``. A pair is point-symmetric about its midpoint, so a symmetry
+    centre may sit there: two peaks ``pair_range`` R apart, or one peak whose contrast
+    about its symmetry centre is elongated (second moments within 2.5 R, axis ratio of
+    variances above ``pair_elongation``: two touching discs give 5, one gives 1), is a
+    pair hypothesis with the spheres one R either side of the midpoint along the peaks'
+    line or the long axis. Returns ``x, y, ux, uy, gap`` (towards the neighbour, centre
+    distance, px), two entries per hypothesis."""
+    from scipy.spatial import cKDTree
+
+    out: list[list[float]] = []
+
+    def add(mid: np.ndarray, u: np.ndarray) -> None:
+        a, b = mid - radius_px * u, mid + radius_px * u
+        out.append([a[0], a[1], u[0], u[1], 2 * radius_px])
+        out.append([b[0], b[1], -u[0], -u[1], 2 * radius_px])
+
+    pts = np.stack([xs, ys], 1).astype(np.float64)
+    single = np.ones(len(xs), bool)
+    if len(xs) >= 2:
+        pairs = cKDTree(pts).query_pairs(p.pair_range[1] * radius_px, output_type="ndarray")
+        d = np.hypot(*(pts[pairs[:, 1]] - pts[pairs[:, 0]]).T) if len(pairs) else np.zeros(0)
+        for i, j in pairs[d >= p.pair_range[0] * radius_px]:
+            u = (pts[j] - pts[i]) / np.hypot(*(pts[j] - pts[i]))
+            ci, cj = np.array([sx[i], sy[i]]), np.array([sx[j], sy[j]])
+            mid = 0.5 * (ci + cj) if np.hypot(*(cj - ci)) < radius_px else 0.5 * (pts[i] + pts[j])
+            add(mid, u)
+            single[i] = single[j] = False
+    # one elongated peak
+    h = int(math.ceil(2.5 * radius_px))
+    hh, ww = norm.shape
+    cx, cy = np.round(sx).astype(np.int64), np.round(sy).astype(np.int64)
+    k = np.nonzero(single & (cx >= h) & (cy >= h) & (cx < ww - h) & (cy < hh - h))[0]
+    if len(k):
+        oy, ox = np.mgrid[-h : h + 1, -h : h + 1]
+        disc = (np.hypot(ox, oy) <= 2.5 * radius_px).ravel()
+        rim = (np.hypot(ox, oy) > h - 1).ravel()
+        patches = norm[cy[k, None] + oy.ravel()[None], cx[k, None] + ox.ravel()[None]]
+        wts = np.abs(patches - np.median(patches[:, rim], axis=1, keepdims=True)) * disc[None]
+        dx = ox.ravel()[None] - (sx[k] - cx[k])[:, None]
+        dy = oy.ravel()[None] - (sy[k] - cy[k])[:, None]
+        m0 = np.maximum(wts.sum(axis=1), 1e-9)
+        cxx, cyy, cxy = (wts * dx * dx).sum(1) / m0, (wts * dy * dy).sum(1) / m0, (wts * dx * dy).sum(1) / m0
+        tr, det = cxx + cyy, cxx * cyy - cxy**2
+        disc_ = np.sqrt(np.maximum(0.25 * tr * tr - det, 0.0))
+        l1, l2 = 0.5 * tr + disc_, np.maximum(0.5 * tr - disc_, 1e-9)
+        ang = 0.5 * np.arctan2(2 * cxy, cxx - cyy)
+        for n in np.nonzero(l1 / l2 > p.pair_elongation)[0]:
+            add(np.array([sx[k[n]], sy[k[n]]]), np.array([math.cos(ang[n]), math.sin(ang[n])]))
+    a = np.array(out, np.float64).reshape(-1, 5)
+    return tuple(a[:, j] for j in range(5))
 
 
 BIN_CENTRES = 0.5 * (np.array(EDGES[:-2]) + np.array(EDGES[1:-1]))  # R, the profile's bins
@@ -432,10 +532,36 @@ def find_population_spheres(
     sel = pr.take(ok)
     chi2 = chi2[ok]
     kept = _apart(sel, chi2, seed_xy, 1.5 * radius_px)
-    return [
+    out = [
         Target(float(sel.x[i]), float(sel.y[i]), radius_px, score=float(1.0 / (1.0 + chi2[i] / p.max_chi2)))
         for i in kept
     ]
+    # touching pairs: each sphere's profile with its neighbour's image (the template)
+    # subtracted, held to the same tests as every other candidate
+    px_, py_, ux, uy, gap = touching_pairs(norm, xs, ys, x, y, radius_px, p)
+    if len(px_):
+        mp = neighbour_free_profiles(norm, px_, py_, px_ + gap * ux, py_ + gap * uy, tpl, radius_px)
+        both = Profiles(
+            np.concatenate([pr.x, mp.x]),
+            np.concatenate([pr.y, mp.y]),
+            np.concatenate([pr.prof, mp.prof]),
+            np.concatenate([pr.asym, mp.asym]),
+            pr.counts,
+        )
+        core2 = np.concatenate([core, np.zeros(len(mp.x), bool)])
+        ok2, chi2b = template_match(both, tpl, noise, radius_px, p)
+        ok2 &= round_as_population(both, core2, noise, p)
+        ok2 &= alike_as_population(both, tpl, core2, noise, radius_px, p)
+        ok2 &= screen(both, noise, p)
+        tail = np.arange(len(both.x)) >= len(pr.x)
+        sel2 = both.take(ok2 & tail)
+        chi2b = chi2b[ok2 & tail]
+        known = np.concatenate([seed_xy, np.array([[t.x, t.y] for t in out]).reshape(-1, 2)])
+        for i in _apart(sel2, chi2b, known, 1.5 * radius_px):
+            out.append(
+                Target(float(sel2.x[i]), float(sel2.y[i]), radius_px, score=float(1.0 / (1.0 + chi2b[i] / p.max_chi2)))
+            )
+    return out
 
 
 __all__ = [

@@ -88,3 +88,24 @@ def sphere_hits(scene, truth, gate: float = 3.1) -> tuple[int, int, int]:
             used.add(int(np.argmin(d)))
             tp += 1
     return tp, len(scene.targets) - tp, len(tru) - tp
+
+
+def pairs_scene(seed: int = 11) -> tuple[dict, World]:
+    """Touching sphere pairs (centres 10.2 µm apart, at 0°, 35°, 90° and 140°) among
+    eight free spheres, a robot and two debris blobs far from them; truth and world
+    (render in any look)."""
+    rng = np.random.default_rng(seed)
+    spheres = [um(x, y) for x, y in [(300, 300), (700, 350), (1200, 300), (1700, 400), (300, 1700), (800, 1800)]]
+    spheres += [um(1300, 1750), (um(1800, 1700))]
+    for (x, y), a in zip([(500, 1000), (900, 1000), (1300, 1000), (1700, 1000)], (0.0, 35.0, 90.0, 140.0)):
+        c = um(x, y)
+        d = (5.1 * math.cos(math.radians(a)), 5.1 * math.sin(math.radians(a)))
+        spheres += [(c[0] - d[0], c[1] - d[1]), (c[0] + d[0], c[1] + d[1])]
+    debris = [
+        DebrisShape(blob_polygon(rng, um(1000, 1500), 30.0), "blob", 0.7),
+        DebrisShape(blob_polygon(rng, um(400, 600), 25.0), "blob", 0.6),
+    ]
+    layout = Layout(robots=[(*um(1000, 600), 0.3)], spheres=spheres, debris=debris, stage_offset_um=OFFSET_UM)
+    world = World(layout, seed=seed)
+    _, truth = Renderer(world, seed).render_with_truth(world)
+    return truth, world

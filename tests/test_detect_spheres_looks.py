@@ -4,6 +4,7 @@ the population search (``pipeline.detect_spheres_population``) learns the frame'
 sphere profile and finds them. Each look is taken from a tuning draw
 (``random_appearance`` seeds 8000-8015 of ``tests/bench/eval_detect.py``)."""
 
+import math
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -12,7 +13,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from detect_scenes import hard_scene, sphere_hits  # noqa: E402
+from detect_scenes import hard_scene, pairs_scene, sphere_hits  # noqa: E402
 from oetdm.pipeline.detect import DetectionParams, detect  # noqa: E402
 from oetdm.pipeline.detect_spheres_population import (
     PopulationSphereParams,  # noqa: E402
@@ -85,3 +86,19 @@ def test_a_blurred_speck_is_point_like_and_a_sphere_is_not():
         ]
     )
     assert point_like(prof, p).tolist() == [True, True, False, False]
+
+
+@pytest.mark.parametrize("name", sorted(LOOKS))
+def test_touching_pairs_are_found_in_a_weak_look(name):
+    """Four touching pairs among eight free spheres, in the looks of tuning draws 8000
+    and 8010 (both missed their pairs there): each sphere of a pair is found once its
+    neighbour's image, the learned population template, is subtracted. The detector
+    before this found none of the eight."""
+    truth, world = pairs_scene()
+    frame = Renderer(world, 11, LOOKS[name].render_params()).render(world)
+    scene = detect(frame)
+    pair_truth = truth["targets"][8:]
+    found = [any(math.hypot(t.x - s["x"], t.y - s["y"]) < 3.1 for t in scene.targets) for s in pair_truth]
+    assert sum(found) >= 7, found
+    tp, fp, fn = sphere_hits(scene, truth)
+    assert fp == 0 and tp >= 15, (tp, fp, fn)
