@@ -64,11 +64,13 @@ def main() -> int:
         detect(frame, params)
         t = timed(lambda params=params: detect(frame, params), args.repeats)
         rows.append((f"  the same, robot_sources={src!r}", t, None))
+    # the population search runs on every frame (the profile search only when fewer
+    # than 3 spheres are found, never on this frame): its cost is this row's difference
     base = DetectionParams()
-    no_profile = replace(base, spheres=replace(base.spheres, profile=replace(base.spheres.profile, enabled=False)))
-    detect(frame, no_profile)
-    t = timed(lambda: detect(frame, no_profile), args.repeats)
-    rows.append(("  the same, without the sphere profile search", t, None))
+    no_pop = replace(base, spheres=replace(base.spheres, population=replace(base.spheres.population, enabled=False)))
+    detect(frame, no_pop)
+    t = timed(lambda: detect(frame, no_pop), args.repeats)
+    rows.append(("  the same, without the sphere population search", t, None))
     prev = [Robot(r["x"], r["y"], r["radius"], r["theta"], id=r["id"]) for r in truth["robots"]]
     world.rob_xy += np.array([5.0, -3.0])
     world.rob_theta += 0.03
