@@ -23,5 +23,7 @@ def _kernels():
 def test_every_planning_kernel_releases_the_gil():
     kernels = dict(_kernels())
     assert len(kernels) >= 10, sorted(kernels)  # the search, the clearance tests, the heap...
-    holding = sorted(name for name, k in kernels.items() if not k.targetoptions.get("nogil"))
+    # the search's clock (object mode: it takes the GIL for a moment every 64 expansions)
+    clock = {"oetdm.pipeline.planning.sipp._now"}
+    holding = sorted(name for name, k in kernels.items() if not k.targetoptions.get("nogil") and name not in clock)
     assert not holding, holding

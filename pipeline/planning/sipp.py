@@ -42,7 +42,7 @@ BUDGET = 4
 LOS_CACHE_BITS = 16
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True)  # takes the GIL for the clock (object mode), called every 64 expansions
 def _now():
     with nb.objmode(t="float64"):
         t = time.perf_counter()
