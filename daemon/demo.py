@@ -22,6 +22,7 @@ from typing import Any
 import anyio
 import numpy as np
 from oetdm.daemon.bus import Bus, BusConfig, BusError
+from oetdm.daemon.engine import RunEngine
 from oetdm.daemon.recorder import Recorder, machine_to_recording
 from oetdm.daemon.run import RunReport, RunSettings, SwapRun
 from oetdm.daemon.state import State, StateMachine
@@ -98,11 +99,11 @@ async def run_demo(opts: DemoOptions) -> dict:
             try:
                 bus, port = await _open_bus(opts.zenoh_port, machine)
                 async with bus:
-                    run = SwapRun(rig, machine, settings, recorder=recorder)
+                    run = RunEngine(rig, machine, settings, recorder=recorder)
                     _serve_commands(bus, run, machine)
                     async with anyio.create_task_group() as tg:
                         await tg.start(bus.serve)
-                        report = await run.run()
+                        report = await run.run(SwapRun(run))
                         tg.cancel_scope.cancel()
             finally:
                 physics.stop()
@@ -113,7 +114,7 @@ async def run_demo(opts: DemoOptions) -> dict:
     )
 
 
-def _serve_commands(bus: Bus, run: SwapRun, machine: StateMachine) -> None:
+def _serve_commands(bus: Bus, run: RunEngine, machine: StateMachine) -> None:
     """Status, pause, resume and abort over Zenoh while the demo runs."""
 
     async def status(_req):

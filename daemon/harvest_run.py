@@ -15,10 +15,9 @@ import time
 
 import anyio
 import structlog
-from oetdm.daemon.run import RunSettings, SwapRun, _match_robots, _match_robots_px
-from oetdm.daemon.state import State, StateMachine
-from oetdm.devices.rig import Rig
-from oetdm.pipeline.calibration import Calibration
+from oetdm.daemon.engine import RunEngine
+from oetdm.daemon.stages import Stages, _match_robots, _match_robots_px
+from oetdm.daemon.state import State
 from oetdm.pipeline.harvest_rounds import (
     HarvestItem,
     assign_round,
@@ -29,51 +28,48 @@ from oetdm.pipeline.harvest_rounds import (
     next_round,
     targets_near,
 )
-from oetdm.pipeline.mission import MissionError, NoRunIn, SwapTask, working_area_from_calibration
+from oetdm.pipeline.mission import MissionError, NoRunIn, SwapTask
 from oetdm.pipeline.patterns import PatternPainter
 from oetdm.pipeline.scene import OccupancyGrid, Scene
 
 log = structlog.get_logger(__name__)
 
 
-class HarvestRun(SwapRun):
-    """Targets to depots. ``depots_um``: sample-frame points (µm); ``target_ids``: the
-    ids of the targets to bring (as the run's own detection numbers them), or ``near_um``:
-    points (µm) whose nearest targets, within ``pick_within_um``, to bring; neither: every
-    target a robot can reach."""
+class HarvestRun:
+    """Targets to depots, a plan for ``engine``: ``await engine.run(HarvestRun(engine, depots))``.
+    ``depots_um``: sample-frame points (µm); ``target_ids``: the ids of the targets to
+    bring (as the run's own detection numbers them), or ``near_um``: points (µm) whose
+    nearest targets, within ``pick_within_um``, to bring; neither: every target a robot
+    can reach. Each round's stages run on :class:`~oetdm.daemon.stages.Stages`, as a swap's do."""
 
-    hold_others = True  # targets waiting and targets delivered stay caged while robots pass
     retries = 2  # times a target that did not arrive is collected again
     pick_within_um = 25.0  # how far from a ``near`` point its target may have drifted
 
     def __init__(
         self,
-        rig: Rig,
-        machine: StateMachine,
+        engine: RunEngine,
         depots_um: list[tuple[float, float]],
         target_ids: list[int] | None = None,
-        settings: RunSettings = RunSettings(),
-        recorder=None,
-        calibration: Calibration | None = None,
         near_um: list[tuple[float, float]] | None = None,
     ):
-        super().__init__(rig, machine, settings, recorder, calibration)
         if not depots_um:
             raise ValueError("harvest: at least one depot is needed")
-        self.depots = [(float(x), float(y)) for x, y in depots_um]
         if target_ids is not None and near_um is not None:
             raise ValueError("harvest: give target ids or points near the targets, not both")
+        self.engine = engine
+        self.settings = engine.settings
+        self.report = engine.report
+        # targets waiting and targets delivered stay caged while robots pass
+        self.stages = Stages(engine, hold_others=True)
+        self.depots = [(float(x), float(y)) for x, y in depots_um]
         self.target_ids = None if target_ids is None else list(target_ids)
         self.near_um = None if near_um is None else [(float(x), float(y)) for x, y in near_um]
+        self._robot_ids: list[int] = []  # the robots of the harvest, by id (set as it starts)
 
     async def work(self, scene: Scene, sample: Scene, occ: OccupancyGrid, painter: PatternPainter) -> None:
         s = self.settings
         radius = s.robot_shape.outer_radius
-        assert self.calibration is not None  # run() calibrates (or was given one) before the work
-        self.area = working_area_from_calibration(
-            self.calibration.dmd_to_camera, painter.dmd_shape, self.camera_model, s.working_margin_um
-        )
-        x0, y0, x1, y1 = self.area
+        x0, y0, x1, y1 = self.stages.place(painter)
         outside = [
             d for d in self.depots if not (x0 + radius <= d[0] <= x1 - radius and y0 + radius <= d[1] <= y1 - radius)
         ]
@@ -95,7 +91,7 @@ class HarvestRun(SwapRun):
         if unknown:
             raise MissionError(f"harvest: no target with id {unknown} in this detection (ids 0–{len(targets) - 1})")
         order = list(targets)
-        reachable = {order[i] for i in self._reachable([targets[k] for k in order], occ)}
+        reachable = {order[i] for i in self.stages.reachable([targets[k] for k in order], occ)}
         at_depot = {i for i in wanted if min(math.dist(targets[i], d) for d in self.depots) < 2 * radius}
         self.report.skipped = [{"target": i, "why": "already at a depot"} for i in sorted(at_depot)] + [
             {
@@ -115,34 +111,34 @@ class HarvestRun(SwapRun):
         robots_px = [r for r in scene.robots if not r.cut_by_border]
         self._robot_ids = sorted(poses)
         delivered: list[SwapTask] = []
-        self.machine.update_progress(
+        self.engine.machine.update_progress(
             "harvest planned", targets=len(queue), delivered=0, skipped=len(self.report.skipped)
         )
         n = 0
         tries: dict[int, int] = {}
         while queue:
-            self._check_abort("harvest, between rounds")
+            self.engine.check_abort("harvest, between rounds")
             if n > 0:
-                self.machine.transition(State.PLANNING, f"round {n + 1}")
+                self.engine.machine.transition(State.PLANNING, f"round {n + 1}")
             t0 = time.perf_counter()
             refused: list[tuple[float, float]] = []  # release points with no clear run-in
             for attempt in range(3):
                 tasks = self._round(queue, poses, targets, occ, refused)
                 self.report.tasks = tasks
                 moved = {t.target for t in tasks}
-                self.others = [(x, y, s.target_radius_um) for i, (x, y) in targets.items() if i not in moved]
+                self.stages.others = [(x, y, s.target_radius_um) for i, (x, y) in targets.items() if i not in moved]
                 try:
-                    stages = await anyio.to_thread.run_sync(self._plan_from, poses, occ, "collect")
+                    stages = await anyio.to_thread.run_sync(self.stages.plan_from, poses, occ, "collect")
                     break
                 except NoRunIn as exc:
                     if attempt == 2:
                         raise
                     log.warning("harvest: release points refused, choosing others", error=str(exc))
                     refused += [t.drop for t in tasks]
-            self._check_abort("planning")
+            self.engine.check_abort("planning")
             self.report.plan_s = round((self.report.plan_s or 0.0) + time.perf_counter() - t0, 3)
-            await self.execute(stages, [poses[k] for k in sorted(poses)], robots_px, look_first=(n == 0))
-            self._check_abort("harvest")
+            await self.stages.execute(stages, [poses[k] for k in sorted(poses)], robots_px, look_first=(n == 0))
+            self.engine.check_abort("harvest")
             n += 1
             # Look: robots where they stand, and did every target of the round arrive?
             depot_of = {it.target: it.depot for it in queue}
@@ -186,7 +182,7 @@ class HarvestRun(SwapRun):
                     }
                 )
             queue = again + queue
-            self.machine.update_progress("round done", round=n, delivered=len(delivered), left=len(queue))
+            self.engine.machine.update_progress("round done", round=n, delivered=len(delivered), left=len(queue))
             log.info("harvest round done", round=n, delivered=len(delivered), left=len(queue))
         self.report.tasks = delivered
         self.report.rounds = n
@@ -225,7 +221,13 @@ class HarvestRun(SwapRun):
         for depot in sorted({it.depot for it in items}):
             mine = [t for t in pairs if next(it.depot for it in items if it.target == t.target) == depot]
             slots = depot_slots(
-                self.depots[depot], len(mine), clear + [(x, y, apart) for x, y in taken], occ, self.area, radius, apart
+                self.depots[depot],
+                len(mine),
+                clear + [(x, y, apart) for x, y in taken],
+                occ,
+                self.stages.working_area,
+                radius,
+                apart,
             )
             # nearest slot to each pick, one each
             for t in sorted(mine, key=lambda t: math.dist(t.pick, self.depots[depot])):
@@ -237,11 +239,16 @@ class HarvestRun(SwapRun):
 
     async def _look(self):
         """After a round: robots caught where they stand, and the targets as seen now."""
-        scene, sample, _ = await self.detect_again()
-        assert self.scheduler is not None
+        scene, sample, _ = await self.engine.detect_again()
+        scheduler = self.engine.scheduler
+        assert scheduler is not None
         ids = self._robot_ids
-        found = _match_robots(sample, self.scheduler.last_poses, ids)  # where the traps are now
+        found = _match_robots(sample, scheduler.last_poses, ids)  # where the traps are now
         if found is None:
             raise MissionError("harvest: a robot was not found again between rounds")
-        self.scheduler.last_poses = [found[k] for k in ids]
-        return found, [(t.x, t.y) for t in sample.targets], _match_robots_px(scene, self.camera_model, found)
+        scheduler.last_poses = [found[k] for k in ids]
+        return found, [(t.x, t.y) for t in sample.targets], _match_robots_px(scene, self.engine.camera_model, found)
+
+    def score(self, final: Scene) -> None:
+        """The delivered targets at their release points, or each one not delivered explained."""
+        self.stages.score(final)

@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 import structlog
 from oetdm.daemon.bus import Bus, BusConfig
+from oetdm.daemon.engine import Plan, RunEngine
 from oetdm.daemon.harvest_run import HarvestRun
 from oetdm.daemon.heap import freeze_startup_objects, trim_heap
 from oetdm.daemon.outcomes import Outcome
@@ -74,7 +75,7 @@ class RigService:
         self.rig: Rig | None = None
         self.bus: Bus | None = None
         self.calibration: Calibration | None = None
-        self.run: SwapRun | None = None
+        self.run: RunEngine | None = None
         self.run_settings = options.run
         self.reports: list[dict] = []
         self._work: anyio.abc.TaskGroup | None = None
@@ -279,7 +280,7 @@ class RigService:
         self._start(self._calibrate, run)
         return {"started": "calibration", "run_id": run.run_id}
 
-    async def _calibrate(self, run: SwapRun) -> None:
+    async def _calibrate(self, run: RunEngine) -> None:
         try:
             self.calibration = await run.calibrate()
             if self.options.calibration_file is not None:
@@ -296,7 +297,7 @@ class RigService:
         if req.speed_um_s is not None:
             settings = dataclasses.replace(settings, speed_um_s=float(req.speed_um_s))
         run = self._new_run(settings)
-        self._start(self._execute, run, "swap")
+        self._start(self._execute, run, SwapRun(run), "swap")
         return {"started": "swap", "run_id": run.run_id}
 
     async def cmd_harvest(self, req) -> dict:
@@ -304,33 +305,30 @@ class RigService:
         settings = self.run_settings
         if req.speed_um_s is not None:
             settings = dataclasses.replace(settings, speed_um_s=float(req.speed_um_s))
-        assert self.rig is not None
-        self.run = HarvestRun(
-            self.rig,
-            self.machine,
+        run = self._new_run(settings)
+        harvest = HarvestRun(
+            run,
             list(req.depots),
             None if req.targets is None else list(req.targets),
-            settings,
-            calibration=self.calibration,
             near_um=None if req.near is None else list(req.near),
         )
-        self._start(self._execute, self.run, "harvest")
-        return {"started": "harvest", "run_id": self.run.run_id}
+        self._start(self._execute, run, harvest, "harvest")
+        return {"started": "harvest", "run_id": run.run_id}
 
-    async def _execute(self, run: SwapRun, kind: str) -> None:
+    async def _execute(self, run: RunEngine, plan: Plan, kind: str) -> None:
         """Run a task (swap or harvest) with its recording and its run-index entry. Whatever
         goes wrong outside the run itself (the recording cannot be opened: a full disk, a
         missing directory) holds the rig with the reason; it is never the work task's
         failure, which would count towards the supervisor giving up."""
         try:
-            await self._execute_recorded(run, kind)
+            await self._execute_recorded(run, plan, kind)
         except Exception as exc:
             log.exception("task could not be carried out", kind=kind, run_id=run.run_id)
             self.machine.fault(f"{kind}: {type(exc).__name__}: {exc}", "run")
         finally:
             run.finished.set()
 
-    async def _execute_recorded(self, run: SwapRun, kind: str) -> None:
+    async def _execute_recorded(self, run: RunEngine, plan: Plan, kind: str) -> None:
         from oetdm.daemon.run_index import config_digest
 
         path = self.options.record_dir / f"run_{run.run_id}.rrd"
@@ -362,7 +360,7 @@ class RigService:
                     "closed_loop": run.settings.closed_loop,
                 }
             )
-            report = await run.run()
+            report = await run.run(plan)
             if run.calibration is not None:
                 self.calibration = run.calibration
             self.reports.append(
@@ -558,9 +556,9 @@ class RigService:
             }
         }
 
-    def _new_run(self, settings: RunSettings | None = None) -> SwapRun:
+    def _new_run(self, settings: RunSettings | None = None) -> RunEngine:
         assert self.rig is not None
-        self.run = SwapRun(self.rig, self.machine, settings or self.run_settings, calibration=self.calibration)
+        self.run = RunEngine(self.rig, self.machine, settings or self.run_settings, calibration=self.calibration)
         return self.run
 
     def _scheduler(self):

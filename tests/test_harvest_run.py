@@ -13,9 +13,11 @@ import time
 import anyio
 import numpy as np
 import pytest
+from oetdm.daemon.engine import RunEngine
 from oetdm.daemon.harvest_run import HarvestRun
-from oetdm.daemon.run import RunSettings, _to_segment
+from oetdm.daemon.run import RunSettings
 from oetdm.daemon.run_index import RunIndex
+from oetdm.daemon.stages import _to_segment
 from oetdm.daemon.state import StateMachine
 from oetdm.devices.config import parse_rig_config
 from oetdm.devices.rig import open_rig
@@ -46,8 +48,8 @@ async def harvest(seed: int, n_robots: int, n_spheres: int, speed: float, depots
     async with rig:
         physics = RealTimeWorld(world, lock=rig.world_lock).start()
         try:
-            run = HarvestRun(rig, machine, depots, target_ids, settings=RunSettings(speed_um_s=speed))
-            report = await run.run()
+            engine = RunEngine(rig, machine, RunSettings(speed_um_s=speed))
+            report = await engine.run(HarvestRun(engine, depots, target_ids))
         finally:
             physics.stop()
     return report, world, [s for i, s in enumerate(states) if i == 0 or states[i - 1] != s], depots

@@ -9,8 +9,8 @@ from pathlib import Path
 import anyio
 import numpy as np
 import pytest
+from oetdm.daemon.engine import RunEngine, RunReport
 from oetdm.daemon.outcomes import Aborted, Outcome
-from oetdm.daemon.run import RunReport, SwapRun
 from oetdm.daemon.run_index import OUTCOMES, RunIndex, RunIndexError
 from oetdm.daemon.state import StateMachine
 from oetdm.pipeline.mission import MissionError, NoRunIn, _approach_points
@@ -27,13 +27,13 @@ def test_a_report_says_how_the_run_ended():
 
 
 def test_an_abort_at_a_checkpoint_is_not_a_planning_error_and_ends_the_run_as_aborted():
-    run = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
-    run._check_abort("calibration")  # no abort yet: nothing happens
+    run = RunEngine(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
+    run.check_abort("calibration")  # no abort yet: nothing happens
     run.abort()
     with pytest.raises(Aborted) as caught:
-        run._check_abort("calibration")
+        run.check_abort("calibration")
     assert not isinstance(caught.value, MissionError) and caught.value.during == "calibration"
-    anyio.run(run._hold, str(caught.value), True)
+    anyio.run(run.end_held, str(caught.value), True)
     assert run.report.outcome is Outcome.ABORTED and run.report.error == "aborted during calibration"
 
 

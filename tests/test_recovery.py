@@ -11,6 +11,7 @@ import anyio
 import numpy as np
 import pytest
 from oetdm.daemon.clock import SteppedClock
+from oetdm.daemon.engine import RunEngine
 from oetdm.daemon.run import RunSettings, SwapRun
 from oetdm.daemon.state import Stage, State, StateMachine
 from oetdm.devices.config import parse_rig_config
@@ -31,7 +32,7 @@ async def swap_with_a_knock(seed: int, knock_um: float, drops_load: bool = False
     async with rig:
         physics = RealTimeWorld(world, lock=rig.world_lock).start()
         try:
-            run = SwapRun(rig, machine, RunSettings(closed_loop=True))
+            run = SwapRun(RunEngine(rig, machine, RunSettings(closed_loop=True)))
 
             async def knock():
                 while not (machine.state is State.RUNNING and machine.snapshot.stage is Stage.TRANSPORT):
@@ -50,11 +51,16 @@ async def swap_with_a_knock(seed: int, knock_um: float, drops_load: bool = False
 
             async with anyio.create_task_group() as tg:
                 tg.start_soon(knock)
-                report = await run.run()
+                report = await run.engine.run(run)
                 tg.cancel_scope.cancel()
         finally:
             physics.stop()
     return report, world, states, knocked
+
+
+def _swap(**engine) -> SwapRun:
+    """A swap plan on an engine built from ``engine``'s arguments (rig=None: no device is touched)."""
+    return SwapRun(RunEngine(**engine))
 
 
 def _sphere_events(world: World) -> list[str]:
@@ -116,7 +122,7 @@ async def swap_with_a_pull(seed: int, behind_um: float = 70.0):
     async with rig:
         physics = RealTimeWorld(world, lock=rig.world_lock).start()
         try:
-            run = SwapRun(rig, machine, RunSettings(closed_loop=True))
+            run = SwapRun(RunEngine(rig, machine, RunSettings(closed_loop=True)))
 
             async def pull():
                 while not (machine.state is State.RUNNING and machine.snapshot.stage is Stage.TRANSPORT):
@@ -139,7 +145,7 @@ async def swap_with_a_pull(seed: int, behind_um: float = 70.0):
 
             async with anyio.create_task_group() as tg:
                 tg.start_soon(pull)
-                report = await run.run()
+                report = await run.engine.run(run)
                 tg.cancel_scope.cancel()
             # the rig after the run: does what was delivered stay where it was put?
             with rig.world_lock:
@@ -181,11 +187,11 @@ def test_a_sphere_pulled_out_of_a_carrying_robot_is_collected_again_and_delivere
 def test_an_undelivered_target_is_named_with_where_it_lies_and_why():
     """The report of a run that ends with a target short of its goal: which target, its
     robot and goal, where it was seen (near its route) and why; one never seen is said so."""
-    from oetdm.daemon.run import _describe
+    from oetdm.daemon.stages import _describe
     from oetdm.pipeline.mission import SwapTask
     from oetdm.pipeline.scene import Scene, Target
 
-    run = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
+    run = _swap(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
     run.report.tasks = [
         SwapTask(0, 4, (1000.0, 1000.0), (1600.0, 1000.0)),
         SwapTask(1, 7, (1600.0, 1000.0), (1000.0, 1000.0)),
@@ -193,8 +199,8 @@ def test_an_undelivered_target_is_named_with_where_it_lies_and_why():
     ]
     run.report.detected_final = {7: (1001.0, 1000.5)}  # delivered
     final = Scene(targets=(Target(1001.0, 1000.5, 5.0), Target(1290.0, 1020.0, 5.0)), frame="sample")
-    run._lost_from[9] = "slipped out of its robot in transport"
-    run._explain_undelivered(final, missed=[4, 9])
+    run.stages._lost_from[9] = "slipped out of its robot in transport"
+    run.stages._explain_undelivered(final, missed=[4, 9])
     by_target = {d["target"]: d for d in run.report.undelivered_detail}
     assert set(by_target) == {4, 9}
     assert by_target[4]["robot"] == 0 and by_target[4]["goal"] == [1600.0, 1000.0]
@@ -209,7 +215,7 @@ def test_an_undelivered_target_is_named_with_where_it_lies_and_why():
 def test_a_target_that_drifted_is_not_taken_for_the_lost_one():
     """Each target that stays claims the nearest seen within its drift, one each; only the
     seen targets left over may be the lost one."""
-    from oetdm.daemon.run import _unclaimed
+    from oetdm.daemon.stages import _unclaimed
 
     known = [(1000.0, 1000.0), (1300.0, 1000.0)]
     seen = [
@@ -225,7 +231,7 @@ def test_a_target_that_drifted_is_not_taken_for_the_lost_one():
 def test_robots_caught_again_are_paired_with_their_traps_as_a_whole():
     """A robot knocked towards its neighbour's trap is still paired with its own: the
     pairing with the least total distance, not each trap's nearest in turn."""
-    from oetdm.daemon.run import _match_robots
+    from oetdm.daemon.stages import _match_robots
     from oetdm.pipeline.scene import Robot, Scene
 
     traps = [(1000.0, 1000.0, 0.0), (1250.0, 1000.0, 0.0)]
@@ -256,9 +262,9 @@ def test_a_frame_tracked_across_a_restart_of_tracking_is_dropped():
     from oetdm.daemon.scheduler import Governor
     from oetdm.pipeline.scene import Robot
 
-    run = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
-    run.camera_model = SimpleNamespace(camera_to_sample=lambda p: p)
-    run.scheduler = SimpleNamespace(
+    run = _swap(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
+    run.engine.camera_model = SimpleNamespace(camera_to_sample=lambda p: p)
+    run.engine.scheduler = SimpleNamespace(
         last_traps={},
         paused=False,
         interrupt=None,  # type: ignore[assignment]
@@ -267,7 +273,7 @@ def test_a_frame_tracked_across_a_restart_of_tracking_is_dropped():
     governor = Governor()
     stale = Robot(100.0, 100.0, 60.0, id=0)
     fresh = Robot(400.0, 100.0, 60.0, id=0)
-    run._robots_px = (stale,)
+    run.stages._robots_px = (stale,)
     frames: list[tuple[float, float]] = []
 
     async def snap():
@@ -276,18 +282,18 @@ def test_a_frame_tracked_across_a_restart_of_tracking_is_dropped():
     def track_frame(frame, robots_px, carrying):
         frames.append((robots_px[0].x, robots_px[0].y))
         if len(frames) == 1:  # the recovery catches the robot again meanwhile
-            run._robots_px = (fresh,)
-            run._track_epoch += 1
+            run.stages._robots_px = (fresh,)
+            run.stages._track_epoch += 1
             return SimpleNamespace(robots=(stale,), lost={0}), []
         return SimpleNamespace(robots=(replace(fresh, x=fresh.x + 1.0),), lost=set()), []
 
-    run._snap = snap  # type: ignore[method-assign]
-    run._track_frame = track_frame  # type: ignore[method-assign]
+    run.engine.snap = snap  # type: ignore[method-assign]
+    run.stages._track_frame = track_frame  # type: ignore[method-assign]
 
     async def main():
         with anyio.move_on_after(60.0):  # a guard only: the loop is stopped by the frame count
             async with anyio.create_task_group() as tg:
-                tg.start_soon(run._track, governor)
+                tg.start_soon(run.stages._track, governor)
                 while len(frames) < 3:
                     await anyio.sleep(0.01)
                 tg.cancel_scope.cancel()
@@ -314,17 +320,17 @@ def test_a_camera_fault_while_the_rig_looks_holds_until_an_operator_resumes():
 
     async def main():
         async with rig:
-            run = SwapRun(rig, machine, RunSettings(closed_loop=True))
-            run.camera_model = world.camera
+            run = SwapRun(RunEngine(rig, machine, RunSettings(closed_loop=True)))
+            run.engine.camera_model = world.camera
             painter = PatternPainter(
                 rig.projector.shape, world.optics.camera_to_dmd_fast, world.camera, world.params.robot.shape
             )
-            run.scheduler = PatternScheduler(painter, run._show)
-            run.scheduler.last_poses = [
+            run.engine.scheduler = PatternScheduler(painter, run.engine.show)
+            run.engine.scheduler.last_poses = [
                 (float(x), float(y), float(t)) for (x, y), t in zip(world.rob_xy, world.rob_theta)
             ]
             machine.fault("robot 0 lost: not found near its trap", "tracking")  # a recovery holds the rig
-            run.scheduler.pause()
+            run.engine.scheduler.pause()
             camera = rig.twins["camera"]
             camera.faults.inject("unplug")
             seen: dict = {}
@@ -340,19 +346,19 @@ def test_a_camera_fault_while_the_rig_looks_holds_until_an_operator_resumes():
                 camera.faults.clear()
                 while not rig.health()["camera"].connected:
                     await anyio.sleep(0.1)
-                run.resume_by_operator()
-                seen["paused_after_resume"] = run.scheduler.paused
+                run.engine.resume_by_operator()
+                seen["paused_after_resume"] = run.engine.scheduler.paused
                 while not seen.get("looked"):  # the traps stay held all the while it looks again
-                    seen["paused_after_resume"] &= run.scheduler.paused
+                    seen["paused_after_resume"] &= run.engine.scheduler.paused
                     await anyio.sleep(0.01)
 
-            run.recovering = True
+            run.engine.recovering = True
             async with anyio.create_task_group() as tg:
                 tg.start_soon(operator)
                 with anyio.fail_after(120):
-                    scene, sample, _ = await run.detect_again()
+                    scene, sample, _ = await run.engine.detect_again()
                 seen["looked"] = True
-            return scene, seen, run.scheduler.paused
+            return scene, seen, run.engine.scheduler.paused
 
     scene, seen, paused = anyio.run(main)
     assert seen["held"] is State.HOLDING and seen["traps_back"]
@@ -375,38 +381,38 @@ def test_a_recovery_ends_its_own_hold_and_leaves_another_fault_to_the_operator(m
     machine.transition(State.DETECTING, "test", run_id="r")
     machine.transition(State.PLANNING, "test")
     machine.transition(State.RUNNING, "test", stage="transport")
-    run = SwapRun(rig=None, machine=machine)  # type: ignore[arg-type]  # no device is touched
+    run = _swap(rig=None, machine=machine)  # type: ignore[arg-type]  # no device is touched
     resumed = []
-    run.scheduler = SimpleNamespace(resume=lambda: resumed.append(machine.state))  # type: ignore[assignment]
+    run.engine.scheduler = SimpleNamespace(resume=lambda: resumed.append(machine.state))  # type: ignore[assignment]
     machine.fault("robot 0 lost: not found near its trap", "tracking")
     own = machine.snapshot.last_fault
-    run.recovering = True
+    run.engine.recovering = True
     if meanwhile != "nothing":
         machine.fault("camera: not connected", "camera")
     if meanwhile == "camera fault, resumed":
-        run.resume_by_operator()
+        run.engine.resume_by_operator()
         assert resumed == []  # not while the recovery re-plans
 
     waiting = anyio.Event()
-    check_abort = run._check_abort
+    check_abort = run.engine.check_abort
 
     def waits(during: str) -> None:  # called each time round the wait for an operator
         waiting.set()
         check_abort(during)
 
-    run._check_abort = waits  # type: ignore[method-assign]
+    run.engine.check_abort = waits  # type: ignore[method-assign]
 
     async def main():
         if meanwhile != "camera fault, held":
             with anyio.fail_after(10):
-                await run._end_recovery(own)
+                await run.stages._end_recovery(own)
             return waiting.is_set(), None
         async with anyio.create_task_group() as tg:
-            tg.start_soon(run._end_recovery, own)
+            tg.start_soon(run.stages._end_recovery, own)
             with anyio.fail_after(10):
                 await waiting.wait()
             before = list(resumed)  # held, until the operator resumes
-            run.resume_by_operator()
+            run.engine.resume_by_operator()
         return True, before
 
     waited, before = anyio.run(main)
@@ -426,10 +432,10 @@ def test_a_carrying_robot_beside_a_lost_target_steps_aside_to_make_room():
     from oetdm.pipeline.mission import SwapTask
     from oetdm.pipeline.scene import OccupancyGrid
 
-    run = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
-    run.occupancy = OccupancyGrid(np.zeros((400, 400), bool), 5.0)
-    run.area = (0.0, 0.0, 2000.0, 2000.0)
-    run.scheduler = SimpleNamespace()  # type: ignore[assignment]
+    run = _swap(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
+    run.engine.occupancy = OccupancyGrid(np.zeros((400, 400), bool), 5.0)
+    run.stages.area = (0.0, 0.0, 2000.0, 2000.0)
+    run.engine.scheduler = SimpleNamespace()  # type: ignore[assignment]
     pick = (1000.0, 1000.0)
     run.report.tasks = [
         SwapTask(0, 10, pick, (1500.0, 1500.0)),  # lost its target
@@ -443,8 +449,8 @@ def test_a_carrying_robot_beside_a_lost_target_steps_aside_to_make_room():
         steps.update(moves)
         return "looked again"
 
-    run._step_and_look = step_and_look  # type: ignore[method-assign]
-    out = anyio.run(run._make_room, [0], None, found, None)
+    run.stages._step_and_look = step_and_look  # type: ignore[method-assign]
+    out = anyio.run(run.stages._make_room, [0], None, found, None)
     r = run.settings.robot_shape.outer_radius
     assert out == "looked again" and set(steps) == {1}
     end = steps[1]
@@ -454,7 +460,7 @@ def test_a_carrying_robot_beside_a_lost_target_steps_aside_to_make_room():
     # nobody in the way: no step
     found[1] = (1400.0, 1050.0, 0.5)
     steps.clear()
-    assert anyio.run(run._make_room, [0], None, found, None) is None and not steps
+    assert anyio.run(run.stages._make_room, [0], None, found, None) is None and not steps
 
 
 def test_a_robot_boxed_in_by_targets_is_left_out_and_the_others_swap():
@@ -468,9 +474,9 @@ def test_a_robot_boxed_in_by_targets_is_left_out_and_the_others_swap():
     from oetdm.pipeline.mission import MissionError
     from oetdm.pipeline.scene import OccupancyGrid, Robot, Scene, Target
 
-    run = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
-    run.camera_model = CameraModel(1.61, (0.0, 0.0), (2048, 2048))
-    run.calibration = SimpleNamespace(dmd_to_camera=lambda p: np.asarray(p, float) * 1.5 + 40.0)  # type: ignore[assignment]
+    run = _swap(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
+    run.engine.camera_model = CameraModel(1.61, (0.0, 0.0), (2048, 2048))
+    run.engine.calibration = SimpleNamespace(dmd_to_camera=lambda p: np.asarray(p, float) * 1.5 + 40.0)  # type: ignore[assignment]
     painter = SimpleNamespace(dmd_shape=(800, 1280))
     boxed = (1500.0, 1000.0)
     ring = [
@@ -497,8 +503,8 @@ def test_a_robot_boxed_in_by_targets_is_left_out_and_the_others_swap():
     assert math.dist(collect.tracks[0].pose_at(0.0)[:2], boxed) < 1e-6  # stands where it is
     assert math.dist(collect.tracks[0].pose_at(collect.duration_s)[:2], boxed) < 1e-6
     # with only one robot that could swap, the run still refuses, naming the boxed one
-    run2 = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]
-    run2.camera_model, run2.calibration = run.camera_model, run.calibration
+    run2 = _swap(rig=None, machine=StateMachine())  # type: ignore[arg-type]
+    run2.engine.camera_model, run2.engine.calibration = run.engine.camera_model, run.engine.calibration
     with pytest.raises(MissionError, match="robot 0"):
         run2.plan(Scene(robots=robots[:2], targets=tuple(free + ring), frame="sample"), occ, painter)  # type: ignore[arg-type]
 
@@ -519,8 +525,8 @@ def test_a_lost_target_with_no_way_back_to_it_is_left_and_the_others_deliver():
     occ = OccupancyGrid(blocked, 5.0)
 
     def a_run() -> SwapRun:
-        run = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
-        run.occupancy, run.area, run.others = occ, (0.0, 0.0, 3200.0, 2200.0), []
+        run = _swap(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
+        run.engine.occupancy, run.stages.area, run.stages.others = occ, (0.0, 0.0, 3200.0, 2200.0), []
         run.report.tasks = [
             SwapTask(0, 10, lost_at, (1500.0, 1800.0)),
             SwapTask(1, 11, (600.0, 900.0), (600.0, 1700.0)),
@@ -530,13 +536,13 @@ def test_a_lost_target_with_no_way_back_to_it_is_left_and_the_others_deliver():
 
     found = {0: (1500.0, 1400.0, 0.0), 1: (600.0, 900.0, 1.5), 2: (2400.0, 1100.0, -1.5)}
     run = a_run()
-    stages, collecting = run._plan_after_loss(found, occ, "transport", [0])
+    stages, collecting = run.stages._plan_after_loss(found, occ, "transport", [0])
     assert collecting == [] and [st.name for st in stages] == ["transport", "release"]
     assert {t.robot for t in run.report.tasks} == {1, 2}
     assert run.report.undelivered == [10]
     assert run.report.skipped[0]["robot"] == 0 and run.report.skipped[0]["target"] == 10
     assert "run-in" in run.report.skipped[0]["why"]
-    assert any(math.dist(o[:2], lost_at) < 1e-6 for o in run.others)  # the others keep clear of it
+    assert any(math.dist(o[:2], lost_at) < 1e-6 for o in run.stages.others)  # the others keep clear of it
     for st in stages:  # the robot left out stands where it was caught again
         track = st.tracks[0]
         assert math.dist(track.pose_at(0.0)[:2], found[0][:2]) < 1e-6
@@ -549,7 +555,7 @@ def test_a_lost_target_with_no_way_back_to_it_is_left_and_the_others_deliver():
     alone = a_run()
     alone.report.tasks = alone.report.tasks[:1]
     with pytest.raises(MissionError, match="run-in"):
-        alone._plan_after_loss({0: found[0]}, occ, "transport", [0])
+        alone.stages._plan_after_loss({0: found[0]}, occ, "transport", [0])
 
 
 @pytest.mark.parametrize(
@@ -566,11 +572,11 @@ def test_an_unattended_run_goes_on_by_itself_once_the_camera_is_back(unattended,
     machine.transition(State.DETECTING, "test", run_id="r")
     machine.transition(State.PLANNING, "test")
     machine.transition(State.RUNNING, "test", stage="transport")
-    run = SwapRun(rig=None, machine=machine, settings=RunSettings(resume_when_camera_back=unattended))  # type: ignore[arg-type]
+    run = _swap(rig=None, machine=machine, settings=RunSettings(resume_when_camera_back=unattended))  # type: ignore[arg-type]
     resumed = []
-    run.scheduler = SimpleNamespace(resume=lambda: resumed.append(True))  # type: ignore[assignment]
+    run.engine.scheduler = SimpleNamespace(resume=lambda: resumed.append(True))  # type: ignore[assignment]
     machine.fault(f"{source}: did not answer", source)
-    run._resume_if_unattended()
+    run.engine.resume_if_unattended()
     assert (machine.state is State.RUNNING) is goes_on and bool(resumed) is goes_on
 
 
@@ -588,18 +594,18 @@ def test_a_carrying_robot_whose_drop_cannot_be_reached_after_a_recovery_stands_w
     ring = np.hypot(xx - walled[0], yy - walled[1])
     blocked[(ring > 40.0) & (ring < 55.0)] = True  # debris closed round robot 0's drop
     occ = OccupancyGrid(blocked, 5.0)
-    run = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
-    run.occupancy, run.area, run.others = occ, (0.0, 0.0, 3200.0, 2200.0), []
+    run = _swap(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
+    run.engine.occupancy, run.stages.area, run.stages.others = occ, (0.0, 0.0, 3200.0, 2200.0), []
     run.report.tasks = [
         SwapTask(0, 10, (1500.0, 1000.0), walled),
         SwapTask(1, 11, (600.0, 900.0), (600.0, 1700.0)),
         SwapTask(2, 12, (2400.0, 1100.0), (2400.0, 400.0)),
     ]
     found = {0: (1500.0, 1300.0, 1.5), 1: (600.0, 900.0, 1.5), 2: (2400.0, 1100.0, -1.5)}
-    stages, collecting = run._plan_after_loss(found, occ, "transport", [])
+    stages, collecting = run.stages._plan_after_loss(found, occ, "transport", [])
     assert collecting == [] and {t.robot for t in run.report.tasks} == {1, 2}
     assert run.report.undelivered == [10] and "in its chamber" in run.report.skipped[0]["why"]
-    assert run.others == [] and all(
+    assert run.stages.others == [] and all(
         not st.hold_always or all(math.dist(p, (1500.0, 1000.0)) > 1 for p in st.hold_always) for st in stages
     )
     for st in stages:
@@ -624,15 +630,15 @@ def test_a_robot_left_out_moves_out_of_the_way_of_the_others_drops():
     ring = np.hypot(xx - lost_at[0], yy - lost_at[1])
     blocked[(ring > 40.0) & (ring < 55.0)] = True  # no way back to robot 0's fallen sphere
     occ = OccupancyGrid(blocked, 5.0)
-    run = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
-    run.occupancy, run.area, run.others = occ, (0.0, 0.0, 3200.0, 2200.0), []
+    run = _swap(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
+    run.engine.occupancy, run.stages.area, run.stages.others = occ, (0.0, 0.0, 3200.0, 2200.0), []
     run.report.tasks = [
         SwapTask(0, 10, lost_at, (300.0, 300.0)),
         SwapTask(1, 11, (600.0, 900.0), drop),
         SwapTask(2, 12, (2400.0, 1100.0), (2400.0, 400.0)),
     ]
     found = {0: (1500.0, 1240.0, 1.5), 1: (600.0, 900.0, 0.0), 2: (2400.0, 1100.0, -1.5)}
-    stages, collecting = run._plan_after_loss(found, occ, "transport", [0])
+    stages, collecting = run.stages._plan_after_loss(found, occ, "transport", [0])
     assert collecting == [] and [k["robot"] for k in run.report.skipped] == [0]
     assert {t.robot for t in run.report.tasks} == {1, 2}  # before: robot 1 was left out too
     aside, transport = stages[0], stages[1]
@@ -671,23 +677,23 @@ def test_an_empty_chamber_at_the_drop_is_a_lost_target_not_a_release(slipped_um)
         snaps.append(1)
         return SimpleNamespace(image=frame)
 
-    run = SwapRun(
+    run = _swap(
         rig=SimpleNamespace(camera=SimpleNamespace(snap=snap)),
         machine=StateMachine(),  # type: ignore[arg-type]
         settings=RunSettings(closed_loop=True),
     )
     run.report.tasks = [SwapTask(k, 10 + k, (0.0, 0.0), (1.0, 1.0)) for k in range(3)]
-    run._robots_px = tuple(robots)
+    run.stages._robots_px = tuple(robots)
     transport = StagePlan("transport", {k: PoseTrack(np.array([[0.0, 0.0, 0.0, 0.0]])) for k in range(3)})
     if slipped_um is None:
-        anyio.run(run._check_cargo_at_drops, transport)
+        anyio.run(run.stages._check_cargo_at_drops, transport)
     else:
         with pytest.raises(CargoLost) as lost:
-            anyio.run(run._check_cargo_at_drops, transport)
+            anyio.run(run.stages._check_cargo_at_drops, transport)
         assert (lost.value.robot, lost.value.target, lost.value.state) == (1, 11, "gone")
     assert len(snaps) == 3  # three frames of its own, not the watch's last verdicts
     release = StagePlan("release", transport.tracks)
-    anyio.run(run._check_cargo_at_drops, release)  # the chamber is meant to empty in release
+    anyio.run(run.stages._check_cargo_at_drops, release)  # the chamber is meant to empty in release
     assert len(snaps) == 3
 
 
@@ -703,9 +709,9 @@ def test_a_robot_whose_target_cannot_be_planned_for_gets_another_before_it_is_le
     from oetdm.pipeline.mission import MissionError
     from oetdm.pipeline.scene import OccupancyGrid, Robot, Scene, Target
 
-    run = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
-    run.camera_model = CameraModel(1.61, (0.0, 0.0), (2048, 2048))
-    run.calibration = SimpleNamespace(dmd_to_camera=lambda p: np.asarray(p, float) * 1.5 + 40.0)  # type: ignore[assignment]
+    run = _swap(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
+    run.engine.camera_model = CameraModel(1.61, (0.0, 0.0), (2048, 2048))
+    run.engine.calibration = SimpleNamespace(dmd_to_camera=lambda p: np.asarray(p, float) * 1.5 + 40.0)  # type: ignore[assignment]
     painter = SimpleNamespace(dmd_shape=(800, 1280))
     targets = [
         Target(500.0, 500.0, 5.0),
@@ -722,7 +728,7 @@ def test_a_robot_whose_target_cannot_be_planned_for_gets_another_before_it_is_le
     )
     sample = Scene(robots=robots, targets=tuple(targets), frame="sample")
     occ = OccupancyGrid(np.zeros((440, 640), bool), 5.0)
-    plan_from = run._plan_from
+    plan_from = run.stages.plan_from
     unplannable = {4}  # robot 1's nearest target: say its run-in is closed
     tried: list[int] = []
 
@@ -733,13 +739,13 @@ def test_a_robot_whose_target_cannot_be_planned_for_gets_another_before_it_is_le
             raise MissionError(f"collect: no clear straight run-in to target {mine}", robots=(1,))
         return plan_from(robots_, occ_, stage, carrying)
 
-    run._plan_from = refusing  # type: ignore[method-assign]
+    run.stages.plan_from = refusing  # type: ignore[method-assign]
     run.plan(sample, occ, painter)  # type: ignore[arg-type]
     assert tried[0] == 4 and tried[-1] != 4  # offered its nearest first, then another
     assert {t.robot for t in run.report.tasks} == {0, 1, 2} and run.report.skipped == []
     # a robot that no target can be planned for is still left out, after three tries
-    run2 = SwapRun(rig=None, machine=StateMachine())  # type: ignore[arg-type]
-    run2.camera_model, run2.calibration = run.camera_model, run.calibration
+    run2 = _swap(rig=None, machine=StateMachine())  # type: ignore[arg-type]
+    run2.engine.camera_model, run2.engine.calibration = run.engine.camera_model, run.engine.calibration
     robots4 = (*robots, Robot(2000.0, 400.0, 100.0, 0.0, id=3))
     targets4 = (*targets, Target(2000.0, 1900.0, 5.0), Target(300.0, 1200.0, 5.0))
     tries: list[int] = []
@@ -748,9 +754,9 @@ def test_a_robot_whose_target_cannot_be_planned_for_gets_another_before_it_is_le
         if 1 in {t.robot for t in run2.report.tasks}:
             tries.append(1)
             raise MissionError("collect: planning failed (robot 1: goal not reachable)", robots=(1,))
-        return plan_from.__func__(run2, robots_, occ_, stage, carrying)
+        return plan_from.__func__(run2.stages, robots_, occ_, stage, carrying)
 
-    run2._plan_from = never_robot_1  # type: ignore[method-assign]
+    run2.stages.plan_from = never_robot_1  # type: ignore[method-assign]
     run2.plan(Scene(robots=robots4, targets=targets4, frame="sample"), occ, painter)  # type: ignore[arg-type]
     assert len(tries) == 3 and [d["robot"] for d in run2.report.skipped] == [1]
     assert {t.robot for t in run2.report.tasks} == {0, 2, 3}

@@ -130,13 +130,14 @@ def scatter_again(svc: ServiceThread, layout_xy: np.ndarray) -> None:
 def live_objects() -> dict[str, int]:
     """How many runs, recorders, schedulers and painters are still alive (one each at most
     once a run is over: the service keeps the last run), and Python's threads by name."""
+    from oetdm.daemon.engine import RunEngine
     from oetdm.daemon.recorder import Recorder
     from oetdm.daemon.run import SwapRun
     from oetdm.daemon.scheduler import PatternScheduler
     from oetdm.pipeline.patterns import PatternPainter
 
     gc.collect()
-    kinds = (SwapRun, Recorder, PatternScheduler, PatternPainter)
+    kinds = (RunEngine, SwapRun, Recorder, PatternScheduler, PatternPainter)
     counts = {k.__name__: 0 for k in kinds}
     for obj in gc.get_objects():
         for k in kinds:

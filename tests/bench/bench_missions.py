@@ -62,6 +62,7 @@ def _cause(s: dict) -> str:
 
 
 async def _harvest_run(seed: int, robots: int, gl: str = "none") -> dict:
+    from oetdm.daemon.engine import RunEngine
     from oetdm.daemon.harvest_run import HarvestRun
     from oetdm.daemon.run import RunSettings
     from oetdm.daemon.state import StateMachine
@@ -80,8 +81,8 @@ async def _harvest_run(seed: int, robots: int, gl: str = "none") -> dict:
     async with rig:
         physics = RealTimeWorld(world, lock=rig.world_lock).start()
         try:
-            run = HarvestRun(rig, StateMachine(), [depot], settings=RunSettings(resume_when_camera_back=True))
-            report = await run.run()
+            engine = RunEngine(rig, StateMachine(), RunSettings(resume_when_camera_back=True))
+            report = await engine.run(HarvestRun(engine, [depot]))
         finally:
             physics.stop()
     errors = []

@@ -1,0 +1,453 @@
+"""The run engine: what every task on the rig shares, whatever it does.
+
+:class:`RunEngine` owns one run: its id, the state machine's transitions, the checkpoints
+an operator's abort reaches (one flag, one :class:`~oetdm.daemon.outcomes.Aborted`), pause /
+resume through the pattern scheduler, the device I/O (projector, camera, stage), the
+recorder and the report. What the run *does* is a plan (:class:`Plan`): the swap
+(:mod:`oetdm.daemon.run`), the harvest (:mod:`oetdm.daemon.harvest_run`), or any new one;
+``RunEngine.run(plan)`` calibrates, looks, starts the scheduler, hands the scene to the
+plan, takes the closing look and ends the run, held or idle, in one place.
+
+The engine talks only to the rig's devices through their protocols, so it is the same code
+on the simulated rig and on hardware. A device fault or a lost robot puts the rig on hold
+with every trap where it is.
+"""
+
+from __future__ import annotations
+
+import math
+import uuid
+from dataclasses import dataclass, field, replace
+from typing import Protocol
+
+import anyio
+import numpy as np
+import structlog
+from oetdm.daemon.outcomes import Aborted, Outcome
+from oetdm.daemon.scheduler import PatternScheduler, RobotLost
+from oetdm.daemon.state import State, StateMachine, TransitionError
+from oetdm.devices.errors import DeviceError
+from oetdm.devices.rig import Rig
+from oetdm.pipeline.calibration import Calibration, CalibrationParams, run_calibration
+from oetdm.pipeline.detect import DetectionParams, detect
+from oetdm.pipeline.frames import CameraModel
+from oetdm.pipeline.mission import MissionError, SwapTask
+from oetdm.pipeline.occupancy import occupancy_from_mask
+from oetdm.pipeline.patterns import PatternPainter
+from oetdm.pipeline.planning import warm_up
+from oetdm.pipeline.scene import OccupancyGrid, Scene
+from oetdm.pipeline.shapes import CogwheelShape
+
+log = structlog.get_logger(__name__)
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """What a run needs to know beyond its devices (µm, µm/s, s)."""
+
+    speed_um_s: float = 65.0
+    carry_light: int = 255  # the robots' light in transport, 1-255 (MissionSettings.carry_sprite_value)
+    max_speed_um_s: float = 1100.0
+    closed_loop: bool = True
+    rate_hz: float = 60.0
+    pixel_size_um: float = 1.61
+    occupancy_resolution_um: float = 5.0
+    robot_shape: CogwheelShape = field(default_factory=CogwheelShape)
+    target_radius_um: float = 5.0
+    settle_s: float = 1.0  # robots settle into their first traps
+    tracking_hz: float = 8.0
+    max_calibration_rms_px: float = 1.0
+    working_margin_um: float = 10.0
+    delivered_within_um: float = 20.0  # a target seen this near its goal at the end is delivered
+    watch_cargo: bool = True  # closed loop: every tracking frame checks the carried targets
+    #: the run clock waits for the projector to show each moving image (a projector that
+    #: falls behind slows the traps rather than making them jump)
+    pace_by_projector: bool = True
+    max_recollects: int = 4  # targets collected again in one run before it gives up
+    tick_thread: bool = True  # ticks on a dedicated thread (tests/bench/bench_scheduler.py)
+    tick_priority: int | None = 10  # SCHED_FIFO for that thread, best effort (Linux)
+    #: an unattended run (the demo, a benchmark) goes on by itself once the camera answers
+    #: again after a camera fault; with an operator (the service) the hold waits for ``resume``
+    resume_when_camera_back: bool = False
+
+
+@dataclass
+class RunReport:
+    """What a run did: tasks, timings (s) and, per target, where it ended (sample µm)."""
+
+    run_id: str
+    ok: bool
+    error: str | None = None
+    calibration_rms_px: float | None = None
+    detect_s: float | None = None
+    plan_s: float | None = None
+    durations_s: dict[str, float] = field(default_factory=dict)
+    tasks: list[SwapTask] = field(default_factory=list)
+    #: target id -> where it lay when the run chose it (µm); a task's pick moves when the
+    #: target is collected again, this does not
+    first_picks: dict[int, tuple[float, float]] = field(default_factory=dict)
+    detected_final: dict[int, tuple[float, float]] = field(default_factory=dict)
+    scheduler: dict = field(default_factory=dict)
+    max_lag_um: dict[int, float] = field(default_factory=dict)
+    replans: list[dict] = field(default_factory=list)
+    skipped: list[dict] = field(default_factory=list)  # targets left where they are, and why
+    given_up: list[SwapTask] = field(default_factory=list)  # tasks taken out mid-run (in ``skipped`` too)
+    undelivered: list[int] = field(default_factory=list)  # targets lost on the way, given up
+    rounds: int = 0
+    recollects: list[dict] = field(default_factory=list)  # a carried target lost and collected again
+    #: each target not delivered: {"target", "robot", "goal", "seen_at" (µm or None), "error_um", "why"}
+    undelivered_detail: list[dict] = field(default_factory=list)
+    aborted: bool = False  # an operator's abort ended it
+
+    @property
+    def outcome(self) -> Outcome:
+        """How the run ended (an abort, every target delivered, or not)."""
+        return Outcome.ABORTED if self.aborted else Outcome.OK if self.ok else Outcome.FAILED
+
+
+class Plan(Protocol):
+    """What a kind of task is to the engine: the work once the rig is calibrated and the
+    scene seen, and the score of the closing look. A plan holds its own state, built at
+    construction; it calls the engine for devices, checkpoints and the scheduler."""
+
+    async def work(self, scene: Scene, sample: Scene, occ: OccupancyGrid, painter: PatternPainter) -> None:
+        """The task: ``scene`` in camera px, ``sample`` the same in µm, ``occ`` the
+        first detection's occupancy grid, ``painter`` the calibrated pattern painter."""
+
+    def score(self, final: Scene) -> None:
+        """Book in the report what the closing look ``final`` (sample µm) shows."""
+
+
+class RunEngine:
+    """One run on a rig: transitions, checkpoints, pause / resume / abort, devices, the
+    recorder and the report; :meth:`run` carries out a :class:`Plan`."""
+
+    def __init__(
+        self,
+        rig: Rig,
+        machine: StateMachine,
+        settings: RunSettings = RunSettings(),
+        recorder=None,
+        calibration: Calibration | None = None,
+    ):
+        self.rig = rig
+        self.machine = machine
+        self.settings = settings
+        self.recorder = recorder
+        self.calibration = calibration
+        self.run_id = uuid.uuid4().hex[:12]
+        self.report = RunReport(self.run_id, ok=False)
+        self.scheduler: PatternScheduler | None = None
+        self.camera_model: CameraModel | None = None
+        self.occupancy: OccupancyGrid | None = None  # the first detection's map (debris stays put)
+        self.aborted = False
+        self.moving = False  # True once robots follow traps (pause, resume and holds apply)
+        # True while a lost robot or target is caught again: the recovery, not an
+        # operator's resume, lets the traps move again
+        self.recovering = False
+        self.finished = anyio.Event()  # set by whoever runs this task, once it has returned
+
+    def abort(self) -> None:
+        """Stop as soon as the current step allows: calibration between two frames,
+        detection and planning when they return, the moves at the next tick."""
+        self.aborted = True
+        if self.scheduler is not None:
+            self.scheduler.abort()
+
+    def resume_by_operator(self, reason: str = "resume command") -> None:
+        """An operator's ``resume``: the rig is running again; the traps move on at once
+        unless a recovery is still looking and re-planning (it lets them go when its plan
+        is ready)."""
+        self.machine.transition(State.RUNNING, reason)
+        if self.scheduler is not None and not self.recovering:
+            self.scheduler.resume()
+
+    def resume_if_unattended(self) -> None:
+        """After a camera hold, with ``resume_when_camera_back``: go on as an operator would."""
+        fault = self.machine.snapshot.last_fault
+        if (
+            self.settings.resume_when_camera_back
+            and self.machine.state is State.HOLDING
+            and fault is not None
+            and fault.source == "camera"
+        ):
+            log.info("camera answers again: the unattended run goes on")
+            self.resume_by_operator("camera back (unattended run)")
+
+    def check_abort(self, during: str) -> None:
+        if self.aborted:
+            raise Aborted(during)
+
+    # ---------------------------------------------------------------- devices
+    async def show_presented(self, image: np.ndarray) -> None:
+        seq = await self.rig.projector.show(image)
+        await self.rig.projector.wait_presented(seq, timeout_s=2.0)
+
+    async def snap(self) -> np.ndarray:
+        return (await self.rig.camera.snap()).image
+
+    async def camera(self, frame: np.ndarray) -> CameraModel:
+        x, y = await self.rig.stage.position_um()
+        return CameraModel(self.settings.pixel_size_um, (x, y), tuple(frame.shape[:2]))
+
+    # ------------------------------------------------------------------ steps
+
+    async def calibrate(self) -> Calibration:
+        """Project the dot sequence, fit camera <-> DMD, refuse a poor fit."""
+        self.machine.transition(State.CALIBRATING, "calibration", run_id=self.run_id)
+        shape = self.rig.projector.shape
+
+        def show(img: np.ndarray) -> None:
+            self.check_abort("calibration")
+            anyio.from_thread.run(self.show_presented, img)
+
+        def grab() -> np.ndarray:
+            self.check_abort("calibration")
+            return anyio.from_thread.run(self.snap)
+
+        cal = await anyio.to_thread.run_sync(run_calibration, show, grab, shape, CalibrationParams())
+        if cal.rms_px > self.settings.max_calibration_rms_px:
+            raise MissionError(
+                f"calibration residual {cal.rms_px:.2f} DMD px RMS is above {self.settings.max_calibration_rms_px} px"
+            )
+        self.report.calibration_rms_px = float(cal.rms_px)
+        log.info("calibrated", rms_px=cal.rms_px, max_px=cal.max_px)
+        return cal
+
+    async def detect(self) -> tuple[Scene, Scene, OccupancyGrid]:
+        """One frame: robots, targets, debris (camera px), the same in the sample frame,
+        and the occupancy grid for the planner."""
+        if self.machine.state is not State.DETECTING:
+            self.machine.transition(State.DETECTING, "detection")
+        # unlit: the last run's hold may still be on (detection is tuned on unlit frames)
+        await self.show_presented(np.zeros(self.rig.projector.shape, np.uint8))
+        frame = await self.snap()
+        scene = await anyio.to_thread.run_sync(lambda: detect(frame, DetectionParams(), keep_masks=True))
+        self.report.detect_s = float(scene.extras["seconds"])
+        scene = scene.with_(
+            robots=tuple(replace(r, id=i) for i, r in enumerate(scene.robots)),
+            targets=tuple(replace(t, id=i) for i, t in enumerate(scene.targets)),
+        )
+        cam = await self.camera(frame)
+        self.camera_model = cam
+        occ = occupancy_from_mask(scene.extras["debris_mask"], cam, self.settings.occupancy_resolution_um)
+        sample = cam.scene_to_sample(scene)
+        if self.recorder is not None:
+            self.recorder.log_frame(frame, full=True)
+            self.recorder.log_detections(scene)
+        log.info(
+            "detected",
+            robots=len(scene.robots),
+            targets=len(scene.targets),
+            debris=len(scene.debris),
+            seconds=scene.extras["seconds"],
+        )
+        return scene, sample, occ
+
+    async def detect_again(self, dark: bool = True) -> tuple[Scene, Scene, OccupancyGrid]:
+        """Detection during a run: the camera model and state stay as they are. With
+        ``dark`` the projector goes dark for the one frame (robot detection is tuned on
+        unlit frames; an untrapped robot stays where it is), then the traps come back."""
+        while True:
+            if dark and self.scheduler is not None:
+                await self.show_presented(np.zeros(self.rig.projector.shape, np.uint8))
+            try:
+                frame = await self.snap()
+                break
+            except DeviceError as exc:
+                if self.scheduler is None:
+                    raise
+                fault = exc
+            finally:
+                if dark and self.scheduler is not None:
+                    await self.show(self.scheduler.painter.paint(self.scheduler.last_poses, self.scheduler.last_annuli))
+            # a camera fault while the rig looks (a recovery): the traps are back on, the
+            # rig holds until the camera answers and an operator resumes, then looks again
+            await self.hold_for_camera(fault)
+            await self.operator_resumed("a camera fault")
+            self.scheduler.pause()  # the look and the re-plan still to come hold the traps
+        scene = await anyio.to_thread.run_sync(lambda: detect(frame, DetectionParams(), keep_masks=True))
+        scene = scene.with_(robots=tuple(replace(r, id=i) for i, r in enumerate(scene.robots)))
+        assert self.camera_model is not None  # a run looks again only after detect()
+        occ = occupancy_from_mask(scene.extras["debris_mask"], self.camera_model, self.settings.occupancy_resolution_um)
+        if self.recorder is not None:
+            self.recorder.log_detections(scene)
+        return scene, self.camera_model.scene_to_sample(scene), occ
+
+    async def hold_for_camera(self, exc: Exception) -> None:
+        """Freeze the traps and report; once the camera answers again, stay held until an
+        operator resumes (the scheduler's clock resumes with the state machine), or, in an
+        unattended run, go on at once (:meth:`_resume_if_unattended`)."""
+        assert self.scheduler is not None
+        self.scheduler.pause()
+        self.machine.fault(f"camera: {exc}", "camera")  # while holding already: the last fault says so
+        log.error("camera fault, holding", error=str(exc))
+        while True:
+            await anyio.sleep(0.5)
+            try:
+                await self.snap()
+                break
+            except DeviceError:
+                continue
+        self.resume_if_unattended()
+
+    async def operator_resumed(self, after: str) -> None:
+        """Wait while the rig holds (an operator's ``resume`` ends it); an abort ends the run."""
+        while self.machine.state is State.HOLDING:
+            self.check_abort(f"the hold after {after}")
+            await anyio.sleep(0.1)
+        self.check_abort(f"the hold after {after}")
+
+    # -------------------------------------------------------------------- run
+
+    def on_tick(self, stage: str, tau: float, poses) -> None:
+        """Tick timing into the recording, ten times a second."""
+        stats = self.scheduler.stats if self.scheduler is not None else None
+        if self.recorder is None or stats is None or stats.ticks % 6:
+            return
+        self.recorder.log_timing("tick_render_ms", stats.render_s[-1] * 1e3)
+        self.recorder.log_timing("tick_lateness_ms", stats.lateness_s[-1] * 1e3)
+        self.recorder.log_timing("run_time_s", tau)
+
+    async def show(self, image: np.ndarray) -> int | None:
+        """Hand a tick's image to the projector; its pattern number. A projector fault (the
+        window lost, the display unplugged) freezes every trap and holds the rig; the ticks
+        keep offering the frozen image, which shows as soon as the window is back, and the
+        run goes on after an operator's ``resume``."""
+        try:
+            seq = await self.rig.projector.show(image)
+        except DeviceError as exc:
+            self.projector_fault(exc)
+            return None
+        if self.recorder is not None:
+            self.recorder.log_pattern(image)
+        return seq
+
+    def submit(self, image: np.ndarray) -> int | None:
+        """:meth:`_show` for the ticker thread (``RunSettings.tick_thread``): a projector
+        fault freezes the traps and holds the rig the same way."""
+        try:
+            seq = self.rig.projector.submit(image)
+        except DeviceError as exc:
+            self.projector_fault(exc)
+            return None
+        if self.recorder is not None:
+            self.recorder.log_pattern(image)
+        return seq
+
+    def presented_seq(self) -> int:
+        """The newest pattern the projector has on screen (its number)."""
+        return self.rig.projector.timing().presented_seq
+
+    def projector_fault(self, exc: DeviceError) -> None:
+        """Freeze every trap and hold the rig, once; after an abort only freeze (the abort
+        ends the run, with the light off or the window gone)."""
+        if self.scheduler is not None:
+            self.scheduler.pause()
+        if self.aborted or self.machine.state in (State.HOLDING, State.ABORTING, State.IDLE):
+            return
+        log.error("projector fault, holding", error=str(exc))
+        self.machine.fault(f"projector: {exc}", "projector")
+
+    async def end_held(self, reason: str, aborted: bool = False) -> None:
+        """End the run on ``reason``: after an operator's abort (``aborted``: the abort
+        itself stopped it; else a step that failed as the abort came) the rig goes idle,
+        otherwise it holds with the reason as its fault."""
+        self.report.error = reason
+        if aborted or self.aborted or self.machine.state in (State.ABORTING, State.IDLE):
+            self.report.aborted = True
+            self.report.error = reason if aborted else f"aborted ({reason})"
+            log.info("run ended by abort", reason=reason)
+            if self.machine.state not in (State.ABORTING, State.IDLE):
+                try:  # the abort finished while this step still ran: end where it left the rig
+                    self.machine.transition(State.IDLE, "aborted")
+                except TransitionError:
+                    pass
+            return
+        log.error("run holding", reason=reason)
+        self.machine.fault(reason, "run")  # while holding already: the last fault says so
+
+    # -------------------------------------------------------------------- run
+    async def run(self, plan: Plan) -> RunReport:
+        """Calibrate (unless given), detect, start the scheduler, carry out ``plan``, look
+        once more and score it; the report says how it went. Whatever ends the run early
+        (an abort, a refused plan, a lost robot, a device fault) ends it here."""
+        s = self.settings
+        try:
+            # The planning kernels compile (tens of seconds in a fresh checkout) before the
+            # scene is seen: compiled inside the first plan, the targets drifted away from
+            # where they were detected while it ran.
+            compiled_s = await anyio.to_thread.run_sync(warm_up)
+            if compiled_s > 1.0:
+                log.info("planning kernels ready", seconds=round(compiled_s, 1))
+            if self.calibration is None:
+                self.calibration = await self.calibrate()
+                self.check_abort("calibration")
+                self.machine.transition(State.DETECTING, "calibrated")
+            else:
+                self.machine.transition(State.DETECTING, "detection", run_id=self.run_id)
+            scene, sample, occ = await self.detect()
+            self.check_abort("detection")
+            self.machine.transition(State.PLANNING, "detected")
+            assert self.camera_model is not None  # detect() placed the camera
+            painter = PatternPainter(
+                self.rig.projector.shape,
+                self.calibration.camera_to_dmd,
+                self.camera_model,
+                s.robot_shape,
+                s.target_radius_um,
+            )
+            self.occupancy = occ
+            self.scheduler = PatternScheduler(
+                painter,
+                self.show,
+                s.rate_hz,
+                s.max_speed_um_s,
+                on_tick=self.on_tick,
+                submit=self.submit if s.tick_thread else None,
+                realtime_priority=s.tick_priority if s.tick_thread else None,
+                presented=self.presented_seq if s.pace_by_projector else None,
+            )
+            if self.aborted:
+                self.scheduler.abort()
+            await plan.work(scene, sample, occ, painter)
+            # The closing look is taken unlit, then the last traps come back on and stay
+            # after the run: an annulus round every target where it was put, each robot in
+            # its trap. Dark, the robots (backed out one run-in from their targets) drew
+            # the targets back towards them, 12-19 µm within a minute on the simulated rig.
+            self.machine.transition(State.DETECTING, "released")
+            _, final_sample, _ = await self.detect_again(dark=True)
+            if self.recorder is not None:  # what stays on the sample after the run
+                self.recorder.log_pattern(
+                    self.scheduler.painter.paint(self.scheduler.last_poses, self.scheduler.last_annuli), force=True
+                )
+            self.report.detected_final = nearest_targets(final_sample, self.report.tasks)
+            self.machine.transition(State.IDLE, "run complete")
+            plan.score(final_sample)
+        except Aborted as exc:
+            await self.end_held(str(exc), aborted=True)
+        except (MissionError, RobotLost) as exc:
+            await self.end_held(str(exc))
+        except Exception as exc:  # a device fault: hold, report, keep the daemon alive
+            if not self.aborted:  # after an abort, a step refused by the machine is expected
+                log.exception("run failed")
+            await self.end_held(f"{type(exc).__name__}: {exc}")
+        finally:
+            if self.scheduler is not None:
+                self.report.scheduler = self.scheduler.stats.summary()
+                self.report.max_lag_um = dict(self.scheduler.max_lag_um)
+        return self.report
+
+
+def nearest_targets(scene: Scene, tasks: list[SwapTask], within_um: float = 60.0) -> dict[int, tuple[float, float]]:
+    """For each task, the detected target nearest its drop point (if close enough)."""
+    out = {}
+    pts = [(t.x, t.y) for t in scene.targets]
+    for task in tasks:
+        if not pts:
+            break
+        d = [math.dist(p, task.drop) for p in pts]
+        i = int(np.argmin(d))
+        if d[i] <= within_um:
+            out[task.target] = pts[i]
+    return out
