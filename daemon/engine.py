@@ -107,8 +107,14 @@ class RunReport:
 
 class Plan(Protocol):
     """What a kind of task is to the engine: the work once the rig is calibrated and the
-    scene seen, and the score of the closing look. A plan holds its own state, built at
-    construction; it calls the engine for devices, checkpoints and the scheduler."""
+    scene seen, its tasks, and the score of the closing look. A plan holds its own state,
+    built at construction; it calls the engine for devices, checkpoints and the scheduler."""
+
+    @property
+    def tasks(self) -> list[SwapTask]:
+        """The tasks (robot, target, pick, drop) the plan carries out, as they stand now;
+        the report's ``tasks`` when the run ends."""
+        ...
 
     async def work(self, scene: Scene, sample: Scene, occ: OccupancyGrid, painter: PatternPainter) -> None:
         """The task: ``scene`` in camera px, ``sample`` the same in µm, ``occ`` the
@@ -175,18 +181,22 @@ class RunEngine:
             self.resume_by_operator("camera back (unattended run)")
 
     def check_abort(self, during: str) -> None:
+        """A checkpoint: raise :class:`Aborted` (``during`` says where) once an operator aborted."""
         if self.aborted:
             raise Aborted(during)
 
     # ---------------------------------------------------------------- devices
     async def show_presented(self, image: np.ndarray) -> None:
+        """Show ``image`` on the projector and wait until it is on screen (at most 2 s)."""
         seq = await self.rig.projector.show(image)
         await self.rig.projector.wait_presented(seq, timeout_s=2.0)
 
     async def snap(self) -> np.ndarray:
+        """One camera frame."""
         return (await self.rig.camera.snap()).image
 
     async def camera(self, frame: np.ndarray) -> CameraModel:
+        """The camera model for ``frame`` where the stage stands now."""
         x, y = await self.rig.stage.position_um()
         return CameraModel(self.settings.pixel_size_um, (x, y), tuple(frame.shape[:2]))
 
@@ -421,7 +431,7 @@ class RunEngine:
                 self.recorder.log_pattern(
                     self.scheduler.painter.paint(self.scheduler.last_poses, self.scheduler.last_annuli), force=True
                 )
-            self.report.detected_final = nearest_targets(final_sample, self.report.tasks)
+            self.report.detected_final = nearest_targets(final_sample, plan.tasks)
             self.machine.transition(State.IDLE, "run complete")
             plan.score(final_sample)
         except Aborted as exc:
@@ -433,6 +443,7 @@ class RunEngine:
                 log.exception("run failed")
             await self.end_held(f"{type(exc).__name__}: {exc}")
         finally:
+            self.report.tasks = list(plan.tasks)
             if self.scheduler is not None:
                 self.report.scheduler = self.scheduler.stats.summary()
                 self.report.max_lag_um = dict(self.scheduler.max_lag_um)

@@ -124,7 +124,7 @@ class HarvestRun:
             refused: list[tuple[float, float]] = []  # release points with no clear run-in
             for attempt in range(3):
                 tasks = self._round(queue, poses, targets, occ, refused)
-                self.report.tasks = tasks
+                self.stages.tasks = tasks
                 moved = {t.target for t in tasks}
                 self.stages.others = [(x, y, s.target_radius_um) for i, (x, y) in targets.items() if i not in moved]
                 try:
@@ -143,13 +143,13 @@ class HarvestRun:
             # Look: robots where they stand, and did every target of the round arrive?
             depot_of = {it.target: it.depot for it in queue}
             queue = [it for it in queue if it.target not in moved]
-            for t in self.report.tasks:
+            for t in self.stages.tasks:
                 targets[t.target] = t.drop
             poses, seen, robots_px = await self._look()
             targets, matched = follow_targets(targets, seen)
             unclaimed = [p for p in seen if p not in targets.values()]
             again = []
-            for t in self.report.tasks:
+            for t in self.stages.tasks:
                 if t.target in matched and math.dist(targets[t.target], t.drop) <= s.delivered_within_um:
                     delivered.append(t)
                     continue
@@ -184,7 +184,7 @@ class HarvestRun:
             queue = again + queue
             self.engine.machine.update_progress("round done", round=n, delivered=len(delivered), left=len(queue))
             log.info("harvest round done", round=n, delivered=len(delivered), left=len(queue))
-        self.report.tasks = delivered
+        self.stages.tasks = delivered
         self.report.rounds = n
 
     def _round(
@@ -248,6 +248,11 @@ class HarvestRun:
             raise MissionError("harvest: a robot was not found again between rounds")
         scheduler.last_poses = [found[k] for k in ids]
         return found, [(t.x, t.y) for t in sample.targets], _match_robots_px(scene, self.engine.camera_model, found)
+
+    @property
+    def tasks(self) -> list[SwapTask]:
+        """The round's tasks while it runs; once every round is done, the delivered ones."""
+        return self.stages.tasks
 
     def score(self, final: Scene) -> None:
         """The delivered targets at their release points, or each one not delivered explained."""

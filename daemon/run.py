@@ -18,7 +18,7 @@ import anyio
 import structlog
 from oetdm.daemon.engine import RunEngine, RunReport, RunSettings
 from oetdm.daemon.stages import Stages
-from oetdm.pipeline.mission import MissionError, StagePlan, choose_swap
+from oetdm.pipeline.mission import MissionError, StagePlan, SwapTask, choose_swap
 from oetdm.pipeline.patterns import PatternPainter
 from oetdm.pipeline.scene import OccupancyGrid, Scene
 
@@ -52,7 +52,7 @@ class SwapRun:
             tasks = choose_swap(swapping, targets, candidates, 2 * radius + 30.0)
             moved = {t.target for t in tasks}
             self.stages.others = [(x, y, s.target_radius_um) for i, (x, y) in enumerate(targets) if i not in moved]
-            self.report.tasks = tasks
+            self.stages.tasks = tasks
             self.report.first_picks = {t.target: t.pick for t in tasks}
             try:  # a robot left out stands still, an obstacle to the others
                 return self.stages.plan_from(robots, occ, "collect")
@@ -89,6 +89,11 @@ class SwapRun:
         self.engine.check_abort("planning")
         first = [(r.x, r.y, r.theta) for r in sorted(sample.robots, key=lambda r: r.id) if not r.cut_by_border]
         await self.stages.execute(stages, first, [r for r in scene.robots if not r.cut_by_border])
+
+    @property
+    def tasks(self) -> list[SwapTask]:
+        """The swap's tasks, as recoveries left them."""
+        return self.stages.tasks
 
     def score(self, final: Scene) -> None:
         """Every target within reach of its drop, or each one not delivered explained."""

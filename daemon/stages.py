@@ -47,7 +47,8 @@ log = structlog.get_logger(__name__)
 
 
 class Stages:
-    """Plan and run checked stages for the engine's tasks (``engine.report.tasks``).
+    """Plan and run checked stages for :attr:`tasks`, the tasks a plan gave (robot, target,
+    pick, drop); recoveries change them (a pick moved, a task given up) as the run goes.
     ``hold_others``: hold the targets not being moved in annuli through every stage (a
     harvest's waiting and delivered targets); otherwise only targets left where they lie."""
 
@@ -59,6 +60,9 @@ class Stages:
         #: the sample rectangle the robots may use (µm); set with :meth:`place` once calibrated
         self.area: tuple[float, float, float, float] | None = None
         self.others: list[tuple[float, float, float]] = []  # targets not moved: (x, y, radius µm)
+        #: the tasks being carried out: the planner's input, set by the plan; the report's
+        #: ``tasks`` is written from them once, when the run ends (``RunEngine.run``)
+        self.tasks: list[SwapTask] = []
         self._stage: StagePlan | None = None  # the stage being run
         self._cargo = CargoWatch()
         self._lost_from: dict[int, str] = {}  # target -> why it left its robot (for the report)
@@ -106,7 +110,7 @@ class Stages:
         """The remaining stages from ``stage`` on, for robots at the given poses;
         ``carrying``: robots that hold their target already and wait through a collect."""
         s = self.settings
-        busy = {t.robot for t in self.report.tasks}
+        busy = {t.robot for t in self.tasks}
         idle = {k: p for k, p in robots.items() if k not in busy}
         if idle:  # robots without a task stand still, as obstacles to the others
             occ = OccupancyGrid(
@@ -116,7 +120,7 @@ class Stages:
             )
         stages = plan_swap(
             {k: p for k, p in robots.items() if k in busy},
-            self.report.tasks,
+            self.tasks,
             self.others,
             occ,
             self.working_area,
@@ -202,7 +206,7 @@ class Stages:
         _, sample, _ = await self.engine.detect_again()
         moved = []
         tasks = []
-        for t in self.report.tasks:
+        for t in self.tasks:
             near = min(((math.dist(t.pick, (g.x, g.y)), (g.x, g.y)) for g in sample.targets), default=None)
             if near is not None and tolerance_um < near[0] <= 60.0:
                 moved.append((t.target, round(near[0], 1)))
@@ -212,12 +216,12 @@ class Stages:
             return stages
         log.info("targets drifted, re-planning", moved=moved)
         robots = {k: stages[0].tracks[k].pose_at(0.0) for k in stages[0].tracks}
-        planned, self.report.tasks = self.report.tasks, tasks
+        planned, self.tasks = self.tasks, tasks
         assert self.engine.occupancy is not None  # run() keeps the first detection's map before it executes
         try:  # debris does not drift: the first detection's map stands
             stages = await anyio.to_thread.run_sync(self.plan_from, robots, self.engine.occupancy, "collect")
         except MissionError as exc:
-            self.report.tasks = planned  # the first plan still holds every target in its annulus
+            self.tasks = planned  # the first plan still holds every target in its annulus
             self.report.replans.append(
                 {"why": f"target drift; re-plan failed, first plan kept ({exc})", "targets": moved}
             )
@@ -291,7 +295,7 @@ class Stages:
             if dropped:
                 from_stage = "collect"
                 log.warning("a robot lost its sphere, collecting it again", robots=dropped)
-                picks = [t.pick for t in self.report.tasks if t.robot in dropped]
+                picks = [t.pick for t in self.tasks if t.robot in dropped]
                 # cage every lost target where it lies at once, so it stops drifting while
                 # the collection is planned
                 self.engine.scheduler.last_annuli = list(self.engine.scheduler.last_annuli) + picks
@@ -351,13 +355,13 @@ class Stages:
         aside: list[StagePlan] = []
         while True:
             # the robots that still carry theirs wait where they are while the others collect
-            carrying = frozenset(t.robot for t in self.report.tasks if t.robot not in dropped)
+            carrying = frozenset(t.robot for t in self.tasks if t.robot not in dropped)
             try:
                 if dropped:
                     return aside + self.plan_from(found, occ, "collect", carrying), dropped
                 return aside + self.plan_from(found, occ, stage), dropped
             except MissionError as exc:
-                tasked = {t.robot for t in self.report.tasks}
+                tasked = {t.robot for t in self.tasks}
                 stuck = [k for k in exc.robots if k in tasked]
                 if not stuck or len(stuck) == len(tasked):
                     raise
@@ -390,7 +394,7 @@ class Stages:
         s = self.settings
         r = s.robot_shape.outer_radius
         reach = (self.mission.run_in_factor + 3.0) * r  # run-in start, its robot, a way past it
-        ends = [t.drop for t in self.report.tasks] + [t.pick for t in self.report.tasks if t.robot in dropped]
+        ends = [t.drop for t in self.tasks] + [t.pick for t in self.tasks if t.robot in dropped]
         targets = [(x, y, s.target_radius_um) for x, y, _ in self.others]
         keep = (
             [(x, y, reach) for x, y in ends] + targets + [(x, y, 2 * r) for k, (x, y, _) in found.items() if k != robot]
@@ -426,8 +430,8 @@ class Stages:
         """Take ``robot``'s task out of the run: the robot stands still (an obstacle) and
         the report says so and why. With ``caged_at_pick`` its target lies at the task's
         pick: the others keep clear of it and it stays caged there."""
-        task = next(t for t in self.report.tasks if t.robot == robot)
-        self.report.tasks = [t for t in self.report.tasks if t.robot != robot]
+        task = next(t for t in self.tasks if t.robot == robot)
+        self.tasks = [t for t in self.tasks if t.robot != robot]
         self.report.given_up.append(task)
         if caged_at_pick:
             self._caged_where_left.append(task.pick)
@@ -502,7 +506,7 @@ class Stages:
         r = self.settings.robot_shape.outer_radius
         res = self.engine.occupancy.resolution_um
         need = 2 * r + 4 * res  # centre to centre: a robot at the pick, clear of the one beside it
-        picks = [t.pick for t in self.report.tasks if t.robot in dropped]
+        picks = [t.pick for t in self.tasks if t.robot in dropped]
         moves: dict[int, tuple[float, float]] = {}
         for k, (x, y, _th) in found.items():
             if k in dropped:
@@ -591,7 +595,7 @@ class Stages:
         lost target is not seen."""
         chamber = self.settings.robot_shape.chamber_radius
         seen = [(t.x, t.y) for t in sample.targets]
-        busy = [t.robot for t in self.report.tasks]
+        busy = [t.robot for t in self.tasks]
         nearest = {k: min(seen, key=lambda p: math.dist(p, found[k][:2]), default=None) for k in busy}
         carried = {
             k: p
@@ -606,7 +610,7 @@ class Stages:
         held = [(x, y) for x, y, _ in self.others] + list(carried.values())
         free = _unclaimed(seen, held, within_um=60.0)
         tasks = []
-        for t in self.report.tasks:
+        for t in self.tasks:
             if t.robot in carried:
                 tasks.append(replace(t, pick=carried[t.robot]))
                 continue
@@ -615,7 +619,7 @@ class Stages:
                 raise TargetNotSeen(t, found[t.robot], seen=seen, free=free)
             free.remove(near)
             tasks.append(replace(t, pick=near))
-        self.report.tasks = tasks
+        self.tasks = tasks
         return dropped
 
     async def _track(self, governor: Governor) -> None:
@@ -679,7 +683,7 @@ class Stages:
         meant to empty in release and to fill in collect)."""
         if stage is None or stage.name != "transport" or not self.settings.watch_cargo:
             return {}
-        return {t.robot: t.target for t in self.report.tasks if t.robot in stage.tracks}
+        return {t.robot: t.target for t in self.tasks if t.robot in stage.tracks}
 
     async def _check_cargo_at_drops(self, stage: StagePlan, frames: int = 3) -> None:
         """At the end of transport, with every robot standing at its drop, look into each
@@ -737,7 +741,7 @@ class Stages:
 
     def _explain_undelivered(self, final: Scene, missed: list[int]) -> None:
         """For each target not delivered: which, where it was last seen, and why."""
-        by_target = {t.target: t for t in [*self.report.tasks, *self.report.given_up]}
+        by_target = {t.target: t for t in [*self.tasks, *self.report.given_up]}
         seen = [(t.x, t.y) for t in final.targets]
         listed = {d["target"] for d in self.report.undelivered_detail}
         for target in list(missed) + [i for i in self.report.undelivered if i not in missed]:
@@ -779,7 +783,7 @@ class Stages:
         report, s = self.report, self.settings
         missed = [
             t.target
-            for t in report.tasks
+            for t in self.tasks
             if math.dist(report.detected_final.get(t.target, (math.inf, math.inf)), t.drop) > s.delivered_within_um
         ]
         report.ok = not missed and not report.undelivered

@@ -192,7 +192,7 @@ def test_an_undelivered_target_is_named_with_where_it_lies_and_why():
     from oetdm.pipeline.scene import Scene, Target
 
     run = _swap(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
-    run.report.tasks = [
+    run.stages.tasks = [
         SwapTask(0, 4, (1000.0, 1000.0), (1600.0, 1000.0)),
         SwapTask(1, 7, (1600.0, 1000.0), (1000.0, 1000.0)),
         SwapTask(2, 9, (2000.0, 2000.0), (2600.0, 2000.0)),
@@ -437,7 +437,7 @@ def test_a_carrying_robot_beside_a_lost_target_steps_aside_to_make_room():
     run.stages.area = (0.0, 0.0, 2000.0, 2000.0)
     run.engine.scheduler = SimpleNamespace()  # type: ignore[assignment]
     pick = (1000.0, 1000.0)
-    run.report.tasks = [
+    run.stages.tasks = [
         SwapTask(0, 10, pick, (1500.0, 1500.0)),  # lost its target
         SwapTask(1, 11, (1140.0, 1050.0), (400.0, 400.0)),  # carries, beside it
         SwapTask(2, 12, (400.0, 1700.0), (1700.0, 400.0)),
@@ -497,7 +497,7 @@ def test_a_robot_boxed_in_by_targets_is_left_out_and_the_others_swap():
     sample = Scene(robots=robots, targets=tuple(free + ring), frame="sample")
     occ = OccupancyGrid(np.zeros((440, 640), bool), 5.0)
     stages = run.plan(sample, occ, painter)  # type: ignore[arg-type]
-    assert {t.robot for t in run.report.tasks} == {1, 2}
+    assert {t.robot for t in run.stages.tasks} == {1, 2}
     assert [d["robot"] for d in run.report.skipped] == [0] and "left out" in run.report.skipped[0]["why"]
     collect = stages[0]
     assert math.dist(collect.tracks[0].pose_at(0.0)[:2], boxed) < 1e-6  # stands where it is
@@ -527,7 +527,7 @@ def test_a_lost_target_with_no_way_back_to_it_is_left_and_the_others_deliver():
     def a_run() -> SwapRun:
         run = _swap(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
         run.engine.occupancy, run.stages.area, run.stages.others = occ, (0.0, 0.0, 3200.0, 2200.0), []
-        run.report.tasks = [
+        run.stages.tasks = [
             SwapTask(0, 10, lost_at, (1500.0, 1800.0)),
             SwapTask(1, 11, (600.0, 900.0), (600.0, 1700.0)),
             SwapTask(2, 12, (2400.0, 1100.0), (2400.0, 400.0)),
@@ -538,7 +538,7 @@ def test_a_lost_target_with_no_way_back_to_it_is_left_and_the_others_deliver():
     run = a_run()
     stages, collecting = run.stages._plan_after_loss(found, occ, "transport", [0])
     assert collecting == [] and [st.name for st in stages] == ["transport", "release"]
-    assert {t.robot for t in run.report.tasks} == {1, 2}
+    assert {t.robot for t in run.stages.tasks} == {1, 2}
     assert run.report.undelivered == [10]
     assert run.report.skipped[0]["robot"] == 0 and run.report.skipped[0]["target"] == 10
     assert "run-in" in run.report.skipped[0]["why"]
@@ -549,11 +549,11 @@ def test_a_lost_target_with_no_way_back_to_it_is_left_and_the_others_deliver():
         assert math.dist(track.pose_at(st.duration_s)[:2], found[0][:2]) < 1e-6
         assert any(math.dist(p, lost_at) < 1e-6 for p in st.hold_always)  # caged where it fell
     transport = stages[0]
-    for k, task in ((1, run.report.tasks[0]), (2, run.report.tasks[1])):
+    for k, task in ((1, run.stages.tasks[0]), (2, run.stages.tasks[1])):
         assert math.dist(transport.tracks[k].pose_at(transport.duration_s)[:2], task.drop) < 1e-6
     # a run whose only task is the lost one still fails, and says why
     alone = a_run()
-    alone.report.tasks = alone.report.tasks[:1]
+    alone.stages.tasks = alone.stages.tasks[:1]
     with pytest.raises(MissionError, match="run-in"):
         alone.stages._plan_after_loss({0: found[0]}, occ, "transport", [0])
 
@@ -596,14 +596,14 @@ def test_a_carrying_robot_whose_drop_cannot_be_reached_after_a_recovery_stands_w
     occ = OccupancyGrid(blocked, 5.0)
     run = _swap(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
     run.engine.occupancy, run.stages.area, run.stages.others = occ, (0.0, 0.0, 3200.0, 2200.0), []
-    run.report.tasks = [
+    run.stages.tasks = [
         SwapTask(0, 10, (1500.0, 1000.0), walled),
         SwapTask(1, 11, (600.0, 900.0), (600.0, 1700.0)),
         SwapTask(2, 12, (2400.0, 1100.0), (2400.0, 400.0)),
     ]
     found = {0: (1500.0, 1300.0, 1.5), 1: (600.0, 900.0, 1.5), 2: (2400.0, 1100.0, -1.5)}
     stages, collecting = run.stages._plan_after_loss(found, occ, "transport", [])
-    assert collecting == [] and {t.robot for t in run.report.tasks} == {1, 2}
+    assert collecting == [] and {t.robot for t in run.stages.tasks} == {1, 2}
     assert run.report.undelivered == [10] and "in its chamber" in run.report.skipped[0]["why"]
     assert run.stages.others == [] and all(
         not st.hold_always or all(math.dist(p, (1500.0, 1000.0)) > 1 for p in st.hold_always) for st in stages
@@ -632,7 +632,7 @@ def test_a_robot_left_out_moves_out_of_the_way_of_the_others_drops():
     occ = OccupancyGrid(blocked, 5.0)
     run = _swap(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
     run.engine.occupancy, run.stages.area, run.stages.others = occ, (0.0, 0.0, 3200.0, 2200.0), []
-    run.report.tasks = [
+    run.stages.tasks = [
         SwapTask(0, 10, lost_at, (300.0, 300.0)),
         SwapTask(1, 11, (600.0, 900.0), drop),
         SwapTask(2, 12, (2400.0, 1100.0), (2400.0, 400.0)),
@@ -640,7 +640,7 @@ def test_a_robot_left_out_moves_out_of_the_way_of_the_others_drops():
     found = {0: (1500.0, 1240.0, 1.5), 1: (600.0, 900.0, 0.0), 2: (2400.0, 1100.0, -1.5)}
     stages, collecting = run.stages._plan_after_loss(found, occ, "transport", [0])
     assert collecting == [] and [k["robot"] for k in run.report.skipped] == [0]
-    assert {t.robot for t in run.report.tasks} == {1, 2}  # before: robot 1 was left out too
+    assert {t.robot for t in run.stages.tasks} == {1, 2}  # before: robot 1 was left out too
     aside, transport = stages[0], stages[1]
     assert [st.name for st in stages] == ["transport", "transport", "release"]
     spot = aside.tracks[0].pose_at(aside.duration_s)[:2]
@@ -682,7 +682,7 @@ def test_an_empty_chamber_at_the_drop_is_a_lost_target_not_a_release(slipped_um)
         machine=StateMachine(),  # type: ignore[arg-type]
         settings=RunSettings(closed_loop=True),
     )
-    run.report.tasks = [SwapTask(k, 10 + k, (0.0, 0.0), (1.0, 1.0)) for k in range(3)]
+    run.stages.tasks = [SwapTask(k, 10 + k, (0.0, 0.0), (1.0, 1.0)) for k in range(3)]
     run.stages._robots_px = tuple(robots)
     transport = StagePlan("transport", {k: PoseTrack(np.array([[0.0, 0.0, 0.0, 0.0]])) for k in range(3)})
     if slipped_um is None:
@@ -733,7 +733,7 @@ def test_a_robot_whose_target_cannot_be_planned_for_gets_another_before_it_is_le
     tried: list[int] = []
 
     def refusing(robots_, occ_, stage, carrying=frozenset()):
-        mine = next(t.target for t in run.report.tasks if t.robot == 1)
+        mine = next(t.target for t in run.stages.tasks if t.robot == 1)
         tried.append(mine)
         if mine in unplannable:
             raise MissionError(f"collect: no clear straight run-in to target {mine}", robots=(1,))
@@ -742,7 +742,7 @@ def test_a_robot_whose_target_cannot_be_planned_for_gets_another_before_it_is_le
     run.stages.plan_from = refusing  # type: ignore[method-assign]
     run.plan(sample, occ, painter)  # type: ignore[arg-type]
     assert tried[0] == 4 and tried[-1] != 4  # offered its nearest first, then another
-    assert {t.robot for t in run.report.tasks} == {0, 1, 2} and run.report.skipped == []
+    assert {t.robot for t in run.stages.tasks} == {0, 1, 2} and run.report.skipped == []
     # a robot that no target can be planned for is still left out, after three tries
     run2 = _swap(rig=None, machine=StateMachine())  # type: ignore[arg-type]
     run2.engine.camera_model, run2.engine.calibration = run.engine.camera_model, run.engine.calibration
@@ -751,7 +751,7 @@ def test_a_robot_whose_target_cannot_be_planned_for_gets_another_before_it_is_le
     tries: list[int] = []
 
     def never_robot_1(robots_, occ_, stage, carrying=frozenset()):
-        if 1 in {t.robot for t in run2.report.tasks}:
+        if 1 in {t.robot for t in run2.stages.tasks}:
             tries.append(1)
             raise MissionError("collect: planning failed (robot 1: goal not reachable)", robots=(1,))
         return plan_from.__func__(run2.stages, robots_, occ_, stage, carrying)
@@ -759,4 +759,4 @@ def test_a_robot_whose_target_cannot_be_planned_for_gets_another_before_it_is_le
     run2.stages.plan_from = never_robot_1  # type: ignore[method-assign]
     run2.plan(Scene(robots=robots4, targets=targets4, frame="sample"), occ, painter)  # type: ignore[arg-type]
     assert len(tries) == 3 and [d["robot"] for d in run2.report.skipped] == [1]
-    assert {t.robot for t in run2.report.tasks} == {0, 2, 3}
+    assert {t.robot for t in run2.stages.tasks} == {0, 2, 3}
