@@ -1,0 +1,88 @@
+"""An example plan: sort the targets in view by size into two depots.
+
+A new kind of task is one file like this one: a class with ``work`` (the task, once the
+engine has calibrated and looked) and ``score`` (what the closing look shows), carried out
+by the run engine::
+
+    engine = RunEngine(rig, machine, RunSettings())
+    report = await engine.run(SortBySize(engine, small_um=(900, 1200), large_um=(2600, 1200)))
+
+The engine does the rest: the state machine, abort / pause / resume, device faults, the
+recording, the closing look. The plan's steps call pure functions of ``oetdm.pipeline``
+(which targets a robot can sit on, release points near a depot, robots to targets) and
+run the checked stages with :class:`oetdm.daemon.stages.Stages`, closed loop and
+recovery included. One round: each robot takes at most one target (``tests/test_plans.py``
+runs it on the simulated rig).
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+from dataclasses import replace
+
+import anyio
+from oetdm.daemon.engine import RunEngine
+from oetdm.daemon.stages import Stages
+from oetdm.pipeline.harvest_rounds import HarvestItem, assign_round, depot_slots, next_round
+from oetdm.pipeline.mission import MissionError, SwapTask
+from oetdm.pipeline.patterns import PatternPainter
+from oetdm.pipeline.scene import OccupancyGrid, Scene
+
+
+class SortBySize:
+    """The targets no larger than the median detected radius to ``small_um``, the others to
+    ``large_um`` (sample µm); the targets nearest the robots first, one per robot."""
+
+    def __init__(self, engine: RunEngine, small_um: tuple[float, float], large_um: tuple[float, float]):
+        self.engine = engine
+        self.stages = Stages(engine, hold_others=True)  # targets not moved stay caged
+        self.depots = (small_um, large_um)
+        self.sizes: dict[int, float] = {}  # target id -> its detected radius (µm), once seen
+
+    async def work(self, scene: Scene, sample: Scene, occ: OccupancyGrid, painter: PatternPainter) -> None:
+        s = self.engine.settings
+        radius = s.robot_shape.outer_radius
+        apart = 2 * radius + 30.0  # robots collect and release all at once
+        self.stages.place(painter)
+        robots = {r.id: (r.x, r.y, r.theta) for r in sample.robots if not r.cut_by_border}
+        at = {t.id: (t.x, t.y) for t in sample.targets}
+        ids = sorted(at)
+        reachable = [ids[i] for i in self.stages.reachable([at[k] for k in ids], occ)]
+        if not robots or not reachable:
+            raise MissionError("sort: no whole robot in view, or no target a robot can sit on")
+        self.sizes.update({t.id: t.radius for t in sample.targets})
+        cut = statistics.median(self.sizes.values())
+        large = {k for k, r in self.sizes.items() if r > cut}
+        nearest_first = sorted(reachable, key=lambda k: min(math.dist(at[k], p[:2]) for p in robots.values()))
+        items = next_round([HarvestItem(k, int(k in large)) for k in nearest_first], at, len(robots), apart)
+        picks = {it.target: at[it.target] for it in items}
+        pairs = assign_round({k: p[:2] for k, p in robots.items()}, picks, picks)
+        busy = {t.robot for t in pairs}
+        keep_clear = [(x, y, radius + s.target_radius_um + 60.0) for k, (x, y) in at.items() if k not in picks] + [
+            (x, y, apart) for k, (x, y, _) in robots.items() if k not in busy
+        ]
+        drops: dict[int, tuple[float, float]] = {}
+        for depot, where in enumerate(self.depots):
+            mine = [t for t in pairs if int(t.target in large) == depot]
+            if not mine:
+                continue
+            slots = depot_slots(where, len(mine), keep_clear, occ, self.stages.working_area, radius, apart)
+            for t, slot in zip(sorted(mine, key=lambda t: math.dist(t.pick, where)), slots):
+                drops[t.target] = slot
+                keep_clear.append((*slot, apart))  # the other depot's slots keep clear of these
+        tasks = [replace(t, drop=drops[t.target]) for t in pairs]
+        self.stages.tasks = tasks
+        self.engine.report.first_picks = {t.target: t.pick for t in tasks}
+        self.stages.others = [(x, y, s.target_radius_um) for k, (x, y) in at.items() if k not in picks]
+        planned = await anyio.to_thread.run_sync(self.stages.plan_from, robots, occ, "collect")
+        self.engine.check_abort("planning")
+        first = [robots[k] for k in sorted(robots)]
+        await self.stages.execute(planned, first, [r for r in scene.robots if not r.cut_by_border])
+
+    @property
+    def tasks(self) -> list[SwapTask]:
+        return self.stages.tasks
+
+    def score(self, final: Scene) -> None:
+        self.stages.score(final)
