@@ -196,15 +196,17 @@ def test_a_target_that_keeps_slipping_out_is_given_up_and_the_others_still_deliv
     (given_up,) = report.given_up
     (detail,) = report.undelivered_detail  # the run's error says so, and nothing else
     assert detail["target"] == given_up.target and "given up after 0 re-collects" in detail["why"], detail
-    assert math.dist(detail["seen_at"], pulled["at"]) < 40.0, (detail, pulled)  # the pulled one
+    i = pulled["sphere"]  # the report says where the pulled sphere lies, by the world's truth
+    assert math.dist(detail["seen_at"], world.sph_xy[i]) < 15.0, (detail, world.sph_xy[i].tolist())
     assert report.error is not None and f"target {given_up.target} " in report.error, report.error
     # the others were delivered
     assert len(report.tasks) == 2
     for task in report.tasks:
         final = min(world.sph_xy, key=lambda p: math.dist(p, task.drop))
         assert math.dist(final, task.drop) < 15.0, (task, report.replans, _sphere_events(world))
-    # the given-up sphere stayed caged near where it was pulled to (not dragged on, not drifted)
-    assert math.dist(world.sph_xy[pulled["sphere"]], pulled["at"]) < 40.0, _sphere_events(world)
+    # the given-up sphere stays caged where it was left: not carried on, not drifting after the run
+    assert world.sph_carrier[i] < 0
+    assert pulled["moved_after_run_um"][i] < 3.0, pulled["moved_after_run_um"][i]
 
 
 def test_an_undelivered_target_is_named_with_where_it_lies_and_why():
