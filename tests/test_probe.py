@@ -24,7 +24,7 @@ import zenoh
 from oetdm.daemon.bus import MAX_MESSAGE_BYTES, Bus, BusConfig, client_config
 from oetdm.daemon.credentials import CredentialsError, ensure_credentials, read_users
 from oetdm.daemon.state import State
-from service_fixtures import free_port
+from service_fixtures import client_argv, free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 PREFIX = "oetdm/probe"
@@ -62,19 +62,7 @@ def probe_daemon(*extra: str):
 
 def client(port: int, *args: str, env: dict | None = None, timeout: float = 4.0) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "oetdm",
-            "client",
-            "--connect",
-            f"tcp/127.0.0.1:{port}",
-            "--rig",
-            "probe",
-            "--timeout",
-            str(timeout),
-            *args,
-        ],
+        client_argv(port, "probe", *args, timeout=timeout),
         capture_output=True,
         text=True,
         timeout=120,
