@@ -23,13 +23,14 @@ from typing import Protocol
 import anyio
 import numpy as np
 import structlog
-from oetdm.daemon.outcomes import Aborted, Outcome
+from oetdm.daemon.outcomes import Aborted, DoubtfulScene, Outcome
 from oetdm.daemon.scheduler import PatternScheduler, RobotLost
 from oetdm.daemon.state import State, StateMachine, TransitionError
 from oetdm.devices.errors import DeviceError
 from oetdm.devices.rig import Rig
 from oetdm.pipeline.calibration import Calibration, CalibrationParams, run_calibration
 from oetdm.pipeline.detect import DetectionParams, detect
+from oetdm.pipeline.detect_checks import scene_problems
 from oetdm.pipeline.frames import CameraModel
 from oetdm.pipeline.mission import MissionError, SwapTask
 from oetdm.pipeline.occupancy import occupancy_from_mask
@@ -67,6 +68,8 @@ class RunSettings:
     #: lies, its robot left out) and the others go on
     max_recollects: int = 3
     max_refinds: int = 3  # times one robot is caught again after it was lost before the run gives up
+    #: a robot detected with a lower score (in [0, 1]) is a guess: the run holds before planning
+    min_robot_score: float = 0.4
     tick_thread: bool = True  # ticks on a dedicated thread (tests/bench/bench_scheduler.py)
     tick_priority: int | None = 10  # SCHED_FIFO for that thread, best effort (Linux)
     #: an unattended run (the demo, a benchmark) goes on by itself once the camera answers
@@ -227,6 +230,18 @@ class RunEngine:
         log.info("calibrated", rms_px=cal.rms_px, max_px=cal.max_px)
         return cal
 
+    @property
+    def detection_params(self) -> DetectionParams:
+        """The detector's parameters: the rig config's ``[detection]`` section, else defaults."""
+        return self.rig.config.detection.params
+
+    def check_scene(self, scene: Scene) -> None:
+        """Refuse to plan on a guess (:class:`DoubtfulScene`): fewer robots than the rig
+        config's ``detection.expected_robots``, or a robot below ``min_robot_score``."""
+        problems = scene_problems(scene, self.rig.config.detection.expected_robots, self.settings.min_robot_score)
+        if problems:
+            raise DoubtfulScene(problems)
+
     async def detect(self) -> tuple[Scene, Scene, OccupancyGrid]:
         """One frame: robots, targets, debris (camera px), the same in the sample frame,
         and the occupancy grid for the planner."""
@@ -235,7 +250,8 @@ class RunEngine:
         # unlit: the last run's hold may still be on (detection is tuned on unlit frames)
         await self.show_presented(np.zeros(self.rig.projector.shape, np.uint8))
         frame = await self.snap()
-        scene = await anyio.to_thread.run_sync(lambda: detect(frame, DetectionParams(), keep_masks=True))
+        params = self.detection_params
+        scene = await anyio.to_thread.run_sync(lambda: detect(frame, params, keep_masks=True))
         self.report.detect_s = float(scene.extras["seconds"])
         scene = scene.with_(
             robots=tuple(replace(r, id=i) for i, r in enumerate(scene.robots)),
@@ -279,7 +295,8 @@ class RunEngine:
             await self.hold_for_camera(fault)
             await self.operator_resumed("a camera fault")
             self.scheduler.pause()  # the look and the re-plan still to come hold the traps
-        scene = await anyio.to_thread.run_sync(lambda: detect(frame, DetectionParams(), keep_masks=True))
+        params = self.detection_params
+        scene = await anyio.to_thread.run_sync(lambda: detect(frame, params, keep_masks=True))
         scene = scene.with_(robots=tuple(replace(r, id=i) for i, r in enumerate(scene.robots)))
         assert self.camera_model is not None  # a run looks again only after detect()
         occ = occupancy_from_mask(scene.extras["debris_mask"], self.camera_model, self.settings.occupancy_resolution_um)
@@ -401,6 +418,7 @@ class RunEngine:
                 self.machine.transition(State.DETECTING, "detection", run_id=self.run_id)
             scene, sample, occ = await self.detect()
             self.check_abort("detection")
+            self.check_scene(scene)
             self.machine.transition(State.PLANNING, "detected")
             assert self.camera_model is not None  # detect() placed the camera
             painter = PatternPainter(

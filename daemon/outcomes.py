@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import enum
 
+from oetdm.pipeline.mission import MissionError
+
 
 class Outcome(str, enum.Enum):
     """A run's outcome in the run index and in ``status`` replies."""
@@ -26,3 +28,12 @@ class Aborted(Exception):
     def __init__(self, during: str):
         super().__init__(f"aborted during {during}")
         self.during = during
+
+
+class DoubtfulScene(MissionError):
+    """The first look is not good enough to plan on (too few robots, or a robot found with
+    a low score); ``problems`` says each reason. The run holds before anything moves."""
+
+    def __init__(self, problems: list[str]):
+        super().__init__("not planning on this detection: " + "; ".join(problems))
+        self.problems = list(problems)

@@ -1,8 +1,10 @@
 """The rig configuration: a TOML file naming each device and its settings, validated.
 
-Sections ``[rig]``, ``[camera]``, ``[projector]``, ``[stage]`` and (optional) ``[field]``;
-each key is a field of the driver's settings dataclass (:class:`MMCameraSettings`,
-:class:`ProjectorSettings`, :class:`ProScanSettings`, :class:`U2761ASettings`). The file's
+Sections ``[rig]``, ``[camera]``, ``[projector]``, ``[stage]``, (optional) ``[field]`` and
+(optional) ``[detection]``; each key of the first five is a field of the driver's settings
+dataclass (:class:`MMCameraSettings`, :class:`ProjectorSettings`, :class:`ProScanSettings`,
+:class:`U2761ASettings`); ``[detection]`` is the detector's section for this rig, as
+``oetdm detect tune`` writes it (:mod:`oetdm.pipeline.detect_config`). The file's
 shape is the pydantic model :class:`RigFile` (strict types, unknown keys refused, bounds
 in ``Field``; its JSON Schema is ``oetdm schema config``): unknown keys, wrong types and
 out-of-range values are all reported at once, each naming its ``section.key``.
@@ -30,6 +32,8 @@ from oetdm.devices.camera.mm_camera import MMCameraSettings
 from oetdm.devices.field.u2761a import U2761ASettings, check_field
 from oetdm.devices.projector.window import ProjectorSettings
 from oetdm.devices.stage.proscan import ProScanSettings
+from oetdm.pipeline.detect_config import KEYS as DETECTION_KEYS
+from oetdm.pipeline.detect_config import DetectionConfigError, DetectionSection, parse_detection
 from oetdm.pipeline.schema_paths import interval, loc_path, schema_at
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic_core import ErrorDetails, PydanticCustomError
@@ -175,6 +179,11 @@ class RigFile(Section):
     projector: ProjectorSection = Field(default_factory=ProjectorSection)
     stage: StageSection = Field(default_factory=StageSection)
     field: FieldSection | None = None
+    detection: dict[str, Any] | None = Field(
+        default=None,
+        description="the detector fitted to this rig (`oetdm detect tune` writes it); keys: "
+        + ", ".join(DETECTION_KEYS),
+    )
 
 
 def rig_config_schema() -> dict[str, Any]:
@@ -202,6 +211,8 @@ class RigConfig:
     projector: ProjectorSettings
     stage: ProScanSettings
     field: U2761ASettings | None = None  # None: no [field] section, or enabled = false
+    #: the detector's parameters for this rig and how many robots it has (0: not said)
+    detection: DetectionSection = dataclasses.field(default_factory=lambda: parse_detection({}))
     source: str = "<config>"
 
     @property
@@ -252,6 +263,13 @@ def parse_rig_config(data: dict[str, Any], source: str = "<config>", sim: bool |
             # the twin renders each 2048² frame on the CPU it shares with the daemon: on a busy
             # 2-core machine a snap took over 2 s, and a slow frame is not an unplugged camera
             camera_table.setdefault("call_timeout_s", SIM_CAMERA_CALL_TIMEOUT_S)
+    detection = parse_detection({})
+    table = data.get("detection", {})
+    if isinstance(table, dict):  # not a table: the model says so
+        try:
+            detection = parse_detection(table)
+        except DetectionConfigError as exc:
+            problems += str(exc).split("; ")
     try:
         model = RigFile.model_validate(data)
     except ValidationError as exc:
@@ -263,7 +281,7 @@ def parse_rig_config(data: dict[str, Any], source: str = "<config>", sim: bool |
     built = {name: _build(cls, name, getattr(model, name), problems) for name, cls in SECTIONS.items()}
     if problems:
         raise RigConfigError(source, problems)
-    return RigConfig(source=source, **built)
+    return RigConfig(source=source, detection=detection, **built)
 
 
 def _build(cls: type, name: str, section: Section | None, problems: list[str]) -> Any:

@@ -25,7 +25,7 @@ import numpy as np
 from oetdm.daemon.bus import BusConfig, free_port
 from oetdm.daemon.run import RunSettings
 from oetdm.daemon.service import RigService, ServiceOptions
-from oetdm.devices.config import load_rig_config
+from oetdm.devices.config import RigConfig, load_rig_config
 from oetdm.sim.layout import random_layout
 from oetdm.sim.world import World
 
@@ -86,7 +86,8 @@ class ServiceThread:
     """The service on its own event loop in a thread (no signal handling).
 
     ``world`` replaces the default seeded layout (3 robots, 14 spheres, low debris);
-    ``run`` replaces the run settings; ``options`` overrides other ``ServiceOptions``.
+    ``run`` replaces the run settings; ``config`` the simulated rig's config;
+    ``options`` overrides other ``ServiceOptions``.
     """
 
     def __init__(
@@ -98,11 +99,13 @@ class ServiceThread:
         run: RunSettings | None = None,
         rig: str = "e2e",
         calibrated: bool = True,
+        config: RigConfig | None = None,
         **options,
     ):
         self.port = free_port()
         self.rig_name = rig
-        config = load_rig_config(SIM_CONFIG, sim=True)
+        if config is None:
+            config = load_rig_config(SIM_CONFIG, sim=True)
         if world is None:
             world = World(random_layout(seed, n_robots=3, n_spheres=14, debris="low"), seed=seed)
         #: where the calibration of this world's optics is kept for the session's later tests

@@ -63,6 +63,23 @@ def test_every_problem_is_reported_at_once(tmp_path):
         load_rig_config(p)
 
 
+def test_a_detection_section_is_read_into_the_rig_config_and_checked_with_the_rest():
+    """``oetdm detect tune`` writes a ``[detection]`` section for the rig config: the config
+    takes it (the engine detects with it), and a wrong key in it is reported beside the
+    other sections' problems, all at once."""
+    cfg = parse_rig_config({"detection": {"expected_robots": 4, "sphere_contrast_scale": 0.8}}, sim=True)
+    assert cfg.detection.expected_robots == 4
+    assert cfg.detection.params.spheres.contrast_scale == 0.8
+    assert parse_rig_config({}, sim=True).detection.expected_robots == 0
+    with pytest.raises(RigConfigError) as info:
+        parse_rig_config({"detection": {"robot_min_score": 3, "colour": 1}, "stage": {"baud": "x"}}, sim=True)
+    text = str(info.value)
+    for part in ("stage.baud", "detection.robot_min_score must be a number in [0, 1]", "unknown key detection.colour"):
+        assert part in text, text
+    with pytest.raises(RigConfigError, match=r"\[detection\] must be a table"):
+        parse_rig_config({"detection": 3}, sim=True)
+
+
 def test_sim_override_needs_no_hardware_keys():
     cfg = parse_rig_config({}, sim=True)
     assert cfg.sim and cfg.field is None

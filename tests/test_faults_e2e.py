@@ -12,6 +12,7 @@ the twins' fault switches.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import signal
@@ -24,6 +25,8 @@ import numpy as np
 import pytest
 from oetdm.daemon.recording_reader import read_recording
 from oetdm.daemon.run import RunSettings
+from oetdm.devices.config import load_rig_config
+from oetdm.pipeline.detect_config import parse_detection
 from oetdm.sim.layout import random_layout
 from oetdm.sim.world import DebrisShape, Layout, World
 from service_fixtures import ROOT, SIM_CONFIG, ServiceThread, free_port, run_client, wait_for_run_clock_to_pass
@@ -302,6 +305,29 @@ def test_the_planner_failing_inside_a_run_holds_the_rig_with_its_reason(tmp_path
         svc.wait_for(lambda s: s["state"] == "idle", 30, "idle after abort")
         rc, reply = svc.client("status")
         assert rc == 0 and reply["state"]["state"] == "idle"
+    assert svc.error is None
+
+
+def test_a_run_that_sees_fewer_robots_than_the_rig_has_holds_before_anything_moves(tmp_path):
+    """The rig config says 4 robots (``[detection] expected_robots``); the world has 3. The
+    run does not plan on the partial scene: it holds with the reason, no trap is lit and no
+    robot moves, and the run index says why."""
+    config = load_rig_config(SIM_CONFIG, sim=True)
+    config = dataclasses.replace(config, detection=parse_detection({"expected_robots": 4}))
+    with ServiceThread(tmp_path, config=config) as svc:
+        world = svc.service.rig.world
+        before = world.rob_xy.copy()
+        rc, reply = svc.client("swap", "{}")
+        assert reply["ok"], reply
+        held = svc.wait_for(lambda s: s["state"] in ("holding", "running", "idle"), 240, "the first look")
+        assert held["state"] == "holding", held
+        reason = held["last_fault"]["reason"]
+        assert "found 3 robot(s) but the rig has 4" in reason and "not planning" in reason, reason
+        rc, reply = svc.client("status")
+        assert reply["runs"][-1]["outcome"] == "failed" and reply["runs"][-1]["extra"]["error"] == reason
+        with svc.service.rig.world_lock:
+            moved = np.hypot(*(world.rob_xy - before).T)
+        assert moved.max() < 2.0, moved  # no trap ever pulled a robot
     assert svc.error is None
 
 
