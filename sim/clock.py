@@ -3,8 +3,9 @@
 The devices' twins (camera, projector, stage) act on the world from other threads while a
 physics thread advances it by the time that has passed. Everything touching the world
 holds :attr:`RealTimeWorld.lock`. If a step falls behind (the machine is busy) the world
-catches up by the time that passed, up to ``max_lag_s`` at once (2 s), in steps of
-``dt_s`` (10 ms) that also end at each image's time; beyond that simulated time slows
+catches up by the time that passed, up to ``max_lag_s`` (2 s), in steps of ``dt_s``
+(10 ms) that also end at each image's time, ``max_chunk_s`` (0.1 s) of them between two
+short pauses; beyond that simulated time slows
 down, and :attr:`RealTimeWorld.time_lost_s` says by how much. Lost time is a trap jump as
 the sample sees it (the patterns of the lost time never act): with 0.1 s, a busy 2-core
 machine lost 9 % of a run's time and the carrying robots lurched at 300-600 µm/s where a
@@ -54,6 +55,7 @@ class RealTimeWorld:
         self.lock = lock if lock is not None else threading.RLock()
         self.time_lost_s = 0.0
         self.min_pause_s = 0.002
+        self.max_chunk_s = 0.1  # world time the physics thread steps at once before it pauses
         self.steps = 0
         self._anchor = (self.clock(), world.t_s)  # (wall s, world s) the physics is stepping to
         self._stop = threading.Event()
@@ -94,11 +96,13 @@ class RealTimeWorld:
     def __exit__(self, *exc) -> None:
         self.stop()
 
-    def catch_up(self) -> None:
+    def catch_up(self, at_most_s: float | None = None) -> None:
         """Advance the world to the time that corresponds to now (up to ``max_lag_s`` at
         once; beyond that the time is lost). The physics thread calls this in a loop; a
         camera calls it before it looks (:attr:`World.catch_up`), so a frame never shows
-        the world as it was a chunk of physics ago (a robot would seem to lag its trap)."""
+        the world as it was a chunk of physics ago (a robot would seem to lag its trap).
+        ``at_most_s``: advance by no more than this world time now; the rest is still owed
+        and done by the next calls (not lost)."""
         with self.lock:
             now = self.clock()
             behind = self._world_time_at(now) - self.world.t_s
@@ -106,6 +110,8 @@ class RealTimeWorld:
                 self.time_lost_s += behind - self.max_lag_s
                 behind = self.max_lag_s
             self._anchor = (now, self.world.t_s + max(behind, 0.0))
+            if at_most_s is not None:
+                behind = min(behind, at_most_s)
             if behind > 0:
                 # never in longer steps: the robots' response is explicit in the light of a
                 # step's start, and with 40 ms steps a held robot shook at 800 µm/s
@@ -117,7 +123,9 @@ class RealTimeWorld:
             self.thread_set_up_as = self.thread_setup()
         while not self._stop.is_set():
             started = self.clock()
-            self.catch_up()
+            # In chunks, with a pause between: at a real-time priority a whole 2 s catch-up
+            # (about 1 s of CPU) would hold a one-core machine's other threads off that long.
+            self.catch_up(at_most_s=self.max_chunk_s)
             # Always pause a little: a thread that takes the lock straight back starves the
             # camera and projector threads waiting on it (Python's locks are not fair).
             spare = self.dt_s - (self.clock() - started)

@@ -293,3 +293,28 @@ def test_a_real_time_world_takes_images_without_its_lock_and_in_time_order():
         rtw.stop()
     assert w.time_source is None and not w._pending_light
     assert np.array_equal(w.light.intensity, newest)  # the last image is in force
+
+
+def test_a_long_catch_up_is_done_in_short_chunks_and_no_time_is_lost():
+    """The physics thread, behind by 1.5 s (a busy spell), steps at most ``max_chunk_s`` of
+    world time between two pauses (at a real-time priority one long catch-up would keep a
+    one-core machine's other threads off for about a second), and the rest stays owed:
+    nothing is lost. A camera's catch-up before it looks still brings the world to now."""
+    from oetdm.sim.clock import RealTimeWorld
+
+    wall = [100.0]
+    w = one_robot()
+    rtw = RealTimeWorld(w, clock=lambda: wall[0])
+    t0 = w.t_s
+    wall[0] += 1.5
+    rtw.catch_up(at_most_s=rtw.max_chunk_s)
+    assert w.t_s - t0 == pytest.approx(rtw.max_chunk_s, abs=1e-9)
+    rtw.catch_up(at_most_s=rtw.max_chunk_s)
+    assert w.t_s - t0 == pytest.approx(2 * rtw.max_chunk_s, abs=1e-9)
+    rtw.catch_up()  # the camera's: all that is owed
+    assert w.t_s - t0 == pytest.approx(1.5, abs=1e-9) and rtw.time_lost_s == 0.0
+    wall[0] += 3.0  # beyond the 2 s bound: the excess is lost, once
+    rtw.catch_up(at_most_s=rtw.max_chunk_s)
+    assert rtw.time_lost_s == pytest.approx(1.0, abs=1e-9)
+    rtw.catch_up()
+    assert w.t_s - t0 == pytest.approx(3.5, abs=1e-9) and rtw.time_lost_s == pytest.approx(1.0, abs=1e-9)
