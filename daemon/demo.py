@@ -187,6 +187,9 @@ def summarise(
         "projector": projector,
         "contacts": sum(e.kind.startswith("contact") for e in world.events),
         "slips": sum(e.kind == "slipped" for e in world.events),  # ground truth: spheres that slipped out
+        # ground truth: spheres taken into a chamber (a collect that ends with fewer than its
+        # spheres failed to capture one), let go by a cage (a release), slipped out
+        "sphere_events": {k: sum(e.kind == k for e in world.events) for k in ("captured", "released", "slipped")},
     }
 
 

@@ -49,6 +49,8 @@ def _swap(seed: int, robots: int, record: Path, gl: str = "none") -> dict:
         "max_lag_um": max(s["max_lag_um"].values(), default=None),
         "wall_s": time.perf_counter() - t,
         "slips": s["slips"],
+        "captures": s["sphere_events"]["captured"],  # the world's truth: more than spheres = re-collects
+        "replans_why": [r.get("why", "") for r in s["replans"]],
         "physics_lost_s": s["physics_time_lost_s"],
         "cause": None if s["ok"] else _cause(s),
     }
