@@ -4,8 +4,9 @@ bound) and the budget split of ``method="best"``: each answer still passes the c
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from oetdm.pipeline.checker import ObstacleMap, RobotTask, check_plan
-from oetdm.pipeline.planning import AgentSpec, GridProblem, PlannerOptions, plan_paths
+from oetdm.pipeline.planning import AgentSpec, GridProblem, PlannerOptions, plan_paths, planner
 from oetdm.pipeline.planning.budget import Budget
 from oetdm.pipeline.planning.instances import door_instance
 from oetdm.pipeline.planning.prioritized import MapCache, _plan_one
@@ -108,6 +109,27 @@ def test_best_takes_prioritised_planning_alone_as_its_floor():
             assert best.sum_of_costs <= pri.sum_of_costs + 1e-9, cut
         if cut == 1.0:
             assert best.failed == {}
+
+
+@pytest.mark.parametrize("make", [_head_on_swap, lambda: door_instance(128, 3, 7.5, 0)], ids=["swap", "doors"])
+def test_best_keeps_prioritised_planning_as_incumbent_when_the_guard_fires_in_pbs(make, monkeypatch):
+    """The wall-clock guard fires as PBS starts (after prioritised planning finished):
+    ``best`` returns prioritised planning's answer unchanged, never a partial PBS one, and
+    says the guard fired. On the doors PBS would otherwise win (a lower sum of costs)."""
+    problem = make()
+    opts = {"time_limit_s": 600.0}
+    pri = plan_paths(problem, PlannerOptions(method="prioritized", **opts))
+    real = planner.plan_pbs
+
+    def starved(cache, budget, *args, **kwargs):
+        budget.deadline = 0.0  # the clock has run out
+        return real(cache, budget, *args, **kwargs)
+
+    monkeypatch.setattr(planner, "plan_pbs", starved)
+    best = plan_paths(problem, PlannerOptions(method="best", **opts))
+    assert best.guard_fired and best.method == "prioritized"
+    assert best.failed == pri.failed == {}
+    assert {k: p.points.tolist() for k, p in best.paths.items()} == {k: p.points.tolist() for k, p in pri.paths.items()}
 
 
 def test_a_robot_that_must_wait_for_its_goal_goes_there_without_searching_the_map():

@@ -13,6 +13,11 @@ Rows, every answer verified by the independent checker:
   held-out seeds 6000+.
 * the earlier mixed set: 1024², 3-5 robots, 10-30 % coverage (seeds 1000-1023).
 
+``--diagnose FIRST LAST`` instead prints, for the issue's 1024² worlds of those seeds, why
+robots go unsolved: prioritised planning and ``best`` with the wall-clock guard lifted (the
+work budgets alone), each unplanned robot's cause (see :func:`cause`) and the pairs whose
+goal overlaps another's start (one must leave before the other can arrive).
+
 Per method (``prioritized`` = AA-SIPP(m) alone, ``pbs`` = Priority-Based Search falling
 back to it, ``best`` = both, the better answer; the default): robots solved, instances
 fully solved, median / worst planning seconds, sum of costs over the Euclidean lower bound
@@ -161,6 +166,58 @@ class PauseWatch:
         self._thread.join()
 
 
+def cause(reason: str) -> str:
+    """The class of a ``PlanResult.failed`` reason."""
+    if reason.startswith(("start ", "goal ")):
+        return "endpoint"
+    if "work budget" in reason or "search budget" in reason:
+        return "work budget"
+    if "wall-clock" in reason:
+        return "guard"
+    if reason.startswith("withdrawn"):
+        return "withdrawn (crosses a robot left at its start)"
+    if "no collision-free path" in reason:
+        return "no order works (re-planning and parking exhausted)"
+    return reason
+
+
+def goal_on_start(problem) -> list[str]:
+    """Pairs "a>b" where a's goal disk overlaps b's start disk."""
+    return [
+        f"{a.id}>{b.id}"
+        for a in problem.agents
+        for b in problem.agents
+        if a.id != b.id and math.dist(a.goal, b.start) < a.radius + b.radius
+    ]
+
+
+def diagnose(first: int, last: int) -> None:
+    """Why robots go unsolved on the issue's 1024² worlds of seeds ``first``..``last``."""
+    problems, used = issue_worlds(1024, range(first, last + 1))
+    print(
+        "| seed | prioritised planned | best planned (by) | causes (prioritised) | goal on start | CPU s pri / best |"
+    )
+    print("|---|---|---|---|---|---|")
+    tally: dict[str, int] = {}
+    for seed, problem in zip(used, problems):
+        out = {}
+        for m in ("prioritized", "best"):
+            c0 = time.thread_time()
+            res = plan_paths(problem, PlannerOptions(method=m, time_limit_s=3600.0))
+            out[m] = (res, time.thread_time() - c0)
+        pri, best = out["prioritized"][0], out["best"][0]
+        causes = sorted({cause(v) for v in pri.failed.values()})
+        for c in causes:
+            tally[c] = tally.get(c, 0) + 1
+        n = len(problem.agents)
+        print(
+            f"| {seed} | {len(pri.paths)}/{n} | {len(best.paths)}/{n} ({best.method}) | {'; '.join(causes) or '-'} "
+            f"| {' '.join(goal_on_start(problem)) or '-'} | {out['prioritized'][1]:.2f} / {out['best'][1]:.2f} |",
+            flush=True,
+        )
+    print("\ninstances per cause (prioritised):", tally or "none")
+
+
 def issue_worlds(size: int, seeds: range) -> tuple[list, list[int]]:
     problems, used = [], []
     for seed in seeds:
@@ -219,7 +276,13 @@ def main() -> int:
     ap.add_argument(
         "--issue-seed", type=int, default=None, help="first seed of the issue's worlds (default 5000 + grid size)"
     )
+    ap.add_argument("--diagnose", type=int, nargs=2, metavar=("FIRST", "LAST"), help="why robots go unsolved")
     args = ap.parse_args()
+    if args.diagnose:
+        print(f"Machine: {machine()}\n")
+        warm_up()
+        diagnose(*args.diagnose)
+        return 0
     n_seeds = max(1, args.seeds // 3) if args.quick else args.seeds
     only = set(args.only or ("issue", "doors", "mixed", "alloc"))
     print(f"Machine: {machine()}\n")
