@@ -72,3 +72,21 @@ def test_pbs_finds_a_cheaper_answer_than_the_fixed_order_on_the_doors():
     pri = plan_paths(problem, PlannerOptions(method="prioritized", time_limit_s=600.0))
     best = plan_paths(problem, PlannerOptions(method="best", time_limit_s=600.0))
     assert best.method == "pbs" and best.sum_of_costs < 0.95 * pri.sum_of_costs
+
+
+@pytest.mark.parametrize(
+    "make",
+    [lambda: door_instance(128, 3, 7.5, 0), lambda: random_instance(256, 4, 15.0, 0.2, 1)],
+    ids=["doors", "disks"],
+)
+def test_unbounded_best_is_the_better_of_prioritised_and_pbs_alone(make):
+    """``pbs_bounded=False``: PBS inside ``best`` runs as it does alone, so ``best`` costs no
+    more than either method alone (the bounded default only promises prioritised's)."""
+    problem = make()
+    opts = {"time_limit_s": 600.0}
+    alone = {m: plan_paths(problem, PlannerOptions(method=m, **opts)) for m in ("prioritized", "pbs")}
+    best = plan_paths(problem, PlannerOptions(method="best", pbs_bounded=False, **opts))
+    assert _violations(problem, best) == [] and best.failed == {} and not best.guard_fired
+    assert best.sum_of_costs <= min(r.sum_of_costs for r in alone.values()) + 1e-9
+    if alone["pbs"].failed == {} and alone["pbs"].sum_of_costs < alone["prioritized"].sum_of_costs:
+        assert best.method == "pbs"

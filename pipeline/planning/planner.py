@@ -7,7 +7,9 @@ robots' endpoints, then runs the methods of ``PlannerOptions.method`` within one
 with the lower sum of costs (ties: PBS). With ``"best"`` prioritised planning runs first
 with the whole ``max_expansions``, exactly as ``"prioritized"`` alone does, so its answer
 is the floor; PBS then gets its own share on top: when prioritised planning planned
-everyone, its sum of costs bounds PBS (which only looks for something cheaper). The wall-clock guard fires at
+everyone, its sum of costs bounds PBS (which only looks for something cheaper; with
+``pbs_bounded=False`` PBS runs as it does alone and the better of the two answers is
+returned). The wall-clock guard fires at
 ``GUARD_FRACTION`` of the time limit so that the consistent partial answer is returned
 within the limit (unless the operating system starves the process for longer than that
 reserve: ``seconds`` is always the honest wall time).
@@ -72,7 +74,8 @@ def _plan(problem: GridProblem, opts: PlannerOptions, order: list[str] | None) -
         budget.settle(sub)
         answers.append(("prioritized", paths, failed, final_order, attempts))
     if opts.method in ("best", "pbs"):
-        bound = _soc(answers[0][1]) if answers and len(answers[0][2]) == len(failed0) else float("inf")
+        solved = answers and len(answers[0][2]) == len(failed0)
+        bound = _soc(answers[0][1]) if solved and opts.pbs_bounded else float("inf")
         sub = budget.sub(pbs_expansions, opts.pbs_search_expansions)
         pbs_paths = plan_pbs(cache, sub, failed0, stats, bound)
         budget.settle(sub)

@@ -64,6 +64,10 @@ class PlannerOptions:
     PBS. ``"best"`` gives prioritised planning the whole ``max_expansions`` (its answer
     is the floor) and PBS up to ``pbs_share`` of it on top. ``time_limit_s`` is the outer wall-clock
     guard. ``seed`` breaks ties in PBS (answers depend only on instance and options).
+    ``pbs_bounded``: in ``"best"``, PBS only looks for something cheaper than prioritised
+    planning's answer, on the improvement budget (the default: less CPU); ``False`` runs
+    PBS exactly as ``"pbs"`` alone does, so ``best`` returns the better of the two
+    answers (never costlier than either alone, unless the guard fires) at the CPU of both.
     """
 
     time_limit_s: float = 10.0
@@ -80,6 +84,7 @@ class PlannerOptions:
     pbs_search_expansions: int = 100_000
     pbs_improve_expansions: int = 100_000  # branch and bound after PBS's first solution
     pbs_improve_search: int = 15_000
+    pbs_bounded: bool = True
     seed: int = 0
 
 
