@@ -79,7 +79,7 @@ def merge_edge_fits(
     for f in fits:
         r = r_nom * f.size
         cut = _is_cut(f.x, f.y, r, shape)
-        need = ep.border_score if cut else ep.min_score
+        need = ep.min_score if not cut else ep.border_score if f.visible >= 1 / 3 else ep.small_visible_score
         if f.score < need:
             continue
         near = [k for k, o in enumerate(out) if math.hypot(o.x - f.x, o.y - f.y) < rp.merge_distance_ratio * r]

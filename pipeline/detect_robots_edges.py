@@ -44,8 +44,15 @@ class EdgeRobotParams:
     candidate_mads: float = 3.0  # ... and this many robust spreads above the map's median
     border_candidate_ratio: float = 0.6  # of that threshold within a robot radius of the border
     max_candidates: int = 40
+    energy_clip_percentile: float = 98.0  # the coarse edge energy is clipped at this percentile
+    # robots centred outside the frame (up to half a radius): candidates from the NCC
+    # over the visible part, at most this many per frame
+    max_outside_candidates: int = 8
     min_score: float = 0.42  # full-resolution contour NCC of a robot
     border_score: float = 0.5  # ... for a robot cut by the border
+    # ... and for one of which less than a third shows (a few teeth and a bit of rim
+    # match clutter too: tuning draws, true >= 0.75, false <= 0.49)
+    small_visible_score: float = 0.65
     search_px: int = 6
     iterations: int = 4
     give_up_score: float = 0.32  # a candidate this poor after two steps is dropped early
@@ -154,14 +161,20 @@ def ring_response(
     return np.nan_to_num(res[: energy_small.shape[0], : energy_small.shape[1]], nan=0.0)
 
 
+def response_threshold(res: np.ndarray, p: EdgeRobotParams) -> float:
+    """The candidate bar of a response map: ``max(candidate_min, median + candidate_mads
+    x MAD)`` of the map itself."""
+    med = float(np.median(res))
+    mad = float(np.median(np.abs(res - med))) * 1.4826
+    return max(p.candidate_min, med + p.candidate_mads * mad)
+
+
 def response_peaks(
     res: np.ndarray, scale: int, r_small: float, p: EdgeRobotParams, limit: int
 ) -> list[tuple[float, float, float]]:
     """Local maxima ``(x, y, response)`` (camera px) above the map's robust threshold:
     ``max(candidate_min, median + candidate_mads x MAD)``, strongest first."""
-    med = float(np.median(res))
-    mad = float(np.median(np.abs(res - med))) * 1.4826
-    thr = max(p.candidate_min, med + p.candidate_mads * mad)
+    thr = response_threshold(res, p)
     ksz = int(2 * round(0.7 * r_small) + 1)
     # a robot cut by the border shows only part of its contour: a lower bar near the border
     bar = np.full(res.shape, thr, np.float32)
@@ -171,6 +184,41 @@ def response_peaks(
     ys, xs = np.nonzero(peaks)
     order = np.argsort(-res[ys, xs])[:limit]
     return [((xs[i] + 0.5) * scale - 0.5, (ys[i] + 0.5) * scale - 0.5, float(res[ys[i], xs[i]])) for i in order]
+
+
+def outside_peaks(
+    energy_small: np.ndarray,
+    scale: int,
+    shape: CogwheelShape,
+    pixel_size_um: float,
+    size: float,
+    p: EdgeRobotParams,
+    outside: int,
+    thr: float,
+    limit: int,
+) -> list[tuple[float, float, float]]:
+    """Candidates centred outside the frame, up to ``outside`` downsampled px beyond a
+    border: local maxima ``(x, y, response)`` (camera px) above ``thr`` of the NCC of the
+    rotation-averaged contour over the part of it inside the frame only (a zero padding
+    would dilute the part that shows), strongest first."""
+    t = _ring_template(shape, pixel_size_um, round(size, 2), scale, p.band_sigma)
+    k = t.shape[0] // 2
+    h, w = energy_small.shape
+    pad = k + outside
+    img = cv2.copyMakeBorder(energy_small, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0.0)
+    valid = np.zeros(img.shape, np.float32)
+    valid[pad : pad + h, pad : pad + w] = 1.0
+    res = _masked_ncc(img, valid, t)
+    res[outside : outside + h, outside : outside + w] = -1.0  # centres inside: the other map
+    r_small = shape.outer_radius / pixel_size_um / scale * size
+    ksz = int(2 * round(0.7 * r_small) + 1)
+    peaks = (res >= cv2.dilate(res, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (ksz, ksz)))) & (res > thr)
+    ys, xs = np.nonzero(peaks)
+    order = np.argsort(-res[ys, xs])[:limit]
+    return [
+        ((xs[i] - outside + 0.5) * scale - 0.5, (ys[i] - outside + 0.5) * scale - 0.5, float(res[ys[i], xs[i]]))
+        for i in order
+    ]
 
 
 def _masked_ncc(win: np.ndarray, valid: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -186,7 +234,7 @@ def _masked_ncc(win: np.ndarray, valid: np.ndarray, t: np.ndarray) -> np.ndarray
     si, sii, sit = corr(w, ones), corr(w * w, ones), corr(w, t)
     cov = sit - si * st / n
     var = np.maximum(stt - st * st / n, 1e-12) * np.maximum(sii - si * si / n, 1e-12)
-    res = (cov / np.sqrt(var)).astype(np.float32)
+    res = np.clip(cov / np.sqrt(var), -1.0, 1.0).astype(np.float32)
     res[n < 0.25 * t.size] = -1.0
     return res
 
@@ -367,6 +415,20 @@ def _visible(x: float, y: float, r: float, shape: tuple[int, int]) -> float:
     return float(((px >= -0.5) & (px <= w - 0.5) & (py >= -0.5) & (py <= h - 0.5)).mean())
 
 
+def _refine_by_border(ref: EdgeRefiner, x: float, y: float, size: float, r_px: float) -> EdgeFit:
+    """A candidate's fit; one within a robot radius ``r_px`` of the border that matches
+    poorly is tried again from a quarter radius nearer that border: the zero padding of
+    the candidate map pulls a cut robot's peak inwards, and a start that far off fails."""
+    f = ref.refine(x, y, size, size_window=0.05)
+    h, w = ref.norm.shape
+    d = {(-1, 0): x, (1, 0): w - 1 - x, (0, -1): y, (0, 1): h - 1 - y}
+    (ux, uy), dist = min(d.items(), key=lambda kv: kv[1])
+    if f.score >= ref.p.give_up_score or dist >= r_px:
+        return f
+    g = ref.refine(x + 0.25 * r_px * ux, y + 0.25 * r_px * uy, size, size_window=0.05)
+    return g if g.score > f.score else f
+
+
 def find_robots_by_edges(
     norm: np.ndarray,
     small: np.ndarray,
@@ -385,7 +447,11 @@ def find_robots_by_edges(
     coarse = 2 * scale
     es = edge_energy(small, 0.7)
     es = cv2.resize(es, (es.shape[1] // 2, es.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    # the strongest edges (opaque debris) are clipped: the candidates' NCC should rank by
+    # where the edges lie, not by a dark blob's contrast beside a faint robot
+    es = np.minimum(es, np.float32(np.percentile(es, p.energy_clip_percentile)))
     r_small = shape.outer_radius / pixel_size_um / coarse
+    out = int(math.ceil(0.5 * r_small * p.size_range[1]))  # how far outside a centre may be
     ref = EdgeRefiner(norm, shape, pixel_size_um, p)
     lo, hi = p.size_range
     fits: list[EdgeFit] = []
@@ -408,6 +474,14 @@ def find_robots_by_edges(
             for f in fits
         ):
             continue
+        fits.append(_refine_by_border(ref, x, y, frame_size, frame_size * shape.outer_radius / pixel_size_um))
+    thr = response_threshold(res, p)
+    for x, y, _ in outside_peaks(es, coarse, shape, pixel_size_um, frame_size, p, out, thr, p.max_outside_candidates):
+        if any(
+            math.hypot(x - f.x, y - f.y) < 0.5 * f.size * shape.outer_radius / pixel_size_um and f.score >= p.min_score
+            for f in fits
+        ):
+            continue
         fits.append(ref.refine(x, y, frame_size, size_window=0.05))
     fits.sort(key=lambda f: -f.score)
     return fits
@@ -420,6 +494,8 @@ __all__ = [
     "edge_energy",
     "edge_template",
     "find_robots_by_edges",
+    "outside_peaks",
     "response_peaks",
+    "response_threshold",
     "ring_response",
 ]

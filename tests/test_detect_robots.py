@@ -95,3 +95,37 @@ def test_robots_with_centre_outside_the_image_are_found_and_debris_is_not():
         assert math.hypot(r.x - t["x"], r.y - t["y"]) < (2.0 if t["cut_by_border"] else 1.5)
     assert sum(r.cut_by_border for r in det.robots) == 2
     assert min(r.x for r in det.robots) < 0 and min(r.y for r in det.robots) < 0
+
+
+@pytest.mark.parametrize("look", ["bright_outline", "dark_body"])
+def test_robots_centred_outside_are_found_in_looks_without_a_bright_body(look):
+    """The paper's border source looks for a bright body meeting the border; in these
+    looks only the contour shows, and the contour's candidate map stopped at the frame's
+    edge (the detector before found neither robot centred outside). From the quarter of a
+    contour that shows, the centre is looser than a whole robot's (here 2.3 px)."""
+    from detect_scenes import border_scene
+    from oetdm.sim.appearance import FAMILIES
+    from oetdm.sim.render import Renderer
+
+    _, truth, world = border_scene()
+    det = detect(Renderer(world, 5, FAMILIES[look].render_params()).render(world))
+    assert len(det.robots) == 3
+    for t in truth["robots"]:
+        r = _nearest(det.robots, t["x"], t["y"])
+        assert r.cut_by_border == t["cut_by_border"]
+        assert math.hypot(r.x - t["x"], r.y - t["y"]) < (3.0 if t["cut_by_border"] else 1.5)
+
+
+def test_a_faint_robot_beside_opaque_debris_is_a_candidate():
+    """Tuning draw 8108 of ``bright_outline``: an opaque blob touching a robot's rim has
+    far more edge energy than the robot's thin outline, and the candidates' NCC ranked by
+    that contrast put the robot below the frame's bar (the detector before missed it)."""
+    sys.path.insert(0, str(Path(__file__).parent / "bench"))
+    from eval_detect import look_for, make_frame
+
+    frame, truth, _ = make_frame(8108, look_for("bright_outline", 8108))
+    det = detect(frame)
+    t = next(r for r in truth["robots"] if abs(r["x"] - 1056.6) < 2)
+    r = _nearest(det.robots, t["x"], t["y"])
+    assert math.hypot(r.x - t["x"], r.y - t["y"]) < 1.5
+    assert len(det.robots) == len(truth["robots"])
