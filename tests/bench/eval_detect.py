@@ -18,7 +18,10 @@ held-out set is seeds 5000–5029 (never looked at while tuning).
 Family runs: held out are frame seeds 6000– (``--first-seed``; ``random``: 2 N frames from
 6000, each its own random look). ``--set tuning`` runs the tuning draws instead: frame
 seeds 8000– per family and ``random`` looks 8000–8029 (``RANDOM_TUNING_SEEDS``), the ones
-the population sphere search was tuned on; never tune on 6000–.
+the population sphere search was tuned on; never tune on 6000–. Seeds 7000– were the
+fresh held-out frames of one round (and so are seen now); the robots' border and
+clipped-energy changes were tuned on 8100–8111 and reported once on 9000–
+(``--first-seed 9000``); a next round should tune on 8200– and report on 9100– or later.
 
 Matching is one-to-one (Hungarian on centre distance with a gate):
 robots: gate 0.5 robot radius; spheres: gate 1 sphere radius (3.1 px);
