@@ -16,8 +16,7 @@ from oetdm.daemon.outcomes import Outcome
 from oetdm.daemon.run import RunSettings
 from oetdm.daemon.state import State, StateMachine
 from oetdm.devices.config import parse_rig_config
-from oetdm.devices.rig import open_rig
-from oetdm.sim.clock import RealTimeWorld
+from oetdm.devices.rig import open_rig, start_world
 from oetdm.sim.layout import random_layout
 from oetdm.sim.world import World
 
@@ -49,9 +48,15 @@ def _two_depots(world: World, margin_um: float = 250.0, apart_um: float = 900.0)
     return first, second
 
 
-# Out of the default run (``-m slow``) until it passes: on seed 2 (2 robots, 4 spheres) the
-# plan is chosen, checked and run, but in the last three runs (load 5-9 on 2 cores) a robot
-# fell behind its trap in transport twice and the run ended held; not yet diagnosed.
+# ``-m slow`` only for its length: a real-time run of 75-105 s (calibration ~20 s, collect
+# ~20 s, transport ~30 s). The world is stepped as on the simulated rig and in every other
+# run test (``start_world``: the physics thread at SCHED_FIFO). This test used to step it
+# from a plain thread: beside busy processes (load 10-14 on 2 cores) the physics fell to
+# its 2 s catch-up bound behind the traps, every camera frame first ran that backlog,
+# tracking frames came 1-5 s apart, the tracker (a 12 px search window about where the
+# trap said the robot should be) lost robots, and a robot was caught again in transport
+# three times in one run, once in another (the fourth time ends the run held). Stepped as
+# the rig steps it, 4 runs at load 13-18: every one ok, lags at most 9 µm.
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_an_example_plan_sorts_targets_by_size_into_two_depots_on_the_simulated_rig():
@@ -69,7 +74,7 @@ def test_an_example_plan_sorts_targets_by_size_into_two_depots_on_the_simulated_
 
     async def main():
         async with rig:
-            physics = RealTimeWorld(world, lock=rig.world_lock).start()
+            physics = start_world(world, rig.world_lock)
             try:
                 engine = RunEngine(rig, machine, RunSettings())
                 plans.append(sort_by_size.SortBySize(engine, small_um=small, large_um=large))
