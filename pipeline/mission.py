@@ -12,11 +12,11 @@ the slot while an annulus holds it.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from oetdm.pipeline.checker import ObstacleMap, RobotTask, check_plan
-from oetdm.pipeline.scenario import Scenario, plan_scenario
+from oetdm.pipeline.path_plan import Mover, PathRequest, check_paths, plan_request
 from oetdm.pipeline.scene import OccupancyGrid, cells_touching_disk
 from oetdm.pipeline.trajectory import PoseTrack
 
@@ -142,48 +142,44 @@ def _plan_stage(
     """Plan and check one stage. Robots are planned a little larger than they are, so a
     robot lagging its trap by a micrometre does not touch its neighbour; where a start or
     goal sits too near debris for that margin, smaller margins are tried."""
-    # The planner's grid starts at its own origin: plan in the grid's frame, shift back.
-    ox, oy = occupancy.origin_um
-    local_area = (area[0] - ox, area[1] - oy, area[2] - ox, area[3] - oy)
     why = ""
     failed: tuple[int, ...] = ()
     for margin in sorted({s.robot_margin_um, s.robot_margin_um / 2, 0.0}, reverse=True):
         r = radius_um + margin
-        robots = tuple(
-            RobotTask(str(k), (starts[k][0] - ox, starts[k][1] - oy), (goals[k][0] - ox, goals[k][1] - oy), r)
-            for k in sorted(starts)
-        )
-        scenario = Scenario(blocked, occupancy.resolution_um, robots, s.speed_um_s, local_area)
-        answer, _ = plan_scenario(scenario, time_limit_s=s.plan_time_limit_s)
-        if not answer["failed"]:
-            paths = {int(k): np.asarray(v, float) + [0.0, ox, oy] for k, v in answer["paths"].items()}
-            tasks = [RobotTask(str(k), starts[k], goals[k], r) for k in sorted(starts)]
-            _check(name, paths, tasks, blocked, occupancy, s.speed_um_s, area)
-            return paths
-        why = "; ".join(f"robot {k}: {v}" for k, v in answer["failed"].items())
-        failed = tuple(int(k) for k in answer["failed"])
+        movers = tuple(Mover(k, starts[k], goals[k], r) for k in sorted(starts))
+        planned = plan_request(_request(blocked, occupancy, movers, s.speed_um_s, area), s.plan_time_limit_s)
+        if not planned.failed:
+            _check(name, planned.paths, movers, blocked, occupancy, s.speed_um_s, area)
+            return planned.paths
+        why = "; ".join(f"robot {k}: {v}" for k, v in planned.failed.items())
+        failed = tuple(planned.failed)
     raise MissionError(f"{name}: planning failed ({why})", robots=failed)
+
+
+def _request(
+    blocked: np.ndarray,
+    occupancy: OccupancyGrid,
+    movers: Sequence[Mover[int]],
+    speed: float,
+    area: tuple[float, float, float, float],
+) -> PathRequest[int]:
+    """The planning seam's request for a stage: ``blocked`` laid where the occupancy grid lies."""
+    return PathRequest(blocked, occupancy.resolution_um, tuple(movers), speed, area, occupancy.origin_um)
 
 
 def _check(
     name: str,
     paths: dict[int, np.ndarray],
-    robots: list[RobotTask],
+    movers: Sequence[Mover[int]],
     blocked: np.ndarray,
     occupancy: OccupancyGrid,
     speed: float,
     area,
 ) -> None:
-    """The independent checker on sample-frame paths, in the grid's own frame."""
-    ox, oy = occupancy.origin_um
-    local = {str(k): v - [0.0, ox, oy] for k, v in paths.items()}
-    tasks = [
-        RobotTask(t.id, (t.start[0] - ox, t.start[1] - oy), (t.goal[0] - ox, t.goal[1] - oy), t.radius) for t in robots
-    ]
-    local_area = (area[0] - ox, area[1] - oy, area[2] - ox, area[3] - oy)
-    violations = check_plan(local, tasks, ObstacleMap(blocked, occupancy.resolution_um), speed, local_area)
-    if violations:
-        first = "; ".join(str(v) for v in violations[:3])
+    """The independent checker on sample-frame paths; refuses the stage on any breach."""
+    breaches = check_paths(_request(blocked, occupancy, movers, speed, area), paths)
+    if breaches:
+        first = "; ".join(str(b) for b in breaches[:3])
         raise MissionError(f"{name}: the independent checker refused the plan ({first})")
 
 
@@ -308,7 +304,7 @@ def _plan_transport_release(
     _check(
         "release",
         back,
-        [RobotTask(str(k), drops[k], approach[k], robot_radius_um) for k in robots],
+        [Mover(k, drops[k], approach[k], robot_radius_um) for k in robots],
         blocked_transport,
         occupancy,
         s.speed_um_s,
@@ -357,7 +353,7 @@ def _plan_with_run_in(
     _check(
         name,
         full,
-        [RobotTask(str(k), starts[k], ends[k], radius_um) for k in starts],
+        [Mover(k, starts[k], ends[k], radius_um) for k in starts],
         final_blocked,
         occupancy,
         s.speed_um_s,

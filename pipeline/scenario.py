@@ -12,15 +12,14 @@ working area to the map and checks every robot's start and goal, all problems in
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
-from oetdm.pipeline.checker import ObstacleMap, RobotTask, check_plan, segment_square_distance
-from oetdm.pipeline.planning import AgentSpec, GridProblem, PlanResult, plan_paths
-from oetdm.pipeline.planning.prioritized import PlannerOptions
+from oetdm.pipeline.checker import ObstacleMap, RobotTask, Violation
+from oetdm.pipeline.path_plan import Mover, PathRequest, check_paths, endpoint_problems, plan_request
+from oetdm.pipeline.planning import PlannerOptions, PlanResult
 from oetdm.pipeline.scene import cells_touching_disk
 
 
@@ -42,15 +41,11 @@ class Scenario:
     def obstacles(self) -> ObstacleMap:
         return ObstacleMap(self.blocked, self.resolution_um)
 
-    def grid_problem(self) -> GridProblem:
-        """The same problem in cells (the planner's units)."""
-        s = 1.0 / self.resolution_um
-        agents = tuple(
-            AgentSpec(r.id, (r.start[0] * s, r.start[1] * s), (r.goal[0] * s, r.goal[1] * s), r.radius * s)
-            for r in self.robots
-        )
-        wa = tuple(v * s for v in self.working_area)
-        return GridProblem(self.blocked, agents, wa)  # type: ignore[arg-type]
+    def request(self) -> PathRequest[str]:
+        """The same problem for the planning seam (:mod:`pipeline.path_plan`; the map's
+        corner at the origin)."""
+        movers = tuple(Mover(r.id, r.start, r.goal, r.radius) for r in self.robots)
+        return PathRequest(self.blocked, self.resolution_um, movers, self.speed_um_s, self.working_area)
 
 
 def build_scenario(
@@ -85,41 +80,7 @@ def build_scenario(
 
 def robot_problems(s: Scenario) -> dict[str, list[str]]:
     """Per robot, the reasons its start or goal cannot be used (exact geometry)."""
-    out: dict[str, list[str]] = {}
-    x0, y0, x1, y1 = s.working_area
-    for r in s.robots:
-        for name, (x, y) in (("start", r.start), ("goal", r.goal)):
-            if not (x0 + r.radius <= x <= x1 - r.radius and y0 + r.radius <= y <= y1 - r.radius):
-                out.setdefault(r.id, []).append(
-                    f"{name} disk {[x, y]} not inside the working area {list(s.working_area)}"
-                )
-            elif _disk_hits_blocked(s, x, y, r.radius):
-                out.setdefault(r.id, []).append(f"{name} disk {[x, y]} overlaps a blocked cell")
-    robots = list(s.robots)
-    for a in range(len(robots)):
-        for b in range(a + 1, len(robots)):
-            ra, rb = robots[a], robots[b]
-            lim = ra.radius + rb.radius
-            if math.dist(ra.start, rb.start) < lim:
-                out.setdefault(ra.id, []).append(f"start overlaps robot {rb.id} at start")
-                out.setdefault(rb.id, []).append(f"start overlaps robot {ra.id} at start")
-            if math.dist(ra.goal, rb.goal) < lim:
-                out.setdefault(ra.id, []).append(f"goal overlaps the goal of robot {rb.id}")
-                out.setdefault(rb.id, []).append(f"goal overlaps the goal of robot {ra.id}")
-    return out
-
-
-def _disk_hits_blocked(s: Scenario, x: float, y: float, r: float) -> bool:
-    res = s.resolution_um
-    h, w = s.blocked.shape
-    i0, i1 = max(0, math.floor((y - r) / res)), min(h, math.floor((y + r) / res) + 1)
-    j0, j1 = max(0, math.floor((x - r) / res)), min(w, math.floor((x + r) / res) + 1)
-    ii, jj = np.nonzero(s.blocked[i0:i1, j0:j1])
-    if ii.size == 0:
-        return False
-    sx, sy = (jj + j0) * res, (ii + i0) * res
-    d = segment_square_distance(x, y, x, y, sx, sy, sx + res, sy + res)
-    return bool((d < r).any())
+    return endpoint_problems(s.request())
 
 
 def read_occupancy(path: Path) -> np.ndarray:
@@ -159,33 +120,23 @@ def rasterise_disks(blocked: np.ndarray, disks: tuple[tuple[float, float, float]
 def plan_scenario(
     s: Scenario, time_limit_s: float = 10.0, options: PlannerOptions | None = None
 ) -> tuple[dict, PlanResult]:
-    """Plan a validated scenario; returns the DESIGN §5 answer and the raw result."""
-    opts = options or PlannerOptions()
-    opts.time_limit_s = time_limit_s
-    result = plan_paths(s.grid_problem(), opts)
-    res, tscale = s.resolution_um, s.resolution_um / s.speed_um_s
-    paths = {}
-    for rid, p in result.paths.items():
-        pts = p.points.copy()
-        pts[:, 0] *= tscale
-        pts[:, 1:] *= res
-        task = next(r for r in s.robots if r.id == rid)
-        pts[0, 1:] = task.start  # exact endpoints (the planner rounds only through scaling)
-        pts[-1, 1:] = task.goal
-        paths[rid] = pts
+    """Plan a validated scenario through the planning seam; returns the DESIGN §5 answer
+    (``oetdm plan``'s JSON) and the planner's raw result."""
+    planned = plan_request(s.request(), time_limit_s, options)
     answer = {
-        "paths": {rid: pts.tolist() for rid, pts in paths.items()},
-        "failed": dict(result.failed),
-        "seconds": result.seconds,
-        "sum_of_costs": float(sum(p[-1, 0] for p in paths.values())),
-        "makespan": float(max((p[-1, 0] for p in paths.values()), default=0.0)),
+        "paths": {rid: pts.tolist() for rid, pts in planned.paths.items()},
+        "failed": dict(planned.failed),
+        "seconds": planned.seconds,
+        "sum_of_costs": planned.sum_of_costs,
+        "makespan": planned.makespan,
     }
-    return answer, result
+    return answer, planned.result
 
 
-def check_answer(s: Scenario, answer: dict) -> list:
+def check_answer(s: Scenario, answer: dict) -> list[Violation]:
     """Run the independent checker on an answer (failed robots stay at their starts)."""
+    request = s.request()
     paths = {rid: np.asarray(p, float) for rid, p in answer["paths"].items()}
-    resting = [r for r in s.robots if r.id in answer["failed"]]
-    tasks = [r for r in s.robots if r.id in paths]
-    return check_plan(paths, tasks, s.obstacles, s.speed_um_s, s.working_area, robots_at_rest=resting)
+    resting = [m for m in request.movers if m.id in answer["failed"]]
+    tasks = [m for m in request.movers if m.id in paths]
+    return [b.violation for b in check_paths(request, paths, tasks, at_rest=resting)]

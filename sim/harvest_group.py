@@ -23,9 +23,8 @@ import time
 import cv2
 import numpy as np
 from oetdm.pipeline.allocation import allocate, assign_in_cluster, fits, poisson_disk_goals
-from oetdm.pipeline.checker import RobotTask
+from oetdm.pipeline.path_plan import Mover, PathRequest, check_paths, endpoint_problems, plan_request
 from oetdm.pipeline.planning.prioritized import PlannerOptions
-from oetdm.pipeline.scenario import Scenario, check_answer, plan_scenario, robot_problems
 from oetdm.sim.harvest_env import Environment, Journey, StudySettings, Task, cached_environment, start_slots
 from scipy import ndimage as ndi
 
@@ -318,50 +317,50 @@ class GroupRun:
         return (self.s.seed * 7919 + self.task.env * 1_000_003 + self.m * 101 + self.round_no) % (2**32)
 
     def _plan(self, crop: np.ndarray, ox: float, oy: float, goals: dict[int, Point], still: list[int]):
-        """AA-SIPP(m) for the robots with goals in the view, the ``still`` ones stamped as
-        obstacles; per robot ``(outcome, detail, path µm)``, wall seconds, expansions."""
+        """AA-SIPP(m) for the robots with goals in the view (its corner at ``(ox, oy)``, device
+        µm), the ``still`` ones stamped as obstacles; per robot ``(outcome, detail, path µm)``,
+        wall seconds, expansions."""
         s = self.s
         res = s.resolution_um
-        area = (0.0, 0.0, crop.shape[1] * res, crop.shape[0] * res)
+        origin = (ox, oy)
+        area = (ox, oy, ox + crop.shape[1] * res, oy + crop.shape[0] * res)
         grid = crop.copy()
         for r in still:
-            _stamp_disk(grid, (self.pos[r][0] - ox, self.pos[r][1] - oy), s.robot_radius_um, res)
-        tasks = [
-            RobotTask(str(r), (self.pos[r][0] - ox, self.pos[r][1] - oy), (g[0] - ox, g[1] - oy), s.robot_radius_um)
-            for r, g in goals.items()
-        ]
+            _stamp_disk(grid, origin, self.pos[r], s.robot_radius_um, res)
+        movers = tuple(Mover(r, self.pos[r], g, s.robot_radius_um) for r, g in goals.items())
         out: dict[int, tuple[str, str, float]] = {}
-        if not tasks:
+        if not movers:
             return out, 0.0, 0
-        for rid, msgs in robot_problems(Scenario(grid, res, tuple(tasks), s.speed_um_s, area)).items():
-            r = int(rid)
+        for r, msgs in endpoint_problems(PathRequest(grid, res, movers, s.speed_um_s, area, origin)).items():
             bad_start = any(m.startswith("start") for m in msgs)
             out[r] = (
                 "invalid_start" if bad_start else "invalid_goal",
                 "; ".join(_plain(m, self.pos[r], goals[r]) for m in msgs),
                 0.0,
             )
-        for t in tasks:
-            if int(t.id) in out:
-                _stamp_disk(grid, t.start, s.robot_radius_um, res)
-        movers = tuple(t for t in tasks if int(t.id) not in out)
+        for m in movers:
+            if m.id in out:
+                _stamp_disk(grid, origin, m.start, s.robot_radius_um, res)
+        movers = tuple(m for m in movers if m.id not in out)
         if not movers:
             return out, 0.0, 0
-        scen = Scenario(grid, res, movers, s.speed_um_s, area)
+        request = PathRequest(grid, res, movers, s.speed_um_s, area, origin)
         t0 = time.perf_counter()
-        answer, result = plan_scenario(scen, s.plan_time_limit_s, PlannerOptions(max_attempts=s.plan_attempts))
+        planned = plan_request(request, s.plan_time_limit_s, PlannerOptions(max_attempts=s.plan_attempts))
         secs = time.perf_counter() - t0
-        for rid, why in answer["failed"].items():
-            out[int(rid)] = ("time_limit" if "time limit" in why else "planning_failure", why, 0.0)
-        if s.check_plans and answer["paths"]:
-            for v in check_answer(scen, answer):
-                for rid in v.robots:
-                    if int(rid) not in out:
-                        out[int(rid)] = ("check_failed", f"{v.kind}: {v.detail}", 0.0)
-        for rid, p in result.paths.items():
-            if int(rid) not in out:
-                out[int(rid)] = ("success", "", p.length * res)
-        return out, secs, int(result.expansions)
+        for r, why in planned.failed.items():
+            out[r] = ("time_limit" if "time limit" in why else "planning_failure", why, 0.0)
+        if s.check_plans and planned.paths:
+            resting = [m for m in movers if m.id in planned.failed]
+            for breach in check_paths(request, planned.paths, [m for m in movers if m.id in planned.paths], resting):
+                for r in breach.robots:
+                    if r not in out:
+                        v = breach.violation
+                        out[r] = ("check_failed", f"{v.kind}: {v.detail}", 0.0)
+        for r in planned.paths:
+            if r not in out:
+                out[r] = ("success", "", planned.length_um(r))
+        return out, secs, int(planned.result.expansions)
 
     def _set_region(self, rid: int, value: bool) -> None:
         sl = self.env.slices[rid - 1]
@@ -382,9 +381,11 @@ def _plain(msg: str, start: Point, goal: Point) -> str:
     return f"{what} {at}: {msg}"
 
 
-def _stamp_disk(blocked: np.ndarray, xy: Point, r_um: float, res: float) -> None:
+def _stamp_disk(blocked: np.ndarray, origin: Point, xy: Point, r_um: float, res: float) -> None:
+    """Block the cells of a disk at ``xy`` (device µm) on a grid whose corner is at ``origin``."""
     canvas = blocked.view(np.uint8)
-    cv2.circle(canvas, (int(round(xy[0] / res)), int(round(xy[1] / res))), int(math.ceil(r_um / res)) + 1, 1, -1)
+    centre = (int(round((xy[0] - origin[0]) / res)), int(round((xy[1] - origin[1]) / res)))
+    cv2.circle(canvas, centre, int(math.ceil(r_um / res)) + 1, 1, -1)
 
 
 def run_task(task: Task, model_json: str, s: StudySettings) -> list[Journey]:
