@@ -108,10 +108,24 @@ class RunReport:
         return Outcome.ABORTED if self.aborted else Outcome.OK if self.ok else Outcome.FAILED
 
 
+@dataclass(frozen=True)
+class Look:
+    """What the engine's first look of a run gives a plan that moves robots: ``scene`` in
+    camera px, ``sample`` the same in µm, ``occupancy`` its grid, ``painter`` the
+    calibrated pattern painter."""
+
+    scene: Scene
+    sample: Scene
+    occupancy: OccupancyGrid
+    painter: PatternPainter
+
+
 class Plan(Protocol):
-    """What a kind of task is to the engine: the work once the rig is calibrated and the
-    scene seen, its tasks, and the score of the closing look. A plan holds its own state,
-    built at construction; it calls the engine for devices, checkpoints and the scheduler."""
+    """What a kind of task is to the engine: a sequence of steps (``work``) over the
+    engine's own (:meth:`RunEngine.calibrate`, :meth:`RunEngine.look_to_move`,
+    :meth:`RunEngine.closing_look`, ...) and pure ``pipeline`` calls, and the tasks it
+    carries out. A plan holds its own state, built at construction; the engine owns
+    transitions, checkpoints, devices and how the run ends."""
 
     @property
     def tasks(self) -> list[SwapTask]:
@@ -119,12 +133,8 @@ class Plan(Protocol):
         the report's ``tasks`` when the run ends."""
         ...
 
-    async def work(self, scene: Scene, sample: Scene, occ: OccupancyGrid, painter: PatternPainter) -> None:
-        """The task: ``scene`` in camera px, ``sample`` the same in µm, ``occ`` the
-        first detection's occupancy grid, ``painter`` the calibrated pattern painter."""
-
-    def score(self, final: Scene) -> None:
-        """Book in the report what the closing look ``final`` (sample µm) shows."""
+    async def work(self) -> None:
+        """The plan's steps, in order."""
 
 
 class RunEngine:
@@ -380,63 +390,73 @@ class RunEngine:
         log.error("run holding", reason=reason)
         self.machine.fault(reason, "run")  # while holding already: the last fault says so
 
+    # ------------------------------------------------------------ plan steps
+    async def look_to_move(self) -> Look:
+        """The first steps of a plan that moves robots: the planning kernels compiled,
+        calibration (unless given), the first look, the traps' scheduler started."""
+        s = self.settings
+        # The planning kernels compile (tens of seconds in a fresh checkout) before the
+        # scene is seen: compiled inside the first plan, the targets drifted away from
+        # where they were detected while it ran.
+        compiled_s = await anyio.to_thread.run_sync(warm_up)
+        if compiled_s > 1.0:
+            log.info("planning kernels ready", seconds=round(compiled_s, 1))
+        if self.calibration is None:
+            self.calibration = await self.calibrate()
+            self.check_abort("calibration")
+            self.machine.transition(State.DETECTING, "calibrated")
+        else:
+            self.machine.transition(State.DETECTING, "detection", run_id=self.run_id)
+        scene, sample, occ = await self.detect()
+        self.check_abort("detection")
+        self.machine.transition(State.PLANNING, "detected")
+        assert self.camera_model is not None  # detect() placed the camera
+        painter = PatternPainter(
+            self.rig.projector.shape,
+            self.calibration.camera_to_dmd,
+            self.camera_model,
+            s.robot_shape,
+            s.target_radius_um,
+        )
+        self.occupancy = occ
+        self.scheduler = PatternScheduler(
+            painter,
+            self.show,
+            s.rate_hz,
+            s.max_speed_um_s,
+            on_tick=self.on_tick,
+            submit=self.submit if s.tick_thread else None,
+            realtime_priority=s.tick_priority if s.tick_thread else None,
+            presented=self.presented_seq if s.pace_by_projector else None,
+        )
+        if self.aborted:
+            self.scheduler.abort()
+        return Look(scene, sample, occ, painter)
+
+    async def closing_look(self, tasks: list[SwapTask]) -> Scene:
+        """The last step of a plan that moved robots: look once more (sample µm), book
+        where each task's target lies, and go idle; the plan scores what it shows."""
+        assert self.scheduler is not None  # look_to_move() started it
+        # The closing look is taken unlit, then the last traps come back on and stay
+        # after the run: an annulus round every target where it was put, each robot in
+        # its trap. Dark, the robots (backed out one run-in from their targets) drew
+        # the targets back towards them, 12-19 µm within a minute on the simulated rig.
+        self.machine.transition(State.DETECTING, "released")
+        _, final_sample, _ = await self.detect_again(dark=True)
+        if self.recorder is not None:  # what stays on the sample after the run
+            self.recorder.log_pattern(
+                self.scheduler.painter.paint(self.scheduler.last_poses, self.scheduler.last_annuli), force=True
+            )
+        self.report.detected_final = nearest_targets(final_sample, tasks)
+        self.machine.transition(State.IDLE, "run complete")
+        return final_sample
+
     # -------------------------------------------------------------------- run
     async def run(self, plan: Plan) -> RunReport:
-        """Calibrate (unless given), detect, start the scheduler, carry out ``plan``, look
-        once more and score it; the report says how it went. Whatever ends the run early
-        (an abort, a refused plan, a lost robot, a device fault) ends it here."""
-        s = self.settings
+        """Carry out ``plan``'s steps; the report says how it went. Whatever ends the run
+        early (an abort, a refused plan, a lost robot, a device fault) ends it here."""
         try:
-            # The planning kernels compile (tens of seconds in a fresh checkout) before the
-            # scene is seen: compiled inside the first plan, the targets drifted away from
-            # where they were detected while it ran.
-            compiled_s = await anyio.to_thread.run_sync(warm_up)
-            if compiled_s > 1.0:
-                log.info("planning kernels ready", seconds=round(compiled_s, 1))
-            if self.calibration is None:
-                self.calibration = await self.calibrate()
-                self.check_abort("calibration")
-                self.machine.transition(State.DETECTING, "calibrated")
-            else:
-                self.machine.transition(State.DETECTING, "detection", run_id=self.run_id)
-            scene, sample, occ = await self.detect()
-            self.check_abort("detection")
-            self.machine.transition(State.PLANNING, "detected")
-            assert self.camera_model is not None  # detect() placed the camera
-            painter = PatternPainter(
-                self.rig.projector.shape,
-                self.calibration.camera_to_dmd,
-                self.camera_model,
-                s.robot_shape,
-                s.target_radius_um,
-            )
-            self.occupancy = occ
-            self.scheduler = PatternScheduler(
-                painter,
-                self.show,
-                s.rate_hz,
-                s.max_speed_um_s,
-                on_tick=self.on_tick,
-                submit=self.submit if s.tick_thread else None,
-                realtime_priority=s.tick_priority if s.tick_thread else None,
-                presented=self.presented_seq if s.pace_by_projector else None,
-            )
-            if self.aborted:
-                self.scheduler.abort()
-            await plan.work(scene, sample, occ, painter)
-            # The closing look is taken unlit, then the last traps come back on and stay
-            # after the run: an annulus round every target where it was put, each robot in
-            # its trap. Dark, the robots (backed out one run-in from their targets) drew
-            # the targets back towards them, 12-19 µm within a minute on the simulated rig.
-            self.machine.transition(State.DETECTING, "released")
-            _, final_sample, _ = await self.detect_again(dark=True)
-            if self.recorder is not None:  # what stays on the sample after the run
-                self.recorder.log_pattern(
-                    self.scheduler.painter.paint(self.scheduler.last_poses, self.scheduler.last_annuli), force=True
-                )
-            self.report.detected_final = nearest_targets(final_sample, plan.tasks)
-            self.machine.transition(State.IDLE, "run complete")
-            plan.score(final_sample)
+            await plan.work()
         except Aborted as exc:
             await self.end_held(str(exc), aborted=True)
         except (MissionError, RobotLost) as exc:

@@ -66,7 +66,16 @@ class HarvestRun:
         self.near_um = None if near_um is None else [(float(x), float(y)) for x, y in near_um]
         self._robot_ids: list[int] = []  # the robots of the harvest, by id (set as it starts)
 
-    async def work(self, scene: Scene, sample: Scene, occ: OccupancyGrid, painter: PatternPainter) -> None:
+    async def work(self) -> None:
+        """The harvest's steps: calibrate (unless given) and look, the rounds, look again
+        and score: the delivered targets at their release points, or each one not
+        delivered explained."""
+        look = await self.engine.look_to_move()
+        await self._rounds(look.scene, look.sample, look.occupancy, look.painter)
+        self.stages.score(await self.engine.closing_look(self.tasks))
+
+    async def _rounds(self, scene: Scene, sample: Scene, occ: OccupancyGrid, painter: PatternPainter) -> None:
+        """Plan and run round after round until every wanted target is delivered or given up."""
         s = self.settings
         radius = s.robot_shape.outer_radius
         x0, y0, x1, y1 = self.stages.place(painter)
@@ -253,7 +262,3 @@ class HarvestRun:
     def tasks(self) -> list[SwapTask]:
         """The round's tasks while it runs; once every round is done, the delivered ones."""
         return self.stages.tasks
-
-    def score(self, final: Scene) -> None:
-        """The delivered targets at their release points, or each one not delivered explained."""
-        self.stages.score(final)

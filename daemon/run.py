@@ -80,21 +80,21 @@ class SwapRun:
                     self.report.skipped.append({"robot": k, "why": f"left out of the swap: {exc}"})
                 log.warning("robots left out of the swap: no path for them", robots=out, error=str(exc))
 
-    async def work(self, scene: Scene, sample: Scene, occ: OccupancyGrid, painter: PatternPainter) -> None:
-        """The task itself, once the rig is calibrated and the scene seen: plan the swap
-        and execute it."""
+    async def work(self) -> None:
+        """The swap's steps: calibrate (unless given) and look, plan the swap, execute it,
+        look again and score: every target within reach of its drop, or each one not
+        delivered explained."""
+        look = await self.engine.look_to_move()
         t0 = time.perf_counter()
-        stages = await anyio.to_thread.run_sync(self.plan, sample, occ, painter)
+        stages = await anyio.to_thread.run_sync(self.plan, look.sample, look.occupancy, look.painter)
         self.report.plan_s = round(time.perf_counter() - t0, 3)
         self.engine.check_abort("planning")
-        first = [(r.x, r.y, r.theta) for r in sorted(sample.robots, key=lambda r: r.id) if not r.cut_by_border]
-        await self.stages.execute(stages, first, [r for r in scene.robots if not r.cut_by_border])
+        robots = sorted(look.sample.robots, key=lambda r: r.id)
+        first = [(r.x, r.y, r.theta) for r in robots if not r.cut_by_border]
+        await self.stages.execute(stages, first, [r for r in look.scene.robots if not r.cut_by_border])
+        self.stages.score(await self.engine.closing_look(self.tasks))
 
     @property
     def tasks(self) -> list[SwapTask]:
         """The swap's tasks, as recoveries left them."""
         return self.stages.tasks
-
-    def score(self, final: Scene) -> None:
-        """Every target within reach of its drop, or each one not delivered explained."""
-        self.stages.score(final)

@@ -23,6 +23,8 @@ import cv2
 import numpy as np
 import structlog
 from oetdm.daemon.bus import Bus, BusConfig
+from oetdm.daemon.calibrate_run import CalibrateRun
+from oetdm.daemon.detect_run import DetectRun
 from oetdm.daemon.engine import Plan, RunEngine
 from oetdm.daemon.harvest_run import HarvestRun
 from oetdm.daemon.heap import freeze_startup_objects, trim_heap
@@ -264,12 +266,14 @@ class RigService:
 
     async def cmd_detect(self, _req) -> dict:
         run = self._new_run()
-        self.machine.transition(State.DETECTING, "detect command")
+        look = DetectRun(run)
         try:
-            scene, sample, _ = await run.detect()
+            await run.run(look)
         finally:
-            self.machine.transition(State.IDLE, "detected")
             run.finished.set()
+        if look.scenes is None:
+            raise look.failure or RuntimeError("detect: nothing was seen")
+        scene, sample = look.scenes
         return {"detections": scene.to_json(), "sample": sample.to_json(), "seconds": scene.extras["seconds"]}
 
     async def cmd_calibrate(self, _req) -> dict:
@@ -279,13 +283,11 @@ class RigService:
         return {"started": "calibration", "run_id": run.run_id}
 
     async def _calibrate(self, run: RunEngine) -> None:
+        plan = CalibrateRun(run, save_to=self.options.calibration_file)
         try:
-            self.calibration = await run.calibrate()
-            if self.options.calibration_file is not None:
-                self.calibration.save(self.options.calibration_file)
-            self.machine.transition(State.IDLE, "calibrated")
-        except Exception as exc:
-            self.machine.fault(f"calibration failed: {exc}", "calibrate")
+            await run.run(plan)
+            if plan.calibration is not None:
+                self.calibration = plan.calibration
         finally:
             run.finished.set()
 

@@ -1,14 +1,14 @@
 """An example plan: sort the targets in view by size into two depots.
 
-A new kind of task is one file like this one: a class with ``work`` (the task, once the
-engine has calibrated and looked) and ``score`` (what the closing look shows), carried out
-by the run engine::
+A new kind of task is one file like this one: a class whose ``work`` is its steps (the
+engine's first look, its own planning and stages, the engine's closing look and the
+score) and whose ``tasks`` are what it carries out, run by the run engine::
 
     engine = RunEngine(rig, machine, RunSettings())
     report = await engine.run(SortBySize(engine, small_um=(900, 1200), large_um=(2600, 1200)))
 
 The engine does the rest: the state machine, abort / pause / resume, device faults, the
-recording, the closing look. The plan's steps call pure functions of ``oetdm.pipeline``
+recording, how the run ends. The plan's steps call pure functions of ``oetdm.pipeline``
 (which targets a robot can sit on, release points near a depot, robots to targets) and
 run the checked stages with :class:`oetdm.daemon.stages.Stages`, closed loop and
 recovery included. One round: each robot takes at most one target (``tests/test_plans.py``
@@ -40,11 +40,13 @@ class SortBySize:
         self.depots = (small_um, large_um)
         self.sizes: dict[int, float] = {}  # target id -> its detected radius (µm), once seen
 
-    async def work(self, scene: Scene, sample: Scene, occ: OccupancyGrid, painter: PatternPainter) -> None:
+    async def work(self) -> None:
+        look = await self.engine.look_to_move()  # calibrated (unless given), seen, traps ready
+        scene, sample, occ = look.scene, look.sample, look.occupancy
         s = self.engine.settings
         radius = s.robot_shape.outer_radius
         apart = 2 * radius + 30.0  # robots collect and release all at once
-        self.stages.place(painter)
+        self.stages.place(look.painter)
         robots = {r.id: (r.x, r.y, r.theta) for r in sample.robots if not r.cut_by_border}
         at = {t.id: (t.x, t.y) for t in sample.targets}
         ids = sorted(at)
@@ -79,10 +81,8 @@ class SortBySize:
         self.engine.check_abort("planning")
         first = [robots[k] for k in sorted(robots)]
         await self.stages.execute(planned, first, [r for r in scene.robots if not r.cut_by_border])
+        self.stages.score(await self.engine.closing_look(self.tasks))  # each delivered, or why not
 
     @property
     def tasks(self) -> list[SwapTask]:
         return self.stages.tasks
-
-    def score(self, final: Scene) -> None:
-        self.stages.score(final)

@@ -1,0 +1,72 @@
+"""Calibrate and detect as plans the run engine carries out (``daemon/calibrate_run.py``,
+``daemon/detect_run.py``), on the simulated rig: what each leaves behind, and how each
+ends when its step fails."""
+
+from __future__ import annotations
+
+import anyio
+from oetdm.daemon.calibrate_run import CalibrateRun
+from oetdm.daemon.detect_run import DetectRun
+from oetdm.daemon.engine import RunEngine
+from oetdm.daemon.run import RunSettings
+from oetdm.daemon.state import State, StateMachine
+from oetdm.devices.config import parse_rig_config
+from oetdm.devices.errors import DeviceError
+from oetdm.devices.rig import open_rig, start_world
+from oetdm.sim.layout import random_layout
+from oetdm.sim.world import World
+
+
+def _on_rig(make_plan, settings: RunSettings = RunSettings(), broken_camera: bool = False):
+    """Run the plan ``make_plan(engine)`` builds on a simulated rig; (plan, report, machine, states)."""
+    world = World(random_layout(3, n_robots=2, n_spheres=4, debris="low"), seed=3)
+    config = parse_rig_config({"rig": {"name": "look", "sim": True, "seed": 3, "gl": "none"}}, source="<test>")
+    rig = open_rig(config, world)
+    machine = StateMachine()
+    states: list[str] = []
+    machine.add_listener(lambda ev, snap: states.append(snap.state.value))
+
+    async def main():
+        async with rig:
+            physics = start_world(world, rig.world_lock)
+            try:
+                if broken_camera:
+
+                    async def snap(*args, **kwargs):
+                        raise DeviceError("camera: no frame within 2 s")
+
+                    rig.camera.snap = snap  # type: ignore[method-assign]
+                engine = RunEngine(rig, machine, settings)
+                plan = make_plan(engine)
+                return plan, await engine.run(plan)
+            finally:
+                physics.stop()
+
+    plan, report = anyio.run(main)
+    return plan, report, machine, states
+
+
+def test_the_detect_plan_looks_once_and_leaves_the_rig_idle():
+    plan, report, machine, states = _on_rig(DetectRun)
+    assert plan.scenes is not None and plan.failure is None
+    scene, sample = plan.scenes
+    assert len(scene.robots) == 2 and len(sample.robots) == 2
+    assert report.ok and report.detect_s is not None and report.tasks == []
+    assert states == ["detecting", "idle"] and machine.state is State.IDLE
+
+
+def test_a_detect_plan_whose_camera_fails_keeps_the_failure_and_does_not_hold_the_rig():
+    plan, report, machine, states = _on_rig(DetectRun, broken_camera=True)
+    assert plan.scenes is None and isinstance(plan.failure, DeviceError)
+    assert not report.ok and machine.state is State.IDLE and "holding" not in states
+
+
+def test_a_refused_calibration_holds_the_rig_with_the_reason_and_keeps_nothing(tmp_path):
+    saved = tmp_path / "calibration.json"
+    plan, report, machine, _ = _on_rig(
+        lambda engine: CalibrateRun(engine, save_to=saved), RunSettings(max_calibration_rms_px=1e-6)
+    )
+    assert plan.calibration is None and not saved.exists() and not report.ok
+    fault = machine.snapshot.last_fault
+    assert machine.state is State.HOLDING and fault is not None and fault.source == "calibrate"
+    assert fault.reason.startswith("calibration failed: calibration residual"), fault.reason
