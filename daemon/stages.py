@@ -72,6 +72,9 @@ class Stages:
         # bumped whenever tracking restarts from a fresh detection; a frame tracked from
         # before (in flight across a recovery) is dropped rather than undo the restart
         self._track_epoch = 0
+        # the retry limits' own counts (the report's lists only record what happened)
+        self._refound: dict[int, int] = {}  # robot -> times caught again after it was lost
+        self._recollected: dict[int, int] = {}  # target -> times collected again after it slipped out
 
     @property
     def working_area(self) -> tuple[float, float, float, float]:
@@ -323,6 +326,10 @@ class Stages:
         self._track_from(scene, found)
         why = f"{lost}; collecting it again" if cargo and dropped else str(lost)
         self.report.replans.append({"why": why, "stage": stage.name, "from_stage": from_stage, "robot": lost.robot})
+        if isinstance(lost, RobotLost):
+            self._refound[lost.robot] = self._refound.get(lost.robot, 0) + 1
+        else:
+            self._recollected[lost.target] = self._recollected.get(lost.target, 0) + 1
         if isinstance(lost, CargoLost):
             self.report.recollects.append(
                 {"robot": lost.robot, "target": lost.target, "state": lost.state, "collected_again": bool(dropped)}
@@ -332,8 +339,7 @@ class Stages:
 
     def _refinds(self, robot: int) -> int:
         """How often ``robot`` was caught again after it was lost (cargo losses aside)."""
-        lost = f"robot {robot} lost:"
-        return sum(r.get("robot") == robot and str(r["why"]).startswith(lost) for r in self.report.replans)
+        return self._refound.get(robot, 0)
 
     def _give_up_worn(self, dropped: list[int]) -> list[int]:
         """Give up the targets of the ``dropped`` robots that were already collected again
@@ -344,7 +350,7 @@ class Stages:
         worn = []
         for k in dropped:
             task = next(t for t in self.tasks if t.robot == k)
-            times = sum(r["target"] == task.target for r in self.report.recollects)
+            times = self._recollected.get(task.target, 0)
             if times >= self.settings.max_recollects:
                 self._give_up(k, f"given up after {times} re-collect{'s' * (times != 1)}, caged where it lies")
                 worn.append(k)
