@@ -348,8 +348,10 @@ class GroupRun:
         t0 = time.perf_counter()
         planned = plan_request(request, s.plan_time_limit_s, PlannerOptions(max_attempts=s.plan_attempts))
         secs = time.perf_counter() - t0
+        # cut short by the wall-clock guard: any robot left unplanned might have been planned
+        kind = "time_limit" if planned.result.guard_fired else "planning_failure"
         for r, why in planned.failed.items():
-            out[r] = ("time_limit" if "time limit" in why else "planning_failure", why, 0.0)
+            out[r] = (kind, why, 0.0)
         if s.check_plans and planned.paths:
             resting = [m for m in movers if m.id in planned.failed]
             for breach in check_paths(request, planned.paths, [m for m in movers if m.id in planned.paths], resting):

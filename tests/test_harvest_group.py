@@ -143,3 +143,13 @@ def test_the_same_row_gives_the_same_numbers_twice():
     strip = [[{k: v for k, v in asdict(j).items() if k != "plan_s"} for j in r] for r in runs]
     assert strip[0] == strip[1] and len(strip[0]) > 4
     assert all(j.outcome != "time_limit" for j in runs[0])
+
+
+def test_legs_cut_short_by_the_planners_clock_are_counted_as_time_limit():
+    """The outcome comes from the planner's record (its wall-clock guard fired), not from
+    the words of its message: with no time at all, every planned leg is a time limit."""
+    s = replace(S, plan_time_limit_s=1e-9)
+    targets = [(1200.0, 1200.0), (1500.0, 900.0), (900.0, 1600.0)]
+    journeys = GroupRun(s, _environment(s, targets), Task(1.0, 0, 2)).run()
+    planned = [j for j in journeys if j.outcome in ("time_limit", "planning_failure", "success")]
+    assert planned and all(j.outcome == "time_limit" for j in planned), [(j.outcome, j.detail) for j in planned]
