@@ -5,6 +5,7 @@ ends when its step fails."""
 from __future__ import annotations
 
 import anyio
+import numpy as np
 from oetdm.daemon.calibrate_run import CalibrateRun
 from oetdm.daemon.detect_run import DetectRun
 from oetdm.daemon.engine import RunEngine
@@ -85,8 +86,6 @@ class _LookThenWait:
         self.moved_um = None
 
     async def work(self) -> None:
-        import numpy as np
-
         look = await self.engine.look_to_move()
         world, lock = self.engine.rig.world, self.engine.rig.world_lock
         with lock:
