@@ -58,7 +58,7 @@ def test_the_wall_clock_guard_is_reported_when_it_fires():
     """A limit far below the work the instance needs: the guard fires, it says so, the
     answer is consistent, and the reply's seconds stay within the limit."""
     problem = random_instance(512, 10, 20.0, 0.25, 3)  # about 20 CPU s of work unbudgeted
-    limit = 2.0
+    limit = 0.3  # far below the work on any machine: prioritised planning alone needs seconds
     big = 10**9
     result = plan_paths(
         problem,
