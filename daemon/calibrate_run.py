@@ -13,6 +13,7 @@ from pathlib import Path
 
 from oetdm.daemon.engine import RunEngine
 from oetdm.daemon.outcomes import Aborted
+from oetdm.daemon.run_log import Ended, Scored
 from oetdm.daemon.state import State
 from oetdm.pipeline.calibration import Calibration
 from oetdm.pipeline.mission import SwapTask
@@ -37,11 +38,12 @@ class CalibrateRun:
         except Aborted:
             raise  # the engine ends an aborted run
         except Exception as exc:
-            engine.report.error = f"calibration failed: {exc}"
-            engine.machine.fault(engine.report.error, "calibrate")
+            error = f"calibration failed: {exc}"
+            engine.log.add(Ended(error))
+            engine.machine.fault(error, "calibrate")
             return
         self.calibration = engine.calibration = calibration
-        engine.report.ok = True
+        engine.log.add(Scored(ok=True))
         engine.machine.transition(State.IDLE, "calibrated")
 
     @property

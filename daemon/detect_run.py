@@ -10,6 +10,7 @@ in :attr:`DetectRun.failure`, for the caller to raise (the rig is not held: noth
 from __future__ import annotations
 
 from oetdm.daemon.engine import RunEngine
+from oetdm.daemon.run_log import Scored
 from oetdm.daemon.state import State
 from oetdm.pipeline.mission import SwapTask
 from oetdm.pipeline.scene import Scene
@@ -36,7 +37,7 @@ class DetectRun:
         finally:
             engine.machine.transition(State.IDLE, "detected")
         self.scenes = (scene, sample)
-        engine.report.ok = True
+        engine.log.add(Scored(ok=True))
 
     @property
     def tasks(self) -> list[SwapTask]:

@@ -23,7 +23,8 @@ from typing import Protocol
 import anyio
 import numpy as np
 import structlog
-from oetdm.daemon.outcomes import Aborted, DoubtfulScene, Outcome
+from oetdm.daemon.outcomes import Aborted, DoubtfulScene
+from oetdm.daemon.run_log import Calibrated, ClosingLook, Ended, Looked, RunLog, RunReport, build_report
 from oetdm.daemon.scheduler import PatternScheduler, RobotLost
 from oetdm.daemon.state import State, StateMachine, TransitionError
 from oetdm.devices.errors import DeviceError
@@ -77,40 +78,6 @@ class RunSettings:
     resume_when_camera_back: bool = False
 
 
-@dataclass
-class RunReport:
-    """What a run did: tasks, timings (s) and, per target, where it ended (sample µm)."""
-
-    run_id: str
-    ok: bool
-    error: str | None = None
-    calibration_rms_px: float | None = None
-    detect_s: float | None = None
-    plan_s: float | None = None
-    durations_s: dict[str, float] = field(default_factory=dict)
-    tasks: list[SwapTask] = field(default_factory=list)
-    #: target id -> where it lay when the run chose it (µm); a task's pick moves when the
-    #: target is collected again, this does not
-    first_picks: dict[int, tuple[float, float]] = field(default_factory=dict)
-    detected_final: dict[int, tuple[float, float]] = field(default_factory=dict)
-    scheduler: dict = field(default_factory=dict)
-    max_lag_um: dict[int, float] = field(default_factory=dict)
-    replans: list[dict] = field(default_factory=list)
-    skipped: list[dict] = field(default_factory=list)  # targets left where they are, and why
-    given_up: list[SwapTask] = field(default_factory=list)  # tasks taken out mid-run (in ``skipped`` too)
-    undelivered: list[int] = field(default_factory=list)  # targets lost on the way, given up
-    rounds: int = 0
-    recollects: list[dict] = field(default_factory=list)  # a carried target lost and collected again
-    #: each target not delivered: {"target", "robot", "goal", "seen_at" (µm or None), "error_um", "why"}
-    undelivered_detail: list[dict] = field(default_factory=list)
-    aborted: bool = False  # an operator's abort ended it
-
-    @property
-    def outcome(self) -> Outcome:
-        """How the run ended (an abort, every target delivered, or not)."""
-        return Outcome.ABORTED if self.aborted else Outcome.OK if self.ok else Outcome.FAILED
-
-
 @dataclass(frozen=True)
 class Look:
     """What the engine's first look of a run gives a plan that moves robots: ``scene`` in
@@ -158,7 +125,9 @@ class RunEngine:
         self.recorder = recorder
         self.calibration = calibration
         self.run_id = uuid.uuid4().hex[:12]
-        self.report = RunReport(self.run_id, ok=False)
+        #: what the run's steps did, booked as they return; :meth:`run` builds the report from it
+        self.log = RunLog()
+        self.report: RunReport | None = None  # set once, when :meth:`run` ends
         self.scheduler: PatternScheduler | None = None
         self.camera_model: CameraModel | None = None
         self.occupancy: OccupancyGrid | None = None  # the first detection's map (debris stays put)
@@ -236,7 +205,7 @@ class RunEngine:
             raise MissionError(
                 f"calibration residual {cal.rms_px:.2f} DMD px RMS is above {self.settings.max_calibration_rms_px} px"
             )
-        self.report.calibration_rms_px = float(cal.rms_px)
+        self.log.add(Calibrated(float(cal.rms_px)))
         log.info("calibrated", rms_px=cal.rms_px, max_px=cal.max_px)
         return cal
 
@@ -262,7 +231,7 @@ class RunEngine:
         frame = await self.snap()
         params = self.detection_params
         scene = await anyio.to_thread.run_sync(lambda: detect(frame, params, keep_masks=True))
-        self.report.detect_s = float(scene.extras["seconds"])
+        self.log.add(Looked(float(scene.extras["seconds"])))
         scene = scene.with_(
             robots=tuple(replace(r, id=i) for i, r in enumerate(scene.robots)),
             targets=tuple(replace(t, id=i) for i, t in enumerate(scene.targets)),
@@ -393,10 +362,8 @@ class RunEngine:
         """End the run on ``reason``: after an operator's abort (``aborted``: the abort
         itself stopped it; else a step that failed as the abort came) the rig goes idle,
         otherwise it holds with the reason as its fault."""
-        self.report.error = reason
         if aborted or self.aborted or self.machine.state in (State.ABORTING, State.IDLE):
-            self.report.aborted = True
-            self.report.error = reason if aborted else f"aborted ({reason})"
+            self.log.add(Ended(reason if aborted else f"aborted ({reason})", aborted=True))
             log.info("run ended by abort", reason=reason)
             if self.machine.state not in (State.ABORTING, State.IDLE):
                 try:  # the abort finished while this step still ran: end where it left the rig
@@ -404,6 +371,7 @@ class RunEngine:
                 except TransitionError:
                     pass
             return
+        self.log.add(Ended(reason))
         log.error("run holding", reason=reason)
         self.machine.fault(reason, "run")  # while holding already: the last fault says so
 
@@ -478,7 +446,7 @@ class RunEngine:
             self.recorder.log_pattern(
                 self.scheduler.painter.paint(self.scheduler.last_poses, self.scheduler.last_annuli), force=True
             )
-        self.report.detected_final = nearest_targets(final_sample, tasks)
+        self.log.add(ClosingLook(nearest_targets(final_sample, tasks)))
         self.machine.transition(State.IDLE, "run complete")
         return final_sample
 
@@ -497,10 +465,13 @@ class RunEngine:
                 log.exception("run failed")
             await self.end_held(f"{type(exc).__name__}: {exc}")
         finally:
-            self.report.tasks = list(plan.tasks)
-            if self.scheduler is not None:
-                self.report.scheduler = self.scheduler.stats.summary()
-                self.report.max_lag_um = dict(self.scheduler.max_lag_um)
+            self.report = build_report(
+                self.run_id,
+                self.log,
+                plan.tasks,
+                self.scheduler.stats.summary() if self.scheduler is not None else None,
+                self.scheduler.max_lag_um if self.scheduler is not None else None,
+            )
         return self.report
 
 

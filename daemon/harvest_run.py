@@ -16,6 +16,7 @@ import time
 import anyio
 import structlog
 from oetdm.daemon.engine import RunEngine
+from oetdm.daemon.run_log import NotDelivered, Planned, Replanned, RoundsDone, Skipped
 from oetdm.daemon.stages import Stages, _match_robots, _match_robots_px
 from oetdm.daemon.state import State
 from oetdm.pipeline.harvest_rounds import (
@@ -58,7 +59,6 @@ class HarvestRun:
             raise ValueError("harvest: give target ids or points near the targets, not both")
         self.engine = engine
         self.settings = engine.settings
-        self.report = engine.report
         # targets waiting and targets delivered stay caged while robots pass
         self.stages = Stages(engine, hold_others=True)
         self.depots = [(float(x), float(y)) for x, y in depots_um]
@@ -102,27 +102,28 @@ class HarvestRun:
         order = list(targets)
         reachable = {order[i] for i in self.stages.reachable([targets[k] for k in order], occ)}
         at_depot = {i for i in wanted if min(math.dist(targets[i], d) for d in self.depots) < 2 * radius}
-        self.report.skipped = [{"target": i, "why": "already at a depot"} for i in sorted(at_depot)] + [
-            {
-                "target": i,
-                "why": "no robot can sit on it (debris, another target or the edge of the working area too near)",
-            }
+        skipped = [Skipped({"target": i, "why": "already at a depot"}) for i in sorted(at_depot)] + [
+            Skipped(
+                {
+                    "target": i,
+                    "why": "no robot can sit on it (debris, another target or the edge of the working area too near)",
+                }
+            )
             for i in wanted
             if i not in reachable and i not in at_depot
         ]
+        self.engine.log.extend(skipped)
         todo = [i for i in wanted if i in reachable and i not in at_depot]
         t0 = time.perf_counter()
         order_items = await anyio.to_thread.run_sync(
             lambda: harvest_order([targets[i] for i in todo], self.depots, len(poses), (x1 - x0, y1 - y0))
         )
-        self.report.plan_s = round(time.perf_counter() - t0, 3)
+        self.engine.log.add(Planned(round(time.perf_counter() - t0, 3)))
         queue = [HarvestItem(todo[it.target], it.depot) for it in order_items]
         robots_px = [r for r in scene.robots if not r.cut_by_border]
         self._robot_ids = sorted(poses)
         delivered: list[SwapTask] = []
-        self.engine.machine.update_progress(
-            "harvest planned", targets=len(queue), delivered=0, skipped=len(self.report.skipped)
-        )
+        self.engine.machine.update_progress("harvest planned", targets=len(queue), delivered=0, skipped=len(skipped))
         n = 0
         tries: dict[int, int] = {}
         while queue:
@@ -145,7 +146,7 @@ class HarvestRun:
                     log.warning("harvest: release points refused, choosing others", error=str(exc))
                     refused += [t.drop for t in tasks]
             self.engine.check_abort("planning")
-            self.report.plan_s = round((self.report.plan_s or 0.0) + time.perf_counter() - t0, 3)
+            self.engine.log.add(Planned(round(time.perf_counter() - t0, 3)))
             await self.stages.execute(stages, [poses[k] for k in sorted(poses)], robots_px, look_first=(n == 0))
             self.engine.check_abort("harvest")
             n += 1
@@ -165,36 +166,40 @@ class HarvestRun:
                 where = targets[t.target] if t.target in matched else find_on_the_way(t.pick, t.drop, unclaimed)
                 tries[t.target] = tries.get(t.target, 0) + 1
                 if where is None or tries[t.target] > self.retries:
-                    self.report.undelivered.append(t.target)
-                    self.report.undelivered_detail.append(
-                        {
-                            "target": t.target,
-                            "robot": t.robot,
-                            "goal": [round(v, 1) for v in t.drop],
-                            "seen_at": [round(v, 1) for v in where] if where is not None else None,
-                            "error_um": round(math.dist(where, t.drop), 1) if where is not None else None,
-                            "why": (
-                                f"did not arrive in {tries[t.target]} tries"
-                                if where is not None
-                                else "lost from view: not seen on its way to the depot"
-                            ),
-                        }
+                    self.engine.log.add(
+                        NotDelivered(
+                            {
+                                "target": t.target,
+                                "robot": t.robot,
+                                "goal": [round(v, 1) for v in t.drop],
+                                "seen_at": [round(v, 1) for v in where] if where is not None else None,
+                                "error_um": round(math.dist(where, t.drop), 1) if where is not None else None,
+                                "why": (
+                                    f"did not arrive in {tries[t.target]} tries"
+                                    if where is not None
+                                    else "lost from view: not seen on its way to the depot"
+                                ),
+                            },
+                            counted=True,
+                        )
                     )
                     log.error("harvest: a target was lost on its way", target=t.target, seen_at=where)
                     continue
                 targets[t.target] = where
                 again.append(HarvestItem(t.target, depot_of[t.target]))
-                self.report.replans.append(
-                    {
-                        "why": f"target {t.target} did not arrive; collecting it again",
-                        "at": [round(v, 1) for v in where],
-                    }
+                self.engine.log.add(
+                    Replanned(
+                        {
+                            "why": f"target {t.target} did not arrive; collecting it again",
+                            "at": [round(v, 1) for v in where],
+                        }
+                    )
                 )
             queue = again + queue
             self.engine.machine.update_progress("round done", round=n, delivered=len(delivered), left=len(queue))
             log.info("harvest round done", round=n, delivered=len(delivered), left=len(queue))
         self.stages.tasks = delivered
-        self.report.rounds = n
+        self.engine.log.add(RoundsDone(n))
 
     def _round(
         self,

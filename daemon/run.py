@@ -6,8 +6,8 @@ stages (collect, transport, release), closed loop by default. The engine
 (:func:`oetdm.pipeline.mission.choose_swap`), plans its stages and runs them with
 :class:`oetdm.daemon.stages.Stages`; the engine's closing look is scored by the same.
 
-``RunSettings`` and ``RunReport`` live in :mod:`oetdm.daemon.engine` and are importable
-from here as before.
+``RunSettings`` lives in :mod:`oetdm.daemon.engine`, ``RunReport`` in
+:mod:`oetdm.daemon.run_log`; both are importable from here as before.
 """
 
 from __future__ import annotations
@@ -16,7 +16,8 @@ import time
 
 import anyio
 import structlog
-from oetdm.daemon.engine import RunEngine, RunReport, RunSettings
+from oetdm.daemon.engine import RunEngine, RunSettings
+from oetdm.daemon.run_log import Planned, RunReport, Skipped
 from oetdm.daemon.stages import Stages
 from oetdm.pipeline.mission import MissionError, StagePlan, SwapTask, choose_swap
 from oetdm.pipeline.patterns import PatternPainter
@@ -33,7 +34,6 @@ class SwapRun:
     def __init__(self, engine: RunEngine):
         self.engine = engine
         self.settings = engine.settings
-        self.report = engine.report
         self.stages = Stages(engine)
 
     def plan(self, sample: Scene, occ: OccupancyGrid, painter: PatternPainter) -> list[StagePlan]:
@@ -53,7 +53,6 @@ class SwapRun:
             moved = {t.target for t in tasks}
             self.stages.others = [(x, y, s.target_radius_um) for i, (x, y) in enumerate(targets) if i not in moved]
             self.stages.tasks = tasks
-            self.report.first_picks = {t.target: t.pick for t in tasks}
             try:  # a robot left out stands still, an obstacle to the others
                 return self.stages.plan_from(robots, occ, "collect")
             except MissionError as exc:
@@ -77,7 +76,7 @@ class SwapRun:
                     raise
                 for k in out:
                     del swapping[k]
-                    self.report.skipped.append({"robot": k, "why": f"left out of the swap: {exc}"})
+                    self.engine.log.add(Skipped({"robot": k, "why": f"left out of the swap: {exc}"}))
                 log.warning("robots left out of the swap: no path for them", robots=out, error=str(exc))
 
     async def work(self) -> None:
@@ -87,12 +86,17 @@ class SwapRun:
         look = await self.engine.look_to_move()
         t0 = time.perf_counter()
         stages = await anyio.to_thread.run_sync(self.plan, look.sample, look.occupancy, look.painter)
-        self.report.plan_s = round(time.perf_counter() - t0, 3)
+        self.engine.log.add(Planned(round(time.perf_counter() - t0, 3), {t.target: t.pick for t in self.tasks}))
         self.engine.check_abort("planning")
         robots = sorted(look.sample.robots, key=lambda r: r.id)
         first = [(r.x, r.y, r.theta) for r in robots if not r.cut_by_border]
         await self.stages.execute(stages, first, [r for r in look.scene.robots if not r.cut_by_border])
         self.stages.score(await self.engine.closing_look(self.tasks))
+
+    @property
+    def report(self) -> RunReport | None:
+        """The run's report, once the engine has run this plan (None before)."""
+        return self.engine.report
 
     @property
     def tasks(self) -> list[SwapTask]:

@@ -7,7 +7,7 @@ transport, and the recovery of a lost robot or target (hold, look, catch every r
 it stands, collect again what was lost, step aside, re-plan the rest). Its state is the
 run's working area, the targets held still (``others``) and what the recovery remembers;
 the engine (:class:`oetdm.daemon.engine.RunEngine`) gives the devices, the checkpoints and
-the report.
+the run log, where the stages book what they did (:mod:`oetdm.daemon.run_log`).
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ import anyio
 import numpy as np
 import structlog
 from oetdm.daemon.engine import RunEngine
+from oetdm.daemon.run_log import GivenUp, NotDelivered, Recollected, Replanned, Scored, StageRan
 from oetdm.daemon.scheduler import CargoLost, Governor, RobotLost
 from oetdm.daemon.state import Fault, Stage, State
 from oetdm.devices.errors import DeviceError
@@ -55,7 +56,7 @@ class Stages:
     def __init__(self, engine: RunEngine, hold_others: bool = False):
         self.engine = engine
         self.settings = engine.settings
-        self.report = engine.report  # the engine's report (one object for the whole run)
+        self.log = engine.log  # the run's records (the engine builds the report from them)
         self.hold_others = hold_others
         #: the sample rectangle the robots may use (µm); set with :meth:`place` once calibrated
         self.area: tuple[float, float, float, float] | None = None
@@ -198,9 +199,7 @@ class Stages:
                     continue
                 finally:
                     self._stage = None
-                self.report.durations_s[st.name] = round(
-                    self.report.durations_s.get(st.name, 0.0) + time.monotonic() - t0, 3
-                )
+                self.log.add(StageRan(st.name, time.monotonic() - t0))
                 stages = stages[1:]
             tg.cancel_scope.cancel()
 
@@ -225,11 +224,9 @@ class Stages:
             stages = await anyio.to_thread.run_sync(self.plan_from, robots, self.engine.occupancy, "collect")
         except MissionError as exc:
             self.tasks = planned  # the first plan still holds every target in its annulus
-            self.report.replans.append(
-                {"why": f"target drift; re-plan failed, first plan kept ({exc})", "targets": moved}
-            )
+            self.log.add(Replanned({"why": f"target drift; re-plan failed, first plan kept ({exc})", "targets": moved}))
             return stages
-        self.report.replans.append({"why": "target drift", "targets": moved})
+        self.log.add(Replanned({"why": "target drift", "targets": moved}))
         return stages
 
     async def _recover(self, lost: RobotLost | CargoLost, stage: StagePlan) -> list[StagePlan]:
@@ -325,14 +322,16 @@ class Stages:
         from_stage = "collect" if dropped else stage.name  # a robot left out collects nothing
         self._track_from(scene, found)
         why = f"{lost}; collecting it again" if cargo and dropped else str(lost)
-        self.report.replans.append({"why": why, "stage": stage.name, "from_stage": from_stage, "robot": lost.robot})
+        self.log.add(Replanned({"why": why, "stage": stage.name, "from_stage": from_stage, "robot": lost.robot}))
         if isinstance(lost, RobotLost):
             self._refound[lost.robot] = self._refound.get(lost.robot, 0) + 1
         else:
             self._recollected[lost.target] = self._recollected.get(lost.target, 0) + 1
         if isinstance(lost, CargoLost):
-            self.report.recollects.append(
-                {"robot": lost.robot, "target": lost.target, "state": lost.state, "collected_again": bool(dropped)}
+            self.log.add(
+                Recollected(
+                    {"robot": lost.robot, "target": lost.target, "state": lost.state, "collected_again": bool(dropped)}
+                )
             )
         await self._end_recovery(own_fault)
         return stages
@@ -476,14 +475,12 @@ class Stages:
         pick: the others keep clear of it and it stays caged there."""
         task = next(t for t in self.tasks if t.robot == robot)
         self.tasks = [t for t in self.tasks if t.robot != robot]
-        self.report.given_up.append(task)
+        self.log.add(GivenUp(task, why))
         if caged_at_pick:
             self._caged_where_left.append(task.pick)
             self.others = list(self.others) + [(*task.pick, self.settings.target_radius_um)]
-        self.report.undelivered.append(task.target)
         lost = self._lost_from.get(task.target)
         self._lost_from[task.target] = f"{lost}; {why}" if lost else why
-        self.report.skipped.append({"robot": robot, "target": task.target, "why": why})
 
     def _track_from(self, scene: Scene, found: dict[int, tuple[float, float, float]]) -> None:
         """Track the robots on from where they were caught again, with no lag remembered."""
@@ -502,15 +499,17 @@ class Stages:
     def _never_seen(self, unseen: TargetNotSeen) -> MissionError:
         """Book a lost target that was looked for and not found; the error that ends the run."""
         t = unseen.task
-        self.report.undelivered_detail.append(
-            {
-                "target": t.target,
-                "robot": t.robot,
-                "goal": [round(v, 1) for v in t.drop],
-                "seen_at": None,
-                "error_um": None,
-                "why": "lost from view: it left its robot in transport and was not seen again",
-            }
+        self.log.add(
+            NotDelivered(
+                {
+                    "target": t.target,
+                    "robot": t.robot,
+                    "goal": [round(v, 1) for v in t.drop],
+                    "seen_at": None,
+                    "error_um": None,
+                    "why": "lost from view: it left its robot in transport and was not seen again",
+                }
+            )
         )
         return MissionError(str(unseen))
 
@@ -785,10 +784,11 @@ class Stages:
 
     def _explain_undelivered(self, final: Scene, missed: list[int]) -> None:
         """For each target not delivered: which, where it was last seen, and why."""
-        by_target = {t.target: t for t in [*self.tasks, *self.report.given_up]}
+        booked = self.log.so_far()
+        by_target = {t.target: t for t in [*self.tasks, *booked.given_up]}
         seen = [(t.x, t.y) for t in final.targets]
-        listed = {d["target"] for d in self.report.undelivered_detail}
-        for target in list(missed) + [i for i in self.report.undelivered if i not in missed]:
+        listed = {d["target"] for d in booked.undelivered_detail}
+        for target in list(missed) + [i for i in booked.undelivered if i not in missed]:
             if target in listed:
                 continue
             task = by_target.get(target)
@@ -796,7 +796,7 @@ class Stages:
             where = None
             if task is not None and seen:
                 # the nearest seen target to the robot's route, not already delivered
-                done = [self.report.detected_final[k] for k in self.report.detected_final if k not in missed]
+                done = [p for k, p in booked.detected_final.items() if k not in missed]
                 free = [p for p in seen if all(math.dist(p, d) > 1.0 for d in done)]
                 if free:
                     where = min(free, key=lambda p: _to_segment(p, task.pick, task.drop))
@@ -809,34 +809,43 @@ class Stages:
                     if where is not None
                     else "lost from view: not seen near its route after release"
                 )
-            self.report.undelivered_detail.append(
-                {
-                    "target": target,
-                    "robot": task.robot if task is not None else None,
-                    "goal": [round(v, 1) for v in goal] if goal is not None else None,
-                    "seen_at": [round(v, 1) for v in where] if where is not None else None,
-                    "error_um": round(math.dist(where, goal), 1) if where is not None and goal is not None else None,
-                    "why": why,
-                }
+            self.log.add(
+                NotDelivered(
+                    {
+                        "target": target,
+                        "robot": task.robot if task is not None else None,
+                        "goal": [round(v, 1) for v in goal] if goal is not None else None,
+                        "seen_at": [round(v, 1) for v in where] if where is not None else None,
+                        "error_um": (
+                            round(math.dist(where, goal), 1) if where is not None and goal is not None else None
+                        ),
+                        "why": why,
+                    }
+                )
             )
 
-    def score(self, final: Scene) -> None:
-        """After the closing look (``final``, sample µm; ``report.detected_final`` booked):
+    def score(self, final: Scene) -> Scored:
+        """After the closing look (``final``, sample µm; its :class:`ClosingLook` booked):
         the run is ok when every task's target lies within ``delivered_within_um`` of its
-        drop and none was given up; otherwise each one not delivered is explained."""
-        report, s = self.report, self.settings
+        drop and none was given up; otherwise each one not delivered is explained. The
+        verdict is booked and returned."""
+        booked, s = self.log.so_far(), self.settings
         missed = [
             t.target
             for t in self.tasks
-            if math.dist(report.detected_final.get(t.target, (math.inf, math.inf)), t.drop) > s.delivered_within_um
+            if math.dist(booked.detected_final.get(t.target, (math.inf, math.inf)), t.drop) > s.delivered_within_um
         ]
-        report.ok = not missed and not report.undelivered
-        if missed or report.undelivered:
+        if not missed and not booked.undelivered:
+            verdict = Scored(ok=True)
+        else:
             self._explain_undelivered(final, missed)
-            report.error = "; ".join(_describe(d) for d in report.undelivered_detail)
-            log.error("run ended without every delivery", undelivered=report.undelivered_detail)
+            detail = self.log.so_far().undelivered_detail
+            log.error("run ended without every delivery", undelivered=detail)
             if self.engine.recorder is not None:
-                self.engine.recorder.log_event({"kind": "undelivered", "targets": report.undelivered_detail})
+                self.engine.recorder.log_event({"kind": "undelivered", "targets": detail})
+            verdict = Scored(ok=False, error="; ".join(_describe(d) for d in detail))
+        self.log.add(verdict)
+        return verdict
 
 
 def _match_robots(

@@ -81,6 +81,7 @@ def test_abort_during_planning_waits_for_the_planner_before_the_rig_is_idle(tmp_
             idle = svc.wait_for(lambda s: s["state"] == "idle", 60, "idle after the planner returned")
             t_idle = time.monotonic()
             assert planner_returned and planner_returned[0] <= t_idle
+            svc.wait_for(lambda s: svc.service.run.finished.is_set(), 60, "the run to end")
             assert svc.service.run.report.error.startswith("aborted during planning")
             assert not svc.service.run.moving and idle["stage"] is None
             runs = RunIndex(tmp_path / "runs.sqlite").runs()

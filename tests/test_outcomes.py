@@ -9,9 +9,10 @@ from pathlib import Path
 import anyio
 import numpy as np
 import pytest
-from oetdm.daemon.engine import RunEngine, RunReport
+from oetdm.daemon.engine import RunEngine
 from oetdm.daemon.outcomes import Aborted, Outcome
 from oetdm.daemon.run_index import OUTCOMES, RunIndex, RunIndexError
+from oetdm.daemon.run_log import RunReport
 from oetdm.daemon.state import StateMachine
 from oetdm.pipeline.mission import MissionError, NoRunIn, _approach_points
 from oetdm.pipeline.scene import OccupancyGrid
@@ -34,7 +35,8 @@ def test_an_abort_at_a_checkpoint_is_not_a_planning_error_and_ends_the_run_as_ab
         run.check_abort("calibration")
     assert not isinstance(caught.value, MissionError) and caught.value.during == "calibration"
     anyio.run(run.end_held, str(caught.value), True)
-    assert run.report.outcome is Outcome.ABORTED and run.report.error == "aborted during calibration"
+    report = run.log.so_far()
+    assert report.outcome is Outcome.ABORTED and report.error == "aborted during calibration"
 
 
 def test_the_run_index_keeps_outcomes_from_the_enum(tmp_path: Path):

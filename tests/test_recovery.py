@@ -212,6 +212,7 @@ def test_a_target_that_keeps_slipping_out_is_given_up_and_the_others_still_deliv
 def test_an_undelivered_target_is_named_with_where_it_lies_and_why():
     """The report of a run that ends with a target short of its goal: which target, its
     robot and goal, where it was seen (near its route) and why; one never seen is said so."""
+    from oetdm.daemon.run_log import ClosingLook
     from oetdm.daemon.stages import _describe
     from oetdm.pipeline.mission import SwapTask
     from oetdm.pipeline.scene import Scene, Target
@@ -222,11 +223,11 @@ def test_an_undelivered_target_is_named_with_where_it_lies_and_why():
         SwapTask(1, 7, (1600.0, 1000.0), (1000.0, 1000.0)),
         SwapTask(2, 9, (2000.0, 2000.0), (2600.0, 2000.0)),
     ]
-    run.report.detected_final = {7: (1001.0, 1000.5)}  # delivered
+    run.engine.log.add(ClosingLook({7: (1001.0, 1000.5)}))  # delivered
     final = Scene(targets=(Target(1001.0, 1000.5, 5.0), Target(1290.0, 1020.0, 5.0)), frame="sample")
     run.stages._lost_from[9] = "slipped out of its robot in transport"
     run.stages._explain_undelivered(final, missed=[4, 9])
-    by_target = {d["target"]: d for d in run.report.undelivered_detail}
+    by_target = {d["target"]: d for d in run.engine.log.so_far().undelivered_detail}
     assert set(by_target) == {4, 9}
     assert by_target[4]["robot"] == 0 and by_target[4]["goal"] == [1600.0, 1000.0]
     assert by_target[4]["seen_at"] == [1290.0, 1020.0]  # left on its route, not the delivered one
@@ -523,7 +524,9 @@ def test_a_robot_boxed_in_by_targets_is_left_out_and_the_others_swap():
     occ = OccupancyGrid(np.zeros((440, 640), bool), 5.0)
     stages = run.plan(sample, occ, painter)  # type: ignore[arg-type]
     assert {t.robot for t in run.stages.tasks} == {1, 2}
-    assert [d["robot"] for d in run.report.skipped] == [0] and "left out" in run.report.skipped[0]["why"]
+    assert [d["robot"] for d in run.engine.log.so_far().skipped] == [
+        0
+    ] and "left out" in run.engine.log.so_far().skipped[0]["why"]
     collect = stages[0]
     assert math.dist(collect.tracks[0].pose_at(0.0)[:2], boxed) < 1e-6  # stands where it is
     assert math.dist(collect.tracks[0].pose_at(collect.duration_s)[:2], boxed) < 1e-6
@@ -564,9 +567,9 @@ def test_a_lost_target_with_no_way_back_to_it_is_left_and_the_others_deliver():
     stages, collecting = run.stages._plan_after_loss(found, occ, "transport", [0])
     assert collecting == [] and [st.name for st in stages] == ["transport", "release"]
     assert {t.robot for t in run.stages.tasks} == {1, 2}
-    assert run.report.undelivered == [10]
-    assert run.report.skipped[0]["robot"] == 0 and run.report.skipped[0]["target"] == 10
-    assert "run-in" in run.report.skipped[0]["why"]
+    assert run.engine.log.so_far().undelivered == [10]
+    assert run.engine.log.so_far().skipped[0]["robot"] == 0 and run.engine.log.so_far().skipped[0]["target"] == 10
+    assert "run-in" in run.engine.log.so_far().skipped[0]["why"]
     assert any(math.dist(o[:2], lost_at) < 1e-6 for o in run.stages.others)  # the others keep clear of it
     for st in stages:  # the robot left out stands where it was caught again
         track = st.tracks[0]
@@ -629,7 +632,7 @@ def test_a_carrying_robot_whose_drop_cannot_be_reached_after_a_recovery_stands_w
     found = {0: (1500.0, 1300.0, 1.5), 1: (600.0, 900.0, 1.5), 2: (2400.0, 1100.0, -1.5)}
     stages, collecting = run.stages._plan_after_loss(found, occ, "transport", [])
     assert collecting == [] and {t.robot for t in run.stages.tasks} == {1, 2}
-    assert run.report.undelivered == [10] and "in its chamber" in run.report.skipped[0]["why"]
+    assert run.engine.log.so_far().undelivered == [10] and "in its chamber" in run.engine.log.so_far().skipped[0]["why"]
     assert run.stages.others == [] and all(
         not st.hold_always or all(math.dist(p, (1500.0, 1000.0)) > 1 for p in st.hold_always) for st in stages
     )
@@ -664,7 +667,7 @@ def test_a_robot_left_out_moves_out_of_the_way_of_the_others_drops():
     ]
     found = {0: (1500.0, 1240.0, 1.5), 1: (600.0, 900.0, 0.0), 2: (2400.0, 1100.0, -1.5)}
     stages, collecting = run.stages._plan_after_loss(found, occ, "transport", [0])
-    assert collecting == [] and [k["robot"] for k in run.report.skipped] == [0]
+    assert collecting == [] and [k["robot"] for k in run.engine.log.so_far().skipped] == [0]
     assert {t.robot for t in run.stages.tasks} == {1, 2}  # before: robot 1 was left out too
     aside, transport = stages[0], stages[1]
     assert [st.name for st in stages] == ["transport", "transport", "release"]
@@ -768,7 +771,7 @@ def test_a_robot_whose_target_cannot_be_planned_for_gets_another_before_it_is_le
     run.stages.plan_from = refusing  # type: ignore[method-assign]
     run.plan(sample, occ, painter)  # type: ignore[arg-type]
     assert tried[0] == 4 and tried[-1] != 4  # offered its nearest first, then another
-    assert {t.robot for t in run.stages.tasks} == {0, 1, 2} and run.report.skipped == []
+    assert {t.robot for t in run.stages.tasks} == {0, 1, 2} and run.engine.log.so_far().skipped == []
     # a robot that no target can be planned for is still left out, after three tries
     run2 = _swap(rig=None, machine=StateMachine())  # type: ignore[arg-type]
     run2.engine.camera_model, run2.engine.calibration = run.engine.camera_model, run.engine.calibration
@@ -784,5 +787,5 @@ def test_a_robot_whose_target_cannot_be_planned_for_gets_another_before_it_is_le
 
     run2.stages.plan_from = never_robot_1  # type: ignore[method-assign]
     run2.plan(Scene(robots=robots4, targets=targets4, frame="sample"), occ, painter)  # type: ignore[arg-type]
-    assert len(tries) == 3 and [d["robot"] for d in run2.report.skipped] == [1]
+    assert len(tries) == 3 and [d["robot"] for d in run2.engine.log.so_far().skipped] == [1]
     assert {t.robot for t in run2.stages.tasks} == {0, 2, 3}

@@ -19,10 +19,12 @@ from __future__ import annotations
 
 import math
 import statistics
+import time
 from dataclasses import replace
 
 import anyio
 from oetdm.daemon.engine import RunEngine
+from oetdm.daemon.run_log import Planned
 from oetdm.daemon.stages import Stages
 from oetdm.pipeline.harvest_rounds import HarvestItem, assign_round, depot_slots, next_round
 from oetdm.pipeline.mission import MissionError, SwapTask
@@ -75,9 +77,10 @@ class SortBySize:
                 keep_clear.append((*slot, apart))  # the other depot's slots keep clear of these
         tasks = [replace(t, drop=drops[t.target]) for t in pairs]
         self.stages.tasks = tasks
-        self.engine.report.first_picks = {t.target: t.pick for t in tasks}
         self.stages.others = [(x, y, s.target_radius_um) for k, (x, y) in at.items() if k not in picks]
+        t0 = time.perf_counter()
         planned = await anyio.to_thread.run_sync(self.stages.plan_from, robots, occ, "collect")
+        self.engine.log.add(Planned(round(time.perf_counter() - t0, 3), {t.target: t.pick for t in tasks}))
         self.engine.check_abort("planning")
         first = [robots[k] for k in sorted(robots)]
         await self.stages.execute(planned, first, [r for r in scene.robots if not r.cut_by_border])

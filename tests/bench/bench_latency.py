@@ -203,6 +203,7 @@ def run(runs: int, seed: int, idle_s: float) -> dict:
                 assert rc == 0 and reply["ok"], reply
                 svc.wait_for(lambda s: s["state"] == "running", 240, "the run to start")
                 svc.wait_for(lambda s: s["state"] in ("idle", "holding"), 600, "the run to end")
+                svc.wait_for(lambda s: svc.service.run.finished.is_set(), 60, "the run's report")
                 run_ = svc.service.run
                 reports.append({"ok": run_.report.ok, "scheduler": run_.report.scheduler})
             out, _ = sub.communicate("", timeout=60)
