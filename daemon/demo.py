@@ -8,27 +8,41 @@ robots (collect, transport, release), records to Rerun, and serves the Zenoh bus
 loopback meanwhile. By default it does so twice on the same seed, closed loop and then
 open loop (the seed paper's mode), and reports the two side by side. The world's ground
 truth is used only to score the result.
+
+With ``lockstep`` (``oetdm demo --lockstep``) the demo runs on simulated time
+(:class:`~oetdm.daemon.clock.LockstepLoop`, run it with :func:`run_lockstep_demo`): the
+world has no thread and is stepped to the daemon's clock, the projector hands each image
+straight to the world (no GL window: its own thread would show images at wall-clock
+moments), the ticks run on the event loop, and detection, tracking and planning are
+charged to the simulated clock at ``RunSettings.charge_*_s``. It goes as fast as the CPU
+allows and does the same for a seed at any load; ``sim_over_wall`` says how much faster
+than real time it went.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import anyio
 import numpy as np
 from oetdm.daemon.bus import Bus, BusConfig, BusError, free_port
+from oetdm.daemon.clock import LoopClock, on_lockstep_loop, run_lockstep
 from oetdm.daemon.engine import RunEngine
 from oetdm.daemon.recorder import Recorder, machine_to_recording
 from oetdm.daemon.run import RunReport, RunSettings, SwapRun
 from oetdm.daemon.state import State, StateMachine
 from oetdm.devices.config import parse_rig_config
-from oetdm.devices.rig import open_rig, start_world
+from oetdm.devices.rig import open_rig, start_lockstep_world, start_world
 from oetdm.sim.layout import random_layout
 from oetdm.sim.world import World
+
+if TYPE_CHECKING:
+    from oetdm.sim.clock import LockstepWorld, RealTimeWorld
 
 
 @dataclass(frozen=True)
@@ -39,6 +53,7 @@ class DemoOptions:
     open_loop: bool = False
     zenoh_port: int | None = None  # None: 7447 if free, else any free port
     gl: str = "auto"
+    lockstep: bool = False  # simulated time, as fast as the CPU allows (run_lockstep_demo)
 
 
 async def _open_bus(port: int | None, machine: StateMachine) -> tuple[Bus, int]:
@@ -63,15 +78,36 @@ def build_world(seed: int, robots: int) -> World:
     return World(layout, seed=seed)
 
 
+def run_lockstep_demo(opts: DemoOptions, both: bool = False) -> dict:
+    """The demo (``both``: the closed / open loop comparison) in lockstep, on a
+    :class:`~oetdm.daemon.clock.LockstepLoop`."""
+    opts = dataclasses.replace(opts, lockstep=True)
+    return run_lockstep(run_comparison if both else run_demo, opts)
+
+
+def lockstep_settings(settings: RunSettings) -> RunSettings:
+    """A run's settings on the lockstep rig: ticks on the event loop (whose time is the
+    simulated one), and no wall-clock guard on planning (its work budgets bound it, the
+    same on any machine)."""
+    return dataclasses.replace(settings, tick_thread=False, tick_priority=None, plan_time_limit_s=1e6)
+
+
 async def run_demo(opts: DemoOptions) -> dict:
     """Run the demo; returns the DESIGN §5 summary (µm, s)."""
+    if opts.lockstep and not on_lockstep_loop():
+        raise RuntimeError("a lockstep demo runs on a LockstepLoop: use run_lockstep_demo")
     world = build_world(opts.seed, opts.robots)
-    config = parse_rig_config({"rig": {"name": "demo", "sim": True, "seed": opts.seed, "gl": opts.gl}}, source="<demo>")
+    gl = "none" if opts.lockstep else opts.gl  # lockstep: the image straight to the world
+    config = parse_rig_config({"rig": {"name": "demo", "sim": True, "seed": opts.seed, "gl": gl}}, source="<demo>")
     rig = open_rig(config, world)
     record = opts.record or Path("runs") / f"demo_{opts.seed}.rrd"
     record.parent.mkdir(parents=True, exist_ok=True)
     machine = StateMachine()
     settings = RunSettings(closed_loop=not opts.open_loop, resume_when_camera_back=True)  # unattended
+    clock = LoopClock().bind() if opts.lockstep else None
+    if opts.lockstep:
+        settings = lockstep_settings(settings)
+    sim_t0 = world.t_s
     start_truth = world.sph_xy.copy()
     t_wall = time.perf_counter()
     recorder = Recorder(record, run_id=f"demo-{opts.seed}")
@@ -86,11 +122,14 @@ async def run_demo(opts: DemoOptions) -> dict:
         )
         machine_to_recording(machine, recorder)
         async with rig:
-            physics = start_world(world, rig.world_lock)
+            if clock is not None:
+                physics: RealTimeWorld | LockstepWorld = start_lockstep_world(world, rig.world_lock, clock.now)
+            else:
+                physics = start_world(world, rig.world_lock)
             try:
                 bus, port = await _open_bus(opts.zenoh_port, machine)
                 async with bus:
-                    run = RunEngine(rig, machine, settings, recorder=recorder)
+                    run = RunEngine(rig, machine, settings, recorder=recorder, clock=clock)
                     _serve_commands(bus, run, machine)
                     async with anyio.create_task_group() as tg:
                         await tg.start(bus.serve)
@@ -100,11 +139,13 @@ async def run_demo(opts: DemoOptions) -> dict:
                 physics.stop()
     finally:
         recorder.close()
-    summary = summarise(
-        report, world, start_truth, opts, record, time.perf_counter() - t_wall, port, rig.projector.__class__.__name__
-    )
+    wall_s = time.perf_counter() - t_wall
+    summary = summarise(report, world, start_truth, opts, record, wall_s, port, rig.projector.__class__.__name__)
     summary["physics_time_lost_s"] = round(physics.time_lost_s, 3)  # world time the busy machine dropped
     summary["physics_thread"] = physics.thread_set_up_as
+    summary["lockstep"] = opts.lockstep
+    summary["sim_s"] = round(world.t_s - sim_t0, 3)  # the sample's time the demo took
+    summary["sim_over_wall"] = round((world.t_s - sim_t0) / wall_s, 3) if wall_s > 0 else None
     return summary
 
 
@@ -196,8 +237,6 @@ def summarise(
 async def run_comparison(opts: DemoOptions) -> dict:
     """The demo twice on the same seed, closed loop then open loop (the seed paper's
     mode), each with its own recording; ``ok`` is the closed loop's."""
-    import dataclasses
-
     record = opts.record or Path("runs") / f"demo_{opts.seed}.rrd"
     runs = {}
     for mode, open_loop in (("closed", False), ("open", True)):
@@ -274,3 +313,5 @@ def print_summary(s: dict) -> None:
             + (f", seen at ({d['seen_at'][0]:.0f}, {d['seen_at'][1]:.0f}) µm" if d.get("seen_at") else "")
         )
     print(f"  recording {s['recording']}; Zenoh {s['zenoh']}; {s['wall_s']:.1f} s")
+    if s.get("lockstep"):
+        print(f"  lockstep: {s['sim_s']:.1f} s of the sample's time in {s['wall_s']:.1f} s, x{s['sim_over_wall']:.2f}")

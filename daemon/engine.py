@@ -17,12 +17,14 @@ from __future__ import annotations
 
 import math
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Protocol
+from typing import Protocol, TypeVar
 
 import anyio
 import numpy as np
 import structlog
+from oetdm.daemon.clock import Clock, WallClock
 from oetdm.daemon.outcomes import Aborted, DoubtfulScene, Outcome
 from oetdm.daemon.scheduler import PatternScheduler, RobotLost
 from oetdm.daemon.state import State, StateMachine, TransitionError
@@ -40,6 +42,8 @@ from oetdm.pipeline.scene import OccupancyGrid, Scene
 from oetdm.pipeline.shapes import CogwheelShape
 
 log = structlog.get_logger(__name__)
+
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -75,6 +79,17 @@ class RunSettings:
     #: an unattended run (the demo, a benchmark) goes on by itself once the camera answers
     #: again after a camera fault; with an operator (the service) the hold waits for ``resume``
     resume_when_camera_back: bool = False
+    #: simulated time (s) a detection, a tracking frame and a plan take on a simulated
+    #: clock (:class:`~oetdm.daemon.clock.LoopClock` on a lockstep loop), where computing
+    #: takes none by itself: the run waits that long, the traps held, before it uses the
+    #: result, so the sample moves on meanwhile as it would while the CPU works. Unused on
+    #: the wall clock (the real time passes by itself).
+    charge_detect_s: float = 0.3
+    charge_track_s: float = 0.05
+    charge_plan_s: float = 1.0
+    #: the planner's wall-clock guard (s; None: the mission planner's default); a lockstep
+    #: run raises it so that only the planner's work budgets bound a plan (deterministic)
+    plan_time_limit_s: float | None = None
 
 
 @dataclass
@@ -151,8 +166,12 @@ class RunEngine:
         settings: RunSettings = RunSettings(),
         recorder=None,
         calibration: Calibration | None = None,
+        clock: Clock | None = None,
     ):
         self.rig = rig
+        #: what the run's ticks and waits are timed by: the wall clock, or the simulated
+        #: time of a lockstep run (:class:`~oetdm.daemon.clock.LoopClock`)
+        self.clock: Clock = clock if clock is not None else WallClock()
         self.machine = machine
         self.settings = settings
         self.recorder = recorder
@@ -216,6 +235,15 @@ class RunEngine:
         x, y = await self.rig.stage.position_um()
         return CameraModel(self.settings.pixel_size_um, (x, y), tuple(frame.shape[:2]))
 
+    async def compute(self, fn: Callable[[], T], charge_s: float) -> T:
+        """``fn()`` on a worker thread. On a simulated clock, ``charge_s`` (s) of simulated
+        time then pass before the result is used, as the real computation's time would
+        (whatever the traps showed meanwhile stays lit)."""
+        out = await anyio.to_thread.run_sync(fn)
+        if charge_s > 0 and getattr(self.clock, "simulated", False):
+            await self.clock.sleep(charge_s)
+        return out
+
     # ------------------------------------------------------------------ steps
 
     async def calibrate(self) -> Calibration:
@@ -261,7 +289,7 @@ class RunEngine:
         await self.show_presented(np.zeros(self.rig.projector.shape, np.uint8))
         frame = await self.snap()
         params = self.detection_params
-        scene = await anyio.to_thread.run_sync(lambda: detect(frame, params, keep_masks=True))
+        scene = await self.compute(lambda: detect(frame, params, keep_masks=True), self.settings.charge_detect_s)
         self.report.detect_s = float(scene.extras["seconds"])
         scene = scene.with_(
             robots=tuple(replace(r, id=i) for i, r in enumerate(scene.robots)),
@@ -306,7 +334,7 @@ class RunEngine:
             await self.operator_resumed("a camera fault")
             self.scheduler.pause()  # the look and the re-plan still to come hold the traps
         params = self.detection_params
-        scene = await anyio.to_thread.run_sync(lambda: detect(frame, params, keep_masks=True))
+        scene = await self.compute(lambda: detect(frame, params, keep_masks=True), self.settings.charge_detect_s)
         scene = scene.with_(robots=tuple(replace(r, id=i) for i, r in enumerate(scene.robots)))
         assert self.camera_model is not None  # a run looks again only after detect()
         occ = occupancy_from_mask(scene.extras["debris_mask"], self.camera_model, self.settings.occupancy_resolution_um)
@@ -323,7 +351,7 @@ class RunEngine:
         self.machine.fault(f"camera: {exc}", "camera")  # while holding already: the last fault says so
         log.error("camera fault, holding", error=str(exc))
         while True:
-            await anyio.sleep(0.5)
+            await self.clock.sleep(0.5)
             try:
                 await self.snap()
                 break
@@ -335,7 +363,7 @@ class RunEngine:
         """Wait while the rig holds (an operator's ``resume`` ends it); an abort ends the run."""
         while self.machine.state is State.HOLDING:
             self.check_abort(f"the hold after {after}")
-            await anyio.sleep(0.1)
+            await self.clock.sleep(0.1)
         self.check_abort(f"the hold after {after}")
 
     # -------------------------------------------------------------------- run
@@ -446,6 +474,7 @@ class RunEngine:
             submit=self.submit if s.tick_thread else None,
             realtime_priority=s.tick_priority if s.tick_thread else None,
             presented=self.presented_seq if s.pace_by_projector else None,
+            clock=self.clock,
         )
         if self.aborted:
             self.scheduler.abort()

@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import math
 import time
+from functools import partial
 
-import anyio
 import structlog
 from oetdm.daemon.engine import RunEngine
 from oetdm.daemon.stages import Stages, _match_robots, _match_robots_px
@@ -112,8 +112,9 @@ class HarvestRun:
         ]
         todo = [i for i in wanted if i in reachable and i not in at_depot]
         t0 = time.perf_counter()
-        order_items = await anyio.to_thread.run_sync(
-            lambda: harvest_order([targets[i] for i in todo], self.depots, len(poses), (x1 - x0, y1 - y0))
+        order_items = await self.engine.compute(
+            lambda: harvest_order([targets[i] for i in todo], self.depots, len(poses), (x1 - x0, y1 - y0)),
+            self.engine.settings.charge_plan_s,
         )
         self.report.plan_s = round(time.perf_counter() - t0, 3)
         queue = [HarvestItem(todo[it.target], it.depot) for it in order_items]
@@ -137,7 +138,9 @@ class HarvestRun:
                 moved = {t.target for t in tasks}
                 self.stages.others = [(x, y, s.target_radius_um) for i, (x, y) in targets.items() if i not in moved]
                 try:
-                    stages = await anyio.to_thread.run_sync(self.stages.plan_from, poses, occ, "collect")
+                    stages = await self.engine.compute(
+                        partial(self.stages.plan_from, poses, occ, "collect"), self.engine.settings.charge_plan_s
+                    )
                     break
                 except NoRunIn as exc:
                     if attempt == 2:

@@ -13,8 +13,8 @@ from here as before.
 from __future__ import annotations
 
 import time
+from functools import partial
 
-import anyio
 import structlog
 from oetdm.daemon.engine import RunEngine, RunReport, RunSettings
 from oetdm.daemon.stages import Stages
@@ -86,7 +86,9 @@ class SwapRun:
         delivered explained."""
         look = await self.engine.look_to_move()
         t0 = time.perf_counter()
-        stages = await anyio.to_thread.run_sync(self.plan, look.sample, look.occupancy, look.painter)
+        stages = await self.engine.compute(
+            partial(self.plan, look.sample, look.occupancy, look.painter), self.settings.charge_plan_s
+        )
         self.report.plan_s = round(time.perf_counter() - t0, 3)
         self.engine.check_abort("planning")
         robots = sorted(look.sample.robots, key=lambda r: r.id)

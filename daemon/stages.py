@@ -16,6 +16,7 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import replace
+from functools import partial
 
 import anyio
 import numpy as np
@@ -96,7 +97,12 @@ class Stages:
     @property
     def mission(self) -> MissionSettings:
         """The mission planner's settings for this run (speed, carry light; run-in as default)."""
-        return MissionSettings(speed_um_s=self.settings.speed_um_s, carry_sprite_value=self.settings.carry_light)
+        limit = (
+            {} if self.settings.plan_time_limit_s is None else {"plan_time_limit_s": self.settings.plan_time_limit_s}
+        )
+        return MissionSettings(
+            speed_um_s=self.settings.speed_um_s, carry_sprite_value=self.settings.carry_light, **limit
+        )
 
     def reachable(self, targets: list[tuple[float, float]], occ: OccupancyGrid) -> list[int]:
         """Indices of the targets a robot can sit on and reach by a straight run-in."""
@@ -222,7 +228,9 @@ class Stages:
         planned, self.tasks = self.tasks, tasks
         assert self.engine.occupancy is not None  # run() keeps the first detection's map before it executes
         try:  # debris does not drift: the first detection's map stands
-            stages = await anyio.to_thread.run_sync(self.plan_from, robots, self.engine.occupancy, "collect")
+            stages = await self.engine.compute(
+                partial(self.plan_from, robots, self.engine.occupancy, "collect"), self.settings.charge_plan_s
+            )
         except MissionError as exc:
             self.tasks = planned  # the first plan still holds every target in its annulus
             self.report.replans.append(
@@ -319,8 +327,8 @@ class Stages:
         dropped = [k for k in dropped if k not in worn]
         if not self.tasks:
             raise MissionError(f"{lost}; every target left given up") from lost
-        stages, dropped = await anyio.to_thread.run_sync(
-            self._plan_after_loss, found, plan_occ, stage.name, dropped, worn
+        stages, dropped = await self.engine.compute(
+            partial(self._plan_after_loss, found, plan_occ, stage.name, dropped, worn), self.settings.charge_plan_s
         )
         from_stage = "collect" if dropped else stage.name  # a robot left out collects nothing
         self._track_from(scene, found)
@@ -676,9 +684,8 @@ class Stages:
             # traps of when the tracker is done (they moved on meanwhile)
             traps = dict(self.engine.scheduler.last_traps) if self.engine.scheduler is not None else {}
             stage = self._stage
-            t = (
-                self.engine.scheduler.clock.now() if self.engine.scheduler is not None else time.monotonic()
-            )  # the governor's time
+            sched = self.engine.scheduler
+            t = (sched.clock if sched is not None else self.engine.clock).now()  # the governor's time
             try:
                 frame = await self.engine.snap()
             except DeviceError as exc:  # camera fault: hold every trap, wait for the camera
@@ -687,12 +694,14 @@ class Stages:
             if self.engine.scheduler is not None and self.engine.scheduler.paused:
                 # held (a recovery looks and re-plans, or an operator paused): the robots
                 # are caught again from a fresh detection before anything moves
-                await anyio.sleep(period)
+                await self.engine.clock.sleep(period)
                 continue
             epoch = self._track_epoch
             carrying = self._carrying(stage)
             robots_px = self._predicted(self._robots_px, traps)
-            result, cargo = await anyio.to_thread.run_sync(self._track_frame, frame, robots_px, carrying)
+            result, cargo = await self.engine.compute(
+                partial(self._track_frame, frame, robots_px, carrying), self.settings.charge_track_s
+            )
             if epoch != self._track_epoch:  # tracking restarted while this frame was tracked
                 continue
             self._robots_px = result.robots
@@ -704,7 +713,7 @@ class Stages:
                 governor.update(r.id, float(x), float(y), t, trap=traps.get(r.id))
             if stage is self._stage:  # the frame's verdicts belong to the stage still running
                 self._watch(cargo, carrying)
-            await anyio.sleep(period)
+            await self.engine.clock.sleep(period)
 
     def _predicted(self, robots_px, traps: dict[int, tuple[float, float]]):
         """Where to look for each robot in the next frame: where it was last seen, moved
@@ -743,7 +752,9 @@ class Stages:
         last: dict[int, CargoSeen] = {}
         for _ in range(frames):
             frame = await self.engine.snap()
-            _, cargo = await anyio.to_thread.run_sync(self._track_frame, frame, self._robots_px, carrying)
+            _, cargo = await self.engine.compute(
+                partial(self._track_frame, frame, self._robots_px, carrying), self.settings.charge_track_s
+            )
             for seen in cargo:
                 last[seen.robot] = seen
                 held[seen.robot] = held.get(seen.robot, 0) + (seen.state == "held")

@@ -26,7 +26,9 @@ from oetdm.devices.realtime import request_fifo_priority
 from oetdm.devices.stage import ProScanStage, ProScanTwin, ProScanTwinSettings
 
 if TYPE_CHECKING:
-    from oetdm.sim.clock import RealTimeWorld
+    from collections.abc import Callable
+
+    from oetdm.sim.clock import LockstepWorld, RealTimeWorld
     from oetdm.sim.world import World
 
 
@@ -94,6 +96,15 @@ def start_world(world: World, lock: threading.RLock) -> RealTimeWorld:
     from oetdm.sim.clock import RealTimeWorld
 
     return RealTimeWorld(world, lock=lock, thread_setup=lambda: request_fifo_priority(PHYSICS_PRIORITY)).start()
+
+
+def start_lockstep_world(world: World, lock: threading.RLock, now: Callable[[], float]) -> LockstepWorld:
+    """The simulated rig's world in lockstep with the clock ``now`` (s; the daemon's
+    simulated time): no thread, stepped to ``now`` whenever a twin touches it. Stop it with
+    ``.stop()``."""
+    from oetdm.sim.clock import LockstepWorld
+
+    return LockstepWorld(world, now, lock=lock).start()
 
 
 def open_rig(config: RigConfig, world: World | None = None) -> Rig:

@@ -130,3 +130,69 @@ class RealTimeWorld:
             # camera and projector threads waiting on it (Python's locks are not fair).
             spare = self.dt_s - (self.clock() - started)
             self._stop.wait(max(spare, self.min_pause_s))
+
+
+class LockstepWorld:
+    """A world with no thread of its own: stepped, on demand, to the time of a clock the
+    daemon obeys (``now``, s: the simulated time of a
+    :class:`~oetdm.daemon.clock.LockstepLoop`). It is brought up to ``now`` before a
+    camera looks (:attr:`World.catch_up <sim.world.World.catch_up>`) and before each
+    projector image is stamped (:attr:`World.time_source <sim.world.World.time_source>`),
+    so an image acts from the simulated time it was shown and a frame shows the world at
+    the simulated time of its snap. The same ``lock`` / ``world`` / ``stop`` as
+    :class:`RealTimeWorld`, so the devices' twins need not know which one runs; nothing
+    is ever lost (:attr:`time_lost_s` stays 0).
+    """
+
+    thread_set_up_as: str | None = None  # no physics thread
+
+    def __init__(self, world: World, now: Callable[[], float], dt_s: float = 0.01, lock: threading.RLock | None = None):
+        if not dt_s > 0:
+            raise ValueError(f"dt_s must be > 0, got {dt_s}")
+        self.world = world
+        self.now = now
+        self.dt_s = dt_s
+        self.lock = lock if lock is not None else threading.RLock()
+        self.time_lost_s = 0.0
+        self.steps = 0
+        self._anchor = (now(), world.t_s)  # (clock s, world s)
+
+    def start(self) -> LockstepWorld:
+        self._anchor = (self.now(), self.world.t_s)
+        self.world.time_source = self.world_time_now
+        self.world.catch_up = self.catch_up
+        return self
+
+    def stop(self) -> None:
+        with self.lock:
+            self.catch_up()
+            if self.world.time_source == self.world_time_now:
+                self.world.time_source = None
+                self.world.catch_up = None
+            self.world.settle_light()
+
+    def __enter__(self) -> LockstepWorld:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def world_time_now(self) -> float:
+        """The world time (s) of the clock's now, the world first brought up to it (so an
+        image shown now acts from now on, and no image waits in the world's queue)."""
+        self.catch_up()
+        return self._world_time()
+
+    def _world_time(self) -> float:
+        clock_s, world_s = self._anchor
+        return world_s + (self.now() - clock_s)
+
+    def catch_up(self, at_most_s: float | None = None) -> None:
+        """Step the world to the clock's now (in steps of at most ``dt_s``)."""
+        with self.lock:
+            behind = self._world_time() - self.world.t_s
+            if at_most_s is not None:
+                behind = min(behind, at_most_s)
+            if behind > 1e-9:
+                self.world.advance(behind, self.dt_s)
+                self.steps += 1

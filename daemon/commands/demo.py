@@ -32,6 +32,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         default="auto",
         help="projector twin: headless EGL, $DISPLAY, or none (direct hand-over)",
     )
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="simulated time: the world steps with the daemon's clock, as fast as the CPU allows, "
+        "the same for a seed at any load (no projector window)",
+    )
     p.set_defaults(func=run)
 
 
@@ -41,16 +47,33 @@ def run(args: argparse.Namespace) -> int:
     if not 1 <= args.robots <= 6:
         raise CommandError(f"--robots must be 1 to 6, got {args.robots}")
     import anyio
-    from oetdm.daemon.demo import DemoOptions, print_comparison, print_summary, run_comparison, run_demo
+    from oetdm.daemon.demo import (
+        DemoOptions,
+        print_comparison,
+        print_summary,
+        run_comparison,
+        run_demo,
+        run_lockstep_demo,
+    )
     from oetdm.daemon.logs import configure_logging
 
     configure_logging(level="warning")
     mode = "open" if args.open_loop else args.mode
-    opts = DemoOptions(seed=args.seed, robots=args.robots, record=args.record, open_loop=mode == "open", gl=args.gl)
+    opts = DemoOptions(
+        seed=args.seed,
+        robots=args.robots,
+        record=args.record,
+        open_loop=mode == "open",
+        gl=args.gl,
+        lockstep=args.lockstep,
+    )
     from oetdm.daemon.scheduler import tune_interpreter_for_ticks
 
     tune_interpreter_for_ticks()  # before any thread starts
-    summary = anyio.run(run_comparison if mode == "both" else run_demo, opts)
+    if opts.lockstep:
+        summary = run_lockstep_demo(opts, both=mode == "both")
+    else:
+        summary = anyio.run(run_comparison if mode == "both" else run_demo, opts)
     if args.json:
         print(json.dumps(summary))
     elif mode == "both":
