@@ -10,12 +10,13 @@ from dataclasses import replace
 import anyio
 import numpy as np
 import pytest
-from oetdm.daemon.clock import SteppedClock
+from oetdm.daemon.clock import LoopClock, SteppedClock, run_lockstep
+from oetdm.daemon.demo import lockstep_settings
 from oetdm.daemon.engine import RunEngine
 from oetdm.daemon.run import RunSettings, SwapRun
 from oetdm.daemon.state import Stage, State, StateMachine
 from oetdm.devices.config import parse_rig_config
-from oetdm.devices.rig import open_rig, start_world
+from oetdm.devices.rig import open_rig, start_lockstep_world, start_world
 from oetdm.sim.layout import random_layout
 from oetdm.sim.world import World
 
@@ -109,7 +110,9 @@ def test_a_robot_that_lost_its_sphere_collects_it_again():
 
 async def swap_with_a_pull(seed: int, behind_um: float = 70.0, settings: RunSettings | None = None):
     """A swap where, a few seconds into transport, one robot's sphere is pulled out of its
-    chamber and left ``behind_um`` behind the robot (the robot itself untouched)."""
+    chamber and left ``behind_um`` behind the robot (the robot itself untouched). On the
+    lockstep rig (run it with :func:`run_lockstep`): simulated time, so the pull lands at
+    the same tick and the run does the same on any machine, as fast as the CPU allows."""
     world = World(random_layout(seed, n_robots=3, n_spheres=14, debris="low"), seed=seed)
     # the projector twin hands images straight to the world (no GL window): what is tested is
     # the cargo watch, and the window's rendering is what overruns its frame deadlines on a
@@ -118,10 +121,12 @@ async def swap_with_a_pull(seed: int, behind_um: float = 70.0, settings: RunSett
     rig = open_rig(config, world)
     machine = StateMachine()
     pulled = {}
+    clock = LoopClock().bind()
     async with rig:
-        physics = start_world(world, rig.world_lock)
+        physics = start_lockstep_world(world, rig.world_lock, clock.now)
         try:
-            run = SwapRun(RunEngine(rig, machine, settings or RunSettings(closed_loop=True)))
+            settings = lockstep_settings(settings or RunSettings(closed_loop=True))
+            run = SwapRun(RunEngine(rig, machine, settings, clock=clock))
 
             async def pull():
                 while not (machine.state is State.RUNNING and machine.snapshot.stage is Stage.TRANSPORT):
@@ -151,6 +156,7 @@ async def swap_with_a_pull(seed: int, behind_um: float = 70.0, settings: RunSett
                 at_end, t_end = world.sph_xy.copy(), world.t_s
             while world.t_s < t_end + AFTER_RUN_S:  # simulated time
                 await anyio.sleep(0.1)
+                physics.catch_up()  # nothing looks at the world after the run: step it
             with rig.world_lock:
                 pulled["moved_after_run_um"] = np.hypot(*(world.sph_xy - at_end).T).tolist()
         finally:
@@ -164,7 +170,7 @@ AFTER_RUN_S = 8.0
 
 @pytest.mark.timeout(900)
 def test_a_sphere_pulled_out_of_a_carrying_robot_is_collected_again_and_delivered():
-    report, world, pulled = anyio.run(swap_with_a_pull, 1)
+    report, world, pulled = run_lockstep(swap_with_a_pull, 1)
     assert pulled, "nothing was carried to pull out"
     assert report.recollects, (report.replans, _sphere_events(world))  # noticed by the cargo watch
     assert report.recollects[0]["collected_again"]
@@ -190,7 +196,7 @@ def test_a_target_that_keeps_slipping_out_is_given_up_and_the_others_still_deliv
     robot left out; before, the run stopped there, holding, with none of the others
     delivered (5 robots, seeds 431 and 432 on a busy machine: 0 of 5 each)."""
     settings = RunSettings(closed_loop=True, max_recollects=0)
-    report, world, pulled = anyio.run(swap_with_a_pull, 1, 70.0, settings)
+    report, world, pulled = run_lockstep(swap_with_a_pull, 1, 70.0, settings)
     assert pulled, "nothing was carried to pull out"
     assert not report.ok  # a target was not delivered: never a success
     (given_up,) = report.given_up
