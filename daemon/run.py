@@ -13,8 +13,8 @@ stages (collect, transport, release), closed loop by default. The engine
 from __future__ import annotations
 
 import time
+from functools import partial
 
-import anyio
 import structlog
 from oetdm.daemon.engine import RunEngine, RunSettings
 from oetdm.daemon.run_log import Planned, RunReport, Skipped
@@ -85,7 +85,9 @@ class SwapRun:
         delivered explained."""
         look = await self.engine.look_to_move()
         t0 = time.perf_counter()
-        stages = await anyio.to_thread.run_sync(self.plan, look.sample, look.occupancy, look.painter)
+        stages = await self.engine.compute(
+            partial(self.plan, look.sample, look.occupancy, look.painter), self.settings.charge_plan_s
+        )
         self.engine.log.add(Planned(round(time.perf_counter() - t0, 3), {t.target: t.pick for t in self.tasks}))
         self.engine.check_abort("planning")
         robots = sorted(look.sample.robots, key=lambda r: r.id)

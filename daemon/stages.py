@@ -13,9 +13,9 @@ the run log, where the stages book what they did (:mod:`oetdm.daemon.run_log`).
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Sequence
 from dataclasses import replace
+from functools import partial
 
 import anyio
 import numpy as np
@@ -97,7 +97,12 @@ class Stages:
     @property
     def mission(self) -> MissionSettings:
         """The mission planner's settings for this run (speed, carry light; run-in as default)."""
-        return MissionSettings(speed_um_s=self.settings.speed_um_s, carry_sprite_value=self.settings.carry_light)
+        limit = (
+            {} if self.settings.plan_time_limit_s is None else {"plan_time_limit_s": self.settings.plan_time_limit_s}
+        )
+        return MissionSettings(
+            speed_um_s=self.settings.speed_um_s, carry_sprite_value=self.settings.carry_light, **limit
+        )
 
     def reachable(self, targets: list[tuple[float, float]], occ: OccupancyGrid) -> list[int]:
         """Indices of the targets a robot can sit on and reach by a straight run-in."""
@@ -190,7 +195,7 @@ class Stages:
                 self._stage = st
                 self._cargo.reset()
                 self.engine.scheduler.interrupt = None  # a verdict on the stage before is stale
-                t0 = time.monotonic()
+                t0 = self.engine.clock.now()  # the run's time: simulated in lockstep
                 try:
                     await self.engine.scheduler.run_stage(st)
                     await self._check_cargo_at_drops(st)
@@ -199,7 +204,7 @@ class Stages:
                     continue
                 finally:
                     self._stage = None
-                self.log.add(StageRan(st.name, time.monotonic() - t0))
+                self.log.add(StageRan(st.name, self.engine.clock.now() - t0))
                 stages = stages[1:]
             tg.cancel_scope.cancel()
 
@@ -221,7 +226,9 @@ class Stages:
         planned, self.tasks = self.tasks, tasks
         assert self.engine.occupancy is not None  # run() keeps the first detection's map before it executes
         try:  # debris does not drift: the first detection's map stands
-            stages = await anyio.to_thread.run_sync(self.plan_from, robots, self.engine.occupancy, "collect")
+            stages = await self.engine.compute(
+                partial(self.plan_from, robots, self.engine.occupancy, "collect"), self.settings.charge_plan_s
+            )
         except MissionError as exc:
             self.tasks = planned  # the first plan still holds every target in its annulus
             self.log.add(Replanned({"why": f"target drift; re-plan failed, first plan kept ({exc})", "targets": moved}))
@@ -316,8 +323,8 @@ class Stages:
         dropped = [k for k in dropped if k not in worn]
         if not self.tasks:
             raise MissionError(f"{lost}; every target left given up") from lost
-        stages, dropped = await anyio.to_thread.run_sync(
-            self._plan_after_loss, found, plan_occ, stage.name, dropped, worn
+        stages, dropped = await self.engine.compute(
+            partial(self._plan_after_loss, found, plan_occ, stage.name, dropped, worn), self.settings.charge_plan_s
         )
         from_stage = "collect" if dropped else stage.name  # a robot left out collects nothing
         self._track_from(scene, found)
@@ -675,9 +682,8 @@ class Stages:
             # traps of when the tracker is done (they moved on meanwhile)
             traps = dict(self.engine.scheduler.last_traps) if self.engine.scheduler is not None else {}
             stage = self._stage
-            t = (
-                self.engine.scheduler.clock.now() if self.engine.scheduler is not None else time.monotonic()
-            )  # the governor's time
+            sched = self.engine.scheduler
+            t = (sched.clock if sched is not None else self.engine.clock).now()  # the governor's time
             try:
                 frame = await self.engine.snap()
             except DeviceError as exc:  # camera fault: hold every trap, wait for the camera
@@ -686,12 +692,14 @@ class Stages:
             if self.engine.scheduler is not None and self.engine.scheduler.paused:
                 # held (a recovery looks and re-plans, or an operator paused): the robots
                 # are caught again from a fresh detection before anything moves
-                await anyio.sleep(period)
+                await self.engine.clock.sleep(period)
                 continue
             epoch = self._track_epoch
             carrying = self._carrying(stage)
             robots_px = self._predicted(self._robots_px, traps)
-            result, cargo = await anyio.to_thread.run_sync(self._track_frame, frame, robots_px, carrying)
+            result, cargo = await self.engine.compute(
+                partial(self._track_frame, frame, robots_px, carrying), self.settings.charge_track_s
+            )
             if epoch != self._track_epoch:  # tracking restarted while this frame was tracked
                 continue
             self._robots_px = result.robots
@@ -703,7 +711,7 @@ class Stages:
                 governor.update(r.id, float(x), float(y), t, trap=traps.get(r.id))
             if stage is self._stage:  # the frame's verdicts belong to the stage still running
                 self._watch(cargo, carrying)
-            await anyio.sleep(period)
+            await self.engine.clock.sleep(period)
 
     def _predicted(self, robots_px, traps: dict[int, tuple[float, float]]):
         """Where to look for each robot in the next frame: where it was last seen, moved
@@ -742,7 +750,9 @@ class Stages:
         last: dict[int, CargoSeen] = {}
         for _ in range(frames):
             frame = await self.engine.snap()
-            _, cargo = await anyio.to_thread.run_sync(self._track_frame, frame, self._robots_px, carrying)
+            _, cargo = await self.engine.compute(
+                partial(self._track_frame, frame, self._robots_px, carrying), self.settings.charge_track_s
+            )
             for seen in cargo:
                 last[seen.robot] = seen
                 held[seen.robot] = held.get(seen.robot, 0) + (seen.state == "held")
