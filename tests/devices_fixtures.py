@@ -24,7 +24,6 @@ def gl_headless():
     import os
     import shutil
     import subprocess
-    import time
 
     from oetdm.devices.projector import choose_headless
 
@@ -38,15 +37,23 @@ def gl_headless():
             "no GL here: neither EGL headless works nor is Xvfb installed (.ci/run installs "
             "xvfb libegl1 libgl1 libgl1-mesa-dri libegl-mesa0)"
         )
-    display = ":87"
+    # Xvfb picks a free display and writes its number once it accepts clients: no fixed
+    # display for two test workers to share, no sleep to wait for it
+    read_end, write_end = os.pipe()
     proc = subprocess.Popen(
-        [xvfb, display, "-screen", "0", "1920x1080x24", "-nolisten", "tcp"],
+        [xvfb, "-displayfd", str(write_end), "-screen", "0", "1920x1080x24", "-nolisten", "tcp"],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
+        pass_fds=(write_end,),
     )
+    os.close(write_end)
+    with os.fdopen(read_end) as ready:
+        number = ready.readline().strip()
+    if not number.isdigit():
+        proc.kill()
+        pytest.fail(f"Xvfb did not start (it said {number!r} on its display fd)")
     old = os.environ.get("DISPLAY")
-    os.environ["DISPLAY"] = display
-    time.sleep(1.0)
+    os.environ["DISPLAY"] = f":{number}"
     try:
         yield False
     finally:

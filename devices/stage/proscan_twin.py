@@ -47,7 +47,10 @@ class ProScanTwinSettings:
     accel_percent: int = 50
     steps_per_um: float = 1.0
     travel_um: tuple[float, float, float, float] = (-60_000.0, -40_000.0, 60_000.0, 40_000.0)
-    tick_s: float = 0.004
+    tick_s: float = 0.004  # the motion is stepped this often while the stage moves
+    #: standing still, the controller only waits for a command (and checks its faults this
+    #: often): polling at ``tick_s`` then cost a few % of a core through every simulated run
+    idle_poll_s: float = 0.05
     version: str = "100"
 
 
@@ -263,11 +266,12 @@ class ProScanTwin:
         while not self._stop.is_set():
             self._follow_unplug_fault()
             fds = self._link.fds()
+            wait_s = self.settings.tick_s if self.moving else self.settings.idle_poll_s
             if fds:
-                ready, _, _ = select.select(fds, [], [], self.settings.tick_s)
+                ready, _, _ = select.select(fds, [], [], wait_s)
             else:
                 ready = []
-                time.sleep(self.settings.tick_s)
+                time.sleep(wait_s)
             data = self._link.readable(ready) if ready else b""
             if data:
                 self._rx += data
