@@ -3,7 +3,8 @@
 :class:`RunEngine` owns one run: its id, the state machine's transitions, the checkpoints
 an operator's abort reaches (one flag, one :class:`~oetdm.daemon.outcomes.Aborted`), pause /
 resume through the pattern scheduler, the device I/O (projector, camera, stage), the
-recorder and the report. What the run *does* is a plan (:class:`Plan`): the swap
+recorder and the run log (:mod:`oetdm.daemon.run_log`), from which :meth:`RunEngine.run`
+builds the report once, when the run ends. What the run *does* is a plan (:class:`Plan`): the swap
 (:mod:`oetdm.daemon.run`), the harvest (:mod:`oetdm.daemon.harvest_run`), or any new one;
 ``RunEngine.run(plan)`` calibrates, looks, starts the scheduler, hands the scene to the
 plan, takes the closing look and ends the run, held or idle, in one place.
