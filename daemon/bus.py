@@ -271,8 +271,8 @@ class Bus:
             for obj in reversed(self._declared):
                 try:
                     obj.undeclare()
-                except Exception:
-                    pass
+                except Exception as exc:  # the session is closed next anyway
+                    log.debug("undeclare failed on close", error=repr(exc))
             self._declared.clear()
             self._pubs.clear()
         finally:

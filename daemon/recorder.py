@@ -371,7 +371,7 @@ class Recorder:
         try:
             self._rec.flush(timeout_sec=self.flush_timeout_s)
         except Exception as exc:
-            if "timed out" in str(exc).lower():
+            if _is_flush_timeout(exc):
                 self.stats.slow_flushes += 1
                 self._slow_in_a_row += 1
                 if self._slow_in_a_row < self.max_slow_flushes:
@@ -527,3 +527,9 @@ def machine_to_recording(machine, recorder: Recorder):
         recorder.log_event(event.to_json())
 
     return machine.add_listener(on_change)
+
+
+def _is_flush_timeout(exc: Exception) -> bool:
+    """True when rerun's ``flush`` gave up waiting rather than failed to write. rerun raises
+    a plain RuntimeError for both (0.46), so its message is the only mark of a timeout."""
+    return isinstance(exc, RuntimeError) and "timed out" in str(exc).lower()

@@ -366,7 +366,8 @@ def make_reserve(path: Path, size: int) -> bool:
 
 
 def _is_full(exc: sqlite3.OperationalError) -> bool:
-    return "full" in str(exc).lower() or getattr(exc, "sqlite_errorcode", None) == 13
+    """True for SQLite's "database or disk is full" (its primary code, extended codes aside)."""
+    return (exc.sqlite_errorcode & 0xFF) == sqlite3.SQLITE_FULL
 
 
 def _dumps(data: Mapping[str, Any]) -> str:
