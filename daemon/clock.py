@@ -122,11 +122,16 @@ class LockstepLoop(asyncio.SelectorEventLoop):
     and timer of the run is simulated time, a worker thread's work takes none (it is
     charged explicitly where it matters), and a run does the same at any load, as fast as
     the CPU allows. While a worker thread works, the loop waits for it in real time.
+
+    While ``paced()`` (:meth:`pace`) is true, the simulated time follows the wall clock
+    instead of jumping: a daemon waiting for an operator (idle, paused, holding) waits as
+    long as it would on a rig, and its heartbeats do not race through simulated hours.
     """
 
     def __init__(self) -> None:
         self._sim_s = 0.0
         self._busy: Callable[[], bool] = lambda: False
+        self._paced: Callable[[], bool] = lambda: False
         super().__init__(selector=_JumpingSelector(self))
 
     def time(self) -> float:
@@ -135,6 +140,10 @@ class LockstepLoop(asyncio.SelectorEventLoop):
     def watch(self, busy: Callable[[], bool]) -> None:
         """Time stands still while ``busy()`` is true (worker threads at work)."""
         self._busy = busy
+
+    def pace(self, paced: Callable[[], bool]) -> None:
+        """While ``paced()`` is true, simulated time follows the wall clock (waits are real)."""
+        self._paced = paced
 
     def _jump(self, dt_s: float) -> None:
         self._sim_s += dt_s
@@ -156,6 +165,11 @@ class _JumpingSelector(selectors.DefaultSelector):
             return super().select(0.05 if timeout is None else min(timeout, 0.05))
         if timeout is None:  # nothing scheduled: only another thread can wake the loop
             return super().select(None)
+        if self._loop._paced():  # wait for real, and let the simulated time follow
+            t0 = time.monotonic()
+            events = super().select(timeout)
+            self._loop._jump(min(timeout, time.monotonic() - t0))
+            return events
         self._loop._jump(timeout)
         return []
 

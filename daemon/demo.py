@@ -86,10 +86,8 @@ def run_lockstep_demo(opts: DemoOptions, both: bool = False) -> dict:
 
 
 def lockstep_settings(settings: RunSettings) -> RunSettings:
-    """A run's settings on the lockstep rig: ticks on the event loop (whose time is the
-    simulated one), and no wall-clock guard on planning (its work budgets bound it, the
-    same on any machine)."""
-    return dataclasses.replace(settings, tick_thread=False, tick_priority=None, plan_time_limit_s=1e6)
+    """A run's settings on the lockstep rig (:meth:`RunSettings.for_lockstep`)."""
+    return settings.for_lockstep()
 
 
 async def run_demo(opts: DemoOptions) -> dict:

@@ -93,6 +93,12 @@ class RunSettings:
     #: run raises it so that only the planner's work budgets bound a plan (deterministic)
     plan_time_limit_s: float | None = None
 
+    def for_lockstep(self) -> RunSettings:
+        """These settings on the lockstep rig: ticks on the event loop (whose time is the
+        simulated one), and no wall-clock guard on planning (its work budgets bound it,
+        the same on any machine)."""
+        return replace(self, tick_thread=False, tick_priority=None, plan_time_limit_s=1e6)
+
 
 @dataclass(frozen=True)
 class Look:

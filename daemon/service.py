@@ -4,7 +4,10 @@ A :class:`~daemon.supervisor.Supervisor` keeps the tasks running: the Zenoh bus 
 queryables, state, events, previews), a steady state publisher, the camera preview, and
 the device-health watch that puts the rig on hold when a device fails. Commands start
 work in the background and answer at once; one run at a time. With ``--sim`` every
-device is its simulated twin on a seeded world stepped in real time.
+device is its simulated twin on a seeded world stepped in real time; with ``--sim
+--lockstep`` the world is stepped on simulated time instead (``docs/lockstep.md``): a
+run goes as fast as the CPU allows, and waiting for an operator goes at the wall
+clock's pace.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import numpy as np
 import structlog
 from oetdm.daemon.bus import Bus, BusConfig
 from oetdm.daemon.calibrate_run import CalibrateRun
+from oetdm.daemon.clock import LockstepLoop, LoopClock, on_lockstep_loop, run_lockstep
 from oetdm.daemon.detect_run import DetectRun
 from oetdm.daemon.engine import Plan, RunEngine
 from oetdm.daemon.harvest_run import HarvestRun
@@ -35,11 +39,12 @@ from oetdm.daemon.state import CommandRefused, State, StateMachine
 from oetdm.daemon.supervisor import RestartPolicy, Supervisor, TaskHandle
 from oetdm.devices.config import RigConfig
 from oetdm.devices.errors import DeviceError
-from oetdm.devices.rig import Rig, open_rig, start_world
+from oetdm.devices.rig import Rig, open_rig, start_lockstep_world, start_world
 from oetdm.pipeline.calibration import Calibration
 
 if TYPE_CHECKING:
     from oetdm.daemon.run_index import RunIndex
+    from oetdm.sim.clock import LockstepWorld, RealTimeWorld
 
 log = structlog.get_logger(__name__)
 
@@ -64,6 +69,8 @@ class ServiceOptions:
     stage_tolerance_um: float = 2.0
     abort_wait_s: float = 120.0  # an abort waits this long for a step that cannot stop at once
     handle_signals: bool = True
+    #: the simulated rig on simulated time: serve on a LockstepLoop (:func:`serve_lockstep`)
+    lockstep: bool = False
 
 
 class RigService:
@@ -85,6 +92,7 @@ class RigService:
         self._storage_pending: str | None = None  # a storage fault waiting for a run to hold
         self._space_low = False  # latched until the free space is back above the floor
         self._reserve_said = False  # the run index's reserve use was reported
+        self._clock: LoopClock | None = None  # the lockstep rig's simulated time (serve())
         if options.calibration_file is not None and options.calibration_file.exists():
             self.calibration = Calibration.load(options.calibration_file)
 
@@ -98,21 +106,27 @@ class RigService:
 
         warm_up()  # the planning kernels compile here, before ready, never in a plan's time limit
         self._loop = asyncio.get_running_loop()
+        config = self._config_for_clock()
         self.options.record_dir.mkdir(parents=True, exist_ok=True)
         self.index = RunIndex(self.options.run_index or self.options.record_dir / "runs.sqlite")
         for lost in self.index.recover():
             log.warning("run interrupted by a previous stop", run_id=lost.run_id)
-        rig = open_rig(self.config, self.world)
+        rig = open_rig(config, self.world)
         self.rig = rig
-        physics = None
-        if rig.world is not None:
+        physics: RealTimeWorld | LockstepWorld | None = None
+        if rig.world is not None and self._clock is not None:
+            physics = start_lockstep_world(rig.world, rig.world_lock, self._clock.now)
+        elif rig.world is not None:
             physics = start_world(rig.world, rig.world_lock)
         try:
             async with rig, Bus(self.options.bus, state=self.machine) as bus:
                 self.bus = bus
                 self._register(bus)
                 sup = Supervisor(
-                    RestartPolicy(), handle_signals=self.options.handle_signals, on_failure=self._task_failed
+                    RestartPolicy(),
+                    handle_signals=self.options.handle_signals,
+                    on_failure=self._task_failed,
+                    clock=self.now,
                 )
                 sup.add("bus", self._bus_task, critical=True, heartbeat_timeout_s=10.0)
                 sup.add("state", self._state_task, critical=True, heartbeat_timeout_s=10.0)
@@ -131,6 +145,32 @@ class RigService:
                 physics.stop()
             self.index.close()
 
+    def _config_for_clock(self) -> RigConfig:
+        """The rig config to open; on the lockstep rig, the clock set up too: the state,
+        the runs and the supervisor read simulated time, the projector hands its images
+        straight to the world (a window draws at wall-clock moments), and the loop keeps
+        the wall clock's pace except while a run works by itself."""
+        if not self.options.lockstep:
+            return self.config
+        if not (self.config.sim and on_lockstep_loop()):
+            raise RuntimeError("a lockstep service runs the simulated rig on a LockstepLoop (serve_lockstep)")
+        self._clock = LoopClock().bind()
+        self.machine.use_clock(self._clock.now)
+        loop = self._loop
+        assert isinstance(loop, LockstepLoop)
+        loop.pace(lambda: not self.working)
+        return dataclasses.replace(self.config, rig=dataclasses.replace(self.config.rig, gl="none"))
+
+    @property
+    def working(self) -> bool:
+        """Whether a run is under way by itself (not waiting for an operator)."""
+        run = self.run
+        return run is not None and not run.finished.is_set() and self.machine.state is State.RUNNING
+
+    def now(self) -> float:
+        """The service's time, s: monotonic, or the lockstep rig's simulated time."""
+        return self._clock.now() if self._clock is not None else time.monotonic()
+
     def request_stop(self, reason: str = "stop requested") -> None:
         """Stop the service from any thread (as SIGTERM would)."""
         sup = getattr(self, "supervisor", None)
@@ -143,7 +183,7 @@ class RigService:
 
     def machine_event(self, kind: str, **info) -> None:
         if self.bus is not None:
-            self.bus.publish_event({"kind": kind, "time_s": time.monotonic(), **info})
+            self.bus.publish_event({"kind": kind, "time_s": self.now(), **info})
 
     # ----------------------------------------------------------------- tasks
     async def _bus_task(self, handle: TaskHandle) -> None:
@@ -176,8 +216,8 @@ class RigService:
             busy = self.machine.state in (State.RUNNING, State.PAUSED)
             moving = busy and self.run is not None and self.run.moving
             moved = None
-            if moving and time.monotonic() - last_poll >= self.options.stage_poll_s:
-                last_poll = time.monotonic()
+            if moving and self.now() - last_poll >= self.options.stage_poll_s:
+                last_poll = self.now()
                 moved = await self._stage_moved()
             bad = {name: h for name, h in self.rig.health().items() if not h.connected}
             if (bad or moved) and moving and self.machine.state is not State.HOLDING:
@@ -228,7 +268,7 @@ class RigService:
                     if away:
                         log.info("previews resumed")
                     away = False
-                    self.bus.publish_frame(preview_u8(frame), time.monotonic())
+                    self.bus.publish_frame(preview_u8(frame), self.now())
             await anyio.sleep(self.options.preview_period_s)
 
     async def _work_task(self, handle: TaskHandle) -> None:
@@ -558,7 +598,10 @@ class RigService:
 
     def _new_run(self, settings: RunSettings | None = None) -> RunEngine:
         assert self.rig is not None
-        self.run = RunEngine(self.rig, self.machine, settings or self.run_settings, calibration=self.calibration)
+        settings = settings or self.run_settings
+        if self._clock is not None:
+            settings = settings.for_lockstep()
+        self.run = RunEngine(self.rig, self.machine, settings, calibration=self.calibration, clock=self._clock)
         return self.run
 
     def _scheduler(self):
@@ -595,3 +638,8 @@ def preview_u8(frame: np.ndarray, binning: int = 4) -> np.ndarray:
     small = cv2.resize(frame.astype(np.float32), (w // binning, h // binning), interpolation=cv2.INTER_AREA)
     lo, hi = np.percentile(small, (0.5, 99.5))
     return np.clip((small - lo) * (255.0 / max(hi - lo, 1e-6)), 0, 255).astype(np.uint8)
+
+
+def serve_lockstep(service: RigService, ready: Any = None) -> None:
+    """Serve ``service`` (``ServiceOptions.lockstep``) on a lockstep loop until it stops."""
+    run_lockstep(service.serve, ready)

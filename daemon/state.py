@@ -188,6 +188,12 @@ class StateMachine:
         self._snap = StateSnapshot(time_s=clock(), wall_time=wall_clock())
         self._listeners: list[Listener] = []
 
+    def use_clock(self, clock: Callable[[], float]) -> None:
+        """Stamp ``time_s`` from ``clock`` from now on (the lockstep rig's simulated time)."""
+        with self._lock:
+            self._clock = clock
+            self._snap = replace(self._snap, time_s=clock())
+
     # ---- reading
     @property
     def snapshot(self) -> StateSnapshot:

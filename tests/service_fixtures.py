@@ -24,7 +24,7 @@ import anyio
 import numpy as np
 from oetdm.daemon.bus import BusConfig, free_port
 from oetdm.daemon.run import RunSettings
-from oetdm.daemon.service import RigService, ServiceOptions
+from oetdm.daemon.service import RigService, ServiceOptions, serve_lockstep
 from oetdm.devices.config import RigConfig, load_rig_config
 from oetdm.sim.layout import random_layout
 from oetdm.sim.world import World
@@ -124,7 +124,10 @@ class ServiceThread:
 
     def _main(self) -> None:
         try:
-            anyio.run(self.service.serve, lambda _s: self.ready.set())
+            if self.service.options.lockstep:
+                serve_lockstep(self.service, lambda _s: self.ready.set())
+            else:
+                anyio.run(self.service.serve, lambda _s: self.ready.set())
         except BaseException as exc:  # reported by the test
             self.error = exc
             self.ready.set()

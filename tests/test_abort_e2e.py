@@ -52,7 +52,8 @@ def test_abort_during_calibration_stops_it_at_once(tmp_path):
 
 def test_abort_during_planning_waits_for_the_planner_before_the_rig_is_idle(tmp_path, monkeypatch):
     """Planning cannot be interrupted: the rig stays ``aborting`` (a new task refused) until
-    the planner returns, then goes idle with nothing moved and the run recorded as aborted."""
+    the planner returns, then goes idle with nothing moved and the run recorded as aborted.
+    On the lockstep rig: the planner's worker thread holds the simulated clock still."""
     planner_returned: list[float] = []
     plan = SwapRun.plan
     release = threading.Event()  # the planner returns only once the test has seen the wait
@@ -65,7 +66,7 @@ def test_abort_during_planning_waits_for_the_planner_before_the_rig_is_idle(tmp_
             planner_returned.append(time.monotonic())
 
     monkeypatch.setattr(SwapRun, "plan", slow_plan)
-    with ServiceThread(tmp_path) as svc:
+    with ServiceThread(tmp_path, lockstep=True) as svc:
         try:
             rc, reply = svc.client("swap", "{}")
             assert reply["ok"], reply

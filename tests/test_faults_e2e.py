@@ -282,7 +282,7 @@ def fenced_world(seed: int = 1) -> World:
 
 
 def test_the_planner_failing_inside_a_run_holds_the_rig_with_its_reason(tmp_path):
-    with ServiceThread(tmp_path, world=fenced_world()) as svc:
+    with ServiceThread(tmp_path, world=fenced_world(), lockstep=True) as svc:
         rc, reply = svc.client("swap", "{}")
         assert reply["ok"], reply
         held = svc.wait_for(lambda s: s["state"] in ("holding", "running"), 240, "the plan")
@@ -311,10 +311,10 @@ def test_the_planner_failing_inside_a_run_holds_the_rig_with_its_reason(tmp_path
 def test_a_run_that_sees_fewer_robots_than_the_rig_has_holds_before_anything_moves(tmp_path):
     """The rig config says 4 robots (``[detection] expected_robots``); the world has 3. The
     run does not plan on the partial scene: it holds with the reason, no trap is lit and no
-    robot moves, and the run index says why."""
+    robot moves, and the run index says why. (Lockstep rig.)"""
     config = load_rig_config(SIM_CONFIG, sim=True)
     config = dataclasses.replace(config, detection=parse_detection({"expected_robots": 4}))
-    with ServiceThread(tmp_path, config=config) as svc:
+    with ServiceThread(tmp_path, config=config, lockstep=True) as svc:
         world = svc.service.rig.world
         before = world.rob_xy.copy()
         rc, reply = svc.client("swap", "{}")
@@ -371,15 +371,20 @@ def test_a_stage_unplugged_during_a_run_is_reported_and_the_daemon_keeps_serving
 def test_a_stage_moved_by_hand_during_a_run_holds_the_rig_until_it_is_back(tmp_path):
     """Someone nudges the joystick mid-run: the camera no longer sees where the plan
     thinks, so the rig holds within seconds, says why, refuses to resume until the stage
-    is back where it was, and then goes on."""
-    with ServiceThread(tmp_path) as svc:
+    is back where it was, and then goes on. On the lockstep rig: "within seconds" is
+    simulated seconds, the same at any load."""
+    with ServiceThread(tmp_path, lockstep=True) as svc:
         rc, reply = svc.client("swap", "{}")
         assert reply["ok"], reply
         svc.wait_for(lambda s: s["state"] == "running", 240, "the moves")
         stage = svc.service.rig.twins["stage"]
+        nudged_s = svc.service.now()
         stage.nudge(40.0, 0.0)
-        held = svc.wait_for(lambda s: s["state"] == "holding", 15, "a hold")
+        held = svc.wait_for(lambda s: s["state"] == "holding", 120, "a hold")  # a hang guard
         assert "stage: moved 40.0 µm" in held["last_fault"]["reason"], held
+        opts = svc.service.options
+        took_s = held["last_fault"]["time_s"] - nudged_s
+        assert 0.0 <= took_s <= opts.stage_poll_s + opts.health_period_s + 0.5, took_s
         rc, reply = svc.client("resume")
         assert not reply["ok"] and "move it back" in reply["error"], reply
         assert svc.state()["state"] == "holding"

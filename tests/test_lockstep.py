@@ -52,6 +52,32 @@ def test_the_loop_jumps_to_its_next_timer_and_stands_still_while_a_worker_thread
     assert end - t0 == pytest.approx(3602.0, abs=1e-6)
 
 
+def test_a_paced_loop_follows_the_wall_clock_and_jumps_again_when_the_pacing_ends():
+    """A daemon that waits for its operator (paced) waits for real, with the simulated time
+    following; a run (not paced) jumps. Only lower bounds on wall time are asserted: a busy
+    machine makes a wait longer, never shorter."""
+    import asyncio
+    import time
+
+    async def main():
+        loop = asyncio.get_running_loop()
+        paced = True
+        loop.pace(lambda: paced)
+        clock = LoopClock().bind()
+        w0, t0 = time.monotonic(), clock.now()
+        await anyio.sleep(0.3)
+        paced_wall, paced_sim = time.monotonic() - w0, clock.now() - t0
+        paced = False
+        t1 = clock.now()
+        await anyio.sleep(3600.0)
+        return paced_wall, paced_sim, clock.now() - t1
+
+    paced_wall, paced_sim, jumped = run_lockstep(main)
+    assert paced_wall >= 0.29 and paced_sim >= 0.3 - 1e-9
+    assert paced_sim <= paced_wall + 1e-3  # the simulated time never ran ahead of the wall clock
+    assert jumped == pytest.approx(3600.0, abs=1e-6)
+
+
 def _light_near_robots(world, radius_px: float = 60.0) -> np.ndarray:
     """A DMD image lit in a disc beside each robot (it drives them)."""
     h, w = world.params.optics.dmd_shape

@@ -14,7 +14,10 @@ from service_fixtures import ServiceThread, wait_for_run_clock_to_pass
 
 @pytest.mark.timeout(600)
 def test_swap_pause_resume_hostile_payloads_and_a_camera_fault(tmp_path):
-    with ServiceThread(tmp_path) as svc:
+    """On the lockstep rig (``oetdm run --sim --lockstep``): the run's physics, ticks and
+    holds on simulated time, so the run does the same however busy the machine is; the
+    client's commands come in whenever they come, as an operator's would."""
+    with ServiceThread(tmp_path, lockstep=True) as svc:
         rc, reply = svc.client("status")
         assert rc == 0 and reply["ok"] and reply["state"]["state"] == "idle"
 

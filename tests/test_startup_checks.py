@@ -37,6 +37,7 @@ CASES = {
     "serial port missing": ("REAL:/dev/oetdm-no-such-port", [], "stage.url = '/dev/oetdm-no-such-port'"),
     "camera cfg missing": ("REAL-NOCFG", [], "camera.config_file"),
     "travel reversed": ("REAL-TRAVEL", [], "stage.travel_um"),
+    "lockstep on a real rig": ("REAL:/dev/null", ["--lockstep"], "--lockstep"),
     "port out of range": (SIM, ["--sim", "--port", "70000"], "--port"),
     "zenoh config missing": (SIM, ["--sim", "--zenoh-config", "/nonexistent/rig.json5"], "--zenoh-config"),
     "record dir is a file": (SIM, ["--sim", "--record-dir", "FILE"], "--record-dir"),

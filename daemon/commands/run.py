@@ -43,6 +43,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         help=f"rig config (TOML; default {SYSTEM_CONFIG}, or with --sim the packaged simulated rig)",
     )
     p.add_argument("--sim", action="store_true", help="every device is its simulated twin")
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="with --sim: the simulated rig on simulated time (a run goes as fast as the CPU "
+        "allows and does the same at any load; waiting for an operator keeps the wall clock's pace)",
+    )
     p.add_argument("--zenoh-config", type=Path, default=None, help="Zenoh session config (json5)")
     p.add_argument("--port", type=int, default=7447, help="loopback port when no --zenoh-config (7447)")
     p.add_argument("--rig", default=None, help="rig name in the key space (default: the config's)")
@@ -110,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
         calibration_file=args.calibration,
         run_index=args.run_index,
         min_free_mb=args.min_free_mb,
+        lockstep=args.lockstep,
     )
     if args.tick_thread != options.run.tick_thread:
         options = dataclasses.replace(options, run=dataclasses.replace(options.run, tick_thread=args.tick_thread))
@@ -118,7 +125,12 @@ def run(args: argparse.Namespace) -> int:
         from oetdm.daemon.scheduler import tune_interpreter_for_ticks
 
         tune_interpreter_for_ticks()  # before any thread starts
-        anyio.run(service.serve)
+        if args.lockstep:
+            from oetdm.daemon.service import serve_lockstep
+
+            serve_lockstep(service)
+        else:
+            anyio.run(service.serve)
     except SupervisorGaveUp as exc:
         print(f"oetdm run: giving up: {exc}")
         return 1
@@ -145,6 +157,8 @@ def validate(args: argparse.Namespace) -> tuple[Any, Any]:
         raise CommandError(
             f"--rig: {rig[:80]!r} must be 1-64 letters, digits, '_', '.' or '-', not starting with '.' or '-'"
         )
+    if args.lockstep and not config.sim:
+        raise CommandError("--lockstep: only the simulated rig runs on simulated time (add --sim)")
     if not 1 <= args.port <= 65535:
         raise CommandError(f"--port: expected a TCP port in [1, 65535], got {args.port}")
     if not args.min_free_mb >= 0:
