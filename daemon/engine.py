@@ -67,6 +67,10 @@ class RunSettings:
     working_margin_um: float = 10.0
     delivered_within_um: float = 20.0  # a target seen this near its goal at the end is delivered
     watch_cargo: bool = True  # closed loop: every tracking frame checks the carried targets
+    #: a swap keeps every target it does not move in an annulus through all its stages, as
+    #: a harvest does: a bystander that drifted towards a passing robot was drawn into its
+    #: chamber and carried off (unseen seed 462, 675 µm)
+    cage_bystanders: bool = True
     #: the run clock waits for the projector to show each moving image (a projector that
     #: falls behind slows the traps rather than making them jump)
     pace_by_projector: bool = True

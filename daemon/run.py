@@ -34,7 +34,7 @@ class SwapRun:
     def __init__(self, engine: RunEngine):
         self.engine = engine
         self.settings = engine.settings
-        self.stages = Stages(engine)
+        self.stages = Stages(engine, hold_others=self.settings.cage_bystanders)
 
     def plan(self, sample: Scene, occ: OccupancyGrid, painter: PatternPainter) -> list[StagePlan]:
         """Choose the swap and plan its three checked stages."""

@@ -543,6 +543,32 @@ def test_a_robot_boxed_in_by_targets_is_left_out_and_the_others_swap():
         run2.plan(Scene(robots=robots[:2], targets=tuple(free + ring), frame="sample"), occ, painter)  # type: ignore[arg-type]
 
 
+@pytest.mark.parametrize("cage", [True, False])
+def test_a_swap_cages_the_targets_it_does_not_move_through_every_stage(cage):
+    """Bystanders (targets no robot takes) sit in annuli from the first look to the end,
+    so none drifts into a passing robot's chamber; ``cage_bystanders=False`` leaves them free."""
+    from types import SimpleNamespace
+
+    from oetdm.pipeline.frames import CameraModel
+    from oetdm.pipeline.scene import OccupancyGrid, Robot, Scene, Target
+
+    run = _swap(rig=None, machine=StateMachine(), settings=RunSettings(cage_bystanders=cage))  # type: ignore[arg-type]
+    run.engine.camera_model = CameraModel(1.61, (0.0, 0.0), (2048, 2048))
+    run.engine.calibration = SimpleNamespace(dmd_to_camera=lambda p: np.asarray(p, float) * 1.5 + 40.0)  # type: ignore[assignment]
+    painter = SimpleNamespace(dmd_shape=(800, 1280))
+    targets = [(500.0, 500.0), (700.0, 1500.0), (2500.0, 600.0), (2600.0, 1500.0), (1500.0, 1900.0), (1600.0, 300.0)]
+    robots = (Robot(600.0, 900.0, 100.0, 0.0, id=0), Robot(2400.0, 1100.0, 100.0, 0.0, id=1))
+    sample = Scene(robots=robots, targets=tuple(Target(x, y, 5.0) for x, y in targets), frame="sample")
+    stages = run.plan(sample, OccupancyGrid(np.zeros((440, 640), bool), 5.0), painter)  # type: ignore[arg-type]
+    moved = {targets[t.target] for t in run.stages.tasks}
+    bystanders = [p for p in targets if p not in moved]
+    assert len(moved) == 2 and len(bystanders) == 4
+    assert [st.name for st in stages] == ["collect", "transport", "release"]
+    for st in stages:
+        caged = [any(math.dist(p, q) < 1e-6 for q in st.hold_always) for p in bystanders]
+        assert all(caged) if cage else not any(caged), (st.name, caged)
+
+
 def test_a_lost_target_with_no_way_back_to_it_is_left_and_the_others_deliver():
     """A sphere slipped out where debris closes round it: no straight run-in reaches where
     it lies. Before, that re-plan failed the whole run, and the other robots stopped with
