@@ -100,15 +100,16 @@ async def run_demo(opts: DemoOptions) -> dict:
     rig = open_rig(config, world)
     record = opts.record or Path("runs") / f"demo_{opts.seed}.rrd"
     record.parent.mkdir(parents=True, exist_ok=True)
-    machine = StateMachine()
     settings = RunSettings(closed_loop=not opts.open_loop, resume_when_camera_back=True)  # unattended
     clock = LoopClock().bind() if opts.lockstep else None
+    now = clock.now if clock is not None else time.monotonic  # the state's and the recording's time
+    machine = StateMachine(clock=now)
     if opts.lockstep:
         settings = lockstep_settings(settings)
     sim_t0 = world.t_s
     start_truth = world.sph_xy.copy()
     t_wall = time.perf_counter()
-    recorder = Recorder(record, run_id=f"demo-{opts.seed}")
+    recorder = Recorder(record, run_id=f"demo-{opts.seed}", clock=now)
     try:
         recorder.set_metadata(
             {

@@ -149,7 +149,7 @@ class HarvestRun:
                     log.warning("harvest: release points refused, choosing others", error=str(exc))
                     refused += [t.drop for t in tasks]
             self.engine.check_abort("planning")
-            self.engine.log.add(Planned(round(time.perf_counter() - t0, 3)))
+            self.engine.log.add(Planned(round(time.perf_counter() - t0, 3), {t.target: t.pick for t in tasks}))
             await self.stages.execute(stages, [poses[k] for k in sorted(poses)], robots_px, look_first=(n == 0))
             self.engine.check_abort("harvest")
             n += 1

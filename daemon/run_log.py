@@ -40,7 +40,8 @@ class Looked:
 @dataclass(frozen=True)
 class Planned:
     """Planning took ``seconds`` (a run's plans add up); ``first_picks`` (target id -> µm):
-    where the targets lay when the run chose them, if this plan chose them."""
+    where the targets lay when the run chose them, if this plan chose them (a harvest's
+    rounds each choose theirs: the report keeps every target's first)."""
 
     seconds: float
     first_picks: Mapping[int, Point] | None = None
@@ -225,8 +226,8 @@ def build_report(
                 detect_s = float(s)
             case Planned(seconds=s, first_picks=picks):
                 plan_s = round((plan_s or 0.0) + s, 3)
-                if picks is not None:
-                    first_picks = dict(picks)
+                if picks is not None:  # a target chosen again (a harvest's retry) keeps its first pick
+                    first_picks = {**dict(picks), **first_picks}
             case StageRan(stage=name, seconds=s):
                 durations[name] = round(durations.get(name, 0.0) + s, 3)
             case Replanned(entry=e):

@@ -385,7 +385,8 @@ class RigService:
             },
         )
         try:
-            recorder = Recorder(path, run_id=run.run_id, on_fault=self._recording_failed)
+            # the recording's timeline is the state's clock (simulated time on the lockstep rig)
+            recorder = Recorder(path, run_id=run.run_id, on_fault=self._recording_failed, clock=self.now)
         except Exception as exc:  # nothing has moved: the run is over before it began
             self._index_finish(run.run_id, Outcome.FAILED, error=f"the recording could not be opened: {exc}")
             raise

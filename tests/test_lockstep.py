@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from oetdm.daemon.clock import LoopClock, run_lockstep
 from oetdm.daemon.demo import DemoOptions, build_world, run_demo, run_lockstep_demo
+from oetdm.daemon.recording_reader import column_values
 from oetdm.sim.clock import LockstepWorld
 
 #: the summary's fields that are wall time (or name a file / port), not the run's behaviour
@@ -139,7 +140,7 @@ def _behaviour(summary: dict) -> dict:
     return out
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(1200)  # a hang guard: simulated time does the same at any load, only slower
 def test_two_lockstep_demos_of_a_seed_do_the_same_even_beside_a_busy_process(tmp_path):
     quiet = run_lockstep_demo(DemoOptions(seed=1, robots=2, record=tmp_path / "quiet.rrd"))
     # a process that takes a core (niced, so it only takes what is spare): a wall-clock
@@ -155,3 +156,7 @@ def test_two_lockstep_demos_of_a_seed_do_the_same_even_beside_a_busy_process(tmp
     assert quiet["scheduler"]["missed"] == 0 and quiet["scheduler"]["jitter_ms_p99"] == 0.0
     assert _behaviour(quiet) == _behaviour(loaded)
     assert [s["final"] for s in quiet["spheres"]] == [s["final"] for s in loaded["spheres"]]
+    # the recording's timeline is the simulated time too: the same moments in both files
+    quiet_t = sorted(column_values(tmp_path / "quiet.rrd", "events", "time"))
+    assert len(quiet_t) > 10 and quiet_t == sorted(column_values(tmp_path / "loaded.rrd", "events", "time"))
+    assert quiet_t[-1].total_seconds() <= quiet["sim_s"] + 1.0

@@ -42,6 +42,7 @@ def test_the_report_is_folded_from_the_records_in_the_order_they_came():
             Looked(2.5),  # the last look's time is the report's
             StageRan("collect", 1.25),  # a stage run again adds up
             Planned(0.5),  # a re-plan's time adds up; the first picks stay
+            Planned(0.0, {3: (50.0, 60.0), 4: (70.0, 80.0)}),  # a later round: 3 keeps its first pick
             Recollected({"robot": 1, "target": 3, "state": "behind", "collected_again": True}),
             GivenUp(task, "no clear run-in"),
             Skipped({"target": 9, "why": "already at a depot"}),
@@ -54,7 +55,7 @@ def test_the_report_is_folded_from_the_records_in_the_order_they_came():
     )
     report = build_report("run1", log, [SwapTask(1, 3, (10.0, 20.0), (400.0, 100.0))], {"ticks": 5}, {1: 3.5})
     assert report.calibration_rms_px == 0.31 and report.detect_s == 2.5 and report.plan_s == 2.0
-    assert report.durations_s == {"collect": 3.25} and report.first_picks == {3: (10.0, 20.0)}
+    assert report.durations_s == {"collect": 3.25} and report.first_picks == {3: (10.0, 20.0), 4: (70.0, 80.0)}
     assert [r["why"] for r in report.replans] == ["target drift"] and report.recollects[0]["target"] == 3
     # a task given up is not delivered, and its robot's skip says why
     assert report.given_up == [task] and report.undelivered == [7, 11]

@@ -47,9 +47,32 @@ def _register_tissue(group: argparse._SubParsersAction) -> None:
 
 
 def _register_harvest(group: argparse._SubParsersAction) -> None:
-    """``oetdm sim harvest``: journey success against free space (seed paper Fig. 5)."""
-    from oetdm.sim.harvest import add_arguments, run
+    """``oetdm sim harvest``: journey success against free space (seed paper Fig. 5);
+    with ``--physics``, the daemon's harvest executed on the lockstep world."""
+    from oetdm.sim.harvest import add_arguments
 
     p = group.add_parser("harvest", help="cell-harvesting study: journey success vs free space, CSV and plot")
     add_arguments(p)
-    p.set_defaults(func=run)
+    physics = p.add_argument_group("with --physics (the daemon's harvest executed on the lockstep world)")
+    physics.add_argument(
+        "--physics",
+        action="store_true",
+        help="execute harvests (robots, traps, slips, tracking) instead of planning only; "
+        "writes physics.csv and prints planned vs executed per debris density and robot count",
+    )
+    physics.add_argument(
+        "--debris", type=float, nargs="+", default=[0.0, 10.0, 25.0], help="debris objects per mm² (0 10 25)"
+    )
+    physics.add_argument("--seeds", type=int, default=2, help="layouts per density and robot count (2)")
+    physics.add_argument("--spheres", type=int, default=6, help="spheres in the field of view (6)")
+    p.set_defaults(func=_harvest)
+
+
+def _harvest(args: argparse.Namespace) -> int:
+    if args.physics:
+        from oetdm.daemon.harvest_physics import run_command
+
+        return run_command(args)
+    from oetdm.sim.harvest import run
+
+    return run(args)
