@@ -205,7 +205,7 @@ def cases_for(
     """Every combination, densities outermost."""
     if spheres < 1:
         raise ValueError(f"spheres must be at least 1, got {spheres}")
-    out = []
+    out: list[PhysicsCase] = []
     for density in densities:
         if not (density >= 0 and math.isfinite(density)):
             raise ValueError(f"debris density must be a finite number >= 0, got {density}")
