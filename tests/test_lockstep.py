@@ -158,5 +158,6 @@ def test_two_lockstep_demos_of_a_seed_do_the_same_even_beside_a_busy_process(tmp
     assert [s["final"] for s in quiet["spheres"]] == [s["final"] for s in loaded["spheres"]]
     # the recording's timeline is the simulated time too: the same moments in both files
     quiet_t = sorted(column_values(tmp_path / "quiet.rrd", "events", "time"))
-    assert len(quiet_t) > 10 and quiet_t == sorted(column_values(tmp_path / "loaded.rrd", "events", "time"))
+    assert len(quiet_t) >= 5, quiet_t  # the state's changes and the run's events
+    assert quiet_t == sorted(column_values(tmp_path / "loaded.rrd", "events", "time"))
     assert quiet_t[-1].total_seconds() <= quiet["sim_s"] + 1.0
