@@ -122,31 +122,80 @@ class OpticalMapping:
         xy = self.camera_to_dmd(np.stack([xs, ys], axis=-1))
         return xy[..., 0].astype(np.float32), xy[..., 1].astype(np.float32)
 
+    @cached_property
+    def _remap_blocks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per block of ``_BLOCK``² camera pixels: the least and greatest DMD x and y of
+        :attr:`camera_remap` in it (``x_min, x_max, y_min, y_max``)."""
+        h, w = self.camera_shape
+        bh, bw = -(-h // _BLOCK), -(-w // _BLOCK)
+        out = []
+        for m in self.camera_remap:
+            a = np.pad(m, ((0, bh * _BLOCK - h), (0, bw * _BLOCK - w)), mode="edge")
+            a = a.reshape(bh, _BLOCK, bw, _BLOCK)
+            out += [a.min(axis=(1, 3)), a.max(axis=(1, 3))]
+        return out[0], out[1], out[2], out[3]
+
+
+def camera_boxes(optics: OpticalMapping, dmd_boxes: list[tuple[int, int, int, int]]) -> list[tuple[int, int, int, int]]:
+    """Camera windows ``(y0, y1, x0, x1)`` (end exclusive, multiples of ``_BLOCK`` or the
+    sensor's edge) holding every camera pixel whose bilinear look-up in
+    :attr:`OpticalMapping.camera_remap` reads a DMD pixel of ``dmd_boxes`` (same form);
+    the windows of two boxes may overlap."""
+    x_min, x_max, y_min, y_max = optics._remap_blocks
+    h, w = optics.camera_shape
+    out = []
+    for y0, y1, x0, x1 in dmd_boxes:
+        # a pixel mapped to X reads columns floor(X) and floor(X) + 1: it touches x0..x1-1
+        # for x0 - 1 <= X < x1 (a pixel more each side for the map's fixed-point rounding)
+        hit = (x_max >= x0 - 2) & (x_min <= x1 + 1) & (y_max >= y0 - 2) & (y_min <= y1 + 1)
+        rows, cols = np.flatnonzero(hit.any(axis=1)), np.flatnonzero(hit.any(axis=0))
+        if len(rows) == 0:
+            continue
+        out.append(
+            (
+                int(rows[0]) * _BLOCK,
+                min((int(rows[-1]) + 1) * _BLOCK, h),
+                int(cols[0]) * _BLOCK,
+                min((int(cols[-1]) + 1) * _BLOCK, w),
+            )
+        )
+    return out
+
+
+#: Side (camera px) of the blocks of :func:`camera_boxes`
+_BLOCK = 32
+
 
 class LightField:
     """The light on the sample for one projector image, in DMD pixel coordinates.
 
     Holds the blurred, gain-corrected intensity in [0, 1] and samples it at any DMD
-    position (bilinear; 0 outside the DMD).
+    position (bilinear; 0 outside the DMD). Off the image's lit parts (beyond the blur's
+    reach) the intensity is the black level exactly: the blur and the gain are worked out
+    only in :attr:`boxes`, windows round the lit parts (a trap pattern lights a few per
+    cent of the DMD, and the whole-image blur took most of a projected frame's cost).
     """
 
     def __init__(self, image: np.ndarray, optics: ProjectorOptics, gain: np.ndarray):
         img = np.asarray(image)
         if img.shape != tuple(optics.dmd_shape):
             raise ValueError(f"projector image must have shape {optics.dmd_shape}, got {img.shape}")
-        f: np.ndarray  # the image as float32 in [0, 1]
-        if img.dtype == np.uint8:
-            f = img.astype(np.float32) / 255.0
-        elif img.dtype == np.bool_:
-            f = img.astype(np.float32)
-        elif np.issubdtype(img.dtype, np.floating):
-            f = np.clip(img.astype(np.float32), 0.0, 1.0)
-        else:
+        if not (img.dtype == np.uint8 or img.dtype == np.bool_ or np.issubdtype(img.dtype, np.floating)):
             raise TypeError(f"projector image must be uint8, bool or float in [0, 1], got {img.dtype}")
-        if optics.blur_dmd_px > 0:
-            f = cv2.GaussianBlur(f, (0, 0), optics.blur_dmd_px, borderType=cv2.BORDER_CONSTANT)
-        self.intensity = optics.black_level + (1 - optics.black_level) * f * gain
-        self.is_dark = not bool(img.any())
+        black = optics.black_level
+        margin = blur_reach_px(optics.blur_dmd_px)
+        #: DMD windows ``(y0, y1, x0, x1)`` (rows, cols, end exclusive) outside which the
+        #: intensity is the black level; they do not overlap
+        self.boxes = lit_boxes(img, margin)
+        #: the intensity outside :attr:`boxes`
+        self.black = np.float32(black)
+        self.intensity = np.full(img.shape, self.black, np.float32)
+        for y0, y1, x0, x1 in self.boxes:
+            f = _as_unit_float(img[y0:y1, x0:x1])
+            if optics.blur_dmd_px > 0:
+                f = cv2.GaussianBlur(f, (0, 0), optics.blur_dmd_px, borderType=cv2.BORDER_CONSTANT)
+            self.intensity[y0:y1, x0:x1] = black + (1 - black) * f * gain[y0:y1, x0:x1]
+        self.is_dark = not self.boxes
 
     def sample(self, xy_dmd: np.ndarray) -> np.ndarray:
         """Intensity at DMD positions (..., 2), bilinear, 0 outside (``cv2.remap``: the
@@ -169,6 +218,58 @@ class LightField:
             borderValue=0,
         )
         return val.reshape(-1)[:n].reshape(xy.shape[:-1])
+
+
+def _as_unit_float(img: np.ndarray) -> np.ndarray:
+    """A projector image (uint8, bool or float) as float32 in [0, 1]."""
+    if img.dtype == np.uint8:
+        return img.astype(np.float32) / 255.0
+    if img.dtype == np.bool_:
+        return img.astype(np.float32)
+    return np.clip(img.astype(np.float32), 0.0, 1.0)
+
+
+def blur_reach_px(sigma_px: float) -> int:
+    """A margin (px) beyond the reach of ``cv2.GaussianBlur(..., (0, 0), sigma_px)`` on
+    float32 (its kernel has ``round(8 sigma + 1) | 1`` taps); 0 for no blur."""
+    return int(math.ceil(4 * sigma_px)) + 2 if sigma_px > 0 else 0
+
+
+def _runs(mask: np.ndarray, gap: int) -> list[tuple[int, int]]:
+    """``[start, stop)`` runs of True in a 1-d mask; runs split only where more than
+    ``gap`` False lie between them."""
+    idx = np.flatnonzero(mask)
+    if len(idx) == 0:
+        return []
+    cut = np.flatnonzero(np.diff(idx) > gap + 1)
+    starts = [int(idx[0]), *idx[cut + 1].tolist()]
+    stops = [*(idx[cut] + 1).tolist(), int(idx[-1]) + 1]
+    return list(zip(starts, stops))
+
+
+def lit_boxes(img: np.ndarray, margin: int) -> list[tuple[int, int, int, int]]:
+    """Windows ``(y0, y1, x0, x1)`` (end exclusive, clipped to the image) round the
+    non-zero pixels of ``img``, each ``margin`` px beyond its own and more than
+    ``margin`` px from any other window's non-zero pixels, so a filter of that reach run
+    on each window alone gives what it gives on the whole image; windows do not overlap.
+
+    Columns start on a multiple of :data:`_ALIGN` and end on one or at the image's edge:
+    OpenCV's filters work a row in SIMD lanes and its last few pixels one by one, which
+    rounds differently in the last bit; so aligned, a window's pixels fall in the same
+    lanes as in the whole image, and the results agree to the bit."""
+    h, w = img.shape
+    lit = img != 0
+    boxes = []
+    for r0, r1 in _runs(lit.any(axis=1), 2 * margin):
+        for c0, c1 in _runs(lit[r0:r1].any(axis=0), 2 * (margin + _ALIGN)):
+            x0 = max(c0 - margin, 0) // _ALIGN * _ALIGN
+            x1 = min(-(-(c1 + margin) // _ALIGN) * _ALIGN, w)
+            boxes.append((max(r0 - margin, 0), min(r1 + margin, h), x0, x1))
+    return boxes
+
+
+#: Column alignment of :func:`lit_boxes` (floats: two AVX-512 registers)
+_ALIGN = 32
 
 
 #: Width of the point grid handed to ``cv2.remap`` (its maps may not exceed 32767 a side).

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 from oetdm.pipeline.shapes import CogwheelShape
+from oetdm.sim.optics import _ALIGN, blur_reach_px, camera_boxes
 from oetdm.sim.params import WorldParams
 from oetdm.sim.world import DebrisShape, World
 
@@ -257,6 +258,42 @@ def debris_sprite(
     return patch, lo
 
 
+def _merge(spans: list[tuple[int, int, int]], gap: int) -> list[tuple[int, int, list[int]]]:
+    """Intervals ``(start, stop, index)`` merged where less than ``gap`` lies between:
+    ``(start, stop, indices)``."""
+    out: list[tuple[int, int, list[int]]] = []
+    for a, b, i in sorted(spans):
+        if out and a - out[-1][1] < gap:
+            out[-1] = (out[-1][0], max(out[-1][1], b), [*out[-1][2], i])
+        else:
+            out.append((a, b, [i]))
+    return out
+
+
+def sprite_groups(
+    patches: list[tuple[np.ndarray, int, int]], shape: tuple[int, int], reach: int
+) -> list[tuple[tuple[int, int, int, int], list[int]]]:
+    """The sprites ``(patch, x0, y0)`` on a canvas of ``shape`` in groups far enough
+    apart (rows ``4 reach``, columns ``4 reach + 2 _ALIGN``) for a filter of that reach
+    to be worked out round each group alone: ``((y0, y1, x0, x1), indices)`` with the
+    group's bounding box (clipped to the canvas; end exclusive) and its sprites in
+    their order."""
+    h, w = shape
+    rects = {}
+    for i, (p, x0, y0) in enumerate(patches):
+        ph, pw = p.shape
+        r = (max(y0, 0), min(y0 + ph, h), max(x0, 0), min(x0 + pw, w))
+        if r[0] < r[1] and r[2] < r[3]:
+            rects[i] = r
+    groups = []
+    for _, _, band in _merge([(r[0], r[1], i) for i, r in rects.items()], 4 * reach + 1):
+        for xa, xb, members in _merge([(rects[i][2], rects[i][3], i) for i in band], 4 * reach + 2 * _ALIGN + 1):
+            ya = min(rects[i][0] for i in members)
+            yb = max(rects[i][1] for i in members)
+            groups.append(((ya, yb, xa, xb), sorted(members)))
+    return groups
+
+
 # ------------------------------------------------------------------ renderer
 class Renderer:
     """Renders brightfield frames of a :class:`~sim.world.World`.
@@ -288,7 +325,14 @@ class Renderer:
         self._debris_layer: np.ndarray | None = None
         self._light_key: tuple | None = None
         self._illum: np.ndarray | None = None
-        self._canvas = np.empty(self.shape, np.float32)
+        self._black_key: tuple | None = None
+        self._black_illum = self._illum_buf = np.empty(0, np.float32)
+        self._illum_boxes: list[tuple[int, int, int, int]] = []
+        self._canvas = np.empty(self.shape, np.float32)  # blur_psf(T): blurred debris, sprites
+        self._canvas_of: np.ndarray | None = None  # the blurred debris layer it holds
+        self._canvas_boxes: list[tuple[int, int, int, int]] = []  # where it holds sprites
+        self._blurred = self._blurred_of = None
+        self._signal = np.empty(self.shape, np.float32)
 
     # ------------------------------------------------------------ set-up
     def _make_background(self, rng: np.random.Generator) -> np.ndarray:
@@ -332,7 +376,12 @@ class Renderer:
         return world.camera.sample_to_camera(np.asarray(xy_um, float).reshape(-1, 2))
 
     def illumination(self, world: World) -> np.ndarray:
-        """``B · (1 + c · L)`` in ADU above offset, cached while the light is unchanged."""
+        """``B · (1 + c · L)`` in ADU above offset, cached while the light is unchanged.
+
+        Without glow only the camera windows that see the light's lit DMD windows
+        (:attr:`LightField.boxes`) are worked out; elsewhere the light is its black level
+        and the result is that of an all-black image, worked out once. A view of an
+        internal buffer, valid until the next call."""
         light = world.light
         key = (id(light), id(world.optics))
         if self._light_key == key and self._illum is not None:
@@ -340,29 +389,57 @@ class Renderer:
         ill = self.params.illumination
         c = ill.light_contrast
         if light.is_dark or (c == 0 and ill.glow == 0):
-            lum = None
-        else:
-            mx, my = world.optics.camera_remap
-            lum = cv2.remap(
-                light.intensity.astype(np.float32),
-                mx,
-                my,
-                cv2.INTER_LINEAR,
-                borderMode=cv2.BORDER_CONSTANT,
-                borderValue=0,
-            )
-        if lum is None:
             illum = self._background
-        else:
+        elif ill.glow > 0 and ill.glow_sigma_px > 0:
+            lum = self._remap_light(world, light.intensity)
             gain = 1 + c * lum
-            if ill.glow > 0 and ill.glow_sigma_px > 0:
-                spread = cv2.GaussianBlur(lum, (0, 0), ill.glow_sigma_px, borderType=cv2.BORDER_REPLICATE)
-                gain += ill.glow * spread
+            spread = cv2.GaussianBlur(lum, (0, 0), ill.glow_sigma_px, borderType=cv2.BORDER_REPLICATE)
+            gain += ill.glow * spread
             illum = self._background * gain
+        else:
+            illum = self._lit_illumination(world, light)
         self._illum = illum
         self._light_key = key
         self._light_ref = (light, world.optics)  # keep ids from being reused
         return illum
+
+    def _remap_light(self, world: World, intensity: np.ndarray, box: tuple[int, int, int, int] | None = None):
+        """Light intensity (DMD) seen by the camera pixels of ``box`` ``(y0, y1, x0, x1)``
+        (end exclusive; the whole sensor by default)."""
+        mx, my = world.optics.camera_remap
+        if box is not None:
+            y0, y1, x0, x1 = box
+            mx, my = mx[y0:y1, x0:x1], my[y0:y1, x0:x1]
+        return cv2.remap(
+            intensity.astype(np.float32, copy=False),
+            mx,
+            my,
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
+        )
+
+    def _lit_illumination(self, world: World, light) -> np.ndarray:
+        """``B · (1 + c · L)`` for a light that is its black level outside its boxes: the
+        all-black result with the windows that see the boxes worked out again."""
+        c = self.params.illumination.light_contrast
+        base_key = (id(world.optics), float(light.black), light.intensity.shape)
+        if self._black_key != base_key:
+            black = np.full(light.intensity.shape, light.black, np.float32)
+            self._black_illum = self._background * (1 + c * self._remap_light(world, black))
+            self._illum_buf = self._black_illum.copy()
+            self._illum_boxes = []
+            self._black_key = base_key
+            self._black_ref = world.optics  # keep its id from being reused
+        out, base = self._illum_buf, self._black_illum
+        for y0, y1, x0, x1 in self._illum_boxes:  # back to all-black where the last light was
+            out[y0:y1, x0:x1] = base[y0:y1, x0:x1]
+        boxes = camera_boxes(world.optics, light.boxes)
+        for y0, y1, x0, x1 in boxes:
+            lum = self._remap_light(world, light.intensity, (y0, y1, x0, x1))
+            out[y0:y1, x0:x1] = self._background[y0:y1, x0:x1] * (1 + c * lum)
+        self._illum_boxes = boxes
+        return out
 
     def light_in_camera(self, world: World) -> np.ndarray:
         """The projected light intensity (0..1) at every camera pixel (ground truth)."""
@@ -413,8 +490,9 @@ class Renderer:
         self._debris_ref = list(world.debris)
         return layer
 
-    def _stamp_robot(self, canvas: np.ndarray, x: float, y: float, theta: float) -> None:
-        """Rotate the robot sprite into a window centred on camera point ``(x, y)``."""
+    def _robot_patch(self, x: float, y: float, theta: float) -> tuple[np.ndarray, int, int]:
+        """The robot sprite rotated into a window centred on camera point ``(x, y)``: the
+        patch and the camera position of its pixel (0, 0)."""
         k = self._robot_half
         ix, iy = int(round(x)), int(round(y))
         s = self.params.oversample
@@ -433,9 +511,10 @@ class Renderer:
             borderMode=cv2.BORDER_CONSTANT,
             borderValue=1.0,
         )
-        multiply_window(canvas, patch, ix - k, iy - k)
+        return patch, ix - k, iy - k
 
-    def _stamp_sphere(self, canvas: np.ndarray, x: float, y: float) -> None:
+    def _sphere_patch(self, x: float, y: float) -> tuple[np.ndarray, int, int]:
+        """The sphere sprite for camera point ``(x, y)`` and its pixel (0, 0)'s position."""
         n = self.params.sphere_shifts
         ix, iy = math.floor(x), math.floor(y)
         kx, ky = int(round((x - ix) * n)), int(round((y - iy) * n))
@@ -444,27 +523,74 @@ class Renderer:
         if ky == n:
             iy, ky = iy + 1, 0
         c = self._sphere_c
-        multiply_window(canvas, self._spheres[ky, kx], ix - c, iy - c)
+        return self._spheres[ky, kx], ix - c, iy - c
 
-    def transmission(self, world: World) -> np.ndarray:
-        """Blurred sample transmission ``blur_psf(T)`` for the current world (a view of
-        an internal buffer, overwritten by the next call)."""
-        canvas = self._canvas
-        np.copyto(canvas, self.debris_layer(world))
+    def _patches(self, world: World) -> list[tuple[np.ndarray, int, int]]:
+        """The robots' then the spheres' sprites in view, as ``(patch, x0, y0)``."""
         h, w = self.shape
+        out = []
         rob = self._world_to_px(world, world.rob_xy)
         reach = self._robot_half
         for (x, y), th in zip(rob, world.rob_theta):
             if -reach < x < w + reach and -reach < y < h + reach:
-                self._stamp_robot(canvas, float(x), float(y), float(th))
+                out.append(self._robot_patch(float(x), float(y), float(th)))
         sph = self._world_to_px(world, world.sph_xy)
         c = self._sphere_c
         for x, y in sph:
             if -c < x < w + c and -c < y < h + c:
-                self._stamp_sphere(canvas, float(x), float(y))
+                out.append(self._sphere_patch(float(x), float(y)))
+        return out
+
+    def _blurred_debris(self, world: World) -> np.ndarray:
+        """``blur_psf`` of :meth:`debris_layer` (cached with it)."""
+        layer = self.debris_layer(world)
+        if self._blurred_of is not layer:
+            self._blurred = self._blur(layer.copy())
+            self._blurred_of = layer
+        return self._blurred
+
+    def _blur(self, t: np.ndarray) -> np.ndarray:
+        """The objective PSF over a transmission image, in place."""
         sigma = self.params.psf_sigma_px
         if sigma > 0:
-            cv2.GaussianBlur(canvas, (0, 0), sigma, dst=canvas, borderType=cv2.BORDER_REPLICATE)
+            cv2.GaussianBlur(t, (0, 0), sigma, dst=t, borderType=cv2.BORDER_REPLICATE)
+        return t
+
+    def transmission(self, world: World) -> np.ndarray:
+        """Blurred sample transmission ``blur_psf(T)`` for the current world (a view of
+        an internal buffer, overwritten by the next call).
+
+        The blurred debris layer is cached; each frame works out the blur again only in
+        windows round the sprites (the blur reaches a few pixels), each on the debris
+        and the sprites under it, and copies the rest."""
+        layer = self.debris_layer(world)
+        blurred = self._blurred_debris(world)
+        canvas = self._canvas
+        if self._canvas_of is not blurred:
+            np.copyto(canvas, blurred)
+            self._canvas_boxes = []
+            self._canvas_of = blurred
+        for y0, y1, x0, x1 in self._canvas_boxes:  # undo the last frame's sprites
+            canvas[y0:y1, x0:x1] = blurred[y0:y1, x0:x1]
+        patches = self._patches(world)
+        reach = blur_reach_px(self.params.psf_sigma_px)
+        h, w = self.shape
+        boxes = []
+        for (y0, y1, x0, x1), members in sprite_groups(patches, self.shape, reach):
+            # worked on: 2 reaches round the sprites (columns aligned as in lit_boxes);
+            # kept: the reach round them, whose blur sees only this window
+            sy0, sy1 = max(y0 - 2 * reach, 0), min(y1 + 2 * reach, h)
+            sx0 = max(x0 - 2 * reach, 0) // _ALIGN * _ALIGN
+            sx1 = min(-(-(x1 + 2 * reach) // _ALIGN) * _ALIGN, w)
+            sub = layer[sy0:sy1, sx0:sx1].copy()
+            for i in members:
+                patch, px, py = patches[i]
+                multiply_window(sub, patch, px - sx0, py - sy0)
+            self._blur(sub)
+            ky0, ky1, kx0, kx1 = max(y0 - reach, 0), min(y1 + reach, h), max(x0 - reach, 0), min(x1 + reach, w)
+            canvas[ky0:ky1, kx0:kx1] = sub[ky0 - sy0 : ky1 - sy0, kx0 - sx0 : kx1 - sx0]
+            boxes.append((ky0, ky1, kx0, kx1))
+        self._canvas_boxes = boxes
         return canvas
 
     # ------------------------------------------------------------ output
@@ -488,12 +614,12 @@ class Renderer:
         """One camera frame of the world, sensor shape, ADU: uint16 (uint8 for an 8-bit
         camera, see ``CameraNoise.bit_depth``)."""
         cam = self.params.camera
-        signal = self.transmission(world)
+        trans = self.transmission(world)
         illum = self.illumination(world)
         gain = 1.0
         if cam.enabled and cam.flicker > 0:
             gain += cam.flicker * float(self._noise_rng.standard_normal())
-        np.multiply(signal, illum, out=signal)
+        signal = np.multiply(trans, illum, out=self._signal)
         if gain != 1.0:
             signal *= np.float32(gain)
         if cam.enabled:

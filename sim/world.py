@@ -183,6 +183,7 @@ class World:
         self.optics = OpticalMapping.random(self.params.optics, self.params.sensor_shape, optics_rng)
         self._gain = projector_gain(self.params.optics)
         self._light = LightField(np.zeros(self.params.optics.dmd_shape, np.uint8), self.params.optics, self._gain)
+        self._last_shown: tuple[np.ndarray, LightField] | None = None  # (image, its light)
         self._pending_light: deque[tuple[float, LightField]] = deque()  # (world time s, light) still to come
         #: where :meth:`show` reads the world time an image is shown at (s); set while a
         #: :class:`sim.clock.RealTimeWorld` runs the world, None when the caller steps it
@@ -327,13 +328,25 @@ class World:
         that starts there: a world stepped in chunks (a busy machine) still sees every image
         for the time it was up, as a sample sees each frame of a projector. With a time
         source set this may be called from any thread without the world's lock."""
-        light = LightField(image, self.params.optics, self._gain)
+        light = self._light_for(image)
         if at_s is None and self.time_source is not None:
             at_s = self.time_source()
         if at_s is None or (at_s <= self.t_s and not self._pending_light):
             self._light = light
         else:
             self._pending_light.append((float(at_s), light))
+
+    def _light_for(self, image: np.ndarray) -> LightField:
+        """The light of an image: the last image's light again when the image is the same
+        (a pattern held still is handed over again every tick; light fields are never
+        changed in place, so one may stand for both)."""
+        img = np.asarray(image)
+        last = self._last_shown
+        if last is not None and last[0].dtype == img.dtype and np.array_equal(last[0], img):
+            return last[1]
+        light = LightField(img, self.params.optics, self._gain)
+        self._last_shown = (img.copy(), light)
+        return light
 
     def set_stage_offset_um(self, xy: tuple[float, float]) -> None:
         """Place the stage so camera pixel (0, 0) sees sample point ``xy`` (µm)."""
