@@ -13,6 +13,7 @@ from collections.abc import Callable, Sequence
 
 import cv2
 import numpy as np
+from oetdm.pipeline.gridlookup import contiguous_table, grid_lookup
 from oetdm.pipeline.shapes import CogwheelShape, place
 
 ToDmd = Callable[[np.ndarray], np.ndarray]
@@ -118,24 +119,11 @@ class GridMapping:
         xs = np.arange(x_range[0], x_range[1] + step, step)
         ys = np.arange(y_range[0], y_range[1] + step, step)
         gx, gy = np.meshgrid(xs, ys)
-        self.table = np.asarray(f(np.stack([gx, gy], axis=-1)), float)
+        self.table = contiguous_table(f(np.stack([gx, gy], axis=-1)))
 
     def __call__(self, xy: np.ndarray) -> np.ndarray:
         q = np.asarray(xy, float)
-        gx = (q[..., 0] - self.origin[0]) / self.step
-        gy = (q[..., 1] - self.origin[1]) / self.step
-        rows, cols = self.table.shape[:2]
-        ix = np.floor(gx).astype(np.int64)
-        iy = np.floor(gy).astype(np.int64)
-        ok = (ix >= 0) & (iy >= 0) & (ix < cols - 1) & (iy < rows - 1)
-        ixc = np.clip(ix, 0, cols - 2)
-        iyc = np.clip(iy, 0, rows - 2)
-        fx = (gx - ixc)[..., None]
-        fy = (gy - iyc)[..., None]
-        t = self.table
-        out = (t[iyc, ixc] * (1 - fx) + t[iyc, ixc + 1] * fx) * (1 - fy) + (
-            t[iyc + 1, ixc] * (1 - fx) + t[iyc + 1, ixc + 1] * fx
-        ) * fy
+        out, ok = grid_lookup(self.table, self.origin, self.step, q)
         if not np.all(ok):
             out[~ok] = self.f(q[~ok])
         return out

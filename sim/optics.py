@@ -13,6 +13,7 @@ from functools import cached_property
 
 import cv2
 import numpy as np
+from oetdm.pipeline.gridlookup import contiguous_table, grid_lookup
 from oetdm.sim.params import ProjectorOptics
 
 _LUT_STEP = 8
@@ -90,25 +91,13 @@ class OpticalMapping:
         h, w = self.camera_shape
         m = _LUT_MARGIN
         ys, xs = np.mgrid[-m : h + m + _LUT_STEP : _LUT_STEP, -m : w + m + _LUT_STEP : _LUT_STEP].astype(float)
-        return self.camera_to_dmd(np.stack([xs, ys], axis=-1)), float(-m), float(-m)
+        return contiguous_table(self.camera_to_dmd(np.stack([xs, ys], axis=-1))), float(-m), float(-m)
 
     def camera_to_dmd_fast(self, xy_cam: np.ndarray) -> np.ndarray:
         """:meth:`camera_to_dmd` by bilinear lookup (error < 1e-3 px); exact outside the table."""
         lut, x0, y0 = self._lut
         q = np.asarray(xy_cam, float)
-        gx = (q[..., 0] - x0) / _LUT_STEP
-        gy = (q[..., 1] - y0) / _LUT_STEP
-        ix = np.floor(gx).astype(np.int64)
-        iy = np.floor(gy).astype(np.int64)
-        rows, cols = lut.shape[:2]
-        ok = (ix >= 0) & (iy >= 0) & (ix < cols - 1) & (iy < rows - 1)
-        ixc = np.clip(ix, 0, cols - 2)
-        iyc = np.clip(iy, 0, rows - 2)
-        fx = (gx - ixc)[..., None]
-        fy = (gy - iyc)[..., None]
-        out = (lut[iyc, ixc] * (1 - fx) + lut[iyc, ixc + 1] * fx) * (1 - fy) + (
-            lut[iyc + 1, ixc] * (1 - fx) + lut[iyc + 1, ixc + 1] * fx
-        ) * fy
+        out, ok = grid_lookup(lut, (x0, y0), _LUT_STEP, q)
         if not ok.all():
             out[~ok] = self.camera_to_dmd(q[~ok])
         return out

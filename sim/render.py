@@ -28,6 +28,7 @@ import math
 from dataclasses import dataclass, field
 
 import cv2
+import numba as nb
 import numpy as np
 from oetdm.pipeline.shapes import CogwheelShape
 from oetdm.sim.optics import _ALIGN, blur_reach_px, camera_boxes
@@ -333,6 +334,7 @@ class Renderer:
         self._canvas_boxes: list[tuple[int, int, int, int]] = []  # where it holds sprites
         self._blurred = self._blurred_of = None
         self._signal = np.empty(self.shape, np.float32)
+        self._warm_up()
 
     # ------------------------------------------------------------ set-up
     def _make_background(self, rng: np.random.Generator) -> np.ndarray:
@@ -594,22 +596,6 @@ class Renderer:
         return canvas
 
     # ------------------------------------------------------------ output
-    def _noise(self) -> np.ndarray:
-        """A view of ``shape`` standard normals from the bank (random offset and flip)."""
-        m = self.params.noise_bank_margin_px
-        h, w = self.shape
-        dy, dx, flip = (
-            self._noise_rng.integers(0, m + 1),
-            self._noise_rng.integers(0, m + 1),
-            self._noise_rng.integers(0, 4),
-        )
-        n = self._noise_bank[dy : dy + h, dx : dx + w]
-        if flip & 1:
-            n = n[::-1]
-        if flip & 2:
-            n = n[:, ::-1]
-        return n
-
     def render(self, world: World) -> np.ndarray:
         """One camera frame of the world, sensor shape, ADU: uint16 (uint8 for an 8-bit
         camera, see ``CameraNoise.bit_depth``)."""
@@ -619,16 +605,11 @@ class Renderer:
         gain = 1.0
         if cam.enabled and cam.flicker > 0:
             gain += cam.flicker * float(self._noise_rng.standard_normal())
+        if cam.enabled:
+            return self._expose(trans, illum, gain)
         signal = np.multiply(trans, illum, out=self._signal)
         if gain != 1.0:
             signal *= np.float32(gain)
-        if cam.enabled:
-            # Var(ADU) = S / g + (σ_read / g)²: shot noise (Gaussian) and read noise.
-            sigma = signal * np.float32(1.0 / cam.gain_e_per_adu)
-            sigma += np.float32((cam.read_noise_e / cam.gain_e_per_adu) ** 2)
-            np.sqrt(sigma, out=sigma)
-            sigma *= self._noise()
-            signal += sigma
         signal += np.float32(cam.offset_adu + 0.5)
         np.clip(signal, 0, 65535, out=signal)
         self.frame_index += 1
@@ -638,6 +619,44 @@ class Renderer:
         signal *= np.float32((2**cam.bit_depth - 1) / 65535.0)
         return signal.astype(np.uint8 if cam.bit_depth <= 8 else np.uint16)
 
+    def _warm_up(self) -> None:
+        """Compile (or load) the frame kernel now, not at the first snap."""
+        one = np.ones((1, 1), np.float32)
+        out = np.empty((1, 1), np.uint8 if self.params.camera.bit_depth <= 8 else np.uint16)
+        f, t = np.float32(1.0), True
+        _expose_kernel(one, one, f, t, f, f, one, 0, 0, 0, f, f, t, out)
+
+    def _expose(self, trans: np.ndarray, illum: np.ndarray, gain: float) -> np.ndarray:
+        """The noisy, clipped, digitised frame of transmission x illumination x ``gain``
+        (:func:`_expose_kernel`: one pass instead of a dozen over the frame)."""
+        cam = self.params.camera
+        m = self.params.noise_bank_margin_px
+        dy, dx, flip = (
+            self._noise_rng.integers(0, m + 1),
+            self._noise_rng.integers(0, m + 1),
+            self._noise_rng.integers(0, 4),
+        )
+        depth = cam.bit_depth
+        out = np.empty(self.shape, np.uint8 if depth <= 8 else np.uint16)
+        _expose_kernel(
+            trans,
+            illum,
+            np.float32(gain),
+            gain != 1.0,
+            np.float32(1.0 / cam.gain_e_per_adu),
+            np.float32((cam.read_noise_e / cam.gain_e_per_adu) ** 2),
+            self._noise_bank,
+            int(dy),
+            int(dx),
+            int(flip),
+            np.float32(cam.offset_adu + 0.5),
+            np.float32((2**depth - 1) / 65535.0),
+            depth < 16,
+            out,
+        )
+        self.frame_index += 1
+        return out
+
     def render_with_truth(self, world: World) -> tuple[np.ndarray, dict]:
         """A frame and its ground truth (:func:`truth_dict`)."""
         index = self.frame_index
@@ -646,6 +665,44 @@ class Renderer:
         truth["frame_index"] = index
         truth["render_seed"] = self.seed
         return frame, truth
+
+
+@nb.njit(cache=True, nogil=True)
+def _expose_kernel(
+    trans: np.ndarray,
+    illum: np.ndarray,
+    gain: np.float32,
+    apply_gain: bool,
+    inv_gain_e: np.float32,
+    read_var: np.float32,
+    bank: np.ndarray,
+    dy: int,
+    dx: int,
+    flip: int,
+    offset: np.float32,
+    scale: np.float32,
+    apply_scale: bool,
+    out: np.ndarray,
+) -> None:  # pragma: no cover - compiled
+    """Per pixel, in float32 and in this order (as the numpy passes it replaced); the
+    variance ``S / g + (σ_read / g)²`` is shot noise (Gaussian) and read noise:
+    ``S = T · B (· gain)``, ``S += sqrt(S / g + σ²) · n``, ``+ offset + 0.5``, clipped to
+    0..65535 (scaled to a shallower ADC), truncated. ``n`` is the noise bank from
+    ``(dy, dx)``, flipped up-down for ``flip & 1`` and left-right for ``flip & 2``."""
+    h, w = trans.shape
+    lo, hi = np.float32(0.0), np.float32(65535.0)
+    for y in range(h):
+        by = dy + (h - 1 - y if flip & 1 else y)
+        for x in range(w):
+            bx = dx + (w - 1 - x if flip & 2 else x)
+            s = trans[y, x] * illum[y, x]
+            if apply_gain:
+                s = s * gain
+            sigma = np.sqrt(s * inv_gain_e + read_var) * bank[by, bx]
+            s = min(max(s + sigma + offset, lo), hi)
+            if apply_scale:
+                s = s * scale
+            out[y, x] = s
 
 
 def truth_dict(world: World) -> dict:
