@@ -196,11 +196,14 @@ class LightField:
             return np.zeros(xy.shape[:-1], np.float32)
         cols = min(n, _REMAP_COLS)
         rows = -(-n // cols)
-        padded = np.full((rows * cols, 2), -2.0, np.float32)  # padding: outside, read as 0
-        padded[:n] = flat
+        if rows * cols == n:
+            grid = flat
+        else:
+            grid = np.full((rows * cols, 2), -2.0, np.float32)  # padding: outside, read as 0
+            grid[:n] = flat
         val = cv2.remap(
             self.intensity,
-            padded.reshape(rows, cols, 2),
+            grid.reshape(rows, cols, 2),
             None,
             cv2.INTER_LINEAR,
             borderMode=cv2.BORDER_CONSTANT,
@@ -261,8 +264,9 @@ def lit_boxes(img: np.ndarray, margin: int) -> list[tuple[int, int, int, int]]:
 _ALIGN = 32
 
 
-#: Width of the point grid handed to ``cv2.remap`` (its maps may not exceed 32767 a side).
-_REMAP_COLS = 4096
+#: Width of the point grid handed to ``cv2.remap`` (its maps may not exceed 32767 a side;
+#: up to that many points go as one row, with no padded copy).
+_REMAP_COLS = 32767
 
 
 def projector_gain(optics: ProjectorOptics) -> np.ndarray:

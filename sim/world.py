@@ -33,7 +33,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
+import numba as nb
 import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.extending import intrinsic
 from oetdm.pipeline.frames import CameraModel
 from oetdm.pipeline.scene import Debris, Robot, Scene, Target
 from oetdm.pipeline.shapes import CogwheelShape
@@ -159,8 +163,44 @@ class _BodyQuadrature:
         return inside * (1 - slot)
 
 
+@intrinsic
+def _fma(typingctx, a, b, c):  # pragma: no cover - compiled
+    """``a * b + c`` rounded once (LLVM's ``fma``), float64."""
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        d = ir.DoubleType()
+        fn = builder.module.declare_intrinsic("llvm.fma", [d], ir.FunctionType(d, [d, d, d]))
+        return builder.call(fn, args)
+
+    return sig, codegen
+
+
+@nb.njit(cache=True, nogil=True)
+def _affine_points(points: np.ndarray, lin: np.ndarray, shift: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover
+    """``out[i, j] = float32(lin[i] @ points[j] + shift[i])`` for points (k, 2) and maps
+    ``lin`` (n, 2, 2), ``shift`` (n, 2). The product is rounded as the BLAS ``matmul``
+    it replaces rounds it (``fma(p1, m1, p0 * m0)``: bit for bit the same here), without
+    its (n, k, 2) float64 temporaries."""
+    for i in range(lin.shape[0]):
+        for j in range(points.shape[0]):
+            p0, p1 = points[j, 0], points[j, 1]
+            for c in range(2):
+                out[i, j, c] = _fma(p1, lin[i, c, 1], p0 * lin[i, c, 0]) + shift[i, c]
+
+
 def _sigmoid(x: np.ndarray) -> np.ndarray:
     return 0.5 * (1 + np.tanh(0.5 * np.asarray(x)))
+
+
+def _cage_ring() -> np.ndarray:
+    """Where :meth:`World._caged` looks for a ring of light round a sphere: 12 points on
+    each of three circles (µm from its centre)."""
+    ang = np.arange(12) * (2 * math.pi / 12)
+    return np.concatenate([rad * np.stack([np.cos(ang), np.sin(ang)], 1) for rad in (9.0, 12.0, 15.0)])
+
+
+_CAGE_RING = _cage_ring()
 
 
 def _smoothstep(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -411,7 +451,8 @@ class World:
         return f, omega
 
     def _body_points_on_dmd(self, rot: np.ndarray) -> np.ndarray:
-        """The DMD positions (n, k, 2) of every robot's quadrature points. Over one robot
+        """The DMD positions (n, k, 2; float32, as the light is sampled) of every robot's
+        quadrature points (:func:`_affine_points`). Over one robot
         (a few hundred µm) the sample-to-DMD map is its first-order expansion at the robot's
         centre (the optics' distortion bends it by under 0.1 DMD px there); mapping ~6000
         points per robot exactly took three quarters of the physics step, and a physics
@@ -424,7 +465,9 @@ class World:
         d = self.sample_to_dmd(probes).reshape(5, len(centres), 2)
         jac = np.stack([(d[1] - d[2]) / (2 * h), (d[3] - d[4]) / (2 * h)], axis=-1)  # (n, 2, 2)
         body_to_dmd = jac @ rot  # robot frame µm -> DMD px
-        return self._quad.points @ body_to_dmd.transpose(0, 2, 1) + d[0][:, None, :]
+        out = np.empty((len(centres), len(self._quad.points), 2), np.float32)
+        _affine_points(self._quad.points, body_to_dmd, d[0], out)
+        return out
 
     def _step_robots(self, dt: float) -> None:
         if len(self.rob_xy) == 0:
@@ -568,10 +611,11 @@ class World:
         """True for spheres sitting in a dark spot ringed by light (an annulus trap)."""
         if len(xy) == 0 or self._light.is_dark:
             return np.zeros(len(xy), bool)
-        ang = np.arange(12) * (2 * math.pi / 12)
-        ring = np.concatenate([rad * np.stack([np.cos(ang), np.sin(ang)], 1) for rad in (9.0, 12.0, 15.0)])
-        centre = self.light_at(xy)
-        lum = self.light_at(xy[:, None, :] + ring[None]).reshape(len(xy), 3, 12).max(axis=1)
+        # the centres and their rings in one look-up (each point's value is its own)
+        pts = np.concatenate([xy[:, None, :], xy[:, None, :] + _CAGE_RING[None]], axis=1)
+        light = self.light_at(pts)
+        centre = light[:, 0]
+        lum = light[:, 1:].reshape(len(xy), 3, 12).max(axis=1)
         return (centre < 0.3) & (np.sum(lum > 0.5, axis=1) >= 10)
 
     # ---------------------------------------------------------------- outputs
