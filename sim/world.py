@@ -234,6 +234,7 @@ class World:
         self.t_s = 0.0
         self.stage_offset_um = (float(layout.stage_offset_um[0]), float(layout.stage_offset_um[1]))
         self._quad = _BodyQuadrature(self.params.robot.shape, self.params.robot.edge_softness_um)
+        _affine_points(self._quad.points[:1], np.eye(2)[None], np.zeros((1, 2)), np.empty((1, 1, 2), np.float32))
         self._force_scale, self._turn_scale = self._reference_gains()
 
         n = len(layout.robots)

@@ -13,7 +13,7 @@ import pytest
 import tifffile
 from oetdm.sim.layout import random_layout
 from oetdm.sim.params import WorldParams
-from oetdm.sim.render import CameraNoise, Renderer, RenderParams
+from oetdm.sim.render import CameraNoise, Renderer, RenderParams, multiply_window
 from oetdm.sim.world import Layout, World
 
 PARAMS = WorldParams()
@@ -296,3 +296,38 @@ def test_bad_appearance_is_refused():
         Appearance(pixel_scale=3.0)
     with pytest.raises(ValueError, match="unknown appearance family 'nope'"):
         family("nope")
+
+
+def _whole_frame_transmission(r: Renderer, w: World) -> np.ndarray:
+    """``blur_psf(T)`` stamped and blurred over the whole frame."""
+    canvas = r.debris_layer(w).copy()
+    for patch, x0, y0 in r._patches(w):
+        multiply_window(canvas, patch, x0, y0)
+    return cv2.GaussianBlur(canvas, (0, 0), r.params.psf_sigma_px, borderType=cv2.BORDER_REPLICATE)
+
+
+def test_windowed_light_and_blur_equal_the_whole_frame_as_things_move(world):
+    """The renderer works out the projected light only where the camera sees lit DMD
+    windows and the PSF blur only round the sprites, over cached all-black and debris
+    results; after the light changes, goes dark, the robots move and the stage moves,
+    each equals the whole-frame computation to the bit."""
+    from oetdm.sim.snapshot import trap_pattern
+
+    w = world.frozen()
+    r = Renderer(w, 4)
+    c = r.params.illumination.light_contrast
+    dmd = w.params.optics.dmd_shape
+    corner = np.zeros(dmd, np.uint8)
+    corner[:6, :9] = 255
+    corner[-4:, -30:] = 255
+    for step, image in enumerate([trap_pattern(w), np.zeros(dmd, np.uint8), corner, trap_pattern(w)]):
+        w.show(image)
+        if step == 3:
+            w.rob_xy = w.rob_xy + (11.3, -6.7)
+            w.sph_xy = w.sph_xy + (-3.2, 4.9)
+        if step == 2:
+            w.set_stage_offset_um((w.stage_offset_um[0] + 4.5, w.stage_offset_um[1] - 2.0))
+        illum = r.illumination(w)
+        ref = r._background * (1 + c * r.light_in_camera(w)) if not w.light.is_dark else r._background
+        assert np.array_equal(illum, ref), step
+        assert np.array_equal(r.transmission(w), _whole_frame_transmission(r, w)), step

@@ -318,3 +318,76 @@ def test_a_long_catch_up_is_done_in_short_chunks_and_no_time_is_lost():
     assert rtw.time_lost_s == pytest.approx(1.0, abs=1e-9)
     rtw.catch_up()
     assert w.t_s - t0 == pytest.approx(3.5, abs=1e-9) and rtw.time_lost_s == pytest.approx(1.0, abs=1e-9)
+
+
+def _whole_image_light(image: np.ndarray, w: World) -> np.ndarray:
+    """The light field's intensity worked out over the whole DMD (float32)."""
+    import cv2
+
+    o = w.params.optics
+    f = image.astype(np.float32) / 255.0 if image.dtype == np.uint8 else np.clip(image.astype(np.float32), 0, 1)
+    f = cv2.GaussianBlur(f, (0, 0), o.blur_dmd_px, borderType=cv2.BORDER_CONSTANT)
+    return o.black_level + (1 - o.black_level) * f * w._gain
+
+
+def test_light_field_worked_out_round_the_lit_parts_equals_the_whole_image():
+    """The blur and gain are worked out only in windows round the lit pixels; the result
+    is that of the whole image, to the bit, for traps, stray dots, edges and floats."""
+    from oetdm.sim.optics import LightField
+
+    w = one_robot()
+    shape = w.params.optics.dmd_shape
+    rng = np.random.default_rng(3)
+    edges = np.zeros(shape, np.uint8)
+    edges[0:3, :5] = 255
+    edges[-2:, 600:700] = 9
+    edges[400, -1] = 1
+    images = [
+        sprite_image(w, [(1000.0, Y, 0.3), (1400.0, Y + 300, 2.0)], [(1250.0, Y - 200)]),
+        edges,
+        ((rng.random(shape) > 0.999) * 200).astype(np.uint8),
+        np.full(shape, 255, np.uint8),
+        np.zeros(shape, np.uint8),
+        np.where(rng.random(shape) > 0.998, rng.random(shape), 0.0).astype(np.float32),
+    ]
+    for img in images:
+        light = LightField(img, w.params.optics, w._gain)
+        assert light.intensity.dtype == np.float32
+        assert np.array_equal(light.intensity, _whole_image_light(img, w))
+        assert light.is_dark == (not img.any())
+    boxes = LightField(images[0], w.params.optics, w._gain).boxes
+    assert 1 <= len(boxes) <= 3 and sum((b[1] - b[0]) * (b[3] - b[2]) for b in boxes) < 0.2 * shape[0] * shape[1]
+
+
+def test_the_same_image_shown_again_keeps_its_light_field_a_new_one_gets_its_own():
+    w = one_robot()
+    a = sprite_image(w, [(1000.0, Y, 0.0)])
+    w.show(a)
+    first = w.light
+    a[:] = 0  # the caller reuses its buffer: the world kept a copy
+    w.show(sprite_image(w, [(1000.0, Y, 0.0)]))
+    assert w.light is first
+    b = sprite_image(w, [(1003.0, Y, 0.0)])
+    w.show(b)
+    assert w.light is not first and np.array_equal(w.light.intensity, _whole_image_light(b, w))
+    w.show(b.astype(bool))  # the same pixels in another dtype are another image
+    assert w.light is not first
+
+
+def test_grid_lookup_kernel_matches_the_numpy_bilinear_expression():
+    from oetdm.pipeline.gridlookup import grid_lookup
+
+    rng = np.random.default_rng(5)
+    table = rng.normal(size=(40, 60, 2)) * 100
+    q = np.stack([rng.uniform(-20, 60 * 8 + 20, 5000), rng.uniform(-20, 40 * 8 + 20, 5000)], 1)
+    out, ok = grid_lookup(table, (3.0, -2.0), 8.0, q)
+    gx, gy = (q[:, 0] - 3.0) / 8.0, (q[:, 1] + 2.0) / 8.0
+    ix, iy = np.floor(gx).astype(np.int64), np.floor(gy).astype(np.int64)
+    assert np.array_equal(ok, (ix >= 0) & (iy >= 0) & (ix < 59) & (iy < 39))
+    ixc, iyc = np.clip(ix, 0, 58), np.clip(iy, 0, 38)
+    fx, fy = (gx - ixc)[:, None], (gy - iyc)[:, None]
+    t = table
+    ref = (t[iyc, ixc] * (1 - fx) + t[iyc, ixc + 1] * fx) * (1 - fy) + (
+        t[iyc + 1, ixc] * (1 - fx) + t[iyc + 1, ixc + 1] * fx
+    ) * fy
+    assert np.array_equal(out, ref)
