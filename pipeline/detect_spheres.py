@@ -22,6 +22,7 @@ found fewer than 3 spheres, the matched-profile search
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field, replace
 
@@ -32,8 +33,8 @@ from oetdm.pipeline.detect_robots import fill_holes, hysteresis
 from oetdm.pipeline.detect_spheres_population import PopulationSphereParams, find_population_spheres
 from oetdm.pipeline.detect_spheres_profile import ProfileSphereParams, find_profile_spheres
 from oetdm.pipeline.frames import DEFAULT_PIXEL_SIZE_UM
+from oetdm.pipeline.otsu import threshold_otsu
 from oetdm.pipeline.scene import Robot, Target
-from skimage.filters import threshold_otsu
 from skimage.morphology import skeletonize
 
 
@@ -175,6 +176,36 @@ def _subpixel_centre(win: np.ndarray, ring: np.ndarray, c: int) -> tuple[float, 
     return float((wts * xs).sum() / s), float((wts * ys).sum() / s)
 
 
+@dataclass(frozen=True)
+class _RingGeometry:
+    """The fixed masks of :func:`ring_test`'s window (offsets ``-c..c`` px)."""
+
+    yy: np.ndarray
+    xx: np.ndarray
+    rr: np.ndarray
+    disc: np.ndarray  # within the ring's largest radius
+    sectors: tuple[tuple[np.ndarray, np.ndarray], ...]  # (ring, surround) of each non-empty sector
+
+
+@functools.lru_cache(maxsize=16)
+def _ring_geometry(c: int, ring_max_radius: float, radius_px: float) -> _RingGeometry:
+    """:class:`_RingGeometry` for a window half-width ``c`` (cached: a tracked chamber
+    tests some thirty candidates a frame, and the masks took a good part of each test)."""
+    yy, xx = np.mgrid[-c : c + 1, -c : c + 1]
+    rr = np.hypot(xx, yy)
+    sector = ((np.arctan2(yy, xx) + math.pi) / (2 * math.pi) * 8).astype(int) % 8
+    sectors = []
+    for s in range(8):
+        ins = (sector == s) & (rr >= 1.2) & (rr <= radius_px + 0.3)
+        out = (sector == s) & (rr > radius_px + 1.2) & (rr <= c)
+        if ins.any() and out.any():
+            sectors.append((ins, out))
+    geo = _RingGeometry(yy, xx, rr, rr <= ring_max_radius, tuple(sectors))
+    for a in (geo.yy, geo.xx, geo.rr, geo.disc, *(m for pair in sectors for m in pair)):
+        a.setflags(write=False)
+    return geo
+
+
 def ring_test(
     norm: np.ndarray, x: float, y: float, p: SphereDetectionParams, neighbour: tuple[float, float] | None = None
 ) -> tuple[bool, float, float]:
@@ -185,14 +216,13 @@ def ring_test(
     c = p.window_half
     win, x0, y0 = window(norm, x, y, c)
     win = cv2.GaussianBlur(win, (0, 0), 0.5)
-    yy, xx = np.mgrid[-c : c + 1, -c : c + 1]
+    geo = _ring_geometry(c, float(p.ring_max_radius), float(p.radius_px))
+    yy, xx, rr, disc = geo.yy, geo.xx, geo.rr, geo.disc
     if neighbour is not None:
         nx, ny = neighbour[0] - (x0 + c), neighbour[1] - (y0 + c)
         cx0, cy0 = x - (x0 + c), y - (y0 + c)
         nearer = np.hypot(xx - nx, yy - ny) < np.hypot(xx - cx0, yy - cy0) - 0.25
         win = np.where(nearer, np.float32(1.0), win).astype(np.float32)
-    rr = np.hypot(xx, yy)
-    disc = rr <= p.ring_max_radius
     vals = win[disc]
     try:
         t = threshold_otsu(vals)
@@ -240,14 +270,9 @@ def ring_test(
     ):
         return False, x, y
     # contour intensity all round: ring minimum darker than the surround in each sector
-    ang = np.arctan2(yy, xx)
-    sector = ((ang + math.pi) / (2 * math.pi) * 8).astype(int) % 8
     good = 0
-    rad = p.radius_px
-    for s in range(8):
-        ins = (sector == s) & (rr >= 1.2) & (rr <= rad + 0.3)
-        out = (sector == s) & (rr > rad + 1.2) & (rr <= c)
-        if ins.any() and out.any() and win[ins].min() + p.min_ring_contrast < np.median(win[out]):
+    for ins, out in geo.sectors:
+        if win[ins].min() + p.min_ring_contrast < np.median(win[out]):
             good += 1
     if good < p.min_sectors:
         return False, x, y

@@ -109,3 +109,28 @@ def test_validate_frame_accepts_uint8_and_float():
     assert validate_frame((f * 255).astype(np.uint8)[..., None]).shape == (80, 80)
     assert isinstance(detect((f * 255).astype(np.uint8)).robots, tuple)
     CameraModel()  # import check of the frames module used by occupancy
+
+
+def test_otsu_threshold_is_skimages_to_the_bit():
+    """The ring test's own Otsu threshold (numba) gives skimage's value, type and errors."""
+    import warnings
+
+    from oetdm.pipeline.otsu import threshold_otsu as ours
+    from skimage.filters import threshold_otsu as theirs
+
+    rng = np.random.default_rng(8)
+    cases = [rng.random(int(rng.integers(2, 400))).astype(np.float32) for _ in range(300)]
+    cases += [np.round(rng.random(200) * 5).astype(np.float32) / 5, rng.normal(0.9, 0.1, 361).astype(np.float32)]
+    cases += [np.full(50, 0.5, np.float32), (np.full(80, 0.5) + (rng.random(80) > 0.9) * 1e-7).astype(np.float32)]
+    cases += [np.array([1.0, np.nan], np.float32)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for v in cases:
+            try:
+                want = theirs(v)
+            except ValueError:
+                with pytest.raises(ValueError):
+                    ours(v)
+                continue
+            got = ours(v)
+            assert got == want and type(got) is type(want)
