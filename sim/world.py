@@ -33,7 +33,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
+import numba as nb
 import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.extending import intrinsic
 from oetdm.pipeline.frames import CameraModel
 from oetdm.pipeline.scene import Debris, Robot, Scene, Target
 from oetdm.pipeline.shapes import CogwheelShape
@@ -159,8 +163,44 @@ class _BodyQuadrature:
         return inside * (1 - slot)
 
 
+@intrinsic
+def _fma(typingctx, a, b, c):  # pragma: no cover - compiled
+    """``a * b + c`` rounded once (LLVM's ``fma``), float64."""
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        d = ir.DoubleType()
+        fn = builder.module.declare_intrinsic("llvm.fma", [d], ir.FunctionType(d, [d, d, d]))
+        return builder.call(fn, args)
+
+    return sig, codegen
+
+
+@nb.njit(cache=True, nogil=True)
+def _affine_points(points: np.ndarray, lin: np.ndarray, shift: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover
+    """``out[i, j] = float32(lin[i] @ points[j] + shift[i])`` for points (k, 2) and maps
+    ``lin`` (n, 2, 2), ``shift`` (n, 2). The product is rounded as the BLAS ``matmul``
+    it replaces rounds it (``fma(p1, m1, p0 * m0)``: bit for bit the same here), without
+    its (n, k, 2) float64 temporaries."""
+    for i in range(lin.shape[0]):
+        for j in range(points.shape[0]):
+            p0, p1 = points[j, 0], points[j, 1]
+            for c in range(2):
+                out[i, j, c] = _fma(p1, lin[i, c, 1], p0 * lin[i, c, 0]) + shift[i, c]
+
+
 def _sigmoid(x: np.ndarray) -> np.ndarray:
     return 0.5 * (1 + np.tanh(0.5 * np.asarray(x)))
+
+
+def _cage_ring() -> np.ndarray:
+    """Where :meth:`World._caged` looks for a ring of light round a sphere: 12 points on
+    each of three circles (µm from its centre)."""
+    ang = np.arange(12) * (2 * math.pi / 12)
+    return np.concatenate([rad * np.stack([np.cos(ang), np.sin(ang)], 1) for rad in (9.0, 12.0, 15.0)])
+
+
+_CAGE_RING = _cage_ring()
 
 
 def _smoothstep(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -183,6 +223,7 @@ class World:
         self.optics = OpticalMapping.random(self.params.optics, self.params.sensor_shape, optics_rng)
         self._gain = projector_gain(self.params.optics)
         self._light = LightField(np.zeros(self.params.optics.dmd_shape, np.uint8), self.params.optics, self._gain)
+        self._last_shown: tuple[np.ndarray, LightField] | None = None  # (image, its light)
         self._pending_light: deque[tuple[float, LightField]] = deque()  # (world time s, light) still to come
         #: where :meth:`show` reads the world time an image is shown at (s); set while a
         #: :class:`sim.clock.RealTimeWorld` runs the world, None when the caller steps it
@@ -193,6 +234,7 @@ class World:
         self.t_s = 0.0
         self.stage_offset_um = (float(layout.stage_offset_um[0]), float(layout.stage_offset_um[1]))
         self._quad = _BodyQuadrature(self.params.robot.shape, self.params.robot.edge_softness_um)
+        _affine_points(self._quad.points[:1], np.eye(2)[None], np.zeros((1, 2)), np.empty((1, 1, 2), np.float32))
         self._force_scale, self._turn_scale = self._reference_gains()
 
         n = len(layout.robots)
@@ -327,13 +369,25 @@ class World:
         that starts there: a world stepped in chunks (a busy machine) still sees every image
         for the time it was up, as a sample sees each frame of a projector. With a time
         source set this may be called from any thread without the world's lock."""
-        light = LightField(image, self.params.optics, self._gain)
+        light = self._light_for(image)
         if at_s is None and self.time_source is not None:
             at_s = self.time_source()
         if at_s is None or (at_s <= self.t_s and not self._pending_light):
             self._light = light
         else:
             self._pending_light.append((float(at_s), light))
+
+    def _light_for(self, image: np.ndarray) -> LightField:
+        """The light of an image: the last image's light again when the image is the same
+        (a pattern held still is handed over again every tick; light fields are never
+        changed in place, so one may stand for both)."""
+        img = np.asarray(image)
+        last = self._last_shown
+        if last is not None and last[0].dtype == img.dtype and np.array_equal(last[0], img):
+            return last[1]
+        light = LightField(img, self.params.optics, self._gain)
+        self._last_shown = (img.copy(), light)
+        return light
 
     def set_stage_offset_um(self, xy: tuple[float, float]) -> None:
         """Place the stage so camera pixel (0, 0) sees sample point ``xy`` (µm)."""
@@ -398,7 +452,8 @@ class World:
         return f, omega
 
     def _body_points_on_dmd(self, rot: np.ndarray) -> np.ndarray:
-        """The DMD positions (n, k, 2) of every robot's quadrature points. Over one robot
+        """The DMD positions (n, k, 2; float32, as the light is sampled) of every robot's
+        quadrature points (:func:`_affine_points`). Over one robot
         (a few hundred µm) the sample-to-DMD map is its first-order expansion at the robot's
         centre (the optics' distortion bends it by under 0.1 DMD px there); mapping ~6000
         points per robot exactly took three quarters of the physics step, and a physics
@@ -411,7 +466,9 @@ class World:
         d = self.sample_to_dmd(probes).reshape(5, len(centres), 2)
         jac = np.stack([(d[1] - d[2]) / (2 * h), (d[3] - d[4]) / (2 * h)], axis=-1)  # (n, 2, 2)
         body_to_dmd = jac @ rot  # robot frame µm -> DMD px
-        return self._quad.points @ body_to_dmd.transpose(0, 2, 1) + d[0][:, None, :]
+        out = np.empty((len(centres), len(self._quad.points), 2), np.float32)
+        _affine_points(self._quad.points, body_to_dmd, d[0], out)
+        return out
 
     def _step_robots(self, dt: float) -> None:
         if len(self.rob_xy) == 0:
@@ -555,10 +612,11 @@ class World:
         """True for spheres sitting in a dark spot ringed by light (an annulus trap)."""
         if len(xy) == 0 or self._light.is_dark:
             return np.zeros(len(xy), bool)
-        ang = np.arange(12) * (2 * math.pi / 12)
-        ring = np.concatenate([rad * np.stack([np.cos(ang), np.sin(ang)], 1) for rad in (9.0, 12.0, 15.0)])
-        centre = self.light_at(xy)
-        lum = self.light_at(xy[:, None, :] + ring[None]).reshape(len(xy), 3, 12).max(axis=1)
+        # the centres and their rings in one look-up (each point's value is its own)
+        pts = np.concatenate([xy[:, None, :], xy[:, None, :] + _CAGE_RING[None]], axis=1)
+        light = self.light_at(pts)
+        centre = light[:, 0]
+        lum = light[:, 1:].reshape(len(xy), 3, 12).max(axis=1)
         return (centre < 0.3) & (np.sum(lum > 0.5, axis=1) >= 10)
 
     # ---------------------------------------------------------------- outputs
