@@ -23,6 +23,7 @@ from collections.abc import Iterable
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
+import cv2
 import numpy as np
 from oetdm.daemon.clock import LoopClock, run_lockstep
 from oetdm.daemon.engine import RunEngine, RunSettings
@@ -49,23 +50,25 @@ class PhysicsCase:
 class PhysicsResult:
     """What one case did. ``targets``: spheres in the working area at the start (truth);
     ``planned``: targets the harvest planned a journey for; ``delivered``: targets the
-    world shows at their drop at the end; ``debris_cover``: debris area over the working
-    area (overlaps counted twice); times in s."""
+    world shows at their drop at the end; ``free_space``: the share of the working area
+    where a robot fits (:func:`free_space`); times in s."""
 
     debris_per_mm2: float
     robots: int
     spheres: int
     seed: int
-    debris_cover: float
+    free_space: float
     targets: int
     planned: int
     delivered: int
+    skipped: int
     rounds: int
     recollects: int
     slips: int
     contacts: int
     ok: bool
     error: str
+    why_skipped: str  # the distinct reasons targets were left, "; "-joined
     sim_s: float
     wall_s: float
 
@@ -79,8 +82,8 @@ class PhysicsResult:
 
 
 def depot_for(world: World, margin_um: float = 250.0) -> tuple[float, float]:
-    """The point of the working area (µm) farthest from every sphere and robot: where a
-    user would put a depot in an empty corner of the view."""
+    """The point of the working area (µm) farthest from every sphere, robot and piece of
+    debris: where a user would put a depot, in an empty corner of the view."""
     x0, y0, x1, y1 = world.working_area_um(40)
     xs = np.linspace(x0 + margin_um, x1 - margin_um, 15)
     ys = np.linspace(y0 + margin_um, y1 - margin_um, 15)
@@ -93,6 +96,10 @@ def depot_for(world: World, margin_um: float = 250.0) -> tuple[float, float]:
     if len(robots):
         clear = np.hypot(*(grid[:, None] - robots[None]).transpose(2, 0, 1)).min(axis=1) - 200.0
         near = np.minimum(near, clear)
+    if world.debris:  # clear of each outline by a robot's width
+        outline = np.concatenate([d.polygon_um for d in world.debris]).astype(float)
+        clear = np.hypot(*(grid[:, None] - outline[None]).transpose(2, 0, 1)).min(axis=1) - 200.0
+        near = np.minimum(near, clear)
     x, y = grid[int(np.argmax(near))]
     return float(x), float(y)
 
@@ -102,14 +109,19 @@ def _in_area(xy: np.ndarray, area: tuple[float, float, float, float]) -> np.ndar
     return (xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1)
 
 
-def debris_cover(world: World) -> float:
-    """Debris area in the working area over that area (each object counted by its centre)."""
-    x0, y0, x1, y1 = area = world.working_area_um(0)
-    if not world.debris:
-        return 0.0
-    centres = np.array([d.polygon_um.mean(axis=0) for d in world.debris])
-    inside = _in_area(centres, area)
-    return float(sum(d.area_um2 for d, keep in zip(world.debris, inside) if keep) / ((x1 - x0) * (y1 - y0)))
+def free_space(world: World, robot_radius_um: float = 100.0, cell_um: float = 5.0) -> float:
+    """The share of the working area where a robot fits (at least ``robot_radius_um`` from
+    every piece of debris), the harvest study's definition of free space."""
+    x0, y0, x1, y1 = world.working_area_um(0)
+    h, w = int(math.ceil((y1 - y0) / cell_um)), int(math.ceil((x1 - x0) / cell_um))
+    free = np.full((h, w), 255, np.uint8)
+    for d in world.debris:
+        pts = np.round((np.asarray(d.polygon_um, float) - (x0, y0)) / cell_um).astype(np.int32)
+        cv2.fillPoly(free, [pts.reshape(-1, 1, 2)], 0)
+    if free.all():
+        return 1.0
+    dist = cv2.distanceTransform(free, cv2.DIST_L2, 5) * cell_um
+    return float((dist >= robot_radius_um).mean())
 
 
 async def run_case(case: PhysicsCase, settings: RunSettings = RunSettings()) -> PhysicsResult:
@@ -143,16 +155,18 @@ async def run_case(case: PhysicsCase, settings: RunSettings = RunSettings()) -> 
         robots=case.robots,
         spheres=case.spheres,
         seed=case.seed,
-        debris_cover=round(debris_cover(world), 4),
+        free_space=round(free_space(world), 4),
         targets=targets,
         planned=len(report.first_picks),
         delivered=delivered,
+        skipped=len(report.skipped),
         rounds=report.rounds,
         recollects=len(report.recollects),
         slips=kinds.count("slipped"),
         contacts=sum(k.startswith("contact") for k in kinds),
         ok=report.ok,
         error=report.error or "",
+        why_skipped="; ".join(sorted({str(d.get("why", "")) for d in report.skipped})),
         sim_s=round(clock.now() - sim0, 1),
         wall_s=round(time.perf_counter() - wall0, 1),
     )
@@ -181,7 +195,7 @@ def summary_lines(results: list[PhysicsResult]) -> list[str]:
     for r in results:
         groups.setdefault((r.debris_per_mm2, r.robots), []).append(r)
     lines = [
-        "| debris /mm² | cover | robots | runs | targets | planned | delivered | planned % | executed % | "
+        "| debris /mm² | free space | robots | runs | targets | planned | delivered | planned % | executed % | "
         "re-collects | slips | contacts | sim s / wall s |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
@@ -191,7 +205,7 @@ def summary_lines(results: list[PhysicsResult]) -> list[str]:
         d = sum(r.delivered for r in rs)
         sim_s, wall_s = sum(r.sim_s for r in rs), sum(r.wall_s for r in rs)
         lines.append(
-            f"| {density:g} | {100 * float(np.mean([r.debris_cover for r in rs])):.1f} % | {robots} | {len(rs)} | "
+            f"| {density:g} | {100 * float(np.mean([r.free_space for r in rs])):.1f} % | {robots} | {len(rs)} | "
             f"{t} | {p} | {d} | {100 * p / max(t, 1):.0f} | {100 * d / max(t, 1):.0f} | "
             f"{sum(r.recollects for r in rs)} | {sum(r.slips for r in rs)} | {sum(r.contacts for r in rs)} | "
             f"{sim_s:.0f} / {wall_s:.0f} |"

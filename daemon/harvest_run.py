@@ -133,7 +133,7 @@ class HarvestRun:
                 self.engine.machine.transition(State.PLANNING, f"round {n + 1}")
             t0 = time.perf_counter()
             refused: list[tuple[float, float]] = []  # release points with no clear run-in
-            for attempt in range(3):
+            while True:
                 tasks = self._round(queue, poses, targets, occ, refused)
                 self.stages.tasks = tasks
                 moved = {t.target for t in tasks}
@@ -144,10 +144,16 @@ class HarvestRun:
                     )
                     break
                 except NoRunIn as exc:
-                    if attempt == 2:
+                    if len(refused) >= 2 * len(tasks):  # two sets of release points refused
                         raise
                     log.warning("harvest: release points refused, choosing others", error=str(exc))
                     refused += [t.drop for t in tasks]
+                except MissionError as exc:
+                    queue = self._without_unplannable(queue, tasks, exc)
+                    if not queue:
+                        break
+            if not queue:  # every target left was given up: no path to carry it
+                break
             self.engine.check_abort("planning")
             self.engine.log.add(Planned(round(time.perf_counter() - t0, 3), {t.target: t.pick for t in tasks}))
             await self.stages.execute(stages, [poses[k] for k in sorted(poses)], robots_px, look_first=(n == 0))
@@ -203,6 +209,24 @@ class HarvestRun:
             log.info("harvest round done", round=n, delivered=len(delivered), left=len(queue))
         self.stages.tasks = delivered
         self.engine.log.add(RoundsDone(n))
+
+    def _without_unplannable(
+        self, queue: list[HarvestItem], tasks: list[SwapTask], exc: MissionError
+    ) -> list[HarvestItem]:
+        """The queue without the targets of the robots the planner found no path for (a
+        debris wall between a target and the depot, say): each is given up, with why, and
+        the round is planned again for the others. Before, one such target held the whole
+        harvest before anything moved. Raises ``exc`` when it names no robot of the round."""
+        stuck = [t for t in tasks if t.robot in exc.robots]
+        if not stuck:
+            raise exc
+        gone = {t.target for t in stuck}
+        for t in stuck:
+            self.engine.log.add(
+                Skipped({"target": t.target, "robot": t.robot, "why": f"no path to carry it to its depot: {exc}"})
+            )
+        log.warning("harvest: targets given up, no path for them", targets=sorted(gone), error=str(exc))
+        return [it for it in queue if it.target not in gone]
 
     def _round(
         self,

@@ -332,7 +332,8 @@ class Renderer:
         self._canvas = np.empty(self.shape, np.float32)  # blur_psf(T): blurred debris, sprites
         self._canvas_of: np.ndarray | None = None  # the blurred debris layer it holds
         self._canvas_boxes: list[tuple[int, int, int, int]] = []  # where it holds sprites
-        self._blurred = self._blurred_of = None
+        self._blurred: np.ndarray | None = None  # blur_psf of the debris layer ...
+        self._blurred_of: np.ndarray | None = None  # ... that this layer was
         self._signal = np.empty(self.shape, np.float32)
         self._warm_up()
 
@@ -549,6 +550,7 @@ class Renderer:
         if self._blurred_of is not layer:
             self._blurred = self._blur(layer.copy())
             self._blurred_of = layer
+        assert self._blurred is not None
         return self._blurred
 
     def _blur(self, t: np.ndarray) -> np.ndarray:
@@ -578,7 +580,7 @@ class Renderer:
         reach = blur_reach_px(self.params.psf_sigma_px)
         h, w = self.shape
         boxes = []
-        for (y0, y1, x0, x1), members in sprite_groups(patches, self.shape, reach):
+        for (y0, y1, x0, x1), members in sprite_groups(patches, (h, w), reach):
             # worked on: 2 reaches round the sprites (columns aligned as in lit_boxes);
             # kept: the reach round them, whose blur sees only this window
             sy0, sy1 = max(y0 - 2 * reach, 0), min(y1 + 2 * reach, h)

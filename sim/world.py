@@ -186,7 +186,8 @@ def _affine_points(points: np.ndarray, lin: np.ndarray, shift: np.ndarray, out: 
         for j in range(points.shape[0]):
             p0, p1 = points[j, 0], points[j, 1]
             for c in range(2):
-                out[i, j, c] = _fma(p1, lin[i, c, 1], p0 * lin[i, c, 0]) + shift[i, c]
+                # an intrinsic takes the typing context first: compiled, it is called with three
+                out[i, j, c] = _fma(p1, lin[i, c, 1], p0 * lin[i, c, 0]) + shift[i, c]  # type: ignore[call-arg]
 
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:

@@ -13,8 +13,8 @@ from oetdm.daemon.harvest_physics import (
     PhysicsCase,
     PhysicsResult,
     cases_for,
-    debris_cover,
     depot_for,
+    free_space,
     run_cases,
     summary_lines,
 )
@@ -29,8 +29,10 @@ def test_the_depot_is_in_the_working_area_and_clear_of_spheres_and_robots():
     assert x0 < x < x1 and y0 < y < y1
     assert min(math.dist((x, y), p) for p in world.sph_xy) > 150.0
     assert min(math.dist((x, y), p) for p in world.rob_xy) > 300.0
-    assert debris_cover(World(random_layout(4, n_robots=1, n_spheres=1, debris="none"), seed=4)) == 0.0
-    assert debris_cover(World(random_layout(4, n_robots=1, n_spheres=1, debris="high"), seed=4)) > 0.0
+    for d in world.debris:
+        assert np.hypot(*(d.polygon_um - (x, y)).T).min() > 100.0
+    empty, low, high = (World(random_layout(4, n_robots=1, n_spheres=1, debris=d), seed=4) for d in (0, 3, 25))
+    assert free_space(empty) == 1.0 and 1.0 > free_space(low) > free_space(high) >= 0.0
 
 
 def test_cases_are_every_combination_and_bad_ones_are_refused():
@@ -46,11 +48,11 @@ def test_cases_are_every_combination_and_bad_ones_are_refused():
 
 
 def test_the_table_sums_over_seeds_per_density_and_robot_count():
-    base = PhysicsResult(0.0, 2, 6, 0, 0.0, 6, 5, 4, 3, 1, 1, 0, False, "x", 50.0, 100.0)
+    base = PhysicsResult(0.0, 2, 6, 0, 0.0, 6, 5, 4, 1, 3, 1, 1, 0, False, "x", "why", 50.0, 100.0)
     rows = [base, dataclasses.replace(base, seed=1, planned=6, delivered=6), dataclasses.replace(base, robots=3)]
     table = summary_lines(rows)
     assert len(table) == 4  # header, rule, two groups
-    assert "| 0 | 0.0 % | 2 | 2 | 12 | 11 | 10 | 92 | 83 |" in table[2], table[2]
+    assert "| 0 | 0.0 % | 2 | 2 | 12 | 11 | 10 | 92 | 83 |" in table[2], table[2]  # free space 0.0 here
 
 
 def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):

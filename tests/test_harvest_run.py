@@ -203,3 +203,24 @@ def test_a_target_that_slipped_out_is_found_near_its_way():
     seen = [(500.0, 90.0), (500.0, 400.0), (-300.0, 0.0)]
     assert find_on_the_way((0.0, 0.0), (1000.0, 0.0), seen) == (500.0, 90.0)
     assert find_on_the_way((0.0, 0.0), (1000.0, 0.0), seen[1:]) is None  # too far off the way
+
+
+def test_a_target_with_no_path_to_its_depot_is_given_up_and_the_round_planned_for_the_others():
+    """The planner finds no path for one robot of the round (a debris wall between its
+    target and the depot): that target is given up with why and leaves the queue, the
+    others stay. Before, the error held the whole harvest before anything moved (seen by
+    ``oetdm sim harvest --physics`` at 10 debris/mm², seed 21). An error that names no robot
+    of the round is not this case and goes up."""
+    from oetdm.pipeline.mission import SwapTask
+
+    engine = RunEngine(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
+    run = HarvestRun(engine, [(100.0, 100.0)])
+    queue = [HarvestItem(3, 0), HarvestItem(5, 0), HarvestItem(8, 0)]
+    tasks = [SwapTask(0, 3, (1.0, 1.0), (2.0, 2.0)), SwapTask(1, 5, (3.0, 3.0), (4.0, 4.0))]
+    exc = MissionError("transport: planning failed (robot 1: goal not reachable)", robots=(1,))
+    left = run._without_unplannable(queue, tasks, exc)
+    assert [it.target for it in left] == [3, 8]
+    (skip,) = engine.log.so_far().skipped
+    assert skip["target"] == 5 and skip["robot"] == 1 and "no path" in skip["why"] and "robot 1" in skip["why"]
+    with pytest.raises(MissionError, match="robot 7"):
+        run._without_unplannable(queue, tasks, MissionError("robot 7: no path", robots=(7,)))

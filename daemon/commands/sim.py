@@ -61,7 +61,11 @@ def _register_harvest(group: argparse._SubParsersAction) -> None:
         "writes physics.csv and prints planned vs executed per debris density and robot count",
     )
     physics.add_argument(
-        "--debris", type=float, nargs="+", default=[0.0, 10.0, 25.0], help="debris objects per mm² (0 10 25)"
+        "--debris",
+        type=float,
+        nargs="+",
+        default=[0.0, 3.0, 10.0],
+        help="debris objects per mm² (0 3 10: none, low, medium; at 25 no robot fits near a target)",
     )
     physics.add_argument("--seeds", type=int, default=2, help="layouts per density and robot count (2)")
     physics.add_argument("--spheres", type=int, default=6, help="spheres in the field of view (6)")
