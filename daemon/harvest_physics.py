@@ -126,7 +126,11 @@ def free_space(world: World, robot_radius_um: float = 100.0, cell_um: float = 5.
 
 async def run_case(case: PhysicsCase, settings: RunSettings = RunSettings()) -> PhysicsResult:
     """Execute one harvest on the lockstep world (call on a lockstep loop: :func:`run_cases`)."""
-    layout = random_layout(case.seed, n_robots=case.robots, n_spheres=case.spheres, debris=case.debris_per_mm2)
+    # spheres spread over the working area, none dropped against a robot's rim (the rig's
+    # test layouts put 30 % there, and a harvest leaves those: "no robot can sit on it")
+    layout = random_layout(
+        case.seed, n_robots=case.robots, n_spheres=case.spheres, debris=case.debris_per_mm2, near_robot_fraction=0.0
+    )
     world = World(layout, seed=case.seed)
     config = parse_rig_config(
         {"rig": {"name": "harvest-physics", "sim": True, "seed": case.seed, "gl": "none"}}, source="<harvest physics>"
