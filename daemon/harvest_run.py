@@ -16,7 +16,7 @@ from functools import partial
 
 import structlog
 from oetdm.daemon.engine import RunEngine
-from oetdm.daemon.run_log import NotDelivered, Planned, Replanned, RoundsDone, Skipped
+from oetdm.daemon.run_log import NotDelivered, Planned, Replanned, RoundsDone, Scored, Skipped
 from oetdm.daemon.stages import Stages, _match_robots, _match_robots_px
 from oetdm.daemon.state import State
 from oetdm.pipeline.harvest_rounds import (
@@ -65,6 +65,7 @@ class HarvestRun:
         self.target_ids = None if target_ids is None else list(target_ids)
         self.near_um = None if near_um is None else [(float(x), float(y)) for x, y in near_um]
         self._robot_ids: list[int] = []  # the robots of the harvest, by id (set as it starts)
+        self._unreachable: list[int] = []  # wanted targets left because no robot could reach them
 
     async def work(self) -> None:
         """The harvest's steps: calibrate (unless given) and look, the rounds, look again
@@ -72,7 +73,15 @@ class HarvestRun:
         delivered explained."""
         look = await self.engine.look_to_move()
         await self._rounds(look.scene, look.sample, look.occupancy, look.painter)
-        self.stages.score(await self.engine.closing_look(self.tasks))
+        verdict = self.stages.score(await self.engine.closing_look(self.tasks))
+        if verdict.ok and not self.tasks and self._unreachable:  # nothing done is not a success
+            self.engine.log.add(
+                Scored(
+                    ok=False,
+                    error=f"harvest: nothing delivered: no robot could reach any of the "
+                    f"{len(self._unreachable)} target(s) {self._unreachable} (the report's skipped says why)",
+                )
+            )
 
     async def _rounds(self, scene: Scene, sample: Scene, occ: OccupancyGrid, painter: PatternPainter) -> None:
         """Plan and run round after round until every wanted target is delivered or given up."""
@@ -113,6 +122,7 @@ class HarvestRun:
             if i not in reachable and i not in at_depot
         ]
         self.engine.log.extend(skipped)
+        self._unreachable += [i for i in wanted if i not in reachable and i not in at_depot]
         todo = [i for i in wanted if i in reachable and i not in at_depot]
         t0 = time.perf_counter()
         order_items = await self.engine.compute(
@@ -221,6 +231,7 @@ class HarvestRun:
         if not stuck:
             raise exc
         gone = {t.target for t in stuck}
+        self._unreachable += sorted(gone)
         for t in stuck:
             self.engine.log.add(
                 Skipped({"target": t.target, "robot": t.robot, "why": f"no path to carry it to its depot: {exc}"})

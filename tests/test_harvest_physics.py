@@ -74,3 +74,12 @@ def test_an_executed_harvest_delivers_what_it_planned_and_repeats_on_simulated_t
     assert first.sim_s > 10.0
     assert dataclasses.replace(first, wall_s=0.0) == dataclasses.replace(again, wall_s=0.0)
     assert np.isfinite(first.wall_s)
+
+
+def test_a_harvest_that_can_reach_no_target_is_not_a_success():
+    """25 debris objects per mm²: no robot fits beside any target. Before, the harvest
+    delivered nothing and ended ``ok``; now it fails and says why (lockstep, a few seconds)."""
+    (result,) = run_cases([PhysicsCase(25.0, 2, 4, 21)])
+    assert result.targets == 4 and result.planned == 0 and result.delivered == 0
+    assert not result.ok and "nothing delivered" in result.error and "no robot could reach" in result.error
+    assert "no robot can sit on it" in result.why_skipped
