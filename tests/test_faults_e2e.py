@@ -154,9 +154,9 @@ def test_a_client_killed_mid_command_leaves_the_daemon_serving(tmp_path):
 
 
 # ------------------------------------------------------------- daemon SIGKILL
-def _daemon(port: int, record_dir: Path) -> subprocess.Popen:
-    """``oetdm run --sim`` on deploy/rig.sim.toml, with a longer camera call timeout (the
-    twin renders on the CPU; on a loaded 2-core machine a snap can take over 2 s)."""
+def _daemon(port: int, record_dir: Path, *extra: str) -> subprocess.Popen:
+    """``oetdm run --sim [extra]`` on deploy/rig.sim.toml, with a longer camera call timeout
+    (the twin renders on the CPU; on a loaded 2-core machine a snap can take over 2 s)."""
     config = record_dir / "rig.sim.toml"
     if not config.exists():
         text = SIM_CONFIG.read_text().replace("[camera]\n", "[camera]\ncall_timeout_s = 10.0\n", 1)
@@ -174,6 +174,7 @@ def _daemon(port: int, record_dir: Path) -> subprocess.Popen:
             str(port),
             "--record-dir",
             str(record_dir),
+            *extra,
         ],
         cwd=ROOT,
         stdout=subprocess.DEVNULL,
@@ -204,9 +205,11 @@ def _wait_state(port: int, rig: str, predicate, timeout_s: float, what: str) -> 
 
 
 def test_the_daemon_sigkilled_mid_run_leaves_a_readable_recording_and_an_interrupted_run(tmp_path):
+    """The first daemon is ``oetdm run --sim --lockstep`` (the run on simulated time), the
+    one started after it on the same files the real-time ``oetdm run --sim``."""
     rig = "sim0"  # deploy/rig.sim.toml
     port = free_port()
-    proc = _daemon(port, tmp_path)
+    proc = _daemon(port, tmp_path, "--lockstep")
     try:
         _wait_serving(port, rig, proc)
         rc, reply = run_client(port, rig, "swap", "{}")
