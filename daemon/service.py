@@ -149,7 +149,7 @@ class RigService:
         """The rig config to open; on the lockstep rig, the clock set up too: the state,
         the runs and the supervisor read simulated time, the projector hands its images
         straight to the world (a window draws at wall-clock moments), and the loop keeps
-        the wall clock's pace except while a run works by itself."""
+        the wall clock's pace except while a run works by itself (:attr:`working`)."""
         if not self.options.lockstep:
             return self.config
         if not (self.config.sim and on_lockstep_loop()):
@@ -163,9 +163,11 @@ class RigService:
 
     @property
     def working(self) -> bool:
-        """Whether a run is under way by itself (not waiting for an operator)."""
+        """Whether a run is under way by itself: calibrating, detecting, planning, running
+        or winding down after an abort, not idle, paused or holding for an operator."""
         run = self.run
-        return run is not None and not run.finished.is_set() and self.machine.state is State.RUNNING
+        waiting = (State.IDLE, State.PAUSED, State.HOLDING)
+        return run is not None and not run.finished.is_set() and self.machine.state not in waiting
 
     def now(self) -> float:
         """The service's time, s: monotonic, or the lockstep rig's simulated time."""
