@@ -24,8 +24,8 @@ def _otsu_index(values: np.ndarray, edges: np.ndarray, centres: np.ndarray) -> i
     n = len(centres)
     counts = np.zeros(n, np.float32)
     for v in values:
-        i = np.searchsorted(edges, v, side="right") - 1
-        counts[min(max(i, 0), n - 1)] += np.float32(1.0)
+        b = int(np.searchsorted(edges, v, side="right")) - 1
+        counts[min(max(b, 0), n - 1)] += np.float32(1.0)
     w1 = np.empty(n, np.float32)
     m1 = np.empty(n, np.float32)
     acc_w, acc_c = np.float32(0.0), np.float32(0.0)
