@@ -209,6 +209,7 @@ class ProScanTwin:
         else:
             self._link = _TcpLink(port)
         self._unplugged = False
+        self._link_follows = threading.Condition()  # notified each time the link follows "unplug"
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -287,6 +288,19 @@ class ProScanTwin:
         elif not want and self._unplugged:
             self._link.open()
             self._unplugged = False
+        with self._link_follows:
+            self._link_follows.notify_all()
+
+    def wait_link(self, timeout_s: float = 60.0) -> None:
+        """Block until the link is as the ``unplug`` fault says: closed while it is set,
+        open (listening, for TCP) once it is cleared. The twin's thread follows the fault
+        switch on its next turn, which on a busy machine can be well after the switch was
+        thrown; a test waits here instead of sleeping. Raises ``TimeoutError`` after
+        ``timeout_s`` (a hang guard: the twin's thread is stuck or gone)."""
+        with self._link_follows:
+            done = self._link_follows.wait_for(lambda: self._unplugged == self.faults.active("unplug"), timeout_s)
+        if not done:
+            raise TimeoutError(f"the ProScan twin's link did not follow the unplug fault within {timeout_s} s")
 
     def _handle_lines(self) -> None:
         while proto.TERMINATOR in self._rx:
