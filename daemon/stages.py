@@ -198,7 +198,7 @@ class Stages:
                 t0 = self.engine.clock.now()  # the run's time: simulated in lockstep
                 try:
                     await self.engine.scheduler.run_stage(st)
-                    await self._check_cargo_at_drops(st)
+                    await self._check_chambers(st)
                 except (RobotLost, CargoLost) as lost:
                     stages = await self._recover(lost, st)
                     continue
@@ -258,7 +258,9 @@ class Stages:
         self.engine.machine.fault(str(lost), "cargo" if cargo else "tracking")
         own_fault = self.engine.machine.snapshot.last_fault
         if isinstance(lost, CargoLost):
-            self._lost_from[lost.target] = "slipped out of its robot in transport"
+            self._lost_from[lost.target] = (
+                "not captured in collect" if stage.name == "collect" else "slipped out of its robot in transport"
+            )
             event = {
                 "kind": "cargo_lost",
                 "robot": lost.robot,
@@ -284,19 +286,10 @@ class Stages:
         await self.engine.scheduler.hold(self.settings.settle_s)
         from_stage = stage.name
         dropped: list[int] = []
-        if stage.name == "transport":
+        # after a transport's loss, or a collect that ended with a chamber empty: who lost theirs?
+        if stage.name == "transport" or (cargo and stage.name == "collect"):
             force = {lost.robot} if isinstance(lost, CargoLost) and lost.state == "mouth" else set()
-            try:
-                dropped = self._collect_again(sample, found, force)
-            except TargetNotSeen as unseen:  # under its robot's body, most likely: step on, look
-                moved = await self._uncover(unseen.task.robot, scene, found, stage)
-                if moved is None:
-                    raise self._never_seen(unseen) from lost
-                scene, sample, occ, found = moved
-                try:
-                    dropped = self._collect_again(sample, found, force)
-                except TargetNotSeen as still:
-                    raise self._never_seen(still) from lost
+            scene, sample, occ, found, dropped = await self._find_lost(lost, scene, sample, occ, found, force, stage)
             if dropped:
                 from_stage = "collect"
                 log.warning("a robot lost its sphere, collecting it again", robots=dropped)
@@ -312,10 +305,9 @@ class Stages:
                 roomy = await self._make_room(dropped, scene, found, stage)
                 if roomy is not None:  # the lost ones were looked for again: fresh picks
                     scene, sample, occ, found = roomy
-                    try:
-                        dropped = self._collect_again(sample, found, force)
-                    except TargetNotSeen as still:
-                        raise self._never_seen(still) from lost
+                    scene, sample, occ, found, dropped = await self._find_lost(
+                        lost, scene, sample, occ, found, force, stage
+                    )
         # debris does not move: the first detection's map stands (a detection mid-run can
         # take a robot's halo or a cluster of targets for debris, and close a drop's run-in)
         plan_occ = occ if self.engine.occupancy is None else self.engine.occupancy
@@ -323,10 +315,13 @@ class Stages:
         dropped = [k for k in dropped if k not in worn]
         if not self.tasks:
             raise MissionError(f"{lost}; every target left given up") from lost
+        # a collect that ended with a chamber empty goes on as a transport would: the robots
+        # that hold theirs set off once the others have collected theirs again
+        go_on = "transport" if cargo and stage.name == "collect" else stage.name
         stages, dropped = await self.engine.compute(
-            partial(self._plan_after_loss, found, plan_occ, stage.name, dropped, worn), self.settings.charge_plan_s
+            partial(self._plan_after_loss, found, plan_occ, go_on, dropped, worn), self.settings.charge_plan_s
         )
-        from_stage = "collect" if dropped else stage.name  # a robot left out collects nothing
+        from_stage = "collect" if dropped else go_on  # a robot left out collects nothing
         self._track_from(scene, found)
         why = f"{lost}; collecting it again" if cargo and dropped else str(lost)
         self.log.add(Replanned({"why": why, "stage": stage.name, "from_stage": from_stage, "robot": lost.robot}))
@@ -342,6 +337,24 @@ class Stages:
             )
         await self._end_recovery(own_fault)
         return stages
+
+    async def _find_lost(self, lost, scene, sample, occ, found, force, stage: StagePlan):
+        """Which robots lost their targets, and where those lie (:meth:`_collect_again`);
+        a lost target nowhere in view is most likely under its robot's body (it slipped
+        out behind, or a step aside left it there): step that robot on and look again,
+        once. Returns ``(scene, sample, occupancy, found, dropped)``; raises the run's
+        error when the target is still not seen."""
+        try:
+            return scene, sample, occ, found, self._collect_again(sample, found, force)
+        except TargetNotSeen as unseen:
+            moved = await self._uncover(unseen.task.robot, scene, found, stage)
+            if moved is None:
+                raise self._never_seen(unseen) from lost
+            scene, sample, occ, found = moved
+            try:
+                return scene, sample, occ, found, self._collect_again(sample, found, force)
+            except TargetNotSeen as still:
+                raise self._never_seen(still) from lost
 
     def _refinds(self, robot: int) -> int:
         """How often ``robot`` was caught again after it was lost (cargo losses aside)."""
@@ -736,16 +749,25 @@ class Stages:
             return {}
         return {t.robot: t.target for t in self.tasks if t.robot in stage.tracks}
 
-    async def _check_cargo_at_drops(self, stage: StagePlan, frames: int = 3) -> None:
-        """At the end of transport, with every robot standing at its drop, look into each
-        carrying robot's chamber on ``frames`` fresh frames: a target held in fewer than
-        half of them is lost (:class:`CargoLost`, and the usual recovery collects it
-        again) instead of an empty chamber being released. A net under the per-frame
-        watch: a sphere that slipped under its robot 100 µm before the run-in went
-        unnoticed there (5 robots, seed 405) and the robot released nothing."""
-        carrying = self._carrying(stage)
-        if not carrying or not self.settings.closed_loop or not self._robots_px:
-            return
+    def _to_hold(self, stage: StagePlan) -> dict[int, int]:
+        """Robot id -> the target its chamber must hold once ``stage`` has ended: every
+        tasked robot of a collect or a transport (a release empties the chamber)."""
+        if stage.name not in ("collect", "transport") or not self.settings.watch_cargo:
+            return {}
+        return {t.robot: t.target for t in self.tasks if t.robot in stage.tracks}
+
+    async def _check_chambers(self, stage: StagePlan, frames: int = 3) -> None:
+        """At the end of a collect and of a transport, with every robot standing still,
+        look into each tasked robot's chamber on ``frames`` fresh frames: a target held in
+        fewer than half of them is lost (:class:`CargoLost`, and the usual recovery
+        collects it again). After a collect this catches a capture that failed (the target
+        pushed aside by the run-in, or left at the mouth) before the robot sets off with an
+        empty chamber; at the drop, a sphere that slipped under its robot 100 µm before the
+        run-in, unnoticed by the per-frame watch (5 robots, seed 405), instead of an empty
+        chamber being released."""
+        carrying = self._to_hold(stage)
+        if not carrying or not self.settings.closed_loop or not self._robots_px or self.engine.aborted:
+            return  # an aborted stage stopped short: its chambers say nothing
         held: dict[int, int] = {}
         last: dict[int, CargoSeen] = {}
         for _ in range(frames):
@@ -757,10 +779,10 @@ class Stages:
                 last[seen.robot] = seen
                 held[seen.robot] = held.get(seen.robot, 0) + (seen.state == "held")
         lost = [k for k in sorted(carrying) if 2 * held.get(k, 0) < frames]
-        if not lost:
+        if not lost or self.engine.aborted:
             return
         seen = last.get(lost[0], CargoSeen(lost[0], "gone"))
-        log.warning("a target is not in its robot's chamber at the drop", robots=lost)
+        log.warning(f"a target is not in its robot's chamber at the end of {stage.name}", robots=lost)
         raise CargoLost(lost[0], carrying[lost[0]], seen.state, self._seen_at(seen))
 
     def _seen_at(self, seen: CargoSeen) -> tuple[float, float] | None:

@@ -215,6 +215,66 @@ def test_a_target_that_keeps_slipping_out_is_given_up_and_the_others_still_deliv
     assert pulled["moved_after_run_um"][i] < 3.0, pulled["moved_after_run_um"][i]
 
 
+async def swap_with_a_failed_capture(seed: int, aside_um: float = 250.0):
+    """A swap where the first sphere a robot captures in collect is taken out of its
+    chamber at once and put ``aside_um`` to the robot's side (the side facing the middle
+    of the scene): a capture that failed. On
+    the lockstep rig (run it with :func:`run_lockstep`)."""
+    world = World(random_layout(seed, n_robots=3, n_spheres=14, debris="low"), seed=seed)
+    config = parse_rig_config({"rig": {"name": "miss", "sim": True, "seed": seed, "gl": "none"}}, source="<test>")
+    rig = open_rig(config, world)
+    machine = StateMachine()
+    snatched: dict = {}
+    clock = LoopClock().bind()
+    async with rig:
+        physics = start_lockstep_world(world, rig.world_lock, clock.now)
+        try:
+            run = SwapRun(RunEngine(rig, machine, lockstep_settings(RunSettings(closed_loop=True)), clock=clock))
+
+            async def snatch():
+                while not (machine.state is State.RUNNING and machine.snapshot.stage is Stage.COLLECT):
+                    await anyio.sleep(0.1)
+                while True:
+                    with rig.world_lock:
+                        carried = np.flatnonzero(world.sph_carrier >= 0)
+                        if len(carried):
+                            i = int(carried[0])
+                            k = int(world.sph_carrier[i])
+                            side = np.array([-math.sin(world.rob_theta[k]), math.cos(world.rob_theta[k])])
+                            if np.dot(side, world.sph_xy.mean(axis=0) - world.rob_xy[k]) < 0:
+                                side = -side  # towards the middle of the scene, clear of its edge
+                            world.sph_carrier[i] = -1
+                            world.sph_xy[i] = world.rob_xy[k] + aside_um * side
+                            snatched.update(robot=k, sphere=i, at=world.sph_xy[i].tolist(), t_s=world.t_s)
+                            return
+                    await anyio.sleep(0.02)
+
+            async with anyio.create_task_group() as tg:
+                tg.start_soon(snatch)
+                report = await run.engine.run(run)
+                tg.cancel_scope.cancel()
+        finally:
+            physics.stop()
+    return report, world, snatched
+
+
+@pytest.mark.timeout(900)
+def test_a_capture_that_failed_is_noticed_at_the_end_of_collect_and_collected_again():
+    """A sphere that is not in its robot's chamber when the collect ends is looked for and
+    collected again before anything sets off. Before, the robot carried an empty chamber
+    into transport until the per-frame watch saw it (the re-plan then came from the
+    transport stage, the others already on their way)."""
+    report, world, snatched = run_lockstep(swap_with_a_failed_capture, 1)
+    assert snatched, "no sphere was captured to take away"
+    lost_in = [r for r in report.replans if "collecting it again" in r["why"]]
+    assert lost_in and lost_in[0]["stage"] == "collect", (report.replans, _sphere_events(world))
+    assert report.recollects and report.recollects[0]["collected_again"], report.recollects
+    assert report.ok, (report.error, report.replans, _sphere_events(world))
+    for task in report.tasks:
+        final = min(world.sph_xy, key=lambda p: math.dist(p, task.drop))
+        assert math.dist(final, task.drop) < 15.0, (task, report.replans, _sphere_events(world))
+
+
 def test_an_undelivered_target_is_named_with_where_it_lies_and_why():
     """The report of a run that ends with a target short of its goal: which target, its
     robot and goal, where it was seen (near its route) and why; one never seen is said so."""
@@ -714,13 +774,16 @@ def test_a_robot_left_out_moves_out_of_the_way_of_the_others_drops():
     assert all(any(math.dist(p, lost_at) < 1e-6 for p in st.hold_always) for st in stages)  # caged
 
 
+@pytest.mark.parametrize("stage_name", ["collect", "transport"])
 @pytest.mark.parametrize("slipped_um", [None, 60.0, 110.0])
-def test_an_empty_chamber_at_the_drop_is_a_lost_target_not_a_release(slipped_um):
-    """At the end of transport every carrying robot's chamber is looked into again, on
-    fresh frames of its own. A sphere that slipped under its robot on the way (60 µm back:
-    under its body; 110 µm: behind it) makes that a lost target, which the recovery
-    collects again; before, the robot backed out of its drop with an empty chamber and the
-    run ended with the sphere where it fell (5 robots, seed 405). Full chambers pass."""
+def test_an_empty_chamber_after_a_collect_or_at_the_drop_is_a_lost_target(slipped_um, stage_name):
+    """At the end of a collect and of a transport every tasked robot's chamber is looked
+    into again, on fresh frames of its own. A sphere under its robot (60 µm back: under its
+    body) or behind it (110 µm) makes that a lost target, which the recovery collects
+    again. At the drop, before, the robot backed out with an empty chamber and the run
+    ended with the sphere where it fell (5 robots, seed 405); after a collect, before, a
+    capture that failed went unnoticed until the transport watch saw the chamber empty,
+    the robot well on its way. Full chambers pass; a release is not looked into."""
     from types import SimpleNamespace
 
     from oetdm.daemon.scheduler import CargoLost
@@ -730,7 +793,7 @@ def test_an_empty_chamber_at_the_drop_is_a_lost_target_not_a_release(slipped_um)
 
     placements = {0: (-8.0, 5.0), 1: (-6.0, -4.0), 2: (5.0, 6.0)}
     if slipped_um is not None:
-        placements[1] = (-slipped_um, 0.0)  # robot 1's went on without it
+        placements[1] = (-slipped_um, 0.0)  # robot 1's is not in its chamber
     frame, robots = _frame_with_cargo(5, placements)
     snaps = []
 
@@ -745,16 +808,16 @@ def test_an_empty_chamber_at_the_drop_is_a_lost_target_not_a_release(slipped_um)
     )
     run.stages.tasks = [SwapTask(k, 10 + k, (0.0, 0.0), (1.0, 1.0)) for k in range(3)]
     run.stages._robots_px = tuple(robots)
-    transport = StagePlan("transport", {k: PoseTrack(np.array([[0.0, 0.0, 0.0, 0.0]])) for k in range(3)})
+    ended = StagePlan(stage_name, {k: PoseTrack(np.array([[0.0, 0.0, 0.0, 0.0]])) for k in range(3)})
     if slipped_um is None:
-        anyio.run(run.stages._check_cargo_at_drops, transport)
+        anyio.run(run.stages._check_chambers, ended)
     else:
         with pytest.raises(CargoLost) as lost:
-            anyio.run(run.stages._check_cargo_at_drops, transport)
+            anyio.run(run.stages._check_chambers, ended)
         assert (lost.value.robot, lost.value.target, lost.value.state) == (1, 11, "gone")
     assert len(snaps) == 3  # three frames of its own, not the watch's last verdicts
-    release = StagePlan("release", transport.tracks)
-    anyio.run(run.stages._check_cargo_at_drops, release)  # the chamber is meant to empty in release
+    release = StagePlan("release", ended.tracks)
+    anyio.run(run.stages._check_chambers, release)  # the chamber is meant to empty in release
     assert len(snaps) == 3
 
 
