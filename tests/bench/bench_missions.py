@@ -6,8 +6,13 @@ the machine it ran on, and the cause of each failed run.
     python tests/bench/bench_missions.py                      # 20 seeds from 100, 3 and 5 robots
     python tests/bench/bench_missions.py --seeds 8 --first 200 --robots 3 5 --harvests 4
     python tests/bench/bench_missions.py --busy 2             # two busy processes beside it
+    python tests/bench/bench_missions.py --lockstep           # on simulated time
 
-Seeds 1-3 are the tests' own and are refused; a run takes 1-3 minutes.
+Seeds 1-3 are the tests' own and are refused; a run takes 1-3 minutes in real time. With
+``--lockstep`` every run is on simulated time (the world steps with the daemon's clock,
+no projector window): a seed does the same at any load, and a run takes its CPU time only,
+often less than its simulated time. That measures the pipeline's decisions apart from the
+machine's speed; the real-time rows measure both.
 """
 
 from __future__ import annotations
@@ -30,11 +35,12 @@ from machine import describe  # noqa: E402
 TEST_SEEDS = {1, 2, 3}
 
 
-def _swap(seed: int, robots: int, record: Path, gl: str = "none") -> dict:
-    from oetdm.daemon.demo import DemoOptions, run_demo
+def _swap(seed: int, robots: int, record: Path, gl: str = "none", lockstep: bool = False) -> dict:
+    from oetdm.daemon.demo import DemoOptions, run_demo, run_lockstep_demo
 
     t = time.perf_counter()
-    s = anyio.run(run_demo, DemoOptions(seed=seed, robots=robots, record=record, gl=gl))
+    opts = DemoOptions(seed=seed, robots=robots, record=record, gl=gl)
+    s = run_lockstep_demo(opts) if lockstep else anyio.run(run_demo, opts)
     errors = [sp["error_um"] for sp in s["spheres"]]
     return {
         "task": f"swap, {robots} robots",
@@ -53,6 +59,7 @@ def _swap(seed: int, robots: int, record: Path, gl: str = "none") -> dict:
         "replans_why": [r.get("why", "") for r in s["replans"]],
         "physics_lost_s": s["physics_time_lost_s"],
         "cause": None if s["ok"] else _cause(s),
+        "sim_s": s.get("sim_s"),
     }
 
 
@@ -65,26 +72,34 @@ def _cause(s: dict) -> str:
     return "; ".join(f"sphere {sp['id']} {sp['error_um']:.0f} µm from its goal" for sp in far) or "unknown"
 
 
-async def _harvest_run(seed: int, robots: int, gl: str = "none") -> dict:
+async def _harvest_run(seed: int, robots: int, gl: str = "none", lockstep: bool = False) -> dict:
+    from oetdm.daemon.clock import LoopClock
     from oetdm.daemon.engine import RunEngine
     from oetdm.daemon.harvest_run import HarvestRun
     from oetdm.daemon.run import RunSettings
     from oetdm.daemon.state import StateMachine
     from oetdm.devices.config import parse_rig_config
-    from oetdm.devices.rig import open_rig, start_world
+    from oetdm.devices.rig import open_rig, start_lockstep_world, start_world
     from oetdm.sim.layout import random_layout
     from oetdm.sim.world import World
 
     world = World(random_layout(seed, n_robots=robots, n_spheres=3 * robots, debris="low"), seed=seed)
     x0, y0, x1, y1 = world.working_area_um()
     depot = _free_point(world, (x0, y0, x1, y1))
+    gl = "none" if lockstep else gl  # lockstep: the image straight to the world
     config = parse_rig_config({"rig": {"name": "bench", "sim": True, "seed": seed, "gl": gl}}, source="<bench>")
     rig = open_rig(config, world)
     start = world.sph_xy.copy()
+    settings = RunSettings(resume_when_camera_back=True)
+    clock = LoopClock().bind() if lockstep else None
     async with rig:
-        physics = start_world(world, rig.world_lock)
+        if clock is not None:
+            physics = start_lockstep_world(world, rig.world_lock, clock.now)
+            settings = settings.for_lockstep()
+        else:
+            physics = start_world(world, rig.world_lock)
         try:
-            engine = RunEngine(rig, StateMachine(), RunSettings(resume_when_camera_back=True))
+            engine = RunEngine(rig, StateMachine(), settings, **({} if clock is None else {"clock": clock}))
             report = await engine.run(HarvestRun(engine, [depot]))
         finally:
             physics.stop()
@@ -103,6 +118,7 @@ async def _harvest_run(seed: int, robots: int, gl: str = "none") -> dict:
         "max_lag_um": max(report.max_lag_um.values(), default=None),
         "cause": None if report.ok else (report.error or "unknown"),
         "moved": int(np.sum(np.hypot(*(world.sph_xy - start).T) > 20.0)),
+        "sim_s": world.t_s if lockstep else None,
     }
 
 
@@ -124,9 +140,11 @@ def _free_point(world, area) -> tuple[float, float]:
     return best[1]
 
 
-def _harvest(seed: int, robots: int, gl: str = "none") -> dict:
+def _harvest(seed: int, robots: int, gl: str = "none", lockstep: bool = False) -> dict:
+    from oetdm.daemon.clock import run_lockstep
+
     t = time.perf_counter()
-    out = anyio.run(_harvest_run, seed, robots, gl)
+    out = run_lockstep(_harvest_run, seed, robots, gl, True) if lockstep else anyio.run(_harvest_run, seed, robots, gl)
     out.update(task=f"harvest, {robots} robots", seed=seed, wall_s=time.perf_counter() - t)
     return out
 
@@ -177,6 +195,7 @@ def main(argv: list[str] | None = None) -> int:
         help="projector twin: none (the direct hand-over, default), egl or auto (the window, as the demo)",
     )
     ap.add_argument("--record-dir", type=Path, default=Path("runs/bench"))
+    ap.add_argument("--lockstep", action="store_true", help="simulated time: the same for a seed at any load")
     a = ap.parse_args(argv)
     seeds = [s for s in range(a.first, a.first + a.seeds + len(TEST_SEEDS)) if s not in TEST_SEEDS][: a.seeds]
     n_harvest = a.seeds if a.harvests is None else a.harvests
@@ -192,14 +211,15 @@ def main(argv: list[str] | None = None) -> int:
     busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(a.busy)]
     rows, loads = [], []
     try:
-        print(describe(), f"; {a.busy} busy process(es) beside; projector twin gl={a.gl}", flush=True)
+        time_base = "lockstep (simulated time)" if a.lockstep else f"real time, projector twin gl={a.gl}"
+        print(describe(), f"; {a.busy} busy process(es) beside; {time_base}", flush=True)
         for robots in a.robots:
             for seed in seeds:
-                rows.append(_swap(seed, robots, a.record_dir / f"swap_{robots}_{seed}.rrd", a.gl))
+                rows.append(_swap(seed, robots, a.record_dir / f"swap_{robots}_{seed}.rrd", a.gl, a.lockstep))
                 loads.append(__import__("os").getloadavg()[0])
                 print(json.dumps(rows[-1]), flush=True)
         for seed in harvest_seeds:
-            rows.append(_harvest(seed, 3, a.gl))
+            rows.append(_harvest(seed, 3, a.gl, a.lockstep))
             loads.append(__import__("os").getloadavg()[0])
             print(json.dumps(rows[-1]), flush=True)
     finally:
@@ -211,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(
         describe(),
-        f"; {a.busy} busy process(es) beside; gl={a.gl}; load average during the runs "
+        f"; {a.busy} busy process(es) beside; {time_base}; load average during the runs "
         f"{min(loads):.1f}-{max(loads):.1f} (median {statistics.median(loads):.1f})",
     )
     print(_table(rows))
