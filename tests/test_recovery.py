@@ -13,7 +13,7 @@ import pytest
 from oetdm.daemon.clock import LoopClock, SteppedClock, run_lockstep
 from oetdm.daemon.demo import lockstep_settings
 from oetdm.daemon.engine import RunEngine
-from oetdm.daemon.run import RunSettings, SwapRun
+from oetdm.daemon.run import RunReport, RunSettings, SwapRun
 from oetdm.daemon.state import Stage, State, StateMachine
 from oetdm.devices.config import parse_rig_config
 from oetdm.devices.rig import open_rig, start_lockstep_world, start_world
@@ -49,13 +49,20 @@ async def swap_with_a_knock(seed: int, knock_um: float, drops_load: bool = False
                     knocked["carrying"] = np.flatnonzero(carried).tolist()
                     knocked["t_s"] = world.t_s
 
-            async with anyio.create_task_group() as tg:
-                tg.start_soon(knock)
-                report = await run.engine.run(run)
-                tg.cancel_scope.cancel()
+            report = await _run_beside(run, knock)
         finally:
             physics.stop()
     return report, world, states, knocked
+
+
+async def _run_beside(run: SwapRun, disturb) -> RunReport:
+    """Run ``run`` to its end with ``disturb`` (an async callable that meddles with the
+    world) beside it; returns the run's report."""
+    async with anyio.create_task_group() as tg:
+        tg.start_soon(disturb)
+        report = await run.engine.run(run)
+        tg.cancel_scope.cancel()
+    return report
 
 
 def _swap(**engine) -> SwapRun:
@@ -147,10 +154,7 @@ async def swap_with_a_pull(seed: int, behind_um: float = 70.0, settings: RunSett
                     world.sph_xy[i] = world.rob_xy[k] - behind_um * heading
                     pulled.update(robot=k, sphere=i, at=world.sph_xy[i].tolist())
 
-            async with anyio.create_task_group() as tg:
-                tg.start_soon(pull)
-                report = await run.engine.run(run)
-                tg.cancel_scope.cancel()
+            report = await _run_beside(run, pull)
             # the rig after the run: does what was delivered stay where it was put?
             with rig.world_lock:
                 at_end, t_end = world.sph_xy.copy(), world.t_s
@@ -249,10 +253,7 @@ async def swap_with_a_failed_capture(seed: int, aside_um: float = 250.0):
                             return
                     await anyio.sleep(0.02)
 
-            async with anyio.create_task_group() as tg:
-                tg.start_soon(snatch)
-                report = await run.engine.run(run)
-                tg.cancel_scope.cancel()
+            report = await _run_beside(run, snatch)
         finally:
             physics.stop()
     return report, world, snatched
