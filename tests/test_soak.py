@@ -10,9 +10,15 @@ calibration has not yet warmed up detection, planning (numba) and the pattern pa
 figures are printed also when the soak fails part-way (a run that hangs, a refused command).
 
     OETDM_SOAK_MINUTES=10 .venv/bin/python -m pytest -m slow -s tests/test_soak.py
+    OETDM_SOAK_LOCKSTEP=1 OETDM_SOAK_MINUTES=60 .venv/bin/python -m pytest -m slow -s tests/test_soak.py
 
-The simulated rig runs in real time (the world's physics steps with the wall clock the
-daemon schedules by), so an hour of harvesting takes an hour.
+By default the simulated rig runs in real time (the world's physics steps with the wall
+clock the daemon schedules by), so an hour of harvesting takes an hour. With
+``OETDM_SOAK_LOCKSTEP=1`` the service is ``oetdm run --sim --lockstep``: the minutes are
+simulated ones (the world steps with the daemon's clock; it jumps while a run works by
+itself and follows the wall clock while the soak waits between commands), and the
+figures give the simulated-to-real ratio. The soak's own waits between commands stay on
+the wall clock: they are an operator's, and in lockstep they land wherever the run has got to.
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ from service_fixtures import ServiceThread, free_point
 
 MINUTES = float(os.environ.get("OETDM_SOAK_MINUTES", "10"))
 TICKS_ON_THREAD = os.environ.get("OETDM_SOAK_TICKS", "thread") != "loop"
+LOCKSTEP = os.environ.get("OETDM_SOAK_LOCKSTEP", "0") not in ("", "0")
 RSS_GROWTH_MIB = 300.0  # after the first run that moved (caches, numba, GL, Rerun warmed up)
 FD_GROWTH = 16
 THREAD_GROWTH = 8  # idle AnyIO workers come and go; a leak per run (Rerun's were 4) does not
@@ -182,7 +189,11 @@ def test_soak_swaps_and_harvests_with_pauses_and_camera_unplugs(tmp_path):
         "per_run": [],
     }
     t0 = time.monotonic()
-    svc = ServiceThread(tmp_path, run=RunSettings(tick_thread=TICKS_ON_THREAD))
+    if LOCKSTEP:  # simulated time: the ticks on the loop, as a lockstep run keeps them
+        figures["ticks_on"] = "lockstep loop"
+        svc = ServiceThread(tmp_path, lockstep=True)
+    else:
+        svc = ServiceThread(tmp_path, run=RunSettings(tick_thread=TICKS_ON_THREAD))
     config = svc.service.config
     svc.service.config = dataclasses.replace(
         config, projector=dataclasses.replace(config.projector, realtime_priority=10)
@@ -192,9 +203,13 @@ def test_soak_swaps_and_harvests_with_pauses_and_camera_unplugs(tmp_path):
         depot = free_point(svc.service.rig.world)
         layout_xy = svc.service.rig.world.sph_xy.copy()
         start, warm = sample(), None
+        sim_t0 = svc.service.now()  # the service's time: simulated in lockstep
         try:
-            deadline = t0 + MINUTES * 60
-            while warm is None or figures["runs"] <= figures["warm_after_run"] or time.monotonic() < deadline:
+            while (
+                warm is None
+                or figures["runs"] <= figures["warm_after_run"]
+                or svc.service.now() - sim_t0 < MINUTES * 60
+            ):
                 if figures["runs"] % 3 == 2:
                     status, moved = _one_run(svc, rng, figures, "harvest", {"depots": [list(depot)]})
                     figures["harvests"] += 1
@@ -229,8 +244,12 @@ def test_soak_swaps_and_harvests_with_pauses_and_camera_unplugs(tmp_path):
             projector = svc.service.rig.projector
             shown = projector.timing()
             run = svc.service.run
+            wall_s, rig_s = time.monotonic() - t0, svc.service.now() - sim_t0
             report = {
-                "minutes": round((time.monotonic() - t0) / 60, 1),
+                "minutes": round(wall_s / 60, 1),
+                "lockstep": LOCKSTEP,
+                "rig_minutes": round(rig_s / 60, 1),  # simulated in lockstep, else the wall's
+                "rig_over_wall": round(rig_s / wall_s, 2),
                 **{k: v for k, v in figures.items() if k not in ("missed_ticks", "ticks")},
                 "start": start,
                 "warm": warm,
@@ -245,7 +264,7 @@ def test_soak_swaps_and_harvests_with_pauses_and_camera_unplugs(tmp_path):
                 },
                 "ticker_priority": run.scheduler.priority if run and run.scheduler else None,
                 "projector": {
-                    "priority": projector.priority,
+                    "priority": getattr(projector, "priority", None),  # the direct hand-over (lockstep) has none
                     "submitted": shown.submitted,
                     "presented": shown.presented,
                     "replaced": shown.replaced,
