@@ -410,7 +410,8 @@ def moved_apart(
             else:
                 raise MissionError(
                     f"robots {a} and {b} stand {dist - 2 * radius_um:.0f} µm apart "
-                    f"and cannot step apart (debris or the edge of the working area)"
+                    f"and cannot step apart (debris or the edge of the working area)",
+                    robots=(a, b),  # a swap can go on without them (each stands, an obstacle)
                 )
         if not moved:
             break

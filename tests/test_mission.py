@@ -217,8 +217,11 @@ def test_a_pressed_robot_against_debris_leaves_the_step_to_the_other():
     assert apart[0] == robots[0][:2] and apart[1][0] == pytest.approx(robots[0][0] + 2 * r + 20.0)
     plan_swap(robots, tasks, [], occ, area, r, 5.0)  # and the swap plans from there
     blocked[180:220, 262] = True  # a wall right of robot 1 too (x 1310-1315 µm)
-    with pytest.raises(MissionError, match="robots 0 and 1 stand -1 µm apart and cannot step apart"):
+    with pytest.raises(MissionError, match="robots 0 and 1 stand -1 µm apart and cannot step apart") as stuck:
         moved_apart({k: p[:2] for k, p in robots.items()}, r, 20.0, blocked, occ, area)
+    # named, so a swap of more robots leaves this pair out and goes on (unseen seed 502,
+    # 5 robots: the whole swap failed with 0 of 5 delivered)
+    assert stuck.value.robots == (0, 1)
 
 
 def test_robots_apart_keep_their_starts():
