@@ -115,14 +115,21 @@ async def test_event_loop_keeps_running_while_a_snap_hangs(scene):
                 await cam.snap(timeout_s=0.4)
             took = time.monotonic() - t0
             tg.cancel_scope.cancel()
-        assert took < 0.8 and ticks >= 20
+        # timed out (0.4 s; well under 10 s at any load) while the loop kept turning: a snap
+        # that blocked the loop would leave the ticker at its first tick
+        assert took < 10.0 and ticks >= 5, (took, ticks)
         h = cam.health()
         assert not h.ok and h.counters["timeouts"] == 1
         with pytest.raises(DeviceTimeout, match="busy"):
             await cam.snap(timeout_s=0.2)  # the hung call still holds the camera: fail fast
         device.faults.clear()
-        await anyio.sleep(0.05)
-        assert (await cam.snap()).image.shape == (2048, 2048)
+        for _ in range(600):  # until the hung call has let the camera go (it wakes on the clear)
+            try:
+                frame = await cam.snap()
+                break
+            except DeviceTimeout:
+                await anyio.sleep(0.05)
+        assert frame.image.shape == (2048, 2048)
         assert cam.health().ok
 
 

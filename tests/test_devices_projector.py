@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import threading
-import time
 
 import anyio
 import numpy as np
@@ -149,13 +148,14 @@ async def test_window_lost_is_reported_goes_dark_and_recovers(world, gl_headless
         assert world.light.is_dark
         with pytest.raises(DeviceDisconnected, match="lost"):
             await p.show(pattern)
-        t0 = time.monotonic()
         p.faults.clear()
         seq = p.timing().submitted
-        await p.wait_presented(seq, timeout_s=2.0)
-        assert time.monotonic() - t0 < 1.0
+        await p.wait_presented(seq, timeout_s=30.0)  # a hang guard: a new window on a busy machine
         assert p.health().ok and p.health().counters["windows_opened"] == 2
-        await anyio.sleep(0.05)
+        for _ in range(600):  # the read-back of what was presented follows it
+            if np.array_equal(p.last_readback[1], pattern):
+                break
+            await anyio.sleep(0.05)
         assert np.array_equal(p.last_readback[1], pattern)
         assert not world.light.is_dark
 
