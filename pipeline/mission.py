@@ -140,20 +140,38 @@ def _plan_stage(
     s: MissionSettings,
 ) -> dict[int, np.ndarray]:
     """Plan and check one stage. Robots are planned a little larger than they are, so a
-    robot lagging its trap by a micrometre does not touch its neighbour; where a start or
-    goal sits too near debris for that margin, smaller margins are tried."""
-    why = ""
-    failed: tuple[int, ...] = ()
-    for margin in sorted({s.robot_margin_um, s.robot_margin_um / 2, 0.0}, reverse=True):
-        r = radius_um + margin
-        movers = tuple(Mover(k, starts[k], goals[k], r) for k in sorted(starts))
+    robot lagging its trap does not touch its neighbour; where that fails for some robots
+    (a start or goal too near debris for the margin, say), smaller margins are tried for
+    those robots only: the others keep theirs, so two planned disks still keep at least
+    the larger of their two margins apart. Before, every robot's margin fell to zero at
+    once, and two robots planned to touch in transport ran into each other (unseen seed
+    502, 5 robots: one held back by the other, lost, the pair left out)."""
+    from scipy.ndimage import distance_transform_edt
+
+    steps = sorted({s.robot_margin_um, s.robot_margin_um / 2, 0.0}, reverse=True)
+    margin = {k: 0 for k in starts}  # index into ``steps`` per robot
+    free = distance_transform_edt(~blocked.astype(bool)) * occupancy.resolution_um
+
+    def cramped(k: int) -> bool:
+        """Whether robot ``k``'s start or goal is too near debris for its present margin
+        (a cell's half diagonal allowed for: the planner tests disks against squares)."""
+        need = radius_um + steps[margin[k]] + occupancy.resolution_um * 0.71
+        return min(_clearance_at(free, occupancy, starts[k]), _clearance_at(free, occupancy, goals[k])) < need
+
+    while True:
+        movers = tuple(Mover(k, starts[k], goals[k], radius_um + steps[margin[k]]) for k in sorted(starts))
         planned = plan_request(_request(blocked, occupancy, movers, s.speed_um_s, area), s.plan_time_limit_s)
         if not planned.failed:
             _check(name, planned.paths, movers, blocked, occupancy, s.speed_um_s, area)
             return planned.paths
-        why = "; ".join(f"robot {k}: {v}" for k, v in planned.failed.items())
-        failed = tuple(planned.failed)
-    raise MissionError(f"{name}: planning failed ({why})", robots=failed)
+        smaller = [k for k in planned.failed if margin[k] + 1 < len(steps)]
+        # the robots cramped at an end first: the others' failures often follow from theirs
+        shrink = [k for k in smaller if cramped(k)] or smaller
+        if not shrink:
+            why = "; ".join(f"robot {k}: {v}" for k, v in planned.failed.items())
+            raise MissionError(f"{name}: planning failed ({why})", robots=tuple(planned.failed))
+        for k in shrink:
+            margin[k] += 1
 
 
 def _request(

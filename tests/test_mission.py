@@ -304,3 +304,32 @@ def test_a_collect_again_leaves_the_robots_that_still_carry_standing_in_the_way(
     assert transport.tracks[0].pose_at(transport.duration_s)[:2] == pytest.approx(tasks[0].drop)
     with pytest.raises(MissionError, match="every robot already carries"):
         plan_swap(robots, tasks, [], occ, (0.0, 0.0, 3000.0, 3000.0), r, 5.0, carrying={0, 1})
+
+
+def test_only_a_robot_cramped_by_debris_is_planned_with_a_smaller_margin(monkeypatch):
+    """Robot 0's goal sits 4 µm from a wall, too near for the 10 µm margin robots are
+    planned with; robot 1 is in the open. Only robot 0's margin is made smaller: robot 1
+    keeps its 10 µm, so the two disks still keep 10 µm apart. Before, both fell to a
+    smaller margin together (unseen seed 502, 5 robots: two robots planned to touch in
+    transport ran into each other)."""
+    import oetdm.pipeline.mission as mission
+    from oetdm.pipeline.mission import MissionSettings, _plan_stage
+
+    r = 100.0
+    blocked = np.zeros((600, 600), bool)
+    blocked[:, 301:] = True  # a wall from x = 1505 µm
+    occ = OccupancyGrid(blocked, RES)
+    starts = {0: (1000.0, 1000.0), 1: (1000.0, 1600.0)}
+    goals = {0: (1505.0 - r - 4.0, 1000.0), 1: (700.0, 1600.0)}
+    radii: list[dict[int, float]] = []
+    plan_request = mission.plan_request
+
+    def watched(request, limit):
+        radii.append({m.id: m.radius_um for m in request.movers})
+        return plan_request(request, limit)
+
+    monkeypatch.setattr(mission, "plan_request", watched)
+    paths = _plan_stage("transport", starts, goals, blocked, occ, r, (0.0, 0.0, 3000.0, 3000.0), MissionSettings())
+    assert set(paths) == {0, 1}
+    assert radii[0] == {0: r + 10.0, 1: r + 10.0}  # first, both with the full margin
+    assert radii[-1][1] == r + 10.0 and radii[-1][0] < r + 4.0, radii  # then only robot 0's is smaller
