@@ -338,7 +338,16 @@ class Stages:
         await self._end_recovery(own_fault)
         return stages
 
-    async def _find_lost(self, lost, scene, sample, occ, found, force, stage: StagePlan):
+    async def _find_lost(
+        self,
+        lost: RobotLost | CargoLost,
+        scene: Scene,
+        sample: Scene,
+        occ: OccupancyGrid,
+        found: dict[int, tuple[float, float, float]],
+        force: set[int],
+        stage: StagePlan,
+    ) -> tuple[Scene, Scene, OccupancyGrid, dict[int, tuple[float, float, float]], list[int]]:
         """Which robots lost their targets, and where those lie (:meth:`_collect_again`);
         a lost target nowhere in view is most likely under its robot's body (it slipped
         out behind, or a step aside left it there): step that robot on and look again,
