@@ -754,9 +754,7 @@ class Stages:
     def _carrying(self, stage: StagePlan | None) -> dict[int, int]:
         """Robot id -> the target it carries in ``stage`` (transport only; the chamber is
         meant to empty in release and to fill in collect)."""
-        if stage is None or stage.name != "transport" or not self.settings.watch_cargo:
-            return {}
-        return {t.robot: t.target for t in self.tasks if t.robot in stage.tracks}
+        return self._to_hold(stage) if stage is not None and stage.name == "transport" else {}
 
     def _to_hold(self, stage: StagePlan) -> dict[int, int]:
         """Robot id -> the target its chamber must hold once ``stage`` has ended: every

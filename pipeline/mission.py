@@ -150,11 +150,14 @@ def _plan_stage(
 
     steps = sorted({s.robot_margin_um, s.robot_margin_um / 2, 0.0}, reverse=True)
     margin = {k: 0 for k in starts}  # index into ``steps`` per robot
-    free = distance_transform_edt(~blocked.astype(bool)) * occupancy.resolution_um
+    free: np.ndarray | None = None  # distance to debris, µm: only once a plan has failed
 
     def cramped(k: int) -> bool:
         """Whether robot ``k``'s start or goal is too near debris for its present margin
         (a cell's half diagonal allowed for: the planner tests disks against squares)."""
+        nonlocal free
+        if free is None:
+            free = distance_transform_edt(~blocked.astype(bool)) * occupancy.resolution_um
         need = radius_um + steps[margin[k]] + occupancy.resolution_um * 0.71
         return min(_clearance_at(free, occupancy, starts[k]), _clearance_at(free, occupancy, goals[k])) < need
 

@@ -99,7 +99,7 @@ async def _harvest_run(seed: int, robots: int, gl: str = "none", lockstep: bool 
         else:
             physics = start_world(world, rig.world_lock)
         try:
-            engine = RunEngine(rig, StateMachine(), settings, **({} if clock is None else {"clock": clock}))
+            engine = RunEngine(rig, StateMachine(), settings, clock=clock)
             report = await engine.run(HarvestRun(engine, [depot]))
         finally:
             physics.stop()
