@@ -19,18 +19,28 @@ class CommandError(Exception):
     """A user-facing error: printed without a traceback, exit code 2."""
 
 
-def build_parser() -> argparse.ArgumentParser:
+def command_names() -> list[str]:
+    """The command groups, one per module of ``daemon.commands`` (named as the command)."""
+    return sorted(m.name for m in pkgutil.iter_modules(commands.__path__))
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The whole command line, or with ``only`` just that command group: a client's
+    command then starts without importing the planner, the simulator or numba
+    (about 0.2 s instead of 1.2 s)."""
     parser = argparse.ArgumentParser(
         prog="oetdm",
         description="Autonomous control of optoelectronic-tweezer microrobots.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
+    for name in command_names():
+        if only is not None and name != only:
+            continue
         try:
-            module = importlib.import_module(f"oetdm.daemon.commands.{info.name}")
+            module = importlib.import_module(f"oetdm.daemon.commands.{name}")
             module.register(sub)
         except ImportError as exc:  # one broken group must not take the others down
-            _register_broken(sub, info.name, exc)
+            _register_broken(sub, name, exc)
     return parser
 
 
@@ -48,7 +58,9 @@ def _register_broken(sub: argparse._SubParsersAction, name: str, exc: ImportErro
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    args_in = sys.argv[1:] if argv is None else argv
+    first = args_in[0] if args_in else None
+    parser = build_parser(first if first in command_names() else None)
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import enum
 
-from oetdm.pipeline.mission import MissionError
+from oetdm.pipeline.mission_errors import MissionError
 
 
 class Outcome(str, enum.Enum):

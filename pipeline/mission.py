@@ -16,23 +16,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from oetdm.pipeline.mission_errors import MissionError, NoRunIn
 from oetdm.pipeline.path_plan import Mover, PathRequest, check_paths, plan_request
 from oetdm.pipeline.scene import OccupancyGrid, cells_touching_disk
 from oetdm.pipeline.trajectory import PoseTrack
-
-
-class MissionError(RuntimeError):
-    """A stage could not be planned or failed the independent check; says which and why.
-    ``robots``: the robots the planner found no path for (empty when not one robot's)."""
-
-    def __init__(self, message: str, robots: tuple[int, ...] = ()):
-        super().__init__(message)
-        self.robots = tuple(robots)
-
-
-class NoRunIn(MissionError):
-    """No clear straight run-in reaches an end point (a pick or a drop), or none keeps the
-    robots that run in together apart."""
 
 
 def with_headings(path: np.ndarray, theta0: float, theta1: float, turn_rad_s: float) -> PoseTrack:

@@ -117,3 +117,30 @@ def test_commands_state_and_watch_against_a_running_bus():
         ("idle", "detecting", "swap"),
         ("detecting", "planning", "planned"),
     ]
+
+
+def test_a_client_command_does_not_load_the_planner_or_the_simulator():
+    """A remote operator's command starts without the heavy parts of the daemon: the
+    planner's numba kernels, the simulator, scipy. ``oetdm --help`` still lists every
+    command group."""
+    probe = (
+        "import sys\n"
+        "from oetdm.daemon.cli import main\n"
+        "rc = main(['client', '--connect', sys.argv[1], '--timeout', '0.3', 'status'])\n"
+        "heavy = sorted(m for m in ('numba', 'scipy', 'oetdm.pipeline.planning', 'oetdm.sim.world') if m in sys.modules)\n"
+        "print(rc, ','.join(heavy))\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", probe, f"tcp/127.0.0.1:{free_port()}"],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        timeout=60,
+    )
+    assert proc.stdout.split() == ["3"], (proc.stdout, proc.stderr[-2000:])  # no reply, nothing heavy loaded
+    helped = subprocess.run(
+        [sys.executable, "-m", "oetdm", "--help"], capture_output=True, text=True, env=ENV, timeout=60
+    )
+    assert helped.returncode == 0
+    for name in ("calibrate", "client", "demo", "detect", "plan", "run", "schema", "sim"):
+        assert name in helped.stdout, name

@@ -146,7 +146,8 @@ def test_a_client_killed_mid_command_leaves_the_daemon_serving(tmp_path):
         rc, reply = svc.client("abort")
         assert reply["ok"], reply
         svc.wait_for(lambda s: s["state"] == "idle", 30, "idle after abort")
-        time.sleep(1.5)  # the run task winds down: it must not fault the rig after an abort
+        # the run task winds down (recording closed, index written): it must not fault the rig
+        svc.wait_for(lambda s: svc.service.run.finished.is_set(), 60, "the aborted run to end")
         rc, reply = svc.client("status")
         assert reply["state"]["state"] == "idle" and reply["state"]["last_fault"] is None, reply
         assert reply["runs"][-1]["outcome"] == "aborted", reply["runs"][-1]
