@@ -404,8 +404,8 @@ def test_a_stage_moved_by_hand_during_a_run_holds_the_rig_until_it_is_back(tmp_p
 
 @pytest.mark.parametrize(
     "tick_thread",
-    [  # one fault path serves both; the second is slow
-        pytest.param(False, id="ticks-on-loop"),
+    [  # one fault path serves both; the real-time one is slow
+        pytest.param(None, id="lockstep"),
         pytest.param(True, id="ticks-on-thread", marks=pytest.mark.slow),
     ],
 )
@@ -414,8 +414,11 @@ def test_the_projector_window_lost_mid_run_holds_and_the_run_goes_on_after_resum
     projector named, resume is refused while it is gone; once the window is back the
     frozen traps show again and, after resume, the run clock moves on. Lost a second time,
     the run can still be aborted (no dark frame to show: the rig goes idle all the same).
-    The same with the ticks on their own thread."""
-    with ServiceThread(tmp_path, run=RunSettings(tick_thread=tick_thread)) as svc:
+    On the lockstep rig (its ticks on the event loop), and in real time with the ticks
+    on their own thread."""
+    lockstep = tick_thread is None
+    run = None if lockstep else RunSettings(tick_thread=tick_thread)
+    with ServiceThread(tmp_path, run=run, lockstep=lockstep) as svc:
         rc, reply = svc.client("swap", "{}")
         assert reply["ok"], reply
         svc.wait_for(lambda s: s["stage"] == "transport", 240, "transport")
