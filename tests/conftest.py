@@ -25,13 +25,20 @@ def _structlog_restored():
 
 
 @pytest.fixture(autouse=True, scope="session")
-def _planner_compiled():
+def _planner_compiled(tmp_path_factory):
     """The planning kernels compiled (or loaded from numba's cache) once, before the first
     test: a daemon compiles them before it says ready, and in a fresh checkout that takes
-    tens of seconds, which must not land inside one test's waits."""
+    tens of seconds, which must not land inside one test's waits. The workers of a
+    ``pytest -n`` run take turns (a lock file in the run's shared temporary folder): the
+    first compiles and writes the cache, the others load it. Before, each worker compiled
+    the same kernels at once, some 20 s of CPU each on a fresh checkout."""
+    import fcntl
+
     from oetdm.pipeline.planning import warm_up
 
-    warm_up()
+    with open(tmp_path_factory.getbasetemp().parent / "oetdm-planner-warm-up.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        warm_up()
 
 
 # How long the interpreter may take to exit once the session is over, s.

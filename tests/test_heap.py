@@ -44,6 +44,7 @@ def test_startup_objects_are_frozen_and_later_garbage_is_still_collected():
         pass
 
     try:
+        gc.collect()  # what an earlier test left for the collector (a numba compile leaves much) is not alive
         alive = len(gc.get_objects())
         assert freeze_startup_objects() >= alive * 0.9
         assert len(gc.get_objects()) < alive * 0.1  # the collector no longer walks them
