@@ -21,7 +21,6 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 from scipy.optimize import linear_sum_assignment
-from sklearn.cluster import KMeans
 
 DEFAULT_CAPACITY = 8
 
@@ -79,6 +78,8 @@ def cluster_targets(targets: np.ndarray, capacity: int, area_size: tuple[float, 
 def _kmeans_split(pts: np.ndarray, idx: np.ndarray, k: int, seed: int) -> list[np.ndarray]:
     if k <= 1 or len(idx) <= 1:
         return [idx]
+    from sklearn.cluster import KMeans  # here, not at import: scikit-learn takes about 1 s to load
+
     labels = KMeans(n_clusters=k, n_init=3, random_state=seed).fit_predict(pts[idx])
     groups = [idx[labels == c] for c in range(k)]
     groups = [g for g in groups if len(g)]
