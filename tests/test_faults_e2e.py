@@ -463,9 +463,20 @@ def test_a_camera_unplugged_for_long_while_idle_leaves_the_daemon_serving(tmp_pa
             time.sleep(0.1)
         assert bus.counters.frames >= 2, "no previews while idle"
         camera = svc.service.rig.twins["camera"]
+
+        def failed_snaps() -> int:
+            counters = svc.service.rig.health()["camera"].counters
+            return sum(counters.get(k, 0) for k in ("disconnects", "timeouts", "errors"))
+
+        before = failed_snaps()
         camera.faults.inject("unplug")
         try:
-            time.sleep(6.0)  # thirty preview periods: before, five of them failed the task
+            # thirty previews that found no camera (counted, not timed): before, five of
+            # them failed the task
+            t_end = time.monotonic() + 120  # a hang guard
+            while failed_snaps() < before + 30 and time.monotonic() < t_end:
+                time.sleep(0.1)
+            assert failed_snaps() >= before + 30, "the previews stopped trying the camera"
             preview = svc.service.supervisor.tasks()["preview"]
             assert preview.failures == 0 and preview.starts == 1, preview
             assert svc.thread.is_alive() and svc.error is None
