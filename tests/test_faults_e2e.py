@@ -205,6 +205,17 @@ def _wait_state(port: int, rig: str, predicate, timeout_s: float, what: str) -> 
     raise AssertionError(f"timed out waiting for {what}; last {last}")
 
 
+def _wait_file_grows(path: Path, timeout_s: float) -> None:
+    """Wait until ``path`` is larger than it is now (a writer in another process flushed)."""
+    size = path.stat().st_size if path.exists() else 0
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if path.exists() and path.stat().st_size > size:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"{path.name} did not grow within {timeout_s:.0f} s")
+
+
 def test_the_daemon_sigkilled_mid_run_leaves_a_readable_recording_and_an_interrupted_run(tmp_path):
     """The first daemon is ``oetdm run --sim --lockstep`` (the run on simulated time), the
     one started after it on the same files the real-time ``oetdm run --sim``."""
@@ -217,14 +228,14 @@ def test_the_daemon_sigkilled_mid_run_leaves_a_readable_recording_and_an_interru
         assert rc == 0 and reply["ok"], reply
         run_id = reply["run_id"]
         _wait_state(port, rig, lambda s: s.get("state") == "running", 240, "the moves")
-        time.sleep(1.5)  # at least one flush of the recording while the traps move
+        path = tmp_path / f"run_{run_id}.rrd"
+        _wait_file_grows(path, 60)  # at least one flush of the recording while the traps move
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
         assert proc.returncode == -signal.SIGKILL
     finally:
         _kill(proc)
 
-    path = tmp_path / f"run_{run_id}.rrd"
     summary = read_recording(path)
     print(f"\nSIGKILLed recording: complete={summary.complete}, rows {summary.rows}")
     assert summary.properties  # the run's metadata made it
