@@ -156,6 +156,16 @@ class ServiceThread:
     def state(self) -> dict:
         return self.service.machine.snapshot.to_json()
 
+    def wait_service_time(self, seconds: float, timeout_s: float = 120.0) -> None:
+        """Wait until the service's own clock has moved on by ``seconds`` (simulated time
+        on the lockstep rig: the same span at any load); ``timeout_s`` of wall time is a
+        hang guard."""
+        until = self.service.now() + seconds
+        t_end = time.monotonic() + timeout_s
+        while self.service.now() < until:
+            assert time.monotonic() < t_end, f"the service's clock did not move on by {seconds} s"
+            time.sleep(0.02)
+
     def wait_for(self, predicate, timeout_s: float, what: str) -> dict:
         t_end = time.monotonic() + timeout_s
         while time.monotonic() < t_end:

@@ -40,7 +40,7 @@ def test_swap_pause_resume_hostile_payloads_and_a_camera_fault(tmp_path):
         rc, reply = svc.client("swap", "{}")
         assert rc == 0 and reply["ok"], reply
         svc.wait_for(lambda s: s["stage"] == "transport", 120, "transport")
-        time.sleep(2.0)
+        svc.wait_service_time(2.0)  # two (simulated) seconds into transport
         rc, reply = svc.client("swap", "{}")  # busy: refused, the run goes on
         assert not reply["ok"] and "swap" in reply["error"]
 
@@ -52,7 +52,7 @@ def test_swap_pause_resume_hostile_payloads_and_a_camera_fault(tmp_path):
         assert reply["ok"], reply
         sched = svc.service.run.scheduler
         frozen = sched.run_time_s
-        time.sleep(1.5)
+        svc.wait_service_time(3.0)  # paused for three seconds of the rig's time
         assert svc.state()["state"] == "paused"
         assert sched.run_time_s == frozen  # every trap stayed where it was
         rc, reply = svc.client("resume")
@@ -68,7 +68,7 @@ def test_swap_pause_resume_hostile_payloads_and_a_camera_fault(tmp_path):
             lambda s: s["state"] == "holding" and "camera" in json.dumps(s["last_fault"]), 60, "a hold for the camera"
         )
         frozen = sched.run_time_s
-        time.sleep(1.0)
+        svc.wait_service_time(2.0)  # held for two seconds of the rig's time
         assert sched.run_time_s == frozen
         assert svc.state()["state"] == "holding"
         camera.faults.clear()
