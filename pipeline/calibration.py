@@ -382,8 +382,10 @@ def pair_dots(
     p: CalibrationParams = CalibrationParams(),
 ) -> tuple[np.ndarray, np.ndarray]:
     """Camera centroids and their DMD coordinates from raw frames of the sequence."""
-    all_diff = all_dots.astype(np.float32) - dark.astype(np.float32)
-    diffs = {k: v.astype(np.float32) - dark.astype(np.float32) for k, v in frames.items()}
+    dark32 = dark.astype(np.float32)
+    # one pass per frame, with no float copy of it (the same float32 values)
+    all_diff = np.subtract(all_dots, dark32, dtype=np.float32)
+    diffs = {k: np.subtract(v, dark32, dtype=np.float32) for k, v in frames.items()}
     cents = detect_dots(all_diff, p.dots)
     row, col, ok = decode_dots(cents, diffs, all_diff, p.dots)
     xs, ys = dot_grid(dmd_shape, p.pattern)
