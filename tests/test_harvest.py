@@ -29,8 +29,10 @@ TINY = StudySettings(
     environments=1,
     min_targets=6,
     max_targets=6,
-    plan_time_limit_s=1.0,
-    cvrp_time_limit_s=0.1,
+    # guards only (the work budgets bound both): generous, so a busy machine cannot fire
+    # them (at 1 s and 0.1 s the pooled run's journeys differed at load 20)
+    plan_time_limit_s=60.0,
+    cvrp_time_limit_s=30.0,
 )
 
 
