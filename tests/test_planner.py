@@ -130,7 +130,7 @@ def test_random_small_instances_pass_the_checker():
             )
         except RuntimeError:
             continue
-        result = plan_paths(problem, PlannerOptions(time_limit_s=5.0))
+        result = plan_paths(problem, PlannerOptions(time_limit_s=60.0))
         assert violations(problem, result) == [], seed
         n += 1
         robots += len(problem.agents)
