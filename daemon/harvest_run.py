@@ -6,6 +6,15 @@ round's depot (:mod:`pipeline.harvest_rounds`), planned, checked and executed ex
 as a swap's stages are (collect, transport, release), closed loop included. Between
 rounds the rig looks again: robots are caught where they stand and targets that drifted
 are followed.
+
+With ``capacity`` above 1 a robot collects several targets in one *trip* (its chamber
+holds them): the CVRP's vehicle has ``robots × capacity`` room, :func:`next_trip` hands
+each robot up to ``capacity`` targets of one CVRP trip in the route's order, and the trip
+runs as one collect stage per pick (a robot with cargo collects its next target with the
+others riding in its chamber; a robot with no pick at that stage stands still), the rig
+looking again after each, then one transport of every robot to its own release point
+near the depot, and one release of everything each carries. The cargo watch covers
+every carried target, in the trip's collects as in its transport.
 """
 
 from __future__ import annotations
@@ -16,10 +25,11 @@ from functools import partial
 
 import structlog
 from oetdm.daemon.engine import RunEngine
-from oetdm.daemon.run_log import NotDelivered, Planned, Replanned, RoundsDone, Scored, Skipped
-from oetdm.daemon.stages import Stages, _match_robots, _match_robots_px
+from oetdm.daemon.run_log import NotDelivered, Planned, Replanned, RoundsDone, Scored, Skipped, TripPlanned
+from oetdm.daemon.stages import Stages, _match_robots, _match_robots_px, _unclaimed
 from oetdm.daemon.state import State
 from oetdm.pipeline.harvest_rounds import (
+    CargoTrip,
     HarvestItem,
     assign_round,
     depot_slots,
@@ -27,6 +37,8 @@ from oetdm.pipeline.harvest_rounds import (
     follow_targets,
     harvest_order,
     next_round,
+    next_trip,
+    place_drops,
     targets_near,
 )
 from oetdm.pipeline.mission import MissionError, NoRunIn, SwapTask
@@ -41,7 +53,8 @@ class HarvestRun:
     ``depots_um``: sample-frame points (µm); ``target_ids``: the ids of the targets to
     bring (as the run's own detection numbers them), or ``near_um``: points (µm) whose
     nearest targets, within ``pick_within_um``, to bring; neither: every target a robot
-    can reach. Each round's stages run on :class:`~oetdm.daemon.stages.Stages`, as a swap's do."""
+    can reach. ``capacity``: targets one robot collects per trip (1: one per round). Each
+    round's stages run on :class:`~oetdm.daemon.stages.Stages`, as a swap's do."""
 
     retries = 2  # times a target that did not arrive is collected again
     pick_within_um = 25.0  # how far from a ``near`` point its target may have drifted
@@ -52,7 +65,12 @@ class HarvestRun:
         depots_um: list[tuple[float, float]],
         target_ids: list[int] | None = None,
         near_um: list[tuple[float, float]] | None = None,
+        capacity: int = 1,
     ):
+        if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
+            raise ValueError(
+                f"harvest: capacity must be a whole number of targets per robot, at least 1; got {capacity!r}"
+            )
         if not depots_um:
             raise ValueError("harvest: at least one depot is needed")
         if target_ids is not None and near_um is not None:
@@ -66,6 +84,7 @@ class HarvestRun:
         self.near_um = None if near_um is None else [(float(x), float(y)) for x, y in near_um]
         self._robot_ids: list[int] = []  # the robots of the harvest, by id (set as it starts)
         self._unreachable: list[int] = []  # wanted targets left because no robot could reach them
+        self.capacity = capacity
 
     async def work(self) -> None:
         """The harvest's steps: calibrate (unless given) and look, the rounds, look again
@@ -126,7 +145,9 @@ class HarvestRun:
         todo = [i for i in wanted if i in reachable and i not in at_depot]
         t0 = time.perf_counter()
         order_items = await self.engine.compute(
-            lambda: harvest_order([targets[i] for i in todo], self.depots, len(poses), (x1 - x0, y1 - y0)),
+            lambda: harvest_order(
+                [targets[i] for i in todo], self.depots, len(poses), (x1 - x0, y1 - y0), capacity=self.capacity
+            ),
             self.engine.settings.charge_plan_s,
         )
         self.engine.log.add(Planned(round(time.perf_counter() - t0, 3)))
@@ -135,6 +156,9 @@ class HarvestRun:
         self._robot_ids = sorted(poses)
         delivered: list[SwapTask] = []
         self.engine.machine.update_progress("harvest planned", targets=len(queue), delivered=0, skipped=len(skipped))
+        if self.capacity > 1:
+            await self._trips(queue, poses, targets, occ, robots_px)
+            return
         n = 0
         tries: dict[int, int] = {}
         while queue:
@@ -288,6 +312,322 @@ class HarvestRun:
                 drops[t.target] = best
                 taken.append(best)
         return [SwapTask(t.robot, t.target, t.pick, drops[t.target]) for t in pairs]
+
+    # ------------------------------------------------------------ trips of several targets
+    async def _trips(
+        self,
+        queue: list[HarvestItem],
+        poses: dict[int, tuple[float, float, float]],
+        targets: dict[int, tuple[float, float]],
+        occ: OccupancyGrid,
+        robots_px,
+    ) -> None:
+        """Plan and run trips (``capacity`` > 1) until every wanted target is delivered or
+        given up: each robot collects up to ``capacity`` targets, one collect stage per
+        pick, then all carry theirs to their own release points and release them."""
+        delivered: list[SwapTask] = []
+        tries: dict[int, int] = {}
+        n = 0
+        while queue:
+            self.engine.check_abort("harvest, between trips")
+            self._planning(f"trip {n + 1}")
+            trips = self._drops_for(
+                next_trip(queue, {k: p[:2] for k, p in poses.items()}, targets, self.capacity, self._apart),
+                poses,
+                targets,
+                occ,
+            )
+            n += 1
+            self.engine.log.extend(TripPlanned(n, t.robot, t.targets, t.drop or t.picks[-1], t.depot) for t in trips)
+            log.info("harvest trip planned", trip=n, trips={t.robot: list(t.targets) for t in trips})
+            in_trip = {i for t in trips for i in t.targets}
+            queue = [it for it in queue if it.target not in in_trip]
+            carried, poses, robots_px, missed = await self._collect_trip(trips, poses, targets, occ, robots_px, n == 1)
+            trips = [t for t in trips if carried.get(t.robot)]
+            if trips:
+                trips, poses, robots_px, lost = await self._carry_trip(trips, carried, poses, targets, occ, robots_px)
+                missed += lost
+                delivered += [
+                    SwapTask(t.robot, i, t.picks[t.targets.index(i)], t.drop)
+                    for t in trips
+                    if t.drop is not None
+                    for i in carried[t.robot]
+                    if i not in {m for m, _ in lost}
+                ]
+            queue = self._again(missed, tries) + queue
+            self.engine.machine.update_progress("trip done", trip=n, delivered=len(delivered), left=len(queue))
+            log.info("harvest trip done", trip=n, delivered=len(delivered), left=len(queue))
+        self.stages.tasks = delivered
+        self.stages.cargo, self.stages.collect_only, self.stages.holding = None, False, frozenset()
+        self.engine.log.add(RoundsDone(n))
+
+    def _planning(self, why: str) -> None:
+        """Into ``planning`` after a stage ran (the state machine's way from one stage's
+        barrier to the next plan)."""
+        if self.engine.machine.state is State.RUNNING:
+            self.engine.machine.transition(State.PLANNING, why)
+
+    @property
+    def _apart(self) -> float:
+        """How far apart (µm) targets robots sit on at once must be: two robots and a gap."""
+        return 2 * self.settings.robot_shape.outer_radius + 30.0
+
+    def _drops_for(
+        self,
+        trips: list[CargoTrip],
+        poses: dict[int, tuple[float, float, float]],
+        targets: dict[int, tuple[float, float]],
+        occ: OccupancyGrid,
+        refused: list[tuple[float, float]] | tuple[tuple[float, float], ...] = (),
+    ) -> list[CargoTrip]:
+        """Each trip's own release point near its depot (all of one trip's depot), clear of
+        the targets there and of the robots with no trip (not near a ``refused`` point)."""
+        if not trips:
+            return []
+        s = self.settings
+        radius = s.robot_shape.outer_radius
+        keep = radius + s.target_radius_um + 60.0  # beyond a released robot's reach of attraction
+        going = {t.robot for t in trips}
+        in_trip = {i for t in trips for i in t.targets}
+        clear = (
+            [(x, y, keep) for i, (x, y) in targets.items() if i not in in_trip]
+            + [(x, y, self._apart) for k, (x, y, _) in poses.items() if k not in going]
+            + [(x, y, radius) for x, y in refused]
+        )
+        depot = self.depots[trips[0].depot]
+        slots = depot_slots(depot, len(trips), clear, occ, self.stages.working_area, radius, self._apart)
+        return place_drops(trips, slots)
+
+    async def _collect_trip(
+        self,
+        trips: list[CargoTrip],
+        poses: dict[int, tuple[float, float, float]],
+        targets: dict[int, tuple[float, float]],
+        occ: OccupancyGrid,
+        robots_px,
+        first: bool,
+    ):
+        """The trip's collect stages: in stage k every robot with a k-th pick collects it
+        (what it collected before rides in its chamber), the robots with cargo and no k-th
+        pick hold still with it, the others stand by. After each the rig looks again: a
+        target seen left beside its pick was not taken in. Returns ``(carried, poses,
+        robots_px, missed)``: robot -> targets in its chamber, in collect order; the
+        targets not collected with where they lie."""
+        carried: dict[int, list[int]] = {t.robot: [] for t in trips}
+        missed: list[tuple[int, tuple[float, float] | None]] = []
+        for k in range(max((len(t.targets) for t in trips), default=0)):
+            self.engine.check_abort("harvest, collecting")
+            self._planning(f"collect {k + 1} of the trip")
+            fresh = {t.robot: t for t in trips if k < len(t.targets)}
+            holders = frozenset(r for r, ts in carried.items() if ts and r not in fresh)
+            tasks = [SwapTask(r, t.targets[k], targets[t.targets[k]], t.drop or t.picks[-1]) for r, t in fresh.items()]
+            tasks += [SwapTask(r, carried[r][-1], poses[r][:2], poses[r][:2]) for r in sorted(holders)]
+            planned = await self._plan_trip_stage(tasks, carried, holders, poses, targets, occ, "collect")
+            if planned is None:  # no robot could collect its k-th target: each was given up (skipped)
+                continue
+            self.engine.log.add(Planned(planned[1], {t.target: t.pick for t in self.stages.tasks if t.robot in fresh}))
+            await self.stages.execute(
+                planned[0], [poses[r] for r in sorted(poses)], robots_px, look_first=first and k == 0
+            )
+            self.engine.check_abort("harvest")
+            poses, seen, robots_px = await self._look()
+            still = {t.robot: t for t in self.stages.tasks if t.robot in fresh}  # a recovery may give one up
+            behind = self._left_behind(still, carried, poses, targets, seen)
+            for r, t in still.items():
+                if t.target in behind:
+                    missed.append((t.target, behind[t.target]))
+                else:
+                    carried[r].append(t.target)
+            log.info("harvest trip: collected", stage=k + 1, carried={r: list(ts) for r, ts in carried.items()})
+        return carried, poses, robots_px, missed
+
+    def _left_behind(
+        self,
+        fresh: dict[int, SwapTask],
+        carried: dict[int, list[int]],
+        poses: dict[int, tuple[float, float, float]],
+        targets: dict[int, tuple[float, float]],
+        seen: list[tuple[float, float]],
+    ) -> dict[int, tuple[float, float]]:
+        """After a collect: the fresh picks seen in the open near where they lay (pushed
+        aside, not taken in), target -> where; the targets waiting are followed meanwhile
+        (``targets`` updated). A sphere inside a chamber is not in the open; a fresh pick
+        seen nowhere in the open is in its robot's chamber (or hidden by its cargo)."""
+        s = self.settings
+        chamber = s.robot_shape.chamber_radius + s.target_radius_um
+        aboard = {i for ts in carried.values() for i in ts}
+        open_seen = [p for p in seen if all(math.dist(p, q[:2]) > chamber for q in poses.values())]
+        known = {i: p for i, p in targets.items() if i not in aboard}
+        known.update({t.target: t.pick for t in fresh.values()})
+        followed, matched = follow_targets(known, open_seen)
+        behind: dict[int, tuple[float, float]] = {}
+        pick = {t.target: t.pick for t in fresh.values()}
+        for i, p in followed.items():
+            if i in pick:
+                if i in matched and math.dist(p, pick[i]) <= 2 * s.robot_shape.outer_radius:
+                    behind[i] = p
+                    targets[i] = p
+            else:
+                targets[i] = p
+        return behind
+
+    async def _carry_trip(
+        self,
+        trips: list[CargoTrip],
+        carried: dict[int, list[int]],
+        poses: dict[int, tuple[float, float, float]],
+        targets: dict[int, tuple[float, float]],
+        occ: OccupancyGrid,
+        robots_px,
+    ):
+        """Transport every robot with cargo to its release point and release all it
+        carries, then look: each target seen at its release point (trip-mates released
+        together may lie on one another) is delivered; one seen on the way was lost, and
+        is collected again in a later trip. Returns ``(trips, poses, robots_px, lost)``,
+        the trips with the release points they used, and ``lost``: (target, where)."""
+        self.engine.check_abort("harvest, before transport")
+        self._planning("the trip's transport")
+        refused: list[tuple[float, float]] = []
+        while True:
+            tasks = [SwapTask(t.robot, carried[t.robot][-1], poses[t.robot][:2], t.drop) for t in trips]
+            try:
+                planned = await self._plan_trip_stage(tasks, carried, frozenset(), poses, targets, occ, "transport")
+                break
+            except NoRunIn as exc:
+                if len(refused) >= 2 * len(trips):  # two sets of release points refused
+                    raise
+                log.warning("harvest: release points refused, choosing others", error=str(exc))
+                refused += [t.drop for t in trips if t.drop is not None]
+                trips = self._drops_for(trips, poses, targets, occ, refused)
+        if planned is None:
+            raise MissionError("harvest: no robot could carry its cargo to the depot")
+        self.engine.log.add(Planned(planned[1]))
+        await self.stages.execute(planned[0], [poses[r] for r in sorted(poses)], robots_px, look_first=False)
+        self.engine.check_abort("harvest")
+        poses, seen, robots_px = await self._look()
+        return trips, poses, robots_px, self._lost_on_the_way(trips, carried, targets, seen)
+
+    def _lost_on_the_way(
+        self,
+        trips: list[CargoTrip],
+        carried: dict[int, list[int]],
+        targets: dict[int, tuple[float, float]],
+        seen: list[tuple[float, float]],
+    ) -> list[tuple[int, tuple[float, float] | None]]:
+        """After a trip's release: the carried targets that did not arrive, with where each
+        was seen (on its robot's way, or None: nowhere), the last collected first. A
+        release point shows fewer spheres than were carried when trip-mates lie on one
+        another: a target is counted lost only when a sphere no one else claims is seen
+        on its way; the rest are at the drop. ``targets`` is updated."""
+        within = self.settings.delivered_within_um
+        aboard = {i for ts in carried.values() for i in ts}
+        waiting = {i: p for i, p in targets.items() if i not in aboard}
+        followed, matched = follow_targets(waiting, seen)
+        targets.update(followed)
+        free = _unclaimed(seen, [followed[i] for i in matched], within_um=1.0)
+        lost: list[tuple[int, tuple[float, float] | None]] = []
+        for t in trips:
+            assert t.drop is not None  # _drops_for gave every trip one
+            drop = t.drop
+            at_drop = [p for p in free if math.dist(p, drop) <= within]
+            free = [p for p in free if p not in at_drop]
+            cargo = carried[t.robot]
+            for i in cargo:
+                targets[i] = drop
+            for i in reversed(cargo[len(at_drop) :] if at_drop else cargo):
+                where = find_on_the_way(t.picks[0], drop, free)
+                if where is None and at_drop:
+                    break  # nothing left on the way: the rest lie under their trip-mates at the drop
+                lost.append((i, where))
+                if where is not None:
+                    free.remove(where)
+                    targets[i] = where
+        return lost
+
+    async def _plan_trip_stage(
+        self,
+        tasks: list[SwapTask],
+        carried: dict[int, list[int]],
+        holders: frozenset[int],
+        poses: dict[int, tuple[float, float, float]],
+        targets: dict[int, tuple[float, float]],
+        occ: OccupancyGrid,
+        stage: str,
+    ):
+        """Set the stages' books for one step of a trip and plan it: ``(stages, seconds)``,
+        or None when every robot with something to collect was refused a path (each such
+        target is booked skipped and waits). A ``MissionError`` naming no such robot goes up."""
+        s = self.settings
+        aboard = {i for ts in carried.values() for i in ts}
+        while True:
+            moving = {t.target for t in tasks}
+            self.stages.tasks = tasks
+            self.stages.cargo = {r: tuple(ts) for r, ts in carried.items() if ts}
+            self.stages.collect_only = stage == "collect"
+            self.stages.holding = holders
+            self.stages.others = [
+                (x, y, s.target_radius_um) for i, (x, y) in targets.items() if i not in aboard and i not in moving
+            ]
+            t0 = time.perf_counter()
+            try:
+                stages = await self.engine.compute(
+                    partial(self.stages.plan_from, poses, occ, stage), self.engine.settings.charge_plan_s
+                )
+                return stages, round(time.perf_counter() - t0, 3)
+            except NoRunIn:
+                raise
+            except MissionError as exc:
+                stuck = [t for t in tasks if t.robot in exc.robots and t.robot not in holders]
+                if stage != "collect" or not stuck:
+                    raise
+                for t in stuck:
+                    self.engine.log.add(
+                        Skipped({"target": t.target, "robot": t.robot, "why": f"no path to collect it: {exc}"})
+                    )
+                    self._unreachable.append(t.target)
+                tasks = [t for t in tasks if t not in stuck]
+                if all(t.robot in holders for t in tasks):
+                    return None
+
+    def _again(self, missed: list[tuple[int, tuple[float, float] | None]], tries: dict[int, int]) -> list[HarvestItem]:
+        """The targets of a trip that were not collected or did not arrive, to collect again
+        in the next trip; one tried more than ``retries`` times, or seen nowhere, is booked
+        not delivered."""
+        again: list[HarvestItem] = []
+        depot_of = {
+            t["targets"][j]: t["depot"] for t in self.engine.log.so_far().trips for j in range(len(t["targets"]))
+        }
+        for target, where in missed:
+            tries[target] = tries.get(target, 0) + 1
+            if where is None or tries[target] > self.retries:
+                self.engine.log.add(
+                    NotDelivered(
+                        {
+                            "target": target,
+                            "robot": None,
+                            "goal": None,
+                            "seen_at": [round(v, 1) for v in where] if where is not None else None,
+                            "error_um": None,
+                            "why": (
+                                f"not collected or delivered in {tries[target]} trips"
+                                if where is not None
+                                else "lost from view: not seen on its way to the depot"
+                            ),
+                        },
+                        counted=True,
+                    )
+                )
+                continue
+            again.append(HarvestItem(target, depot_of[target], trip=-tries[target]))
+            self.engine.log.add(
+                Replanned(
+                    {
+                        "why": f"target {target} was not delivered; collecting it again",
+                        "at": [round(v, 1) for v in where],
+                    }
+                )
+            )
+        return again
 
     async def _look(self):
         """After a round: robots caught where they stand, and the targets as seen now."""

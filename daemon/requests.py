@@ -29,6 +29,8 @@ MAX_JSON_DEPTH = 16
 MAX_SEED = 2**32 - 1
 MAX_TARGET_ID = 2**31 - 1
 MAX_REASON_CHARS = 200
+#: the most targets one robot's chamber holds (DESIGN §3: Q = 8 microspheres)
+MAX_CAPACITY = 8
 
 
 class RequestError(ValueError):
@@ -108,6 +110,8 @@ class HarvestRequest(Request):
     targets: tuple[int, ...] | None = None
     near: tuple[tuple[float, float], ...] | None = None
     speed_um_s: float | None = None
+    #: targets one robot collects per trip (1-8); None: the rig config's ``[harvest] capacity``
+    capacity: int | None = None
 
 
 @dataclass(frozen=True)
@@ -276,6 +280,16 @@ def _payload_models(limits: Limits, keys: Mapping[str, ConfigKey]) -> dict[str, 
                 ),
             ),
             speed_um_s=(float | None, speed()),
+            capacity=(
+                int | None,
+                Field(
+                    None,
+                    ge=1,
+                    le=MAX_CAPACITY,
+                    description="targets one robot collects in a trip, carried to the depot together "
+                    "(default: the rig config's [harvest] capacity)",
+                ),
+            ),
         ),
         "detect": plain("detect", "Detect robots, targets and debris in the current frame."),
         "calibrate": plain("calibrate", "Calibrate the camera to projector mapping."),
@@ -427,6 +441,7 @@ def _request(verb: str, values: Mapping[str, Any]) -> Request:
             targets=None if targets is None else tuple(targets),
             near=_points(values["near"]),
             speed_um_s=values["speed_um_s"],
+            capacity=values["capacity"],
         )
     if verb == "config":
         return ConfigRequest(set=values["set"].model_dump(exclude_none=True))

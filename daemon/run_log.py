@@ -96,6 +96,19 @@ class NotDelivered:
 
 
 @dataclass(frozen=True)
+class TripPlanned:
+    """A harvest trip of several targets (capacity > 1): robot ``robot`` collects
+    ``targets`` in this order and releases them together at ``drop`` (µm) near depot
+    ``depot``; ``trip`` counts the run's trips from 1."""
+
+    trip: int
+    robot: int
+    targets: tuple[int, ...]
+    drop: Point
+    depot: int
+
+
+@dataclass(frozen=True)
 class RoundsDone:
     """A harvest ran ``rounds`` rounds."""
 
@@ -135,6 +148,7 @@ Record: TypeAlias = (
     | Skipped
     | GivenUp
     | NotDelivered
+    | TripPlanned
     | RoundsDone
     | ClosingLook
     | Scored
@@ -186,6 +200,8 @@ class RunReport:
     given_up: list[SwapTask] = field(default_factory=list)  # tasks taken out mid-run (in ``skipped`` too)
     undelivered: list[int] = field(default_factory=list)  # targets lost on the way, given up
     rounds: int = 0
+    #: a harvest's trips of several targets: {"trip", "robot", "targets" (in collect order), "drop", "depot"}
+    trips: list[dict] = field(default_factory=list)
     recollects: list[dict] = field(default_factory=list)  # a carried target lost and collected again
     #: each target not delivered: {"target", "robot", "goal", "seen_at" (µm or None), "error_um", "why"}
     undelivered_detail: list[dict] = field(default_factory=list)
@@ -218,6 +234,7 @@ def build_report(
     undelivered: list[int] = []
     detail: list[dict] = []
     rounds = 0
+    trips: list[dict] = []
     for r in log.records:
         match r:
             case Calibrated(rms_px=rms):
@@ -245,6 +262,10 @@ def build_report(
                 target = d.get("target")
                 if counted and isinstance(target, int):
                     undelivered.append(target)
+            case TripPlanned(trip=n, robot=k, targets=ts, drop=drop, depot=depot):
+                trips.append(
+                    {"trip": n, "robot": k, "targets": list(ts), "drop": [round(v, 1) for v in drop], "depot": depot}
+                )
             case RoundsDone(rounds=n):
                 rounds = n
             case ClosingLook(detected_final=final):
@@ -271,6 +292,7 @@ def build_report(
         given_up=given_up,
         undelivered=undelivered,
         rounds=rounds,
+        trips=trips,
         recollects=recollects,
         undelivered_detail=detail,
         aborted=aborted,

@@ -353,6 +353,7 @@ class RigService:
             list(req.depots),
             None if req.targets is None else list(req.targets),
             near_um=None if req.near is None else list(req.near),
+            capacity=self.config.harvest.capacity if req.capacity is None else req.capacity,
         )
         self._start(self._execute, run, harvest, "harvest")
         return {"started": "harvest", "run_id": run.run_id}
@@ -414,6 +415,7 @@ class RigService:
                     "error": report.error,
                     "durations_s": report.durations_s,
                     "rounds": report.rounds,
+                    "trips": report.trips,
                     "delivered": len(report.detected_final),
                     "skipped": report.skipped,
                     "undelivered": report.undelivered_detail,

@@ -13,7 +13,7 @@ the run log, where the stages book what they did (:mod:`oetdm.daemon.run_log`).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from functools import partial
 
@@ -34,6 +34,7 @@ from oetdm.pipeline.mission import (
     SwapTask,
     blocked_with_targets,
     clear_step,
+    plan_collect,
     plan_move_aside,
     plan_swap,
     reachable_targets,
@@ -76,6 +77,14 @@ class Stages:
         # the retry limits' own counts (the report's lists only record what happened)
         self._refound: dict[int, int] = {}  # robot -> times caught again after it was lost
         self._recollected: dict[int, int] = {}  # target -> times collected again after it slipped out
+        #: trips of several targets (a harvest with capacity > 1), None otherwise: robot id ->
+        #: the targets already in its chamber as the stage starts (collected earlier in the
+        #: trip); the cargo watch and the chamber checks cover them as well as the task's own
+        self.cargo: dict[int, tuple[int, ...]] | None = None
+        #: a trip's collect stages: a collect is planned on its own (no transport after it),
+        #: the robots in ``holding`` standing still with their cargo
+        self.collect_only = False
+        self.holding: frozenset[int] = frozenset()
 
     @property
     def working_area(self) -> tuple[float, float, float, float]:
@@ -127,18 +136,33 @@ class Stages:
                 occ.resolution_um,
                 occ.origin_um,
             )
-        stages = plan_swap(
-            {k: p for k, p in robots.items() if k in busy},
-            self.tasks,
-            self.others,
-            occ,
-            self.working_area,
-            s.robot_shape.outer_radius,
-            s.target_radius_um,
-            self.mission,
-            from_stage=stage,
-            carrying=carrying,
-        )
+        if self.collect_only and stage == "collect":  # one collect stage of a trip
+            stages = [
+                plan_collect(
+                    {k: p for k, p in robots.items() if k in busy},
+                    self.tasks,
+                    self.others,
+                    occ,
+                    self.working_area,
+                    s.robot_shape.outer_radius,
+                    s.target_radius_um,
+                    self.mission,
+                    carrying=frozenset(carrying) | (self.holding & busy),
+                )
+            ]
+        else:
+            stages = plan_swap(
+                {k: p for k, p in robots.items() if k in busy},
+                self.tasks,
+                self.others,
+                occ,
+                self.working_area,
+                s.robot_shape.outer_radius,
+                s.target_radius_um,
+                self.mission,
+                from_stage=stage,
+                carrying=carrying,
+            )
         for st in stages:
             for k, (x, y, th) in idle.items():
                 st.tracks[k] = PoseTrack(np.array([[0.0, x, y, th]]))
@@ -751,17 +775,30 @@ class Stages:
             out.append(replace(r, x=r.x + float(x1 - x0), y=r.y + float(y1 - y0)))
         return tuple(out)
 
-    def _carrying(self, stage: StagePlan | None) -> dict[int, int]:
-        """Robot id -> the target it carries in ``stage`` (transport only; the chamber is
-        meant to empty in release and to fill in collect)."""
-        return self._to_hold(stage) if stage is not None and stage.name == "transport" else {}
+    def _carrying(self, stage: StagePlan | None) -> dict[int, tuple[int, ...]]:
+        """Robot id -> the targets it carries through ``stage``: in transport, all it
+        holds; in a trip's collect, what it collected earlier in the trip (its chamber
+        is meant to fill in collect and to empty in release)."""
+        if stage is None or not self.settings.watch_cargo:
+            return {}
+        if stage.name == "transport":
+            return self._to_hold(stage)
+        if stage.name == "collect" and self.cargo:
+            return {k: ts for k, ts in self.cargo.items() if ts and k in stage.tracks}
+        return {}
 
-    def _to_hold(self, stage: StagePlan) -> dict[int, int]:
-        """Robot id -> the target its chamber must hold once ``stage`` has ended: every
-        tasked robot of a collect or a transport (a release empties the chamber)."""
+    def _to_hold(self, stage: StagePlan) -> dict[int, tuple[int, ...]]:
+        """Robot id -> the targets its chamber must hold once ``stage`` has ended: every
+        tasked robot's of a collect or a transport, with what it carried in already on a
+        trip of several (a release empties the chamber)."""
         if stage.name not in ("collect", "transport") or not self.settings.watch_cargo:
             return {}
-        return {t.robot: t.target for t in self.tasks if t.robot in stage.tracks}
+        cargo = self.cargo or {}
+        out = {t.robot: tuple(dict.fromkeys((*cargo.get(t.robot, ()), t.target))) for t in self.tasks}
+        for k, ts in cargo.items():  # a robot with cargo and no task of its own still holds it
+            if ts and k not in out:
+                out[k] = ts
+        return {k: ts for k, ts in out.items() if k in stage.tracks}
 
     async def _check_chambers(self, stage: StagePlan, frames: int = 3) -> None:
         """At the end of a collect and of a transport, with every robot standing still,
@@ -790,7 +827,7 @@ class Stages:
             return
         seen = last.get(lost[0], CargoSeen(lost[0], "gone"))
         log.warning(f"a target is not in its robot's chamber at the end of {stage.name}", robots=lost)
-        raise CargoLost(lost[0], carrying[lost[0]], seen.state, self._seen_at(seen))
+        raise CargoLost(lost[0], carrying[lost[0]][-1], seen.state, self._seen_at(seen))
 
     def _seen_at(self, seen: CargoSeen) -> tuple[float, float] | None:
         """Where (sample µm) the first sphere of a chamber verdict was seen, if any."""
@@ -799,7 +836,7 @@ class Stages:
         x, y = self.engine.camera_model.camera_to_sample(np.array(seen.spheres[0]))
         return float(x), float(y)
 
-    def _track_frame(self, frame: np.ndarray, robots_px, carrying: dict[int, int]):
+    def _track_frame(self, frame: np.ndarray, robots_px, carrying: Mapping[int, tuple[int, ...]]):
         """Track the robots, then check the chamber of each carrying robot (off the loop)."""
         result = track_robots(frame, robots_px, TrackingParams())
         params = CargoParams(shape=self.settings.robot_shape, pixel_size_um=self.settings.pixel_size_um)
@@ -808,7 +845,7 @@ class Stages:
         ]
         return result, cargo
 
-    def _watch(self, cargo, carrying: dict[int, int]) -> None:
+    def _watch(self, cargo, carrying: Mapping[int, tuple[int, ...]]) -> None:
         """Book the cargo verdicts; a target not held for a few frames in a row stops the
         stage at its next tick (:class:`CargoLost`), so the run can collect it again."""
         if self.engine.scheduler is None or self.engine.scheduler.paused or self.engine.scheduler.interrupt is not None:
@@ -816,7 +853,7 @@ class Stages:
         for seen in cargo:
             if self._cargo.see(seen):
                 self.engine.scheduler.interrupt = CargoLost(
-                    seen.robot, carrying[seen.robot], seen.state, self._seen_at(seen)
+                    seen.robot, carrying[seen.robot][-1], seen.state, self._seen_at(seen)
                 )
                 self._cargo.reset()
                 return

@@ -1,7 +1,8 @@
 """The rig configuration: a TOML file naming each device and its settings, validated.
 
-Sections ``[rig]``, ``[camera]``, ``[projector]``, ``[stage]``, (optional) ``[field]`` and
-(optional) ``[detection]``; each key of the first five is a field of the driver's settings
+Sections ``[rig]``, ``[camera]``, ``[projector]``, ``[stage]``, (optional) ``[field]``,
+(optional) ``[harvest]`` (how the ``harvest`` verb runs on this rig: :class:`HarvestSettings`)
+and (optional) ``[detection]``; each key of the first five is a field of the driver's settings
 dataclass (:class:`MMCameraSettings`, :class:`ProjectorSettings`, :class:`ProScanSettings`,
 :class:`U2761ASettings`); ``[detection]`` is the detector's section for this rig, as
 ``oetdm detect tune`` writes it (:mod:`oetdm.pipeline.detect_config`). The file's
@@ -169,6 +170,22 @@ class FieldSection(Section):
         return self
 
 
+#: the most targets one robot's chamber holds (DESIGN §3: Q = 8 microspheres)
+MAX_CAPACITY = 8
+
+
+class HarvestSection(Section):
+    """[harvest]: how the ``harvest`` verb runs on this rig unless its request says."""
+
+    capacity: int = Field(
+        default=1,
+        ge=1,
+        le=MAX_CAPACITY,
+        description="targets one robot collects in a trip before it carries them to the depot "
+        "together (1: one target per robot per round)",
+    )
+
+
 class RigFile(Section):
     """An oetdm rig configuration (TOML): the devices and their settings."""
 
@@ -179,6 +196,7 @@ class RigFile(Section):
     projector: ProjectorSection = Field(default_factory=ProjectorSection)
     stage: StageSection = Field(default_factory=StageSection)
     field: FieldSection | None = None
+    harvest: HarvestSection = Field(default_factory=HarvestSection)
     detection: dict[str, Any] | None = Field(
         default=None,
         description="the detector fitted to this rig (`oetdm detect tune` writes it); keys: "
@@ -205,12 +223,21 @@ class RigSettings:
 
 
 @dataclass(frozen=True)
+class HarvestSettings:
+    """``[harvest]``: ``capacity``, the targets one robot collects per trip by default (a
+    request's ``capacity`` overrides it; 1 keeps one target per robot per round)."""
+
+    capacity: int = 1
+
+
+@dataclass(frozen=True)
 class RigConfig:
     rig: RigSettings
     camera: MMCameraSettings
     projector: ProjectorSettings
     stage: ProScanSettings
     field: U2761ASettings | None = None  # None: no [field] section, or enabled = false
+    harvest: HarvestSettings = dataclasses.field(default_factory=HarvestSettings)
     #: the detector's parameters for this rig and how many robots it has (0: not said)
     detection: DetectionSection = dataclasses.field(default_factory=lambda: parse_detection({}))
     source: str = "<config>"
@@ -226,6 +253,7 @@ SECTIONS: dict[str, type] = {
     "projector": ProjectorSettings,
     "stage": ProScanSettings,
     "field": U2761ASettings,
+    "harvest": HarvestSettings,
 }
 
 

@@ -245,6 +245,63 @@ def plan_swap(
             robot_radius_um,
             s,
         )
+    collect, collect_heading = _plan_collect(
+        robots, tasks, clear, moving, occupancy, working_area_um, robot_radius_um, target_radius_um, s, carrying
+    )
+    return [collect] + _plan_transport_release(
+        picks, collect_heading, by_robot, clear, occupancy, working_area_um, robot_radius_um, s
+    )
+
+
+def plan_collect(
+    robots: dict[int, tuple[float, float, float]],
+    tasks: list[SwapTask],
+    other_targets: list[tuple[float, float, float]],
+    occupancy: OccupancyGrid,
+    working_area_um: tuple[float, float, float, float],
+    robot_radius_um: float,
+    target_radius_um: float,
+    settings: MissionSettings | None = None,
+    carrying: frozenset[int] | set[int] = frozenset(),
+) -> StagePlan:
+    """One checked collect stage on its own, for trips of several targets: each robot not
+    in ``carrying`` collects its task's pick by a straight run-in, whatever its chamber
+    already holds (the targets collected before ride in it, as in transport); the robots
+    in ``carrying`` hold still where they stand (their pick), obstacles to the others.
+    ``robots``: id -> (x, y, θ) µm/rad, one task each; ``other_targets``: ``(x, y, r)``
+    µm, targets not moved now, kept clear of."""
+    s = settings or MissionSettings()
+    by_robot = {t.robot: t for t in tasks}
+    if set(by_robot) != set(robots) or len(by_robot) != len(tasks):
+        raise MissionError("collect: every robot needs exactly one task")
+    clear = [(x, y, r + s.target_clearance_um) for x, y, r in other_targets]
+    moving = [
+        (t.pick[0], t.pick[1], target_radius_um + s.target_clearance_um) for t in tasks if t.robot not in carrying
+    ]
+    collect, _ = _plan_collect(
+        robots, tasks, clear, moving, occupancy, working_area_um, robot_radius_um, target_radius_um, s, carrying
+    )
+    return collect
+
+
+def _plan_collect(
+    robots: dict[int, tuple[float, float, float]],
+    tasks: list[SwapTask],
+    clear: list[tuple[float, float, float]],
+    moving: list[tuple[float, float, float]],
+    occupancy: OccupancyGrid,
+    working_area_um: tuple[float, float, float, float],
+    robot_radius_um: float,
+    target_radius_um: float,
+    s: MissionSettings,
+    carrying: frozenset[int] | set[int],
+) -> tuple[StagePlan, dict[int, float]]:
+    """The checked collect stage and each robot's heading at its end: the robots not in
+    ``carrying`` turn, go to their run-in starts and run straight in over their picks;
+    those in ``carrying`` stand still. ``clear``: targets kept clear of, ``moving``: the
+    picks (x, y, r) µm, each an obstacle to every robot but its own."""
+    starts = {k: (p[0], p[1]) for k, p in robots.items()}
+    picks = {t.robot: t.pick for t in tasks}
     held = {k: robots[k] for k in sorted(carrying) if k in robots}
     if len(held) == len(robots):
         raise MissionError("collect: every robot already carries its target")
@@ -284,11 +341,9 @@ def plan_swap(
     for k, (x, y, th) in held.items():
         tracks[k] = PoseTrack(np.array([[0.0, x, y, th]]))
         collect_heading[k] = th
-    collect = StagePlan("collect", dict(sorted(tracks.items())), hold_until_arrival={k: picks[k] for k in collecting})
-
-    return [collect] + _plan_transport_release(
-        picks, collect_heading, by_robot, clear, occupancy, working_area_um, robot_radius_um, s
-    )
+    return StagePlan(
+        "collect", dict(sorted(tracks.items())), hold_until_arrival={k: picks[k] for k in collecting}
+    ), collect_heading
 
 
 def _plan_transport_release(
