@@ -525,18 +525,20 @@ class HarvestRun:
         followed, matched = follow_targets(waiting, seen)
         targets.update(followed)
         free = _unclaimed(seen, [followed[i] for i in matched], within_um=1.0)
+        at_drop: dict[int, list[tuple[float, float]]] = {}
+        for t in trips:  # every release point's spheres first: none is another trip's lost one
+            assert t.drop is not None  # _drops_for gave every trip one
+            at_drop[t.robot] = [p for p in free if math.dist(p, t.drop) <= within]
+            free = [p for p in free if p not in at_drop[t.robot]]
         lost: list[tuple[int, tuple[float, float] | None]] = []
         for t in trips:
-            assert t.drop is not None  # _drops_for gave every trip one
-            drop = t.drop
-            at_drop = [p for p in free if math.dist(p, drop) <= within]
-            free = [p for p in free if p not in at_drop]
-            cargo = carried[t.robot]
+            assert t.drop is not None
+            there, cargo = at_drop[t.robot], carried[t.robot]
             for i in cargo:
-                targets[i] = drop
-            for i in reversed(cargo[len(at_drop) :] if at_drop else cargo):
-                where = find_on_the_way(t.picks[0], drop, free)
-                if where is None and at_drop:
+                targets[i] = t.drop
+            for i in reversed(cargo[len(there) :] if there else cargo):
+                where = find_on_the_way(t.picks[0], t.drop, free)
+                if where is None and there:
                     break  # nothing left on the way: the rest lie under their trip-mates at the drop
                 lost.append((i, where))
                 if where is not None:
