@@ -1,0 +1,181 @@
+"""Trips of several targets on the rig (issue 18, item 3): ``harvest`` with ``capacity``
+Q > 1 lets each robot collect up to Q targets in one trip, one collect stage per pick
+with its cargo riding in its chamber, then carry them all to its release point and
+release them together. On the lockstep simulated rig (simulated time, deterministic for
+a seed): every target delivered in fewer trips than targets, a robot carrying several at
+once (the world's truth), the trips in the report; a bad capacity refused before
+anything starts; the pieces (the collect stage on its own, the cargo books, the count at
+the release points) on their own."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from oetdm.daemon.clock import LoopClock, run_lockstep
+from oetdm.daemon.engine import RunEngine, RunSettings
+from oetdm.daemon.harvest_physics import depot_for
+from oetdm.daemon.harvest_run import HarvestRun
+from oetdm.daemon.requests import HarvestRequest, RequestError, parse_command
+from oetdm.daemon.stages import Stages
+from oetdm.daemon.state import StateMachine
+from oetdm.devices.config import RigConfigError, parse_rig_config
+from oetdm.devices.rig import open_rig, start_lockstep_world
+from oetdm.pipeline.harvest_rounds import CargoTrip
+from oetdm.pipeline.mission import StagePlan, SwapTask, plan_collect
+from oetdm.pipeline.scene import OccupancyGrid
+from oetdm.pipeline.trajectory import PoseTrack
+from oetdm.sim.layout import random_layout
+from oetdm.sim.world import World
+from service_fixtures import ServiceThread
+
+
+def _world(seed: int, robots: int, spheres: int) -> World:
+    """Spheres spread over the field, none against a robot's rim, no debris."""
+    layout = random_layout(seed, n_robots=robots, n_spheres=spheres, debris=0.0, near_robot_fraction=0.0)
+    return World(layout, seed=seed)
+
+
+async def _harvest(seed: int, capacity: int):
+    """One harvest on the lockstep rig (run it with :func:`run_lockstep`)."""
+    world = _world(seed, 2, 5)
+    config = parse_rig_config({"rig": {"name": "trips", "sim": True, "seed": seed, "gl": "none"}}, source="<test>")
+    rig = open_rig(config, world)
+    clock = LoopClock().bind()
+    machine = StateMachine(clock=clock.now)
+    states: list[str] = []
+    machine.add_listener(lambda ev, snap: states.append(f"{snap.state.value}/{snap.stage.value if snap.stage else ''}"))
+    depot = depot_for(world)
+    async with rig:
+        physics = start_lockstep_world(world, rig.world_lock, clock.now)
+        try:
+            engine = RunEngine(rig, machine, RunSettings().for_lockstep(), clock=clock)
+            report = await engine.run(HarvestRun(engine, [depot], capacity=capacity))
+        finally:
+            physics.catch_up()
+            physics.stop()
+    return report, world, states
+
+
+def _most_carried(world: World) -> int:
+    """The most spheres one robot held in its chamber at once (the world's own events)."""
+    load: dict[int, int] = {}
+    most = 0
+    for e in world.events:
+        if e.kind == "captured":
+            load[e.robot] = load.get(e.robot, 0) + 1
+            most = max(most, load[e.robot])
+        elif e.kind in ("released", "slipped"):
+            load[e.robot] = load.get(e.robot, 0) - 1
+    return most
+
+
+@pytest.mark.timeout(300)
+def test_a_harvest_with_capacity_3_delivers_every_target_in_fewer_trips_with_several_in_a_chamber():
+    """Two robots, five spheres, capacity 3 (seed 1): one trip of 2 + 3 targets, each robot
+    collecting in the route's order with the earlier ones in its chamber, both releasing
+    together; every target lies at its robot's release point in the world's truth."""
+    report, world, states = run_lockstep(_harvest, 1, 3)
+    assert report.ok, (report.error, report.undelivered_detail, report.replans)
+    assert len(report.tasks) == 5 and not report.skipped
+    trips = {t["trip"] for t in report.trips}
+    assert len(trips) < len(report.tasks), report.trips
+    assert sorted(i for t in report.trips for i in t["targets"]) == list(range(5))
+    assert max(len(t["targets"]) for t in report.trips) >= 2 and all(len(t["targets"]) <= 3 for t in report.trips)
+    assert report.rounds == len(trips)
+    assert _most_carried(world) >= 2  # a robot held several targets at once
+    final = np.asarray(world.sph_xy, float)
+    for t in report.trips:  # the truth: as many spheres at each release point as its trip carried
+        near = np.hypot(*(final - t["drop"]).T) <= RunSettings().delivered_within_um
+        assert int(near.sum()) == len(t["targets"]), (t, np.sort(np.hypot(*(final - t["drop"]).T))[:4])
+    assert not any(e.kind.startswith("contact") for e in world.events)
+    # one trip: a collect stage per pick of the longest, one transport, one release
+    runs = [s for i, s in enumerate(states) if i == 0 or states[i - 1] != s]
+    assert runs.count("running/transport") == len(trips) and runs.count("running/release") == len(trips)
+    assert runs.count("running/collect") == max(len(t["targets"]) for t in report.trips), runs
+
+
+def test_capacity_is_a_whole_number_of_targets_from_one_to_eight():
+    good = parse_command("harvest", json.dumps({"depots": [[100, 200]], "capacity": 3}))
+    assert good == HarvestRequest(depots=((100.0, 200.0),), capacity=3)
+    assert parse_command("harvest", json.dumps({"depots": [[100, 200]]})).capacity is None  # the rig's default
+    for bad, got in [(0, "got 0"), ("x", "got string 'x'"), (2.5, "got float 2.5"), (9, "got 9"), (True, "boolean")]:
+        with pytest.raises(RequestError, match=rf"capacity: expected an integer in \[1, 8\], {got}"):
+            parse_command("harvest", json.dumps({"depots": [[100, 200]], "capacity": bad}))
+    engine = RunEngine(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
+    for bad in (0, -1, 2.0, "3", True):
+        with pytest.raises(ValueError, match="capacity must be a whole number of targets per robot"):
+            HarvestRun(engine, [(100.0, 100.0)], capacity=bad)  # type: ignore[arg-type]
+    assert HarvestRun(engine, [(100.0, 100.0)]).capacity == 1
+
+
+def test_the_rig_config_gives_the_default_capacity():
+    assert parse_rig_config({"rig": {"sim": True}}).harvest.capacity == 1  # one target per robot per round
+    assert parse_rig_config({"rig": {"sim": True}, "harvest": {"capacity": 4}}).harvest.capacity == 4
+    for bad, why in [(0, r"harvest.capacity = 0 is out of range \[1, 8\]"), ("3", "harvest.capacity")]:
+        with pytest.raises(RigConfigError, match=why):
+            parse_rig_config({"rig": {"sim": True}, "harvest": {"capacity": bad}})
+
+
+def test_a_bad_capacity_is_refused_over_the_bus_and_nothing_starts(tmp_path):
+    with ServiceThread(tmp_path, world=_world(1, 2, 5), calibrated=False, lockstep=True) as svc:
+        for bad in (0, "x"):
+            rc, reply = svc.client("harvest", json.dumps({"depots": [[4000.0, 4500.0]], "capacity": bad}))
+            assert rc != 0 and not reply["ok"] and "capacity: expected an integer in [1, 8]" in reply["error"], reply
+        assert svc.state()["state"] == "idle"
+        assert svc.service.run is None
+    assert not any(e.kind == "captured" for e in svc.service.world.events)
+
+
+def test_a_collect_stage_on_its_own_moves_the_collecting_robots_and_holds_the_carrying_ones():
+    occ = OccupancyGrid(np.zeros((400, 400), bool), 5.0)
+    robots = {0: (400.0, 400.0, 0.0), 1: (1400.0, 400.0, math.pi)}
+    tasks = [SwapTask(0, 7, (900.0, 1200.0), (0.0, 0.0)), SwapTask(1, 8, (1400.0, 400.0), (0.0, 0.0))]
+    stage = plan_collect(robots, tasks, [], occ, (0.0, 0.0, 2000.0, 2000.0), 100.0, 5.0, carrying={1})
+    assert stage.name == "collect" and set(stage.tracks) == {0, 1}
+    assert np.allclose(stage.tracks[0].pose_at(stage.duration_s)[:2], (900.0, 1200.0), atol=1e-6)
+    assert np.allclose(stage.tracks[1].path[:, 1:3], [(1400.0, 400.0)])  # stands still with its cargo
+    assert stage.hold_until_arrival == {0: (900.0, 1200.0)}
+
+
+def test_the_cargo_watch_covers_every_target_in_a_chamber():
+    """On a trip, a robot's chamber must hold what it collected earlier as well as its
+    task's target; one with cargo and no pick this stage is watched too."""
+    engine = RunEngine(rig=None, machine=StateMachine())  # type: ignore[arg-type]
+    stages = Stages(engine, hold_others=True)
+    still = {k: PoseTrack(np.array([[0.0, 0.0, 0.0, 0.0]])) for k in (0, 1, 2)}
+    collect, transport = StagePlan("collect", still), StagePlan("transport", still)
+    stages.tasks = [SwapTask(0, 5, (1.0, 1.0), (9.0, 9.0)), SwapTask(1, 3, (2.0, 2.0), (9.0, 9.0))]
+    assert stages._to_hold(collect) == {0: (5,), 1: (3,)}  # one target each: as before
+    assert stages._carrying(collect) == {}
+    stages.cargo = {0: (2, 4), 2: (6,)}
+    assert stages._to_hold(collect) == {0: (2, 4, 5), 1: (3,), 2: (6,)}
+    assert stages._carrying(collect) == {0: (2, 4), 2: (6,)}  # carried through a collect
+    stages.tasks = [SwapTask(0, 4, (1.0, 1.0), (9.0, 9.0))]
+    stages.cargo = {0: (2, 4)}
+    assert stages._carrying(transport) == {0: (2, 4)} == stages._to_hold(transport)
+    assert stages._to_hold(StagePlan("release", still)) == {}
+
+
+def test_targets_released_together_are_delivered_unless_one_is_seen_on_the_way():
+    """After a trip's release: trip-mates lying on one another at their release point
+    (fewer spheres seen than carried) are delivered; a sphere seen on a robot's way, and
+    no one else's, is that robot's last target, lost and collected again."""
+    engine = RunEngine(rig=None, machine=StateMachine())  # type: ignore[arg-type]
+    run = HarvestRun(engine, [(0.0, 0.0)], capacity=3)
+    trips = [
+        CargoTrip(0, (1, 2, 3), ((2000.0, 0.0), (2000.0, 300.0), (2000.0, 600.0)), 0, (300.0, 0.0)),
+        CargoTrip(1, (4, 5), ((0.0, 2000.0), (300.0, 2000.0)), 0, (0.0, 300.0)),
+    ]
+    carried = {0: [1, 2, 3], 1: [4, 5]}
+    targets = {1: (2000.0, 0.0), 2: (2000.0, 300.0), 3: (2000.0, 600.0), 4: (0.0, 2000.0), 5: (300.0, 2000.0)}
+    targets[9] = (3000.0, 3000.0)  # a target waiting for a later trip
+    seen = [(301.0, 1.0), (302.0, -1.0), (1.0, 301.0), (3001.0, 3000.0)]
+    assert run._lost_on_the_way(trips, carried, dict(targets), seen) == []
+    seen_lost = [*seen, (1000.0, 5.0)]  # on robot 0's way from its first pick
+    assert run._lost_on_the_way(trips, carried, dict(targets), seen_lost) == [(3, (1000.0, 5.0))]
+    nothing = [(3001.0, 3000.0)]
+    lost = run._lost_on_the_way(trips, carried, dict(targets), nothing)
+    assert sorted(i for i, _ in lost) == [1, 2, 3, 4, 5] and all(where is None for _, where in lost)
