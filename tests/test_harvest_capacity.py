@@ -101,7 +101,13 @@ def test_capacity_is_a_whole_number_of_targets_from_one_to_eight():
     good = parse_command("harvest", json.dumps({"depots": [[100, 200]], "capacity": 3}))
     assert good == HarvestRequest(depots=((100.0, 200.0),), capacity=3)
     assert parse_command("harvest", json.dumps({"depots": [[100, 200]]})).capacity is None  # the rig's default
-    for bad, got in [(0, "got 0"), ("x", "got string 'x'"), (2.5, "got float 2.5"), (9, "got 9"), (True, "boolean")]:
+    for bad, got in [
+        (0, "got 0"),
+        ("x", "got string 'x'"),
+        (2.5, "got float 2.5"),
+        (9, "got 9"),
+        (True, "got boolean True"),
+    ]:
         with pytest.raises(RequestError, match=rf"capacity: expected an integer in \[1, 8\], {got}"):
             parse_command("harvest", json.dumps({"depots": [[100, 200]], "capacity": bad}))
     engine = RunEngine(rig=None, machine=StateMachine())  # type: ignore[arg-type]  # no device is touched
