@@ -458,6 +458,10 @@ class Stages:
             try:
                 if dropped:
                     return aside + self.plan_from(found, occ, "collect", carrying), dropped
+                if self.collect_only and stage != "collect":
+                    # a trip's collect that ended with every chamber holding something: the
+                    # trip goes on from the harvest's look, not to the drops from here
+                    return aside, dropped
                 return aside + self.plan_from(found, occ, stage), dropped
             except MissionError as exc:
                 tasked = {t.robot for t in self.tasks}
