@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 
+import anyio
 import numpy as np
 import pytest
 from oetdm.daemon.clock import LoopClock, run_lockstep
@@ -20,7 +21,7 @@ from oetdm.daemon.harvest_physics import depot_for
 from oetdm.daemon.harvest_run import HarvestRun
 from oetdm.daemon.requests import HarvestRequest, RequestError, parse_command
 from oetdm.daemon.stages import Stages
-from oetdm.daemon.state import StateMachine
+from oetdm.daemon.state import Stage, State, StateMachine
 from oetdm.devices.config import RigConfigError, parse_rig_config
 from oetdm.devices.rig import open_rig, start_lockstep_world
 from oetdm.pipeline.harvest_rounds import CargoTrip
@@ -38,8 +39,10 @@ def _world(seed: int, robots: int, spheres: int) -> World:
     return World(layout, seed=seed)
 
 
-async def _harvest(seed: int, capacity: int):
-    """One harvest on the lockstep rig (run it with :func:`run_lockstep`)."""
+async def _harvest(seed: int, capacity: int, pull_behind_um: float | None = None):
+    """One harvest on the lockstep rig (run it with :func:`run_lockstep`). With
+    ``pull_behind_um``: 3 s (simulated) into the first transport, one sphere of the robot
+    carrying the most is taken out of its chamber and left that far behind it, in the open."""
     world = _world(seed, 2, 5)
     config = parse_rig_config({"rig": {"name": "trips", "sim": True, "seed": seed, "gl": "none"}}, source="<test>")
     rig = open_rig(config, world)
@@ -48,15 +51,36 @@ async def _harvest(seed: int, capacity: int):
     states: list[str] = []
     machine.add_listener(lambda ev, snap: states.append(f"{snap.state.value}/{snap.stage.value if snap.stage else ''}"))
     depot = depot_for(world)
+    pulled: dict = {}
+
+    async def pull() -> None:
+        while not (machine.state is State.RUNNING and machine.snapshot.stage is Stage.TRANSPORT):
+            await anyio.sleep(0.1)
+        t0 = world.t_s
+        while world.t_s < t0 + 3.0:  # simulated time: the robots are on their way
+            await anyio.sleep(0.1)
+        with rig.world_lock:
+            carried = np.flatnonzero(world.sph_carrier >= 0)
+            k = max(set(world.sph_carrier[carried].tolist()), key=lambda r: int(np.sum(world.sph_carrier == r)))
+            i = int(np.flatnonzero(world.sph_carrier == k)[-1])
+            heading = np.array([math.cos(world.rob_theta[k]), math.sin(world.rob_theta[k])])
+            world.sph_carrier[i] = -1
+            world.sph_xy[i] = world.rob_xy[k] - pull_behind_um * heading
+            pulled.update(robot=int(k), sphere=i, left=int(np.sum(world.sph_carrier == k)))
+
     async with rig:
         physics = start_lockstep_world(world, rig.world_lock, clock.now)
         try:
             engine = RunEngine(rig, machine, RunSettings().for_lockstep(), clock=clock)
-            report = await engine.run(HarvestRun(engine, [depot], capacity=capacity))
+            async with anyio.create_task_group() as tg:
+                if pull_behind_um is not None:
+                    tg.start_soon(pull)
+                report = await engine.run(HarvestRun(engine, [depot], capacity=capacity))
+                tg.cancel_scope.cancel()
         finally:
             physics.catch_up()
             physics.stop()
-    return report, world, states
+    return report, world, states, pulled
 
 
 def _most_carried(world: World) -> int:
@@ -77,7 +101,7 @@ def test_a_harvest_with_capacity_3_delivers_every_target_in_fewer_trips_with_sev
     """Two robots, five spheres, capacity 3 (seed 1): one trip of 2 + 3 targets, each robot
     collecting in the route's order with the earlier ones in its chamber, both releasing
     together; every target lies at its robot's release point in the world's truth."""
-    report, world, states = run_lockstep(_harvest, 1, 3)
+    report, world, states, _ = run_lockstep(_harvest, 1, 3)
     assert report.ok, (report.error, report.undelivered_detail, report.replans)
     assert len(report.tasks) == 5 and not report.skipped
     trips = {t["trip"] for t in report.trips}
@@ -95,6 +119,25 @@ def test_a_harvest_with_capacity_3_delivers_every_target_in_fewer_trips_with_sev
     runs = [s for i, s in enumerate(states) if i == 0 or states[i - 1] != s]
     assert runs.count("running/transport") == len(trips) and runs.count("running/release") == len(trips)
     assert runs.count("running/collect") == max(len(t["targets"]) for t in report.trips), runs
+
+
+@pytest.mark.timeout(300)
+def test_a_target_that_slips_out_of_a_full_chamber_is_found_on_the_way_and_brought_in_another_trip():
+    """One of three spheres is taken out of a chamber in transport, left in the open behind
+    its robot (the chamber still holds the other two, so the watch, which asks for a
+    sphere deep in each chamber, goes on): the look after the release counts the spheres
+    at each release point, finds the missing one on its robot's way and a second trip
+    brings it in."""
+    report, world, _, pulled = run_lockstep(_harvest, 1, 3, 125.0)
+    assert pulled and pulled["left"] >= 1, pulled  # the chamber was not emptied
+    assert report.ok, (report.error, report.undelivered_detail, report.replans)
+    assert len(report.tasks) == 5
+    assert any("was not delivered; collecting it again" in r["why"] for r in report.replans), report.replans
+    trips = sorted({t["trip"] for t in report.trips})
+    assert trips == [1, 2] and report.rounds == 2, report.trips
+    (again,) = [t for t in report.trips if t["trip"] == 2]
+    final = np.asarray(world.sph_xy, float)
+    assert math.dist(final[pulled["sphere"]], again["drop"]) <= RunSettings().delivered_within_um
 
 
 def test_capacity_is_a_whole_number_of_targets_from_one_to_eight():
