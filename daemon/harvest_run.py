@@ -26,7 +26,7 @@ from functools import partial
 import structlog
 from oetdm.daemon.engine import RunEngine
 from oetdm.daemon.run_log import NotDelivered, Planned, Replanned, RoundsDone, Scored, Skipped, TripPlanned
-from oetdm.daemon.stages import Stages, _match_robots, _match_robots_px, _unclaimed
+from oetdm.daemon.stages import Stages, _match_robots, _match_robots_px, _to_segment, _unclaimed
 from oetdm.daemon.state import State
 from oetdm.pipeline.harvest_rounds import (
     CargoTrip,
@@ -85,6 +85,7 @@ class HarvestRun:
         self._robot_ids: list[int] = []  # the robots of the harvest, by id (set as it starts)
         self._unreachable: list[int] = []  # wanted targets left because no robot could reach them
         self.capacity = capacity
+        self._put: set[int] = set()  # targets a trip delivered (each lies caged at its release point)
 
     async def work(self) -> None:
         """The harvest's steps: calibrate (unless given) and look, the rounds, look again
@@ -347,13 +348,15 @@ class HarvestRun:
             if trips:
                 trips, poses, robots_px, lost = await self._carry_trip(trips, carried, poses, targets, occ, robots_px)
                 missed += lost
-                delivered += [
+                delivered_now = [
                     SwapTask(t.robot, i, t.picks[t.targets.index(i)], t.drop)
                     for t in trips
                     if t.drop is not None
                     for i in carried[t.robot]
                     if i not in {m for m, _ in lost}
                 ]
+                delivered += delivered_now
+                self._put |= {t.target for t in delivered_now}
             queue = self._again(missed, tries) + queue
             self.engine.machine.update_progress("trip done", trip=n, delivered=len(delivered), left=len(queue))
             log.info("harvest trip done", trip=n, delivered=len(delivered), left=len(queue))
@@ -459,7 +462,7 @@ class HarvestRun:
         open_seen = [p for p in seen if all(math.dist(p, q[:2]) > chamber for q in poses.values())]
         known = {i: p for i, p in targets.items() if i not in aboard}
         known.update({t.target: t.pick for t in fresh.values()})
-        followed, matched = follow_targets(known, open_seen)
+        followed, matched, _ = self._follow(known, open_seen)
         behind: dict[int, tuple[float, float]] = {}
         pick = {t.target: t.pick for t in fresh.values()}
         for i, p in followed.items():
@@ -470,6 +473,22 @@ class HarvestRun:
             else:
                 targets[i] = p
         return behind
+
+    def _follow(
+        self, known: dict[int, tuple[float, float]], seen: list[tuple[float, float]]
+    ) -> tuple[dict[int, tuple[float, float]], set[int], list[tuple[float, float]]]:
+        """The ``known`` targets followed to the ``seen`` points: ``(where each is now,
+        the ids matched, the seen points no one claims)``. A delivered target claims only
+        a point within 60 µm of its release point (caged there; trip-mates lie on one
+        another, so one point may be all of them), the others the nearest one to one
+        within a robot's push (:func:`follow_targets`). Before, a delivered target not
+        seen under its trip-mates claimed the next trip's sphere 218 µm away, and that
+        sphere's target was booked lost."""
+        put = {i: p for i, p in known.items() if i in self._put}
+        free = _unclaimed(seen, list(put.values()), within_um=60.0)
+        followed, matched = follow_targets({i: p for i, p in known.items() if i not in self._put}, free)
+        taken = {followed[i] for i in matched}
+        return {**put, **followed}, matched, [p for p in free if p not in taken]
 
     async def _carry_trip(
         self,
@@ -515,16 +534,16 @@ class HarvestRun:
         seen: list[tuple[float, float]],
     ) -> list[tuple[int, tuple[float, float] | None]]:
         """After a trip's release: the carried targets that did not arrive, with where each
-        was seen (on its robot's way, or None: nowhere), the last collected first. A
+        was seen (on its robot's way from its first pick through the others to the drop,
+        or None: nowhere), the last collected first. A
         release point shows fewer spheres than were carried when trip-mates lie on one
         another: a target is counted lost only when a sphere no one else claims is seen
         on its way; the rest are at the drop. ``targets`` is updated."""
         within = self.settings.delivered_within_um
         aboard = {i for ts in carried.values() for i in ts}
         waiting = {i: p for i, p in targets.items() if i not in aboard}
-        followed, matched = follow_targets(waiting, seen)
+        followed, _, free = self._follow(waiting, seen)
         targets.update(followed)
-        free = _unclaimed(seen, [followed[i] for i in matched], within_um=1.0)
         at_drop: dict[int, list[tuple[float, float]]] = {}
         for t in trips:  # every release point's spheres first: none is another trip's lost one
             assert t.drop is not None  # _drops_for gave every trip one
@@ -537,7 +556,7 @@ class HarvestRun:
             for i in cargo:
                 targets[i] = t.drop
             for i in reversed(cargo[len(there) :] if there else cargo):
-                where = find_on_the_way(t.picks[0], t.drop, free)
+                where = _on_the_trip(t, free)
                 if where is None and there:
                     break  # nothing left on the way: the rest lie under their trip-mates at the drop
                 lost.append((i, where))
@@ -647,3 +666,17 @@ class HarvestRun:
     def tasks(self) -> list[SwapTask]:
         """The round's tasks while it runs; once every round is done, the delivered ones."""
         return self.stages.tasks
+
+
+def _on_the_trip(
+    trip: CargoTrip, seen: list[tuple[float, float]], within_um: float = 250.0
+) -> tuple[float, float] | None:
+    """The seen point nearest a trip's way (its picks in order, then its drop), if within
+    ``within_um`` of it (µm): where a target that slipped out on that way lies."""
+    way = [*trip.picks, trip.drop if trip.drop is not None else trip.picks[-1]]
+    best, best_dist = None, within_um
+    for p in seen:
+        dist = min(_to_segment(p, a, b) for a, b in zip(way, way[1:])) if len(way) > 1 else math.dist(p, way[0])
+        if dist <= best_dist:
+            best, best_dist = p, dist
+    return best
