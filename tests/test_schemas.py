@@ -337,6 +337,7 @@ def test_the_config_models_document_the_settings_dataclasses():
         "projector": config.ProjectorSection,
         "stage": config.StageSection,
         "field": config.FieldSection,
+        "harvest": config.HarvestSection,
     }
     for name, cls in config.SECTIONS.items():
         model = models[name]
