@@ -518,6 +518,14 @@ class HarvestRun:
                 log.warning("harvest: release points refused, choosing others", error=str(exc))
                 refused += [t.drop for t in trips if t.drop is not None]
                 trips = self._drops_for(trips, poses, targets, occ, refused)
+                self.engine.log.add(
+                    Replanned(
+                        {
+                            "why": f"release points refused, others chosen ({exc})",
+                            "drops": {t.robot: [round(v, 1) for v in t.drop] for t in trips if t.drop is not None},
+                        }
+                    )
+                )
         if planned is None:
             raise MissionError("harvest: no robot could carry its cargo to the depot")
         self.engine.log.add(Planned(planned[1]))
