@@ -228,3 +228,16 @@ def test_targets_released_together_are_delivered_unless_one_is_seen_on_the_way()
     nothing = [(3001.0, 3000.0)]
     lost = run._lost_on_the_way(trips, carried, dict(targets), nothing)
     assert sorted(i for i, _ in lost) == [1, 2, 3, 4, 5] and all(where is None for _, where in lost)
+
+
+def test_the_service_takes_the_capacity_from_the_request_else_from_the_rig_config(tmp_path):
+    from oetdm.daemon.service import RigService, ServiceOptions
+
+    config = parse_rig_config({"rig": {"sim": True}, "harvest": {"capacity": 3}})
+    service = RigService(config, ServiceOptions(record_dir=tmp_path, handle_signals=False))
+    service.rig = object()  # type: ignore[assignment]  # the run engine only keeps it: nothing is opened
+    started: list = []
+    service._start = lambda fn, run, plan, kind: started.append(plan)  # type: ignore[method-assign]
+    for asked, used in [(None, 3), (2, 2), (1, 1)]:
+        reply = anyio.run(service.cmd_harvest, HarvestRequest(depots=((100.0, 200.0),), capacity=asked))
+        assert reply["started"] == "harvest" and started[-1].capacity == used, (asked, started[-1].capacity)
