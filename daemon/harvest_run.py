@@ -529,7 +529,13 @@ class HarvestRun:
         if planned is None:
             raise MissionError("harvest: no robot could carry its cargo to the depot")
         self.engine.log.add(Planned(planned[1]))
-        await self.stages.execute(planned[0], [poses[r] for r in sorted(poses)], robots_px, look_first=False)
+        await self.stages.execute(
+            planned[0],
+            [poses[r] for r in sorted(poses)],
+            robots_px,
+            look_first=False,
+            ran_before=frozenset({"collect"}),
+        )
         self.engine.check_abort("harvest")
         poses, seen, robots_px = await self._look()
         return trips, poses, robots_px, self._lost_on_the_way(trips, carried, targets, seen)

@@ -181,11 +181,19 @@ class Stages:
             st.hold_always = list(st.hold_always) + list(self._caged_where_left)
 
     async def execute(
-        self, stages: list[StagePlan], first_poses: list[tuple[float, float, float]], robots_px, look_first: bool = True
+        self,
+        stages: list[StagePlan],
+        first_poses: list[tuple[float, float, float]],
+        robots_px,
+        look_first: bool = True,
+        ran_before: frozenset[str] = frozenset(),
     ) -> None:
         """Hold the robots in their first traps, then run the stages as barriers. In closed
         loop, targets that drifted before collection are re-planned for, and a lost robot
-        is re-detected, caught again where it is, and its stage re-planned."""
+        is re-detected, caught again where it is, and its stage re-planned. ``ran_before``:
+        stages of the same task already run by an earlier call (a trip's collects before
+        its transport): a recovery that goes back to one keeps the rig's stage where it is,
+        as a swap's collecting again in transport does."""
         s = self.settings
         governor = Governor() if s.closed_loop else None
         assert self.engine.scheduler is not None
@@ -197,13 +205,15 @@ class Stages:
         if s.closed_loop and look_first:
             stages = await self._replan_if_drifted(stages)
         try:
-            await self._run_stages(stages, governor)
+            await self._run_stages(stages, governor, ran_before)
         except BaseExceptionGroup as group:  # the task group wraps what its body raised
             if len(group.exceptions) == 1:
                 raise group.exceptions[0] from None
             raise
 
-    async def _run_stages(self, stages: list[StagePlan], governor: Governor | None) -> None:
+    async def _run_stages(
+        self, stages: list[StagePlan], governor: Governor | None, ran_before: frozenset[str] = frozenset()
+    ) -> None:
         assert self.engine.scheduler is not None
         entered: set[str] = set()
         async with anyio.create_task_group() as tg:
@@ -213,7 +223,7 @@ class Stages:
                 st = stages[0]
                 if not entered:
                     self.engine.machine.transition(State.RUNNING, "plan checked", stage=Stage(st.name))
-                elif st.name not in entered:
+                elif st.name not in entered and st.name not in ran_before:
                     self.engine.machine.set_stage(Stage(st.name), "previous stage done")
                 entered.add(st.name)
                 self._stage = st

@@ -39,10 +39,11 @@ def _world(seed: int, robots: int, spheres: int) -> World:
     return World(layout, seed=seed)
 
 
-async def _harvest(seed: int, capacity: int, pull_behind_um: float | None = None):
+async def _harvest(seed: int, capacity: int, pull_behind_um: float | None = None, pull_all: bool = False):
     """One harvest on the lockstep rig (run it with :func:`run_lockstep`). With
     ``pull_behind_um``: 3 s (simulated) into the first transport, one sphere of the robot
-    carrying the most is taken out of its chamber and left that far behind it, in the open."""
+    carrying the most is taken out of its chamber (``pull_all``: all its spheres) and left
+    that far behind it, in the open, side by side."""
     world = _world(seed, 2, 5)
     config = parse_rig_config({"rig": {"name": "trips", "sim": True, "seed": seed, "gl": "none"}}, source="<test>")
     rig = open_rig(config, world)
@@ -62,11 +63,13 @@ async def _harvest(seed: int, capacity: int, pull_behind_um: float | None = None
         with rig.world_lock:
             carried = np.flatnonzero(world.sph_carrier >= 0)
             k = max(set(world.sph_carrier[carried].tolist()), key=lambda r: int(np.sum(world.sph_carrier == r)))
-            i = int(np.flatnonzero(world.sph_carrier == k)[-1])
+            out = np.flatnonzero(world.sph_carrier == k)[slice(None) if pull_all else slice(-1, None)]
             heading = np.array([math.cos(world.rob_theta[k]), math.sin(world.rob_theta[k])])
-            world.sph_carrier[i] = -1
-            world.sph_xy[i] = world.rob_xy[k] - pull_behind_um * heading
-            pulled.update(robot=int(k), sphere=i, left=int(np.sum(world.sph_carrier == k)))
+            side = np.array([-heading[1], heading[0]])
+            for j, i in enumerate(out):
+                world.sph_carrier[i] = -1
+                world.sph_xy[i] = world.rob_xy[k] - pull_behind_um * heading + 40.0 * j * side
+            pulled.update(robot=int(k), spheres=out.tolist(), left=int(np.sum(world.sph_carrier == k)))
 
     async with rig:
         physics = start_lockstep_world(world, rig.world_lock, clock.now)
@@ -137,7 +140,7 @@ def test_a_target_that_slips_out_of_a_full_chamber_is_found_on_the_way_and_broug
     assert trips == [1, 2] and report.rounds == 2, report.trips
     (again,) = [t for t in report.trips if t["trip"] == 2]
     final = np.asarray(world.sph_xy, float)
-    assert math.dist(final[pulled["sphere"]], again["drop"]) <= RunSettings().delivered_within_um
+    assert math.dist(final[pulled["spheres"][0]], again["drop"]) <= RunSettings().delivered_within_um
 
 
 def test_capacity_is_a_whole_number_of_targets_from_one_to_eight():
