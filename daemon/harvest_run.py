@@ -590,8 +590,9 @@ class HarvestRun:
         stage: str,
     ):
         """Set the stages' books for one step of a trip and plan it: ``(stages, seconds)``,
-        or None when every robot with something to collect was refused a path (each such
-        target is booked skipped and waits). A ``MissionError`` naming no such robot goes up."""
+        or None when every robot with something to collect was refused a path or a run-in
+        (each such target is booked skipped). A ``MissionError`` naming no such robot, or
+        refusing a transport, goes up."""
         s = self.settings
         aboard = {i for ts in carried.values() for i in ts}
         while True:
@@ -609,9 +610,7 @@ class HarvestRun:
                     partial(self.stages.plan_from, poses, occ, stage), self.engine.settings.charge_plan_s
                 )
                 return stages, round(time.perf_counter() - t0, 3)
-            except NoRunIn:
-                raise
-            except MissionError as exc:
+            except MissionError as exc:  # NoRunIn too: no straight run-in to a pick
                 stuck = [t for t in tasks if t.robot in exc.robots and t.robot not in holders]
                 if stage != "collect" or not stuck:
                     raise

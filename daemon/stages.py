@@ -291,6 +291,11 @@ class Stages:
         cargo = isinstance(lost, CargoLost)
         self.engine.machine.fault(str(lost), "cargo" if cargo else "tracking")
         own_fault = self.engine.machine.snapshot.last_fault
+        if isinstance(lost, CargoLost) and self.cargo:
+            # a trip's chamber seen empty: what it collected earlier is out too; from here
+            # on it is watched for the target it collects again (the harvest's look after
+            # the release finds the others on the way)
+            self.cargo.pop(lost.robot, None)
         if isinstance(lost, CargoLost):
             self._lost_from[lost.target] = (
                 "not captured in collect" if stage.name == "collect" else "slipped out of its robot in transport"
@@ -542,6 +547,8 @@ class Stages:
         pick: the others keep clear of it and it stays caged there."""
         task = next(t for t in self.tasks if t.robot == robot)
         self.tasks = [t for t in self.tasks if t.robot != robot]
+        if self.cargo:  # a trip's robot left out is watched no more
+            self.cargo.pop(robot, None)
         self.log.add(GivenUp(task, why))
         if caged_at_pick:
             self._caged_where_left.append(task.pick)
@@ -798,7 +805,8 @@ class Stages:
         if stage.name == "transport":
             return self._to_hold(stage)
         if stage.name == "collect" and self.cargo:
-            return {k: ts for k, ts in self.cargo.items() if ts and k in stage.tracks}
+            tasked = {t.robot for t in self.tasks}
+            return {k: ts for k, ts in self.cargo.items() if ts and k in stage.tracks and k in tasked}
         return {}
 
     def _to_hold(self, stage: StagePlan) -> dict[int, tuple[int, ...]]:
@@ -809,9 +817,6 @@ class Stages:
             return {}
         cargo = self.cargo or {}
         out = {t.robot: tuple(dict.fromkeys((*cargo.get(t.robot, ()), t.target))) for t in self.tasks}
-        for k, ts in cargo.items():  # a robot with cargo and no task of its own still holds it
-            if ts and k not in out:
-                out[k] = ts
         return {k: ts for k, ts in out.items() if k in stage.tracks}
 
     async def _check_chambers(self, stage: StagePlan, frames: int = 3) -> None:

@@ -43,7 +43,7 @@ async def _harvest(seed: int, capacity: int, pull_behind_um: float | None = None
     """One harvest on the lockstep rig (run it with :func:`run_lockstep`). With
     ``pull_behind_um``: 3 s (simulated) into the first transport, one sphere of the robot
     carrying the most is taken out of its chamber (``pull_all``: all its spheres) and left
-    that far behind it, in the open, side by side."""
+    that far behind it, in the open, 250 µm apart side by side."""
     world = _world(seed, 2, 5)
     config = parse_rig_config({"rig": {"name": "trips", "sim": True, "seed": seed, "gl": "none"}}, source="<test>")
     rig = open_rig(config, world)
@@ -68,7 +68,7 @@ async def _harvest(seed: int, capacity: int, pull_behind_um: float | None = None
             side = np.array([-heading[1], heading[0]])
             for j, i in enumerate(out):
                 world.sph_carrier[i] = -1
-                world.sph_xy[i] = world.rob_xy[k] - pull_behind_um * heading + 40.0 * j * side
+                world.sph_xy[i] = world.rob_xy[k] - pull_behind_um * heading + 250.0 * j * side
             pulled.update(robot=int(k), spheres=out.tolist(), left=int(np.sum(world.sph_carrier == k)))
 
     async with rig:
@@ -194,7 +194,8 @@ def test_a_collect_stage_on_its_own_moves_the_collecting_robots_and_holds_the_ca
 
 def test_the_cargo_watch_covers_every_target_in_a_chamber():
     """On a trip, a robot's chamber must hold what it collected earlier as well as its
-    task's target; one with cargo and no pick this stage is watched too."""
+    task's target (a robot holding still with cargo has a task at where it stands); a
+    robot with no task (left out) is watched no more."""
     engine = RunEngine(rig=None, machine=StateMachine())  # type: ignore[arg-type]
     stages = Stages(engine, hold_others=True)
     still = {k: PoseTrack(np.array([[0.0, 0.0, 0.0, 0.0]])) for k in (0, 1, 2)}
@@ -203,8 +204,8 @@ def test_the_cargo_watch_covers_every_target_in_a_chamber():
     assert stages._to_hold(collect) == {0: (5,), 1: (3,)}  # one target each: as before
     assert stages._carrying(collect) == {}
     stages.cargo = {0: (2, 4), 2: (6,)}
-    assert stages._to_hold(collect) == {0: (2, 4, 5), 1: (3,), 2: (6,)}
-    assert stages._carrying(collect) == {0: (2, 4), 2: (6,)}  # carried through a collect
+    assert stages._to_hold(collect) == {0: (2, 4, 5), 1: (3,)}  # robot 2 has no task
+    assert stages._carrying(collect) == {0: (2, 4)}  # carried through a collect
     stages.tasks = [SwapTask(0, 4, (1.0, 1.0), (9.0, 9.0))]
     stages.cargo = {0: (2, 4)}
     assert stages._carrying(transport) == {0: (2, 4)} == stages._to_hold(transport)
