@@ -552,7 +552,9 @@ class HarvestRun:
         or None: nowhere), the last collected first. A
         release point shows fewer spheres than were carried when trip-mates lie on one
         another: a target is counted lost only when a sphere no one else claims is seen
-        on its way; the rest are at the drop. ``targets`` is updated."""
+        (every target in view is known, so such a sphere is lost cargo wherever it lies;
+        the nearest to the trip's way first); the rest are at the drop. ``targets`` is
+        updated."""
         within = self.settings.delivered_within_um
         aboard = {i for ts in carried.values() for i in ts}
         waiting = {i: p for i, p in targets.items() if i not in aboard}
@@ -563,6 +565,12 @@ class HarvestRun:
             assert t.drop is not None  # _drops_for gave every trip one
             at_drop[t.robot] = [p for p in free if math.dist(p, t.drop) <= within]
             free = [p for p in free if p not in at_drop[t.robot]]
+        # every target in view is known: a sphere no one claims is lost cargo, wherever it
+        # lies, and it is the trip's whose way passes nearest (trip-mates under one another
+        # at one release point do not take another trip's lost one)
+        mine: dict[int, list[tuple[float, float]]] = {t.robot: [] for t in trips}
+        for p in free:
+            mine[min(trips, key=lambda t: _from_the_trip(t, p)).robot].append(p)
         lost: list[tuple[int, tuple[float, float] | None]] = []
         for t in trips:
             assert t.drop is not None
@@ -570,12 +578,12 @@ class HarvestRun:
             for i in cargo:
                 targets[i] = t.drop
             for i in reversed(cargo[len(there) :] if there else cargo):
-                where = _on_the_trip(t, free)
+                where = _on_the_trip(t, mine[t.robot], within_um=math.inf)
                 if where is None and there:
                     break  # nothing left on the way: the rest lie under their trip-mates at the drop
                 lost.append((i, where))
                 if where is not None:
-                    free.remove(where)
+                    mine[t.robot].remove(where)
                     targets[i] = where
         return lost
 
@@ -686,10 +694,15 @@ def _on_the_trip(
 ) -> tuple[float, float] | None:
     """The seen point nearest a trip's way (its picks in order, then its drop), if within
     ``within_um`` of it (µm): where a target that slipped out on that way lies."""
-    way = [*trip.picks, trip.drop if trip.drop is not None else trip.picks[-1]]
     best, best_dist = None, within_um
     for p in seen:
-        dist = min(_to_segment(p, a, b) for a, b in zip(way, way[1:])) if len(way) > 1 else math.dist(p, way[0])
+        dist = _from_the_trip(trip, p)
         if dist <= best_dist:
             best, best_dist = p, dist
     return best
+
+
+def _from_the_trip(trip: CargoTrip, p: tuple[float, float]) -> float:
+    """Distance (µm) from ``p`` to a trip's way: its picks in order, then its drop."""
+    way = [*trip.picks, trip.drop if trip.drop is not None else trip.picks[-1]]
+    return min(_to_segment(p, a, b) for a, b in zip(way, way[1:])) if len(way) > 1 else math.dist(p, way[0])

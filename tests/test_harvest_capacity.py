@@ -229,6 +229,8 @@ def test_targets_released_together_are_delivered_unless_one_is_seen_on_the_way()
     assert run._lost_on_the_way(trips, carried, dict(targets), seen) == []
     seen_lost = [*seen, (1000.0, 5.0)]  # on robot 0's way from its first pick
     assert run._lost_on_the_way(trips, carried, dict(targets), seen_lost) == [(3, (1000.0, 5.0))]
+    far = [*seen, (600.0, 2600.0)]  # far from both ways, nearer robot 1's: its last target, not robot 0's
+    assert run._lost_on_the_way(trips, carried, dict(targets), far) == [(5, (600.0, 2600.0))]
     nothing = [(3001.0, 3000.0)]
     lost = run._lost_on_the_way(trips, carried, dict(targets), nothing)
     assert sorted(i for i, _ in lost) == [1, 2, 3, 4, 5] and all(where is None for _, where in lost)
