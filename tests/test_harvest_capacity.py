@@ -143,6 +143,25 @@ def test_a_target_that_slips_out_of_a_full_chamber_is_found_on_the_way_and_broug
     assert math.dist(final[pulled["spheres"][0]], again["drop"]) <= RunSettings().delivered_within_um
 
 
+@pytest.mark.timeout(300)
+def test_a_chamber_emptied_in_transport_is_collected_again_and_the_rest_brought_by_another_trip():
+    """All three spheres of a chamber taken out in transport, left in the open 250 µm apart:
+    the cargo watch sees the chamber empty and the recovery collects one again at once;
+    the look after the release finds the other two, by the trip's way, and a second trip
+    brings them in. Before, the watch kept stopping the transport for the cargo it no
+    longer had, and the state machine refused the collect again (transport to collect)."""
+    report, world, _, pulled = run_lockstep(_harvest, 1, 3, 250.0, True)
+    assert pulled and pulled["left"] == 0 and len(pulled["spheres"]) == 3, pulled
+    assert report.ok, (report.error, report.undelivered_detail, report.replans)
+    assert [r["collected_again"] for r in report.recollects] == [True], report.recollects
+    assert sorted({t["trip"] for t in report.trips}) == [1, 2] and len(report.tasks) == 5, report.trips
+    assert sorted(i for t in report.trips if t["trip"] == 2 for i in t["targets"]) == [3, 4]  # robot 1's
+    final = np.asarray(world.sph_xy, float)
+    drops = [t["drop"] for t in report.trips]
+    for i in pulled["spheres"]:  # the truth: each taken-out sphere lies at a release point
+        assert min(math.dist(final[i], d) for d in drops) <= RunSettings().delivered_within_um, (i, final[i])
+
+
 def test_capacity_is_a_whole_number_of_targets_from_one_to_eight():
     good = parse_command("harvest", json.dumps({"depots": [[100, 200]], "capacity": 3}))
     assert good == HarvestRequest(depots=((100.0, 200.0),), capacity=3)
