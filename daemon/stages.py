@@ -13,7 +13,7 @@ the run log, where the stages book what they did (:mod:`oetdm.daemon.run_log`).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from functools import partial
 
@@ -34,6 +34,7 @@ from oetdm.pipeline.mission import (
     SwapTask,
     blocked_with_targets,
     clear_step,
+    plan_collect,
     plan_move_aside,
     plan_swap,
     reachable_targets,
@@ -76,6 +77,14 @@ class Stages:
         # the retry limits' own counts (the report's lists only record what happened)
         self._refound: dict[int, int] = {}  # robot -> times caught again after it was lost
         self._recollected: dict[int, int] = {}  # target -> times collected again after it slipped out
+        #: trips of several targets (a harvest with capacity > 1), None otherwise: robot id ->
+        #: the targets already in its chamber as the stage starts (collected earlier in the
+        #: trip); the cargo watch and the chamber checks cover them as well as the task's own
+        self.cargo: dict[int, tuple[int, ...]] | None = None
+        #: a trip's collect stages: a collect is planned on its own (no transport after it),
+        #: the robots in ``holding`` standing still with their cargo
+        self.collect_only = False
+        self.holding: frozenset[int] = frozenset()
 
     @property
     def working_area(self) -> tuple[float, float, float, float]:
@@ -127,18 +136,33 @@ class Stages:
                 occ.resolution_um,
                 occ.origin_um,
             )
-        stages = plan_swap(
-            {k: p for k, p in robots.items() if k in busy},
-            self.tasks,
-            self.others,
-            occ,
-            self.working_area,
-            s.robot_shape.outer_radius,
-            s.target_radius_um,
-            self.mission,
-            from_stage=stage,
-            carrying=carrying,
-        )
+        if self.collect_only and stage == "collect":  # one collect stage of a trip
+            stages = [
+                plan_collect(
+                    {k: p for k, p in robots.items() if k in busy},
+                    self.tasks,
+                    self.others,
+                    occ,
+                    self.working_area,
+                    s.robot_shape.outer_radius,
+                    s.target_radius_um,
+                    self.mission,
+                    carrying=frozenset(carrying) | (self.holding & busy),
+                )
+            ]
+        else:
+            stages = plan_swap(
+                {k: p for k, p in robots.items() if k in busy},
+                self.tasks,
+                self.others,
+                occ,
+                self.working_area,
+                s.robot_shape.outer_radius,
+                s.target_radius_um,
+                self.mission,
+                from_stage=stage,
+                carrying=carrying,
+            )
         for st in stages:
             for k, (x, y, th) in idle.items():
                 st.tracks[k] = PoseTrack(np.array([[0.0, x, y, th]]))
@@ -157,11 +181,19 @@ class Stages:
             st.hold_always = list(st.hold_always) + list(self._caged_where_left)
 
     async def execute(
-        self, stages: list[StagePlan], first_poses: list[tuple[float, float, float]], robots_px, look_first: bool = True
+        self,
+        stages: list[StagePlan],
+        first_poses: list[tuple[float, float, float]],
+        robots_px,
+        look_first: bool = True,
+        ran_before: frozenset[str] = frozenset(),
     ) -> None:
         """Hold the robots in their first traps, then run the stages as barriers. In closed
         loop, targets that drifted before collection are re-planned for, and a lost robot
-        is re-detected, caught again where it is, and its stage re-planned."""
+        is re-detected, caught again where it is, and its stage re-planned. ``ran_before``:
+        stages of the same task already run by an earlier call (a trip's collects before
+        its transport): a recovery that goes back to one keeps the rig's stage where it is,
+        as a swap's collecting again in transport does."""
         s = self.settings
         governor = Governor() if s.closed_loop else None
         assert self.engine.scheduler is not None
@@ -173,13 +205,15 @@ class Stages:
         if s.closed_loop and look_first:
             stages = await self._replan_if_drifted(stages)
         try:
-            await self._run_stages(stages, governor)
+            await self._run_stages(stages, governor, ran_before)
         except BaseExceptionGroup as group:  # the task group wraps what its body raised
             if len(group.exceptions) == 1:
                 raise group.exceptions[0] from None
             raise
 
-    async def _run_stages(self, stages: list[StagePlan], governor: Governor | None) -> None:
+    async def _run_stages(
+        self, stages: list[StagePlan], governor: Governor | None, ran_before: frozenset[str] = frozenset()
+    ) -> None:
         assert self.engine.scheduler is not None
         entered: set[str] = set()
         async with anyio.create_task_group() as tg:
@@ -189,7 +223,7 @@ class Stages:
                 st = stages[0]
                 if not entered:
                     self.engine.machine.transition(State.RUNNING, "plan checked", stage=Stage(st.name))
-                elif st.name not in entered:
+                elif st.name not in entered and st.name not in ran_before:
                     self.engine.machine.set_stage(Stage(st.name), "previous stage done")
                 entered.add(st.name)
                 self._stage = st
@@ -257,6 +291,11 @@ class Stages:
         cargo = isinstance(lost, CargoLost)
         self.engine.machine.fault(str(lost), "cargo" if cargo else "tracking")
         own_fault = self.engine.machine.snapshot.last_fault
+        if isinstance(lost, CargoLost) and self.cargo:
+            # a trip's chamber seen empty: what it collected earlier is out too; from here
+            # on it is watched for the target it collects again (the harvest's look after
+            # the release finds the others on the way)
+            self.cargo.pop(lost.robot, None)
         if isinstance(lost, CargoLost):
             self._lost_from[lost.target] = (
                 "not captured in collect" if stage.name == "collect" else "slipped out of its robot in transport"
@@ -434,6 +473,10 @@ class Stages:
             try:
                 if dropped:
                     return aside + self.plan_from(found, occ, "collect", carrying), dropped
+                if self.collect_only and stage != "collect":
+                    # a trip's collect that ended with every chamber holding something: the
+                    # trip goes on from the harvest's look, not to the drops from here
+                    return aside, dropped
                 return aside + self.plan_from(found, occ, stage), dropped
             except MissionError as exc:
                 tasked = {t.robot for t in self.tasks}
@@ -504,6 +547,8 @@ class Stages:
         pick: the others keep clear of it and it stays caged there."""
         task = next(t for t in self.tasks if t.robot == robot)
         self.tasks = [t for t in self.tasks if t.robot != robot]
+        if self.cargo:  # a trip's robot left out is watched no more
+            self.cargo.pop(robot, None)
         self.log.add(GivenUp(task, why))
         if caged_at_pick:
             self._caged_where_left.append(task.pick)
@@ -751,17 +796,28 @@ class Stages:
             out.append(replace(r, x=r.x + float(x1 - x0), y=r.y + float(y1 - y0)))
         return tuple(out)
 
-    def _carrying(self, stage: StagePlan | None) -> dict[int, int]:
-        """Robot id -> the target it carries in ``stage`` (transport only; the chamber is
-        meant to empty in release and to fill in collect)."""
-        return self._to_hold(stage) if stage is not None and stage.name == "transport" else {}
+    def _carrying(self, stage: StagePlan | None) -> dict[int, tuple[int, ...]]:
+        """Robot id -> the targets it carries through ``stage``: in transport, all it
+        holds; in a trip's collect, what it collected earlier in the trip (its chamber
+        is meant to fill in collect and to empty in release)."""
+        if stage is None or not self.settings.watch_cargo:
+            return {}
+        if stage.name == "transport":
+            return self._to_hold(stage)
+        if stage.name == "collect" and self.cargo:
+            tasked = {t.robot for t in self.tasks}
+            return {k: ts for k, ts in self.cargo.items() if ts and k in stage.tracks and k in tasked}
+        return {}
 
-    def _to_hold(self, stage: StagePlan) -> dict[int, int]:
-        """Robot id -> the target its chamber must hold once ``stage`` has ended: every
-        tasked robot of a collect or a transport (a release empties the chamber)."""
+    def _to_hold(self, stage: StagePlan) -> dict[int, tuple[int, ...]]:
+        """Robot id -> the targets its chamber must hold once ``stage`` has ended: every
+        tasked robot's of a collect or a transport, with what it carried in already on a
+        trip of several (a release empties the chamber)."""
         if stage.name not in ("collect", "transport") or not self.settings.watch_cargo:
             return {}
-        return {t.robot: t.target for t in self.tasks if t.robot in stage.tracks}
+        cargo = self.cargo or {}
+        out = {t.robot: tuple(dict.fromkeys((*cargo.get(t.robot, ()), t.target))) for t in self.tasks}
+        return {k: ts for k, ts in out.items() if k in stage.tracks}
 
     async def _check_chambers(self, stage: StagePlan, frames: int = 3) -> None:
         """At the end of a collect and of a transport, with every robot standing still,
@@ -790,7 +846,7 @@ class Stages:
             return
         seen = last.get(lost[0], CargoSeen(lost[0], "gone"))
         log.warning(f"a target is not in its robot's chamber at the end of {stage.name}", robots=lost)
-        raise CargoLost(lost[0], carrying[lost[0]], seen.state, self._seen_at(seen))
+        raise CargoLost(lost[0], carrying[lost[0]][-1], seen.state, self._seen_at(seen))
 
     def _seen_at(self, seen: CargoSeen) -> tuple[float, float] | None:
         """Where (sample µm) the first sphere of a chamber verdict was seen, if any."""
@@ -799,7 +855,7 @@ class Stages:
         x, y = self.engine.camera_model.camera_to_sample(np.array(seen.spheres[0]))
         return float(x), float(y)
 
-    def _track_frame(self, frame: np.ndarray, robots_px, carrying: dict[int, int]):
+    def _track_frame(self, frame: np.ndarray, robots_px, carrying: Mapping[int, tuple[int, ...]]):
         """Track the robots, then check the chamber of each carrying robot (off the loop)."""
         result = track_robots(frame, robots_px, TrackingParams())
         params = CargoParams(shape=self.settings.robot_shape, pixel_size_um=self.settings.pixel_size_um)
@@ -808,7 +864,7 @@ class Stages:
         ]
         return result, cargo
 
-    def _watch(self, cargo, carrying: dict[int, int]) -> None:
+    def _watch(self, cargo, carrying: Mapping[int, tuple[int, ...]]) -> None:
         """Book the cargo verdicts; a target not held for a few frames in a row stops the
         stage at its next tick (:class:`CargoLost`), so the run can collect it again."""
         if self.engine.scheduler is None or self.engine.scheduler.paused or self.engine.scheduler.interrupt is not None:
@@ -816,7 +872,7 @@ class Stages:
         for seen in cargo:
             if self._cargo.see(seen):
                 self.engine.scheduler.interrupt = CargoLost(
-                    seen.robot, carrying[seen.robot], seen.state, self._seen_at(seen)
+                    seen.robot, carrying[seen.robot][-1], seen.state, self._seen_at(seen)
                 )
                 self._cargo.reset()
                 return
