@@ -508,7 +508,7 @@ class HarvestRun:
         self._planning("the trip's transport")
         refused: list[tuple[float, float]] = []
         while True:
-            tasks = [SwapTask(t.robot, carried[t.robot][-1], poses[t.robot][:2], t.drop) for t in trips]
+            tasks = [SwapTask(t.robot, carried[t.robot][-1], poses[t.robot][:2], _drop_of(t)) for t in trips]
             try:
                 planned = await self._plan_trip_stage(tasks, carried, frozenset(), poses, targets, occ, "transport")
                 break
@@ -706,3 +706,10 @@ def _from_the_trip(trip: CargoTrip, p: tuple[float, float]) -> float:
     """Distance (µm) from ``p`` to a trip's way: its picks in order, then its drop."""
     way = [*trip.picks, trip.drop if trip.drop is not None else trip.picks[-1]]
     return min(_to_segment(p, a, b) for a, b in zip(way, way[1:])) if len(way) > 1 else math.dist(p, way[0])
+
+
+def _drop_of(trip: CargoTrip) -> tuple[float, float]:
+    """A trip's release point (µm), which :func:`place_drops` has given it by transport."""
+    if trip.drop is None:
+        raise MissionError(f"harvest: robot {trip.robot} has no release point for its trip")
+    return trip.drop

@@ -143,6 +143,7 @@ def test_a_target_that_slips_out_of_a_full_chamber_is_found_on_the_way_and_broug
     assert math.dist(final[pulled["spheres"][0]], again["drop"]) <= RunSettings().delivered_within_um
 
 
+@pytest.mark.slow  # about a minute of CPU; the single-loss test above covers the same path in the default run
 @pytest.mark.timeout(300)
 def test_a_chamber_emptied_in_transport_is_collected_again_and_the_rest_brought_by_another_trip():
     """All three spheres of a chamber taken out in transport, left in the open 250 µm apart:
