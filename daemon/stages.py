@@ -136,33 +136,20 @@ class Stages:
                 occ.resolution_um,
                 occ.origin_um,
             )
+        inputs = (  # the robots of the stage, their tasks and what is in the way
+            {k: p for k, p in robots.items() if k in busy},
+            self.tasks,
+            self.others,
+            occ,
+            self.working_area,
+            s.robot_shape.outer_radius,
+            s.target_radius_um,
+            self.mission,
+        )
         if self.collect_only and stage == "collect":  # one collect stage of a trip
-            stages = [
-                plan_collect(
-                    {k: p for k, p in robots.items() if k in busy},
-                    self.tasks,
-                    self.others,
-                    occ,
-                    self.working_area,
-                    s.robot_shape.outer_radius,
-                    s.target_radius_um,
-                    self.mission,
-                    carrying=frozenset(carrying) | (self.holding & busy),
-                )
-            ]
+            stages = [plan_collect(*inputs, carrying=frozenset(carrying) | (self.holding & busy))]
         else:
-            stages = plan_swap(
-                {k: p for k, p in robots.items() if k in busy},
-                self.tasks,
-                self.others,
-                occ,
-                self.working_area,
-                s.robot_shape.outer_radius,
-                s.target_radius_um,
-                self.mission,
-                from_stage=stage,
-                carrying=carrying,
-            )
+            stages = plan_swap(*inputs, from_stage=stage, carrying=carrying)
         for st in stages:
             for k, (x, y, th) in idle.items():
                 st.tracks[k] = PoseTrack(np.array([[0.0, x, y, th]]))
