@@ -280,15 +280,19 @@ class ProScanTwin:
             self._advance_motion(time.monotonic())
 
     def _follow_unplug_fault(self) -> None:
-        want = self.faults.active("unplug")
-        if want and not self._unplugged:
-            self._link.close()
-            self._rx = b""
-            self._unplugged = True
-        elif not want and self._unplugged:
-            self._link.open()
-            self._unplugged = False
+        # Under the condition's lock, so :meth:`wait_link` never sees the link closed but
+        # not yet marked so: a driver notices the closed pty at once, and a test that
+        # cleared the fault then found the link "as the fault says" and opened a dangling
+        # symlink (seen once in CI at idle).
         with self._link_follows:
+            want = self.faults.active("unplug")
+            if want and not self._unplugged:
+                self._link.close()
+                self._rx = b""
+                self._unplugged = True
+            elif not want and self._unplugged:
+                self._link.open()
+                self._unplugged = False
             self._link_follows.notify_all()
 
     def wait_link(self, timeout_s: float = 60.0) -> None:
