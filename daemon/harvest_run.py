@@ -276,23 +276,14 @@ class HarvestRun:
         each target to a free release point near its depot (not near a ``refused`` one)."""
         s = self.settings
         radius = s.robot_shape.outer_radius
-        apart = 2 * radius + 30.0
+        apart = self._apart
         items = next_round(queue, targets, len(poses), apart)
         pairs = assign_round(
             {k: p[:2] for k, p in poses.items()},
             {it.target: targets[it.target] for it in items},
             {it.target: targets[it.target] for it in items},
         )
-        busy = {t.robot for t in pairs}
-        moved = {t.target for t in pairs}
-        # A robot on a slot stays beyond its reach of attraction (about 60 µm past its rim)
-        # from the targets already released near it.
-        keep = radius + s.target_radius_um + 60.0
-        clear = (
-            [(x, y, keep) for i, (x, y) in targets.items() if i not in moved]
-            + [(x, y, apart) for k, (x, y, _) in poses.items() if k not in busy]
-            + [(x, y, radius) for x, y in refused]
-        )
+        clear = self._keep_clear(targets, {t.target for t in pairs}, poses, {t.robot for t in pairs}, refused)
         drops: dict[int, tuple[float, float]] = {}
         taken: list[tuple[float, float]] = []
         for depot in sorted({it.depot for it in items}):
@@ -375,6 +366,27 @@ class HarvestRun:
         """How far apart (µm) targets robots sit on at once must be: two robots and a gap."""
         return 2 * self.settings.robot_shape.outer_radius + 30.0
 
+    def _keep_clear(
+        self,
+        targets: dict[int, tuple[float, float]],
+        moving: set[int],
+        poses: dict[int, tuple[float, float, float]],
+        going: set[int],
+        refused: list[tuple[float, float]] | tuple[tuple[float, float], ...],
+    ) -> list[tuple[float, float, float]]:
+        """The disks ``(x, y, r)`` µm a release point stays out of: the targets not moving
+        (a robot on a slot stays beyond its reach of attraction, about 60 µm past its rim,
+        from those already released near it), the robots not going (two robots and a gap),
+        and the ``refused`` points (a robot radius)."""
+        s = self.settings
+        radius = s.robot_shape.outer_radius
+        keep = radius + s.target_radius_um + 60.0
+        return (
+            [(x, y, keep) for i, (x, y) in targets.items() if i not in moving]
+            + [(x, y, self._apart) for k, (x, y, _) in poses.items() if k not in going]
+            + [(x, y, radius) for x, y in refused]
+        )
+
     def _drops_for(
         self,
         trips: list[CargoTrip],
@@ -387,16 +399,9 @@ class HarvestRun:
         the targets there and of the robots with no trip (not near a ``refused`` point)."""
         if not trips:
             return []
-        s = self.settings
-        radius = s.robot_shape.outer_radius
-        keep = radius + s.target_radius_um + 60.0  # beyond a released robot's reach of attraction
-        going = {t.robot for t in trips}
+        radius = self.settings.robot_shape.outer_radius
         in_trip = {i for t in trips for i in t.targets}
-        clear = (
-            [(x, y, keep) for i, (x, y) in targets.items() if i not in in_trip]
-            + [(x, y, self._apart) for k, (x, y, _) in poses.items() if k not in going]
-            + [(x, y, radius) for x, y in refused]
-        )
+        clear = self._keep_clear(targets, in_trip, poses, {t.robot for t in trips}, refused)
         depot = self.depots[trips[0].depot]
         slots = depot_slots(depot, len(trips), clear, occ, self.stages.working_area, radius, self._apart)
         return place_drops(trips, slots)
