@@ -41,6 +41,7 @@ from numba.extending import intrinsic
 from oetdm.pipeline.frames import CameraModel
 from oetdm.pipeline.scene import Debris, Robot, Scene, Target
 from oetdm.pipeline.shapes import CogwheelShape
+from oetdm.sim import physics_kernels as kernels
 from oetdm.sim.optics import LightField, OpticalMapping, projector_gain
 from oetdm.sim.params import WorldParams
 
@@ -204,9 +205,11 @@ def _cage_ring() -> np.ndarray:
 _CAGE_RING = _cage_ring()
 
 
-def _smoothstep(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    t = np.clip((x - lo) / (hi - lo), 0.0, 1.0)
-    return t * t * (3 - 2 * t)
+def _ring_of_light(light: np.ndarray) -> np.ndarray:
+    """Caged, from the light (m, 37) at each sphere's centre and on its :data:`_CAGE_RING`:
+    a dark centre with at least 10 of the 12 directions lit on some circle."""
+    lum = light[:, 1:].reshape(len(light), 3, 12).max(axis=1)
+    return (light[:, 0] < 0.3) & (np.sum(lum > 0.5, axis=1) >= 10)
 
 
 class World:
@@ -431,7 +434,8 @@ class World:
         self.t_s += dt_s
 
     def _robot_drive(self) -> tuple[np.ndarray, np.ndarray]:
-        """Target velocity (n, 2) µm/s and turn rate (n,) rad/s from the light."""
+        """Target velocity (n, 2) µm/s and turn rate (n,) rad/s from the light
+        (:func:`sim.physics_kernels.robot_drive`)."""
         n = len(self.rob_xy)
         if n == 0 or self._light.is_dark:
             self.rob_lit[:] = 0.0
@@ -441,16 +445,13 @@ class World:
         c, s = np.cos(self.rob_theta), np.sin(self.rob_theta)
         rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (n, 2, 2)
         light = self._light.sample(self._body_points_on_dmd(rot))  # (n, k)
-        f_body = light @ q.w_force  # (n, 2)
-        torque = light @ q.w_torque
-        lit = light @ q.w_lit
-        self.rob_lit[:] = lit
-        gain = _smoothstep(lit, *rp.capture_lit_fraction)
-        f = (rot @ f_body[:, :, None])[:, :, 0] * (self._force_scale * gain)[:, None]
-        speed = np.hypot(f[:, 0], f[:, 1])
-        f *= np.minimum(1.0, rp.max_speed_um_s / np.maximum(speed, 1e-12))[:, None]
-        omega = np.clip(torque * self._turn_scale * gain, -rp.max_turn_rad_s, rp.max_turn_rad_s)
-        return f, omega
+        v, omega = np.empty((n, 2)), np.empty(n)
+        lo, hi = rp.capture_lit_fraction
+        kernels.robot_drive(
+            light, q.w_force, q.w_torque, q.w_lit, self.rob_theta, self._force_scale, self._turn_scale,
+            lo, hi, rp.max_speed_um_s, rp.max_turn_rad_s, v, omega, self.rob_lit,
+        )  # fmt: skip
+        return v, omega
 
     def _body_points_on_dmd(self, rot: np.ndarray) -> np.ndarray:
         """The DMD positions (n, k, 2; float32, as the light is sampled) of every robot's
@@ -497,23 +498,23 @@ class World:
         blocked = np.zeros(n, bool)
         now: set[tuple[str, int, int]] = set()
         w, h = self.params.device_size_um
-        for i, (x, y) in enumerate(proposed):
+        near_debris = np.zeros((n, 0), bool)
+        if len(self._debris_centre):  # (n, m): which debris could be within a radius
+            gap = proposed[:, None, :] - self._debris_centre[None]
+            near_debris = np.hypot(gap[..., 0], gap[..., 1]) < r + self._debris_reach + 1.0
+        for i, (x, y) in enumerate(proposed.tolist()):
             if not (r <= x <= w - r and r <= y <= h - r):
                 blocked[i] = True
                 now.add(("contact_edge", i, -1))
-            if len(self._debris_centre):
-                d = np.hypot(*(self._debris_centre - (x, y)).T)
-                for j in np.flatnonzero(d < r + self._debris_reach + 1.0).tolist():
+            if near_debris.shape[1]:
+                for j in np.flatnonzero(near_debris[i]).tolist():
                     dist = cv2.pointPolygonTest(self._debris_poly[j], (float(x), float(y)), True)
                     if dist > -r:  # inside (positive) or closer than a radius
                         blocked[i] = True
                         now.add(("contact_debris", i, int(j)))
-        for i in range(n):
-            for j in range(i + 1, n):
-                d_new = math.dist(proposed[i], proposed[j])
-                if d_new < 2 * r and d_new <= math.dist(self.rob_xy[i], self.rob_xy[j]) + 1e-9:
-                    blocked[i] = blocked[j] = True
-                    now.add(("contact_robot", i, j))
+        for i, j in kernels.robot_pairs_in_contact(proposed, self.rob_xy, r).tolist():
+            blocked[i] = blocked[j] = True
+            now.add(("contact_robot", i, j))
         for kind, i, j in sorted(now - self._in_contact):
             x, y = proposed[i]
             self.events.append(WorldEvent(self.t_s, kind, i, j, float(x), float(y)))
@@ -526,13 +527,19 @@ class World:
             return
         sp = self.params.sphere
         shape = self.params.robot.shape
-        a = sp.radius_um
         carried = self.sph_carrier >= 0
-        self.sph_caged = self._caged(self.sph_xy)
+        # The light round every sphere in one look-up: the cage ring (:meth:`_caged`) and
+        # the four gradient probes (free spheres do not move before they are used).
+        h = 1.0
+        probes = np.concatenate([_CAGE_RING, [[h, 0.0], [-h, 0.0], [0.0, h], [0.0, -h]]])
+        light = self.light_at(np.concatenate([self.sph_xy[:, None, :], self.sph_xy[:, None, :] + probes], axis=1))
+        ring = 1 + len(_CAGE_RING)
+        self.sph_caged = np.zeros(m, bool) if self._light.is_dark else _ring_of_light(light[:, :ring])
+        lum = light[:, ring:]
 
         # Carried spheres ride with their robot, slip under it, or are let go by a cage.
-        for i in np.flatnonzero(carried):
-            k = self.sph_carrier[i]
+        for i in np.flatnonzero(carried).tolist():
+            k = int(self.sph_carrier[i])
             speed = math.hypot(*(self.rob_xy[k] - old_rob_xy[k])) / dt
             if self.sph_caged[i]:
                 self._release(i, "released")
@@ -549,60 +556,36 @@ class World:
             return
         idx = np.flatnonzero(free)
         xy = self.sph_xy[idx]
-        vel = np.broadcast_to(np.asarray(sp.drift_um_s, float), xy.shape).copy()
-        near_robot = np.zeros(len(idx), bool)
-        for p in self.rob_xy:
-            d = xy - p
-            dist = np.hypot(d[:, 0], d[:, 1])
-            reach = shape.outer_radius + sp.attraction_range_um
-            pull = np.clip(1 - (dist - shape.outer_radius) / sp.attraction_range_um, 0, 1)
-            pull[dist > reach] = 0
-            vel -= (d / np.maximum(dist, 1e-9)[:, None]) * (sp.attraction_speed_um_s * pull)[:, None]
-            near_robot |= dist < shape.outer_radius + 2 * a
+        vel, near_robot = kernels.free_sphere_velocity(
+            xy, self.rob_xy.reshape(-1, 2), np.asarray(sp.drift_um_s, float), shape.outer_radius, sp.radius_um,
+            sp.attraction_range_um, sp.attraction_speed_um_s,
+        )  # fmt: skip
         # Negative DEP: pushed down the light gradient. Next to a robot its own field rules and
         # its sprite's light is ignored, unless an annulus cages the sphere.
         near_robot &= ~self.sph_caged[idx]
-        h = 1.0
-        offs = np.array([[h, 0], [-h, 0], [0, h], [0, -h]])
-        lum = self.light_at(xy[:, None, :] + offs[None])
-        grad = np.stack([(lum[:, 0] - lum[:, 1]) / (2 * h), (lum[:, 2] - lum[:, 3]) / (2 * h)], 1)
+        g = lum[idx]
+        grad = np.stack([(g[:, 0] - g[:, 1]) / (2 * h), (g[:, 2] - g[:, 3]) / (2 * h)], 1)
         vel -= sp.light_mobility_um2_s * grad * (~near_robot)[:, None]
         step = vel * dt
         if self.params.brownian:
             step += self.rng.normal(0.0, math.sqrt(2 * sp.diffusion_um2_s * dt), xy.shape)
-        xy = xy + step
-        self.sph_xy[idx] = xy
+        self.sph_xy[idx] = xy + step
         self._sphere_robot_contacts(idx)
 
     def _sphere_robot_contacts(self, idx: np.ndarray) -> None:
-        """Spheres in a chamber are captured; spheres in a body are pushed out."""
+        """Spheres in a chamber are captured; spheres in a body are pushed out
+        (:func:`sim.physics_kernels.sphere_robot_contacts`)."""
+        if len(self.rob_xy) == 0:
+            return
         sp = self.params.sphere
         shape = self.params.robot.shape
-        a = sp.radius_um
-        for k, p in enumerate(self.rob_xy):
-            c, s = math.cos(self.rob_theta[k]), math.sin(self.rob_theta[k])
-            d = self.sph_xy[idx] - p
-            u = c * d[:, 0] + s * d[:, 1]
-            v = -s * d[:, 0] + c * d[:, 1]
-            r = np.hypot(u, v)
-            under = self.sph_under[idx] == k
-            self.sph_under[idx[under & (r > shape.outer_radius + a)]] = -1
-            touching = (r < shape.outer_radius + a) & ~under
-            if not touching.any():
-                continue
-            in_chamber = np.hypot(u, v) < shape.chamber_radius - a
-            in_opening = shape.in_slot_or_chamber(u, v, margin=a)
-            load = int(np.sum(self.sph_carrier == k))
-            for t in np.flatnonzero(touching):
-                i = idx[t]
-                if in_chamber[t] and not self.sph_caged[i] and load < sp.chamber_capacity:
-                    self.sph_carrier[i] = k
-                    self.sph_offset[i] = (u[t], v[t])
-                    load += 1
-                    self.events.append(WorldEvent(self.t_s, "captured", k, int(i), *map(float, self.sph_xy[i])))
-                elif not in_opening[t]:
-                    scale = (shape.outer_radius + a) / max(r[t], 1e-9)
-                    self.sph_xy[i] = p + d[t] * scale
+        captures = kernels.sphere_robot_contacts(
+            idx, self.sph_xy, self.sph_carrier, self.sph_offset, self.sph_under, self.sph_caged, self.rob_xy,
+            self.rob_theta, shape.outer_radius, shape.chamber_radius, shape.slot_half_width, sp.radius_um,
+            sp.chamber_capacity,
+        )  # fmt: skip
+        for k, i in captures.tolist():
+            self.events.append(WorldEvent(self.t_s, "captured", k, i, *map(float, self.sph_xy[i])))
 
     def _release(self, i: int | np.integer, kind: str) -> None:
         k = int(self.sph_carrier[i])
@@ -615,10 +598,7 @@ class World:
             return np.zeros(len(xy), bool)
         # the centres and their rings in one look-up (each point's value is its own)
         pts = np.concatenate([xy[:, None, :], xy[:, None, :] + _CAGE_RING[None]], axis=1)
-        light = self.light_at(pts)
-        centre = light[:, 0]
-        lum = light[:, 1:].reshape(len(xy), 3, 12).max(axis=1)
-        return (centre < 0.3) & (np.sum(lum > 0.5, axis=1) >= 10)
+        return _ring_of_light(self.light_at(pts))
 
     # ---------------------------------------------------------------- outputs
     def truth(self, frame: str = "camera") -> Scene:
