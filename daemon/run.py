@@ -49,7 +49,14 @@ class SwapRun:
         swapping = dict(robots)
         strikes: dict[int, int] = {}  # plans that failed for each robot
         while True:
-            tasks = choose_swap(swapping, targets, candidates, 2 * radius + 30.0)
+            tasks = choose_swap(swapping, targets, candidates, 2 * radius + 30.0, min_robots=2)
+            idle = sorted(set(swapping) - {t.robot for t in tasks})
+            for k in idle:  # fewer targets a robot can sit on than robots: the rest swap
+                del swapping[k]
+                why = f"left out of the swap: {len(tasks)} reachable targets {2 * radius + 30.0:.0f} µm apart for {len(robots)} robots"
+                self.engine.log.add(Skipped({"robot": k, "why": why}))
+            if idle:
+                log.warning("robots left out of the swap: too few reachable targets", robots=idle, swapping=len(tasks))
             moved = {t.target for t in tasks}
             self.stages.others = [(x, y, s.target_radius_um) for i, (x, y) in enumerate(targets) if i not in moved]
             self.stages.tasks = tasks

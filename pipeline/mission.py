@@ -789,19 +789,26 @@ def choose_swap(
     targets: list[tuple[float, float]],
     candidates: list[int],
     min_separation_um: float,
+    min_robots: int | None = None,
 ) -> list[SwapTask]:
     """The seed paper's demonstration: pair each robot with a target (nearest overall,
     one each, the chosen targets at least ``min_separation_um`` apart so robots can sit on
     all of them at once) and send every target to the next one's place, round the robots
-    in order of angle about their centroid so routes cross as little as possible."""
+    in order of angle about their centroid so routes cross as little as possible.
+
+    With ``min_robots`` (≥ 2), a scene with fewer such targets than robots is swapped by
+    as many robots as there are targets (those nearest them, at least ``min_robots``);
+    the robots left over get no task. Without it every robot must have one."""
     from scipy.optimize import linear_sum_assignment
 
     ids = sorted(robots)
+    need = len(ids) if min_robots is None else max(2, min(min_robots, len(ids)))
     pool = list(candidates)
     while True:
-        if len(pool) < len(ids):
+        if len(pool) < need:
+            at_least = "" if need == len(ids) else "at least "
             raise MissionError(
-                f"need {len(ids)} reachable targets {min_separation_um:.0f} µm apart "
+                f"need {at_least}{need} reachable targets {min_separation_um:.0f} µm apart "
                 f"for {len(ids)} robots, found {len(pool)}"
             )
         cost = np.array([[math.dist(robots[k][:2], targets[c]) for c in pool] for k in ids])
@@ -812,6 +819,7 @@ def choose_swap(
             break
         pool.remove(clash)
     picks = {k: c for _, c, k in chosen}
+    ids = sorted(picks)  # every robot, or those nearest the targets when they are short
     centre = np.mean([targets[picks[k]] for k in ids], axis=0)
     ring = sorted(ids, key=lambda k: math.atan2(targets[picks[k]][1] - centre[1], targets[picks[k]][0] - centre[0]))
     tasks = []

@@ -115,6 +115,17 @@ def test_chosen_targets_are_far_enough_apart_for_robots_to_sit_on_all():
         choose_swap(robots, targets[:2], [0, 1], 230.0)
 
 
+def test_with_fewer_targets_than_robots_the_robots_nearest_them_swap_and_the_rest_stay():
+    robots = {0: (1000.0, 1000.0, 0.0), 1: (1600.0, 1000.0, 0.0), 2: (2200.0, 1000.0, 0.0)}
+    targets = [(1050.0, 1300.0), (2250.0, 1300.0), (2300.0, 1350.0)]  # the last two 71 µm apart
+    tasks = choose_swap(robots, targets, [0, 1, 2], 230.0, min_robots=2)
+    assert sorted(t.robot for t in tasks) == [0, 2]  # robot 1 is the farthest from both
+    assert sorted(t.target for t in tasks) == [0, 1] or sorted(t.target for t in tasks) == [0, 2]
+    assert {t.drop for t in tasks} == {t.pick for t in tasks} and all(t.drop != t.pick for t in tasks)
+    with pytest.raises(MissionError, match="at least 2 reachable targets"):
+        choose_swap(robots, targets[1:], [0, 1], 230.0, min_robots=2)  # two, but too close together
+
+
 def test_targets_next_to_debris_or_the_edge_are_not_reachable():
     blocked = np.zeros((400, 400), bool)
     blocked[100:110, 100:110] = True  # debris at 500-550 µm
