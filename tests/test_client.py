@@ -58,7 +58,11 @@ def test_a_peer_without_the_daemon_gets_no_reply_within_the_timeout():
     finally:
         session.close()
     assert proc.returncode == 3, proc.stderr
-    assert proc.stderr.strip() == "no reply: daemon absent or access denied"
+    # it says under which key it asked: a daemon of another rig name answers elsewhere
+    assert (
+        proc.stderr.strip()
+        == "no reply: daemon absent or access denied (asked under oetdm/rig0/; another rig's name: --rig NAME)"
+    )
     assert elapsed < 30.0  # zero replies: never a hang (generous bound for slow machines)
 
 

@@ -103,11 +103,11 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_NO_REPLY
     try:
         if args.action == "state":
-            return _print_reply(query(session, f"{prefix}/state", None, args.timeout))
+            return _print_reply(query(session, f"{prefix}/state", None, args.timeout), prefix)
         if args.action in ("watch", "events"):
             return _follow(session, prefix, args)
         reply = query(session, f"{prefix}/cmd/{args.action}", args.payload, args.timeout)
-        return _print_reply(reply)
+        return _print_reply(reply, prefix)
     finally:
         session.close()
 
@@ -164,9 +164,12 @@ def query(session: Any, key: str, payload: str | bytes | None, timeout_s: float)
     return replies[0][1]
 
 
-def _print_reply(reply: dict | ManyReplies | None) -> int:
+def _print_reply(reply: dict | ManyReplies | None, prefix: str | None = None) -> int:
     if reply is None:
-        print(NO_REPLY, file=sys.stderr)
+        # The daemon logs its key prefix ("bus open", prefix=...): a daemon of another rig
+        # name (deploy/rig.sim.toml's is sim0) answers there, not here.
+        asked = f" (asked under {prefix}/; another rig's name: --rig NAME)" if prefix else ""
+        print(NO_REPLY + asked, file=sys.stderr)
         return EXIT_NO_REPLY
     if isinstance(reply, ManyReplies):
         print(
@@ -227,7 +230,7 @@ def _follow(session: Any, prefix: str, args: argparse.Namespace) -> int:
     try:
         current = query(session, f"{prefix}/state", None, args.timeout)
         if current is None or isinstance(current, ManyReplies):
-            return _print_reply(current)
+            return _print_reply(current, prefix)
         last_seq = -1
         if watch:
             print(_shown(show, current), flush=True)
