@@ -60,6 +60,7 @@ def _swap(seed: int, robots: int, record: Path, gl: str = "none", lockstep: bool
         "physics_lost_s": s["physics_time_lost_s"],
         "cause": None if s["ok"] else _cause(s),
         "sim_s": s.get("sim_s"),
+        "left_out": len(s["left_out"]),  # robots with no target to swap (too few reachable)
     }
 
 
@@ -118,6 +119,8 @@ async def _harvest_run(seed: int, robots: int, gl: str = "none", lockstep: bool 
         "max_lag_um": max(report.max_lag_um.values(), default=None),
         "cause": None if report.ok else (report.error or "unknown"),
         "moved": int(np.sum(np.hypot(*(world.sph_xy - start).T) > 20.0)),
+        # wanted targets left where they were: no robot could sit on them, or no path
+        "left_out": sum("target" in e and e.get("why") != "already at a depot" for e in report.skipped),
         "sim_s": world.t_s if lockstep else None,
     }
 
@@ -152,8 +155,9 @@ def _harvest(seed: int, robots: int, gl: str = "none", lockstep: bool = False) -
 def _table(rows: list[dict]) -> str:
     lines = [
         "| task | runs ok | spheres delivered | median error µm | worst error µm (ok runs) | re-collects "
-        "| re-plans | robots lost | largest lag µm (median of runs) | wall s (median) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| re-plans | robots lost | left out (swap: robots; harvest: targets) "
+        "| largest lag µm (median of runs) | wall s (median) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for task in dict.fromkeys(r["task"] for r in rows):
         rs = [r for r in rows if r["task"] == task]
@@ -164,7 +168,7 @@ def _table(rows: list[dict]) -> str:
             f"| {sum(r['delivered'] for r in rs)}/{sum(r['spheres'] for r in rs)} "
             f"| {statistics.median(errs):.1f} | {max(ok_errs, default=math.nan):.1f} "
             f"| {sum(r['recollects'] for r in rs)} | {sum(r['replans'] for r in rs)} "
-            f"| {sum(r['robots_lost'] for r in rs)} | {_median_lag(rs)} "
+            f"| {sum(r['robots_lost'] for r in rs)} | {sum(r.get('left_out', 0) for r in rs)} | {_median_lag(rs)} "
             f"| {statistics.median(r['wall_s'] for r in rs):.0f} |"
         )
     failed = [r for r in rows if not r["ok"]]
