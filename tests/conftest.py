@@ -8,6 +8,7 @@ and a later test's daemon then failed on its first log line."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import structlog
 
@@ -31,14 +32,34 @@ def _planner_compiled(tmp_path_factory):
     tens of seconds, which must not land inside one test's waits. The workers of a
     ``pytest -n`` run take turns (a lock file in the run's shared temporary folder): the
     first compiles and writes the cache, the others load it. Before, each worker compiled
-    the same kernels at once, some 20 s of CPU each on a fresh checkout."""
+    the same kernels at once, some 20 s of CPU each on a fresh checkout. A worker that
+    finds the lock taken compiles the simulator's kernels meanwhile (:func:`_sim_compiled`)
+    instead of waiting idle."""
     import fcntl
 
     from oetdm.pipeline.planning import warm_up
 
     with open(tmp_path_factory.getbasetemp().parent / "oetdm-planner-warm-up.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)  # released when the file closes
+        except BlockingIOError:  # another worker compiles the planner
+            _sim_compiled()
+            fcntl.flock(lock, fcntl.LOCK_EX)
         warm_up()
+
+
+def _sim_compiled() -> None:
+    """The simulated rig's numba kernels compiled (or loaded from the cache): one physics
+    step of a robot beside a sphere and one camera frame of it."""
+    from oetdm.sim.render import Renderer
+    from oetdm.sim.world import Layout, World
+
+    world = World(Layout(robots=[(2000.0, 2000.0, 0.0)], spheres=[(2300.0, 2000.0)]), seed=0)
+    image = np.zeros(world.params.optics.dmd_shape, np.uint8)
+    image[380:420, 620:660] = 255
+    world.show(image)
+    world.advance(0.01)
+    Renderer(world, seed=0).render(world)
 
 
 # How long the interpreter may take to exit once the session is over, s.
