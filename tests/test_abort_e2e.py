@@ -41,11 +41,12 @@ def test_abort_during_calibration_stops_it_at_once(tmp_path):
         # makes frames slow, not more of them); a calibration takes dozens of frames.
         assert sum(t > t_abort for t in snaps) <= 1, (len(snaps), snaps)
         assert svc.service.calibration is None  # nothing half-done was kept
-        time.sleep(0.5)
         projector = svc.service.rig.projector
         assert isinstance(projector, ProjectorTwin), type(projector)  # the GL window, read back
-        seq, image = projector.last_readback
-        assert image.max() == 0  # no dots left on the sample
+        t_end = time.monotonic() + 60  # a hang guard: the dark frame is read back, however busy
+        while (readback := projector.last_readback) is None or readback[1].max() != 0:  # no dots left
+            assert time.monotonic() < t_end, f"dots still lit on the sample: read-back {readback and readback[0]}"
+            time.sleep(0.05)
         runs = RunIndex(tmp_path / "runs.sqlite").runs()
         assert [r.outcome for r in runs] == ["aborted"], runs
 

@@ -74,7 +74,7 @@ def test_harvest_over_zenoh_brings_every_reachable_target_to_the_depot_in_rounds
 
         def shake_one_out() -> None:  # three seconds into the first transport, a sphere slips out
             svc.wait_for(lambda s: s["stage"] == "transport", 300, "transport")
-            time.sleep(3.0)
+            svc.wait_service_time(3.0)
             with svc.service.rig.world_lock:
                 carried = np.flatnonzero(world.sph_carrier >= 0)
                 if len(carried):  # left behind the robot, out of its reach
