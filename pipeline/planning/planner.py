@@ -20,6 +20,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+from oetdm.pipeline.planning.aside import plan_step_aside
 from oetdm.pipeline.planning.budget import Budget
 from oetdm.pipeline.planning.pbs import PBSStats, plan_pbs
 from oetdm.pipeline.planning.prioritized import MapCache, PlannerOptions, endpoint_failures, plan_prioritized
@@ -55,6 +56,7 @@ def _plan(problem: GridProblem, opts: PlannerOptions, order: list[str] | None) -
     pbs_expansions = int(opts.max_expansions * opts.pbs_share)
     # "best": prioritised planning's whole budget, and PBS's share on top of it
     total = opts.max_expansions + (pbs_expansions if opts.method == "best" else 0)
+    total += opts.aside_expansions  # the step-aside layer's own budget, only used when needed
     budget = Budget.start(total, opts.search_expansions, GUARD_FRACTION * opts.time_limit_s)
     cache = MapCache(problem, opts)
     failed0 = endpoint_failures(cache)
@@ -84,6 +86,13 @@ def _plan(problem: GridProblem, opts: PlannerOptions, order: list[str] | None) -
     if opts.method == "prioritized" or not answers:
         paths, failed, final_order, attempts = plan_prioritized(cache, budget, failed0, order)
         answers.append(("prioritized", paths, failed, final_order, attempts))
+    if opts.aside_expansions > 0 and max(len(a[1]) for a in answers) < len(problem.agents) - len(failed0):
+        # nobody planned everyone: let robots step aside and come back (its own budget)
+        sub = budget.sub(opts.aside_expansions, opts.aside_search_expansions)
+        aside = plan_step_aside(cache, sub, failed0)
+        budget.settle(sub)
+        if aside is not None:
+            answers.append(("aside", aside, dict(failed0), [], 0))
     method, paths, failed, final_order, attempts = min(answers, key=lambda a: (-len(a[1]), _soc(a[1]), a[0] != "pbs"))
     result = {k: AgentPath(k, v) for k, v in paths.items()}
     return PlanResult(

@@ -68,6 +68,9 @@ class PlannerOptions:
     planning's answer, on the improvement budget (the default: less CPU); ``False`` runs
     PBS exactly as ``"pbs"`` alone does, so ``best`` returns the better of the two
     answers (never costlier than either alone, unless the guard fires) at the CPU of both.
+    ``aside_expansions``: when no method planned every robot, the step-aside layer
+    (:mod:`.aside`: robots park off the others' way and come back) gets this many more
+    expansions, ``aside_search_expansions`` per search; 0 turns it off.
     """
 
     time_limit_s: float = 10.0
@@ -85,6 +88,8 @@ class PlannerOptions:
     pbs_improve_expansions: int = 100_000  # branch and bound after PBS's first solution
     pbs_improve_search: int = 15_000
     pbs_bounded: bool = True
+    aside_expansions: int = 600_000  # the step-aside layer (0: off), on top of the rest
+    aside_search_expansions: int = 25_000
     seed: int = 0
 
 

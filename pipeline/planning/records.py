@@ -77,7 +77,7 @@ class PlanResult:
     order: list[str] = field(default_factory=list)
     attempts: int = 1
     expansions: int = 0
-    method: str = "prioritized"  # which method gave the answer ("pbs" or "prioritized")
+    method: str = "prioritized"  # which method gave the answer ("pbs", "prioritized" or "aside")
     guard_fired: bool = False  # the wall-clock outer guard stopped the work
     pbs_nodes: int = 0  # high-level PBS nodes generated
 
