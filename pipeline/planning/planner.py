@@ -84,7 +84,9 @@ def _plan(problem: GridProblem, opts: PlannerOptions, order: list[str] | None) -
         if pbs_paths is not None:
             answers.append(("pbs", pbs_paths, dict(failed0), [], stats.nodes))
     if opts.method == "prioritized" or not answers:
-        paths, failed, final_order, attempts = plan_prioritized(cache, budget, failed0, order)
+        sub = budget.sub(max(0, budget.expansions - opts.aside_expansions))  # not the layer's
+        paths, failed, final_order, attempts = plan_prioritized(cache, sub, failed0, order)
+        budget.settle(sub)
         answers.append(("prioritized", paths, failed, final_order, attempts))
     if opts.aside_expansions > 0 and max(len(a[1]) for a in answers) < len(problem.agents) - len(failed0):
         # nobody planned everyone: let robots step aside and come back (its own budget)
