@@ -59,7 +59,8 @@ METHODS = ("prioritized", "pbs", "best")
 #: Instances the planner was tuned on (never reported): ``random_instance(1024, n, 60, 0.2,
 #: seed)`` for n = 4 and 5 robots, and ``door_instance`` seeds 0-1; the goal bound on
 #: 8200-8211 and the diagnosis on 8100-8130. Every set below uses other seeds (5000+,
-#: 6000+, 1000+; held out once: 7000-7015, 9100-9115).
+#: 6000+, 1000+; held out once: 7000-7015, 9100-9115, 9300-9315). The step-aside layer was
+#: developed on 8100-8130 and on 128² worlds (r = 7.5) of seeds 20000-20149.
 TUNING_SEEDS = {
     "random_instance(1024, 4 or 5, 60, 0.2)": range(0, 10),
     "door_instance": range(0, 2),
