@@ -127,7 +127,7 @@ def plan_step_aside(
     return None
 
 
-def _legs_of(agents: dict[str, AgentSpec], split: set[str]) -> list[Leg]:
+def _legs_of(agents: dict[str, AgentSpec], split: frozenset[str] | set[str]) -> list[Leg]:
     out: list[Leg] = []
     for aid in agents:
         out += [(aid, 1), (aid, 2)] if aid in split else [(aid, 0)]
