@@ -6,24 +6,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from oetdm.pipeline.checker import ObstacleMap, RobotTask, check_plan
 from oetdm.pipeline.planning import PlannerOptions, plan_paths
 from oetdm.pipeline.planning.aside import _leg_order, _precedences, _promote
 from oetdm.pipeline.planning.instances import random_instance
 from oetdm.pipeline.planning.records import AgentSpec
-
-
-def _violations(problem, result) -> list:
-    tasks = [RobotTask(a.id, a.start, a.goal, a.radius) for a in problem.agents]
-    return check_plan(
-        {k: p.points for k, p in result.paths.items()},
-        [t for t in tasks if t.id in result.paths],
-        ObstacleMap(problem.blocked, 1.0),
-        1.0,
-        working_area=problem.area,
-        robots_at_rest=[t for t in tasks if t.id in result.failed],
-    )
-
+from plan_checks import plan_violations
 
 #: Small issue-like worlds (128², 20 % disks, 5 robots, r = 7.5) that the planner before
 #: this layer (main at 377db62) leaves unsolved with every method and any work: 20003 plans
@@ -38,10 +25,10 @@ def test_robots_step_aside_where_no_priority_order_works(seed):
     for method in ("prioritized", "best"):
         without = plan_paths(problem, PlannerOptions(method=method, aside_expansions=0, time_limit_s=600.0))
         assert without.failed, "the instance is meant to need the layer"
-        assert _violations(problem, without) == []
+        assert plan_violations(problem, without) == []
         result = plan_paths(problem, PlannerOptions(method=method, time_limit_s=600.0))
         assert result.failed == {} and result.method == "aside"
-        assert _violations(problem, result) == []
+        assert plan_violations(problem, result) == []
         assert not result.guard_fired
         # somebody made a detour through a spot: a path longer than its direct static one
         assert any(
@@ -95,4 +82,4 @@ def test_tuning_world_8127_is_solved_by_stepping_aside():
     in which r1's goal lies; before, 4 of 5 with any work."""
     problem = random_instance(1024, 5, 60.0, 0.2, 8127)
     result = plan_paths(problem, PlannerOptions(time_limit_s=600.0))
-    assert result.failed == {} and _violations(problem, result) == []
+    assert result.failed == {} and plan_violations(problem, result) == []

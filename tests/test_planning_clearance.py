@@ -5,23 +5,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from oetdm.pipeline.checker import ObstacleMap, RobotTask, check_plan
 from oetdm.pipeline.planning import AgentSpec, GridProblem, PlannerOptions, plan_paths
 from oetdm.pipeline.planning.cspace import Boundary, clearance_lattice, segment_is_clear
+from plan_checks import plan_violations
 
 EPS = 1.0e-3  # cells: 20 times finer than the old vertex margin of 0.02
 HALF = 5.5  # half the corridor width (cells): the centre line runs on cell centres
-
-
-def _checked(problem: GridProblem, result) -> list:
-    tasks = [RobotTask(a.id, a.start, a.goal, a.radius) for a in problem.agents]
-    return check_plan(
-        {k: p.points for k, p in result.paths.items()},
-        [t for t in tasks if t.id in result.paths],
-        ObstacleMap(problem.blocked, 1.0),
-        1.0,
-        robots_at_rest=[t for t in tasks if t.id in result.failed],
-    )
 
 
 def _corridor() -> tuple[np.ndarray, float]:
@@ -40,7 +29,7 @@ def test_corridor_of_width_2r(radius, passable):
     blocked, yc = _corridor()
     problem = GridProblem(blocked, (AgentSpec("a", (9.5, yc), (90.5, yc), radius),))
     result = plan_paths(problem, PlannerOptions(time_limit_s=30.0))
-    assert _checked(problem, result) == []
+    assert plan_violations(problem, result, in_area=False) == []
     if passable:
         assert result.failed == {}
         assert result.paths["a"].length == pytest.approx(81.0, abs=1e-9)  # straight down the middle
@@ -70,7 +59,7 @@ def test_two_robots_swap_sides_through_a_door_of_width_2r(radius, passable):
     agents = (AgentSpec("a", (15.5, 10.5), (85.5, 50.5), radius), AgentSpec("b", (85.5, 10.5), (15.5, 50.5), radius))
     problem = GridProblem(blocked, agents)
     result = plan_paths(problem, PlannerOptions(time_limit_s=30.0))
-    assert _checked(problem, result) == []
+    assert plan_violations(problem, result, in_area=False) == []
     if passable:
         assert result.failed == {}
     else:

@@ -5,22 +5,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from oetdm.pipeline.checker import ObstacleMap, RobotTask, check_plan
 from oetdm.pipeline.planning import PlannerOptions, plan_paths
 from oetdm.pipeline.planning.conflicts import first_contact
 from oetdm.pipeline.planning.instances import door_instance, random_instance
-
-
-def _violations(problem, result) -> list:
-    tasks = [RobotTask(a.id, a.start, a.goal, a.radius) for a in problem.agents]
-    return check_plan(
-        {k: p.points for k, p in result.paths.items()},
-        [t for t in tasks if t.id in result.paths],
-        ObstacleMap(problem.blocked, 1.0),
-        1.0,
-        working_area=problem.area,
-        robots_at_rest=[t for t in tasks if t.id in result.failed],
-    )
+from plan_checks import plan_violations
 
 
 def _random_path(rng) -> np.ndarray:
@@ -59,7 +47,7 @@ def test_pbs_and_best_are_valid_and_no_costlier_than_prioritised(make):
     problem = make()
     res = {m: plan_paths(problem, PlannerOptions(method=m, time_limit_s=600.0)) for m in ("prioritized", "pbs", "best")}
     for m, r in res.items():
-        assert _violations(problem, r) == [], m
+        assert plan_violations(problem, r) == [], m
         assert r.failed == {} and not r.guard_fired, m
     assert res["best"].sum_of_costs <= min(r.sum_of_costs for r in res.values()) + 1e-9
     assert res["best"].sum_of_costs <= res["prioritized"].sum_of_costs
@@ -86,7 +74,7 @@ def test_unbounded_best_is_the_better_of_prioritised_and_pbs_alone(make):
     opts = {"time_limit_s": 600.0}
     alone = {m: plan_paths(problem, PlannerOptions(method=m, **opts)) for m in ("prioritized", "pbs")}
     best = plan_paths(problem, PlannerOptions(method="best", pbs_bounded=False, **opts))
-    assert _violations(problem, best) == [] and best.failed == {} and not best.guard_fired
+    assert plan_violations(problem, best) == [] and best.failed == {} and not best.guard_fired
     assert best.sum_of_costs <= min(r.sum_of_costs for r in alone.values()) + 1e-9
     if alone["pbs"].failed == {} and alone["pbs"].sum_of_costs < alone["prioritized"].sum_of_costs:
         assert best.method == "pbs"

@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from oetdm.pipeline.checker import ObstacleMap, RobotTask, check_plan
 from oetdm.pipeline.planning import PlannerOptions, plan_paths
 from oetdm.pipeline.planning.instances import random_instance
+from plan_checks import plan_violations
 
 #: (seed, method) -> (robots planned, sum of costs) on ``random_instance(256, 5, 15, 0.2, seed)``
 PINNED = {
@@ -32,18 +32,6 @@ PINNED = {
 }
 
 
-def _violations(problem, res) -> list:
-    tasks = [RobotTask(a.id, a.start, a.goal, a.radius) for a in problem.agents]
-    return check_plan(
-        {k: p.points for k, p in res.paths.items()},
-        [t for t in tasks if t.id in res.paths],
-        ObstacleMap(problem.blocked, 1.0),
-        1.0,
-        working_area=problem.area,
-        robots_at_rest=[t for t in tasks if t.id in res.failed],
-    )
-
-
 @pytest.mark.parametrize(("seed", "method"), sorted(PINNED))
 def test_answers_stay_deterministic_valid_and_no_dearer(seed, method):
     problem = random_instance(256, 5, 15.0, 0.2, seed)
@@ -55,7 +43,7 @@ def test_answers_stay_deterministic_valid_and_no_dearer(seed, method):
     for k in first.paths:
         assert np.array_equal(first.paths[k].points, again.paths[k].points), k
     assert first.expansions == again.expansions
-    assert _violations(problem, first) == []
+    assert plan_violations(problem, first) == []
     robots, soc = PINNED[(seed, method)]
     assert len(first.paths) >= robots
     assert first.sum_of_costs <= soc + 1e-6

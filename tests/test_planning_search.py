@@ -5,25 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from oetdm.pipeline.checker import ObstacleMap, RobotTask, check_plan
 from oetdm.pipeline.planning import AgentSpec, GridProblem, PlannerOptions, plan_paths, planner
 from oetdm.pipeline.planning.budget import Budget
 from oetdm.pipeline.planning.instances import door_instance
 from oetdm.pipeline.planning.prioritized import MapCache, _plan_one
 from oetdm.pipeline.planning.reservations import PAIR_MARGIN
 from oetdm.pipeline.planning.sipp import FOUND, NO_PATH
-
-
-def _violations(problem, result) -> list:
-    tasks = [RobotTask(a.id, a.start, a.goal, a.radius) for a in problem.agents]
-    return check_plan(
-        {k: p.points for k, p in result.paths.items()},
-        [t for t in tasks if t.id in result.paths],
-        ObstacleMap(problem.blocked, 1.0),
-        1.0,
-        working_area=problem.area,
-        robots_at_rest=[t for t in tasks if t.id in result.failed],
-    )
+from plan_checks import plan_violations
 
 
 def _open_map() -> tuple[GridProblem, MapCache]:
@@ -77,7 +65,7 @@ def test_best_gives_prioritised_planning_all_but_the_improvement_budget():
         method="best", time_limit_s=600.0, max_expansions=pri.expansions + improve, pbs_improve_expansions=improve
     )
     best = plan_paths(problem, opts)
-    assert best.failed == {} and _violations(problem, best) == []
+    assert best.failed == {} and plan_violations(problem, best) == []
     assert best.sum_of_costs <= pri.sum_of_costs + 1e-9
     assert best.expansions <= opts.max_expansions + opts.pbs_improve_search
 
@@ -103,7 +91,7 @@ def test_best_takes_prioritised_planning_alone_as_its_floor():
         budget = {"max_expansions": max(1, int(cut * need.expansions)), "time_limit_s": 600.0}
         pri = plan_paths(problem, PlannerOptions(method="prioritized", **budget))
         best = plan_paths(problem, PlannerOptions(method="best", **budget))
-        assert _violations(problem, best) == [], cut
+        assert plan_violations(problem, best) == [], cut
         assert len(best.paths) >= len(pri.paths), cut
         if len(best.paths) == len(pri.paths):
             assert best.sum_of_costs <= pri.sum_of_costs + 1e-9, cut
