@@ -31,6 +31,7 @@ from dataclasses import replace
 import cv2
 import numpy as np
 from oetdm.pipeline.planning.budget import Budget
+from oetdm.pipeline.planning.pbs import reach
 from oetdm.pipeline.planning.prioritized import MapCache, _near_polyline, _plan_one, _search
 from oetdm.pipeline.planning.records import AgentSpec
 from oetdm.pipeline.planning.reservations import build_table
@@ -162,16 +163,8 @@ def _precedences(
 
 def _cyclic_edges(before: dict[Leg, set[Leg]]) -> int:
     """Precedences that lie on a cycle (both ends in one strongly connected component)."""
-    reach: dict[Leg, set[Leg]] = {}
-    for leg in before:
-        seen, todo = set(), list(before[leg])
-        while todo:
-            x = todo.pop()
-            if x not in seen:
-                seen.add(x)
-                todo += before[x]
-        reach[leg] = seen
-    return sum(1 for a in before for b in before[a] if a in reach[b])
+    after = reach(before)
+    return sum(1 for a in before for b in before[a] if a in after[b])
 
 
 def _leg_order(chosen: list[Leg], before: dict[Leg, set[Leg]], length: dict[Leg, float]) -> list[Leg]:

@@ -21,7 +21,9 @@ goes on as branch and bound (a node costing at least the best solution is cut) w
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 from oetdm.pipeline.planning.budget import Budget
@@ -31,6 +33,8 @@ from oetdm.pipeline.planning.prioritized import MapCache, _plan_one, conflict_or
 from oetdm.pipeline.planning.records import AgentSpec
 from oetdm.pipeline.planning.reservations import PAIR_MARGIN
 from oetdm.pipeline.planning.sipp import FOUND
+
+K = TypeVar("K")
 
 
 @dataclass
@@ -53,15 +57,22 @@ def _higher(above: frozenset[tuple[str, str]], ids: list[str]) -> dict[str, set[
     direct: dict[str, set[str]] = {i: set() for i in ids}
     for hi, lo in above:
         direct[lo].add(hi)
-    out: dict[str, set[str]] = {}
-    for i in ids:
-        seen, todo = set(), list(direct[i])
+    return reach(direct)
+
+
+def reach(graph: Mapping[K, Iterable[K]]) -> dict[K, set[K]]:
+    """Every node's set of nodes reachable from it along ``graph``'s edges (node -> its
+    successors), itself only when it lies on a cycle."""
+    out: dict[K, set[K]] = {}
+    for node in graph:
+        seen: set[K] = set()
+        todo = list(graph[node])
         while todo:
-            j = todo.pop()
-            if j not in seen:
-                seen.add(j)
-                todo += direct[j]
-        out[i] = seen
+            x = todo.pop()
+            if x not in seen:
+                seen.add(x)
+                todo += graph[x]
+        out[node] = seen
     return out
 
 
