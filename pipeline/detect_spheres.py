@@ -389,7 +389,8 @@ def detect_spheres(
     if p.population.enabled:
         seeds = [(t.x, t.y) for t in targets]
         bodies = [(r.x, r.y, 0.5 * r.radius, 1.1 * r.radius) for r in robots]
-        for t in find_population_spheres(prep.norm, p.radius_px, p.population, seeds, bodies):
+        discs = [(r.x, r.y, 1.1 * r.radius) for r in robots]
+        for t in find_population_spheres(prep.norm, p.radius_px, p.population, seeds, bodies, discs):
             targets.append(replace(t, id=len(targets)))
     if p.profile.enabled and len(targets) < p.profile.min_population:
         known = [(t.x, t.y) for t in targets]

@@ -69,7 +69,13 @@ class PopulationSphereParams:
     mode_chi2: float = 0.5  # a mode is ranked by its members this close (identical beads) ...
     mode_model_error: float = 0.03  # ... with this model error
     mode_gain_range: tuple[float, float] = (0.9, 1.11)  # ... and this gain (one batch, one contrast)
-    mode_tries: int = 40  # largest modes tried for a sphere-like median
+    mode_side_bands: tuple[float, float] = (0.81, 1.23)  # ... the side bands round it (the continuum)
+    mode_peaked: float = 0.2  # a mode with at most this x its close members in the side bands ...
+    peaked_min_members: int = 10  # ... and at least this many close members is one population ...
+    peaked_point_peak: float = 1.45  # ... even if point-like, up to this centre / ring depth
+    mode_halo_first: bool = True  # a lens-halo mode goes before a plain one ...
+    halo_excess_share: float = 0.5  # ... when its excess is at least this share of the best mode's
+    mode_tries: int = 40  # best modes tried for a sphere-like median
     core_chi2_factor: float = 4.0  # members' residual at most this x the core's 90th percentile
     min_chi2_limit: float = 0.3  # ... but this is always allowed
     core_gain_factor: float = 4.0  # members' gain within this x 1.48 MAD of the core's
@@ -383,42 +389,78 @@ def lens_halo(prof: np.ndarray, p: PopulationSphereParams, margin: np.ndarray | 
 
 
 def population_template(
-    pr: Profiles, noise: float, radius_px: float, p: PopulationSphereParams
+    pr: Profiles, noise: float, radius_px: float, p: PopulationSphereParams, may_lead: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray] | None:
-    """The median profile of the largest sphere-like mode, or None when no such mode
-    has ``min_population`` members. Sphere-like: of a sphere's size and either not
-    point-like (:func:`sphere_sized`) or with a lens halo (:func:`lens_halo`); a mode
-    with a halo goes before one without. Modes are ranked by their members within
-    ``mode_chi2`` (identical beads match to the noise; a continuum of debris specks
-    does not), the median taken over all members within ``max_chi2``. Returns the
-    median and the mask of the mode's close members."""
+    """The median profile of the best sphere-like mode, or None when no such mode has
+    ``min_population`` members beyond the continuum round it.
+
+    A mode about each candidate of a sphere's size: its *close* members have a profile
+    within ``mode_chi2`` of it and a gain within ``mode_gain_range`` (one batch, one
+    contrast); its *side* members match the shape as closely but with a gain in the
+    bands of the same log width just outside (``mode_side_bands``). Identical beads pile
+    up in the central band and leave the side bands nearly empty; a continuum of debris
+    specks fills all bands alike. Modes are ranked by ``close - side`` (the members in
+    excess of the continuum). Sphere-like: either not point-like (:func:`sphere_sized`),
+    or with a lens halo (:func:`lens_halo`), or *peaked* (side members at most
+    ``mode_peaked`` x the close ones: a disc so blurred that it peaks at its centre is
+    still one population of identical lenses). With ``mode_halo_first`` a halo mode
+    whose excess is at least ``halo_excess_share`` of the best goes first. The median is
+    taken over all members within ``max_chi2``. Returns the median and the mask of the
+    mode's close members. ``may_lead``: the candidates a mode may be centred on (not on
+    a robot, whose identical features would form a population of their own)."""
     margin = 2 * noise * math.sqrt(2 / pr.counts[0])  # noise of one profile's centre bin, x 2
     halo_margin = 2 * noise * math.sqrt(2 / pr.counts[7:10].min())
-    sized = (half_depth_radius(pr.prof) >= p.size_range[0]) & (half_depth_radius(pr.prof) <= p.size_range[1])
-    centres = np.nonzero(sphere_sized(pr.prof, p, margin) | (sized & lens_halo(pr.prof, p, halo_margin)))[0]
+    hdr = half_depth_radius(pr.prof)
+    sized = (hdr >= p.size_range[0]) & (hdr <= p.size_range[1])
+    centres = np.nonzero(sized if may_lead is None else sized & may_lead)[0]
     if len(centres) < p.min_population:
         return None
-    counts = np.zeros(len(centres), np.int64)
-    tight = replace(p, model_error=p.mode_model_error, gain_range=p.mode_gain_range)
+    close = np.zeros(len(centres), np.int64)
+    side = np.zeros(len(centres), np.float64)
+    wide = replace(p, model_error=p.mode_model_error)
+    (g0, g1), (s0, s1) = p.mode_gain_range, p.mode_side_bands
     for lo in range(0, len(centres), 256):
-        gain, chi2 = match_scores(pr.prof, pr.prof[centres[lo : lo + 256]], pr.counts, noise, radius_px, tight)
-        counts[lo : lo + 256] = (_alike(gain, chi2, p) & (chi2 <= p.mode_chi2)).sum(axis=0)
+        gain, chi2 = match_scores(pr.prof, pr.prof[centres[lo : lo + 256]], pr.counts, noise, radius_px, wide)
+        shape = chi2 <= p.mode_chi2
+        close[lo : lo + 256] = (shape & (gain >= g0) & (gain <= g1)).sum(axis=0)
+        side[lo : lo + 256] = (shape & (((gain >= s0) & (gain < g0)) | ((gain > g1) & (gain <= s1)))).sum(axis=0)
+    # the side members per central band's width: what a continuum puts in the centre
+    width = math.log(g1 / g0) / (math.log(g0 / s0) + math.log(s1 / g1))
+    side = side * width
+    excess = close - side
+    # sphere-like candidates lead a mode (the mode's median is checked again below)
+    cp = pr.prof[centres]
+    loose = replace(p, point_peak=p.peaked_point_peak)
+    leads = sphere_sized(cp, p, margin) | lens_halo(cp, p, halo_margin)
+    peaked = (side <= p.mode_peaked * close) & (close >= p.peaked_min_members)
+    leads |= peaked & ~point_like(cp, loose, margin)
+    excess = np.where(leads, excess, -1)
+    tight = replace(p, model_error=p.mode_model_error, gain_range=p.mode_gain_range)
     plain = None
-    for k in np.argsort(-counts)[: p.mode_tries]:
-        if counts[k] < p.min_population:
+    best = None
+    for k in np.argsort(-excess, kind="stable")[: p.mode_tries]:
+        if excess[k] < p.min_population:
             break
-        gain, chi2 = match_scores(pr.prof, pr.prof[centres[k]][None], pr.counts, noise, radius_px, p)
+        c = centres[k]
+        gain, chi2 = match_scores(pr.prof, pr.prof[c][None], pr.counts, noise, radius_px, p)
         alike = _alike(gain[:, 0], chi2[:, 0], p)
         tpl = np.median(pr.prof[alike], axis=0)
         n = math.sqrt(np.count_nonzero(alike))
-        halo = bool(lens_halo(tpl, p, halo_margin / n)[0]) and bool(sized[centres[k]])
-        if not halo and (plain is not None or not sphere_sized(tpl, p, margin / n)[0]):
+        halo = bool(lens_halo(tpl, p, halo_margin / n)[0])
+        one_batch = bool(peaked[k]) and not bool(point_like(tpl, loose, margin / n)[0])
+        like = halo or one_batch or bool(sphere_sized(tpl, p, margin / n)[0])
+        if not like:
             continue
-        gain, chi2 = match_scores(pr.prof, pr.prof[centres[k]][None], pr.counts, noise, radius_px, tight)
+        if best is None:
+            best = excess[k]
+        gain, chi2 = match_scores(pr.prof, pr.prof[c][None], pr.counts, noise, radius_px, tight)
         found = tpl, _alike(gain[:, 0], chi2[:, 0], p) & (chi2[:, 0] <= p.mode_chi2)
-        if halo:
+        if not p.mode_halo_first:
             return found
-        plain = found
+        if halo and excess[k] >= p.halo_excess_share * best:
+            return found
+        if plain is None:
+            plain = found
     return plain
 
 
@@ -489,11 +531,13 @@ def find_population_spheres(
     p: PopulationSphereParams,
     seeds: Sequence[tuple[float, float]] = (),
     exclude: Sequence[tuple[float, float, float, float]] = (),
+    no_lead: Sequence[tuple[float, float, float]] = (),
 ) -> list[Target]:
     """Spheres alike to the frame's sphere population, away from ``seeds`` (spheres found
     already, whose profiles define the population when there are enough) and outside
     the ``exclude`` annuli ``(x, y, r_in, r_out)`` (robot bodies: their features are not
-    the population's), camera px."""
+    the population's); no mode is centred inside the ``no_lead`` discs ``(x, y, r)``
+    (robots), camera px."""
     noise = max(pixel_noise(norm), 1e-4)
     xs, ys = candidate_peaks(norm, radius_px, p)
     h, w = norm.shape
@@ -518,7 +562,10 @@ def find_population_spheres(
             tpl = np.median(sp.prof, axis=0)
             found = tpl, template_match(pr, tpl, noise, radius_px, p)[0]
     if found is None:
-        found = population_template(pr, noise, radius_px, p)
+        lead = np.ones(len(pr.x), bool)
+        for cx, cy, rad in no_lead:
+            lead &= np.hypot(pr.x - cx, pr.y - cy) > rad
+        found = population_template(pr, noise, radius_px, p, lead)
     if found is None or len(pr.x) == 0:
         return []
     tpl, core = found
