@@ -85,6 +85,10 @@ class PopulationSphereParams:
     max_centre_shift: float = 3.5  # px: symmetry centre at most this far from the peak
     pair_range: tuple[float, float] = (1.6, 2.6)  # R: peaks of a touching pair this far apart
     pair_elongation: float = 2.0  # axis ratio of variances of one peak taken for a pair
+    lit: bool = True  # also spheres under projected light (:func:`under_light`)
+    lit_reach: float = 2.45  # R: the ratio grows out to here
+    lit_tolerance: float = 0.02  # dips allowed beyond 2 sigma of the noise
+    lit_min_rise: float = 0.05  # the light beyond 1.8 R over the light at the sphere's rim
     halo_min: float = 0.1  # a lens halo: beyond 1.8 R, this x the main lobe on the other side
     point_peak: float = 1.15  # centre / inner-annulus depth above which a dark template is a speck
 
@@ -93,16 +97,18 @@ class PopulationSphereParams:
 class Profiles:
     """Candidates with their radial profiles: centres ``x``, ``y`` (camera px),
     ``prof`` (n x N_BINS, surround subtracted), ``asym`` (rms departure from radial
-    symmetry), ``counts`` (pixels per bin)."""
+    symmetry), ``counts`` (pixels per bin), ``surround`` (the outer bin's mean, the level
+    subtracted: flat-fielded, so 1 on clear substrate)."""
 
     x: np.ndarray
     y: np.ndarray
     prof: np.ndarray
     asym: np.ndarray
     counts: np.ndarray
+    surround: np.ndarray
 
     def take(self, keep: np.ndarray) -> Profiles:
-        return Profiles(self.x[keep], self.y[keep], self.prof[keep], self.asym[keep], self.counts)
+        return Profiles(self.x[keep], self.y[keep], self.prof[keep], self.asym[keep], self.counts, self.surround[keep])
 
     @property
     def amplitude(self) -> np.ndarray:
@@ -228,8 +234,9 @@ def _patch_profiles(patches: np.ndarray, x: np.ndarray, y: np.ndarray, radius_px
     model = np.take_along_axis(np.pad(prof, ((0, 0), (0, 1))), b, axis=1)
     inner = b < inner_bin
     asym = np.sqrt(((patches - model) ** 2 * inner).sum(axis=1) / np.maximum(inner.sum(axis=1), 1))
+    surround = prof[:, -1].copy()
     prof = prof - prof[:, -1:]
-    return Profiles(x, y, prof[:, :-1], asym, counts.mean(axis=0)[:-1])
+    return Profiles(x, y, prof[:, :-1], asym, counts.mean(axis=0)[:-1], surround)
 
 
 def neighbour_free_profiles(
@@ -248,7 +255,7 @@ def neighbour_free_profiles(
     py = iy[:, None] + oy.ravel()[None]
     r = np.hypot(px - nx[:, None], py - ny[:, None]) / radius_px
     neighbour = np.interp(r, BIN_CENTRES, tpl, right=0.0).astype(np.float32)
-    return _patch_profiles(norm[py, px] - neighbour, x, y, radius_px, half)
+    return _patch_profiles(norm[py, px] / np.maximum(1.0 + neighbour, 0.05), x, y, radius_px, half)
 
 
 def touching_pairs(
@@ -516,6 +523,33 @@ def _apart(pr: Profiles, chi2: np.ndarray, known: np.ndarray, min_dist: float) -
     return kept
 
 
+def under_light(pr: Profiles, spheres: Profiles, noise: float, p: PopulationSphereParams) -> np.ndarray:
+    """Spheres under projected light (a trap's annulus round them, a robot's sprite, a
+    glow): the frame shows transmission x illumination, so a lit sphere's profile, divided
+    bin by bin by the population's (flat-fielded, absolute), is the illumination it sits
+    in. Light only adds: that ratio is nowhere below 1 (an absorbing speck darker than the
+    spheres gives less) and it grows outwards to the light round the sphere (a trap's
+    annulus, 1.4-3 R) without dipping at the ring (a speck of another shape gives an
+    irregular ratio); and it rises by at least ``lit_min_rise`` (else the sphere is not lit
+    and the template match has judged it). Per profile of ``pr``."""
+    if len(spheres.x) < p.min_population or len(pr.x) == 0:
+        return np.zeros(len(pr.x), bool)
+    ref = np.median(spheres.prof + spheres.surround[:, None], axis=0)
+    ref = np.append(ref, np.median(spheres.surround))
+    ref = np.maximum(ref, 0.05)
+    cand = np.concatenate([pr.prof + pr.surround[:, None], pr.surround[:, None]], axis=1)
+    ratio = cand / ref[None]
+    counts = np.append(pr.counts, pr.counts[-1])
+    sig = noise * np.sqrt(1.0 / counts + 1.0 / (counts * len(spheres.x))) / ref
+    inner = int(np.searchsorted(EDGES, p.lit_reach))  # bins out to the light's crest
+    r, sg = ratio[:, :inner], sig[None, :inner]
+    floor_ok = (r - 1 + 2 * sg).min(axis=1) >= 0
+    step = np.diff(r, axis=1) + 2 * np.sqrt(sg[:, 1:] ** 2 + sg[:, :-1] ** 2)
+    smooth = np.clip(-step, 0, None).sum(axis=1) <= p.lit_tolerance
+    rise = ratio[:, 7:10].max(axis=1) - ratio[:, 3:5].max(axis=1) >= p.lit_min_rise
+    return floor_ok & smooth & rise
+
+
 def off_annuli(x: np.ndarray, y: np.ndarray, annuli: list[tuple[float, float, float, float]]) -> np.ndarray:
     """True where ``(x, y)`` lies in none of the annuli ``(cx, cy, r_in, r_out)`` (px)."""
     ok = np.ones(len(x), bool)
@@ -583,6 +617,13 @@ def find_population_spheres(
         Target(float(sel.x[i]), float(sel.y[i]), radius_px, score=float(1.0 / (1.0 + chi2[i] / p.max_chi2)))
         for i in kept
     ]
+    if p.lit and len(out) >= p.min_population:
+        lit = under_light(pr, sel, noise, p) & ~ok
+        lit &= screen(pr, noise, p)
+        known = np.concatenate([seed_xy, np.array([[t.x, t.y] for t in out]).reshape(-1, 2)])
+        sl = pr.take(lit)
+        for i in _apart(sl, np.zeros(len(sl.x)), known, 1.5 * radius_px):
+            out.append(Target(float(sl.x[i]), float(sl.y[i]), radius_px, score=0.5))
     # touching pairs: each sphere's profile with its neighbour's image (the template)
     # subtracted, held to the same tests as every other candidate
     px_, py_, ux, uy, gap = touching_pairs(norm, xs, ys, x, y, radius_px, p)
@@ -594,11 +635,14 @@ def find_population_spheres(
             np.concatenate([pr.prof, mp.prof]),
             np.concatenate([pr.asym, mp.asym]),
             pr.counts,
+            np.concatenate([pr.surround, mp.surround]),
         )
         core2 = np.concatenate([core, np.zeros(len(mp.x), bool)])
         ok2, chi2b = template_match(both, tpl, noise, radius_px, p)
         ok2 &= round_as_population(both, core2, noise, p)
         ok2 &= alike_as_population(both, tpl, core2, noise, radius_px, p)
+        if p.lit:
+            ok2 |= under_light(both, sel, noise, p)
         ok2 &= screen(both, noise, p)
         tail = np.arange(len(both.x)) >= len(pr.x)
         sel2 = both.take(ok2 & tail)
