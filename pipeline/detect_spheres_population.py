@@ -45,6 +45,8 @@ from oetdm.pipeline.scene import Target
 EDGES = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.8, 2.1, 2.45, 2.85, 3.6)
 N_BINS = len(EDGES) - 1
 SUBPIXEL = 4  # sub-pixel centre classes per axis of the profile matrices
+SECTORS = 8  # angular sectors of the outer bins ...
+ROBUST_FROM = 1.5  # ... from this radius (R) out, each bin the median over the sectors
 SYM_HALF = 8  # px: half window of the point-symmetry centre
 SYM_REACH = 4  # px: the symmetry centre is searched this far from the candidate
 FFT_N = 32  # > 2 SYM_HALF + 2 SYM_REACH - (2 SYM_HALF + 1): no wrap-round in the search
@@ -71,7 +73,8 @@ class PopulationSphereParams:
     mode_gain_range: tuple[float, float] = (0.9, 1.11)  # ... and this gain (one batch, one contrast)
     mode_side_bands: tuple[float, float] = (0.81, 1.23)  # ... the side bands round it (the continuum)
     mode_peaked: float = 0.2  # a mode with at most this x its close members in the side bands ...
-    peaked_min_members: int = 10  # ... and at least this many close members is one population ...
+    peaked_min_members: int = 10  # ... and at least this many close members ...
+    peaked_sigma: float = 3.0  # ... in excess of the side bands by this many sigma (counts) is one population ...
     peaked_point_peak: float = 1.45  # ... even if point-like, up to this centre / ring depth
     mode_halo_first: bool = True  # a lens-halo mode goes before a plain one ...
     halo_excess_share: float = 0.5  # ... when its excess is at least this share of the best mode's
@@ -207,6 +210,26 @@ def _bin_matrices(radius_px: float, half: int) -> tuple[np.ndarray, np.ndarray, 
     return mats, bins, counts
 
 
+@lru_cache(maxsize=8)
+def _sector_matrices(radius_px: float, half: int) -> np.ndarray:
+    """Per sub-pixel class ``(SUBPIXEL², SECTORS x n, P)`` averaging matrices of the outer
+    bins (from ``ROBUST_FROM`` R, n of them) in ``SECTORS`` angular sectors, sector-major."""
+    yy, xx = np.mgrid[-half : half + 1, -half : half + 1]
+    _, bins, _ = _bin_matrices(radius_px, half)
+    q = SUBPIXEL
+    j0 = int(np.searchsorted(EDGES, ROBUST_FROM))
+    nb = N_BINS - j0
+    mats = np.zeros((q * q, SECTORS * nb, yy.size), np.float32)
+    for k in range(q * q):
+        dy, dx = (k // q + 0.5) / q - 0.5, (k % q + 0.5) / q - 0.5
+        sec = ((np.arctan2(yy - dy, xx - dx).ravel() + math.pi) / (2 * math.pi) * SECTORS).astype(int) % SECTORS
+        for a in range(SECTORS):
+            for j in range(nb):
+                m = (bins[k] == j0 + j) & (sec == a)
+                mats[k, a * nb + j, m] = 1.0 / max(m.sum(), 1)
+    return mats
+
+
 def radial_profiles(norm: np.ndarray, x: np.ndarray, y: np.ndarray, radius_px: float) -> Profiles:
     """Radial profiles about sub-pixel centres (candidates too near the border dropped)."""
     half = int(math.ceil(EDGES[-1] * radius_px))
@@ -226,14 +249,21 @@ def _patch_profiles(patches: np.ndarray, x: np.ndarray, y: np.ndarray, radius_px
     cls = np.clip(((y - iy + 0.5) * q).astype(int), 0, q - 1) * q + np.clip(((x - ix + 0.5) * q).astype(int), 0, q - 1)
     mats, bins, counts = _bin_matrices(float(radius_px), half)
     prof = np.empty((len(x), N_BINS), np.float32)
+    smats = _sector_matrices(float(radius_px), half)
+    j0 = N_BINS - smats.shape[1] // SECTORS
+    robust = np.empty((len(x), N_BINS - j0), np.float32)
     for k in np.unique(cls):  # one matrix product per sub-pixel class
         sel = cls == k
         prof[sel] = patches[sel] @ mats[k].T
+        # the outer bins robustly: a neighbour, debris or a robot's rim in one or two
+        # sectors does not move the median of eight
+        robust[sel] = np.median((patches[sel] @ smats[k].T).reshape(-1, SECTORS, N_BINS - j0), axis=1)
     inner_bin = int(np.searchsorted(EDGES, 1.8) - 1)
     b = bins[cls]
     model = np.take_along_axis(np.pad(prof, ((0, 0), (0, 1))), b, axis=1)
     inner = b < inner_bin
     asym = np.sqrt(((patches - model) ** 2 * inner).sum(axis=1) / np.maximum(inner.sum(axis=1), 1))
+    prof[:, j0:] = robust
     surround = prof[:, -1].copy()
     prof = prof - prof[:, -1:]
     return Profiles(x, y, prof[:, :-1], asym, counts.mean(axis=0)[:-1], surround)
@@ -440,6 +470,7 @@ def population_template(
     loose = replace(p, point_peak=p.peaked_point_peak)
     leads = sphere_sized(cp, p, margin) | lens_halo(cp, p, halo_margin)
     peaked = (side <= p.mode_peaked * close) & (close >= p.peaked_min_members)
+    peaked &= excess >= p.peaked_sigma * np.sqrt(close + side)  # not a fluctuation of the continuum
     leads |= peaked & ~point_like(cp, loose, margin)
     excess = np.where(leads, excess, -1)
     tight = replace(p, model_error=p.mode_model_error, gain_range=p.mode_gain_range)
