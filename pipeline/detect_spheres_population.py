@@ -91,6 +91,7 @@ class PopulationSphereParams:
     lit: bool = True  # also spheres under projected light (:func:`under_light`)
     lit_reach: float = 2.45  # R: the ratio grows out to here
     lit_tolerance: float = 0.02  # dips allowed beyond 2 sigma of the noise
+    lit_min_level: float = 0.1  # ... or the light all over the sphere at least this
     lit_min_rise: float = 0.05  # the light beyond 1.8 R over the light at the sphere's rim
     halo_min: float = 0.1  # a lens halo: beyond 1.8 R, this x the main lobe on the other side
     point_peak: float = 1.15  # centre / inner-annulus depth above which a dark template is a speck
@@ -578,7 +579,8 @@ def under_light(pr: Profiles, spheres: Profiles, noise: float, p: PopulationSphe
     step = np.diff(r, axis=1) + 2 * np.sqrt(sg[:, 1:] ** 2 + sg[:, :-1] ** 2)
     smooth = np.clip(-step, 0, None).sum(axis=1) <= p.lit_tolerance
     rise = ratio[:, 7:10].max(axis=1) - ratio[:, 3:5].max(axis=1) >= p.lit_min_rise
-    return floor_ok & smooth & rise
+    bright = r.min(axis=1) >= 1 + p.lit_min_level  # or it sits in light all over
+    return floor_ok & smooth & (rise | bright)
 
 
 def off_annuli(x: np.ndarray, y: np.ndarray, annuli: list[tuple[float, float, float, float]]) -> np.ndarray:
