@@ -320,11 +320,18 @@ def touching_pairs(
     if len(xs) >= 2:
         pairs = cKDTree(pts).query_pairs(p.pair_range[1] * radius_px, output_type="ndarray")
         d = np.hypot(*(pts[pairs[:, 1]] - pts[pairs[:, 0]]).T) if len(pairs) else np.zeros(0)
-        for i, j in pairs[d >= p.pair_range[0] * radius_px]:
-            u = (pts[j] - pts[i]) / np.hypot(*(pts[j] - pts[i]))
-            ci, cj = np.array([sx[i], sy[i]]), np.array([sx[j], sy[j]])
-            mid = 0.5 * (ci + cj) if np.hypot(*(cj - ci)) < radius_px else 0.5 * (pts[i] + pts[j])
-            add(mid, u)
+        sel = pairs[d >= p.pair_range[0] * radius_px]
+        if len(sel):
+            i, j = sel[:, 0], sel[:, 1]
+            u = pts[j] - pts[i]
+            u /= np.hypot(u[:, 0], u[:, 1])[:, None]
+            ci, cj = np.stack([sx[i], sy[i]], 1), np.stack([sx[j], sy[j]], 1)
+            same = np.hypot(*(cj - ci).T) < radius_px  # both symmetry centres on the midpoint
+            mid = np.where(same[:, None], 0.5 * (ci + cj), 0.5 * (pts[i] + pts[j]))
+            a, b = mid - radius_px * u, mid + radius_px * u
+            g = np.full((len(sel), 1), 2 * radius_px)
+            rows = np.stack([np.hstack([a, u, g]), np.hstack([b, -u, g])], 1).reshape(-1, 5)
+            out += rows.tolist()
             single[i] = single[j] = False
     # one elongated peak
     h = int(math.ceil(2.5 * radius_px))
