@@ -92,6 +92,7 @@ class PopulationSphereParams:
     lit_reach: float = 2.45  # R: the ratio grows out to here
     lit_tolerance: float = 0.02  # dips allowed beyond 2 sigma of the noise
     lit_min_level: float = 0.1  # ... or the light all over the sphere at least this
+    lit_flatness: float = 0.03  # ... with the ratio flat within this (rms, of its level)
     lit_min_rise: float = 0.05  # the light beyond 1.8 R over the light at the sphere's rim
     halo_min: float = 0.1  # a lens halo: beyond 1.8 R, this x the main lobe on the other side
     point_peak: float = 1.15  # centre / inner-annulus depth above which a dark template is a speck
@@ -562,7 +563,9 @@ def _apart(pr: Profiles, chi2: np.ndarray, known: np.ndarray, min_dist: float) -
     return kept
 
 
-def under_light(pr: Profiles, spheres: Profiles, noise: float, p: PopulationSphereParams) -> np.ndarray:
+def under_light(
+    pr: Profiles, spheres: Profiles, noise: float, p: PopulationSphereParams, flat_ok: np.ndarray | bool = True
+) -> np.ndarray:
     """Spheres under projected light (a trap's annulus round them, a robot's sprite, a
     glow): the frame shows transmission x illumination, so a lit sphere's profile, divided
     bin by bin by the population's (flat-fielded, absolute), is the illumination it sits
@@ -570,7 +573,9 @@ def under_light(pr: Profiles, spheres: Profiles, noise: float, p: PopulationSphe
     spheres gives less) and it grows outwards to the light round the sphere (a trap's
     annulus, 1.4-3 R) without dipping at the ring (a speck of another shape gives an
     irregular ratio); and it rises by at least ``lit_min_rise`` (else the sphere is not lit
-    and the template match has judged it). Per profile of ``pr``."""
+    and the template match has judged it). Or it sits in light all over: the ratio at
+    least ``1 + lit_min_level`` and flat (only where ``flat_ok``: not in a robot's
+    chamber, itself brighter all over). Per profile of ``pr``."""
     if len(spheres.x) < p.min_population or len(pr.x) == 0:
         return np.zeros(len(pr.x), bool)
     ref = np.median(spheres.prof + spheres.surround[:, None], axis=0)
@@ -586,8 +591,19 @@ def under_light(pr: Profiles, spheres: Profiles, noise: float, p: PopulationSphe
     step = np.diff(r, axis=1) + 2 * np.sqrt(sg[:, 1:] ** 2 + sg[:, :-1] ** 2)
     smooth = np.clip(-step, 0, None).sum(axis=1) <= p.lit_tolerance
     rise = ratio[:, 7:10].max(axis=1) - ratio[:, 3:5].max(axis=1) >= p.lit_min_rise
-    bright = r.min(axis=1) >= 1 + p.lit_min_level  # or it sits in light all over
-    return floor_ok & smooth & (rise | bright)
+    # or it sits in light all over: the ratio flat (the population's profile x a level)
+    level = np.median(r, axis=1, keepdims=True)
+    flat = np.sqrt(np.mean((r / level - 1) ** 2, axis=1)) <= p.lit_flatness
+    bright = (r.min(axis=1) >= 1 + p.lit_min_level) & flat & flat_ok
+    return floor_ok & ((smooth & rise) | bright)
+
+
+def off_discs(x: np.ndarray, y: np.ndarray, discs: Sequence[tuple[float, float, float]]) -> np.ndarray:
+    """True where ``(x, y)`` lies in none of the discs ``(cx, cy, r)`` (px)."""
+    ok = np.ones(len(x), bool)
+    for cx, cy, rad in discs:
+        ok &= np.hypot(x - cx, y - cy) > rad
+    return ok
 
 
 def off_annuli(x: np.ndarray, y: np.ndarray, annuli: list[tuple[float, float, float, float]]) -> np.ndarray:
@@ -636,10 +652,7 @@ def find_population_spheres(
             tpl = np.median(sp.prof, axis=0)
             found = tpl, template_match(pr, tpl, noise, radius_px, p)[0]
     if found is None:
-        lead = np.ones(len(pr.x), bool)
-        for cx, cy, rad in no_lead:
-            lead &= np.hypot(pr.x - cx, pr.y - cy) > rad
-        found = population_template(pr, noise, radius_px, p, lead)
+        found = population_template(pr, noise, radius_px, p, off_discs(pr.x, pr.y, no_lead))
     if found is None or len(pr.x) == 0:
         return []
     tpl, core = found
@@ -658,7 +671,7 @@ def find_population_spheres(
         for i in kept
     ]
     if p.lit and len(out) >= p.min_population:
-        lit = under_light(pr, sel, noise, p) & ~ok
+        lit = under_light(pr, sel, noise, p, off_discs(pr.x, pr.y, no_lead)) & ~ok
         lit &= screen(pr, noise, p)
         known = np.concatenate([seed_xy, np.array([[t.x, t.y] for t in out]).reshape(-1, 2)])
         sl = pr.take(lit)
@@ -682,7 +695,7 @@ def find_population_spheres(
         ok2 &= round_as_population(both, core2, noise, p)
         ok2 &= alike_as_population(both, tpl, core2, noise, radius_px, p)
         if p.lit:
-            ok2 |= under_light(both, sel, noise, p)
+            ok2 |= under_light(both, sel, noise, p, off_discs(both.x, both.y, no_lead))
         ok2 &= screen(both, noise, p)
         tail = np.arange(len(both.x)) >= len(pr.x)
         sel2 = both.take(ok2 & tail)
