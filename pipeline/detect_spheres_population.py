@@ -285,7 +285,9 @@ def neighbour_free_profiles(
     oy, ox = np.mgrid[-half : half + 1, -half : half + 1]
     px = ix[:, None] + ox.ravel()[None]
     py = iy[:, None] + oy.ravel()[None]
-    r = np.hypot(px - nx[:, None], py - ny[:, None]) / radius_px
+    dx = (ix - nx).astype(np.float32)[:, None] + ox.ravel().astype(np.float32)[None]
+    dy = (iy - ny).astype(np.float32)[:, None] + oy.ravel().astype(np.float32)[None]
+    r = np.sqrt(dx * dx + dy * dy) / np.float32(radius_px)
     neighbour = np.interp(r, BIN_CENTRES, tpl, right=0.0).astype(np.float32)
     return _patch_profiles(norm[py, px] / np.maximum(1.0 + neighbour, 0.05), x, y, radius_px, half)
 
@@ -680,6 +682,14 @@ def find_population_spheres(
     # touching pairs: each sphere's profile with its neighbour's image (the template)
     # subtracted, held to the same tests as every other candidate
     px_, py_, ux, uy, gap = touching_pairs(norm, xs, ys, x, y, radius_px, p)
+    known = np.concatenate([seed_xy, np.array([[t.x, t.y] for t in out]).reshape(-1, 2)])
+    if len(px_) and len(known):
+        # a hypothesis on a sphere found already is dropped below anyway: not profiled
+        from scipy.spatial import cKDTree
+
+        d, _ = cKDTree(known).query(np.stack([px_, py_], 1), distance_upper_bound=1.5 * radius_px)
+        new = d >= 1.5 * radius_px
+        px_, py_, ux, uy, gap = px_[new], py_[new], ux[new], uy[new], gap[new]
     if len(px_):
         mp = neighbour_free_profiles(norm, px_, py_, px_ + gap * ux, py_ + gap * uy, tpl, radius_px)
         both = Profiles(
@@ -700,7 +710,6 @@ def find_population_spheres(
         tail = np.arange(len(both.x)) >= len(pr.x)
         sel2 = both.take(ok2 & tail)
         chi2b = chi2b[ok2 & tail]
-        known = np.concatenate([seed_xy, np.array([[t.x, t.y] for t in out]).reshape(-1, 2)])
         for i in _apart(sel2, chi2b, known, 1.5 * radius_px):
             out.append(
                 Target(float(sel2.x[i]), float(sel2.y[i]), radius_px, score=float(1.0 / (1.0 + chi2b[i] / p.max_chi2)))
