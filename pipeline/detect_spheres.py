@@ -343,6 +343,14 @@ def chamber_candidate_points(
     return out
 
 
+@functools.lru_cache(maxsize=1)
+def _blas_controller():
+    """threadpoolctl's view of the loaded BLAS (scikit-learn's dependency), made once."""
+    from threadpoolctl import ThreadpoolController  # type: ignore[import-untyped]  # no stubs
+
+    return ThreadpoolController()
+
+
 def detect_spheres(
     prep: PreparedFrame,
     params: SphereDetectionParams = SphereDetectionParams(),
@@ -390,10 +398,16 @@ def detect_spheres(
         seeds = [(t.x, t.y) for t in targets]
         bodies = [(r.x, r.y, 0.5 * r.radius, 1.1 * r.radius) for r in robots]
         discs = [(r.x, r.y, 1.1 * r.radius) for r in robots]
-        for t in find_population_spheres(prep.norm, p.radius_px, p.population, seeds, bodies, discs):
+        # its matrix products are small: BLAS threads cost more than they give, and far
+        # more on a shared machine (median 0.68 -> 0.52 s per frame at load 3.5)
+        with _blas_controller().limit(limits=1, user_api="blas"):
+            found = find_population_spheres(prep.norm, p.radius_px, p.population, seeds, bodies, discs)
+        for t in found:
             targets.append(replace(t, id=len(targets)))
     if p.profile.enabled and len(targets) < p.profile.min_population:
         known = [(t.x, t.y) for t in targets]
-        for t in find_profile_spheres(prep.norm, p.radius_px, p.profile, known):
+        with _blas_controller().limit(limits=1, user_api="blas"):
+            found = find_profile_spheres(prep.norm, p.radius_px, p.profile, known)
+        for t in found:
             targets.append(replace(t, id=len(targets)))
     return targets, SphereMasks(low=low, smoothed=g, spread=spread)
