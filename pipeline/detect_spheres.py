@@ -295,15 +295,16 @@ def sector_prescreen(norm: np.ndarray, points: np.ndarray, p: SphereDetectionPar
     pad = np.pad(g, c, mode="constant", constant_values=1.0)
     ix = np.round(points[:, 0]).astype(np.int64) + c
     iy = np.round(points[:, 1]).astype(np.int64) + c
+    win = pad[iy[:, None] + yy.ravel()[None], ix[:, None] + xx.ravel()[None]]  # one gather: n x window
     good = np.zeros(len(points), np.int64)
     rad = p.radius_px
     for k in range(8):
-        ins = (sector == k) & (rr >= 1.2) & (rr <= rad + 0.3)
-        out = (sector == k) & (rr > rad + 1.2) & (rr <= c)
+        ins = ((sector == k) & (rr >= 1.2) & (rr <= rad + 0.3)).ravel()
+        out = ((sector == k) & (rr > rad + 1.2) & (rr <= c)).ravel()
         if not ins.any() or not out.any():
             continue
-        ring_min = pad[iy[:, None] + yy[ins][None], ix[:, None] + xx[ins][None]].min(axis=1)
-        sur = np.median(pad[iy[:, None] + yy[out][None], ix[:, None] + xx[out][None]], axis=1)
+        ring_min = win[:, ins].min(axis=1)
+        sur = np.median(win[:, out], axis=1)
         good += ring_min + slack * p.min_ring_contrast < sur
     return good >= p.min_sectors
 
