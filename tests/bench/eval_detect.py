@@ -21,7 +21,10 @@ seeds 8000– per family and ``random`` looks 8000–8029 (``RANDOM_TUNING_SEEDS
 the population sphere search was tuned on; never tune on 6000–. Seeds 7000– were the
 fresh held-out frames of one round (and so are seen now); the robots' border and
 clipped-energy changes were tuned on 8100–8111 and reported once on 9000–
-(``--first-seed 9000``); a next round should tune on 8200– and report on 9100– or later.
+(``--first-seed 9000``); the spheres' light, sector-median and peaked-mode changes were
+tuned on the random looks 8000–8029 and seeds 8000–8005 of every family, and reported once
+on 7300–7303 (random 7300–7307); a next round should tune on 8200– (random 8030–) and
+report on 7400– or 9100– or later.
 
 Matching is one-to-one (Hungarian on centre distance with a gate):
 robots: gate 0.5 robot radius; spheres: gate 1 sphere radius (3.1 px);
