@@ -11,23 +11,31 @@ of sphere size are irregular and vary in size and contrast. So instead of assumi
    level (median + ``k_mad`` x 1.48 MAD); robot bodies excluded;
 2. each candidate's centre of point symmetry within 4 px (peak of the self-convolution
    of its windowed patch: the same for bright and dark, ring and disc), then its radial
-   profile (bins in R about the sub-pixel centre, the outer bin 2.85-3.6 R subtracted),
-   its departure from radial symmetry, and the frame's pixel noise (from differences of
-   neighbouring pixels); screened: compact, symmetric, ``min_snr`` above the noise;
+   profile (bins in R about the sub-pixel centre, the outer bin 2.85-3.6 R subtracted;
+   from 1.5 R out each bin the median over eight sectors, so a neighbour, debris or a
+   robot's rim in the surround does not shift it), its departure from radial symmetry,
+   and the frame's pixel noise (from differences of neighbouring pixels); screened:
+   compact, symmetric, ``min_snr`` above the noise;
 3. the template: the median profile of the spheres the ring test found (``seeds``), or
-   else the median of the largest mode of the candidates' profiles. A mode is ranked by
+   else the median of the best mode of the candidates' profiles. A mode is ranked by
    its *close* members (profile within ``mode_chi2`` and gain within
    ``mode_gain_range``: identical beads match each other to the noise, a continuum of
-   debris specks does not) and must be sphere-like: of a sphere's size and either not
+   debris specks does not) in excess of its *side* members (the same shape, a gain just
+   outside: the continuum), and must be sphere-like: of a sphere's size and either not
    point-like (a sub-resolution speck images as the point spread, peaked at its centre;
-   a lens is not) or with a lens halo (the profile crosses the surround beyond 1.8 R:
-   the lens sends outwards the light it takes from its centre); a halo mode goes first;
+   a lens is not), or with a lens halo (the profile crosses the surround beyond 1.8 R:
+   the lens sends outwards the light it takes from its centre), or *peaked* (nearly no
+   side members: one batch, even when the blur makes its disc deepest at the centre);
+   a halo mode with a comparable excess goes first; no mode is centred on a robot;
 4. every candidate whose profile is the template times a gain (``gain_range``) within
    the noise expected from the pixel noise, ``model_error`` of the amplitude and a
    ``centre_error_px`` shift, *and* as close to it and as round as the mode's close
    members are (identical beads at a high signal-to-noise ratio match far better than
    the noise model allows, a debris speck that passes the noise model does not), is a
-   sphere; the template is then re-learned from them once.
+   sphere; the template is then re-learned from them once;
+5. spheres under projected light (:func:`under_light`: the frame is transmission x
+   illumination, so a lit sphere's profile over the population's is the light round it)
+   and touching pairs (:func:`touching_pairs`, the neighbour's image divided out).
 """
 
 from __future__ import annotations
