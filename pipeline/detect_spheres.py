@@ -295,15 +295,16 @@ def sector_prescreen(norm: np.ndarray, points: np.ndarray, p: SphereDetectionPar
     pad = np.pad(g, c, mode="constant", constant_values=1.0)
     ix = np.round(points[:, 0]).astype(np.int64) + c
     iy = np.round(points[:, 1]).astype(np.int64) + c
+    win = pad[iy[:, None] + yy.ravel()[None], ix[:, None] + xx.ravel()[None]]  # one gather: n x window
     good = np.zeros(len(points), np.int64)
     rad = p.radius_px
     for k in range(8):
-        ins = (sector == k) & (rr >= 1.2) & (rr <= rad + 0.3)
-        out = (sector == k) & (rr > rad + 1.2) & (rr <= c)
+        ins = ((sector == k) & (rr >= 1.2) & (rr <= rad + 0.3)).ravel()
+        out = ((sector == k) & (rr > rad + 1.2) & (rr <= c)).ravel()
         if not ins.any() or not out.any():
             continue
-        ring_min = pad[iy[:, None] + yy[ins][None], ix[:, None] + xx[ins][None]].min(axis=1)
-        sur = np.median(pad[iy[:, None] + yy[out][None], ix[:, None] + xx[out][None]], axis=1)
+        ring_min = win[:, ins].min(axis=1)
+        sur = np.median(win[:, out], axis=1)
         good += ring_min + slack * p.min_ring_contrast < sur
     return good >= p.min_sectors
 
@@ -341,6 +342,14 @@ def chamber_candidate_points(
         py, px = np.nonzero(peaks)
         out += [(float(x0 + a), float(y0 + b)) for a, b in zip(px, py)]
     return out
+
+
+@functools.lru_cache(maxsize=1)
+def _blas_controller():
+    """threadpoolctl's view of the loaded BLAS (scikit-learn's dependency), made once."""
+    from threadpoolctl import ThreadpoolController  # type: ignore[import-untyped]  # no stubs
+
+    return ThreadpoolController()
 
 
 def detect_spheres(
@@ -389,10 +398,17 @@ def detect_spheres(
     if p.population.enabled:
         seeds = [(t.x, t.y) for t in targets]
         bodies = [(r.x, r.y, 0.5 * r.radius, 1.1 * r.radius) for r in robots]
-        for t in find_population_spheres(prep.norm, p.radius_px, p.population, seeds, bodies):
+        discs = [(r.x, r.y, 1.1 * r.radius) for r in robots]
+        # its matrix products are small: BLAS threads cost more than they give, and far
+        # more on a shared machine (median 0.68 -> 0.52 s per frame at load 3.5)
+        with _blas_controller().limit(limits=1, user_api="blas"):
+            found = find_population_spheres(prep.norm, p.radius_px, p.population, seeds, bodies, discs)
+        for t in found:
             targets.append(replace(t, id=len(targets)))
     if p.profile.enabled and len(targets) < p.profile.min_population:
         known = [(t.x, t.y) for t in targets]
-        for t in find_profile_spheres(prep.norm, p.radius_px, p.profile, known):
+        with _blas_controller().limit(limits=1, user_api="blas"):
+            found = find_profile_spheres(prep.norm, p.radius_px, p.profile, known)
+        for t in found:
             targets.append(replace(t, id=len(targets)))
     return targets, SphereMasks(low=low, smoothed=g, spread=spread)

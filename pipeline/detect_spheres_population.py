@@ -11,23 +11,31 @@ of sphere size are irregular and vary in size and contrast. So instead of assumi
    level (median + ``k_mad`` x 1.48 MAD); robot bodies excluded;
 2. each candidate's centre of point symmetry within 4 px (peak of the self-convolution
    of its windowed patch: the same for bright and dark, ring and disc), then its radial
-   profile (bins in R about the sub-pixel centre, the outer bin 2.85-3.6 R subtracted),
-   its departure from radial symmetry, and the frame's pixel noise (from differences of
-   neighbouring pixels); screened: compact, symmetric, ``min_snr`` above the noise;
+   profile (bins in R about the sub-pixel centre, the outer bin 2.85-3.6 R subtracted;
+   from 1.5 R out each bin the median over eight sectors, so a neighbour, debris or a
+   robot's rim in the surround does not shift it), its departure from radial symmetry,
+   and the frame's pixel noise (from differences of neighbouring pixels); screened:
+   compact, symmetric, ``min_snr`` above the noise;
 3. the template: the median profile of the spheres the ring test found (``seeds``), or
-   else the median of the largest mode of the candidates' profiles. A mode is ranked by
+   else the median of the best mode of the candidates' profiles. A mode is ranked by
    its *close* members (profile within ``mode_chi2`` and gain within
    ``mode_gain_range``: identical beads match each other to the noise, a continuum of
-   debris specks does not) and must be sphere-like: of a sphere's size and either not
+   debris specks does not) in excess of its *side* members (the same shape, a gain just
+   outside: the continuum), and must be sphere-like: of a sphere's size and either not
    point-like (a sub-resolution speck images as the point spread, peaked at its centre;
-   a lens is not) or with a lens halo (the profile crosses the surround beyond 1.8 R:
-   the lens sends outwards the light it takes from its centre); a halo mode goes first;
+   a lens is not), or with a lens halo (the profile crosses the surround beyond 1.8 R:
+   the lens sends outwards the light it takes from its centre), or *peaked* (nearly no
+   side members: one batch, even when the blur makes its disc deepest at the centre);
+   a halo mode with a comparable excess goes first; no mode is centred on a robot;
 4. every candidate whose profile is the template times a gain (``gain_range``) within
    the noise expected from the pixel noise, ``model_error`` of the amplitude and a
    ``centre_error_px`` shift, *and* as close to it and as round as the mode's close
    members are (identical beads at a high signal-to-noise ratio match far better than
    the noise model allows, a debris speck that passes the noise model does not), is a
-   sphere; the template is then re-learned from them once.
+   sphere; the template is then re-learned from them once;
+5. spheres under projected light (:func:`under_light`: the frame is transmission x
+   illumination, so a lit sphere's profile over the population's is the light round it)
+   and touching pairs (:func:`touching_pairs`, the neighbour's image divided out).
 """
 
 from __future__ import annotations
@@ -45,6 +53,8 @@ from oetdm.pipeline.scene import Target
 EDGES = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.8, 2.1, 2.45, 2.85, 3.6)
 N_BINS = len(EDGES) - 1
 SUBPIXEL = 4  # sub-pixel centre classes per axis of the profile matrices
+SECTORS = 8  # angular sectors of the outer bins ...
+ROBUST_FROM = 1.5  # ... from this radius (R) out, each bin the median over the sectors
 SYM_HALF = 8  # px: half window of the point-symmetry centre
 SYM_REACH = 4  # px: the symmetry centre is searched this far from the candidate
 FFT_N = 32  # > 2 SYM_HALF + 2 SYM_REACH - (2 SYM_HALF + 1): no wrap-round in the search
@@ -69,7 +79,14 @@ class PopulationSphereParams:
     mode_chi2: float = 0.5  # a mode is ranked by its members this close (identical beads) ...
     mode_model_error: float = 0.03  # ... with this model error
     mode_gain_range: tuple[float, float] = (0.9, 1.11)  # ... and this gain (one batch, one contrast)
-    mode_tries: int = 40  # largest modes tried for a sphere-like median
+    mode_side_bands: tuple[float, float] = (0.81, 1.23)  # ... the side bands round it (the continuum)
+    mode_peaked: float = 0.2  # a mode with at most this x its close members in the side bands ...
+    peaked_min_members: int = 10  # ... and at least this many close members ...
+    peaked_sigma: float = 3.0  # ... in excess of the side bands by this many sigma (counts) is one population ...
+    peaked_point_peak: float = 1.35  # ... even if point-like, up to this centre / ring depth
+    mode_halo_first: bool = True  # a lens-halo mode goes before a plain one ...
+    halo_excess_share: float = 0.5  # ... when its excess is at least this share of the best mode's
+    mode_tries: int = 40  # best modes tried for a sphere-like median
     core_chi2_factor: float = 4.0  # members' residual at most this x the core's 90th percentile
     min_chi2_limit: float = 0.3  # ... but this is always allowed
     core_gain_factor: float = 4.0  # members' gain within this x 1.48 MAD of the core's
@@ -79,6 +96,12 @@ class PopulationSphereParams:
     max_centre_shift: float = 3.5  # px: symmetry centre at most this far from the peak
     pair_range: tuple[float, float] = (1.6, 2.6)  # R: peaks of a touching pair this far apart
     pair_elongation: float = 2.0  # axis ratio of variances of one peak taken for a pair
+    lit: bool = True  # also spheres under projected light (:func:`under_light`)
+    lit_reach: float = 2.45  # R: the ratio grows out to here
+    lit_tolerance: float = 0.02  # dips allowed beyond 2 sigma of the noise
+    lit_min_level: float = 0.1  # ... or the light all over the sphere at least this
+    lit_flatness: float = 0.03  # ... with the ratio flat within this (rms, of its level)
+    lit_min_rise: float = 0.05  # the light beyond 1.8 R over the light at the sphere's rim
     halo_min: float = 0.1  # a lens halo: beyond 1.8 R, this x the main lobe on the other side
     point_peak: float = 1.15  # centre / inner-annulus depth above which a dark template is a speck
 
@@ -87,16 +110,18 @@ class PopulationSphereParams:
 class Profiles:
     """Candidates with their radial profiles: centres ``x``, ``y`` (camera px),
     ``prof`` (n x N_BINS, surround subtracted), ``asym`` (rms departure from radial
-    symmetry), ``counts`` (pixels per bin)."""
+    symmetry), ``counts`` (pixels per bin), ``surround`` (the outer bin's mean, the level
+    subtracted: flat-fielded, so 1 on clear substrate)."""
 
     x: np.ndarray
     y: np.ndarray
     prof: np.ndarray
     asym: np.ndarray
     counts: np.ndarray
+    surround: np.ndarray
 
     def take(self, keep: np.ndarray) -> Profiles:
-        return Profiles(self.x[keep], self.y[keep], self.prof[keep], self.asym[keep], self.counts)
+        return Profiles(self.x[keep], self.y[keep], self.prof[keep], self.asym[keep], self.counts, self.surround[keep])
 
     @property
     def amplitude(self) -> np.ndarray:
@@ -195,6 +220,26 @@ def _bin_matrices(radius_px: float, half: int) -> tuple[np.ndarray, np.ndarray, 
     return mats, bins, counts
 
 
+@lru_cache(maxsize=8)
+def _sector_matrices(radius_px: float, half: int) -> np.ndarray:
+    """Per sub-pixel class ``(SUBPIXEL², SECTORS x n, P)`` averaging matrices of the outer
+    bins (from ``ROBUST_FROM`` R, n of them) in ``SECTORS`` angular sectors, sector-major."""
+    yy, xx = np.mgrid[-half : half + 1, -half : half + 1]
+    _, bins, _ = _bin_matrices(radius_px, half)
+    q = SUBPIXEL
+    j0 = int(np.searchsorted(EDGES, ROBUST_FROM))
+    nb = N_BINS - j0
+    mats = np.zeros((q * q, SECTORS * nb, yy.size), np.float32)
+    for k in range(q * q):
+        dy, dx = (k // q + 0.5) / q - 0.5, (k % q + 0.5) / q - 0.5
+        sec = ((np.arctan2(yy - dy, xx - dx).ravel() + math.pi) / (2 * math.pi) * SECTORS).astype(int) % SECTORS
+        for a in range(SECTORS):
+            for j in range(nb):
+                m = (bins[k] == j0 + j) & (sec == a)
+                mats[k, a * nb + j, m] = 1.0 / max(m.sum(), 1)
+    return mats
+
+
 def radial_profiles(norm: np.ndarray, x: np.ndarray, y: np.ndarray, radius_px: float) -> Profiles:
     """Radial profiles about sub-pixel centres (candidates too near the border dropped)."""
     half = int(math.ceil(EDGES[-1] * radius_px))
@@ -214,16 +259,24 @@ def _patch_profiles(patches: np.ndarray, x: np.ndarray, y: np.ndarray, radius_px
     cls = np.clip(((y - iy + 0.5) * q).astype(int), 0, q - 1) * q + np.clip(((x - ix + 0.5) * q).astype(int), 0, q - 1)
     mats, bins, counts = _bin_matrices(float(radius_px), half)
     prof = np.empty((len(x), N_BINS), np.float32)
+    smats = _sector_matrices(float(radius_px), half)
+    j0 = N_BINS - smats.shape[1] // SECTORS
+    robust = np.empty((len(x), N_BINS - j0), np.float32)
     for k in np.unique(cls):  # one matrix product per sub-pixel class
         sel = cls == k
         prof[sel] = patches[sel] @ mats[k].T
+        # the outer bins robustly: a neighbour, debris or a robot's rim in one or two
+        # sectors does not move the median of eight
+        robust[sel] = np.median((patches[sel] @ smats[k].T).reshape(-1, SECTORS, N_BINS - j0), axis=1)
     inner_bin = int(np.searchsorted(EDGES, 1.8) - 1)
     b = bins[cls]
     model = np.take_along_axis(np.pad(prof, ((0, 0), (0, 1))), b, axis=1)
     inner = b < inner_bin
     asym = np.sqrt(((patches - model) ** 2 * inner).sum(axis=1) / np.maximum(inner.sum(axis=1), 1))
+    prof[:, j0:] = robust
+    surround = prof[:, -1].copy()
     prof = prof - prof[:, -1:]
-    return Profiles(x, y, prof[:, :-1], asym, counts.mean(axis=0)[:-1])
+    return Profiles(x, y, prof[:, :-1], asym, counts.mean(axis=0)[:-1], surround)
 
 
 def neighbour_free_profiles(
@@ -240,9 +293,11 @@ def neighbour_free_profiles(
     oy, ox = np.mgrid[-half : half + 1, -half : half + 1]
     px = ix[:, None] + ox.ravel()[None]
     py = iy[:, None] + oy.ravel()[None]
-    r = np.hypot(px - nx[:, None], py - ny[:, None]) / radius_px
+    dx = (ix - nx).astype(np.float32)[:, None] + ox.ravel().astype(np.float32)[None]
+    dy = (iy - ny).astype(np.float32)[:, None] + oy.ravel().astype(np.float32)[None]
+    r = np.sqrt(dx * dx + dy * dy) / np.float32(radius_px)
     neighbour = np.interp(r, BIN_CENTRES, tpl, right=0.0).astype(np.float32)
-    return _patch_profiles(norm[py, px] - neighbour, x, y, radius_px, half)
+    return _patch_profiles(norm[py, px] / np.maximum(1.0 + neighbour, 0.05), x, y, radius_px, half)
 
 
 def touching_pairs(
@@ -276,11 +331,18 @@ def touching_pairs(
     if len(xs) >= 2:
         pairs = cKDTree(pts).query_pairs(p.pair_range[1] * radius_px, output_type="ndarray")
         d = np.hypot(*(pts[pairs[:, 1]] - pts[pairs[:, 0]]).T) if len(pairs) else np.zeros(0)
-        for i, j in pairs[d >= p.pair_range[0] * radius_px]:
-            u = (pts[j] - pts[i]) / np.hypot(*(pts[j] - pts[i]))
-            ci, cj = np.array([sx[i], sy[i]]), np.array([sx[j], sy[j]])
-            mid = 0.5 * (ci + cj) if np.hypot(*(cj - ci)) < radius_px else 0.5 * (pts[i] + pts[j])
-            add(mid, u)
+        sel = pairs[d >= p.pair_range[0] * radius_px]
+        if len(sel):
+            i, j = sel[:, 0], sel[:, 1]
+            u = pts[j] - pts[i]
+            u /= np.hypot(u[:, 0], u[:, 1])[:, None]
+            ci, cj = np.stack([sx[i], sy[i]], 1), np.stack([sx[j], sy[j]], 1)
+            same = np.hypot(*(cj - ci).T) < radius_px  # both symmetry centres on the midpoint
+            mid = np.where(same[:, None], 0.5 * (ci + cj), 0.5 * (pts[i] + pts[j]))
+            a, b = mid - radius_px * u, mid + radius_px * u
+            g = np.full((len(sel), 1), 2 * radius_px)
+            rows = np.stack([np.hstack([a, u, g]), np.hstack([b, -u, g])], 1).reshape(-1, 5)
+            out += rows.tolist()
             single[i] = single[j] = False
     # one elongated peak
     h = int(math.ceil(2.5 * radius_px))
@@ -383,42 +445,79 @@ def lens_halo(prof: np.ndarray, p: PopulationSphereParams, margin: np.ndarray | 
 
 
 def population_template(
-    pr: Profiles, noise: float, radius_px: float, p: PopulationSphereParams
+    pr: Profiles, noise: float, radius_px: float, p: PopulationSphereParams, may_lead: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray] | None:
-    """The median profile of the largest sphere-like mode, or None when no such mode
-    has ``min_population`` members. Sphere-like: of a sphere's size and either not
-    point-like (:func:`sphere_sized`) or with a lens halo (:func:`lens_halo`); a mode
-    with a halo goes before one without. Modes are ranked by their members within
-    ``mode_chi2`` (identical beads match to the noise; a continuum of debris specks
-    does not), the median taken over all members within ``max_chi2``. Returns the
-    median and the mask of the mode's close members."""
+    """The median profile of the best sphere-like mode, or None when no such mode has
+    ``min_population`` members beyond the continuum round it.
+
+    A mode about each candidate of a sphere's size: its *close* members have a profile
+    within ``mode_chi2`` of it and a gain within ``mode_gain_range`` (one batch, one
+    contrast); its *side* members match the shape as closely but with a gain in the
+    bands of the same log width just outside (``mode_side_bands``). Identical beads pile
+    up in the central band and leave the side bands nearly empty; a continuum of debris
+    specks fills all bands alike. Modes are ranked by ``close - side`` (the members in
+    excess of the continuum). Sphere-like: either not point-like (:func:`sphere_sized`),
+    or with a lens halo (:func:`lens_halo`), or *peaked* (side members at most
+    ``mode_peaked`` x the close ones: a disc so blurred that it peaks at its centre is
+    still one population of identical lenses). With ``mode_halo_first`` a halo mode
+    whose excess is at least ``halo_excess_share`` of the best goes first. The median is
+    taken over all members within ``max_chi2``. Returns the median and the mask of the
+    mode's close members. ``may_lead``: the candidates a mode may be centred on (not on
+    a robot, whose identical features would form a population of their own)."""
     margin = 2 * noise * math.sqrt(2 / pr.counts[0])  # noise of one profile's centre bin, x 2
     halo_margin = 2 * noise * math.sqrt(2 / pr.counts[7:10].min())
-    sized = (half_depth_radius(pr.prof) >= p.size_range[0]) & (half_depth_radius(pr.prof) <= p.size_range[1])
-    centres = np.nonzero(sphere_sized(pr.prof, p, margin) | (sized & lens_halo(pr.prof, p, halo_margin)))[0]
+    hdr = half_depth_radius(pr.prof)
+    sized = (hdr >= p.size_range[0]) & (hdr <= p.size_range[1])
+    centres = np.nonzero(sized if may_lead is None else sized & may_lead)[0]
     if len(centres) < p.min_population:
         return None
-    counts = np.zeros(len(centres), np.int64)
-    tight = replace(p, model_error=p.mode_model_error, gain_range=p.mode_gain_range)
+    close = np.zeros(len(centres), np.int64)
+    side = np.zeros(len(centres), np.float64)
+    wide = replace(p, model_error=p.mode_model_error)
+    (g0, g1), (s0, s1) = p.mode_gain_range, p.mode_side_bands
     for lo in range(0, len(centres), 256):
-        gain, chi2 = match_scores(pr.prof, pr.prof[centres[lo : lo + 256]], pr.counts, noise, radius_px, tight)
-        counts[lo : lo + 256] = (_alike(gain, chi2, p) & (chi2 <= p.mode_chi2)).sum(axis=0)
+        gain, chi2 = match_scores(pr.prof, pr.prof[centres[lo : lo + 256]], pr.counts, noise, radius_px, wide)
+        shape = chi2 <= p.mode_chi2
+        close[lo : lo + 256] = (shape & (gain >= g0) & (gain <= g1)).sum(axis=0)
+        side[lo : lo + 256] = (shape & (((gain >= s0) & (gain < g0)) | ((gain > g1) & (gain <= s1)))).sum(axis=0)
+    # the side members per central band's width: what a continuum puts in the centre
+    width = math.log(g1 / g0) / (math.log(g0 / s0) + math.log(s1 / g1))
+    side = side * width
+    excess = close - side
+    # sphere-like candidates lead a mode (the mode's median is checked again below)
+    cp = pr.prof[centres]
+    loose = replace(p, point_peak=p.peaked_point_peak)
+    leads = sphere_sized(cp, p, margin) | lens_halo(cp, p, halo_margin)
+    peaked = (side <= p.mode_peaked * close) & (close >= p.peaked_min_members)
+    peaked &= excess >= p.peaked_sigma * np.sqrt(close + side)  # not a fluctuation of the continuum
+    leads |= peaked & ~point_like(cp, loose, margin)
+    excess = np.where(leads, excess, -1)
+    tight = replace(p, model_error=p.mode_model_error, gain_range=p.mode_gain_range)
     plain = None
-    for k in np.argsort(-counts)[: p.mode_tries]:
-        if counts[k] < p.min_population:
+    best = None
+    for k in np.argsort(-excess, kind="stable")[: p.mode_tries]:
+        if excess[k] < p.min_population:
             break
-        gain, chi2 = match_scores(pr.prof, pr.prof[centres[k]][None], pr.counts, noise, radius_px, p)
+        c = centres[k]
+        gain, chi2 = match_scores(pr.prof, pr.prof[c][None], pr.counts, noise, radius_px, p)
         alike = _alike(gain[:, 0], chi2[:, 0], p)
         tpl = np.median(pr.prof[alike], axis=0)
         n = math.sqrt(np.count_nonzero(alike))
-        halo = bool(lens_halo(tpl, p, halo_margin / n)[0]) and bool(sized[centres[k]])
-        if not halo and (plain is not None or not sphere_sized(tpl, p, margin / n)[0]):
+        halo = bool(lens_halo(tpl, p, halo_margin / n)[0])
+        one_batch = bool(peaked[k]) and not bool(point_like(tpl, loose, margin / n)[0])
+        like = halo or one_batch or bool(sphere_sized(tpl, p, margin / n)[0])
+        if not like:
             continue
-        gain, chi2 = match_scores(pr.prof, pr.prof[centres[k]][None], pr.counts, noise, radius_px, tight)
+        if best is None:
+            best = excess[k]
+        gain, chi2 = match_scores(pr.prof, pr.prof[c][None], pr.counts, noise, radius_px, tight)
         found = tpl, _alike(gain[:, 0], chi2[:, 0], p) & (chi2[:, 0] <= p.mode_chi2)
-        if halo:
+        if not p.mode_halo_first:
             return found
-        plain = found
+        if halo and excess[k] >= p.halo_excess_share * best:
+            return found
+        if plain is None:
+            plain = found
     return plain
 
 
@@ -474,6 +573,49 @@ def _apart(pr: Profiles, chi2: np.ndarray, known: np.ndarray, min_dist: float) -
     return kept
 
 
+def under_light(
+    pr: Profiles, spheres: Profiles, noise: float, p: PopulationSphereParams, flat_ok: np.ndarray | bool = True
+) -> np.ndarray:
+    """Spheres under projected light (a trap's annulus round them, a robot's sprite, a
+    glow): the frame shows transmission x illumination, so a lit sphere's profile, divided
+    bin by bin by the population's (flat-fielded, absolute), is the illumination it sits
+    in. Light only adds: that ratio is nowhere below 1 (an absorbing speck darker than the
+    spheres gives less) and it grows outwards to the light round the sphere (a trap's
+    annulus, 1.4-3 R) without dipping at the ring (a speck of another shape gives an
+    irregular ratio); and it rises by at least ``lit_min_rise`` (else the sphere is not lit
+    and the template match has judged it). Or it sits in light all over: the ratio at
+    least ``1 + lit_min_level`` and flat (only where ``flat_ok``: not in a robot's
+    chamber, itself brighter all over). Per profile of ``pr``."""
+    if len(spheres.x) < p.min_population or len(pr.x) == 0:
+        return np.zeros(len(pr.x), bool)
+    ref = np.median(spheres.prof + spheres.surround[:, None], axis=0)
+    ref = np.append(ref, np.median(spheres.surround))
+    ref = np.maximum(ref, 0.05)
+    cand = np.concatenate([pr.prof + pr.surround[:, None], pr.surround[:, None]], axis=1)
+    ratio = cand / ref[None]
+    counts = np.append(pr.counts, pr.counts[-1])
+    sig = noise * np.sqrt(1.0 / counts + 1.0 / (counts * len(spheres.x))) / ref
+    inner = int(np.searchsorted(EDGES, p.lit_reach))  # bins out to the light's crest
+    r, sg = ratio[:, :inner], sig[None, :inner]
+    floor_ok = (r - 1 + 2 * sg).min(axis=1) >= 0
+    step = np.diff(r, axis=1) + 2 * np.sqrt(sg[:, 1:] ** 2 + sg[:, :-1] ** 2)
+    smooth = np.clip(-step, 0, None).sum(axis=1) <= p.lit_tolerance
+    rise = ratio[:, 7:10].max(axis=1) - ratio[:, 3:5].max(axis=1) >= p.lit_min_rise
+    # or it sits in light all over: the ratio flat (the population's profile x a level)
+    level = np.median(r, axis=1, keepdims=True)
+    flat = np.sqrt(np.mean((r / level - 1) ** 2, axis=1)) <= p.lit_flatness
+    bright = (r.min(axis=1) >= 1 + p.lit_min_level) & flat & flat_ok
+    return floor_ok & ((smooth & rise) | bright)
+
+
+def off_discs(x: np.ndarray, y: np.ndarray, discs: Sequence[tuple[float, float, float]]) -> np.ndarray:
+    """True where ``(x, y)`` lies in none of the discs ``(cx, cy, r)`` (px)."""
+    ok = np.ones(len(x), bool)
+    for cx, cy, rad in discs:
+        ok &= np.hypot(x - cx, y - cy) > rad
+    return ok
+
+
 def off_annuli(x: np.ndarray, y: np.ndarray, annuli: list[tuple[float, float, float, float]]) -> np.ndarray:
     """True where ``(x, y)`` lies in none of the annuli ``(cx, cy, r_in, r_out)`` (px)."""
     ok = np.ones(len(x), bool)
@@ -489,11 +631,13 @@ def find_population_spheres(
     p: PopulationSphereParams,
     seeds: Sequence[tuple[float, float]] = (),
     exclude: Sequence[tuple[float, float, float, float]] = (),
+    no_lead: Sequence[tuple[float, float, float]] = (),
 ) -> list[Target]:
     """Spheres alike to the frame's sphere population, away from ``seeds`` (spheres found
     already, whose profiles define the population when there are enough) and outside
     the ``exclude`` annuli ``(x, y, r_in, r_out)`` (robot bodies: their features are not
-    the population's), camera px."""
+    the population's); no mode is centred inside the ``no_lead`` discs ``(x, y, r)``
+    (robots), camera px."""
     noise = max(pixel_noise(norm), 1e-4)
     xs, ys = candidate_peaks(norm, radius_px, p)
     h, w = norm.shape
@@ -518,7 +662,7 @@ def find_population_spheres(
             tpl = np.median(sp.prof, axis=0)
             found = tpl, template_match(pr, tpl, noise, radius_px, p)[0]
     if found is None:
-        found = population_template(pr, noise, radius_px, p)
+        found = population_template(pr, noise, radius_px, p, off_discs(pr.x, pr.y, no_lead))
     if found is None or len(pr.x) == 0:
         return []
     tpl, core = found
@@ -536,9 +680,24 @@ def find_population_spheres(
         Target(float(sel.x[i]), float(sel.y[i]), radius_px, score=float(1.0 / (1.0 + chi2[i] / p.max_chi2)))
         for i in kept
     ]
+    if p.lit and len(out) >= p.min_population:
+        lit = under_light(pr, sel, noise, p, off_discs(pr.x, pr.y, no_lead)) & ~ok
+        lit &= screen(pr, noise, p)
+        known = np.concatenate([seed_xy, np.array([[t.x, t.y] for t in out]).reshape(-1, 2)])
+        sl = pr.take(lit)
+        for i in _apart(sl, np.zeros(len(sl.x)), known, 1.5 * radius_px):
+            out.append(Target(float(sl.x[i]), float(sl.y[i]), radius_px, score=0.5))
     # touching pairs: each sphere's profile with its neighbour's image (the template)
     # subtracted, held to the same tests as every other candidate
     px_, py_, ux, uy, gap = touching_pairs(norm, xs, ys, x, y, radius_px, p)
+    known = np.concatenate([seed_xy, np.array([[t.x, t.y] for t in out]).reshape(-1, 2)])
+    if len(px_) and len(known):
+        # a hypothesis on a sphere found already is dropped below anyway: not profiled
+        from scipy.spatial import cKDTree
+
+        d, _ = cKDTree(known).query(np.stack([px_, py_], 1), distance_upper_bound=1.5 * radius_px)
+        new = d >= 1.5 * radius_px
+        px_, py_, ux, uy, gap = px_[new], py_[new], ux[new], uy[new], gap[new]
     if len(px_):
         mp = neighbour_free_profiles(norm, px_, py_, px_ + gap * ux, py_ + gap * uy, tpl, radius_px)
         both = Profiles(
@@ -547,16 +706,18 @@ def find_population_spheres(
             np.concatenate([pr.prof, mp.prof]),
             np.concatenate([pr.asym, mp.asym]),
             pr.counts,
+            np.concatenate([pr.surround, mp.surround]),
         )
         core2 = np.concatenate([core, np.zeros(len(mp.x), bool)])
         ok2, chi2b = template_match(both, tpl, noise, radius_px, p)
         ok2 &= round_as_population(both, core2, noise, p)
         ok2 &= alike_as_population(both, tpl, core2, noise, radius_px, p)
+        if p.lit:
+            ok2 |= under_light(both, sel, noise, p, off_discs(both.x, both.y, no_lead))
         ok2 &= screen(both, noise, p)
         tail = np.arange(len(both.x)) >= len(pr.x)
         sel2 = both.take(ok2 & tail)
         chi2b = chi2b[ok2 & tail]
-        known = np.concatenate([seed_xy, np.array([[t.x, t.y] for t in out]).reshape(-1, 2)])
         for i in _apart(sel2, chi2b, known, 1.5 * radius_px):
             out.append(
                 Target(float(sel2.x[i]), float(sel2.y[i]), radius_px, score=float(1.0 / (1.0 + chi2b[i] / p.max_chi2)))
