@@ -802,7 +802,7 @@ def choose_swap(
     from scipy.optimize import linear_sum_assignment
 
     ids = sorted(robots)
-    need = len(ids) if min_robots is None else max(2, min(min_robots, len(ids)))
+    need = len(ids) if min_robots is None else min(len(ids), max(2, min_robots))  # a lone robot: itself
     pool = list(candidates)
     while True:
         if len(pool) < need:

@@ -124,6 +124,8 @@ def test_with_fewer_targets_than_robots_the_robots_nearest_them_swap_and_the_res
     assert {t.drop for t in tasks} == {t.pick for t in tasks} and all(t.drop != t.pick for t in tasks)
     with pytest.raises(MissionError, match="at least 2 reachable targets"):
         choose_swap(robots, targets[1:], [0, 1], 230.0, min_robots=2)  # two, but too close together
+    (alone,) = choose_swap({0: robots[0]}, targets, [0], 230.0, min_robots=2)  # a rig of one robot, as before
+    assert alone.robot == 0 and alone.target == 0
 
 
 def test_targets_next_to_debris_or_the_edge_are_not_reachable():
