@@ -48,12 +48,13 @@ class SwapRun:
         candidates = self.stages.reachable(targets, occ)
         swapping = dict(robots)
         strikes: dict[int, int] = {}  # plans that failed for each robot
+        apart = 2 * radius + 30.0  # µm between the picks: two robots and a gap
         while True:
-            tasks = choose_swap(swapping, targets, candidates, 2 * radius + 30.0, min_robots=2)
+            tasks = choose_swap(swapping, targets, candidates, apart, min_robots=2)
             idle = sorted(set(swapping) - {t.robot for t in tasks})
             for k in idle:  # fewer targets a robot can sit on than robots: the rest swap
                 del swapping[k]
-                why = f"left out of the swap: {len(tasks)} reachable targets {2 * radius + 30.0:.0f} µm apart for {len(robots)} robots"
+                why = f"left out of the swap: {len(tasks)} reachable targets {apart:.0f} µm apart for {len(robots)} robots"
                 self.engine.log.add(Skipped({"robot": k, "why": why}))
             if idle:
                 log.warning("robots left out of the swap: too few reachable targets", robots=idle, swapping=len(tasks))

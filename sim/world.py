@@ -203,6 +203,11 @@ def _cage_ring() -> np.ndarray:
 
 
 _CAGE_RING = _cage_ring()
+#: Half the step (µm) of the central differences of the light round a free sphere
+_GRADIENT_STEP_UM = 1.0
+#: Where a physics step looks up the light round each sphere (µm from its centre): the
+#: cage ring, then ±x and ±y by :data:`_GRADIENT_STEP_UM`
+_SPHERE_PROBES = np.concatenate([_CAGE_RING, _GRADIENT_STEP_UM * np.array([[1.0, 0], [-1, 0], [0, 1], [0, -1]])])
 
 
 def _ring_of_light(light: np.ndarray) -> np.ndarray:
@@ -530,9 +535,10 @@ class World:
         carried = self.sph_carrier >= 0
         # The light round every sphere in one look-up: the cage ring (:meth:`_caged`) and
         # the four gradient probes (free spheres do not move before they are used).
-        h = 1.0
-        probes = np.concatenate([_CAGE_RING, [[h, 0.0], [-h, 0.0], [0.0, h], [0.0, -h]]])
-        light = self.light_at(np.concatenate([self.sph_xy[:, None, :], self.sph_xy[:, None, :] + probes], axis=1))
+        h = _GRADIENT_STEP_UM
+        light = self.light_at(
+            np.concatenate([self.sph_xy[:, None, :], self.sph_xy[:, None, :] + _SPHERE_PROBES], axis=1)
+        )
         ring = 1 + len(_CAGE_RING)
         self.sph_caged = np.zeros(m, bool) if self._light.is_dark else _ring_of_light(light[:, :ring])
         lum = light[:, ring:]
