@@ -30,7 +30,7 @@ import threading
 import time
 from collections.abc import Callable
 
-from oetdm.sim.world import World
+from oetdm.sim.world import World, compile_physics
 
 
 class RealTimeWorld:
@@ -63,6 +63,7 @@ class RealTimeWorld:
 
     def start(self) -> RealTimeWorld:
         if self._thread is None:
+            compile_physics()  # before the clock runs: compiling in the first step is time lost
             self._stop.clear()
             self._anchor = (self.clock(), self.world.t_s)
             self.world.time_source = self.world_time_now

@@ -648,3 +648,23 @@ class World:
             d for d in scene.debris if d.bbox[2] >= 0 and d.bbox[3] >= 0 and d.bbox[0] <= w - 1 and d.bbox[1] <= h - 1
         )
         return scene.with_(robots=seen_robots, targets=seen_targets, debris=seen_debris)
+
+
+_physics_compiled = False
+
+
+def compile_physics() -> None:
+    """Compile the physics step's numba kernels (or load them from numba's cache) by
+    stepping a throwaway world once: two robots side by side, a sphere beside them, light on
+    one robot. Once per process; later calls return at once. A world stepped in real time
+    calls this before its clock starts (:meth:`sim.clock.RealTimeWorld.start`): compiling
+    inside the first step took seconds that the world then dropped as lost time."""
+    global _physics_compiled
+    if _physics_compiled:
+        return
+    world = World(Layout(robots=[(2000.0, 2000.0, 0.0), (2205.0, 2000.0, 0.0)], spheres=[(2000.0, 2120.0)]), seed=0)
+    image = np.zeros(world.params.optics.dmd_shape, np.uint8)
+    image[380:420, 620:660] = 255
+    world.show(image)
+    world.advance(0.02)
+    _physics_compiled = True

@@ -8,7 +8,6 @@ and a later test's daemon then failed on its first log line."""
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import structlog
 
@@ -49,16 +48,13 @@ def _planner_compiled(tmp_path_factory):
 
 
 def _sim_compiled() -> None:
-    """The simulated rig's numba kernels compiled (or loaded from the cache): one physics
-    step of a robot beside a sphere and one camera frame of it."""
+    """The simulated rig's numba kernels compiled (or loaded from the cache): the physics
+    step's and the camera's."""
     from oetdm.sim.render import Renderer
-    from oetdm.sim.world import Layout, World
+    from oetdm.sim.world import Layout, World, compile_physics
 
+    compile_physics()
     world = World(Layout(robots=[(2000.0, 2000.0, 0.0)], spheres=[(2300.0, 2000.0)]), seed=0)
-    image = np.zeros(world.params.optics.dmd_shape, np.uint8)
-    image[380:420, 620:660] = 255
-    world.show(image)
-    world.advance(0.01)
     Renderer(world, seed=0).render(world)
 
 

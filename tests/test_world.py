@@ -391,3 +391,37 @@ def test_grid_lookup_kernel_matches_the_numpy_bilinear_expression():
         t[iyc + 1, ixc] * (1 - fx) + t[iyc + 1, ixc + 1] * fx
     ) * fy
     assert np.array_equal(out, ref)
+
+
+def test_a_real_time_world_has_its_physics_compiled_before_its_clock_starts():
+    """Compiling inside the first real-time step took seconds the world then dropped as
+    lost time (8 s in the first run of a fresh clone). In a fresh interpreter, with a clock
+    that never moves (so the physics thread takes no step), every kernel of the step is
+    compiled once ``start()`` returns."""
+    import subprocess
+    import sys
+
+    script = """
+import numba
+from oetdm.sim import physics_kernels, world as world_module
+from oetdm.sim.clock import RealTimeWorld
+from oetdm.sim.world import Layout, World
+
+inlined = {physics_kernels._smoothstep}  # compiled into the kernels that call it
+kernels = [f for m in (physics_kernels, world_module) for f in vars(m).values()
+           if isinstance(f, numba.core.registry.CPUDispatcher) and f.__module__ == m.__name__
+           and f not in inlined]
+assert kernels and all(not k.signatures for k in kernels), "compiled before start"
+rtw = RealTimeWorld(World(Layout(robots=[(2000.0, 2000.0, 0.0)]), seed=1), clock=lambda: 0.0)
+rtw.start()
+try:
+    print(sorted(k.__name__ for k in kernels if not k.signatures))
+    print(rtw.steps)
+finally:
+    rtw.stop()
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    uncompiled, steps = out.stdout.split("\n")[:2]
+    assert uncompiled == "[]", f"kernels left to compile in the first step: {uncompiled}"
+    assert steps == "0"
