@@ -15,9 +15,12 @@ of sphere size are irregular and vary in size and contrast. So instead of assumi
    from 1.5 R out each bin the median over eight sectors, so a neighbour, debris or a
    robot's rim in the surround does not shift it), its departure from radial symmetry,
    and the frame's pixel noise (from differences of neighbouring pixels); screened:
-   compact, symmetric, ``min_snr`` above the noise;
-3. the template: the median profile of the spheres the ring test found (``seeds``), or
-   else the median of the best mode of the candidates' profiles. A mode is ranked by
+   compact, symmetric, ``min_snr`` x the pixel noise deep or ``min_profile_snr`` above
+   the noise of its profile (a faint blurred disc is both shallow and wide);
+3. the template: the median profile of the spheres the ring test found (``seeds``) —
+   when they are fewer than ``seeds_trusted``, only if the frame's own mode does not
+   explain ``mode_over_seeds`` x as many candidates (a few lit spheres are not the
+   population) — or else the median of the best mode of the candidates' profiles. A mode is ranked by
    its *close* members (profile within ``mode_chi2`` and gain within
    ``mode_gain_range``: identical beads match each other to the noise, a continuum of
    debris specks does not) in excess of its *side* members (the same shape, a gain just
@@ -67,7 +70,8 @@ class PopulationSphereParams:
 
     enabled: bool = True
     k_mad: float = 6.0  # candidate response above median + k x 1.48 MAD
-    min_snr: float = 8.0  # profile amplitude / pixel noise
+    min_snr: float = 8.0  # profile amplitude / pixel noise ...
+    min_profile_snr: float = 20.0  # ... or the profile's own SNR inside 1.5 R (a faint blurred disc)
     max_asym: float = 0.3  # rms departure from radial symmetry (inside 1.8 R) / amplitude
     max_tail: float = 0.4  # |profile| beyond 2.1 R / amplitude (a compact object)
     min_population: int = 3
@@ -102,6 +106,9 @@ class PopulationSphereParams:
     lit_min_level: float = 0.1  # ... or the light all over the sphere at least this
     lit_flatness: float = 0.03  # ... with the ratio flat within this (rms, of its level)
     lit_min_rise: float = 0.05  # the light beyond 1.8 R over the light at the sphere's rim
+    median_of_close: bool = True  # a mode's template: the median of its close members (else all alike)
+    seeds_trusted: int = 12  # ring-test spheres whose template is taken without a look at the frame's mode
+    mode_over_seeds: float = 2.0  # ... else the mode wins when it has this x their template's members
     halo_min: float = 0.1  # a lens halo: beyond 1.8 R, this x the main lobe on the other side
     point_peak: float = 1.15  # centre / inner-annulus depth above which a dark template is a speck
 
@@ -403,7 +410,10 @@ def screen(pr: Profiles, noise: float, p: PopulationSphereParams) -> np.ndarray:
     """Compact, radially symmetric, clearly above the noise."""
     amp = pr.amplitude
     tail = np.abs(pr.prof[:, int(np.searchsorted(EDGES, 2.1)) - 1 :]).max(axis=1)
-    return (amp >= p.min_snr * noise) & (pr.asym <= p.max_asym * amp + noise) & (tail <= p.max_tail * amp)
+    lobe = int(np.searchsorted(EDGES, 1.8)) - 1  # bins inside 1.5 R: the sphere's own image
+    snr = np.sqrt((pr.prof[:, :lobe] ** 2 * pr.counts[None, :lobe]).sum(axis=1)) / noise
+    clear = (amp >= p.min_snr * noise) | (snr >= p.min_profile_snr)
+    return clear & (pr.asym <= p.max_asym * amp + noise) & (tail <= p.max_tail * amp)
 
 
 def _weights(
@@ -499,19 +509,30 @@ def population_template(
         if excess[k] < p.min_population:
             break
         c = centres[k]
+        gain, chi2 = match_scores(pr.prof, pr.prof[c][None], pr.counts, noise, radius_px, tight)
+        members = _alike(gain[:, 0], chi2[:, 0], p) & (chi2[:, 0] <= p.mode_chi2)
         gain, chi2 = match_scores(pr.prof, pr.prof[c][None], pr.counts, noise, radius_px, p)
         alike = _alike(gain[:, 0], chi2[:, 0], p)
-        tpl = np.median(pr.prof[alike], axis=0)
-        n = math.sqrt(np.count_nonzero(alike))
-        halo = bool(lens_halo(tpl, p, halo_margin / n)[0])
-        one_batch = bool(peaked[k]) and not bool(point_like(tpl, loose, margin / n)[0])
-        like = halo or one_batch or bool(sphere_sized(tpl, p, margin / n)[0])
+        # the median of all alike, or of the mode's close members only: at a low signal
+        # to noise the loose match also takes in the specks round a blurred population
+        # and pulls its median their way (point-like), while the close members of a
+        # small population are too few for a median that passes
+        halo = like = False
+        for sel in (alike, members) if p.median_of_close else (alike,):
+            if not sel.any():
+                continue
+            tpl = np.median(pr.prof[sel], axis=0)
+            n = math.sqrt(np.count_nonzero(sel))
+            halo = bool(lens_halo(tpl, p, halo_margin / n)[0])
+            one_batch = bool(peaked[k]) and not bool(point_like(tpl, loose, margin / n)[0])
+            like = halo or one_batch or bool(sphere_sized(tpl, p, margin / n)[0])
+            if like:
+                break
         if not like:
             continue
         if best is None:
             best = excess[k]
-        gain, chi2 = match_scores(pr.prof, pr.prof[c][None], pr.counts, noise, radius_px, tight)
-        found = tpl, _alike(gain[:, 0], chi2[:, 0], p) & (chi2[:, 0] <= p.mode_chi2)
+        found = tpl, members
         if not p.mode_halo_first:
             return found
         if halo and excess[k] >= p.halo_excess_share * best:
@@ -625,6 +646,22 @@ def off_annuli(x: np.ndarray, y: np.ndarray, annuli: list[tuple[float, float, fl
     return ok
 
 
+def _members(
+    pr: Profiles, tpl: np.ndarray, core: np.ndarray, noise: float, radius_px: float, p: PopulationSphereParams
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The population's members among ``pr`` for the template ``tpl`` and its ``core``:
+    the template match, as round and as close as the core; the template re-learned from
+    them once. Returns the accept mask, the residuals and the (re-learned) template."""
+    round_enough = round_as_population(pr, core, noise, p)
+    ok, chi2 = template_match(pr, tpl, noise, radius_px, p)
+    ok &= round_enough & alike_as_population(pr, tpl, core, noise, radius_px, p)
+    if np.count_nonzero(ok) >= p.min_population:
+        tpl = np.median(pr.prof[ok], axis=0)
+        ok, chi2 = template_match(pr, tpl, noise, radius_px, p)
+        ok &= round_enough & alike_as_population(pr, tpl, core, noise, radius_px, p)
+    return ok, chi2, tpl
+
+
 def find_population_spheres(
     norm: np.ndarray,
     radius_px: float,
@@ -661,18 +698,20 @@ def find_population_spheres(
         if len(sp.x) >= p.min_population:
             tpl = np.median(sp.prof, axis=0)
             found = tpl, template_match(pr, tpl, noise, radius_px, p)[0]
-    if found is None:
-        found = population_template(pr, noise, radius_px, p, off_discs(pr.x, pr.y, no_lead))
+    if found is None or len(seed_xy) < p.seeds_trusted:
+        # few ring-test spheres may be atypical ones (lit, in a chamber): the frame's own
+        # mode is the population when it explains far more candidates than they do
+        mode = population_template(pr, noise, radius_px, p, off_discs(pr.x, pr.y, no_lead))
+        if found is None:
+            found = mode
+        elif mode is not None:
+            n_seed = int(np.count_nonzero(_members(pr, *found, noise, radius_px, p)[0]))
+            if np.count_nonzero(_members(pr, *mode, noise, radius_px, p)[0]) > p.mode_over_seeds * max(n_seed, 1):
+                found = mode
     if found is None or len(pr.x) == 0:
         return []
     tpl, core = found
-    round_enough = round_as_population(pr, core, noise, p)
-    ok, chi2 = template_match(pr, tpl, noise, radius_px, p)
-    ok &= round_enough & alike_as_population(pr, tpl, core, noise, radius_px, p)
-    if np.count_nonzero(ok) >= p.min_population:
-        tpl = np.median(pr.prof[ok], axis=0)
-        ok, chi2 = template_match(pr, tpl, noise, radius_px, p)
-        ok &= round_enough & alike_as_population(pr, tpl, core, noise, radius_px, p)
+    ok, chi2, tpl = _members(pr, tpl, core, noise, radius_px, p)
     sel = pr.take(ok)
     chi2 = chi2[ok]
     kept = _apart(sel, chi2, seed_xy, 1.5 * radius_px)
