@@ -73,6 +73,11 @@ class RobotDetectionParams:
     # refinement
     min_score: float = 0.35  # template NCC for shape-test passers
     seed_score: float = 0.5  # template NCC for chamber seeds that failed the shape tests
+    # an inner chamber seed whose own point matches this well is taken as it is; below it
+    # six starts round it are refined too (tuning draws: a start that found the robot
+    # scored >= 0.55, the best of the seven then moved it <= 0.08 px; a start pulled
+    # onto a carried sphere's side scored ~0.25)
+    seed_clear_score: float = 0.6
     border_score: float = 0.55  # visible-part NCC for robots found from a border chord
     border_small_score: float = 0.65  # ... when less than a third of the robot is visible
     border_max_outside: float = 0.5  # x radius: centre at most this far outside the image
@@ -461,10 +466,11 @@ def _parabolic_peak(ym: float, y0: float, yp: float) -> float:
 
 def refine_heading(norm: np.ndarray, x: float, y: float, tpl: RobotTemplate) -> float:
     """Heading (rad) from the circular correlation of the polar profile about ``(x, y)``
-    with the template's."""
+    with the template's (summed over the radii: one inverse transform of the summed
+    cross-spectra)."""
     prof = polar_samples(norm, x, y, tpl.radii, tpl.angles)
     prof -= prof.mean(axis=1, keepdims=True)
-    corr = np.fft.irfft(np.fft.rfft(prof, axis=1) * tpl.polar_fft_conj, n=prof.shape[1], axis=1).sum(axis=0)
+    corr = np.fft.irfft((np.fft.rfft(prof, axis=1) * tpl.polar_fft_conj).sum(axis=0), n=prof.shape[1])
     k = int(np.argmax(corr))
     n = len(corr)
     dk = _parabolic_peak(corr[(k - 1) % n], corr[k], corr[(k + 1) % n])
@@ -627,7 +633,7 @@ def _refine_candidate(norm: np.ndarray, c: RobotCandidate, p: RobotDetectionPara
         pose = refine_pose(norm, sx, sy, None, p)
         if best is None or pose[3] > best[3]:
             best = pose
-        if pose[3] >= 0.8:  # a clear match: no need to look further
+        if pose[3] >= p.seed_clear_score:  # a clear match: no need to look further
             break
     return best
 

@@ -27,7 +27,6 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
-from oetdm.pipeline.detect_prep import window
 from oetdm.pipeline.detect_robots import polar_offsets
 from oetdm.pipeline.shapes import CogwheelShape
 
@@ -80,9 +79,24 @@ def _fill(shape: tuple[int, int], pts: np.ndarray) -> np.ndarray:
     return m
 
 
+_OFFSETS: dict[tuple[bytes, int], tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _offsets(radii: np.ndarray, n_ang: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`~pipeline.detect_robots.polar_offsets` looked up by the radii's bytes (a
+    tuple of a few hundred floats as the cache key cost more than the sampling)."""
+    key = (np.ascontiguousarray(radii, np.float64).tobytes(), n_ang)
+    got = _OFFSETS.get(key)
+    if got is None:
+        if len(_OFFSETS) > 256:
+            _OFFSETS.clear()
+        got = _OFFSETS[key] = polar_offsets(tuple(float(r) for r in radii), n_ang)
+    return got
+
+
 def polar(image: np.ndarray, cx: float, cy: float, radii: np.ndarray, n_ang: int) -> np.ndarray:
     """Bilinear samples of ``image`` on circles about ``(cx, cy)`` (0 outside)."""
-    ox, oy = polar_offsets(tuple(float(r) for r in radii), n_ang)
+    ox, oy = _offsets(radii, n_ang)
     return cv2.remap(
         image,
         ox + np.float32(cx),
@@ -206,9 +220,7 @@ def outside_peaks(
     h, w = energy_small.shape
     pad = k + outside
     img = cv2.copyMakeBorder(energy_small, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0.0)
-    valid = np.zeros(img.shape, np.float32)
-    valid[pad : pad + h, pad : pad + w] = 1.0
-    res = _masked_ncc(img, valid, t)
+    res = _masked_ncc(img, (pad, pad + h, pad, pad + w), t)
     res[outside : outside + h, outside : outside + w] = -1.0  # centres inside: the other map
     r_small = shape.outer_radius / pixel_size_um / scale * size
     ksz = int(2 * round(0.7 * r_small) + 1)
@@ -221,17 +233,41 @@ def outside_peaks(
     ]
 
 
-def _masked_ncc(win: np.ndarray, valid: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """NCC of template ``t`` over ``win`` counting only ``valid`` pixels of the window."""
-    ones = np.ones_like(t)
+Rect = tuple[int, int, int, int]  # valid rows r0:r1 and columns c0:c1 of a window
 
-    def corr(a, b):
-        return cv2.matchTemplate(a, b, cv2.TM_CCORR)
 
-    w = win * valid
-    n = np.maximum(corr(valid, ones), 1.0)
-    st, stt = corr(valid, t), corr(valid, t * t)
-    si, sii, sit = corr(w, ones), corr(w * w, ones), corr(w, t)
+def _box_sums(s: np.ndarray, k0: np.ndarray, k1: np.ndarray, l0: np.ndarray, l1: np.ndarray) -> np.ndarray:
+    """Sums over the rectangles rows ``k0:k1`` x columns ``l0:l1`` (outer product of the
+    row and column ranges) from the zero-padded integral image ``s``."""
+    a, b = k0[:, None], k1[:, None]
+    c, d = l0[None, :], l1[None, :]
+    return s[b, d] - s[a, d] - s[b, c] + s[a, c]
+
+
+def _masked_ncc(win: np.ndarray, rect: Rect, t: np.ndarray) -> np.ndarray:
+    """NCC of template ``t`` at every offset in ``win`` (as ``cv2.matchTemplate``) over
+    the window pixels inside ``rect`` only; ``win`` must be 0 outside ``rect``.
+
+    Offsets where less than a quarter of the template falls inside ``rect`` get -1. The
+    valid part of a window is a rectangle (the frame), so every sum but the
+    cross-correlation is a box sum of an integral image: one ``matchTemplate`` instead of
+    six.
+    """
+    th, tw = t.shape
+    oh, ow = win.shape[0] - th + 1, win.shape[1] - tw + 1
+    r0, r1, c0, c1 = rect
+    i, j = np.arange(oh), np.arange(ow)
+    k0, k1 = np.clip(r0 - i, 0, th), np.clip(r1 - i, 0, th)  # template rows inside, per offset
+    l0, l1 = np.clip(c0 - j, 0, tw), np.clip(c1 - j, 0, tw)
+    t64 = t.astype(np.float64)
+    st_int, stt_int = cv2.integral2(t64, sdepth=cv2.CV_64F, sqdepth=cv2.CV_64F)
+    n = np.maximum((k1 - k0)[:, None] * (l1 - l0)[None, :], 1).astype(np.float64)
+    st = _box_sums(st_int, k0, k1, l0, l1)
+    stt = _box_sums(stt_int, k0, k1, l0, l1)
+    w_int, ww_int = cv2.integral2(win, sdepth=cv2.CV_64F, sqdepth=cv2.CV_64F)
+    si = w_int[th : th + oh, tw : tw + ow] - w_int[:oh, tw : tw + ow] - w_int[th : th + oh, :ow] + w_int[:oh, :ow]
+    sii = ww_int[th : th + oh, tw : tw + ow] - ww_int[:oh, tw : tw + ow] - ww_int[th : th + oh, :ow] + ww_int[:oh, :ow]
+    sit = cv2.matchTemplate(win, t, cv2.TM_CCORR)
     cov = sit - si * st / n
     var = np.maximum(stt - st * st / n, 1e-12) * np.maximum(sii - si * si / n, 1e-12)
     res = np.clip(cov / np.sqrt(var), -1.0, 1.0).astype(np.float32)
@@ -239,18 +275,21 @@ def _masked_ncc(win: np.ndarray, valid: np.ndarray, t: np.ndarray) -> np.ndarray
     return res
 
 
+def _parabola(a: float, b: float, c: float) -> float:
+    """Offset of the vertex of the parabola through ``(-1, a), (0, b), (1, c)``, clipped
+    to ±0.5."""
+    d = a - 2 * b + c
+    return 0.0 if abs(d) < 1e-12 else min(max(0.5 * (a - c) / d, -0.5), 0.5)
+
+
 def _peak(res: np.ndarray) -> tuple[float, float, float]:
+    """Sub-pixel ``(column, row, value)`` of the maximum of a correlation map."""
     _, score, _, (jx, jy) = cv2.minMaxLoc(res)
     dx = dy = 0.0
-
-    def par(a, b, c):
-        d = a - 2 * b + c
-        return 0.0 if abs(d) < 1e-12 else float(np.clip(0.5 * (a - c) / d, -0.5, 0.5))
-
     if 0 < jx < res.shape[1] - 1:
-        dx = par(res[jy, jx - 1], res[jy, jx], res[jy, jx + 1])
+        dx = _parabola(float(res[jy, jx - 1]), float(res[jy, jx]), float(res[jy, jx + 1]))
     if 0 < jy < res.shape[0] - 1:
-        dy = par(res[jy - 1, jx], res[jy, jx], res[jy + 1, jx])
+        dy = _parabola(float(res[jy - 1, jx]), float(res[jy, jx]), float(res[jy + 1, jx]))
     return jx + dx, jy + dy, float(score)
 
 
@@ -286,18 +325,32 @@ class EdgeRefiner:
 
     def _energy(
         self, img: np.ndarray, x: float, y: float, half: int, sigma: float
-    ) -> tuple[np.ndarray, np.ndarray, int, int]:
-        """Edge energy and validity mask of a window (0 outside the frame)."""
+    ) -> tuple[np.ndarray, Rect, int, int]:
+        """Edge energy of the ``(2 half + 1)^2`` window about the pixel nearest ``(x, y)``
+        (0 outside the frame), the rectangle of it inside the frame, and its top-left
+        corner ``(x0, y0)`` in ``img``. Outside the frame the window is filled with the
+        median of its inside, a flat fill, so the border makes no edge."""
         m = int(4 * sigma) + 3
-        win, x0, y0 = window(img, x, y, half + m, fill=np.nan)
-        valid = np.isfinite(win)
-        if not valid.all():  # outside the frame: a flat fill, so the border makes no edge
-            fillv = float(np.nanmedian(win)) if valid.any() else 1.0
-            win = np.where(valid, win, np.float32(fillv)).astype(np.float32)
-        e = edge_energy(win.astype(np.float32), sigma)
-        e = e[m:-m, m:-m]
-        v = valid[m:-m, m:-m].astype(np.float32)
-        return e * v, v, x0 + m, y0 + m
+        hh = half + m
+        n = 2 * hh + 1
+        h, w = img.shape
+        x0, y0 = int(round(x)) - hh, int(round(y)) - hh
+        cx0, cy0, cx1, cy1 = max(x0, 0), max(y0, 0), min(x0 + n, w), min(y0 + n, h)
+        if cx0 == x0 and cy0 == y0 and cx1 == x0 + n and cy1 == y0 + n:
+            e = edge_energy(img[y0 : y0 + n, x0 : x0 + n], sigma)[m:-m, m:-m]
+            return e, (0, n - 2 * m, 0, n - 2 * m), x0 + m, y0 + m
+        inside = cx0 < cx1 and cy0 < cy1
+        fill = float(np.median(img[cy0:cy1, cx0:cx1])) if inside else 1.0
+        win = np.full((n, n), np.float32(fill), np.float32)
+        if inside:
+            win[cy0 - y0 : cy1 - y0, cx0 - x0 : cx1 - x0] = img[cy0:cy1, cx0:cx1]
+        e = edge_energy(win, sigma)[m:-m, m:-m]
+        k = n - 2 * m
+        r0, r1 = min(max(cy0 - y0 - m, 0), k), min(max(cy1 - y0 - m, 0), k)
+        c0, c1 = min(max(cx0 - x0 - m, 0), k), min(max(cx1 - x0 - m, 0), k)
+        out = np.zeros_like(e)
+        out[r0:r1, c0:c1] = e[r0:r1, c0:c1]
+        return out, (r0, r1, c0, c1), x0 + m, y0 + m
 
     def _size(
         self, e: np.ndarray, cx: float, cy: float, size0: float, px: float, band: float, size_window: float
@@ -308,15 +361,16 @@ class EdgeRefiner:
         t0 = edge_template(self.shape, px, 1.0, band, self.p.angle_step_deg)
         radii = np.arange(2.0, t0.radii[-1] * self.p.size_range[1] + 2, 0.5)
         prof = polar(e, cx, cy, radii, 90).mean(axis=1)
-        best, best_s = -2.0, size0
-        for s in np.arange(lo, hi + 1e-9, 0.02):
-            tr = np.interp(radii / s, t0.radii, t0.radial, left=0.0, right=0.0)
-            a, b = prof - prof.mean(), tr - tr.mean()
-            den = math.sqrt(float((a * a).sum() * (b * b).sum())) or 1.0
-            c = float((a * b).sum()) / den
-            if c > best:
-                best, best_s = c, float(s)
-        return best_s
+        trial = np.arange(lo, hi + 1e-9, 0.02)
+        if len(trial) == 0:
+            return size0
+        # the template's radial profile at every trial size (rows), correlated at once
+        tr = np.interp(radii[None, :] / trial[:, None], t0.radii, t0.radial, left=0.0, right=0.0)
+        a = prof - prof.mean()
+        b = tr - tr.mean(axis=1, keepdims=True)
+        den = np.sqrt((a * a).sum() * (b * b).sum(axis=1))
+        c = (b @ a) / np.where(den > 0, den, 1.0)
+        return float(trial[int(np.argmax(c))])
 
     def _level(
         self,
@@ -340,20 +394,21 @@ class EdgeRefiner:
         theta, score = 0.0, -1.0
         for it in range(iterations):
             half = int(math.ceil(tpl.radii[-1] * p.size_range[1] / tpl.size)) + search + 2
-            e, v, x0, y0 = self._energy(img, x, y, half, sigma)
+            e, rect, x0, y0 = self._energy(img, x, y, half, sigma)
             cx, cy = x - x0, y - y0
             if it == estimate_size_at:
                 size = self._size(e, cx, cy, size, px, band, size_window)
                 tpl = edge_template(self.shape, px, round(size, 2), band, p.angle_step_deg)
             prof = polar(e, cx, cy, tpl.radii, tpl.polar_fft_conj.shape[1] * 2 - 2)
             prof -= prof.mean(axis=1, keepdims=True)
-            corr = np.fft.irfft(np.fft.rfft(prof, axis=1) * tpl.polar_fft_conj, n=prof.shape[1], axis=1).sum(0)
+            # the sum over radii of the circular correlations, as one inverse transform
+            spec = (np.fft.rfft(prof, axis=1) * tpl.polar_fft_conj).sum(0)
+            corr = np.fft.irfft(spec, n=prof.shape[1])
             k = int(np.argmax(corr))
             nang = len(corr)
-            a, b, c = corr[(k - 1) % nang], corr[k], corr[(k + 1) % nang]
-            d = a - 2 * b + c
-            dk = 0.0 if abs(d) < 1e-12 else float(np.clip(0.5 * (a - c) / d, -0.5, 0.5))
-            theta = float(np.angle(np.exp(1j * (k + dk) * 2 * math.pi / nang)))
+            dk = _parabola(float(corr[(k - 1) % nang]), float(corr[k]), float(corr[(k + 1) % nang]))
+            phi = (k + dk) * 2 * math.pi / nang
+            theta = math.atan2(math.sin(phi), math.cos(phi))
             rot = cv2.warpAffine(
                 tpl.image,
                 cv2.getRotationMatrix2D((tpl.half, tpl.half), -math.degrees(theta), 1.0),
@@ -363,10 +418,16 @@ class EdgeRefiner:
             ix, iy = int(round(cx)), int(round(cy))
             r0, c0 = max(iy - tpl.half - search, 0), max(ix - tpl.half - search, 0)
             sub = e[r0 : iy + tpl.half + search + 1, c0 : ix + tpl.half + search + 1]
-            vs = v[r0 : iy + tpl.half + search + 1, c0 : ix + tpl.half + search + 1]
             if sub.shape[0] < rot.shape[0] or sub.shape[1] < rot.shape[1]:
                 break
-            res = _masked_ncc(sub, vs, rot) if vs.min() < 1 else cv2.matchTemplate(sub, rot, cv2.TM_CCOEFF_NORMED)
+            vr = (
+                min(max(rect[0] - r0, 0), sub.shape[0]),
+                min(max(rect[1] - r0, 0), sub.shape[0]),
+                min(max(rect[2] - c0, 0), sub.shape[1]),
+                min(max(rect[3] - c0, 0), sub.shape[1]),
+            )
+            whole = vr == (0, sub.shape[0], 0, sub.shape[1])
+            res = cv2.matchTemplate(sub, rot, cv2.TM_CCOEFF_NORMED) if whole else _masked_ncc(sub, vr, rot)
             jx, jy, score = _peak(res)
             nx, ny = x0 + c0 + jx + tpl.half, y0 + r0 + jy + tpl.half
             moved = math.hypot(nx - x, ny - y)
@@ -406,12 +467,22 @@ class EdgeRefiner:
         return EdgeFit(float(x), float(y), theta, float(size), float(score), vis)
 
 
-def _visible(x: float, y: float, r: float, shape: tuple[int, int]) -> float:
-    h, w = shape
+def _unit_disc() -> tuple[np.ndarray, np.ndarray]:
     k = np.linspace(-1, 1, 21)
     u, v = np.meshgrid(k, k)
     disc = u**2 + v**2 <= 1
-    px, py = x + r * u[disc], y + r * v[disc]
+    return u[disc], v[disc]
+
+
+_DISC_U, _DISC_V = _unit_disc()  # 21 x 21 samples of the unit disc
+
+
+def _visible(x: float, y: float, r: float, shape: tuple[int, int]) -> float:
+    """Fraction of the disc of radius ``r`` px about ``(x, y)`` inside the frame (sampled)."""
+    h, w = shape
+    if x - r >= -0.5 and y - r >= -0.5 and x + r <= w - 0.5 and y + r <= h - 0.5:
+        return 1.0
+    px, py = x + r * _DISC_U, y + r * _DISC_V
     return float(((px >= -0.5) & (px <= w - 0.5) & (py >= -0.5) & (py <= h - 0.5)).mean())
 
 

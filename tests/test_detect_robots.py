@@ -129,3 +129,74 @@ def test_a_faint_robot_beside_opaque_debris_is_a_candidate():
     r = _nearest(det.robots, t["x"], t["y"])
     assert math.hypot(r.x - t["x"], r.y - t["y"]) < 1.5
     assert len(det.robots) == len(truth["robots"])
+
+
+def test_masked_ncc_over_a_rectangle_equals_the_direct_sums():
+    """The contour match's NCC over the part of a window inside the frame is taken from
+    box sums of integral images and one cross-correlation; it must equal the NCC summed
+    directly over the valid pixels at every offset (cut robots and centres outside)."""
+    from oetdm.pipeline.detect_robots_edges import _masked_ncc
+
+    rng = np.random.default_rng(4)
+    t = rng.random((21, 23), dtype=np.float32)
+    for rect in [(0, 30, 0, 33), (7, 30, 0, 33), (0, 19, 5, 27), (12, 30, 10, 33)]:
+        win = np.zeros((30, 33), np.float32)
+        r0, r1, c0, c1 = rect
+        win[r0:r1, c0:c1] = rng.random((r1 - r0, c1 - c0), dtype=np.float32)
+        valid = np.zeros(win.shape, bool)
+        valid[r0:r1, c0:c1] = True
+        got = _masked_ncc(win, rect, t)
+        assert got.shape == (10, 11)
+        for i in range(10):
+            for j in range(11):
+                m = valid[i : i + 21, j : j + 23]
+                if m.sum() < 0.25 * t.size:
+                    assert got[i, j] == -1.0
+                    continue
+                a = win[i : i + 21, j : j + 23][m].astype(np.float64)
+                b = t[m].astype(np.float64)
+                a, b = a - a.mean(), b - b.mean()
+                want = (a * b).sum() / math.sqrt((a * a).sum() * (b * b).sum())
+                assert got[i, j] == pytest.approx(want, abs=1e-4)
+
+
+@pytest.mark.parametrize("sources", ["paper", "edges"])
+def test_each_robot_source_alone_finds_every_robot_with_its_heading(sources):
+    """Each source by itself on the hard scene (a sphere in a chamber, a fibre across a
+    robot, robots touching, one cut by the border): the paper's modes through the
+    chamber seeds (a seed matching clearly is taken from its own point), the contour
+    match through its half-resolution screen, size estimate and full-resolution fit."""
+    from dataclasses import replace
+
+    from oetdm.pipeline.detect import DetectionParams
+
+    frame, truth, _ = hard_scene()
+    det = detect(frame, replace(DetectionParams(), robot_sources=sources))
+    assert len(det.robots) == len(truth["robots"])
+    for t in truth["robots"]:
+        r = _nearest(det.robots, t["x"], t["y"])
+        assert math.hypot(r.x - t["x"], r.y - t["y"]) < (3.0 if t["cut_by_border"] else 1.5)
+        if not t["cut_by_border"]:
+            assert angle_error_deg(r.theta, t["theta"]) < 3.0
+
+
+def test_the_contour_match_alone_finds_robots_centred_outside_in_a_dark_body_look():
+    """The contour match by itself where the paper's border source has no bright body to
+    follow: windows crossing the border take the NCC over their inside only."""
+    from dataclasses import replace
+
+    from detect_scenes import border_scene
+    from oetdm.pipeline.detect import DetectionParams
+    from oetdm.sim.appearance import FAMILIES
+    from oetdm.sim.render import Renderer
+
+    _, truth, world = border_scene()
+    frame = Renderer(world, 5, FAMILIES["dark_body"].render_params()).render(world)
+    det = detect(frame, replace(DetectionParams(), robot_sources="edges"))
+    assert len(det.robots) == 3
+    for t in truth["robots"]:
+        r = _nearest(det.robots, t["x"], t["y"])
+        assert r.cut_by_border == t["cut_by_border"]
+        assert math.hypot(r.x - t["x"], r.y - t["y"]) < (3.0 if t["cut_by_border"] else 1.5)
+        if not t["cut_by_border"]:
+            assert angle_error_deg(r.theta, t["theta"]) < 3.0
