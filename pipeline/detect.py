@@ -15,6 +15,7 @@ from oetdm.pipeline.detect_spheres import SphereDetectionParams, detect_spheres
 from oetdm.pipeline.scene import Robot, Scene
 
 ROBOT_SOURCES = ("both", "paper", "edges")
+SCALE_RANGE = (0.8, 1.2)  # the frame's scale (true px per nominal px) is clamped to this
 
 
 @dataclass(frozen=True)
@@ -26,6 +27,11 @@ class DetectionParams:
     substrate); ``"edges"`` — the sign-agnostic contour match
     (:mod:`pipeline.detect_robots_edges`); ``"both"`` (default) — the paper's robots, and
     every contour match the paper's modes missed.
+
+    ``sphere_scale``: the sphere and debris detectors work at the frame's scale (objects'
+    true px per nominal px, measured on the robots: :func:`frame_scale`) when it is more
+    than ``scale_tolerance`` off 1 (a rig whose pixel size differs from the nominal one);
+    otherwise, or with no robot matched whole, at the nominal size.
     """
 
     scale: int = 4
@@ -35,14 +41,18 @@ class DetectionParams:
     robots: RobotDetectionParams = field(default_factory=RobotDetectionParams)
     spheres: SphereDetectionParams = field(default_factory=SphereDetectionParams)
     debris: DebrisDetectionParams = field(default_factory=DebrisDetectionParams)
+    sphere_scale: bool = True
+    scale_tolerance: float = 0.03
 
 
 def detect(frame: np.ndarray, params: DetectionParams = DetectionParams(), keep_masks: bool = False) -> Scene:
     """Robots, targets and debris in one brightfield frame (camera px).
 
-    ``scene.extras`` holds ``seconds`` (wall time) and, with ``keep_masks``, the debris
-    mask (``"debris_mask"``, uint8) for occupancy maps. Raises :class:`FrameError` for
-    frames that cannot be analysed.
+    ``scene.extras`` holds ``seconds`` (wall time), ``scale`` (the frame's measured scale,
+    true px per nominal px, or None with no robot matched whole; see :func:`frame_scale`),
+    ``sphere_scale`` (the scale the spheres and debris were detected at) and, with
+    ``keep_masks``, the debris mask (``"debris_mask"``, uint8) for occupancy maps.
+    Raises :class:`FrameError` for frames that cannot be analysed.
     """
     t0 = time.perf_counter()
     if params.robot_sources not in ROBOT_SOURCES:
@@ -50,15 +60,20 @@ def detect(frame: np.ndarray, params: DetectionParams = DetectionParams(), keep_
     frame = validate_frame(frame)
     prep = prepare_frame(frame, params.scale, params.flat_field)
     robots = detect_robots(prep, params.robots) if params.robot_sources != "edges" else []
+    rp = params.robots
+    fits: list[EdgeFit] = []
     if params.robot_sources != "paper":
-        rp = params.robots
         fits = find_robots_by_edges(prep.norm, prep.small, prep.scale, rp.shape, rp.pixel_size_um, params.edges)
         robots = merge_edge_fits(robots, fits, rp, params.edges, prep.norm.shape)
-    chamber_px = params.robots.shape.chamber_radius / params.robots.pixel_size_um
-    targets, masks = detect_spheres(prep, params.spheres, robots, chamber_px)
+    scale = frame_scale(fits, rp, params.edges, prep.norm.shape)
+    k = scale if params.sphere_scale and scale is not None and abs(scale - 1) > params.scale_tolerance else 1.0
+    chamber_px = k * rp.shape.chamber_radius / rp.pixel_size_um
+    targets, masks = detect_spheres(prep, params.spheres.at_scale(k), robots, chamber_px)
     targets = [t for t in targets if not _under_robot_body(t, robots)]
-    debris, debris_mask = detect_debris(masks.low, masks.smoothed, robots, targets, params.debris, masks.spread)
-    extras: dict = {"seconds": time.perf_counter() - t0}
+    debris, debris_mask = detect_debris(
+        masks.low, masks.smoothed, robots, targets, params.debris.at_scale(k, params.spheres.radius_px), masks.spread
+    )
+    extras: dict = {"seconds": time.perf_counter() - t0, "scale": scale, "sphere_scale": k}
     if keep_masks:
         extras["debris_mask"] = debris_mask
     return Scene(
@@ -93,6 +108,28 @@ def merge_edge_fits(
     return [replace(o, id=i) for i, o in enumerate(out)]
 
 
+def frame_scale(
+    fits: list[EdgeFit], rp: RobotDetectionParams, ep: EdgeRobotParams, shape: tuple[int, int]
+) -> float | None:
+    """The frame's scale (objects' true px per nominal px: the rig config's pixel size
+    over the true one) from the contour matches: the median apparent size of the robots
+    matched whole (not cut by the border, score >= ``ep.min_score``; of fits within a
+    robot radius of a better one only the best), clamped to :data:`SCALE_RANGE`; None
+    when no robot was matched whole. The apparent size is the robot's fitted radius over
+    the nominal one (``rp.radius_px``)."""
+    kept: list[EdgeFit] = []
+    for f in sorted(fits, key=lambda f: -f.score):
+        r = rp.radius_px * f.size
+        if f.score < ep.min_score or _is_cut(f.x, f.y, r, shape):
+            continue
+        if any(math.hypot(o.x - f.x, o.y - f.y) < r for o in kept):
+            continue
+        kept.append(f)
+    if not kept:
+        return None
+    return float(np.clip(np.median([f.size for f in kept]), *SCALE_RANGE))
+
+
 def _under_robot_body(t, robots) -> bool:
     """A ring found on a robot's SU-8 body but outside its chamber is not a sphere."""
     for r in robots:
@@ -102,4 +139,13 @@ def _under_robot_body(t, robots) -> bool:
     return False
 
 
-__all__ = ["DetectionParams", "FrameError", "ROBOT_SOURCES", "detect", "merge_edge_fits", "validate_frame"]
+__all__ = [
+    "DetectionParams",
+    "FrameError",
+    "ROBOT_SOURCES",
+    "SCALE_RANGE",
+    "detect",
+    "frame_scale",
+    "merge_edge_fits",
+    "validate_frame",
+]

@@ -26,6 +26,21 @@ class DebrisDetectionParams:
     sphere_margin_px: float = 3.0
     noise_spreads: float = 4.0  # dark level at most 1 - this x the frame's robust spread
 
+    def at_scale(self, scale: float, sphere_radius_px: float) -> DebrisDetectionParams:
+        """These parameters for objects ``scale`` x their nominal size in px, with spheres
+        of nominal radius ``sphere_radius_px`` (their records then carry ``scale`` x
+        that): the discs cleared round robots and spheres grow with the scale but never
+        shrink below the nominal ones (the blur and the lens halo round a sphere do not
+        shrink with it: on the tuning draws a smaller disc left them as debris). The
+        areas are the debris' own, not scaled."""
+        if scale == 1.0:
+            return self
+        if scale > 1.0:
+            return replace(
+                self, robot_margin_px=self.robot_margin_px * scale, sphere_margin_px=self.sphere_margin_px * scale
+            )
+        return replace(self, sphere_margin_px=self.sphere_margin_px + (1 - scale) * sphere_radius_px)
+
 
 def _disk(radius: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))

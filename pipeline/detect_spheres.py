@@ -75,6 +75,9 @@ class SphereDetectionParams:
     # ``profile.min_population`` spheres: the matched-profile search with its
     # disc-and-halo mode (a defocused frame whose spheres the debris specks outnumber)
     profile: ProfileSphereParams = field(default_factory=ProfileSphereParams)
+    # sphere radius of the population and profile searches, px (None: ``radius_px``);
+    # :meth:`at_scale` keeps it nominal for spheres smaller than nominal
+    search_radius: float | None = None
 
     def scaled(self) -> SphereDetectionParams:
         """The thresholds with ``contrast_scale`` applied (and the scale reset to 1)."""
@@ -93,6 +96,36 @@ class SphereDetectionParams:
     @property
     def radius_px(self) -> float:
         return self.radius_um / self.pixel_size_um
+
+    @property
+    def search_radius_px(self) -> float:
+        """The sphere radius of the population and profile searches, px."""
+        return self.radius_px if self.search_radius is None else self.search_radius
+
+    def at_scale(self, scale: float) -> SphereDetectionParams:
+        """These parameters for a frame whose objects appear ``scale`` x their nominal
+        size in px (true px per nominal px: the nominal pixel size over the true one):
+        the sphere radius and every size in px of the ring test (window, ring disc,
+        component and filled areas, skeleton length) scaled. The population and profile
+        searches (their lengths in sphere radii) take the scaled radius only when it is
+        larger than nominal: a blurred sphere's disc does not shrink with the sphere (the
+        PSF in px is the camera's), and on the tuning draws blurred populations smaller
+        than nominal were lost at the scaled radius (random 8043, 8050, 8064)."""
+        if scale == 1.0:
+            return self
+        a = scale * scale
+        return replace(
+            self,
+            search_radius=None if scale > 1.0 else self.search_radius_px,
+            pixel_size_um=self.pixel_size_um / scale,
+            window_half=max(int(round(self.window_half * scale)), 4),
+            ring_max_radius=self.ring_max_radius * scale,
+            min_area=int(round(self.min_area * a)),
+            max_area=int(round(self.max_area * a)),
+            max_skeleton_px=int(round(self.max_skeleton_px * scale)),
+            min_filled_area=int(round(self.min_filled_area * a)),
+            max_filled_area=int(round(self.max_filled_area * a)),
+        )
 
 
 @dataclass
@@ -402,13 +435,13 @@ def detect_spheres(
         # its matrix products are small: BLAS threads cost more than they give, and far
         # more on a shared machine (median 0.68 -> 0.52 s per frame at load 3.5)
         with _blas_controller().limit(limits=1, user_api="blas"):
-            found = find_population_spheres(prep.norm, p.radius_px, p.population, seeds, bodies, discs)
+            found = find_population_spheres(prep.norm, p.search_radius_px, p.population, seeds, bodies, discs)
         for t in found:
             targets.append(replace(t, id=len(targets)))
     if p.profile.enabled and len(targets) < p.profile.min_population:
         known = [(t.x, t.y) for t in targets]
         with _blas_controller().limit(limits=1, user_api="blas"):
-            found = find_profile_spheres(prep.norm, p.radius_px, p.profile, known)
+            found = find_profile_spheres(prep.norm, p.search_radius_px, p.profile, known)
         for t in found:
             targets.append(replace(t, id=len(targets)))
     return targets, SphereMasks(low=low, smoothed=g, spread=spread)
