@@ -23,8 +23,17 @@ fresh held-out frames of one round (and so are seen now); the robots' border and
 clipped-energy changes were tuned on 8100–8111 and reported once on 9000–
 (``--first-seed 9000``); the spheres' light, sector-median and peaked-mode changes were
 tuned on the random looks 8000–8029 and seeds 8000–8005 of every family, and reported once
-on 7300–7303 (random 7300–7307); a next round should tune on 8200– (random 8030–) and
-report on 7400– or 9100– or later.
+on 7300–7303 (random 7300–7307).
+
+Seed ledger since then (``--first-seed``; ``random`` takes 2 N looks from it):
+tuned on (seen many times): random looks 8030–8069 (``--families random --set tuning
+--first-seed 8030 --n 20``) and family frames 8200– (``--first-seed 8200``), both by the
+whole-frame population round and the frame-scale round; reported on once: random
+7500–7507, families 7500–7503 and ``paper`` 7600–7603 (the population round), random
+7700–7711, ``bright_outline usb_8bit small_pixels large_pixels_faint`` 7700–7703 and
+``paper`` 7800–7803 (the frame-scale round; random 7500–7507 were run a second time there,
+for comparison). A next round should tune on fresh draws (e.g. random 8070–, families
+8300–) and report on 9500– or later.
 
 Matching is one-to-one (Hungarian on centre distance with a gate):
 robots: gate 0.5 robot radius; spheres: gate 1 sphere radius (3.1 px);
