@@ -41,11 +41,25 @@ from oetdm.pipeline.harvest_rounds import (
     place_drops,
     targets_near,
 )
-from oetdm.pipeline.mission import MissionError, NoRunIn, SwapTask
+from oetdm.pipeline.mission import DEBRIS, EDGE, NEIGHBOUR, RUN_IN, MissionError, NoRunIn, SwapTask, sit_problems
 from oetdm.pipeline.patterns import PatternPainter
 from oetdm.pipeline.scene import OccupancyGrid, Scene
 
 log = structlog.get_logger(__name__)
+
+#: trip numbers of the targets freed mid-run (apart from the CVRP's 0, 1, … and retries' -1, -2, …)
+_FREED_TRIPS = 1_000_000
+
+#: how each reason :func:`sit_problems` gives reads in a Skipped record
+_TOO_NEAR = {EDGE: "the edge of the working area", DEBRIS: "debris", NEIGHBOUR: "another target"}
+
+
+def _why_left(problems: list[str], max_offset_um: float) -> str:
+    """A left-out target's Skipped reason, from :func:`sit_problems`."""
+    if problems == [RUN_IN]:
+        return "no robot can reach it: no clear straight run-in to it"
+    near = ", ".join(_TOO_NEAR[p] for p in problems if p in _TOO_NEAR)
+    return f"no robot can sit on it, centred or up to {max_offset_um:.0f} µm off ({near} too near)"
 
 
 class HarvestRun:
@@ -86,6 +100,11 @@ class HarvestRun:
         self._unreachable: list[int] = []  # wanted targets left because no robot could reach them
         self.capacity = capacity
         self._put: set[int] = set()  # targets a trip delivered (each lies caged at its release point)
+        #: targets left out because other targets lie too near, with why: looked at again
+        #: after every round (trip), booked skipped when the rounds end
+        self._waiting_on_others: dict[int, str] = {}
+        self._extra_trips = 0  # trips of targets freed that way, numbered from _FREED_TRIPS
+        self._offsets: dict[int, tuple[float, float]] = {}  # target -> sit offset (µm) this trip
 
     async def work(self) -> None:
         """The harvest's steps: calibrate (unless given) and look, the rounds, look again
@@ -104,7 +123,16 @@ class HarvestRun:
             )
 
     async def _rounds(self, scene: Scene, sample: Scene, occ: OccupancyGrid, painter: PatternPainter) -> None:
-        """Plan and run round after round until every wanted target is delivered or given up."""
+        """Plan and run round after round until every wanted target is delivered or given
+        up; the targets left out for other targets too near and never freed are booked
+        skipped at the end, whatever ended the rounds."""
+        try:
+            await self._all_rounds(scene, sample, occ, painter)
+        finally:
+            self._book_still_waiting()
+
+    async def _all_rounds(self, scene: Scene, sample: Scene, occ: OccupancyGrid, painter: PatternPainter) -> None:
+        """The rounds (or trips) themselves: see :meth:`_rounds`."""
         s = self.settings
         radius = s.robot_shape.outer_radius
         x0, y0, x1, y1 = self.stages.place(painter)
@@ -128,21 +156,20 @@ class HarvestRun:
         unknown = [i for i in wanted if i not in targets]
         if unknown:
             raise MissionError(f"harvest: no target with id {unknown} in this detection (ids 0–{len(targets) - 1})")
-        order = list(targets)
-        reachable = {order[i] for i in self.stages.reachable([targets[k] for k in order], occ)}
+        offsets = self._offsets_now(targets, occ)
         at_depot = {i for i in wanted if min(math.dist(targets[i], d) for d in self.depots) < 2 * radius}
-        skipped = [Skipped({"target": i, "why": "already at a depot"}) for i in sorted(at_depot)] + [
-            Skipped(
-                {
-                    "target": i,
-                    "why": "no robot can sit on it (debris, another target or the edge of the working area too near)",
-                }
-            )
-            for i in wanted
-            if i not in reachable and i not in at_depot
-        ]
-        self.engine.log.extend(skipped)
-        self._unreachable += [i for i in wanted if i not in reachable and i not in at_depot]
+        skipped = [Skipped({"target": i, "why": "already at a depot"}) for i in sorted(at_depot)]
+        left = [i for i in wanted if i not in offsets and i not in at_depot]
+        problems = self._sit_problems(targets, left, occ)
+        # a target left out only because other targets lie too near may be collected once
+        # they are gone: it is looked at again after every round (booked skipped at the end
+        # if it never is)
+        why = {i: _why_left(problems[i], self.stages.max_sit_offset_um) for i in left}
+        self._waiting_on_others = {i: why[i] for i in left if NEIGHBOUR in problems[i]}
+        skipped += [Skipped({"target": i, "why": why[i]}) for i in left]
+        self.engine.log.extend(e for e in skipped if e.entry["target"] not in self._waiting_on_others)
+        self._unreachable += [i for i in left if i not in self._waiting_on_others]
+        reachable = set(offsets)
         todo = [i for i in wanted if i in reachable and i not in at_depot]
         t0 = time.perf_counter()
         order_items = await self.engine.compute(
@@ -239,7 +266,7 @@ class HarvestRun:
                         }
                     )
                 )
-            queue = again + queue
+            queue = again + queue + self._freed(targets, occ)
             self.engine.machine.update_progress("round done", round=n, delivered=len(delivered), left=len(queue))
             log.info("harvest round done", round=n, delivered=len(delivered), left=len(queue))
         self.stages.tasks = delivered
@@ -264,6 +291,66 @@ class HarvestRun:
         log.warning("harvest: targets given up, no path for them", targets=sorted(gone), error=str(exc))
         return [it for it in queue if it.target not in gone]
 
+    def _offsets_now(
+        self,
+        targets: dict[int, tuple[float, float]],
+        occ: OccupancyGrid,
+        aboard: set[int] | frozenset[int] = frozenset(),
+    ) -> dict[int, tuple[float, float]]:
+        """Target id -> sit offset (µm; (0, 0): centred) for every target in ``targets`` a
+        robot can collect as they lie now (the others, ``aboard`` ones aside, in the way):
+        :meth:`Stages.pick_offsets`."""
+        ids = [i for i in targets if i not in aboard]
+        found = self.stages.pick_offsets([targets[i] for i in ids], occ)
+        return {ids[j]: off for j, off in found.items()}
+
+    def _sit_problems(
+        self, targets: dict[int, tuple[float, float]], ids: list[int], occ: OccupancyGrid
+    ) -> dict[int, list[str]]:
+        """For each of ``ids``: why no robot can sit centred on it (:func:`sit_problems`)."""
+        order = list(targets)
+        pts = [targets[i] for i in order]
+        radius = self.settings.robot_shape.outer_radius
+        return {i: sit_problems(pts, order.index(i), occ, radius, self.stages.working_area) for i in ids}
+
+    def _freed(self, targets: dict[int, tuple[float, float]], occ: OccupancyGrid) -> list[HarvestItem]:
+        """The targets left out for other targets too near that a robot can collect now
+        (those others collected, or moved): to the queue, each to its nearest depot, as a
+        trip of their own after the others."""
+        if not self._waiting_on_others:
+            return []
+        now = self._offsets_now(targets, occ)
+        free = [i for i in self._waiting_on_others if i in now]
+        if not free:
+            return []
+        self._extra_trips += 1
+        for i in free:
+            del self._waiting_on_others[i]
+            self.engine.log.add(
+                Replanned(
+                    {
+                        "why": f"target {i} can be collected now: the targets too near it are gone",
+                        "at": [round(v, 1) for v in targets[i]],
+                    }
+                )
+            )
+        log.info("harvest: targets freed by the rounds before", targets=free)
+        return [
+            HarvestItem(
+                i,
+                min(range(len(self.depots)), key=lambda d: math.dist(targets[i], self.depots[d])),
+                trip=_FREED_TRIPS + self._extra_trips,
+            )
+            for i in free
+        ]
+
+    def _book_still_waiting(self) -> None:
+        """Book skipped, with why, every target still left out for other targets too near."""
+        for i, why in sorted(self._waiting_on_others.items()):
+            self.engine.log.add(Skipped({"target": i, "why": why}))
+            self._unreachable.append(i)
+        self._waiting_on_others = {}
+
     def _round(
         self,
         queue: list[HarvestItem],
@@ -277,7 +364,9 @@ class HarvestRun:
         s = self.settings
         radius = s.robot_shape.outer_radius
         apart = self._apart
-        items = next_round(queue, targets, len(poses), apart)
+        offsets = self._offsets_now(targets, occ)
+        # robots collect at once from their sits: those are what must lie apart
+        items = next_round(queue, _seats(targets, offsets), len(poses), apart)
         pairs = assign_round(
             {k: p[:2] for k, p in poses.items()},
             {it.target: targets[it.target] for it in items},
@@ -303,7 +392,7 @@ class HarvestRun:
                 slots.remove(best)
                 drops[t.target] = best
                 taken.append(best)
-        return [SwapTask(t.robot, t.target, t.pick, drops[t.target]) for t in pairs]
+        return [SwapTask(t.robot, t.target, t.pick, drops[t.target], offsets.get(t.target, (0.0, 0.0))) for t in pairs]
 
     # ------------------------------------------------------------ trips of several targets
     async def _trips(
@@ -323,8 +412,10 @@ class HarvestRun:
         while queue:
             self.engine.check_abort("harvest, between trips")
             self._planning(f"trip {n + 1}")
+            self._offsets = self._offsets_now(targets, occ)
+            robots_at = {k: p[:2] for k, p in poses.items()}
             trips = self._drops_for(
-                next_trip(queue, {k: p[:2] for k, p in poses.items()}, targets, self.capacity, self._apart),
+                next_trip(queue, robots_at, targets, self.capacity, self._apart, _seats(targets, self._offsets)),
                 poses,
                 targets,
                 occ,
@@ -348,7 +439,7 @@ class HarvestRun:
                 ]
                 delivered += delivered_now
                 self._put |= {t.target for t in delivered_now}
-            queue = self._again(missed, tries) + queue
+            queue = self._again(missed, tries) + queue + self._freed(targets, occ)
             self.engine.machine.update_progress("trip done", trip=n, delivered=len(delivered), left=len(queue))
             log.info("harvest trip done", trip=n, delivered=len(delivered), left=len(queue))
         self.stages.tasks = delivered
@@ -428,7 +519,16 @@ class HarvestRun:
             self._planning(f"collect {k + 1} of the trip")
             fresh = {t.robot: t for t in trips if k < len(t.targets)}
             holders = frozenset(r for r, ts in carried.items() if ts and r not in fresh)
-            tasks = [SwapTask(r, t.targets[k], targets[t.targets[k]], t.drop or t.picks[-1]) for r, t in fresh.items()]
+            tasks = [
+                SwapTask(
+                    r,
+                    t.targets[k],
+                    targets[t.targets[k]],
+                    t.drop or t.picks[-1],
+                    self._offsets.get(t.targets[k], (0.0, 0.0)),
+                )
+                for r, t in fresh.items()
+            ]
             tasks += [SwapTask(r, carried[r][-1], poses[r][:2], poses[r][:2]) for r in sorted(holders)]
             planned = await self._plan_trip_stage(tasks, carried, holders, poses, targets, occ, "collect")
             if planned is None:  # no robot could collect its k-th target: each was given up (skipped)
@@ -692,6 +792,18 @@ class HarvestRun:
     def tasks(self) -> list[SwapTask]:
         """The round's tasks while it runs; once every round is done, the delivered ones."""
         return self.stages.tasks
+
+
+def _seats(
+    targets: dict[int, tuple[float, float]], offsets: dict[int, tuple[float, float]]
+) -> dict[int, tuple[float, float]]:
+    """Where a robot's centre stops to collect each target (µm): the target plus its sit
+    offset (none: on the target)."""
+    out = {}
+    for i, (x, y) in targets.items():
+        dx, dy = offsets.get(i, (0.0, 0.0))
+        out[i] = (x + dx, y + dy)
+    return out
 
 
 def _on_the_trip(

@@ -34,6 +34,7 @@ from oetdm.pipeline.mission import (
     SwapTask,
     blocked_with_targets,
     clear_step,
+    pick_offsets,
     plan_collect,
     plan_move_aside,
     plan_swap,
@@ -117,6 +118,24 @@ class Stages:
         """Indices of the targets a robot can sit on and reach by a straight run-in."""
         radius = self.settings.robot_shape.outer_radius
         return reachable_targets(targets, occ, radius, self.working_area, run_in_um=self.mission.run_in_factor * radius)
+
+    def pick_offsets(self, targets: list[tuple[float, float]], occ: OccupancyGrid) -> dict[int, tuple[float, float]]:
+        """The targets a robot can collect, index -> sit offset (µm; (0, 0): centred on
+        it), off-centre up to :attr:`max_sit_offset_um` (:func:`pick_offsets`)."""
+        radius = self.settings.robot_shape.outer_radius
+        return pick_offsets(
+            targets, occ, radius, self.working_area, self.max_sit_offset_um, self.mission.run_in_factor * radius
+        )
+
+    @property
+    def max_sit_offset_um(self) -> float:
+        """How far (µm) a robot's centre may stop short of its target when it collects:
+        the target (radius a) then still lies a radius past where the slot meets the
+        chamber (at sqrt(R_c² − w²) from the centre), inside the chamber proper. For the
+        default cogwheel: 38.8 − 10 = 28.8 µm. (The simulated chamber captures a sphere
+        once it is within R_c − a = 37 µm of the centre.)"""
+        sh = self.settings.robot_shape
+        return max(math.sqrt(sh.chamber_radius**2 - sh.slot_half_width**2) - 2 * self.settings.target_radius_um, 0.0)
 
     def plan_from(
         self,
@@ -716,13 +735,13 @@ class Stages:
         tasks = []
         for t in self.tasks:
             if t.robot in carried:
-                tasks.append(replace(t, pick=carried[t.robot]))
+                tasks.append(replace(t, pick=carried[t.robot], sit_offset_um=(0.0, 0.0)))
                 continue
             near = min(free, key=lambda p: math.dist(p, found[t.robot][:2]), default=None)
             if near is None or math.dist(near, found[t.robot][:2]) > 6 * self.settings.robot_shape.outer_radius:
                 raise TargetNotSeen(t, found[t.robot], seen=seen, free=free)
             free.remove(near)
-            tasks.append(replace(t, pick=near))
+            tasks.append(replace(t, pick=near, sit_offset_um=(0.0, 0.0)))  # collected again, centred
         self.tasks = tasks
         return dropped
 

@@ -90,13 +90,16 @@ def next_trip(
     targets: dict[int, Point],
     capacity: int,
     min_separation_um: float,
+    seats: dict[int, Point] | None = None,
 ) -> list[CargoTrip]:
     """The robots' next trip: targets of the queue's first trip (same depot), in queue
     order, each robot up to ``capacity``. They are handed out in collect stages: in each,
     :func:`next_round` takes the first waiting targets robots can sit on all at once
     (pairwise ``min_separation_um`` apart), one per robot with room, and robots take them
-    by least total distance from where they stand (after their last pick). Targets that
-    do not fit wait for a later trip. Robots with nothing to collect get no trip."""
+    by least total distance from where they stand (after their last pick). ``seats``:
+    where a robot's centre stops to collect each target (µm; default the target itself),
+    the points that must lie apart and that distances are measured to. Targets that do
+    not fit wait for a later trip. Robots with nothing to collect get no trip."""
     if isinstance(capacity, bool) or not isinstance(capacity, (int, np.integer)) or capacity < 1:
         raise ValueError(f"harvest: capacity must be a whole number of targets per robot, at least 1; got {capacity!r}")
     if not queue or not robots:
@@ -109,13 +112,14 @@ def next_trip(
         free = sorted(k for k in robots if len(taken[k]) < capacity)
         if not free:
             break
-        items = next_round(waiting, targets, len(free), min_separation_um)
-        cost = np.array([[math.dist(at[k], targets[it.target]) for it in items] for k in free])
+        sit = targets if seats is None else seats
+        items = next_round(waiting, sit, len(free), min_separation_um)
+        cost = np.array([[math.dist(at[k], sit[it.target]) for it in items] for k in free])
         rows, cols = linear_sum_assignment(cost)
         for r, c in zip(rows, cols):
             k, tid = free[r], items[c].target
             taken[k].append(tid)
-            at[k] = targets[tid]
+            at[k] = sit[tid]
         chosen = {items[c].target for c in cols}
         waiting = [it for it in waiting if it.target not in chosen]
     return [CargoTrip(k, tuple(ts), tuple(targets[t] for t in ts), head.depot) for k, ts in sorted(taken.items()) if ts]

@@ -78,12 +78,31 @@ class StagePlan:
 
 @dataclass(frozen=True)
 class SwapTask:
-    """Robot ``robot`` collects the target at ``pick`` and releases it at ``drop`` (µm)."""
+    """Robot ``robot`` collects the target at ``pick`` and releases it at ``drop`` (µm).
+
+    ``sit_offset_um``: from the pick to where the robot's centre stops to collect it (µm;
+    (0, 0): on the pick). Off the pick, the run-in heads from that point towards the pick,
+    so the target ends in the chamber ahead of the centre (:func:`pick_offsets`): a
+    robot can then collect a target it could not sit centred on (debris, another target
+    or the working area's edge a few µm too near)."""
 
     robot: int
     target: int
     pick: tuple[float, float]
     drop: tuple[float, float]
+    sit_offset_um: tuple[float, float] = (0.0, 0.0)
+
+    @property
+    def sit(self) -> tuple[float, float]:
+        """Where the robot's centre stops to collect (µm): the pick plus the offset."""
+        return (self.pick[0] + self.sit_offset_um[0], self.pick[1] + self.sit_offset_um[1])
+
+    @property
+    def sit_heading(self) -> float | None:
+        """The run-in's heading (rad) an offset sit needs (from the sit towards the pick),
+        or None when the robot sits on the pick (any heading)."""
+        dx, dy = self.sit_offset_um
+        return None if dx == 0.0 and dy == 0.0 else math.atan2(-dy, -dx)
 
 
 @dataclass(frozen=True)
@@ -220,7 +239,7 @@ def plan_swap(
         raise MissionError("every robot needs exactly one swap task")
 
     starts = {k: (p[0], p[1]) for k, p in robots.items()}
-    picks = {k: by_robot[k].pick for k in robots}
+    picks = {k: by_robot[k].sit for k in robots}  # where each robot stands once it collected
     if from_stage == "transport":
         return _plan_transport_release(
             starts,
@@ -289,6 +308,8 @@ def _plan_collect(
     picks (x, y, r) µm, each an obstacle to every robot but its own."""
     starts = {k: (p[0], p[1]) for k, p in robots.items()}
     picks = {t.robot: t.pick for t in tasks}
+    sits = {t.robot: t.sit for t in tasks}
+    headings = {t.robot: h for t in tasks if (h := t.sit_heading) is not None}
     held = {k: robots[k] for k in sorted(carrying) if k in robots}
     if len(held) == len(robots):
         raise MissionError("collect: every robot already carries its target")
@@ -312,13 +333,14 @@ def _plan_collect(
     collect_paths, collect_heading = _plan_with_run_in(
         "collect",
         {k: starts[k] for k in collecting},
-        {k: picks[k] for k in collecting},
+        {k: sits[k] for k in collecting},
         blocked_collect,
         occupancy,
         robot_radius_um,
         working_area_um,
         s,
         final_blocked=blocked_run_in,
+        headings={k: h for k, h in headings.items() if k in collecting},
     )
     # Turn in place first, every robot for as long as the slowest turn, so the slot faces
     # the target all along the approach; shifting every path by the same time keeps the
@@ -391,15 +413,19 @@ def _plan_with_run_in(
     area,
     s: MissionSettings,
     final_blocked: np.ndarray | None = None,
+    headings: dict[int, float] | None = None,
 ) -> tuple[dict[int, np.ndarray], dict[int, float]]:
     """Plan every robot to a point ``run_in_factor`` radii before its end, then (all at
     once, after the last arrives) straight into the end. The straight run-in is what lets
     a target enter, or leave, a chamber through its slot. ``final_blocked``: the map the
-    run-ins are checked against (default ``blocked``). Returns checked ``(t, x, y)`` paths
+    run-ins are checked against (default ``blocked``); ``headings``: robot -> the one
+    run-in heading (rad) it may take (an offset sit). Returns checked ``(t, x, y)`` paths
     and each run-in's heading."""
     final_blocked = blocked if final_blocked is None else final_blocked
     run_in = s.run_in_factor * radius_um
-    approach = _approach_points(ends, run_in, final_blocked, occupancy, radius_um, area, starts, stage=name)
+    approach = _approach_points(
+        ends, run_in, final_blocked, occupancy, radius_um, area, starts, stage=name, headings=headings
+    )
     # A robot may start at the edge of the working area (its trap holds it there, or it
     # was caught again where it had been knocked to): the plan's area takes in every start.
     area = _including_disks(area, starts.values(), radius_um + s.robot_margin_um)
@@ -604,6 +630,7 @@ def _approach_points(
     starts=None,
     directions: int = 24,
     stage: str = "transport",
+    headings: dict[int, float] | None = None,
 ) -> dict[int, tuple[tuple[float, float], float]]:
     """For each end point, the point ``run_in_um`` before it and the heading of the run-in:
     of the directions whose run-in line is clear of obstacles and whose start keeps the
@@ -612,7 +639,7 @@ def _approach_points(
     start (``starts``: id -> (x, y)), so it need not go round its target. Every robot runs
     in at once, in the same time: no two run-ins may bring their robots (``clearance_um``
     in radius) closer than touching on the way; the best-scored choice that keeps them
-    apart is taken."""
+    apart is taken. ``headings``: robot -> its only allowed heading (rad)."""
     from scipy.ndimage import distance_transform_edt
 
     res = occupancy.resolution_um
@@ -622,7 +649,7 @@ def _approach_points(
     for k in sorted(drops):
         x, y = drops[k]
         options[k] = []
-        for th in angles:
+        for th in [headings[k]] if headings and k in headings else angles:
             line = [(x - f * run_in_um * math.cos(th), y - f * run_in_um * math.sin(th)) for f in np.linspace(0, 1, 9)]
             if any(_clearance_at(free, occupancy, p) < clearance_um + res for p in line):
                 continue
@@ -748,16 +775,116 @@ def reachable_targets(
     ``run_in_um`` (µm), also a straight run-in of that length, in one of ``directions``,
     as clear: the way a chamber closes over a target, or brings one to this place; a
     target deep in a pile (a depot's) has none."""
+    clear_at = _sit_test(targets, occupancy, robot_radius_um, working_area_um, margin_um, target_keepout_um)
+    angles = np.arange(directions) * (2 * math.pi / directions)
+    return [
+        i
+        for i, (x, y) in enumerate(np.asarray(targets, float).reshape(-1, 2))
+        if clear_at(i, x, y)
+        and (run_in_um <= 0 or any(_run_in_clear(clear_at, i, x, y, th, run_in_um) for th in angles))
+    ]
+
+
+#: why a robot cannot sit on a target, as :func:`sit_problems` names each
+EDGE, DEBRIS, NEIGHBOUR, RUN_IN = "edge", "debris", "target", "run-in"
+
+
+def pick_offsets(
+    targets: list[tuple[float, float]],
+    occupancy: OccupancyGrid,
+    robot_radius_um: float,
+    working_area_um: tuple[float, float, float, float],
+    max_offset_um: float,
+    run_in_um: float,
+    margin_um: float = 5.0,
+    target_keepout_um: float = 12.0,
+    directions: int = 24,
+    step_um: float = 4.0,
+) -> dict[int, tuple[float, float]]:
+    """The targets a robot can collect, index -> the sit offset (µm, from the target to
+    where the robot's centre stops; see :attr:`SwapTask.sit_offset_um`). (0, 0) where
+    :func:`reachable_targets` finds the target with ``run_in_um``; otherwise the smallest
+    offset, up to ``max_offset_um`` in ``step_um`` steps, in one of ``directions``, whose
+    sit passes the same tests (margin, keep-out, working area) with a clear straight
+    run-in heading at the target, so the target ends ``|offset|`` ahead of the centre in
+    the chamber. Of several directions at that offset, the one with the most room from
+    debris. The tests are those of :func:`reachable_targets`, applied to the robot's
+    centre instead of the target: nothing is allowed nearer the robot than before."""
+    from scipy.ndimage import distance_transform_edt
+
+    clear_at = _sit_test(targets, occupancy, robot_radius_um, working_area_um, margin_um, target_keepout_um)
+    free = distance_transform_edt(~occupancy.blocked.astype(bool)) * occupancy.resolution_um
+    angles = np.arange(directions) * (2 * math.pi / directions)
+    steps = np.arange(step_um, max_offset_um + 1e-9, step_um).tolist() if step_um > 0 else []
+    if max_offset_um > 0 and (not steps or steps[-1] < max_offset_um - 1e-9):
+        steps.append(max_offset_um)
+    out: dict[int, tuple[float, float]] = {}
+    for i, (x, y) in enumerate(np.asarray(targets, float).reshape(-1, 2)):
+        if clear_at(i, x, y) and any(_run_in_clear(clear_at, i, x, y, th, run_in_um) for th in angles):
+            out[i] = (0.0, 0.0)
+            continue
+        for d in steps:
+            fits = [
+                (_clearance_at(free, occupancy, sit), (sit[0] - x, sit[1] - y))
+                for th in angles
+                for sit in [(x - d * math.cos(th), y - d * math.sin(th))]
+                if clear_at(i, *sit) and _run_in_clear(clear_at, i, *sit, th, run_in_um)
+            ]
+            if fits:
+                out[i] = max(fits)[1]
+                break
+    return out
+
+
+def sit_problems(
+    targets: list[tuple[float, float]],
+    i: int,
+    occupancy: OccupancyGrid,
+    robot_radius_um: float,
+    working_area_um: tuple[float, float, float, float],
+    margin_um: float = 5.0,
+    target_keepout_um: float = 12.0,
+) -> list[str]:
+    """Why a robot cannot sit centred on target ``i`` (as :func:`reachable_targets` tests
+    it): :data:`EDGE` (the working area's edge), :data:`DEBRIS`, :data:`NEIGHBOUR`
+    (another target); :data:`RUN_IN` when it could sit there but no straight run-in is
+    clear. Empty when none applies."""
+    x, y = np.asarray(targets, float).reshape(-1, 2)[i]
+    need = robot_radius_um + margin_um
+    x0, y0, x1, y1 = working_area_um
+    out = []
+    if not (x0 + need <= x <= x1 - need and y0 + need <= y <= y1 - need):
+        out.append(EDGE)
+    if not _sit_test([(x, y)], occupancy, robot_radius_um, (-math.inf, -math.inf, math.inf, math.inf), margin_um, 0.0)(
+        0, x, y
+    ):
+        out.append(DEBRIS)
+    others = [p for j, p in enumerate(targets) if j != i]
+    if others and float(np.min(np.hypot(*(np.asarray(others, float) - (x, y)).T))) < need + target_keepout_um:
+        out.append(NEIGHBOUR)
+    return out or [RUN_IN]
+
+
+def _sit_test(
+    targets: list[tuple[float, float]],
+    occupancy: OccupancyGrid,
+    robot_radius_um: float,
+    working_area_um: tuple[float, float, float, float],
+    margin_um: float,
+    target_keepout_um: float,
+):
+    """``clear_at(i, x, y)``: whether a robot centred at (x, y) µm is inside the working
+    area, clear of debris by ``margin_um``, and clear of every target but ``i`` by
+    ``target_keepout_um`` more."""
     from scipy.ndimage import distance_transform_edt
 
     res = occupancy.resolution_um
     clearance = distance_transform_edt(~occupancy.blocked.astype(bool)) * res
     x0, y0, x1, y1 = working_area_um
     need = robot_radius_um + margin_um
-    keep = []
     pts = np.asarray(targets, float).reshape(-1, 2)
 
-    def clear_at(x: float, y: float, others: np.ndarray) -> bool:
+    def clear_at(i: int, x: float, y: float) -> bool:
         if not (x0 + need <= x <= x1 - need and y0 + need <= y <= y1 - need):
             return False
         r, c = occupancy.cell_of(x, y)
@@ -765,23 +892,19 @@ def reachable_targets(
             return False
         if clearance[r, c] < need + res:  # cell-centre distance is within a cell of exact
             return False
+        others = np.delete(pts, i, axis=0)
         return not len(others) or np.min(np.hypot(*(others - (x, y)).T)) >= need + target_keepout_um
 
-    angles = np.arange(directions) * (2 * math.pi / directions)
-    for i, (x, y) in enumerate(pts):
-        others = np.delete(pts, i, axis=0)
-        if not clear_at(x, y, others):
-            continue
-        if run_in_um > 0 and not any(
-            all(
-                clear_at(x + f * run_in_um * math.cos(th), y + f * run_in_um * math.sin(th), others)
-                for f in np.linspace(0.125, 1.0, 8)
-            )  # as densely as the planner checks it
-            for th in angles
-        ):
-            continue
-        keep.append(i)
-    return keep
+    return clear_at
+
+
+def _run_in_clear(clear_at, i: int, x: float, y: float, th: float, run_in_um: float) -> bool:
+    """Whether a robot's straight run-in heading ``th`` (rad) to (x, y) µm, ``run_in_um``
+    long, passes ``clear_at`` all along (as densely as the planner checks it)."""
+    return run_in_um <= 0 or all(
+        clear_at(i, x - f * run_in_um * math.cos(th), y - f * run_in_um * math.sin(th))
+        for f in np.linspace(0.125, 1.0, 8)
+    )
 
 
 def choose_swap(
