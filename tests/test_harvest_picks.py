@@ -98,9 +98,7 @@ async def _harvest_pair(seed: int, apart_um: float):
     best = None
     for cx in np.linspace(x0 + 400, x1 - 400, 9):  # the spot farthest from robots and the third sphere
         for cy in np.linspace(y0 + 400, y1 - 400, 9):
-            room = min(
-                [math.dist((cx, cy), p) - 200.0 for p in world.rob_xy] + [math.dist((cx, cy), world.sph_xy[2])]
-            )
+            room = min([math.dist((cx, cy), p) - 200.0 for p in world.rob_xy] + [math.dist((cx, cy), world.sph_xy[2])])
             if best is None or room > best[0]:
                 best = (room, (float(cx), float(cy)))
     assert best is not None and best[0] > 300.0
