@@ -206,6 +206,14 @@ class HarvestRun:
                     )
                     break
                 except NoRunIn as exc:
+                    if str(exc).startswith("collect") and exc.robots:
+                        # no straight way in to a pick (a robot standing by on an offset
+                        # sit's one heading, say): other release points do not help, so
+                        # that target is given up, as a trip gives up one it cannot collect
+                        queue = self._without_unplannable(queue, tasks, exc)
+                        if not queue:
+                            break
+                        continue
                     if len(refused) >= 2 * len(tasks):  # two sets of release points refused
                         raise
                     log.warning("harvest: release points refused, choosing others", error=str(exc))
@@ -283,11 +291,10 @@ class HarvestRun:
         if not stuck:
             raise exc
         gone = {t.target for t in stuck}
+        what = "collect it" if str(exc).startswith("collect") else "carry it to its depot"
         self._unreachable += sorted(gone)
         for t in stuck:
-            self.engine.log.add(
-                Skipped({"target": t.target, "robot": t.robot, "why": f"no path to carry it to its depot: {exc}"})
-            )
+            self.engine.log.add(Skipped({"target": t.target, "robot": t.robot, "why": f"no path to {what}: {exc}"}))
         log.warning("harvest: targets given up, no path for them", targets=sorted(gone), error=str(exc))
         return [it for it in queue if it.target not in gone]
 
