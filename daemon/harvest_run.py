@@ -15,6 +15,13 @@ others riding in its chamber; a robot with no pick at that stage stands still), 
 looking again after each, then one transport of every robot to its own release point
 near the depot, and one release of everything each carries. The cargo watch covers
 every carried target, in the trip's collects as in its transport.
+
+A target no robot can sit centred on (another target, debris or the working area's edge
+a few µm too near) is collected from a *sit* up to :attr:`Stages.max_sit_offset_um` off
+its centre, the run-in heading at it so it ends ahead of the robot's centre in the
+chamber (``SwapTask.sit_offset_um``); a target left out because other targets lie too
+near is looked at again after every round or trip, and booked skipped only if it never
+becomes reachable.
 """
 
 from __future__ import annotations
