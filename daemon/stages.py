@@ -473,6 +473,7 @@ class Stages:
 
         for k in left_out:
             move_aside(k)
+        tried_off_centre: set[int] = set()
         while True:
             # the robots that still carry theirs wait where they are while the others collect
             carrying = frozenset(t.robot for t in self.tasks if t.robot not in dropped)
@@ -489,6 +490,20 @@ class Stages:
                 stuck = [k for k in exc.robots if k in tasked]
                 if not stuck or len(stuck) == len(tasked):
                     raise
+                # a target that lies where no robot can sit centred on it (pushed against
+                # debris, another target or the edge by a capture that failed) is tried
+                # once more from an off-centre sit before its robot is left out
+                off_centre = [
+                    k
+                    for k in stuck
+                    if (k in dropped or stage == "collect")
+                    and k not in tried_off_centre
+                    and self._sit_off_centre(k, occ)
+                ]
+                tried_off_centre.update(stuck)
+                if off_centre:
+                    log.info("collecting again from off-centre sits", robots=off_centre, error=str(exc))
+                    continue
                 for k in stuck:
                     if k in dropped or stage == "collect":  # its target lies in the open
                         self._give_up(k, f"left out with its target, caged where it lies: {exc}")
@@ -499,6 +514,19 @@ class Stages:
                 log.warning("robots left out of the rest of the run: no way on for them", robots=stuck, error=str(exc))
                 for k in stuck:
                     move_aside(k)
+
+    def _sit_off_centre(self, robot: int, occ: OccupancyGrid) -> bool:
+        """Give ``robot``'s task an off-centre sit (:meth:`pick_offsets`) when its target,
+        where it now lies, has one and no centred sit; True when the task was changed."""
+        task = next(t for t in self.tasks if t.robot == robot)
+        if task.sit_offset_um != (0.0, 0.0):
+            return False
+        near = [(x, y) for x, y, _ in self.others] + [t.pick for t in self.tasks if t.robot != robot]
+        offset = self.pick_offsets([task.pick, *near], occ).get(0)
+        if offset is None or offset == (0.0, 0.0):
+            return False
+        self.tasks = [replace(t, sit_offset_um=offset) if t.robot == robot else t for t in self.tasks]
+        return True
 
     def _aside_stage(
         self,

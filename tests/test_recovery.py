@@ -219,11 +219,12 @@ def test_a_target_that_keeps_slipping_out_is_given_up_and_the_others_still_deliv
     assert pulled["moved_after_run_um"][i] < 3.0, pulled["moved_after_run_um"][i]
 
 
-async def swap_with_a_failed_capture(seed: int, aside_um: float = 250.0):
+async def swap_with_a_failed_capture(seed: int, aside_um: float = 250.0, beside_other_um: float | None = None):
     """A swap where the first sphere a robot captures in collect is taken out of its
     chamber at once and put ``aside_um`` to the robot's side (the side facing the middle
-    of the scene): a capture that failed. On
-    the lockstep rig (run it with :func:`run_lockstep`)."""
+    of the scene): a capture that failed. With ``beside_other_um``, it is put that far
+    from the nearest sphere no robot moves (caged where it lies), on its far side from
+    the robot, instead. On the lockstep rig (run it with :func:`run_lockstep`)."""
     world = World(random_layout(seed, n_robots=3, n_spheres=14, debris="low"), seed=seed)
     config = parse_rig_config({"rig": {"name": "miss", "sim": True, "seed": seed, "gl": "none"}}, source="<test>")
     rig = open_rig(config, world)
@@ -249,6 +250,20 @@ async def swap_with_a_failed_capture(seed: int, aside_um: float = 250.0):
                                 side = -side  # towards the middle of the scene, clear of its edge
                             world.sph_carrier[i] = -1
                             world.sph_xy[i] = world.rob_xy[k] + aside_um * side
+                            if beside_other_um is not None:
+                                picks = [task.pick for task in run.stages.tasks]
+                                still = [
+                                    j
+                                    for j in range(len(world.sph_xy))
+                                    if j != i
+                                    and world.sph_carrier[j] < 0
+                                    and min(math.dist(world.sph_xy[j], q) for q in picks) > 30.0
+                                ]
+                                j = min(still, key=lambda j: math.dist(world.sph_xy[j], world.rob_xy[k]))
+                                away = world.sph_xy[j] - world.rob_xy[k]  # beyond it: the robot,
+                                away /= np.linalg.norm(away)  # still running in, would push it on
+                                world.sph_xy[i] = world.sph_xy[j] + beside_other_um * away
+                                snatched.update(beside=j)
                             snatched.update(robot=k, sphere=i, at=world.sph_xy[i].tolist(), t_s=world.t_s)
                             return
                     await anyio.sleep(0.02)
@@ -274,6 +289,29 @@ def test_a_capture_that_failed_is_noticed_at_the_end_of_collect_and_collected_ag
     for task in report.tasks:
         final = min(world.sph_xy, key=lambda p: math.dist(p, task.drop))
         assert math.dist(final, task.drop) < 15.0, (task, report.replans, _sphere_events(world))
+
+
+@pytest.mark.timeout(900)
+def test_a_target_left_where_no_robot_can_sit_centred_on_it_is_collected_again_off_centre():
+    """A capture that failed and left the sphere 100 µm from a caged neighbour: no robot
+    can sit centred on it (the neighbour's keep-out is 117 µm), so before, its robot was
+    left out with it ("no clear straight run-in to the pick"; unseen swap seeds 590 and
+    591 ended so in real time). Now the robot collects it from a sit off its centre, away
+    from the neighbour, and delivers it."""
+    report, world, snatched = run_lockstep(swap_with_a_failed_capture, 1, 250.0, 100.0)
+    assert snatched, "no sphere was captured to take away"
+    assert report.recollects and report.recollects[0]["collected_again"], (report.recollects, report.error)
+    assert not report.given_up, report.given_up
+    assert report.ok, (report.error, report.replans, _sphere_events(world))
+    (task,) = [t for t in report.tasks if t.robot == report.recollects[0]["robot"]]  # the rig's id
+    assert task.sit_offset_um != (0.0, 0.0), report.tasks
+    assert 0.0 < math.hypot(*task.sit_offset_um) <= 28.8 + 1e-6
+    for task in report.tasks:
+        final = min(world.sph_xy, key=lambda p: math.dist(p, task.drop))
+        assert math.dist(final, task.drop) < 15.0, (task, report.replans, _sphere_events(world))
+    # the neighbour stayed where it was caged
+    j = snatched["beside"]
+    assert world.sph_carrier[j] < 0
 
 
 def test_an_undelivered_target_is_named_with_where_it_lies_and_why():
