@@ -54,7 +54,18 @@ class SphereDetectionParams:
     min_area: int = 12  # filled high-mask component, px²
     max_area: int = 400
     max_skeleton_px: int = 14
-    core_level: float = 0.97  # smoothed core brightness needed to seed a candidate
+    # The seed level. Every local maximum of the smoothed frame above ``core_floor`` (relative
+    # to the flat-fielded substrate, not scaled) seeds a candidate; a ring-test sphere is
+    # kept when its core is above the frame's level: ``core_level`` (scaled) or, when at
+    # least ``core_min_population`` spheres passed, the lower min(core_level, median core
+    # of the passers - max(core_mad_factor x 1.48 MAD, core_margin)). A fixed level
+    # assumed a look: a blurred or index-matched sphere's core is no brighter than the
+    # substrate (random draw 8042: 0.92-0.95, the level 0.952).
+    core_level: float = 0.97
+    core_floor: float = 0.5
+    core_min_population: int = 3
+    core_mad_factor: float = 4.0
+    core_margin: float = 0.05
     window_half: int = 6
     ring_max_radius: float = 5.0  # px: ring test inside this disc
     min_ring_contrast: float = 0.06  # ring darker than centre and surround by this
@@ -173,7 +184,7 @@ def sphere_candidate_points(g: np.ndarray, high: np.ndarray, p: SphereDetectionP
         gw = g[y0:y1, x0:x1]
         # bright cores: local maxima of the smoothed image inside the component
         dil = cv2.dilate(gw, k3)
-        peaks = (gw >= dil) & (gw > p.core_level) & (comp > 0)
+        peaks = (gw >= dil) & (gw > p.core_floor) & (comp > 0)
         py, px = np.nonzero(peaks)
         if len(px) == 0:
             continue
@@ -193,7 +204,7 @@ def _ringed_peaks(
     touching debris or a robot), ``(x, y)``."""
     k3 = np.ones((3, 3), np.uint8)
     k7 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7))
-    peaks = (gw >= cv2.dilate(gw, k3)) & (gw > p.core_level) & comp
+    peaks = (gw >= cv2.dilate(gw, k3)) & (gw > p.core_floor) & comp
     peaks &= gw - cv2.erode(gw, k7) > 2 * p.min_ring_contrast + 0.1
     py, px = np.nonzero(peaks)
     return [(float(x0 + a), float(y0 + b)) for a, b in zip(px, py)]
@@ -377,6 +388,21 @@ def chamber_candidate_points(
     return out
 
 
+def frame_core_level(cores: list[float], p: SphereDetectionParams) -> float:
+    """The frame's seed level (smoothed core brightness relative to the substrate) from
+    the cores of its ring-test spheres: ``p.core_level`` with fewer than
+    ``p.core_min_population`` of them, else min(core_level, median - max(core_mad_factor
+    x 1.48 MAD, core_margin)). A look whose spheres all have bright cores keeps the fixed
+    level (a darker-cored passer among them is atypical); a look whose cores are dim
+    lowers it to them."""
+    if len(cores) < p.core_min_population:
+        return p.core_level
+    c = np.asarray(cores, np.float64)
+    med = float(np.median(c))
+    mad = 1.4826 * float(np.median(np.abs(c - med)))
+    return min(p.core_level, med - max(p.core_mad_factor * mad, p.core_margin))
+
+
 @functools.lru_cache(maxsize=1)
 def _blas_controller():
     """threadpoolctl's view of the loaded BLAS (scikit-learn's dependency), made once."""
@@ -410,9 +436,14 @@ def detect_spheres(
     sub_g = g[::4, ::4]
     spread = 1.4826 * float(np.median(np.abs(sub_g - np.median(sub_g))))
     targets: list[Target] = []
-    points = sphere_candidate_points(g, high, p) + chamber_candidate_points(g, list(robots), p, chamber_radius_px)
+    seeded = sphere_candidate_points(g, high, p)
+    points = seeded + chamber_candidate_points(g, list(robots), p, chamber_radius_px)
     pts = np.array(points, np.float64).reshape(-1, 2)
+    # the smoothed core of each seeded candidate (local maxima at whole px); a chamber's
+    # candidates are not held to the seed level
+    cores = [float(g[int(y), int(x)]) for x, y in seeded] + [math.inf] * (len(points) - len(seeded))
     maybe = sector_prescreen(prep.norm, pts, p)
+    passed: list[tuple[float, float, float]] = []  # (x, y, smoothed core) of ring-test spheres
     for k, (x, y) in enumerate(points):
         ok, sx, sy = ring_test(prep.norm, x, y, p) if maybe[k] else (False, x, y)
         if not ok:
@@ -423,7 +454,11 @@ def detect_spheres(
                 ok, sx, sy = ring_test(prep.norm, x, y, p, tuple(pts[j]))
                 if ok:
                     break
-        if not ok:
+        if ok:
+            passed.append((sx, sy, cores[k]))
+    level = frame_core_level([c for _, _, c in passed if c < math.inf], p)
+    for sx, sy, core in passed:
+        if core <= level:
             continue
         if any(math.hypot(sx - t.x, sy - t.y) < 1.2 * p.radius_px for t in targets):
             continue
