@@ -56,9 +56,12 @@ def scene_world():
 
 
 def _old_params() -> DetectionParams:
-    """The detector before the population search: ring test, then the profile search."""
+    """The detector before the population search: ring test (at its fixed seed level, as
+    then), then the profile search."""
     p = DetectionParams()
-    return replace(p, spheres=replace(p.spheres, population=replace(p.spheres.population, enabled=False)))
+    fixed = p.spheres.scaled().core_level
+    spheres = replace(p.spheres, core_floor=fixed, core_min_population=10**9)
+    return replace(p, spheres=replace(spheres, population=replace(spheres.population, enabled=False)))
 
 
 @pytest.mark.parametrize("name", sorted(LOOKS))

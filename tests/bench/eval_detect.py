@@ -32,8 +32,10 @@ whole-frame population round and the frame-scale round; reported on once: random
 7500–7507, families 7500–7503 and ``paper`` 7600–7603 (the population round), random
 7700–7711, ``bright_outline usb_8bit small_pixels large_pixels_faint`` 7700–7703 and
 ``paper`` 7800–7803 (the frame-scale round; random 7500–7507 were run a second time there,
-for comparison). A next round should tune on fresh draws (e.g. random 8070–, families
-8300–) and report on 9500– or later.
+for comparison); random 9500–9511, the four held-out families 9500–9503 and ``paper``
+9600–9603 (the ring test's seed-level round, tuned on random 8030–8069 and families
+8200–8202). A next round should tune on fresh draws (e.g. random 8070–, families 8300–)
+and report on 9700– or later.
 
 Matching is one-to-one (Hungarian on centre distance with a gate):
 robots: gate 0.5 robot radius; spheres: gate 1 sphere radius (3.1 px);
