@@ -48,7 +48,17 @@ from oetdm.pipeline.harvest_rounds import (
     place_drops,
     targets_near,
 )
-from oetdm.pipeline.mission import DEBRIS, EDGE, NEIGHBOUR, RUN_IN, MissionError, NoRunIn, SwapTask, sit_problems
+from oetdm.pipeline.mission import (
+    DEBRIS,
+    EDGE,
+    NEIGHBOUR,
+    RUN_IN,
+    MissionError,
+    NoRunIn,
+    SwapTask,
+    clearance_map,
+    sit_problems,
+)
 from oetdm.pipeline.patterns import PatternPainter
 from oetdm.pipeline.scene import OccupancyGrid, Scene
 
@@ -325,7 +335,11 @@ class HarvestRun:
         order = list(targets)
         pts = [targets[i] for i in order]
         radius = self.settings.robot_shape.outer_radius
-        return {i: sit_problems(pts, order.index(i), occ, radius, self.stages.working_area) for i in ids}
+        clearance = clearance_map(occ)  # one distance transform for all of them
+        return {
+            i: sit_problems(pts, order.index(i), occ, radius, self.stages.working_area, clearance_um=clearance)
+            for i in ids
+        }
 
     def _freed(self, targets: dict[int, tuple[float, float]], occ: OccupancyGrid) -> list[HarvestItem]:
         """The targets left out for other targets too near that a robot can collect now

@@ -521,10 +521,8 @@ def spots_aside(
     by ``margin_um``, stays inside ``area``, clear of debris, and clear of every
     ``keep_clear`` disk ``(x, y, r)`` µm (what the others still need: their run-ins and
     the room round them, the robots, the targets)."""
-    from scipy.ndimage import distance_transform_edt
-
     res = occupancy.resolution_um
-    free = distance_transform_edt(~occupancy.blocked.astype(bool)) * res
+    free = clearance_map(occupancy)
     grow = radius_um + margin_um
     step = radius_um / 2
     xs = np.arange(area[0] + grow, area[2] - grow + 1e-9, step)
@@ -714,9 +712,7 @@ def clear_step(
     """Whether one robot (``radius_um``) may move straight from ``start`` to ``end`` (µm)
     while the robots at ``others`` stand still: clear of debris, at least ``gap_um``
     from every other robot's disk, and inside ``area`` all the way."""
-    from scipy.ndimage import distance_transform_edt
-
-    free = distance_transform_edt(~occupancy.blocked.astype(bool)) * occupancy.resolution_um
+    free = clearance_map(occupancy)
     a, b = np.asarray(start, float), np.asarray(end, float)
     n = max(2, int(math.dist(a, b) / occupancy.resolution_um) + 2)
     for p in (a + f * (b - a) for f in np.linspace(0.0, 1.0, n)):
@@ -810,10 +806,8 @@ def pick_offsets(
     the chamber. Of several directions at that offset, the one with the most room from
     debris. The tests are those of :func:`reachable_targets`, applied to the robot's
     centre instead of the target: nothing is allowed nearer the robot than before."""
-    from scipy.ndimage import distance_transform_edt
-
-    clear_at = _sit_test(targets, occupancy, robot_radius_um, working_area_um, margin_um, target_keepout_um)
-    free = distance_transform_edt(~occupancy.blocked.astype(bool)) * occupancy.resolution_um
+    free = clearance_map(occupancy)
+    clear_at = _sit_test(targets, occupancy, robot_radius_um, working_area_um, margin_um, target_keepout_um, free)
     angles = np.arange(directions) * (2 * math.pi / directions)
     steps = np.arange(step_um, max_offset_um + 1e-9, step_um).tolist() if step_um > 0 else []
     if max_offset_um > 0 and (not steps or steps[-1] < max_offset_um - 1e-9):
@@ -844,20 +838,21 @@ def sit_problems(
     working_area_um: tuple[float, float, float, float],
     margin_um: float = 5.0,
     target_keepout_um: float = 12.0,
+    clearance_um: np.ndarray | None = None,
 ) -> list[str]:
     """Why a robot cannot sit centred on target ``i`` (as :func:`reachable_targets` tests
     it): :data:`EDGE` (the working area's edge), :data:`DEBRIS`, :data:`NEIGHBOUR`
     (another target); :data:`RUN_IN` when it could sit there but no straight run-in is
-    clear. Empty when none applies."""
+    clear. Empty when none applies. ``clearance_um``: :func:`clearance_map` of
+    ``occupancy``, when the caller asks about several targets."""
     x, y = np.asarray(targets, float).reshape(-1, 2)[i]
     need = robot_radius_um + margin_um
     x0, y0, x1, y1 = working_area_um
     out = []
     if not (x0 + need <= x <= x1 - need and y0 + need <= y <= y1 - need):
         out.append(EDGE)
-    if not _sit_test([(x, y)], occupancy, robot_radius_um, (-math.inf, -math.inf, math.inf, math.inf), margin_um, 0.0)(
-        0, x, y
-    ):
+    anywhere = (-math.inf, -math.inf, math.inf, math.inf)
+    if not _sit_test([(x, y)], occupancy, robot_radius_um, anywhere, margin_um, 0.0, clearance_um)(0, x, y):
         out.append(DEBRIS)
     others = [p for j, p in enumerate(targets) if j != i]
     if others and float(np.min(np.hypot(*(np.asarray(others, float) - (x, y)).T))) < need + target_keepout_um:
@@ -872,14 +867,14 @@ def _sit_test(
     working_area_um: tuple[float, float, float, float],
     margin_um: float,
     target_keepout_um: float,
+    clearance_um: np.ndarray | None = None,
 ):
     """``clear_at(i, x, y)``: whether a robot centred at (x, y) µm is inside the working
     area, clear of debris by ``margin_um``, and clear of every target but ``i`` by
-    ``target_keepout_um`` more."""
-    from scipy.ndimage import distance_transform_edt
-
+    ``target_keepout_um`` more. ``clearance_um``: :func:`clearance_map` of ``occupancy``
+    (made here when not given)."""
     res = occupancy.resolution_um
-    clearance = distance_transform_edt(~occupancy.blocked.astype(bool)) * res
+    clearance = clearance_map(occupancy) if clearance_um is None else clearance_um
     x0, y0, x1, y1 = working_area_um
     need = robot_radius_um + margin_um
     pts = np.asarray(targets, float).reshape(-1, 2)
@@ -892,10 +887,20 @@ def _sit_test(
             return False
         if clearance[r, c] < need + res:  # cell-centre distance is within a cell of exact
             return False
-        others = np.delete(pts, i, axis=0)
+        if i not in others_of:  # asked for many points round each target
+            others_of[i] = np.delete(pts, i, axis=0)
+        others = others_of[i]
         return not len(others) or np.min(np.hypot(*(others - (x, y)).T)) >= need + target_keepout_um
 
+    others_of: dict[int, np.ndarray] = {}
     return clear_at
+
+
+def clearance_map(occupancy: OccupancyGrid) -> np.ndarray:
+    """Each cell's distance (µm) to the nearest blocked cell of ``occupancy``."""
+    from scipy.ndimage import distance_transform_edt
+
+    return distance_transform_edt(~occupancy.blocked.astype(bool)) * occupancy.resolution_um
 
 
 def _run_in_clear(clear_at, i: int, x: float, y: float, th: float, run_in_um: float) -> bool:
