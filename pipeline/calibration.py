@@ -142,24 +142,70 @@ def _sample(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
     ).ravel()
 
 
+def blurred_at(image: np.ndarray, xy: np.ndarray, sigma: float, dark: np.ndarray | None = None) -> np.ndarray:
+    """``cv2.GaussianBlur(image - dark, (0, 0), sigma)`` sampled bilinearly (as ``cv2.remap``
+    does with float maps, 0 off the image) at points ``(n, 2)`` (x, y px), worked out only in
+    the windows the points read: a calibration decodes some twenty frames at a few hundred
+    dots, and blurring each whole frame was most of its cost. The same sums as the whole
+    image's blur (its kernel, reflected borders) in float64: equal to some 1e-7."""
+    ksize = int(round(sigma * 8 + 1)) | 1  # OpenCV's kernel size for float images
+    half = ksize // 2
+    kernel = cv2.getGaussianKernel(ksize, sigma, cv2.CV_64F).ravel()
+    h, w = image.shape
+    q = np.asarray(xy, float).reshape(-1, 2)
+    fl = np.floor(q)
+    x0, y0 = fl[:, 0].astype(np.int64), fl[:, 1].astype(np.int64)
+    fx, fy = q[:, 0] - fl[:, 0], q[:, 1] - fl[:, 1]
+    taps = np.arange(-half, half + 2)  # the kernel's reach round both bilinear neighbours
+    wx = np.zeros((len(q), len(taps)))
+    wy = np.zeros((len(q), len(taps)))
+    wx[:, :-1] += (1 - fx)[:, None] * kernel
+    wx[:, 1:] += fx[:, None] * kernel
+    wy[:, :-1] += (1 - fy)[:, None] * kernel
+    wy[:, 1:] += fy[:, None] * kernel
+    cols = _reflect101(x0[:, None] + taps, w)
+    rows = _reflect101(y0[:, None] + taps, h)
+    win = image[rows[:, :, None], cols[:, None, :]].astype(np.float64)
+    if dark is not None:
+        win -= dark[rows[:, :, None], cols[:, None, :]]
+    val = np.einsum("ni,nij,nj->n", wy, win, wx)
+    # remap reads 0 beyond the image, where the windows would read reflected pixels
+    off = (x0 < 0) | (y0 < 0) | (x0 + 1 > w - 1) | (y0 + 1 > h - 1)
+    if off.any():  # a point at the image's rim: the whole image's way, for those alone
+        full = cv2.GaussianBlur(
+            (image.astype(np.float32) - (0 if dark is None else dark.astype(np.float32))), (0, 0), sigma
+        )
+        val[off] = _sample(full, q[off])
+    return val
+
+
+def _reflect101(idx: np.ndarray, n: int) -> np.ndarray:
+    """Indices reflected into ``[0, n)`` as OpenCV's ``BORDER_REFLECT_101`` (``gfedcb|abcdefgh|gfedcba``)."""
+    period = 2 * (n - 1)
+    r = np.abs(idx) % period if n > 1 else np.zeros_like(idx)
+    return np.where(r > n - 1, period - r, r)
+
+
 def decode_dots(
     centroids: np.ndarray,
     frames: dict[tuple[str, int, bool], np.ndarray],
     all_frame: np.ndarray,
     p: DotDetectionParams = DotDetectionParams(),
+    dark: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Row and column index of each dot from the bit frames (dark-subtracted) and a
-    mask of dots whose every bit was clear."""
+    """Row and column index of each dot from the bit frames (dark-subtracted, or raw with
+    ``dark`` given, which is then subtracted where they are read) and a mask of dots whose
+    every bit was clear."""
     sig = p.smooth_sigma
-    ref = _sample(cv2.GaussianBlur(all_frame, (0, 0), sig), centroids)
+    ref = blurred_at(all_frame, centroids, sig)
     row = np.zeros(len(centroids), int)
     col = np.zeros(len(centroids), int)
     ok = ref > 0
     for (kind, bit, inverse), img in frames.items():
         if inverse:
             continue
-        a = _sample(cv2.GaussianBlur(img, (0, 0), sig), centroids)
-        b = _sample(cv2.GaussianBlur(frames[(kind, bit, True)], (0, 0), sig), centroids)
+        a = blurred_at(img, centroids, sig, dark)
+        b = blurred_at(frames[(kind, bit, True)], centroids, sig, dark)
         on = a > b
         ok &= np.abs(a - b) > p.min_code_contrast * np.maximum(ref, 1e-9)
         if kind == "row":
@@ -383,11 +429,10 @@ def pair_dots(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Camera centroids and their DMD coordinates from raw frames of the sequence."""
     dark32 = dark.astype(np.float32)
-    # one pass per frame, with no float copy of it (the same float32 values)
     all_diff = np.subtract(all_dots, dark32, dtype=np.float32)
-    diffs = {k: np.subtract(v, dark32, dtype=np.float32) for k, v in frames.items()}
     cents = detect_dots(all_diff, p.dots)
-    row, col, ok = decode_dots(cents, diffs, all_diff, p.dots)
+    # the bit frames are read at the dots alone (the dark subtracted there)
+    row, col, ok = decode_dots(cents, frames, all_diff, p.dots, dark=dark32)
     xs, ys = dot_grid(dmd_shape, p.pattern)
     ok &= (row < len(ys)) & (col < len(xs))
     dmd = np.stack([xs[col[ok]], ys[row[ok]]], axis=1)
@@ -411,12 +456,13 @@ def run_calibration(
     camera_shape: tuple[int, int] | None = None
     for pat in calibration_patterns(dmd_shape, p.pattern):
         show(pat.image)
-        acc = None
-        for _ in range(max(p.frames_per_pattern, 1)):
-            f = np.asarray(grab(), np.float32)
-            acc = f if acc is None else acc + f
-        assert acc is not None  # at least one frame
-        acc /= max(p.frames_per_pattern, 1)
+        if p.frames_per_pattern <= 1:
+            acc = np.array(grab())  # a copy in the camera's type: read as float where it is used
+        else:
+            acc = np.asarray(grab(), np.float32)
+            for _ in range(p.frames_per_pattern - 1):
+                acc += np.asarray(grab(), np.float32)
+            acc /= p.frames_per_pattern
         camera_shape = acc.shape
         captured[(pat.kind, pat.bit, pat.inverse)] = acc
     show(np.zeros(dmd_shape, np.uint8))
@@ -461,6 +507,7 @@ __all__ = [
     "FitParams",
     "PolyMap",
     "calibration_patterns",
+    "blurred_at",
     "decode_dots",
     "detect_dots",
     "dot_grid",

@@ -37,6 +37,48 @@ def _lookup(
             out[i, d] = top * (1 - fy) + bottom * fy
 
 
+@nb.njit(cache=True, nogil=True)
+def _lookup_raster(
+    table: np.ndarray, x0: float, y0: float, step: float, mx: np.ndarray, my: np.ndarray, ok: np.ndarray
+) -> None:  # pragma: no cover - compiled
+    rows, cols, _ = table.shape
+    h, w = mx.shape
+    for py in range(h):
+        gy = (float(py) - y0) / step
+        iy = math.floor(gy)
+        iyc = min(max(iy, 0), rows - 2)
+        fy = gy - iyc
+        for px in range(w):
+            gx = (float(px) - x0) / step
+            ix = math.floor(gx)
+            ok[py, px] = ix >= 0 and iy >= 0 and ix < cols - 1 and iy < rows - 1
+            ixc = min(max(ix, 0), cols - 2)
+            fx = gx - ixc
+            top = table[iyc, ixc, 0] * (1 - fx) + table[iyc, ixc + 1, 0] * fx
+            bottom = table[iyc + 1, ixc, 0] * (1 - fx) + table[iyc + 1, ixc + 1, 0] * fx
+            mx[py, px] = np.float32(top * (1 - fy) + bottom * fy)
+            top = table[iyc, ixc, 1] * (1 - fx) + table[iyc, ixc + 1, 1] * fx
+            bottom = table[iyc + 1, ixc, 1] * (1 - fx) + table[iyc + 1, ixc + 1, 1] * fx
+            my[py, px] = np.float32(top * (1 - fy) + bottom * fy)
+
+
+def grid_raster(
+    table: np.ndarray, origin: tuple[float, float], step: float, shape: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`grid_lookup` of a two-valued ``table`` at every pixel ``(x, y)`` of an image
+    of ``shape`` (rows, cols), as float32 ``(x values, y values, inside)``: the same
+    numbers as a look-up of ``np.mgrid`` cast to float32, without the whole-image
+    temporaries (a 2048² camera's remap maps in a pass instead of 0.1 s of them)."""
+    if table.shape[2] != 2:
+        raise ValueError(f"grid_raster needs a table of two values per node, got {table.shape[2]}")
+    t = np.ascontiguousarray(table, dtype=np.float64)
+    mx = np.empty(shape, np.float32)
+    my = np.empty(shape, np.float32)
+    ok = np.empty(shape, np.bool_)
+    _lookup_raster(t, float(origin[0]), float(origin[1]), float(step), mx, my, ok)
+    return mx, my, ok
+
+
 def grid_lookup(
     table: np.ndarray, origin: tuple[float, float], step: float, xy: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:

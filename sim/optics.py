@@ -8,12 +8,13 @@ these numbers; it must find the mapping by calibration.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 from functools import cached_property
 
 import cv2
 import numpy as np
-from oetdm.pipeline.gridlookup import contiguous_table, grid_lookup
+from oetdm.pipeline.gridlookup import contiguous_table, grid_lookup, grid_raster
 from oetdm.sim.params import ProjectorOptics
 
 _LUT_STEP = 8
@@ -108,10 +109,13 @@ class OpticalMapping:
         camera pixel: the light image seen by the camera is ``remap(light, *maps)``.
         Looked up in :attr:`_lut` (within 0.003 DMD px of the exact inverse on a 2048²
         sensor, in 0.1 s instead of 2 s: every simulated rig pays this once)."""
-        h, w = self.camera_shape
-        ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
-        xy = self.camera_to_dmd_fast(np.stack([xs, ys], axis=-1))
-        return xy[..., 0].astype(np.float32), xy[..., 1].astype(np.float32)
+        lut, x0, y0 = self._lut
+        mx, my, ok = grid_raster(lut, (x0, y0), _LUT_STEP, self.camera_shape)
+        if not ok.all():  # the table has a margin round the sensor: never, but exact if so
+            ys, xs = np.nonzero(~ok)
+            xy = self.camera_to_dmd(np.stack([xs, ys], axis=-1).astype(float))
+            mx[ys, xs], my[ys, xs] = xy[:, 0], xy[:, 1]
+        return mx, my
 
     @cached_property
     def _remap_blocks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -165,6 +169,9 @@ class LightField:
     reach) the intensity is the black level exactly: the blur and the gain are worked out
     only in :attr:`boxes`, windows round the lit parts (a trap pattern lights a few per
     cent of the DMD, and the whole-image blur took most of a projected frame's cost).
+    The whole-DMD :attr:`intensity` is put together only when something asks for it (the
+    camera, a few times a second); the physics samples the windows themselves, so a
+    pattern tick costs no whole-DMD array.
     """
 
     def __init__(self, image: np.ndarray, optics: ProjectorOptics, gain: np.ndarray):
@@ -180,17 +187,33 @@ class LightField:
         self.boxes = lit_boxes(img, margin)
         #: the intensity outside :attr:`boxes`
         self.black = np.float32(black)
-        self.intensity = np.full(img.shape, self.black, np.float32)
+        self.shape: tuple[int, int] = (int(img.shape[0]), int(img.shape[1]))
+        patches = []
         for y0, y1, x0, x1 in self.boxes:
             f = _as_unit_float(img[y0:y1, x0:x1])
             if optics.blur_dmd_px > 0:
                 f = cv2.GaussianBlur(f, (0, 0), optics.blur_dmd_px, borderType=cv2.BORDER_CONSTANT)
-            self.intensity[y0:y1, x0:x1] = black + (1 - black) * f * gain[y0:y1, x0:x1]
+            patches.append((black + (1 - black) * f * gain[y0:y1, x0:x1]).astype(np.float32, copy=False))
+        #: the intensity in each of :attr:`boxes` (float32, the box's shape)
+        self.patches: list[np.ndarray] = patches
         self.is_dark = not self.boxes
+
+    @cached_property
+    def intensity(self) -> np.ndarray:
+        """The intensity over the whole DMD (float32, read-only)."""
+        out = np.full(self.shape, self.black, np.float32)
+        for (y0, y1, x0, x1), patch in zip(self.boxes, self.patches):
+            out[y0:y1, x0:x1] = patch
+        out.flags.writeable = False
+        return out
 
     def sample(self, xy_dmd: np.ndarray) -> np.ndarray:
         """Intensity at DMD positions (..., 2), bilinear, 0 outside (``cv2.remap``: the
-        physics samples some 30 000 points a step, and the numpy gather took half of it)."""
+        physics samples some 30 000 points a step, and the numpy gather took half of it).
+
+        The remap reads a whole-DMD canvas shared by every light of this DMD shape and
+        black level, kept black outside the windows of the light it last held: handing it
+        over to another light rewrites only the two lights' windows."""
         xy = np.asarray(xy_dmd, np.float32)
         flat = xy.reshape(-1, 2)
         n = len(flat)
@@ -203,15 +226,53 @@ class LightField:
         else:
             grid = np.full((rows * cols, 2), -2.0, np.float32)  # padding: outside, read as 0
             grid[:n] = flat
-        val = cv2.remap(
-            self.intensity,
-            grid.reshape(rows, cols, 2),
-            None,
-            cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_CONSTANT,
-            borderValue=0,
-        )
+        canvas = _canvas(self.shape, self.black)
+        with canvas.lock:
+            val = cv2.remap(
+                canvas.holding(self),
+                grid.reshape(rows, cols, 2),
+                None,
+                cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=0,
+            )
         return val.reshape(-1)[:n].reshape(xy.shape[:-1])
+
+
+class _Canvas:
+    """A whole-DMD float32 image at the black level outside the windows of one light."""
+
+    def __init__(self, shape: tuple[int, int], black: np.float32):
+        self.image = np.full(shape, black, np.float32)
+        self.black = black
+        self.lock = threading.Lock()
+        self._held: LightField | None = None
+
+    def holding(self, light: LightField) -> np.ndarray:
+        """The image with ``light``'s windows in it (call with :attr:`lock` held)."""
+        held = self._held
+        if held is not light:
+            if held is not None:
+                for y0, y1, x0, x1 in held.boxes:
+                    self.image[y0:y1, x0:x1] = self.black
+            for (y0, y1, x0, x1), patch in zip(light.boxes, light.patches):
+                self.image[y0:y1, x0:x1] = patch
+            self._held = light
+        return self.image
+
+
+_CANVASES: dict[tuple[tuple[int, int], float], _Canvas] = {}
+_CANVASES_LOCK = threading.Lock()
+
+
+def _canvas(shape: tuple[int, int], black: np.float32) -> _Canvas:
+    """The canvas of a DMD shape and black level, made once."""
+    key = (shape, float(black))
+    with _CANVASES_LOCK:
+        canvas = _CANVASES.get(key)
+        if canvas is None:
+            canvas = _CANVASES[key] = _Canvas(shape, black)
+    return canvas
 
 
 def _as_unit_float(img: np.ndarray) -> np.ndarray:

@@ -25,6 +25,8 @@ Image model (camera pixels, electrons before the ADC)::
 from __future__ import annotations
 
 import math
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import cv2
@@ -162,6 +164,35 @@ def multiply_window(canvas: np.ndarray, patch: np.ndarray, x0: int, y0: int) -> 
         return
     window = canvas[cy0:cy1, cx0:cx1]
     np.multiply(window, patch[cy0 - y0 : cy1 - y0, cx0 - x0 : cx1 - x0], out=window)
+
+
+class _LayerCache:
+    """The few renderers' fixed layers last made in this process (sprites, background,
+    noise bank: some 70 MB and 0.2 s of CPU for a 2048² sensor), by seed and parameters:
+    a rig opened again, or a second renderer of one scene, reuses them. Never written:
+    the sprites are read-only arrays; the background and the noise bank stay writeable
+    only because the frame kernel is compiled for writeable arrays."""
+
+    def __init__(self, size: int):
+        self.size = size
+        self._items: OrderedDict[tuple, tuple] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, key: tuple) -> tuple | None:
+        with self._lock:
+            item = self._items.get(key)
+            if item is not None:
+                self._items.move_to_end(key)
+            return item
+
+    def put(self, key: tuple, item: tuple) -> None:
+        with self._lock:
+            self._items[key] = item
+            while len(self._items) > self.size:
+                self._items.popitem(last=False)
+
+
+_LAYERS = _LayerCache(3)
 
 
 # ------------------------------------------------------------------ sprites
@@ -314,13 +345,19 @@ class Renderer:
         self.frame_index = 0
         self._noise_rng = np.random.default_rng([seed, 11])
         p = self.params
-        self._robot, self._robot_c = robot_sprite(
-            wp.robot.shape, p.robot, self.pixel_um, p.oversample, np.random.default_rng([seed, 12])
-        )
         self._robot_half = int(math.ceil((wp.robot.shape.outer_radius + 14.0) / self.pixel_um)) + 1
-        self._spheres, self._sphere_c = sphere_sprites(p.sphere, self.pixel_um, p.sphere_shifts)
-        self._background = self._make_background(np.random.default_rng([seed, 13]))
-        self._noise_bank = self._make_noise_bank(np.random.default_rng([seed, 14]))
+        key = (seed, p, wp.robot.shape, self.pixel_um, self.shape)
+        layers = _LAYERS.get(key)
+        if layers is None:
+            layers = (
+                *robot_sprite(wp.robot.shape, p.robot, self.pixel_um, p.oversample, np.random.default_rng([seed, 12])),
+                *sphere_sprites(p.sphere, self.pixel_um, p.sphere_shifts),
+                self._make_background(np.random.default_rng([seed, 13])),
+                self._make_noise_bank(np.random.default_rng([seed, 14])),
+            )
+            layers[0].flags.writeable = layers[2].flags.writeable = False  # the sprites
+            _LAYERS.put(key, layers)
+        self._robot, self._robot_c, self._spheres, self._sphere_c, self._background, self._noise_bank = layers
         self._debris_sprites: dict[int, tuple[DebrisShape, np.ndarray, np.ndarray]] = {}
         self._debris_key: tuple | None = None
         self._debris_layer: np.ndarray | None = None
@@ -426,9 +463,9 @@ class Renderer:
         """``B · (1 + c · L)`` for a light that is its black level outside its boxes: the
         all-black result with the windows that see the boxes worked out again."""
         c = self.params.illumination.light_contrast
-        base_key = (id(world.optics), float(light.black), light.intensity.shape)
+        base_key = (id(world.optics), float(light.black), light.shape)
         if self._black_key != base_key:
-            black = np.full(light.intensity.shape, light.black, np.float32)
+            black = np.full(light.shape, light.black, np.float32)
             self._black_illum = self._background * (1 + c * self._remap_light(world, black))
             self._illum_buf = self._black_illum.copy()
             self._illum_boxes = []

@@ -8,8 +8,19 @@ and a later test's daemon then failed on its first log line."""
 
 from __future__ import annotations
 
+import os
+import sys
+
 import pytest
 import structlog
+
+# The suite starts some hundred Python processes (daemons, clients, demos, probes), each
+# importing the package from its sources. With PYTHONDONTWRITEBYTECODE set (container
+# images often set it) none of them keeps the compiled modules, and every one compiled
+# the whole package again: about 3 % of the suite's CPU. Python's default is restored
+# for this process and every process it starts.
+os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
+sys.dont_write_bytecode = False
 
 
 @pytest.fixture(autouse=True)

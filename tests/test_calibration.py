@@ -115,3 +115,30 @@ def test_save_load_round_trip(calibration, tmp_path):
     path.write_text("{not json")
     with pytest.raises(ValueError, match="cannot read"):
         Calibration.load(path)
+
+
+def test_the_bit_frames_read_at_the_dots_alone_give_the_whole_frames_blur():
+    """Decoding reads each bit frame's blur at the dots only (no whole-frame blur or
+    subtraction); the values are those of blurring the whole dark-subtracted frame and
+    sampling it, inside, at the rim (reflected borders) and off the frame."""
+    import cv2
+    from oetdm.pipeline.calibration import _sample, blurred_at
+
+    rng = np.random.default_rng(4)
+    frame = rng.normal(3000, 300, (300, 420)).clip(0, 65535).astype(np.uint16)
+    frame[100:110, 200:212] = 60000  # a bright dot
+    dark = rng.normal(100, 10, frame.shape).astype(np.float32)
+    xy = np.vstack(
+        [
+            rng.uniform(0, [419, 299], (500, 2)),
+            rng.uniform(200, 212, (50, 2)),
+            [[0.0, 0.0], [419.0, 299.0], [0.4, 150.2], [418.6, 3.3], [-0.6, 20.0], [30.0, 299.5], [-5, -5]],
+        ]
+    )
+    for sigma, d in ((1.5, dark), (2.3, None)):
+        diff = frame.astype(np.float32) - (0 if d is None else d)
+        whole = _sample(cv2.GaussianBlur(diff, (0, 0), sigma), xy)
+        got = blurred_at(frame, xy, sigma, d)
+        assert got.shape == (len(xy),)
+        np.testing.assert_allclose(got, whole, rtol=1e-6, atol=1e-3)
+    assert whole[-1] == 0 and got[-1] == 0  # off the frame reads 0, as the remap does

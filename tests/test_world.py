@@ -359,6 +359,45 @@ def test_light_field_worked_out_round_the_lit_parts_equals_the_whole_image():
     assert 1 <= len(boxes) <= 3 and sum((b[1] - b[0]) * (b[3] - b[2]) for b in boxes) < 0.2 * shape[0] * shape[1]
 
 
+def test_light_sampled_from_its_windows_equals_a_remap_of_the_whole_dmd():
+    """The physics samples the light from the lit windows alone (no whole-DMD array per
+    tick); at every point, in a window, on its rim, between windows, on the DMD's edges
+    and off it, the value is that of a remap of the whole intensity, to the bit."""
+    import cv2
+    from oetdm.sim.optics import LightField
+
+    w = one_robot()
+    shape = w.params.optics.dmd_shape
+    h, wd = shape
+    rng = np.random.default_rng(11)
+    edges = np.zeros(shape, np.uint8)
+    edges[0:3, :5] = 255
+    edges[-2:, 600:700] = 9
+    edges[400, -1] = 1
+    edges[h // 2 - 20 : h // 2 + 20, wd // 2 - 30 : wd // 2 + 30] = 255
+    images = [
+        sprite_image(w, [(1000.0, Y, 0.3), (1400.0, Y + 300, 2.0)], [(1250.0, Y - 200)]),
+        edges,
+        ((rng.random(shape) > 0.9995) * 200).astype(np.uint8),
+        np.full(shape, 255, np.uint8),
+        np.zeros(shape, np.uint8),
+    ]
+    for img in images:
+        light = LightField(img, w.params.optics, w._gain)
+        pts = [rng.uniform([-3, -3], [wd + 3, h + 3], (20000, 2))]
+        for y0, y1, x0, x1 in light.boxes:  # crowd the windows' rims, where a shortcut would show
+            for bx, by in ((x0, y0), (x1, y1), (x0, y1), (x1, y0)):
+                pts.append(np.array([bx, by]) + rng.uniform(-3, 3, (400, 2)))
+        xy = np.vstack(pts).astype(np.float32)
+        whole = cv2.remap(
+            np.array(light.intensity), xy.reshape(1, -1, 2), None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
+        ).reshape(-1)
+        got = light.sample(xy)
+        assert got.dtype == np.float32 and got.shape == (len(xy),)
+        assert np.array_equal(got, whole), (np.abs(got - whole).max(), int((got != whole).sum()))
+        assert light.sample(xy.reshape(-1, 4, 2)).shape == (len(xy) // 4, 4)
+
+
 def test_the_same_image_shown_again_keeps_its_light_field_a_new_one_gets_its_own():
     w = one_robot()
     a = sprite_image(w, [(1000.0, Y, 0.0)])
@@ -391,6 +430,24 @@ def test_grid_lookup_kernel_matches_the_numpy_bilinear_expression():
         t[iyc + 1, ixc] * (1 - fx) + t[iyc + 1, ixc + 1] * fx
     ) * fy
     assert np.array_equal(out, ref)
+
+
+def test_grid_raster_is_the_look_up_of_every_pixel_cast_to_float32():
+    """The camera's remap maps come from one pass over the pixels; they are the numbers
+    the look-up of the whole pixel grid gave, to the bit, inside and off the table."""
+    from oetdm.pipeline.gridlookup import grid_lookup, grid_raster
+
+    rng = np.random.default_rng(8)
+    table = rng.normal(size=(12, 20, 2)) * 300
+    origin, step, shape = (-16.0, -9.5), 8.0, (90, 170)  # the raster runs past the table's far edges
+    mx, my, ok = grid_raster(table, origin, step, shape)
+    ys, xs = np.mgrid[0 : shape[0], 0 : shape[1]].astype(np.float32)
+    ref, ref_ok = grid_lookup(table, origin, step, np.stack([xs, ys], axis=-1))
+    assert mx.dtype == my.dtype == np.float32 and mx.shape == shape
+    assert np.array_equal(ok, ref_ok) and not ok.all() and ok.any()
+    assert np.array_equal(mx, ref[..., 0].astype(np.float32)) and np.array_equal(my, ref[..., 1].astype(np.float32))
+    with pytest.raises(ValueError, match="two values"):
+        grid_raster(table[..., :1], origin, step, shape)
 
 
 def test_a_real_time_world_has_its_physics_compiled_before_its_clock_starts():
