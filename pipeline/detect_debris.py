@@ -9,8 +9,7 @@ from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
-from oetdm.pipeline.detect_prep import component_stats
-from oetdm.pipeline.detect_robots import fill_holes
+from oetdm.pipeline.masks import component_stats, fill_holes
 from oetdm.pipeline.scene import Debris, Robot, Target
 
 

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from oetdm.pipeline.masks import component_stats as component_stats  # re-exported: its old home
 from scipy import ndimage as ndi
 
 
@@ -124,28 +125,3 @@ def nonzero_indices(mask: np.ndarray) -> np.ndarray:
         return np.zeros(0, np.int64)
     pts = pts.reshape(-1, 2)
     return pts[:, 1].astype(np.int64) * mask.shape[1] + pts[:, 0]
-
-
-def component_stats(mask: np.ndarray) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
-    """Like ``cv2.connectedComponentsWithStats(mask, connectivity=8)`` (``n, labels,
-    stats, centroids``; stats columns x, y, w, h, area) but several times faster on
-    sparse full-frame masks."""
-    m = mask.astype(np.uint8, copy=False)
-    n, labels = cv2.connectedComponents(m, connectivity=8)
-    stats = np.zeros((n, 5), np.int64)
-    cents = np.zeros((n, 2))
-    idx = nonzero_indices(m)
-    lab = labels.ravel()[idx]
-    w = m.shape[1]
-    ys, xs = np.divmod(idx, w)
-    area = np.bincount(lab, minlength=n)
-    stats[:, 4] = area
-    stats[0, 4] = m.size - len(idx)
-    safe = np.maximum(area, 1)
-    cents[:, 0] = np.bincount(lab, xs, n) / safe
-    cents[:, 1] = np.bincount(lab, ys, n) / safe
-    for k, sl in enumerate(ndi.find_objects(labels), start=1):
-        if sl is not None:
-            stats[k, 0], stats[k, 1] = sl[1].start, sl[0].start
-            stats[k, 2], stats[k, 3] = sl[1].stop - sl[1].start, sl[0].stop - sl[0].start
-    return n, labels, stats, cents

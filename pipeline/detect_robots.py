@@ -31,8 +31,11 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
-from oetdm.pipeline.detect_prep import PreparedFrame, component_stats, nonzero_indices, to_uint8, window
+from oetdm.pipeline.detect_prep import PreparedFrame, to_uint8, window
 from oetdm.pipeline.frames import DEFAULT_PIXEL_SIZE_UM
+from oetdm.pipeline.masks import component_stats
+from oetdm.pipeline.masks import fill_holes as fill_holes  # re-exported: their old home
+from oetdm.pipeline.masks import hysteresis as hysteresis
 from oetdm.pipeline.scene import Robot
 from oetdm.pipeline.shapes import CogwheelShape
 from skimage.morphology import skeletonize
@@ -114,33 +117,6 @@ def _disk(radius: int) -> np.ndarray:
 def clahe(image8: np.ndarray, clip: float, tiles: int) -> np.ndarray:
     """Contrast-limited adaptive histogram equalisation (uint8)."""
     return cv2.createCLAHE(clipLimit=clip, tileGridSize=(tiles, tiles)).apply(image8)
-
-
-def hysteresis(low_mask: np.ndarray, high_mask: np.ndarray) -> np.ndarray:
-    """Components of ``low_mask`` (8-connected) that contain a ``high_mask`` pixel (uint8)."""
-    low = low_mask.astype(np.uint8, copy=False)
-    n, labels = cv2.connectedComponents(low, connectivity=8)
-    keep = np.zeros(n, np.uint8)
-    hi = nonzero_indices((high_mask & (low > 0)).astype(np.uint8))
-    keep[labels.ravel()[hi]] = 1
-    keep[0] = 0
-    idx = nonzero_indices(low)
-    out = np.zeros(low.shape, np.uint8)
-    out.ravel()[idx] = keep[labels.ravel()[idx]]
-    return out
-
-
-def fill_holes(mask: np.ndarray) -> np.ndarray:
-    """Binary fill of enclosed holes (uint8): background not reachable from the border
-    (4-connected) becomes foreground."""
-    m = np.asarray(mask).astype(np.uint8, copy=False)
-    h, w = m.shape
-    canvas = np.zeros((h + 2, w + 2), np.uint8)
-    canvas[1:-1, 1:-1] = m
-    canvas[1:-1, 1:-1] *= 255
-    flood = np.zeros((h + 4, w + 4), np.uint8)
-    cv2.floodFill(canvas, flood, (0, 0), 128, flags=4)
-    return (canvas[1:-1, 1:-1] != 128).astype(np.uint8)
 
 
 def count_branches(mask: np.ndarray) -> int:

@@ -28,11 +28,11 @@ from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
-from oetdm.pipeline.detect_prep import PreparedFrame, component_stats, window
-from oetdm.pipeline.detect_robots import fill_holes, hysteresis
+from oetdm.pipeline.detect_prep import PreparedFrame, window
 from oetdm.pipeline.detect_spheres_population import PopulationSphereParams, find_population_spheres
 from oetdm.pipeline.detect_spheres_profile import ProfileSphereParams, find_profile_spheres
 from oetdm.pipeline.frames import DEFAULT_PIXEL_SIZE_UM
+from oetdm.pipeline.masks import component_stats, fill_holes, hysteresis
 from oetdm.pipeline.otsu import threshold_otsu
 from oetdm.pipeline.scene import Robot, Target
 from skimage.morphology import skeletonize

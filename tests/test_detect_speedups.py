@@ -1,0 +1,40 @@
+"""The fast paths of detection give what their reference computations give."""
+
+import cv2
+import numpy as np
+import pytest
+from oetdm.pipeline.masks import component_stats, fill_holes, hysteresis
+from scipy import ndimage as ndi
+
+
+def _masks(seed: int, shape=(301, 257)) -> tuple[np.ndarray, np.ndarray]:
+    """A clumpy random mask and a sparse one inside it (bool)."""
+    rng = np.random.default_rng(seed)
+    field = cv2.GaussianBlur(rng.random(shape).astype(np.float32), (0, 0), 2.0)
+    low = field > np.percentile(field, 70)
+    high = low & (rng.random(shape) < 0.002)
+    return low, high
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_component_stats_as_opencv(seed):
+    low, _ = _masks(seed)
+    n, labels, stats, cents = component_stats(low)
+    n2, labels2, stats2, cents2 = cv2.connectedComponentsWithStats(low.astype(np.uint8), connectivity=8)
+    assert n == n2 and np.array_equal(labels, labels2)
+    assert np.array_equal(stats[1:], stats2[1:]) and stats[0, 4] == stats2[0, 4]
+    np.testing.assert_allclose(cents[1:], cents2[1:], rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_hysteresis_and_fill_as_scipy(seed):
+    low, high = _masks(seed)
+    lab, n = ndi.label(low, structure=np.ones((3, 3)))
+    keep = np.zeros(n + 1, bool)
+    keep[np.unique(lab[high])] = True
+    keep[0] = False
+    assert np.array_equal(hysteresis(low, high), keep[lab].astype(np.uint8))
+    ring = np.zeros((40, 50), bool)
+    cv2.circle(ring.view(np.uint8), (20, 20), 9, 1, 2)
+    for m in (low, ~low, ring, np.zeros((5, 5), bool)):
+        assert np.array_equal(fill_holes(m), ndi.binary_fill_holes(m).astype(np.uint8))
