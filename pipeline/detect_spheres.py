@@ -32,7 +32,7 @@ from oetdm.pipeline.detect_prep import PreparedFrame, window
 from oetdm.pipeline.detect_spheres_population import PopulationSphereParams, find_population_spheres
 from oetdm.pipeline.detect_spheres_profile import ProfileSphereParams, find_profile_spheres
 from oetdm.pipeline.frames import DEFAULT_PIXEL_SIZE_UM
-from oetdm.pipeline.masks import component_stats, fill_holes, hysteresis
+from oetdm.pipeline.masks import component_stats, dark_sectors, fill_holes, hysteresis
 from oetdm.pipeline.otsu import threshold_otsu
 from oetdm.pipeline.scene import Robot, Target
 from skimage.morphology import skeletonize
@@ -229,6 +229,8 @@ class _RingGeometry:
     rr: np.ndarray
     disc: np.ndarray  # within the ring's largest radius
     sectors: tuple[tuple[np.ndarray, np.ndarray], ...]  # (ring, surround) of each non-empty sector
+    ins: np.ndarray  # the sectors' ring masks stacked, uint8 (for :func:`dark_sectors`)
+    out: np.ndarray  # ... and their surround masks
 
 
 @functools.lru_cache(maxsize=16)
@@ -244,8 +246,10 @@ def _ring_geometry(c: int, ring_max_radius: float, radius_px: float) -> _RingGeo
         out = (sector == s) & (rr > radius_px + 1.2) & (rr <= c)
         if ins.any() and out.any():
             sectors.append((ins, out))
-    geo = _RingGeometry(yy, xx, rr, rr <= ring_max_radius, tuple(sectors))
-    for a in (geo.yy, geo.xx, geo.rr, geo.disc, *(m for pair in sectors for m in pair)):
+    ins = np.array([a for a, _ in sectors], np.uint8).reshape(-1, 2 * c + 1, 2 * c + 1)
+    out = np.array([b for _, b in sectors], np.uint8).reshape(-1, 2 * c + 1, 2 * c + 1)
+    geo = _RingGeometry(yy, xx, rr, rr <= ring_max_radius, tuple(sectors), ins, out)
+    for a in (geo.yy, geo.xx, geo.rr, geo.disc, geo.ins, geo.out, *(m for pair in sectors for m in pair)):
         a.setflags(write=False)
     return geo
 
@@ -314,32 +318,46 @@ def ring_test(
     ):
         return False, x, y
     # contour intensity all round: ring minimum darker than the surround in each sector
-    good = 0
-    for ins, out in geo.sectors:
-        if win[ins].min() + p.min_ring_contrast < np.median(win[out]):
-            good += 1
-    if good < p.min_sectors:
+    if dark_sectors(win, geo.ins, geo.out, np.float32(p.min_ring_contrast)) < p.min_sectors:
         return False, x, y
     cx, cy = _subpixel_centre(win, ring, c)
     return True, x0 + cx, y0 + cy
 
 
-def sector_prescreen(norm: np.ndarray, points: np.ndarray, p: SphereDetectionParams, slack: float = 0.5) -> np.ndarray:
+def sector_prescreen(
+    norm: np.ndarray,
+    points: np.ndarray,
+    p: SphereDetectionParams,
+    slack: float = 0.5,
+    neighbours: np.ndarray | None = None,
+    blurred: np.ndarray | None = None,
+) -> np.ndarray:
     """A necessary condition of :func:`ring_test`, for all candidates at once: in at
     least ``min_sectors`` of 8 sectors the ring's darkest pixel is below the sector's
     surround median by ``slack`` x the ring contrast (the slack covers the window-edge
-    blur of the exact test). ``points``: n x 2 ``(x, y)``."""
+    blur of the exact test). ``points``: n x 2 ``(x, y)``; ``neighbours`` (n x 2): the
+    touching neighbour of each test, whose side of the window is clear substrate there
+    as in :func:`ring_test`; ``blurred``: ``norm`` smoothed by 0.5 px, if made already."""
     c = p.window_half
     if len(points) == 0:
         return np.zeros(0, bool)
-    g = cv2.GaussianBlur(norm, (0, 0), 0.5)
+    g = cv2.GaussianBlur(norm, (0, 0), 0.5) if blurred is None else blurred
     yy, xx = np.mgrid[-c : c + 1, -c : c + 1]
     rr = np.hypot(xx, yy)
     sector = ((np.arctan2(yy, xx) + math.pi) / (2 * math.pi) * 8).astype(int) % 8
-    pad = np.pad(g, c, mode="constant", constant_values=1.0)
-    ix = np.round(points[:, 0]).astype(np.int64) + c
-    iy = np.round(points[:, 1]).astype(np.int64) + c
-    win = pad[iy[:, None] + yy.ravel()[None], ix[:, None] + xx.ravel()[None]]  # one gather: n x window
+    h, w = g.shape
+    ix = np.round(points[:, 0]).astype(np.int64)
+    iy = np.round(points[:, 1]).astype(np.int64)
+    px, py = ix[:, None] + xx.ravel()[None], iy[:, None] + yy.ravel()[None]
+    inside = (px >= 0) & (px < w) & (py >= 0) & (py < h)
+    # one gather: n x window, clear substrate (1.0) outside the frame
+    win = np.where(inside, g[np.clip(py, 0, h - 1), np.clip(px, 0, w - 1)], np.float32(1.0))
+    if neighbours is not None:
+        nx, ny = neighbours[:, 0] - ix, neighbours[:, 1] - iy
+        cx0, cy0 = points[:, 0] - ix, points[:, 1] - iy
+        xf, yf = xx.ravel()[None], yy.ravel()[None]
+        nearer = np.hypot(xf - nx[:, None], yf - ny[:, None]) < np.hypot(xf - cx0[:, None], yf - cy0[:, None]) - 0.25
+        win = np.where(nearer, np.float32(1.0), win)
     good = np.zeros(len(points), np.int64)
     rad = p.radius_px
     for k in range(8):
@@ -351,6 +369,18 @@ def sector_prescreen(norm: np.ndarray, points: np.ndarray, p: SphereDetectionPar
         sur = np.median(win[:, out], axis=1)
         good += ring_min + slack * p.min_ring_contrast < sur
     return good >= p.min_sectors
+
+
+def touching_retries(pts: np.ndarray, radius_px: float) -> list[np.ndarray]:
+    """Per candidate, the (at most two) nearest other candidates 1.4-2.8 radii away, in
+    order: the touching neighbours :func:`detect_spheres` tries when the plain ring test
+    fails."""
+    out = []
+    for x, y in pts:
+        d = np.hypot(pts[:, 0] - x, pts[:, 1] - y)
+        near = np.nonzero((d > 1.4 * radius_px) & (d < 2.8 * radius_px))[0]
+        out.append(near[np.argsort(d[near])][:2])
+    return out
 
 
 def ring_score(g: np.ndarray, x: float, y: float, p: SphereDetectionParams) -> float:
@@ -442,15 +472,22 @@ def detect_spheres(
     # the smoothed core of each seeded candidate (local maxima at whole px); a chamber's
     # candidates are not held to the seed level
     cores = [float(g[int(y), int(x)]) for x, y in seeded] + [math.inf] * (len(points) - len(seeded))
-    maybe = sector_prescreen(prep.norm, pts, p)
+    blurred = cv2.GaussianBlur(prep.norm, (0, 0), 0.5) if len(pts) else None
+    maybe = sector_prescreen(prep.norm, pts, p, blurred=blurred)
+    # touching pair: two bright cores about one diameter apart in one structure; each
+    # such retry is prescreened too, with the neighbour's side cleared as the test does
+    retries = touching_retries(pts, p.radius_px)
+    pair_k = np.array([k for k, r in enumerate(retries) for _ in r], np.int64)
+    pair_j = np.concatenate([*retries, np.zeros(0, np.int64)]).astype(np.int64)
+    pair_ok = sector_prescreen(prep.norm, pts[pair_k], p, neighbours=pts[pair_j], blurred=blurred)
+    maybe_pair = {(int(k), int(j)): bool(v) for k, j, v in zip(pair_k, pair_j, pair_ok)}
     passed: list[tuple[float, float, float]] = []  # (x, y, smoothed core) of ring-test spheres
     for k, (x, y) in enumerate(points):
         ok, sx, sy = ring_test(prep.norm, x, y, p) if maybe[k] else (False, x, y)
         if not ok:
-            # touching pair: two bright cores about one diameter apart in one structure
-            d = np.hypot(pts[:, 0] - x, pts[:, 1] - y)
-            near = np.nonzero((d > 1.4 * p.radius_px) & (d < 2.8 * p.radius_px))[0]
-            for j in near[np.argsort(d[near])][:2]:
+            for j in retries[k]:
+                if not maybe_pair[(k, int(j))]:
+                    continue
                 ok, sx, sy = ring_test(prep.norm, x, y, p, tuple(pts[j]))
                 if ok:
                     break

@@ -1,4 +1,4 @@
-"""Whole-frame mask kernels of detection (numba): component statistics and hysteresis.
+"""Mask kernels of detection (numba): component statistics, hysteresis, sector contrast.
 
 OpenCV labels the components (``cv2.connectedComponents``); one pass of a kernel over the
 label image then gives what numpy and scipy took several full-frame passes for
@@ -69,6 +69,32 @@ def _keep_marked(labels: np.ndarray, marks: np.ndarray, n: int) -> np.ndarray:  
     return out
 
 
+@nb.njit(cache=True, nogil=True)
+def dark_sectors(win: np.ndarray, ins: np.ndarray, out: np.ndarray, contrast: np.float32) -> int:  # pragma: no cover
+    """Sectors ``k`` (masks ``ins[k]``, ``out[k]``: uint8, window-shaped) whose darkest
+    ``ins`` pixel plus ``contrast`` is below the median of the ``out`` pixels, all in
+    float32 as numpy gives ``win[ins].min() + c < np.median(win[out])`` for a float32
+    ``win`` (the median of an even count: the mean of the middle two)."""
+    h, w = win.shape
+    buf = np.empty(h * w, np.float32)
+    good = 0
+    for k in range(ins.shape[0]):
+        lo = np.float32(np.inf)
+        n = 0
+        for y in range(h):
+            for x in range(w):
+                if ins[k, y, x] and win[y, x] < lo:
+                    lo = win[y, x]
+                if out[k, y, x]:
+                    buf[n] = win[y, x]
+                    n += 1
+        v = np.sort(buf[:n])
+        med = v[n // 2] if n % 2 else (v[n // 2 - 1] + v[n // 2]) / np.float32(2.0)
+        if lo + contrast < med:
+            good += 1
+    return good
+
+
 def as_uint8(mask: np.ndarray) -> np.ndarray:
     """A mask as uint8 (a bool mask viewed, not copied)."""
     m = np.asarray(mask)
@@ -105,4 +131,4 @@ def fill_holes(mask: np.ndarray) -> np.ndarray:
     return (canvas[1:-1, 1:-1] != 128).view(np.uint8)
 
 
-__all__ = ["as_uint8", "component_stats", "fill_holes", "hysteresis"]
+__all__ = ["as_uint8", "component_stats", "dark_sectors", "fill_holes", "hysteresis"]

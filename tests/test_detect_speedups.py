@@ -38,3 +38,19 @@ def test_hysteresis_and_fill_as_scipy(seed):
     cv2.circle(ring.view(np.uint8), (20, 20), 9, 1, 2)
     for m in (low, ~low, ring, np.zeros((5, 5), bool)):
         assert np.array_equal(fill_holes(m), ndi.binary_fill_holes(m).astype(np.uint8))
+
+
+def test_dark_sectors_as_numpy():
+    from oetdm.pipeline.detect_spheres import SphereDetectionParams, _ring_geometry
+    from oetdm.pipeline.masks import dark_sectors
+
+    p = SphereDetectionParams().scaled()
+    geo = _ring_geometry(p.window_half, float(p.ring_max_radius), float(p.radius_px))
+    rng = np.random.default_rng(5)
+    n = 2 * p.window_half + 1
+    for _ in range(400):
+        # quantised values: ties and the even-count median's mean both occur
+        win = (1 + np.round(rng.normal(0, 0.05, (n, n)) * 64) / 64 - 0.1 * (geo.rr < 3.5)).astype(np.float32)
+        c = float(rng.uniform(0.0, 0.15))
+        ref = sum(win[a].min() + c < np.median(win[b]) for a, b in geo.sectors)
+        assert dark_sectors(win, geo.ins, geo.out, np.float32(c)) == ref
