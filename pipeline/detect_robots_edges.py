@@ -28,6 +28,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 from oetdm.pipeline.detect_robots import polar_offsets
+from oetdm.pipeline.median import median
 from oetdm.pipeline.shapes import CogwheelShape
 
 
@@ -178,8 +179,8 @@ def ring_response(
 def response_threshold(res: np.ndarray, p: EdgeRobotParams) -> float:
     """The candidate bar of a response map: ``max(candidate_min, median + candidate_mads
     x MAD)`` of the map itself."""
-    med = float(np.median(res))
-    mad = float(np.median(np.abs(res - med))) * 1.4826
+    med = float(median(res))
+    mad = float(median(np.abs(res - med))) * 1.4826
     return max(p.candidate_min, med + p.candidate_mads * mad)
 
 
@@ -340,7 +341,7 @@ class EdgeRefiner:
             e = edge_energy(img[y0 : y0 + n, x0 : x0 + n], sigma)[m:-m, m:-m]
             return e, (0, n - 2 * m, 0, n - 2 * m), x0 + m, y0 + m
         inside = cx0 < cx1 and cy0 < cy1
-        fill = float(np.median(img[cy0:cy1, cx0:cx1])) if inside else 1.0
+        fill = float(median(img[cy0:cy1, cx0:cx1])) if inside else 1.0
         win = np.full((n, n), np.float32(fill), np.float32)
         if inside:
             win[cy0 - y0 : cy1 - y0, cx0 - x0 : cx1 - x0] = img[cy0:cy1, cx0:cx1]

@@ -33,6 +33,7 @@ from oetdm.pipeline.detect_spheres_population import PopulationSphereParams, fin
 from oetdm.pipeline.detect_spheres_profile import ProfileSphereParams, find_profile_spheres
 from oetdm.pipeline.frames import DEFAULT_PIXEL_SIZE_UM
 from oetdm.pipeline.masks import component_stats, dark_sectors, fill_holes, hysteresis
+from oetdm.pipeline.median import median
 from oetdm.pipeline.otsu import threshold_otsu
 from oetdm.pipeline.scene import Robot, Target
 from skimage.morphology import skeletonize
@@ -456,7 +457,7 @@ def detect_spheres(
     # thresholds from the frame's own statistics: never below a few times the typical
     # gradient of the frame (noise and substrate texture of a rig we have not seen)
     sub_mag = mag[::4, ::4]
-    floor = float(np.median(sub_mag))
+    floor = float(median(sub_mag))
     high = hysteresis(
         mag > max(p.high_low, p.noise_factor_high * floor), mag > max(p.high_high, p.noise_factor_high * 1.6 * floor)
     )
@@ -464,7 +465,7 @@ def detect_spheres(
         mag > max(p.low_low, p.noise_factor_low * floor), mag > max(p.low_high, p.noise_factor_low * 1.6 * floor)
     )
     sub_g = g[::4, ::4]
-    spread = 1.4826 * float(np.median(np.abs(sub_g - np.median(sub_g))))
+    spread = 1.4826 * float(median(np.abs(sub_g - median(sub_g))))
     targets: list[Target] = []
     seeded = sphere_candidate_points(g, high, p)
     points = seeded + chamber_candidate_points(g, list(robots), p, chamber_radius_px)

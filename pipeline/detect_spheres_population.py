@@ -50,6 +50,7 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
+from oetdm.pipeline.median import median
 from oetdm.pipeline.scene import Target
 
 #: Radial bin edges in sphere radii R; the last bin (2.85-3.6 R) is the surround.
@@ -140,7 +141,7 @@ def pixel_noise(norm: np.ndarray) -> float:
     horizontal neighbours over sqrt(2) (structure is sparse, noise is everywhere)."""
     sub = norm[::8]
     d = (sub[:, 1::2] - sub[:, :-1:2]).ravel()
-    return float(1.4826 * np.median(np.abs(d - np.median(d))) / math.sqrt(2))
+    return float(1.4826 * median(np.abs(d - median(d))) / math.sqrt(2))
 
 
 def candidate_peaks(norm: np.ndarray, radius_px: float, p: PopulationSphereParams) -> tuple[np.ndarray, np.ndarray]:
@@ -161,8 +162,8 @@ def candidate_peaks(norm: np.ndarray, radius_px: float, p: PopulationSphereParam
     b3 = cv2.resize(blur(quarter, 1.8 * radius_px, 4), (w // 2, h // 2), interpolation=cv2.INTER_LINEAR)
     energy = cv2.magnitude(b1 - b2, b2 - b3)
     sub = energy[::2, ::2]
-    med = float(np.median(sub))
-    level = med + p.k_mad * 1.4826 * float(np.median(np.abs(sub - med)))
+    med = float(median(sub))
+    level = med + p.k_mad * 1.4826 * float(median(np.abs(sub - med)))
     k = np.ones((2 * round(0.5 * radius_px) + 1,) * 2, np.uint8)
     peaks = ((energy >= cv2.dilate(energy, k)) & (energy > level)).astype(np.uint8)
     pts = cv2.findNonZero(peaks)

@@ -54,3 +54,17 @@ def test_dark_sectors_as_numpy():
         c = float(rng.uniform(0.0, 0.15))
         ref = sum(win[a].min() + c < np.median(win[b]) for a, b in geo.sectors)
         assert dark_sectors(win, geo.ins, geo.out, np.float32(c)) == ref
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_median_as_numpy(dtype):
+    from oetdm.pipeline.median import median
+
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 3, 10, 11, 1000, 1001, 65536):
+        a = np.round(rng.normal(1.0, 0.1, n) * 50).astype(dtype) / 50  # ties too
+        for v in (a, a.reshape(-1, 1)[::2] if n > 1 else a):
+            got, ref = median(v), np.median(v)
+            assert got.dtype == ref.dtype and got == ref
+    img = rng.random((64, 64)).astype(np.float32)
+    assert median(img[::4, ::4]) == np.median(img[::4, ::4])
