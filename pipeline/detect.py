@@ -63,7 +63,9 @@ def detect(frame: np.ndarray, params: DetectionParams = DetectionParams(), keep_
     rp = params.robots
     fits: list[EdgeFit] = []
     if params.robot_sources != "paper":
-        fits = find_robots_by_edges(prep.norm, prep.small, prep.scale, rp.shape, rp.pixel_size_um, params.edges)
+        fits = find_robots_by_edges(
+            prep.norm, prep.small, prep.scale, rp.shape, rp.pixel_size_um, params.edges, prep.half
+        )
         robots = merge_edge_fits(robots, fits, rp, params.edges, prep.norm.shape)
     scale = frame_scale(fits, rp, params.edges, prep.norm.shape)
     k = scale if params.sphere_scale and scale is not None and abs(scale - 1) > params.scale_tolerance else 1.0

@@ -47,8 +47,7 @@ def _disk(radius: int) -> np.ndarray:
 
 def structure_mask(low: np.ndarray, smoothed: np.ndarray, p: DebrisDetectionParams) -> np.ndarray:
     """Low-threshold structures, closed and filled (uint8)."""
-    m = low.copy()
-    m[smoothed < p.dark_level] = 1
+    m = cv2.bitwise_or(low, (smoothed < p.dark_level).view(np.uint8))
     if p.close_radius > 0:
         m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, _disk(p.close_radius))
     return fill_holes(m)

@@ -72,6 +72,15 @@ class PreparedFrame:
     small: np.ndarray
     scale: int
     background: np.ndarray
+    _half: np.ndarray | None = None
+
+    @property
+    def half(self) -> np.ndarray:
+        """``norm`` at half resolution (area average; made once, on first use)."""
+        if self._half is None:
+            h, w = self.norm.shape
+            self._half = cv2.resize(self.norm, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+        return self._half
 
 
 def estimate_background(frame: np.ndarray, params: FlatFieldParams = FlatFieldParams()) -> np.ndarray:
@@ -90,8 +99,7 @@ def prepare_frame(frame: np.ndarray, scale: int = 4, params: FlatFieldParams = F
     h, w = frame.shape
     bg = estimate_background(frame, params)
     full_bg = cv2.resize(bg, (w, h), interpolation=cv2.INTER_LINEAR)
-    norm = frame.astype(np.float32)
-    np.divide(norm, full_bg, out=norm)
+    norm = np.divide(frame, full_bg, dtype=np.float32)  # the frame cast to float32 on the way
     small = cv2.resize(norm, (w // scale, h // scale), interpolation=cv2.INTER_AREA)
     return PreparedFrame(norm=norm, small=small, scale=scale, background=bg)
 

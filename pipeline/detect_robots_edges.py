@@ -310,12 +310,19 @@ class EdgeRefiner:
     """Refines candidate poses on one frame's edge energy, computed lazily in windows:
     first at half resolution (cheap rejection of non-robots), then at full resolution."""
 
-    def __init__(self, norm: np.ndarray, shape: CogwheelShape, pixel_size_um: float, p: EdgeRobotParams):
+    def __init__(
+        self,
+        norm: np.ndarray,
+        shape: CogwheelShape,
+        pixel_size_um: float,
+        p: EdgeRobotParams,
+        half: np.ndarray | None = None,
+    ):
         self.norm = norm
         self.shape = shape
         self.pixel_size_um = pixel_size_um
         self.p = p
-        self._half: np.ndarray | None = None
+        self._half: np.ndarray | None = half  # ``norm`` at half resolution (area average), if made already
 
     @property
     def half_res(self) -> np.ndarray:
@@ -508,10 +515,11 @@ def find_robots_by_edges(
     shape: CogwheelShape,
     pixel_size_um: float,
     p: EdgeRobotParams = EdgeRobotParams(),
+    half: np.ndarray | None = None,
 ) -> list[EdgeFit]:
     """Robots in a flat-fielded frame (``norm``, and ``small`` = ``norm`` downsampled
-    ``scale``x) from their edges, best score first; every fit is returned with its score
-    (the caller applies the thresholds).
+    ``scale``x; ``half``: downsampled 2x, if made already) from their edges, best score
+    first; every fit is returned with its score (the caller applies the thresholds).
 
     The apparent size is one per frame (the optics): it is measured on the strongest
     candidates of each trial size first, then every candidate is refined at that size.
@@ -524,7 +532,7 @@ def find_robots_by_edges(
     es = np.minimum(es, np.float32(np.percentile(es, p.energy_clip_percentile)))
     r_small = shape.outer_radius / pixel_size_um / coarse
     out = int(math.ceil(0.5 * r_small * p.size_range[1]))  # how far outside a centre may be
-    ref = EdgeRefiner(norm, shape, pixel_size_um, p)
+    ref = EdgeRefiner(norm, shape, pixel_size_um, p, half)
     lo, hi = p.size_range
     fits: list[EdgeFit] = []
     if hi - lo > 0.1:  # measure the frame's apparent size on a few strong candidates

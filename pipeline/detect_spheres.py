@@ -508,7 +508,9 @@ def detect_spheres(
         # its matrix products are small: BLAS threads cost more than they give, and far
         # more on a shared machine (median 0.68 -> 0.52 s per frame at load 3.5)
         with _blas_controller().limit(limits=1, user_api="blas"):
-            found = find_population_spheres(prep.norm, p.search_radius_px, p.population, seeds, bodies, discs)
+            found = find_population_spheres(
+                prep.norm, p.search_radius_px, p.population, seeds, bodies, discs, prep.half
+            )
         for t in found:
             targets.append(replace(t, id=len(targets)))
     if p.profile.enabled and len(targets) < p.profile.min_population:

@@ -144,12 +144,16 @@ def pixel_noise(norm: np.ndarray) -> float:
     return float(1.4826 * median(np.abs(d - median(d))) / math.sqrt(2))
 
 
-def candidate_peaks(norm: np.ndarray, radius_px: float, p: PopulationSphereParams) -> tuple[np.ndarray, np.ndarray]:
+def candidate_peaks(
+    norm: np.ndarray, radius_px: float, p: PopulationSphereParams, half: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Integer ``(x, y)`` (camera px) of local maxima of the centre-surround response
     energy, computed at half resolution (the Gaussians are 0.45-1.8 R wide, smooth there;
-    the symmetry centre refines each to sub-pixel at full resolution)."""
+    the symmetry centre refines each to sub-pixel at full resolution). ``half``: ``norm``
+    downsampled 2x (area average), if made already."""
     h, w = norm.shape
-    half = cv2.resize(norm, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    if half is None:
+        half = cv2.resize(norm, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
     quarter = cv2.resize(half, (w // 4, h // 4), interpolation=cv2.INTER_AREA)
 
     def blur(img: np.ndarray, sigma_full: float, factor: int) -> np.ndarray:
@@ -670,14 +674,15 @@ def find_population_spheres(
     seeds: Sequence[tuple[float, float]] = (),
     exclude: Sequence[tuple[float, float, float, float]] = (),
     no_lead: Sequence[tuple[float, float, float]] = (),
+    half: np.ndarray | None = None,
 ) -> list[Target]:
     """Spheres alike to the frame's sphere population, away from ``seeds`` (spheres found
     already, whose profiles define the population when there are enough) and outside
     the ``exclude`` annuli ``(x, y, r_in, r_out)`` (robot bodies: their features are not
     the population's); no mode is centred inside the ``no_lead`` discs ``(x, y, r)``
-    (robots), camera px."""
+    (robots), camera px. ``half``: ``norm`` downsampled 2x (area average), if made already."""
     noise = max(pixel_noise(norm), 1e-4)
-    xs, ys = candidate_peaks(norm, radius_px, p)
+    xs, ys = candidate_peaks(norm, radius_px, p, half)
     h, w = norm.shape
     m = SYM_HALF + 2
     ok = (xs >= m) & (ys >= m) & (xs < w - m) & (ys < h - m)
