@@ -34,8 +34,11 @@ whole-frame population round and the frame-scale round; reported on once: random
 ``paper`` 7800–7803 (the frame-scale round; random 7500–7507 were run a second time there,
 for comparison); random 9500–9511, the four held-out families 9500–9503 and ``paper``
 9600–9603 (the ring test's seed-level round, tuned on random 8030–8069 and families
-8200–8202). A next round should tune on fresh draws (e.g. random 8070–, families 8300–)
-and report on 9700– or later.
+8200–8202). The detection-speed round (issue 13's CPU target; same detections, nothing
+tuned) profiled on families 8300–8302 and random looks 8070–8085 and reported once on
+random 9700–9707, the four held-out families 9700–9703 and ``paper`` 9800–9803. A next
+round should tune on fresh draws (e.g. random 8090–, families 8310–) and report on 9900–
+or later.
 
 Matching is one-to-one (Hungarian on centre distance with a gate):
 robots: gate 0.5 robot radius; spheres: gate 1 sphere radius (3.1 px);
