@@ -9,8 +9,7 @@ from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
-from oetdm.pipeline.detect_prep import component_stats
-from oetdm.pipeline.detect_robots import fill_holes
+from oetdm.pipeline.masks import component_stats, fill_holes
 from oetdm.pipeline.scene import Debris, Robot, Target
 
 
@@ -48,8 +47,7 @@ def _disk(radius: int) -> np.ndarray:
 
 def structure_mask(low: np.ndarray, smoothed: np.ndarray, p: DebrisDetectionParams) -> np.ndarray:
     """Low-threshold structures, closed and filled (uint8)."""
-    m = low.copy()
-    m[smoothed < p.dark_level] = 1
+    m = cv2.bitwise_or(low, (smoothed < p.dark_level).view(np.uint8))
     if p.close_radius > 0:
         m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, _disk(p.close_radius))
     return fill_holes(m)

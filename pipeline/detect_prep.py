@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from oetdm.pipeline.masks import component_stats as component_stats  # re-exported: its old home
 from scipy import ndimage as ndi
 
 
@@ -71,6 +72,15 @@ class PreparedFrame:
     small: np.ndarray
     scale: int
     background: np.ndarray
+    _half: np.ndarray | None = None
+
+    @property
+    def half(self) -> np.ndarray:
+        """``norm`` at half resolution (area average; made once, on first use)."""
+        if self._half is None:
+            h, w = self.norm.shape
+            self._half = cv2.resize(self.norm, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+        return self._half
 
 
 def estimate_background(frame: np.ndarray, params: FlatFieldParams = FlatFieldParams()) -> np.ndarray:
@@ -89,8 +99,7 @@ def prepare_frame(frame: np.ndarray, scale: int = 4, params: FlatFieldParams = F
     h, w = frame.shape
     bg = estimate_background(frame, params)
     full_bg = cv2.resize(bg, (w, h), interpolation=cv2.INTER_LINEAR)
-    norm = frame.astype(np.float32)
-    np.divide(norm, full_bg, out=norm)
+    norm = np.divide(frame, full_bg, dtype=np.float32)  # the frame cast to float32 on the way
     small = cv2.resize(norm, (w // scale, h // scale), interpolation=cv2.INTER_AREA)
     return PreparedFrame(norm=norm, small=small, scale=scale, background=bg)
 
@@ -124,28 +133,3 @@ def nonzero_indices(mask: np.ndarray) -> np.ndarray:
         return np.zeros(0, np.int64)
     pts = pts.reshape(-1, 2)
     return pts[:, 1].astype(np.int64) * mask.shape[1] + pts[:, 0]
-
-
-def component_stats(mask: np.ndarray) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
-    """Like ``cv2.connectedComponentsWithStats(mask, connectivity=8)`` (``n, labels,
-    stats, centroids``; stats columns x, y, w, h, area) but several times faster on
-    sparse full-frame masks."""
-    m = mask.astype(np.uint8, copy=False)
-    n, labels = cv2.connectedComponents(m, connectivity=8)
-    stats = np.zeros((n, 5), np.int64)
-    cents = np.zeros((n, 2))
-    idx = nonzero_indices(m)
-    lab = labels.ravel()[idx]
-    w = m.shape[1]
-    ys, xs = np.divmod(idx, w)
-    area = np.bincount(lab, minlength=n)
-    stats[:, 4] = area
-    stats[0, 4] = m.size - len(idx)
-    safe = np.maximum(area, 1)
-    cents[:, 0] = np.bincount(lab, xs, n) / safe
-    cents[:, 1] = np.bincount(lab, ys, n) / safe
-    for k, sl in enumerate(ndi.find_objects(labels), start=1):
-        if sl is not None:
-            stats[k, 0], stats[k, 1] = sl[1].start, sl[0].start
-            stats[k, 2], stats[k, 3] = sl[1].stop - sl[1].start, sl[0].stop - sl[0].start
-    return n, labels, stats, cents

@@ -50,6 +50,7 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
+from oetdm.pipeline.median import median
 from oetdm.pipeline.scene import Target
 
 #: Radial bin edges in sphere radii R; the last bin (2.85-3.6 R) is the surround.
@@ -140,15 +141,19 @@ def pixel_noise(norm: np.ndarray) -> float:
     horizontal neighbours over sqrt(2) (structure is sparse, noise is everywhere)."""
     sub = norm[::8]
     d = (sub[:, 1::2] - sub[:, :-1:2]).ravel()
-    return float(1.4826 * np.median(np.abs(d - np.median(d))) / math.sqrt(2))
+    return float(1.4826 * median(np.abs(d - median(d))) / math.sqrt(2))
 
 
-def candidate_peaks(norm: np.ndarray, radius_px: float, p: PopulationSphereParams) -> tuple[np.ndarray, np.ndarray]:
+def candidate_peaks(
+    norm: np.ndarray, radius_px: float, p: PopulationSphereParams, half: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Integer ``(x, y)`` (camera px) of local maxima of the centre-surround response
     energy, computed at half resolution (the Gaussians are 0.45-1.8 R wide, smooth there;
-    the symmetry centre refines each to sub-pixel at full resolution)."""
+    the symmetry centre refines each to sub-pixel at full resolution). ``half``: ``norm``
+    downsampled 2x (area average), if made already."""
     h, w = norm.shape
-    half = cv2.resize(norm, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    if half is None:
+        half = cv2.resize(norm, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
     quarter = cv2.resize(half, (w // 4, h // 4), interpolation=cv2.INTER_AREA)
 
     def blur(img: np.ndarray, sigma_full: float, factor: int) -> np.ndarray:
@@ -161,8 +166,8 @@ def candidate_peaks(norm: np.ndarray, radius_px: float, p: PopulationSphereParam
     b3 = cv2.resize(blur(quarter, 1.8 * radius_px, 4), (w // 2, h // 2), interpolation=cv2.INTER_LINEAR)
     energy = cv2.magnitude(b1 - b2, b2 - b3)
     sub = energy[::2, ::2]
-    med = float(np.median(sub))
-    level = med + p.k_mad * 1.4826 * float(np.median(np.abs(sub - med)))
+    med = float(median(sub))
+    level = med + p.k_mad * 1.4826 * float(median(np.abs(sub - med)))
     k = np.ones((2 * round(0.5 * radius_px) + 1,) * 2, np.uint8)
     peaks = ((energy >= cv2.dilate(energy, k)) & (energy > level)).astype(np.uint8)
     pts = cv2.findNonZero(peaks)
@@ -669,14 +674,15 @@ def find_population_spheres(
     seeds: Sequence[tuple[float, float]] = (),
     exclude: Sequence[tuple[float, float, float, float]] = (),
     no_lead: Sequence[tuple[float, float, float]] = (),
+    half: np.ndarray | None = None,
 ) -> list[Target]:
     """Spheres alike to the frame's sphere population, away from ``seeds`` (spheres found
     already, whose profiles define the population when there are enough) and outside
     the ``exclude`` annuli ``(x, y, r_in, r_out)`` (robot bodies: their features are not
     the population's); no mode is centred inside the ``no_lead`` discs ``(x, y, r)``
-    (robots), camera px."""
+    (robots), camera px. ``half``: ``norm`` downsampled 2x (area average), if made already."""
     noise = max(pixel_noise(norm), 1e-4)
-    xs, ys = candidate_peaks(norm, radius_px, p)
+    xs, ys = candidate_peaks(norm, radius_px, p, half)
     h, w = norm.shape
     m = SYM_HALF + 2
     ok = (xs >= m) & (ys >= m) & (xs < w - m) & (ys < h - m)
