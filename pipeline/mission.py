@@ -316,7 +316,7 @@ def _plan_collect(
     collecting = {k: p for k, p in robots.items() if k not in held}
     # Collect: every moved target but the robot's own blocks the way; a robot's own
     # target is cleared from the map so its chamber can close over it.
-    blocked_collect = blocked_with_targets(occupancy, _away_from(clear + moving, starts.values(), robot_radius_um))
+    blocked_collect = occupancy.blocked.astype(bool).copy()
     # Whatever the map shows inside a robot's own disk is the robot itself (a halo, a
     # touching fibre): it may always move off where it stands.
     for x, y, _ in robots.values():
@@ -324,6 +324,13 @@ def _plan_collect(
     # A robot that still carries its target waits where it stands, in the others' way.
     for x, y, _ in held.values():
         _clear_disk(blocked_collect, occupancy, (x, y), robot_radius_um, to=True)
+    # The targets go in after: one beside a robot's start keeps what clearance it has, so
+    # the robot sets off round it, not through it (its own target lay 108 µm from a robot,
+    # inside the 100 + 11 µm it is kept clear by, was dropped from the map, and the robot
+    # ran over it: seed 591, 5 robots, in real time).
+    blocked_collect |= blocked_with_targets(
+        occupancy, kept_clear_of(clear + moving, starts.values(), robot_radius_um, occupancy.resolution_um)
+    )
     # The robots find their way to the run-in starts with every target in the way; only the
     # straight run-in may then close a chamber over its own target.
     blocked_run_in = blocked_collect.copy()
@@ -597,6 +604,25 @@ def _including_disks(area, centres, radius: float) -> tuple[float, float, float,
         x0, y0 = min(x0, x - radius), min(y0, y - radius)
         x1, y1 = max(x1, x + radius), max(y1, y + radius)
     return (x0, y0, x1, y1)
+
+
+def kept_clear_of(
+    disks: list[tuple[float, float, float]], points, radius_um: float, cell_um: float, gap_um: float = 0.5
+) -> list[tuple[float, float, float]]:
+    """The disks ``(x, y, r)`` µm to block on a grid of ``cell_um`` cells, each shrunk so
+    that no cell it reaches comes within ``radius_um + gap_um`` of a robot standing at one
+    of ``points`` (a robot may always stand where it stands); a disk left without a radius
+    lies under a robot's footprint and is dropped (the robot cannot keep clear of it)."""
+    pts = np.asarray(list(points), float).reshape(-1, 2)
+    reach = cell_um * math.sqrt(2)  # a reached cell's farthest point from the disk
+    out = []
+    for x, y, r in disks:
+        if len(pts):
+            nearest = float(np.min(np.hypot(pts[:, 0] - x, pts[:, 1] - y)))
+            r = min(r, nearest - radius_um - gap_um - reach)
+        if r > 0:
+            out.append((x, y, r))
+    return out
 
 
 def _away_from(disks: list[tuple[float, float, float]], points, radius_um: float) -> list:

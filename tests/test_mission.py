@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from oetdm.pipeline.mission import (
     MissionError,
+    MissionSettings,
     SwapTask,
     choose_swap,
     moved_apart,
@@ -346,3 +347,48 @@ def test_only_a_robot_cramped_by_debris_is_planned_with_a_smaller_margin(monkeyp
     assert set(paths) == {0, 1}
     assert radii[0] == {0: r + 10.0, 1: r + 10.0}  # first, both with the full margin
     assert radii[-1][1] == r + 10.0 and radii[-1][0] < r + 4.0, radii  # then only robot 0's is smaller
+
+
+def test_a_robot_starting_beside_its_own_target_sets_off_round_it_not_over_it():
+    """The demo's seed-591 scene (5 robots) as the real-time run saw it: robot 3's target
+    had drifted to 108 µm from the robot, inside the 100 + 11 µm the planner keeps clear.
+    Such a target was dropped from the map and the robot's way to its run-in start went
+    over it (32 µm from its centre), pushing it off; it now keeps what clearance it has
+    and the robot goes round it."""
+    from oetdm.daemon.demo import build_world
+
+    world = build_world(591, 5)
+    truth = world.truth("sample")
+    robots = {r.id: (r.x, r.y, r.theta) for r in truth.robots}
+    spheres = [(t.x, t.y) for t in truth.targets]
+    (rx, ry), (sx, sy) = robots[3][:2], spheres[0]
+    d = math.dist((rx, ry), (sx, sy))
+    spheres[0] = (rx + (sx - rx) * 108.2 / d, ry + (sy - ry) * 108.2 / d)
+    occ, area = occupancy_of(world), world.working_area_um()
+    r = world.params.robot.shape.outer_radius
+    tasks = choose_swap(robots, spheres, reachable_targets(spheres, occ, r, area), 2 * r + 30)
+    (own,) = [t for t in tasks if t.robot == 3]
+    assert own.target == 0 and math.dist((rx, ry), own.pick) == pytest.approx(108.2)
+    others = [(x, y, 5.0) for i, (x, y) in enumerate(spheres) if i not in {t.target for t in tasks}]
+    collect = plan_swap(robots, tasks, others, occ, area, r, 5.0)[0]
+    run_in_s = MissionSettings().run_in_factor * r / MissionSettings().speed_um_s
+    approach = np.linspace(0.0, collect.duration_s - run_in_s, 600)
+    nearest = min(math.dist(collect.tracks[3].pose_at(t)[:2], own.pick) for t in approach)
+    assert nearest >= 108.2 - 1e-6, nearest  # never nearer its target than it started, until the run-in
+    assert collect.tracks[3].pose_at(collect.duration_s)[:2] == pytest.approx(own.pick)
+
+
+def test_disks_beside_a_start_are_shrunk_to_the_clearance_they_have_under_it_dropped():
+    from oetdm.pipeline.mission import blocked_with_targets, kept_clear_of
+
+    occ = OccupancyGrid(np.zeros((100, 100), bool), RES)
+    start = (250.0, 250.0)
+    disks = [(250.0 + 108.0, 250.0, 11.0), (250.0, 250.0 + 103.0, 11.0), (250.0, 400.0 + 100.0, 11.0)]
+    kept = kept_clear_of(disks, [start], 100.0, RES)
+    assert [d[:2] for d in kept] == [disks[0][:2], disks[2][:2]]  # the one under the footprint is gone
+    assert 0 < kept[0][2] < 11.0 and kept[1][2] == 11.0
+    rows, cols = np.nonzero(blocked_with_targets(occ, kept[:1]))
+    assert len(rows)  # the shrunk disk still blocks its cells ...
+    dx = np.maximum.reduce([cols * RES - start[0], np.zeros(len(cols)), start[0] - (cols + 1) * RES])
+    dy = np.maximum.reduce([rows * RES - start[1], np.zeros(len(rows)), start[1] - (rows + 1) * RES])
+    assert np.hypot(dx, dy).min() >= 100.0  # ... and none of them reaches under the robot
