@@ -32,7 +32,7 @@ def test_same_answer_with_two_busy_processes_beside(method):
     """Plain and with a work budget that runs out part-way (the case a clock limit made
     load-dependent): identical paths, failures and work counts."""
     problem = random_instance(256, 4, 15.0, 0.2, 1004)
-    tight = PlannerOptions(method=method, time_limit_s=600.0, max_expansions=3_000, search_expansions=1_500)
+    tight = PlannerOptions(method=method, time_limit_s=600.0, max_expansions=600, search_expansions=300)
     plain = PlannerOptions(method=method, time_limit_s=600.0)
     idle = [_answer(plan_paths(problem, o)) for o in (plain, tight)]
     procs = _busy(2)

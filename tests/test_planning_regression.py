@@ -15,20 +15,23 @@ from oetdm.pipeline.planning import PlannerOptions, plan_paths
 from oetdm.pipeline.planning.instances import random_instance
 from plan_checks import plan_violations
 
-#: (seed, method) -> (robots planned, sum of costs) on ``random_instance(256, 5, 15, 0.2, seed)``
+#: (seed, method) -> (robots planned, sum of costs) on ``random_instance(256, 5, 15, 0.2, seed)``,
+#: measured with the coarse lattice first (``PlannerOptions.lattice_step`` = 2; pinned on
+#: ``eb75411`` before: seed 0 prioritised 1474.05 (now 0.4 % dearer), seed 2 all methods
+#: 1323.66 (now 0.1 % dearer); best lower on seeds 0, 1 and 3: 1140.62, 677.00, 724.53)
 PINNED = {
-    (0, "prioritized"): (5, 1474.0457558898024),
-    (0, "pbs"): (5, 1140.616682235384),
-    (0, "best"): (5, 1140.616682235384),
-    (1, "prioritized"): (5, 977.0892155358661),
-    (1, "pbs"): (5, 676.9984920561145),
-    (1, "best"): (5, 676.9984920561145),
-    (2, "prioritized"): (5, 1323.657893464077),
-    (2, "pbs"): (5, 1323.657893464077),
-    (2, "best"): (5, 1323.657893464077),
-    (3, "prioritized"): (5, 724.5254614208899),
-    (3, "pbs"): (5, 724.52546142089),
-    (3, "best"): (5, 724.5254614208899),
+    (0, "prioritized"): (5, 1480.2281756753616),
+    (0, "pbs"): (5, 1117.9434829487266),
+    (0, "best"): (5, 1117.9434829487266),
+    (1, "prioritized"): (5, 977.0278026917873),
+    (1, "pbs"): (5, 625.3373311835879),
+    (1, "best"): (5, 625.3373311835879),
+    (2, "prioritized"): (5, 1325.184457602692),
+    (2, "pbs"): (5, 1325.184457602692),
+    (2, "best"): (5, 1325.184457602692),
+    (3, "prioritized"): (5, 723.5567141937956),
+    (3, "pbs"): (5, 723.4775873416411),
+    (3, "best"): (5, 723.4238839994068),
 }
 
 

@@ -71,6 +71,10 @@ class PlannerOptions:
     ``aside_expansions``: when no method planned every robot, the step-aside layer
     (:mod:`.aside`: robots park off the others' way and come back) gets this many more
     expansions, ``aside_search_expansions`` per search; 0 turns it off.
+    ``lattice_step``: every search runs first on the vertices ``lattice_step`` cells apart
+    (a quarter of the states for 2) and, when that finds no path, again on every free cell
+    centre (the exact lattice: a gap of exactly 2r still passes); 1 searches the fine
+    lattice only.
     """
 
     time_limit_s: float = 10.0
@@ -90,6 +94,7 @@ class PlannerOptions:
     pbs_bounded: bool = True
     aside_expansions: int = 600_000  # the step-aside layer (0: off), on top of the rest
     aside_search_expansions: int = 25_000
+    lattice_step: int = 2  # cells between the vertices of the first search; 1: fine only
     seed: int = 0
 
 
@@ -247,8 +252,8 @@ def _plan_one(
     total = 0
     if cache.options.corridor_halfwidth >= 0 and table.count > 0:
         band = cache.corridor(agent, budget)
-        if band is not None:
-            status, pts, exp = _search(cache, agent, band, table, budget, max_arrival)
+        if band is not None:  # the whole map follows: no fine fallback in the band
+            status, pts, exp = _search(cache, agent, band, table, budget, max_arrival, fallback=False)
             total += exp
             if status in (FOUND, TIMEOUT, BAD_START) or budget.exhausted:
                 return status, pts, total
@@ -263,10 +268,36 @@ def _search(
     table: ReservationTable,
     budget: Budget,
     max_arrival: float = INF,
+    fallback: bool = True,
 ) -> tuple[int, np.ndarray, int]:
-    """One SIPP search within the budget (charged with its expansions)."""
-    opts = cache.options
+    """One SIPP search within the budget (charged with its expansions): on the coarse
+    lattice first (``PlannerOptions.lattice_step``), then, when that proves there is no
+    path and ``fallback`` is set, on the fine one. A robot with nobody to avoid (an empty
+    table: its static path) is searched on the fine lattice only."""
+    step = max(1, int(cache.options.lattice_step))
+    if table.count == 0:  # a robot alone (its static path): small, and kept exact
+        step = 1
     limit = budget.search_limit()
+    status, pts, used = _kernel(cache, agent, free, table, budget, max_arrival, step, limit)
+    if step == 1 or status != NO_PATH or not fallback:
+        return status, pts, used
+    status, pts, fine = _kernel(cache, agent, free, table, budget, max_arrival, 1, limit - used)
+    return status, pts, used + fine
+
+
+def _kernel(
+    cache: MapCache,
+    agent: AgentSpec,
+    free: np.ndarray,
+    table: ReservationTable,
+    budget: Budget,
+    max_arrival: float,
+    step: int,
+    limit: int,
+) -> tuple[int, np.ndarray, int]:
+    """One call of :func:`.sipp.sipp_search` on the lattice of ``step`` cells, at most
+    ``limit`` expansions."""
+    opts = cache.options
     if limit <= 0:
         return BUDGET, np.zeros((0, 3)), 0
     if budget.guard():
@@ -296,6 +327,7 @@ def _search(
         float(budget.deadline),
         float(min(max_arrival, INF)),
         H_LOWER / float(opts.heuristic_weight),
+        int(step),
     )
     budget.charge(int(expansions))
     if status == TIMEOUT:

@@ -193,8 +193,15 @@ def sipp_search(
     deadline,
     max_arrival,
     h_scale,
+    step,
 ):
     """Plan one robot. Returns ``(status, path (K, 3) of t, x, y, expansions)``.
+
+    ``step`` (cells, >= 1): the vertices are the free cell centres ``step`` apart in both
+    directions, anchored at the start's cell (1: every free cell centre); successors are
+    the 8 neighbours ``step`` away, the goal is reached from the vertices within ``step``
+    cells of its cell. A coarser lattice explores a region with fewer states; moves
+    between its vertices get the same exact clearance test.
 
     ``max_arrival`` (time units; ``INF``: none): states that cannot reach the goal by then
     are not generated — arrival time plus ``h_scale`` times the cost-to-go, a lower bound of
@@ -298,8 +305,9 @@ def sipp_search(
         # successors
         if v == V_START:
             ci, cj = sci, scj
-        elif v == V_GOAL:
-            ci, cj = gci, gcj
+        elif v == V_GOAL:  # the lattice vertex at or before the goal's cell
+            ci = sci + ((gci - sci) // step) * step
+            cj = scj + ((gcj - scj) // step) * step
         else:
             ci = v // w
             cj = v - ci * w
@@ -308,8 +316,8 @@ def sipp_search(
             for dj in range(-1, 2):
                 if di == 0 and dj == 0 and v < n_cells:
                     continue
-                ni = ci + di
-                nj = cj + dj
+                ni = ci + di * step
+                nj = cj + dj * step
                 if ni < 0 or nj < 0 or ni >= h or nj >= w:
                     continue
                 c = ni * w + nj
@@ -317,7 +325,7 @@ def sipp_search(
                     continue
                 succ[n_succ] = c
                 n_succ += 1
-        if v != V_GOAL and abs(gci - ci) <= 1 and abs(gcj - cj) <= 1:
+        if v != V_GOAL and abs(gci - ci) <= step and abs(gcj - cj) <= step:
             succ[n_succ] = V_GOAL
             n_succ += 1
         for m in range(n_succ):
