@@ -170,8 +170,9 @@ class LightField:
     only in :attr:`boxes`, windows round the lit parts (a trap pattern lights a few per
     cent of the DMD, and the whole-image blur took most of a projected frame's cost).
     The whole-DMD :attr:`intensity` is put together only when something asks for it (the
-    camera, a few times a second); the physics samples the windows themselves, so a
-    pattern tick costs no whole-DMD array.
+    camera, a few times a second); :meth:`sample` (the physics, every step) reads a canvas
+    shared by the lights of one DMD, rewritten only in the windows, so a pattern tick
+    costs no whole-DMD array.
     """
 
     def __init__(self, image: np.ndarray, optics: ProjectorOptics, gain: np.ndarray):
