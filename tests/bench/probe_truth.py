@@ -56,11 +56,12 @@ def main(argv: list[str] | None = None) -> int:
     base = world_module.World
 
     class Watched(base):  # type: ignore[misc, valid-type]
-        """The run's world, handed to the sampling thread as it is made."""
+        """The run's world (the first one made with robots: a rig may make empty ones
+        first), handed to the sampling thread as it is made."""
 
         def __init__(self, *args, **kwargs):
             super().__init__(*args, **kwargs)
-            if not worlds:
+            if not worlds and len(self.rob_xy):
                 worlds.append(self)
                 made.set()
 
