@@ -146,8 +146,9 @@ def blurred_at(image: np.ndarray, xy: np.ndarray, sigma: float, dark: np.ndarray
     """``cv2.GaussianBlur(image - dark, (0, 0), sigma)`` sampled bilinearly (as ``cv2.remap``
     does with float maps, 0 off the image) at points ``(n, 2)`` (x, y px), worked out only in
     the windows the points read: a calibration decodes some twenty frames at a few hundred
-    dots, and blurring each whole frame was most of its cost. The same sums as the whole
-    image's blur (its kernel, reflected borders) in float64: equal to some 1e-7."""
+    dots, and subtracting the dark from each whole frame and blurring it was most of the
+    decoding's cost. The same sums as the whole image's blur (its kernel, reflected
+    borders) in float64: equal to some 1e-7."""
     ksize = int(round(sigma * 8 + 1)) | 1  # OpenCV's kernel size for float images
     half = ksize // 2
     kernel = cv2.getGaussianKernel(ksize, sigma, cv2.CV_64F).ravel()
@@ -459,7 +460,7 @@ def run_calibration(
         if p.frames_per_pattern <= 1:
             acc = np.array(grab())  # a copy in the camera's type: read as float where it is used
         else:
-            acc = np.asarray(grab(), np.float32)
+            acc = np.array(grab(), np.float32)  # a copy: summed in place
             for _ in range(p.frames_per_pattern - 1):
                 acc += np.asarray(grab(), np.float32)
             acc /= p.frames_per_pattern
