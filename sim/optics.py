@@ -201,10 +201,11 @@ class LightField:
 
     @cached_property
     def intensity(self) -> np.ndarray:
-        """The intensity over the whole DMD (float32, read-only)."""
-        out = np.full(self.shape, self.black, np.float32)
-        for (y0, y1, x0, x1), patch in zip(self.boxes, self.patches):
-            out[y0:y1, x0:x1] = patch
+        """The intensity over the whole DMD (float32, read-only): a copy of the shared
+        canvas holding this light."""
+        canvas = _canvas(self.shape, self.black)
+        with canvas.lock:
+            out = canvas.holding(self).copy()
         out.flags.writeable = False
         return out
 
